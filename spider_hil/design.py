@@ -1,0 +1,186 @@
+"""Digital tracking design (SPEC §5): augmented model, ZOH, discrete LQR → K1, K2.
+
+The inputs are ω² in rad²/s² (~3.5e6 at hover), which makes the Riccati equation badly
+scaled with the thesis's weights (python-control's default slycot ``dlqr`` fails on them).
+We solve the equivalent problem in scaled inputs ``v = u / ū`` (Γ_v = Γ ū, R_v = R ū²) and
+map back, K_u = ū K_v: the same optimum, well conditioned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from .airframe import ROLLING_SPIDER, Airframe
+from .conventions import C_OUTPUT, N_AUG, N_INPUTS, N_OUTPUTS, N_STATES, SAMPLE_TIME_S
+from .model import hover_equilibrium, jacobians
+
+__all__ = ["augmented_model", "discretize_zoh", "TrackingDesign", "design_tracking"]
+
+
+def augmented_model(yaw_rad: float, af: Airframe = ROLLING_SPIDER
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous augmented model with integrators of the tracked outputs (SPEC §5).
+
+    Parameters
+    ----------
+    yaw_rad : float
+        Yaw of the linearisation (rad).
+    af : Airframe
+
+    Returns
+    -------
+    A_aug : ndarray, shape (16, 16)
+        ``[[A, 0], [C, 0]]``.
+    B_aug : ndarray, shape (16, 4)
+        ``[[B], [0]]`` (per rad²/s²).
+    """
+    a, b = jacobians(yaw_rad, af)
+    a_aug = np.zeros((N_AUG, N_AUG))
+    a_aug[:N_STATES, :N_STATES] = a
+    a_aug[N_STATES:, :N_STATES] = C_OUTPUT
+    b_aug = np.zeros((N_AUG, N_INPUTS))
+    b_aug[:N_STATES] = b
+    return a_aug, b_aug
+
+
+def discretize_zoh(a: np.ndarray, b: np.ndarray, period_s: float = SAMPLE_TIME_S
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation via the block matrix exponential.
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+    b : ndarray, shape (n, m)
+    period_s : float
+        Sample time T (s).
+
+    Returns
+    -------
+    phi : ndarray, shape (n, n)
+        ``exp(A T)``.
+    gamma : ndarray, shape (n, m)
+        ``∫₀ᵀ exp(A s) ds B``.
+    """
+    n, m = b.shape
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = a * period_s
+    blk[:n, n:] = b * period_s
+    e = scipy.linalg.expm(blk)
+    return e[:n, :n], e[:n, n:]
+
+
+@dataclass(frozen=True)
+class TrackingDesign:
+    """One digital LQR tracking design at one yaw.
+
+    Attributes
+    ----------
+    yaw_rad : float
+        Linearisation yaw ψ (rad).
+    period_s : float
+        Sample time T (s).
+    K1 : ndarray, shape (4, 12)
+        State-feedback gain (per rad²/s² of input per state unit).
+    K2 : ndarray, shape (4, 4)
+        Integrator gain.
+    x_bar : ndarray, shape (12,)
+        Equilibrium state designed at.
+    u_bar : ndarray, shape (4,)
+        Hover input ω² (rad²/s²).
+    phi : ndarray, shape (16, 16)
+        Discrete augmented Φ.
+    gamma : ndarray, shape (16, 4)
+        Discrete augmented Γ (per rad²/s²).
+    Q : ndarray, shape (16, 16)
+    R : ndarray, shape (4, 4)
+    """
+
+    yaw_rad: float
+    period_s: float
+    K1: np.ndarray
+    K2: np.ndarray
+    x_bar: np.ndarray
+    u_bar: np.ndarray
+    phi: np.ndarray
+    gamma: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+
+    @property
+    def K(self) -> np.ndarray:
+        """Augmented gain ``[K1 | K2]`` (4×16) of the design model.
+
+        In design coordinates ``u − ū = −K [x − x̄; ξ]`` where ``ξ`` integrates ``y − r``;
+        the thesis's integrator ``xa`` integrates ``r − y = −ξ``, hence its ``+ K2 xa``.
+        """
+        return np.hstack([self.K1, self.K2])
+
+    @property
+    def phi_cl(self) -> np.ndarray:
+        """Closed-loop ``Φ − Γ K`` (16×16)."""
+        return self.phi - self.gamma @ self.K
+
+    @property
+    def spectral_radius(self) -> float:
+        """Largest closed-loop eigenvalue magnitude (< 1 means stable)."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.phi_cl))))
+
+
+def _as_matrix(w, n: int, name: str) -> np.ndarray:
+    w = np.asarray(w, dtype=float)
+    if w.ndim == 1:
+        if w.shape != (n,):
+            raise ValueError(f"{name} diagonal must have {n} entries, got {w.shape[0]}")
+        w = np.diag(w)
+    if w.shape != (n, n):
+        raise ValueError(f"{name} must be {n}x{n}, got {w.shape}")
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"{name} has NaN or infinite entries")
+    if not np.allclose(w, w.T):
+        raise ValueError(f"{name} must be symmetric")
+    return w
+
+
+def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
+                    period_s: float = SAMPLE_TIME_S,
+                    position_ned_m=(2.0, 2.0, -2.0)) -> TrackingDesign:
+    """Digital LQR tracking design at hover with yaw ψ (SPEC §5).
+
+    Parameters
+    ----------
+    yaw_rad : float
+        Linearisation yaw ψ (rad).
+    Q : array_like, shape (16,) or (16, 16)
+        State weight (diagonal or full), augmented-state order (12 states then 4
+        integrators of ``[x, y, z, ψ]``).
+    R : array_like, shape (4,) or (4, 4)
+        Input weight (per (rad²/s²)²).
+    af : Airframe
+    period_s : float
+        Sample time T (s).
+    position_ned_m : sequence of 3 float
+        Position of the equilibrium x̄ (m, NED); the thesis uses (2, 2, −2).
+
+    Returns
+    -------
+    TrackingDesign
+    """
+    q = _as_matrix(Q, N_AUG, "Q")
+    r = _as_matrix(R, N_INPUTS, "R")
+    a_aug, b_aug = augmented_model(yaw_rad, af)
+    phi, gamma = discretize_zoh(a_aug, b_aug, period_s)
+    x_bar, u_bar = hover_equilibrium(yaw_rad, position_ned_m, af)
+    scale = float(u_bar[0])
+    gamma_v = gamma * scale
+    r_v = r * scale**2
+    p = scipy.linalg.solve_discrete_are(phi, gamma_v, q, r_v)
+    k_v = np.linalg.solve(r_v + gamma_v.T @ p @ gamma_v, gamma_v.T @ p @ phi)
+    k = k_v * scale
+    k1 = k[:, :N_STATES].copy()
+    k2 = k[:, N_STATES:].copy()
+    assert k2.shape == (N_INPUTS, N_OUTPUTS)
+    return TrackingDesign(float(yaw_rad), float(period_s), k1, k2, x_bar, u_bar, phi, gamma,
+                          q, r)

@@ -1,0 +1,340 @@
+"""The nonlinear Rolling Spider model (SPEC §3), its hover equilibria and Jacobians (§4),
+and the plant step shared by the offline simulator and the software plant.
+
+Everything here is a plain function of ``(x, u, airframe)``: no state, no IO. Arrays follow
+:mod:`spider_hil.conventions` (state order ``[x, y, z, φ, θ, ψ, ẋ, ẏ, ż, p, q, r]``, input
+``u = ω²`` per rotor in rad²/s²). Batched calls take any leading shape ``(..., 12)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .airframe import ROLLING_SPIDER, Airframe
+from .conventions import N_INPUTS, N_STATES, State
+
+__all__ = [
+    "dynamics",
+    "dynamics_scalar",
+    "hover_equilibrium",
+    "jacobians",
+    "rk4_step",
+    "plant_step",
+    "PlantConstants",
+]
+
+
+def dynamics(x: np.ndarray, u: np.ndarray, af: Airframe = ROLLING_SPIDER,
+             force_ned_n: np.ndarray | None = None) -> np.ndarray:
+    """State derivative ``ẋ = f(x, u)`` of SPEC §3.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., 12)
+        State(s), SPEC §1 order (m, rad, m/s, rad/s).
+    u : ndarray, shape (..., 4)
+        Rotor speeds squared ω² (rad²/s²); broadcast against ``x``'s leading shape.
+    af : Airframe
+        Airframe parameters.
+    force_ned_n : ndarray, shape (..., 3), optional
+        External force on the body in NED (N), e.g. a wind disturbance.
+
+    Returns
+    -------
+    ndarray, shape (..., 12)
+        ``ẋ``.
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    phi, th, psi = x[..., 3], x[..., 4], x[..., 5]
+    p, q, r = x[..., 9], x[..., 10], x[..., 11]
+    u1, u2, u3, u4 = u[..., 0], u[..., 1], u[..., 2], u[..., 3]
+    ka, km, d, m = af.ka, af.km, af.arm_m, af.mass_kg
+    ixx, iyy, izz = af.ixx_kgm2, af.iyy_kgm2, af.izz_kgm2
+
+    thrust_per_m = ka * (u1 + u2 + u3 + u4) / m
+    tau_x = ka * d * (u4 - u2)
+    tau_y = ka * d * (u1 - u3)
+    tau_z = km * (u1 - u2 + u3 - u4)
+
+    sf, cf = np.sin(phi), np.cos(phi)
+    st, ct = np.sin(th), np.cos(th)
+    sp, cp = np.sin(psi), np.cos(psi)
+    tt = st / ct
+
+    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (N_STATES,)))
+    out[..., 0:3] = x[..., 6:9]
+    out[..., 3] = p + sf * tt * q + cf * tt * r
+    out[..., 4] = cf * q - sf * r
+    out[..., 5] = (sf * q + cf * r) / ct
+    out[..., 6] = -thrust_per_m * (cf * st * cp + sf * sp)
+    out[..., 7] = -thrust_per_m * (cf * st * sp - sf * cp)
+    out[..., 8] = af.g_mps2 - thrust_per_m * cf * ct
+    out[..., 9] = (tau_x + (iyy - izz) * q * r) / ixx
+    out[..., 10] = (tau_y + (izz - ixx) * p * r) / iyy
+    out[..., 11] = (tau_z + (ixx - iyy) * p * q) / izz
+    if force_ned_n is not None:
+        out[..., 6:9] += np.asarray(force_ned_n, dtype=float) / m
+    return out
+
+
+class PlantConstants:
+    """Airframe numbers unpacked into plain floats for the scalar fast path."""
+
+    __slots__ = ("ka_m", "kad_ixx", "kad_iyy", "km_izz", "g", "a_p", "a_q", "a_r", "m")
+
+    def __init__(self, af: Airframe = ROLLING_SPIDER):
+        ixx, iyy, izz = af.ixx_kgm2, af.iyy_kgm2, af.izz_kgm2
+        self.ka_m = af.ka / af.mass_kg
+        self.kad_ixx = af.ka * af.arm_m / ixx
+        self.kad_iyy = af.ka * af.arm_m / iyy
+        self.km_izz = af.km / izz
+        self.g = af.g_mps2
+        self.a_p = (iyy - izz) / ixx
+        self.a_q = (izz - ixx) / iyy
+        self.a_r = (ixx - iyy) / izz
+        self.m = af.mass_kg
+
+
+def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
+                    fz: float = 0.0) -> list:
+    """:func:`dynamics` for one vehicle on plain floats (the single-vehicle hot path).
+
+    Parameters
+    ----------
+    x : sequence of 12 float
+        State, SPEC §1 order.
+    u : sequence of 4 float
+        ω² per rotor (rad²/s²).
+    c : PlantConstants
+        Unpacked airframe.
+    fx, fy, fz : float
+        External force in NED (N).
+
+    Returns
+    -------
+    list of 12 float
+        ``ẋ``.
+    """
+    _, _, _, phi, th, psi, vx, vy, vz, p, q, r = x
+    u1, u2, u3, u4 = u
+    sf, cf = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(th), math.cos(th)
+    sp, cp = math.sin(psi), math.cos(psi)
+    tt = st / ct
+    tm = c.ka_m * (u1 + u2 + u3 + u4)
+    inv_m = 1.0 / c.m
+    return [
+        vx,
+        vy,
+        vz,
+        p + sf * tt * q + cf * tt * r,
+        cf * q - sf * r,
+        (sf * q + cf * r) / ct,
+        -tm * (cf * st * cp + sf * sp) + fx * inv_m,
+        -tm * (cf * st * sp - sf * cp) + fy * inv_m,
+        c.g - tm * cf * ct + fz * inv_m,
+        c.kad_ixx * (u4 - u2) + c.a_p * q * r,
+        c.kad_iyy * (u1 - u3) + c.a_q * p * r,
+        c.km_izz * (u1 - u2 + u3 - u4) + c.a_r * p * q,
+    ]
+
+
+def hover_equilibrium(yaw_rad: float = 0.0, position_ned_m=(0.0, 0.0, 0.0),
+                      af: Airframe = ROLLING_SPIDER) -> tuple[np.ndarray, np.ndarray]:
+    """Hover equilibrium ``(x_eq, u_eq)`` at a yaw and position (SPEC §4).
+
+    Parameters
+    ----------
+    yaw_rad : float
+        ψ of the equilibrium (rad).
+    position_ned_m : sequence of 3 float
+        ``(x, y, z)`` in NED (m); altitude 2 m is ``z = -2``.
+    af : Airframe
+        Airframe.
+
+    Returns
+    -------
+    x_eq : ndarray, shape (12,)
+    u_eq : ndarray, shape (4,)
+        Every rotor at ``m g / (4 ka)`` rad²/s².
+    """
+    x_eq = np.zeros(N_STATES)
+    x_eq[0:3] = np.asarray(position_ned_m, dtype=float)
+    x_eq[State.YAW] = float(yaw_rad)
+    u_eq = np.full(N_INPUTS, af.hover_omega_sq)
+    return x_eq, u_eq
+
+
+def jacobians(yaw_rad: float = 0.0, af: Airframe = ROLLING_SPIDER
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic Jacobians ``A = ∂f/∂x`` and ``B = ∂f/∂u`` at hover with yaw ψ (SPEC §4).
+
+    A depends on ψ only (the ẍ, ÿ rows); B not at all. Checked against central finite
+    differences in the tests (the thesis's eq. (70)/(71) are wrong; see SPEC §3).
+
+    Parameters
+    ----------
+    yaw_rad : float
+        ψ (rad).
+    af : Airframe
+        Airframe.
+
+    Returns
+    -------
+    A : ndarray, shape (12, 12)
+    B : ndarray, shape (12, 4)
+        Units: per rad²/s² of input.
+    """
+    g = af.g_mps2
+    sp, cp = math.sin(yaw_rad), math.cos(yaw_rad)
+    a = np.zeros((N_STATES, N_STATES))
+    a[State.X, State.VX] = a[State.Y, State.VY] = a[State.Z, State.VZ] = 1.0
+    a[State.ROLL, State.P] = a[State.PITCH, State.Q] = a[State.YAW, State.R] = 1.0
+    a[State.VX, State.ROLL] = -g * sp
+    a[State.VX, State.PITCH] = -g * cp
+    a[State.VY, State.ROLL] = g * cp
+    a[State.VY, State.PITCH] = -g * sp
+    b = np.zeros((N_STATES, N_INPUTS))
+    ka_m = af.ka / af.mass_kg
+    b[State.VZ, :] = -ka_m
+    lp = af.ka * af.arm_m / af.ixx_kgm2
+    lq = af.ka * af.arm_m / af.iyy_kgm2
+    lr = af.km / af.izz_kgm2
+    b[State.P, 1], b[State.P, 3] = -lp, lp
+    b[State.Q, 0], b[State.Q, 2] = lq, -lq
+    b[State.R, :] = (lr, -lr, lr, -lr)
+    return a, b
+
+
+def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, af: Airframe = ROLLING_SPIDER,
+             substeps: int = 1, force_ned_n: np.ndarray | None = None) -> np.ndarray:
+    """Integrate ``ẋ = f(x, u)`` over ``dt_s`` with ``substeps`` classical RK4 steps.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., 12)
+    u : ndarray, shape (..., 4)
+        Held constant over the interval (zero-order hold).
+    dt_s : float
+        Interval (s).
+    af : Airframe
+    substeps : int
+        RK4 steps per interval (≥ 1).
+    force_ned_n : ndarray, shape (..., 3), optional
+        Constant external force over the interval (N, NED).
+
+    Returns
+    -------
+    ndarray, shape (..., 12)
+        State at the end of the interval (no ground contact; see :func:`plant_step`).
+    """
+    h = dt_s / substeps
+    for _ in range(substeps):
+        k1 = dynamics(x, u, af, force_ned_n)
+        k2 = dynamics(x + 0.5 * h * k1, u, af, force_ned_n)
+        k3 = dynamics(x + 0.5 * h * k2, u, af, force_ned_n)
+        k4 = dynamics(x + h * k3, u, af, force_ned_n)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def plant_step(x: np.ndarray, u_cmd: np.ndarray, dt_s: float, af: Airframe = ROLLING_SPIDER,
+               substeps: int = 1, force_ned_n: np.ndarray | None = None,
+               omega_radps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One plant step as people fly it: rotor limits, optional motor lag, ground contact.
+
+    The rotor command is clipped to ``0 ≤ ω ≤ ω_max``. With ``af.motor_tau_s > 0`` the actual
+    rotor speeds follow the command through a first-order lag (exact exponential update over
+    ``dt_s``). The ground is the plane ``z = 0`` (NED): a vehicle resting on it whose thrust
+    does not exceed its weight stays put (level, at rest, yaw kept), and no step ends below it.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., 12)
+        State.
+    u_cmd : ndarray, shape (..., 4)
+        Commanded ω² (rad²/s²), clipped here.
+    dt_s : float
+        Step (s).
+    af : Airframe
+    substeps : int
+        RK4 sub-steps.
+    force_ned_n : ndarray, shape (..., 3), optional
+        External force (N, NED) over the step.
+    omega_radps : ndarray, shape (..., 4), optional
+        Actual rotor speeds before the step (motor-lag state); defaults to the command.
+
+    Returns
+    -------
+    x_next : ndarray, shape (..., 12)
+    omega_next_radps : ndarray, shape (..., 4)
+        Actual rotor speeds over the step (the motor-lag state to pass back in).
+    """
+    u_cmd = np.clip(np.asarray(u_cmd, dtype=float), 0.0, af.omega_sq_max)
+    w_cmd = np.sqrt(u_cmd)
+    if af.motor_tau_s > 0.0 and omega_radps is not None:
+        alpha = 1.0 - math.exp(-dt_s / af.motor_tau_s)
+        w = np.asarray(omega_radps, dtype=float)
+        w_next = w + alpha * (w_cmd - w)
+        u = (0.5 * (w + w_next)) ** 2
+    else:
+        w_next = w_cmd
+        u = u_cmd
+    x = np.asarray(x, dtype=float)
+    x_next = rk4_step(x, u, dt_s, af, substeps, force_ned_n)
+    x_next = ground_contact(x, x_next, u, af, force_ned_n)
+    return x_next, w_next
+
+
+def ground_contact(x_prev: np.ndarray, x_next: np.ndarray, u: np.ndarray,
+                   af: Airframe = ROLLING_SPIDER,
+                   force_ned_n: np.ndarray | None = None) -> np.ndarray:
+    """Apply the floor ``z ≤ 0`` to a step from ``x_prev`` to ``x_next``.
+
+    A vehicle that was on the floor and whose net vertical force points down stays landed
+    (position kept, level, at rest, yaw kept); a vehicle that would end below the floor is
+    put on it, landed.
+
+    Parameters
+    ----------
+    x_prev, x_next : ndarray, shape (..., 12)
+    u : ndarray, shape (..., 4)
+        ω² applied over the step.
+    af : Airframe
+    force_ned_n : ndarray, shape (..., 3), optional
+
+    Returns
+    -------
+    ndarray, shape (..., 12)
+    """
+    thrust = af.ka * np.sum(u, axis=-1)
+    weight = af.mass_kg * af.g_mps2
+    if force_ned_n is not None:
+        weight = weight + np.asarray(force_ned_n, dtype=float)[..., 2]
+    on_floor = x_prev[..., State.Z] >= -1e-9
+    stays = on_floor & (thrust <= weight)
+    below = x_next[..., State.Z] > 0.0
+    landed = stays | below
+    if not np.any(landed):
+        return x_next
+    out = np.array(x_next, copy=True)
+    if out.ndim == 1:
+        landed_state = np.array(x_prev if stays else x_next, copy=True)
+        _pin(landed_state)
+        return landed_state
+    src = np.where(stays[..., None], x_prev, x_next)
+    pinned = np.array(src, copy=True)
+    _pin(pinned)
+    out[landed] = pinned[landed]
+    return out
+
+
+def _pin(x: np.ndarray) -> None:
+    """Put state(s) on the floor at rest, level, keeping x, y and yaw (in place)."""
+    x[..., State.Z] = 0.0
+    x[..., State.ROLL] = 0.0
+    x[..., State.PITCH] = 0.0
+    x[..., 6:12] = 0.0

@@ -1,0 +1,182 @@
+"""Model (SPEC §1–§4): equilibrium, Jacobians, controllability, conventions."""
+
+import math
+
+import numpy as np
+import pytest
+
+from spider_hil import ROLLING_SPIDER, Airframe
+from spider_hil.conventions import (
+    euler_to_q_wxyz,
+    q_wxyz_to_euler,
+    rotation_ned_frd,
+    wrap_to_2pi,
+    wrap_to_pi,
+)
+from spider_hil.model import (
+    PlantConstants,
+    dynamics,
+    dynamics_scalar,
+    hover_equilibrium,
+    jacobians,
+    plant_step,
+)
+
+YAWS = np.linspace(-math.pi, 2 * math.pi, 37)
+
+
+def test_hover_rotor_speed():
+    # SPEC §2: ω ≈ 1879.7 rad/s; tolerance 0.05 rad/s (the spec's printed precision).
+    assert ROLLING_SPIDER.hover_omega_radps == pytest.approx(1879.7, abs=0.05)
+    assert ROLLING_SPIDER.ka == pytest.approx(4.72e-8, rel=1e-3)
+    assert ROLLING_SPIDER.omega_max_radps == pytest.approx(2631, abs=0.5)
+
+
+@pytest.mark.parametrize("yaw", YAWS)
+def test_equilibrium_is_equilibrium(yaw):
+    x_eq, u_eq = hover_equilibrium(yaw, (1.0, -2.0, -3.0))
+    # Exact arithmetic cancels except for roundoff of g − ka·Σu/m: 1e-12 m/s².
+    assert np.max(np.abs(dynamics(x_eq, u_eq))) < 1e-12
+
+
+@pytest.mark.parametrize("yaw", YAWS)
+def test_jacobians_match_central_differences(yaw):
+    x_eq, u_eq = hover_equilibrium(yaw, (2.0, 2.0, -2.0))
+    a, b = jacobians(yaw)
+    hx = 1e-6
+    a_fd = np.empty_like(a)
+    for i in range(12):
+        d = np.zeros(12)
+        d[i] = hx
+        a_fd[:, i] = (dynamics(x_eq + d, u_eq) - dynamics(x_eq - d, u_eq)) / (2 * hx)
+    hu = 1e-2 * u_eq[0] * 1e-3  # 0.001 % of hover ω²
+    b_fd = np.empty_like(b)
+    for j in range(4):
+        d = np.zeros(4)
+        d[j] = hu
+        b_fd[:, j] = (dynamics(x_eq, u_eq + d) - dynamics(x_eq, u_eq - d)) / (2 * hu)
+    # Central differences are O(h²); entries are O(10) for A and O(1e-3) for B.
+    np.testing.assert_allclose(a, a_fd, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(b, b_fd, rtol=1e-6, atol=1e-12)
+
+
+def test_jacobian_is_not_the_thesis_simplification():
+    # SPEC §3: B = [0; I] of eq. (70) is wrong; the true B has thrust/torque gains.
+    _, b = jacobians(0.0)
+    assert b[8, 0] == pytest.approx(-ROLLING_SPIDER.ka / ROLLING_SPIDER.mass_kg)
+    assert np.all(b[:8] == 0.0)
+
+
+@pytest.mark.parametrize("yaw", YAWS)
+def test_controllable_at_every_yaw(yaw):
+    a, b = jacobians(yaw)
+    # Scale the inputs by hover ω² so the rank test is numerically meaningful.
+    bs = b * ROLLING_SPIDER.hover_omega_sq
+    blocks = [bs]
+    for _ in range(11):
+        blocks.append(a @ blocks[-1])
+    ctrb = np.hstack(blocks)
+    assert np.linalg.matrix_rank(ctrb) == 12
+
+
+def test_scalar_and_vector_dynamics_agree():
+    rng = np.random.default_rng(1)
+    c = PlantConstants()
+    for _ in range(20):
+        x = rng.normal(size=12) * 0.3
+        u = ROLLING_SPIDER.hover_omega_sq * (1 + 0.2 * rng.normal(size=4))
+        f = rng.normal(size=3) * 0.01
+        np.testing.assert_allclose(dynamics_scalar(x, u, c, *f), dynamics(x, u, force_ned_n=f),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_batched_dynamics_matches_loop():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(5, 12)) * 0.2
+    u = ROLLING_SPIDER.hover_omega_sq * (1 + 0.1 * rng.normal(size=(5, 4)))
+    batched = dynamics(x, u)
+    for i in range(5):
+        np.testing.assert_allclose(batched[i], dynamics(x[i], u[i]), rtol=1e-14)
+
+
+def test_ground_holds_a_landed_vehicle_and_stops_falling():
+    x0, _ = hover_equilibrium(0.4, (0.0, 0.0, 0.0))
+    x1, _ = plant_step(x0, np.zeros(4), 0.005)
+    np.testing.assert_array_equal(x1, x0)
+    falling = x0.copy()
+    falling[2] = -0.001
+    falling[8] = 2.0  # 2 m/s downward, 1 mm above the floor
+    x2, _ = plant_step(falling, np.zeros(4), 0.005)
+    assert x2[2] == 0.0 and x2[8] == 0.0
+
+
+def test_rotor_limits_clip_command():
+    x0, u_eq = hover_equilibrium(0.0, (0.0, 0.0, -1.0))
+    big, _ = plant_step(x0, np.full(4, 1e9), 0.005)
+    limit, _ = plant_step(x0, np.full(4, ROLLING_SPIDER.omega_sq_max), 0.005)
+    np.testing.assert_array_equal(big, limit)
+
+
+def test_motor_lag_slows_response():
+    af = Airframe(motor_tau_s=0.02)
+    x0, u_eq = hover_equilibrium(0.0, (0.0, 0.0, -1.0))
+    w0 = np.sqrt(u_eq)
+    _, w1 = plant_step(x0, u_eq * 1.5, 0.005, af, omega_radps=w0)
+    target = np.sqrt(u_eq * 1.5)
+    frac = (w1 - w0) / (target - w0)
+    np.testing.assert_allclose(frac, 1 - math.exp(-0.005 / 0.02), rtol=1e-12)
+
+
+def test_airframe_is_frozen_and_validated():
+    with pytest.raises(ValueError):
+        ROLLING_SPIDER.mass_kg = 1.0  # type: ignore[misc]
+    with pytest.raises(ValueError, match="mass_kg"):
+        Airframe(mass_kg=-1.0)
+    with pytest.raises(ValueError):
+        Airframe(mass_kg=float("nan"))
+
+
+def test_angle_helpers():
+    assert wrap_to_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_to_2pi(-0.1) == pytest.approx(2 * math.pi - 0.1)
+    np.testing.assert_allclose(wrap_to_pi(np.array([0.0, 7.0])), [0.0, 7.0 - 2 * math.pi])
+    for angles in [(0.1, -0.2, 2.5), (-0.3, 0.4, -1.0)]:
+        back = q_wxyz_to_euler(euler_to_q_wxyz(*angles))
+        np.testing.assert_allclose(back, angles, atol=1e-12)
+        # Quaternion and rotation matrix agree (NED ← FRD).
+        w, x, y, z = euler_to_q_wxyz(*angles)
+        rq = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])
+        np.testing.assert_allclose(rq, rotation_ned_frd(*angles), atol=1e-12)
+
+
+def test_core_imports_no_network_code():
+    """spider_hil's own modules never import network code; importing it loads none."""
+    import ast
+    import pathlib
+    import subprocess
+    import sys
+
+    banned = {"socket", "zenoh", "pymavlink", "asyncio", "selectors", "ssl", "socketserver"}
+    root = pathlib.Path(__file__).resolve().parents[1] / "spider_hil"
+    offenders = []
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in banned]
+    assert offenders == []
+    code = (
+        "import sys, spider_hil, spider_hil.model, spider_hil.design, spider_hil.schedule, "
+        "spider_hil.clock, spider_hil.cli.core\n"
+        "bad = [m for m in ('zenoh', 'pymavlink') if m in sys.modules]\n"
+        "print(bad); sys.exit(1 if bad else 0)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
