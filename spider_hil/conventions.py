@@ -19,6 +19,8 @@ __all__ = [
     "State",
     "Input",
     "Output",
+    "Ref",
+    "N_REF",
     "N_STATES",
     "N_INPUTS",
     "N_OUTPUTS",
@@ -77,10 +79,32 @@ class Output(IntEnum):
     YAW = 3
 
 
+class Ref(IntEnum):
+    """Index of the controller's reference sample (the hot path's reference vector, 11).
+
+    ``[x, y, z, ψ, ẋ, ẏ, ż, ψ̇, ẍ, ÿ, z̈]`` in NED (m, rad, m/s, rad/s, m/s²). The thesis
+    form of the controller reads the first four; the feedforward form reads them all.
+    Trajectories fill it (:mod:`spider_hil.trajectories`).
+    """
+
+    X = 0
+    Y = 1
+    Z = 2
+    YAW = 3
+    VX = 4
+    VY = 5
+    VZ = 6
+    YAW_RATE = 7
+    AX = 8
+    AY = 9
+    AZ = 10
+
+
 N_STATES = len(State)
 N_INPUTS = len(Input)
 N_OUTPUTS = len(Output)
 N_AUG = N_STATES + N_OUTPUTS
+N_REF = len(Ref)
 #: The controller's sample time (s): 200 Hz with zero-order hold on the inputs.
 SAMPLE_TIME_S = 0.005
 

@@ -24,6 +24,7 @@ VERB_MODULES = (
     "spider_hil.cli.core",
     "sim_backend.cli",
     "bridge.cli",
+    "bridge.lab.cli",
 )
 
 

@@ -1,0 +1,1 @@
+"""Benchmarks (``make bench``). Each ``bench/bench_*.py`` has ``main(argv) -> dict``."""

@@ -1,0 +1,237 @@
+"""The backend interface of the control loop, and the registry of backends by URI scheme.
+
+A backend is one link to one vehicle: the software plant (``sim+udp://``), the real drone
+(``spider+udp://``). The loop never knows which: it asks for the newest observation, turns
+it into a state estimate with the backend's estimator, and sends a command.
+
+Rules (Crazyflie-style drivers, made stricter):
+
+- a backend is chosen by the URI's scheme from a registry; an unknown scheme is an error;
+- constructors parse and validate only — they never block and open no socket;
+- :meth:`Backend.open` has a timeout and raises :class:`BackendError` with a clear reason;
+- every backend is a context manager (``with create_backend(uri) as b: ...``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import urllib.parse
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "Backend",
+    "BackendError",
+    "Estimator",
+    "IdentityEstimator",
+    "LinkHealth",
+    "Observation",
+    "register_backend",
+    "create_backend",
+    "available_schemes",
+    "parse_uri",
+]
+
+
+class BackendError(RuntimeError):
+    """A backend could not be created, opened or used; the message says why."""
+
+
+@dataclasses.dataclass
+class Observation:
+    """The newest thing the vehicle told us.
+
+    Attributes
+    ----------
+    t_s : float
+        Vehicle time of the observation (s): plant time for the sim, sensor time for the
+        drone.
+    recv_ns : int
+        Local monotonic time it arrived (ns).
+    x : ndarray, shape (12,) or None
+        Full state, SPEC §1 order, when the link carries truth (``sim+udp`` truth profile);
+        None for sensor-level links.
+    sensors : dict
+        Raw sensor fields for sensor-level links (the estimator reads them); empty for truth.
+    """
+
+    t_s: float
+    recv_ns: int
+    x: np.ndarray | None = None
+    sensors: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class LinkHealth:
+    """Link quality as the backend measures it (published in ``status``)."""
+
+    connected: bool = False
+    rx_packets: int = 0
+    tx_packets: int = 0
+    rx_dropped: int = 0
+    bad_signatures: int = 0
+    last_rx_age_s: float = float("inf")
+    rtt_ms: float | None = None
+    loss_pct: float | None = None
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        if d["last_rx_age_s"] == float("inf"):
+            d["last_rx_age_s"] = None
+        return d
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """Turns observations into the 12-state estimate the controller needs."""
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """Forget everything; optionally start from ``x0`` (12,)."""
+        ...
+
+    def update(self, obs: Observation, u_prev: np.ndarray) -> np.ndarray:
+        """Fold in ``obs`` (and the last command ``u_prev``, ω² (4,)); return x̂ (12,)."""
+        ...
+
+    def health(self) -> dict:
+        """Estimator health (innovation checks, silent sensors) for ``status``."""
+        ...
+
+
+class IdentityEstimator:
+    """Estimator for truth links: the observation's state is the estimate."""
+
+    def __init__(self) -> None:
+        self._x = np.zeros(12)
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        self._x[:] = 0.0 if x0 is None else x0
+
+    def update(self, obs: Observation, u_prev: np.ndarray) -> np.ndarray:
+        if obs.x is None:
+            raise BackendError("identity estimator needs a truth observation (x)")
+        self._x[:] = obs.x
+        return self._x
+
+    def health(self) -> dict:
+        return {"kind": "identity", "ok": True}
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """One link to one vehicle.
+
+    Attributes
+    ----------
+    uri : str
+        The URI it was created from.
+    lockstep : bool
+        True when the vehicle owns the clock: the loop then waits for each new state
+        (:meth:`wait`) instead of the wall clock.
+    period_s : float
+        Control period (s), 0.005.
+    """
+
+    uri: str
+    lockstep: bool
+    period_s: float
+
+    def open(self, timeout_s: float = 5.0) -> None:
+        """Connect; raise :class:`BackendError` if the vehicle does not answer in time."""
+        ...
+
+    def close(self) -> None:
+        """Release sockets and threads; idempotent."""
+        ...
+
+    def poll(self) -> Observation | None:
+        """The newest observation since the last call, or None (never blocks)."""
+        ...
+
+    def wait(self, timeout_s: float) -> Observation | None:
+        """Lockstep: block up to ``timeout_s`` for the next observation; None on timeout."""
+        ...
+
+    def send(self, t_s: float, u_omega_sq: np.ndarray, armed: bool) -> None:
+        """Command ω² (4,) (rad²/s²) for vehicle time ``t_s``; ``armed`` False cuts motors."""
+        ...
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """Restart the vehicle's run where it supports it (the software plant)."""
+        ...
+
+    def make_estimator(self) -> Estimator:
+        """The estimator that fits this link (identity for truth links)."""
+        ...
+
+    def health(self) -> LinkHealth:
+        """Current link health."""
+        ...
+
+    def __enter__(self) -> Backend: ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+_REGISTRY: dict[str, Callable[[urllib.parse.SplitResult, str], Backend]] = {}
+
+
+def register_backend(scheme: str):
+    """Class/function decorator: register a backend factory for ``scheme``.
+
+    The factory is called as ``factory(parsed_uri, uri)`` and must not block.
+    """
+
+    def deco(factory):
+        if scheme in _REGISTRY:
+            raise ValueError(f"backend scheme {scheme!r} registered twice")
+        _REGISTRY[scheme] = factory
+        return factory
+
+    return deco
+
+
+def _load_builtin() -> None:
+    # Importing a backend module registers it. Missing modules simply are not available.
+    import importlib
+
+    for mod in ("bridge.backends.sim_udp", "bridge.backends.spider_udp"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+
+
+def available_schemes() -> list[str]:
+    """The registered schemes, sorted."""
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def parse_uri(uri: str) -> urllib.parse.SplitResult:
+    """Split a backend URI, requiring ``scheme://host:port``."""
+    parts = urllib.parse.urlsplit(uri)
+    if not parts.scheme or "://" not in uri:
+        raise BackendError(f"backend URI {uri!r} has no scheme (expected e.g. "
+                           "sim+udp://127.0.0.1:14560)")
+    try:
+        port = parts.port
+    except ValueError as exc:
+        raise BackendError(f"backend URI {uri!r}: {exc}") from None
+    if not parts.hostname or port is None:
+        raise BackendError(f"backend URI {uri!r} needs HOST:PORT")
+    return parts
+
+
+def create_backend(uri: str) -> Backend:
+    """Create (not open) the backend for ``uri``; unknown schemes are an error."""
+    _load_builtin()
+    parts = parse_uri(uri)
+    factory = _REGISTRY.get(parts.scheme)
+    if factory is None:
+        raise BackendError(f"unknown backend scheme {parts.scheme!r} in {uri!r}; known: "
+                           f"{', '.join(sorted(_REGISTRY)) or 'none'}")
+    return factory(parts, uri)
