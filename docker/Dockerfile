@@ -1,0 +1,38 @@
+# spider-hil: one image for the software plant and the flight bridge service.
+#   docker compose -f docker/compose.yaml up        (from the repository root)
+# Build context is the repository root (compose sets it); nothing is fetched at run time.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /opt/spider-hil
+
+# Package sources and the shipped gain tables (the service loads them from here).
+COPY pyproject.toml README.md ./
+COPY spider_hil ./spider_hil
+COPY spider_link ./spider_link
+COPY sim_backend ./sim_backend
+COPY bridge ./bridge
+COPY gains ./gains
+COPY docker/config /etc/spider-hil
+
+# Install step (tests/test_docker.py runs the same `pip install .` in a fresh venv).
+RUN pip install . \
+    && useradd --create-home --uid 10001 --shell /usr/sbin/nologin spider \
+    && mkdir -p /var/log/spider-hil \
+    && chown spider /var/log/spider-hil
+
+USER spider
+
+# Zenoh endpoint of the service (plant speaks MAVLink on UDP 14560 inside the compose net).
+EXPOSE 7447/tcp 14560/udp
+
+# Healthy = the service answers its Zenoh `status` query (the plant container overrides it).
+HEALTHCHECK --interval=10s --timeout=5s --start-period=10s --retries=3 \
+    CMD ["spider-hil", "cmd", "status", "--vehicle", "spider1", "--connect", "tcp/127.0.0.1:7447", "--timeout", "3"]
+
+ENTRYPOINT ["spider-hil"]
+CMD ["serve", "--config", "/etc/spider-hil/bridge.toml"]

@@ -1,0 +1,39 @@
+# spider-hil with the software plant:   docker compose -f docker/compose.yaml up
+# The lab (real drone over Bluetooth PAN, host networking):
+#   docker compose -f docker/compose.yaml --profile lab up bridge-lab
+name: spider-hil
+
+services:
+  plant:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: spider-hil:latest
+    # Software plant in real time (200 Hz wall clock), truth profile.
+    command: ["plant", "--bind", "0.0.0.0:14560", "--profile", "truth"]
+    healthcheck:
+      disable: true
+    restart: unless-stopped
+
+  bridge:
+    image: spider-hil:latest
+    depends_on:
+      - plant
+    command: ["serve", "--config", "/etc/spider-hil/bridge.toml"]
+    ports:
+      - "7447:7447"          # Zenoh endpoint for clients on the host: tcp/127.0.0.1:7447
+    volumes:
+      - ./config:/etc/spider-hil:ro          # service configuration (bridge.toml)
+      - ../flights:/var/log/spider-hil       # flight recorder files
+    restart: unless-stopped
+
+  bridge-lab:
+    profiles: ["lab"]
+    image: spider-hil:latest
+    # The real drone: backend spider+udp://192.168.1.1:14560 over Bluetooth PAN (bnep0),
+    # which only the host's network namespace sees.
+    network_mode: host
+    command: ["serve", "--config", "/etc/spider-hil/bridge-lab.toml"]
+    volumes:
+      - ./config:/etc/spider-hil:ro
+      - ../flights:/var/log/spider-hil
