@@ -1,0 +1,468 @@
+"""MAVLink 2 codec over pymavlink's generated common dialect, with our own signing checks.
+
+One :class:`MavCodec` per local MAVLink identity (system id, component id). It encodes
+messages (signing them when a key is set) and decodes whole UDP datagrams, which may hold
+several packets. Everything that is dropped is counted in :attr:`MavCodec.stats`.
+
+Signature verification is done here, not by pymavlink: pymavlink 2.4.50 stores the stream
+timestamp *before* it checks the signature (one forged packet with a far-future timestamp
+then locks the real sender out) and compares signatures with ``!=``. We verify the HMAC
+first with :func:`hmac.compare_digest`, and only an authentic packet moves its stream's
+timestamp (stream = ``(system id, component id, link id)``).
+
+Builders for the messages of the spider-hil wire protocol (``docs/protocol.md``) are
+module-level functions, also reachable as static methods of :class:`MavCodec`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import hmac
+import math
+import struct
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from spider_hil.conventions import N_STATES, euler_to_q_wxyz, q_wxyz_to_euler
+
+__all__ = [
+    "mavlink",
+    "MavCodec",
+    "CodecStats",
+    "FASTCRC",
+    "SIGNING_EPOCH_UNIX_S",
+    "RESET_COMMAND",
+    "TRUTH_COMPONENT_ID",
+    "SERVICE_SYSTEM_ID",
+    "SERVICE_COMPONENT_ID",
+    "PLANT_COMPONENT_ID",
+    "LOCKSTEP_FLAG",
+    "ARMED_FLAG",
+    "heartbeat",
+    "odometry",
+    "odometry_to_x",
+    "hil_actuator_controls",
+    "reset_command",
+    "command_ack",
+    "signing_timestamp_now",
+]
+
+#: True when pymavlink uses the ``fastcrc`` C implementation of the X.25 CRC.
+FASTCRC = mavlink.mcrf4xx is not None
+
+#: MAVLink signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
+SIGNING_EPOCH_UNIX_S = 1420070400
+#: How far behind our own clock a *new* stream's first timestamp may be (10 µs units: 60 s),
+#: as in the MAVLink signing spec.
+NEW_STREAM_MAX_AGE = 6_000_000
+
+#: ``COMMAND_LONG.command`` of the plant reset (params 1–4: x, y, z (m, NED), yaw (rad)).
+RESET_COMMAND = mavlink.MAV_CMD_USER_1
+#: Component id of the plant's evaluation-only truth ODOMETRY (sensors profile).
+TRUTH_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
+#: Component id of the plant's vehicle (system id = 1 + vehicle index).
+PLANT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+#: Suggested identity of the service (a ground station).
+SERVICE_SYSTEM_ID = 255
+SERVICE_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+#: ``HIL_ACTUATOR_CONTROLS.flags`` bit 0: the sender runs in lockstep.
+LOCKSTEP_FLAG = 1
+#: ``HIL_ACTUATOR_CONTROLS.mode`` bit: motors armed (test as a bitmask).
+ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+_SIG_LEN = 13  # link id (1) + timestamp (6) + signature (6)
+_NAN21 = [math.nan] + [0.0] * 20
+
+
+def signing_timestamp_now() -> int:
+    """The current MAVLink signing timestamp (10 µs units since 2015-01-01 UTC)."""
+    return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+@dataclasses.dataclass
+class CodecStats:
+    """What a codec received and what it dropped (counts since creation).
+
+    Attributes
+    ----------
+    rx_packets : int
+        Packets accepted and returned by :meth:`MavCodec.decode`.
+    rx_bytes : int
+        Bytes of all datagrams handed to :meth:`MavCodec.decode`.
+    crc_errors : int
+        Packets dropped for a bad CRC.
+    bad_signature : int
+        Signed packets whose HMAC did not verify (signing on).
+    unsigned_dropped : int
+        Unsigned packets dropped because signing is required.
+    replayed : int
+        Authentic packets whose timestamp did not advance on their stream (replays,
+        duplicates, reordered packets) or a new stream more than 60 s in the past.
+    parse_errors : int
+        Bytes that were not a MAVLink packet: bad prefix, truncated packet, unknown
+        message id, bad flags, undecodable payload.
+    tx_packets : int
+        Packets encoded.
+    """
+
+    rx_packets: int = 0
+    rx_bytes: int = 0
+    crc_errors: int = 0
+    bad_signature: int = 0
+    unsigned_dropped: int = 0
+    replayed: int = 0
+    parse_errors: int = 0
+    tx_packets: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """All packets dropped for any reason."""
+        return (self.crc_errors + self.bad_signature + self.unsigned_dropped + self.replayed
+                + self.parse_errors)
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["dropped"] = self.dropped
+        return d
+
+
+class MavCodec:
+    """Encode and decode MAVLink 2 packets as one local identity.
+
+    Parameters
+    ----------
+    system_id, component_id : int
+        Our MAVLink identity (1…255, 0…255), written into every packet we encode.
+    signing_key : bytes, optional
+        32-byte shared secret. When given, every encoded packet is signed.
+    link_id : int
+        Signing link id written into our signatures (0…255).
+    require_signed : bool, optional
+        Drop unsigned incoming packets. Defaults to True when a key is set, False otherwise
+        (it cannot be True without a key). Signed packets are always verified when a key
+        is set.
+
+    Raises
+    ------
+    ValueError
+        Bad ids or key length.
+    """
+
+    def __init__(self, system_id: int, component_id: int, signing_key: bytes | None = None,
+                 link_id: int = 0, require_signed: bool | None = None):
+        if not 1 <= int(system_id) <= 255:
+            raise ValueError(f"system_id must be 1..255, got {system_id}")
+        if not 0 <= int(component_id) <= 255:
+            raise ValueError(f"component_id must be 0..255, got {component_id}")
+        if not 0 <= int(link_id) <= 255:
+            raise ValueError(f"link_id must be 0..255, got {link_id}")
+        if signing_key is not None:
+            signing_key = bytes(signing_key)
+            if len(signing_key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(signing_key)}")
+        if require_signed is None:
+            require_signed = signing_key is not None
+        if require_signed and signing_key is None:
+            raise ValueError("require_signed=True needs a signing_key")
+        self.system_id = int(system_id)
+        self.component_id = int(component_id)
+        self.link_id = int(link_id)
+        self.require_signed = bool(require_signed)
+        self._key = signing_key
+        self.stats = CodecStats()
+        # Encoder: pymavlink signs for us (its signing code is fine on the sending side).
+        self._tx = mavlink.MAVLink(None, self.system_id, self.component_id)
+        if signing_key is not None:
+            self._tx.signing.secret_key = signing_key
+            self._tx.signing.link_id = self.link_id
+            self._tx.signing.sign_outgoing = True
+            self._tx.signing.timestamp = signing_timestamp_now()
+        # Decoder: pymavlink frames and CRC-checks; no key, so it never touches signatures.
+        self._rx = mavlink.MAVLink(None)
+        self._rx.robust_parsing = True
+        #: Newest authentic timestamp per stream ``(sysid, compid, link_id)``.
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+
+    @property
+    def signing(self) -> bool:
+        """True when a key is set (we sign and verify)."""
+        return self._key is not None
+
+    # ------------------------------------------------------------------ encode
+    def encode(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack one message as a MAVLink 2 packet (signed when a key is set).
+
+        Parameters
+        ----------
+        msg : MAVLink_message
+            A message of the common dialect (e.g. from :func:`odometry`).
+
+        Returns
+        -------
+        bytes
+            The packet; concatenate several into one datagram if wanted.
+        """
+        tx = self._tx
+        if self._key is not None:
+            now = signing_timestamp_now()
+            if now > tx.signing.timestamp:
+                tx.signing.timestamp = now
+        buf = msg.pack(tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        self.stats.tx_packets += 1
+        return buf
+
+    def encode_many(self, msgs: Sequence[mavlink.MAVLink_message]) -> bytes:
+        """Pack several messages into one datagram's bytes."""
+        return b"".join(self.encode(m) for m in msgs)
+
+    # ------------------------------------------------------------------ decode
+    def decode(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Decode one UDP datagram into the messages it holds that we accept.
+
+        Drops (and counts in :attr:`stats`) CRC failures, garbage, truncated packets, and —
+        with a key — unsigned (when required), wrongly signed and replayed packets. Never
+        raises on bad input.
+
+        Parameters
+        ----------
+        data : bytes
+            One datagram (one or more concatenated packets).
+
+        Returns
+        -------
+        list of MAVLink_message
+            Accepted messages in arrival order. For verified packets ``get_signed()`` is
+            True and ``get_link_id()`` the sender's link id.
+        """
+        st = self.stats
+        st.rx_bytes += len(data)
+        rx = self._rx
+        out: list[mavlink.MAVLink_message] = []
+        try:
+            msgs = rx.parse_buffer(data)
+        except Exception:  # noqa: BLE001 - a parser bug on hostile input must not kill us
+            msgs = None
+            st.parse_errors += 1
+        # A datagram is self-contained: whatever is left over is a truncated packet.
+        if rx.buf_len() > 0:
+            st.parse_errors += 1
+        rx.buf = bytearray()
+        rx.buf_index = 0
+        rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        rx.have_prefix_error = False
+        if not msgs:
+            return out
+        for m in msgs:
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                if "CRC" in str(m.reason):
+                    st.crc_errors += 1
+                else:
+                    st.parse_errors += 1
+                continue
+            if isinstance(m, mavlink.MAVLink_unknown):
+                st.parse_errors += 1
+                continue
+            if self._key is not None and not self._check_signing(m):
+                continue
+            st.rx_packets += 1
+            out.append(m)
+        return out
+
+    def _check_signing(self, m: mavlink.MAVLink_message) -> bool:
+        st = self.stats
+        hdr = m.get_header()
+        buf = m.get_msgbuf()
+        signed = (hdr.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED) != 0 and len(buf) > _SIG_LEN
+        if not signed:
+            if self.require_signed:
+                st.unsigned_dropped += 1
+                return False
+            return True
+        # 1. authenticity first, constant-time compare
+        digest = hashlib.sha256(self._key + bytes(buf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(buf[-6:])):
+            st.bad_signature += 1
+            return False
+        # 2. only an authentic packet may move its stream's timestamp
+        link_id = buf[-13]
+        tlow, thigh = struct.unpack_from("<IH", buf, len(buf) - 12)
+        ts = tlow | (thigh << 32)
+        key = (hdr.srcSystem, hdr.srcComponent, link_id)
+        last = self.stream_timestamps.get(key)
+        if last is not None:
+            if ts <= last:
+                st.replayed += 1
+                return False
+        else:
+            ours = max(self._tx.signing.timestamp, signing_timestamp_now())
+            if ts + NEW_STREAM_MAX_AGE < ours:
+                st.replayed += 1
+                return False
+        self.stream_timestamps[key] = ts
+        m._signed = True
+        m._link_id = link_id
+        return True
+
+    # ------------------------------------------------------------------ builders
+    @staticmethod
+    def heartbeat(*args, **kwargs) -> mavlink.MAVLink_heartbeat_message:
+        """See :func:`heartbeat`."""
+        return heartbeat(*args, **kwargs)
+
+    @staticmethod
+    def odometry(*args, **kwargs) -> mavlink.MAVLink_odometry_message:
+        """See :func:`odometry`."""
+        return odometry(*args, **kwargs)
+
+    @staticmethod
+    def hil_actuator_controls(*args, **kwargs) -> mavlink.MAVLink_hil_actuator_controls_message:
+        """See :func:`hil_actuator_controls`."""
+        return hil_actuator_controls(*args, **kwargs)
+
+    @staticmethod
+    def odometry_to_x(msg) -> np.ndarray:
+        """See :func:`odometry_to_x`."""
+        return odometry_to_x(msg)
+
+    @staticmethod
+    def reset_command(*args, **kwargs) -> mavlink.MAVLink_command_long_message:
+        """See :func:`reset_command`."""
+        return reset_command(*args, **kwargs)
+
+
+# ---------------------------------------------------------------------- builders
+def heartbeat(mav_type: int = mavlink.MAV_TYPE_QUADROTOR, armed: bool = False,
+              system_status: int = mavlink.MAV_STATE_ACTIVE,
+              autopilot: int = mavlink.MAV_AUTOPILOT_GENERIC,
+              custom_mode: int = 0) -> mavlink.MAVLink_heartbeat_message:
+    """A ``HEARTBEAT``.
+
+    Parameters
+    ----------
+    mav_type : int
+        ``MAV_TYPE``: quadrotor for the plant, ``MAV_TYPE_GCS`` for the service.
+    armed : bool
+        Sets ``MAV_MODE_FLAG_SAFETY_ARMED`` in ``base_mode``.
+    system_status : int
+        ``MAV_STATE``.
+    autopilot : int
+        ``MAV_AUTOPILOT`` (``MAV_AUTOPILOT_INVALID`` for a ground station).
+    custom_mode : int
+        Free for the sender.
+    """
+    base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED_FLAG if armed else 0)
+    return mavlink.MAVLink_heartbeat_message(int(mav_type), int(autopilot), base_mode,
+                                             int(custom_mode), int(system_status), 3)
+
+
+def odometry(t_usec: int, x12, estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN,
+             reset_counter: int = 0) -> mavlink.MAVLink_odometry_message:
+    """``ODOMETRY`` carrying the full state (the plant's truth message).
+
+    Frame ``MAV_FRAME_LOCAL_NED`` for the pose, child frame ``MAV_FRAME_BODY_FRD``;
+    ``q`` is ``[w, x, y, z]`` of ``R_ned_frd``; **vx, vy, vz are NED velocity** (not body,
+    a documented deviation from the message's child-frame rule); rollspeed, pitchspeed,
+    yawspeed are the body rates p, q, r. Covariances unknown (first element NaN).
+
+    Parameters
+    ----------
+    t_usec : int
+        Plant time of the state (µs).
+    x12 : sequence of 12 float
+        State, SPEC §1 order (m, rad, m/s, rad/s).
+    estimator_type : int
+        ``MAV_ESTIMATOR_TYPE``.
+    reset_counter : int
+        Incremented by the plant on each reset (wraps at 256).
+    """
+    x = x12
+    q = euler_to_q_wxyz(float(x[3]), float(x[4]), float(x[5]))
+    return mavlink.MAVLink_odometry_message(
+        int(t_usec), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+        float(x[0]), float(x[1]), float(x[2]), q,
+        float(x[6]), float(x[7]), float(x[8]),
+        float(x[9]), float(x[10]), float(x[11]),
+        _NAN21, _NAN21, int(reset_counter) & 0xFF, int(estimator_type), 100)
+
+
+def odometry_to_x(msg) -> np.ndarray:
+    """Turn a received ``ODOMETRY`` (as sent by :func:`odometry`) into the state.
+
+    Parameters
+    ----------
+    msg : MAVLink_odometry_message
+
+    Returns
+    -------
+    ndarray, shape (12,)
+        ``[x, y, z, φ, θ, ψ, ẋ, ẏ, ż, p, q, r]`` (float32 precision of the wire).
+
+    Raises
+    ------
+    ValueError
+        Wrong frames, a zero quaternion or non-finite values.
+    """
+    if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED or \
+            msg.child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
+        raise ValueError(f"ODOMETRY frames {msg.frame_id}/{msg.child_frame_id}, expected "
+                         "LOCAL_NED/BODY_FRD")
+    roll, pitch, yaw = q_wxyz_to_euler(msg.q)
+    x = np.array([msg.x, msg.y, msg.z, roll, pitch, yaw, msg.vx, msg.vy, msg.vz,
+                  msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+    if x.shape != (N_STATES,) or not np.all(np.isfinite(x)):
+        raise ValueError("ODOMETRY holds non-finite values")
+    return x
+
+
+def hil_actuator_controls(t_usec: int, u_norm4, armed: bool, lockstep: bool
+                          ) -> mavlink.MAVLink_hil_actuator_controls_message:
+    """``HIL_ACTUATOR_CONTROLS``: the service's motor command.
+
+    Parameters
+    ----------
+    t_usec : int
+        Plant time the command is for (µs): the ``time_usec`` of the newest state.
+    u_norm4 : sequence of 4 float
+        ``ωᵢ² / ω_max²`` in [0, 1] per rotor (SPEC §1 rotor order).
+    armed : bool
+        Sets ``MAV_MODE_FLAG_SAFETY_ARMED`` (128) in ``mode``; False cuts the motors.
+    lockstep : bool
+        Sets bit 0 of ``flags``.
+    """
+    controls = [float(v) for v in u_norm4] + [0.0] * 12
+    if len(controls) != 16:
+        raise ValueError("u_norm4 must have 4 entries")
+    return mavlink.MAVLink_hil_actuator_controls_message(
+        int(t_usec), controls, ARMED_FLAG if armed else 0, LOCKSTEP_FLAG if lockstep else 0)
+
+
+def reset_command(x_m: float = 0.0, y_m: float = 0.0, z_m: float = 0.0, yaw_rad: float = 0.0,
+                  target_system: int = 0, target_component: int = 0
+                  ) -> mavlink.MAVLink_command_long_message:
+    """``COMMAND_LONG`` that resets the plant (``MAV_CMD_USER_1`` = 31010).
+
+    Parameters
+    ----------
+    x_m, y_m, z_m : float
+        New initial position (m, NED; ``z = 0`` is landed, ``z < 0`` starts at rest in the
+        air, ``z > 0`` is refused).
+    yaw_rad : float
+        New initial yaw (rad).
+    target_system, target_component : int
+        0 = any.
+    """
+    return mavlink.MAVLink_command_long_message(
+        int(target_system), int(target_component), RESET_COMMAND, 0,
+        float(x_m), float(y_m), float(z_m), float(yaw_rad), 0.0, 0.0, 0.0)
+
+
+def command_ack(command: int, result: int, target_system: int = 0, target_component: int = 0
+                ) -> mavlink.MAVLink_command_ack_message:
+    """``COMMAND_ACK`` for ``command`` with ``MAV_RESULT`` ``result``."""
+    return mavlink.MAVLink_command_ack_message(int(command), int(result), 0, 0,
+                                               int(target_system), int(target_component))

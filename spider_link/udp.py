@@ -1,0 +1,244 @@
+"""A small UDP datagram link: non-blocking, context-managed, optionally impaired.
+
+The constructor only validates; :meth:`UdpLink.open` binds. Datagrams are returned as
+``(bytes, (host, port))`` pairs. With an :class:`~spider_link.netem.LinkImpairment`, what
+the link sends goes through its ``tx`` direction and what it receives through ``rx``; held
+(delayed) datagrams are released by later calls of :meth:`send`, :meth:`flush`,
+:meth:`recv_all` and :meth:`recv`, and :meth:`recv` never waits past the next release.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import select
+import socket
+import time
+
+from .netem import LinkImpairment
+
+__all__ = ["UdpLink", "UdpStats", "parse_hostport"]
+
+Addr = tuple[str, int]
+
+
+def parse_hostport(text: str, default_host: str = "127.0.0.1") -> Addr:
+    """Parse ``HOST:PORT`` (or ``:PORT``/``PORT``) into ``(host, port)``.
+
+    Raises
+    ------
+    ValueError
+        Not a valid ``HOST:PORT`` with port 0…65535.
+    """
+    s = str(text).strip()
+    host, sep, port_s = s.rpartition(":")
+    if not sep:
+        host, port_s = "", s
+    host = host.strip("[]") or default_host
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"{text!r} is not HOST:PORT") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"port {port} out of range 0..65535 in {text!r}")
+    return host, port
+
+
+@dataclasses.dataclass
+class UdpStats:
+    """Datagram counts of a link (after impairment on tx, before it on rx)."""
+
+    tx_datagrams: int = 0
+    tx_bytes: int = 0
+    tx_errors: int = 0
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class UdpLink:
+    """One bound UDP socket with a default remote.
+
+    Parameters
+    ----------
+    bind : (host, port)
+        Local address; port 0 picks a free one (see :attr:`local_addr` after :meth:`open`).
+    remote : (host, port), optional
+        Default destination of :meth:`send`; may be set later (``link.remote = addr``).
+    impairment : LinkImpairment, optional
+        Seeded network impairment of both directions.
+    rcvbuf_bytes : int
+        Socket receive buffer size asked for.
+    """
+
+    def __init__(self, bind: Addr = ("127.0.0.1", 0), remote: Addr | None = None,
+                 impairment: LinkImpairment | None = None, rcvbuf_bytes: int = 1 << 20):
+        self.bind = (str(bind[0]), int(bind[1]))
+        if not 0 <= self.bind[1] <= 65535:
+            raise ValueError(f"bind port {self.bind[1]} out of range")
+        self.remote: Addr | None = None if remote is None else (str(remote[0]), int(remote[1]))
+        self.impairment = impairment
+        self.rcvbuf_bytes = int(rcvbuf_bytes)
+        self.stats = UdpStats()
+        self._sock: socket.socket | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> UdpLink:
+        """Bind the socket (idempotent).
+
+        Raises
+        ------
+        OSError
+            The address cannot be bound (message names it).
+        """
+        if self._sock is not None:
+            return self
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf_bytes)
+            s.bind(self.bind)
+        except OSError as exc:
+            s.close()
+            raise OSError(exc.errno, f"cannot bind UDP {self.bind[0]}:{self.bind[1]}: "
+                                     f"{exc.strerror}") from None
+        s.setblocking(False)
+        self._sock = s
+        return self
+
+    def close(self) -> None:
+        """Close the socket (idempotent). Held delayed datagrams are discarded."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> UdpLink:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._sock is not None
+
+    def fileno(self) -> int:
+        return self._require().fileno()
+
+    @property
+    def local_addr(self) -> Addr:
+        """The bound ``(host, port)``."""
+        h, p = self._require().getsockname()[:2]
+        return h, p
+
+    def _require(self) -> socket.socket:
+        if self._sock is None:
+            raise RuntimeError("UdpLink is not open (call open() or use it as a context "
+                               "manager)")
+        return self._sock
+
+    # ------------------------------------------------------------------ send
+    def _sendto(self, data: bytes, addr: Addr) -> bool:
+        try:
+            self._sock.sendto(data, addr)  # type: ignore[union-attr]
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.ECONNREFUSED, errno.ENOBUFS,
+                                 errno.EHOSTUNREACH, errno.ENETUNREACH, errno.EPERM):
+                raise
+            self.stats.tx_errors += 1
+            return False
+        self.stats.tx_datagrams += 1
+        self.stats.tx_bytes += len(data)
+        return True
+
+    def send(self, data: bytes, addr: Addr | None = None) -> bool:
+        """Send one datagram to ``addr`` (default :attr:`remote`).
+
+        Returns
+        -------
+        bool
+            False if the kernel refused it right now (counted in ``stats.tx_errors``);
+            True if sent or handed to the impairment layer.
+
+        Raises
+        ------
+        RuntimeError
+            Not open, or no address and no remote.
+        """
+        self._require()
+        dest = addr if addr is not None else self.remote
+        if dest is None:
+            raise RuntimeError("UdpLink.send: no address given and no remote set")
+        imp = self.impairment
+        if imp is None:
+            return self._sendto(data, dest)
+        ok = True
+        for d, a in imp.tx.submit(data, dest):
+            ok = self._sendto(d, a) and ok
+        return ok
+
+    def flush(self) -> None:
+        """Send held (delayed) datagrams whose time has come."""
+        imp = self.impairment
+        if imp is not None and imp.tx.pending():
+            for d, a in imp.tx.pop_due():
+                self._sendto(d, a)
+
+    # ------------------------------------------------------------------ receive
+    def recv_all(self, max_datagrams: int = 4096) -> list[tuple[bytes, Addr]]:
+        """Every datagram waiting now (never blocks).
+
+        Returns
+        -------
+        list of (bytes, (host, port))
+            In arrival order (after rx impairment, if any).
+        """
+        s = self._require()
+        self.flush()
+        out: list[tuple[bytes, Addr]] = []
+        st = self.stats
+        for _ in range(max_datagrams):
+            try:
+                data, addr = s.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:
+                continue  # an ICMP error for an earlier send; not a datagram
+            st.rx_datagrams += 1
+            st.rx_bytes += len(data)
+            out.append((data, addr))
+        imp = self.impairment
+        if imp is None:
+            return out
+        res: list[tuple[bytes, Addr]] = []
+        now = time.monotonic_ns()
+        for data, addr in out:
+            res.extend(imp.rx.submit(data, addr, now))
+        res.extend(imp.rx.pop_due(now))
+        return res
+
+    def recv(self, timeout_s: float) -> list[tuple[bytes, Addr]]:
+        """Wait up to ``timeout_s`` for at least one datagram; return all waiting.
+
+        Returns
+        -------
+        list of (bytes, (host, port))
+            Possibly empty (timeout).
+        """
+        s = self._require()
+        deadline = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
+        while True:
+            got = self.recv_all()
+            if got:
+                return got
+            now = time.monotonic_ns()
+            if now >= deadline:
+                return []
+            wait_ns = deadline - now
+            imp = self.impairment
+            if imp is not None:
+                nd = imp.next_due_ns()
+                if nd is not None:
+                    wait_ns = max(0, min(wait_ns, nd - now))
+            select.select([s], [], [], wait_ns * 1e-9)

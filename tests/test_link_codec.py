@@ -1,0 +1,201 @@
+"""spider_link: codec (framing, CRC, signing), key files, UDP link and netem."""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from spider_link import codec as C
+from spider_link.codec import MavCodec
+from spider_link.keys import KeyFileError, load_key, write_key
+from spider_link.netem import Impairer, LinkImpairment, NetemParams, parse_fault_spec
+from spider_link.udp import UdpLink, parse_hostport
+
+KEY = bytes(range(1, 33))
+
+
+def test_fastcrc_is_used():
+    assert C.FASTCRC
+    assert mavlink.mcrf4xx is not None
+
+
+def test_odometry_roundtrip_through_pymavlink_peer():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1, 1, 12)
+    x[3:6] *= 0.5
+    a = MavCodec(1, 1)
+    # a plain pymavlink parser is the peer
+    peer = mavlink.MAVLink(None)
+    m = peer.parse_buffer(a.encode(C.odometry(123_000, x)))[0]
+    assert m.get_type() == "ODOMETRY" and m.time_usec == 123_000
+    assert m.frame_id == mavlink.MAV_FRAME_LOCAL_NED
+    assert m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD
+    # float32 on the wire: 1e-6 absolute on values of order 1
+    np.testing.assert_allclose(C.odometry_to_x(m), x, atol=1e-6)
+    assert math.isnan(m.pose_covariance[0])
+
+
+def test_actuator_controls_bits():
+    a, b = MavCodec(255, 190), MavCodec(1, 1)
+    (m,) = b.decode(a.encode(C.hil_actuator_controls(5000, [0.1, 0.2, 0.3, 0.4], True, True)))
+    assert m.mode & C.ARMED_FLAG and m.flags & C.LOCKSTEP_FLAG
+    np.testing.assert_allclose(m.controls[:4], [0.1, 0.2, 0.3, 0.4], rtol=1e-7)
+    (m,) = b.decode(a.encode(C.hil_actuator_controls(0, [0] * 4, False, False)))
+    assert not m.mode & C.ARMED_FLAG and not m.flags & C.LOCKSTEP_FLAG
+
+
+def test_several_packets_per_datagram_and_garbage():
+    a, b = MavCodec(1, 1), MavCodec(2, 1)
+    dg = a.encode(C.heartbeat()) + a.encode(C.odometry(0, np.zeros(12))) + a.encode(
+        C.heartbeat())
+    assert [m.get_type() for m in b.decode(dg)] == ["HEARTBEAT", "ODOMETRY", "HEARTBEAT"]
+    for junk in (b"", b"\x00", b"\xfd", b"\xfd\xff" * 40, bytes(range(256)), b"hello world"):
+        assert b.decode(junk) == []
+    assert b.stats.parse_errors > 0
+    bad = bytearray(a.encode(C.heartbeat()))
+    bad[12] ^= 0x10
+    assert b.decode(bytes(bad)) == []
+    assert b.stats.crc_errors == 1
+    # after garbage the codec still decodes normally
+    assert len(b.decode(a.encode(C.heartbeat()))) == 1
+
+
+def test_signing_drops_and_counts():
+    a, b = MavCodec(1, 1, KEY), MavCodec(255, 190, KEY)
+    (m,) = b.decode(a.encode(C.heartbeat()))
+    assert m.get_signed()
+    assert b.decode(MavCodec(1, 1).encode(C.heartbeat())) == []
+    assert b.stats.unsigned_dropped == 1
+    assert b.decode(MavCodec(1, 1, bytes(32 * [7])).encode(C.heartbeat())) == []
+    assert b.stats.bad_signature == 1
+    p = a.encode(C.heartbeat())
+    assert len(b.decode(p)) == 1 and b.decode(p) == []
+    assert b.stats.replayed == 1
+    # unsigned accepted when not required, but a signed packet is still verified
+    c = MavCodec(255, 190, KEY, require_signed=False)
+    assert len(c.decode(MavCodec(1, 1).encode(C.heartbeat()))) == 1
+    assert c.decode(MavCodec(1, 1, bytes(32 * [7])).encode(C.heartbeat())) == []
+
+
+def test_forged_future_timestamp_does_not_lock_out_peer():
+    a, b = MavCodec(1, 1, KEY), MavCodec(255, 190, KEY)
+    assert len(b.decode(a.encode(C.heartbeat()))) == 1
+    forged = bytearray(a.encode(C.heartbeat()))
+    forged[-12:-6] = struct.pack("<IH", 0xFFFFFFFF, 0xFFFF)  # far-future timestamp
+    forged[-6:] = b"\x00" * 6
+    assert b.decode(bytes(forged)) == []
+    assert b.stats.bad_signature == 1
+    assert len(b.decode(a.encode(C.heartbeat()))) == 1  # the legitimate peer still gets in
+    # contrast: pymavlink 2.4.50's own check locks the real sender out
+    victim = mavlink.MAVLink(None)
+    victim.signing.secret_key = KEY
+    victim.parse_buffer(a.encode(C.heartbeat()))
+    with pytest.raises(mavlink.MAVError):
+        victim.parse_buffer(bytes(forged))
+    with pytest.raises(mavlink.MAVError):
+        victim.parse_buffer(a.encode(C.heartbeat()))
+
+
+def test_codec_rejects_bad_arguments():
+    with pytest.raises(ValueError):
+        MavCodec(0, 1)
+    with pytest.raises(ValueError):
+        MavCodec(1, 1, b"short")
+    with pytest.raises(ValueError):
+        MavCodec(1, 1, require_signed=True)
+
+
+def test_key_files(tmp_path):
+    p = tmp_path / "k.hex"
+    key = write_key(p)
+    assert load_key(p) == key and len(key) == 32
+    assert (p.stat().st_mode & 0o077) == 0
+    for text, msg in (("abc", "64 hex"), ("zz" * 32, "not a hex"), ("00" * 32, "all-zero")):
+        q = tmp_path / f"bad{len(text)}{text[:2]}"
+        q.write_text(text)
+        with pytest.raises(KeyFileError, match=msg):
+            load_key(q)
+    with pytest.raises(KeyFileError, match="does not exist"):
+        load_key(tmp_path / "missing")
+
+
+def test_udp_link_roundtrip_and_timeout():
+    with UdpLink() as a, UdpLink(remote=None) as b:
+        a.remote = b.local_addr
+        assert a.send(b"x1") and a.send(b"x2")
+        got = []
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            got += b.recv(0.5)
+        assert [d for d, _ in got] == [b"x1", b"x2"]
+        assert got[0][1] == a.local_addr
+        t0 = time.monotonic()
+        assert b.recv(0.02) == []
+        assert time.monotonic() - t0 >= 0.015
+    with pytest.raises(RuntimeError):
+        UdpLink().send(b"x")
+    assert parse_hostport("127.0.0.1:14560") == ("127.0.0.1", 14560)
+    with pytest.raises(ValueError):
+        parse_hostport("host:notaport")
+
+
+def test_impairer_is_seeded_and_counts():
+    p = NetemParams(drop_pct=20, dup_pct=10, corrupt_pct=10)
+
+    def run(seed):
+        imp = Impairer(p, seed)
+        out = []
+        for i in range(1000):
+            out += [d for d, _ in imp.submit(i.to_bytes(2, "little") * 4, None, 0)]
+        return out, imp.stats
+
+    o1, s1 = run(3)
+    o2, _ = run(3)
+    o3, _ = run(4)
+    assert o1 == o2 and o1 != o3
+    # 1000 draws at 20 %: 5-sigma band around 200
+    assert 140 < s1.dropped < 260
+    assert 50 < s1.duplicated < 150 and 40 < s1.corrupted < 140
+    assert len(o1) == 1000 - s1.dropped + s1.duplicated
+
+
+def test_impairer_delay_and_reorder():
+    imp = Impairer(NetemParams(delay_s=0.01, reorder_pct=50, reorder_delay_s=0.02), 1)
+    assert imp.submit(b"a", None, 0) == []
+    for i in range(1, 10):
+        imp.submit(bytes([i]), None, i)
+    assert imp.pop_due(9_000_000) == []
+    first = [d for d, _ in imp.pop_due(10_000_100)]
+    rest = [d for d, _ in imp.pop_due(10**9)]
+    assert sorted(first + rest) == sorted([b"a"] + [bytes([i]) for i in range(1, 10)])
+    assert imp.stats.reordered > 0 and len(rest) == imp.stats.reordered
+
+
+def test_impaired_udp_link_delays_in_process():
+    imp = LinkImpairment(tx=NetemParams(delay_s=0.03), seed=0)
+    with UdpLink(impairment=imp) as a, UdpLink() as b:
+        t0 = time.monotonic()
+        a.send(b"late", b.local_addr)
+        got = []
+        deadline = t0 + 5
+        while not got and time.monotonic() < deadline:
+            a.flush()
+            got = b.recv(0.005)
+        assert got and got[0][0] == b"late"
+        assert time.monotonic() - t0 >= 0.025
+
+
+def test_fault_spec_parsing():
+    d = parse_fault_spec("drop=5,tx.delay_ms=10,rx.dup=2")
+    assert d["rx"].drop_pct == 5 and d["tx"].drop_pct == 5
+    assert d["tx"].delay_s == pytest.approx(0.01) and d["rx"].delay_s == 0
+    assert d["rx"].dup_pct == 2 and d["tx"].dup_pct == 0
+    assert not parse_fault_spec("")["rx"].active
+    for bad in ("drop", "foo=1", "up.drop=1", "drop=x", "drop=200"):
+        with pytest.raises(ValueError):
+            parse_fault_spec(bad)
