@@ -1,0 +1,537 @@
+"""Typed Python client of the flight service's Zenoh API.
+
+Example
+-------
+>>> with Vehicle("spider1", connect="tcp/127.0.0.1:7447") as v:   # doctest: +SKIP
+...     v.arm(); v.takeoff(1.0); v.wait_for_mode("HOLD", 20)
+...     v.trajectory("figure8", ax_m=2, ay_m=2, period_s=10, duration_s=62.8)
+...     v.wait_for_mode("HOLD", 120); v.land(); v.wait_for_mode("DISARMED", 30)
+
+Errors
+------
+:class:`CommandRejected`
+    The service answered with an error reply (``error``, ``field``); nothing was changed.
+:class:`VehicleUnavailable`
+    Nothing answered: no session could be opened to the endpoint, or no service replied on
+    the key expression within the timeout (the message names both).
+:class:`AccessDenied`
+    The vehicle is alive (its ``alive`` token is visible) but a command got no reply: the
+    access-control policy dropped it (this identity is an observer).
+:class:`AuthenticationFailed`
+    The endpoint accepts TCP connections but the Zenoh handshake failed: wrong user or
+    password (a peer would otherwise open silently with zero peers).
+
+Every blocking call has an ``async`` twin on :class:`AsyncVehicle` (run in a worker thread
+with :func:`asyncio.to_thread`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import math
+import os
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import zenoh
+
+from .security import session_config, to_json5
+from .zenoh_server import Keys
+
+__all__ = [
+    "Vehicle",
+    "AsyncVehicle",
+    "ClientError",
+    "CommandRejected",
+    "VehicleUnavailable",
+    "AccessDenied",
+    "AuthenticationFailed",
+]
+
+
+class ClientError(RuntimeError):
+    """Base class of the client's errors."""
+
+
+class CommandRejected(ClientError):
+    """The service refused a command.
+
+    Attributes
+    ----------
+    error : str
+        The service's reason.
+    field : str or None
+        The offending payload field, when there is one.
+    reply : dict
+        The whole error reply.
+    """
+
+    def __init__(self, verb: str, error: str, field: str | None = None,
+                 reply: dict | None = None) -> None:
+        self.verb = verb
+        self.error = error
+        self.field = field
+        self.reply = reply or {}
+        where = f" (field {field})" if field else ""
+        super().__init__(f"{verb} rejected: {error}{where}")
+
+
+class VehicleUnavailable(ClientError):
+    """No service answered (or no session could be opened)."""
+
+
+class AccessDenied(VehicleUnavailable):
+    """The vehicle is alive but the command got no reply: the access policy dropped it."""
+
+
+class AuthenticationFailed(VehicleUnavailable):
+    """The Zenoh handshake with the endpoint failed (wrong user or password)."""
+
+
+def _finite(name: str, value: float) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def _tcp_reachable(endpoint: str, timeout_s: float = 0.5) -> bool | None:
+    """True/False whether a ``tcp/host:port`` endpoint accepts TCP; None if not TCP."""
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp":
+        return None
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port.split("#")[0])), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+class Vehicle:
+    """Blocking client of one vehicle.
+
+    Parameters
+    ----------
+    vehicle : str
+        Vehicle id (``spider1``): keys are ``<namespace>/<vehicle>/…``.
+    connect : str or list of str
+        Endpoint(s) of the service or of a router (``tcp/127.0.0.1:7447``).
+    timeout_s : float
+        Default timeout of every call (s), and of opening the session.
+    user, password : str or None
+        usrpwd credentials; default from ``SPIDER_HIL_ZENOH_USER`` /
+        ``SPIDER_HIL_ZENOH_PASSWORD``.
+    mode : {"client", "peer"}
+        Zenoh mode of this session. Both fail loudly on a wrong password.
+    namespace : str
+        First key chunk.
+    session : zenoh.Session or None
+        Share an already open session (several vehicles, one connection); it is not closed
+        by :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        vehicle: str = "spider1",
+        connect: str | list[str] = "tcp/127.0.0.1:7447",
+        timeout_s: float = 2.0,
+        user: str | None = None,
+        password: str | None = None,
+        *,
+        mode: str = "client",
+        namespace: str = "spider",
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.endpoints = [connect] if isinstance(connect, str) else list(connect)
+        self.timeout_s = float(timeout_s)
+        self.user = user if user is not None else os.environ.get("SPIDER_HIL_ZENOH_USER")
+        self.password = (password if password is not None
+                         else os.environ.get("SPIDER_HIL_ZENOH_PASSWORD"))
+        self.mode = mode
+        self.keys = Keys(vehicle, namespace)
+        self._session = session
+        self._own_session = session is None
+        self._decls: list[Any] = []
+        self._state_lock = threading.Condition()
+        self._latest: dict | None = None
+        self._state_count = 0
+        self._state_callbacks: list[Callable[[dict], None]] = []
+        self._events: queue.Queue = queue.Queue(maxsize=10000)
+        self._state_sub = None
+        self._setpoint_pub = None
+
+    # ------------------------------------------------------------------ session
+    def open(self) -> Vehicle:
+        """Open the session (idempotent).
+
+        Raises
+        ------
+        AuthenticationFailed
+            The endpoint is reachable but refused our credentials.
+        VehicleUnavailable
+            Nothing reachable at the endpoint(s) within ``timeout_s``.
+        """
+        if self._session is not None:
+            if not self._decls:
+                self._declare()
+            return self
+        cfg = session_config(self.mode, connect=self.endpoints,
+                             connect_timeout_s=self.timeout_s,
+                             user=self.user, password=self.password)
+        try:
+            self._session = zenoh.open(zenoh.Config.from_json5(to_json5(cfg)))
+        except Exception as exc:
+            raise self._open_error(exc) from None
+        info = self._session.info
+        if not list(info.peers_zid()) and not list(info.routers_zid()):
+            # A peer that failed its handshake opens with zero peers: never fly like that.
+            self._session.close()
+            self._session = None
+            raise self._open_error(None)
+        self._declare()
+        return self
+
+    def _open_error(self, exc: Exception | None) -> VehicleUnavailable:
+        eps = ", ".join(self.endpoints)
+        reachable = [_tcp_reachable(ep) for ep in self.endpoints]
+        detail = f": {str(exc).split(' at /', 1)[0]}" if exc is not None else ""
+        if any(r is True for r in reachable):
+            who = f"user {self.user!r}" if self.user else "no credentials"
+            return AuthenticationFailed(
+                f"zenoh handshake with {eps} failed with {who}: wrong user or password "
+                f"(or the endpoint is not a zenoh node){detail}")
+        return VehicleUnavailable(
+            f"cannot reach {eps} within {self.timeout_s:g} s: nothing is listening there "
+            f"(is `spider-hil serve` or `spider-hil router` running?){detail}")
+
+    def _declare(self) -> None:
+        s = self._session
+        assert s is not None
+        self._state_sub = s.declare_subscriber(self.keys.state, self._on_state)
+        self._decls.append(self._state_sub)
+        self._decls.append(s.declare_subscriber(self.keys.events, self._on_event))
+        self._setpoint_pub = s.declare_publisher(
+            self.keys.setpoint, encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME, express=True)
+        self._decls.append(self._setpoint_pub)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (if this client opened it)."""
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decls.clear()
+        if self._session is not None and self._own_session:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+
+    def __enter__(self) -> Vehicle:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            self.open()
+        assert self._session is not None
+        return self._session
+
+    # ------------------------------------------------------------------ subscriptions
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            st = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._state_lock:
+            self._latest = st
+            self._state_count += 1
+            self._state_lock.notify_all()
+        for cb in list(self._state_callbacks):
+            try:
+                cb(st)
+            except Exception:  # a user callback must not kill zenoh's thread
+                pass
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        try:
+            self._events.put_nowait(ev)
+        except queue.Full:  # nobody reads events: keep the newest
+            try:
+                self._events.get_nowait()
+                self._events.put_nowait(ev)
+            except (queue.Empty, queue.Full):
+                pass
+
+    def subscribe_state(self, callback: Callable[[dict], None]) -> Callable[[], None]:
+        """Call ``callback(state_dict)`` for every ``telemetry/state`` sample.
+
+        The callback runs on a zenoh thread: keep it short. Returns a function that
+        unsubscribes it.
+        """
+        self.session  # noqa: B018  (opens)
+        self._state_callbacks.append(callback)
+        return lambda: self._state_callbacks.remove(callback)
+
+    def latest_state(self) -> dict | None:
+        """The newest ``telemetry/state`` sample received, or None."""
+        self.session  # noqa: B018
+        with self._state_lock:
+            return self._latest
+
+    def wait_for_state(self, timeout_s: float | None = None) -> dict:
+        """Block until a new state sample arrives; raise :class:`VehicleUnavailable`."""
+        self.session  # noqa: B018
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        with self._state_lock:
+            n = self._state_count
+            while self._state_count == n:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise VehicleUnavailable(
+                        f"no telemetry on {self.keys.state} via {', '.join(self.endpoints)} "
+                        f"within {timeout:g} s")
+                self._state_lock.wait(left)
+            assert self._latest is not None
+            return self._latest
+
+    def events(self, timeout_s: float | None = None) -> Iterator[dict]:
+        """Iterate supervisor events as they arrive; stops after ``timeout_s`` of silence
+        (None: the client's timeout; ``math.inf``: forever)."""
+        self.session  # noqa: B018
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        while True:
+            try:
+                yield self._events.get(timeout=None if math.isinf(timeout) else timeout)
+            except queue.Empty:
+                return
+
+    def wait_for_mode(self, mode: str | tuple[str, ...], timeout_s: float) -> dict:
+        """Block until telemetry (or ``status``) shows the supervisor in ``mode``.
+
+        Parameters
+        ----------
+        mode : str or tuple of str
+            Supervisor state name(s), e.g. ``"HOLD"`` or ``("DISARMED", "KILLED")``.
+        timeout_s : float
+            Give up after this long (s).
+
+        Returns
+        -------
+        dict
+            The state sample (or status reply) that showed the mode.
+
+        Raises
+        ------
+        TimeoutError
+            The mode was not reached; the message gives the last mode seen.
+        """
+        self.session  # noqa: B018
+        modes = (mode,) if isinstance(mode, str) else tuple(mode)
+        modes = tuple(m.upper() for m in modes)
+        deadline = time.monotonic() + timeout_s
+        last = None
+        next_status = time.monotonic()
+        while True:
+            with self._state_lock:
+                st = self._latest
+                if st is not None and str(st.get("mode", "")).upper() in modes:
+                    return st
+                if st is not None:
+                    last = st.get("mode")
+            now = time.monotonic()
+            if now >= next_status:  # telemetry may be off or filtered: ask now and then
+                next_status = now + 0.5
+                try:
+                    status = self.status(timeout_s=min(self.timeout_s, 1.0))
+                    last = status.get("mode", last)
+                    if str(last).upper() in modes:
+                        return status
+                except VehicleUnavailable:
+                    pass
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(
+                    f"{self.vehicle}: mode {'/'.join(modes)} not reached within "
+                    f"{timeout_s:g} s (last mode {last})")
+            with self._state_lock:
+                self._state_lock.wait(min(left, 0.1))
+
+    # ------------------------------------------------------------------ queries
+    def _get(self, key: str, payload: bytes | None, timeout_s: float | None) -> dict:
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        replies = self.session.get(
+            key, payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=timeout)
+        result: dict | None = None
+        error: dict | None = None
+        for reply in replies:
+            if reply.ok is not None and result is None:
+                result = self._decode(reply.ok.payload.to_bytes())
+            elif reply.err is not None and error is None:
+                error = self._decode(reply.err.payload.to_bytes())
+        if result is not None:
+            return result
+        if error is not None:
+            verb = key.rsplit("/", 1)[-1]
+            raise CommandRejected(verb, str(error.get("error", error)), error.get("field"),
+                                  error)
+        raise self._no_reply(key, timeout)
+
+    @staticmethod
+    def _decode(raw: bytes) -> dict:
+        try:
+            d = json.loads(raw)
+        except ValueError:
+            return {"ok": False, "error": f"undecodable reply {raw[:80]!r}", "field": None}
+        return d if isinstance(d, dict) else {"ok": True, "value": d}
+
+    def _no_reply(self, key: str, timeout: float) -> VehicleUnavailable:
+        eps = ", ".join(self.endpoints)
+        if self.alive(timeout_s=min(timeout, 1.0)):
+            who = f"user {self.user!r}" if self.user else "this client (no credentials)"
+            return AccessDenied(
+                f"{self.vehicle} is alive but {key} got no reply within {timeout:g} s via "
+                f"{eps}: access denied for {who} (observers may not command)")
+        return VehicleUnavailable(
+            f"no reply on {key} via {eps} within {timeout:g} s: no service for vehicle "
+            f"{self.vehicle!r} (is `spider-hil serve --vehicle {self.vehicle}` running?)")
+
+    def alive(self, timeout_s: float | None = None) -> bool:
+        """Whether the vehicle's liveliness token ``alive`` is visible."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        for reply in self.session.liveliness().get(self.keys.alive, timeout=timeout):
+            if reply.ok is not None:
+                return True
+        return False
+
+    def command(self, verb: str, payload: dict | None = None,
+                timeout_s: float | None = None) -> dict:
+        """Send ``cmd/<verb>`` with a JSON payload; return the ``{"ok": true, ...}`` reply.
+
+        Raises
+        ------
+        CommandRejected, VehicleUnavailable, AccessDenied
+        """
+        body = json.dumps(payload or {}, allow_nan=False).encode()
+        return self._get(self.keys.cmd(verb), body, timeout_s)
+
+    def command_raw(self, verb: str, raw: bytes | str, timeout_s: float | None = None) -> dict:
+        """Send ``cmd/<verb>`` with raw bytes (testing malformed payloads)."""
+        body = raw.encode() if isinstance(raw, str) else bytes(raw)
+        return self._get(self.keys.cmd(verb), body, timeout_s)
+
+    def status(self, timeout_s: float | None = None) -> dict:
+        """The ``status`` reply (mode, armed, link health, gains, loop statistics)."""
+        return self._get(self.keys.status, None, timeout_s)
+
+    def schema(self, timeout_s: float | None = None) -> dict:
+        """The JSON schema of every command, by verb."""
+        return self._get(self.keys.schema, None, timeout_s)
+
+    # ------------------------------------------------------------------ verbs
+    def arm(self, **kw: Any) -> dict:
+        """DISARMED → ARMED (motors at idle)."""
+        return self.command("arm", kw)
+
+    def disarm(self) -> dict:
+        return self.command("disarm")
+
+    def takeoff(self, altitude_m: float = 1.0, **kw: Any) -> dict:
+        """Climb to ``altitude_m`` metres above the ground, then HOLD."""
+        return self.command("takeoff", {"altitude_m": _finite("altitude_m", altitude_m), **kw})
+
+    def land(self) -> dict:
+        return self.command("land")
+
+    def hold(self) -> dict:
+        return self.command("hold")
+
+    def goto(self, x_m: float, y_m: float, z_m: float, yaw_rad: float = 0.0,
+             duration_s: float | None = None) -> dict:
+        """Fly to an NED position (m; z down, so 1 m up is ``z_m=-1``) and yaw (rad)."""
+        p = {"x_m": _finite("x_m", x_m), "y_m": _finite("y_m", y_m),
+             "z_m": _finite("z_m", z_m), "yaw_rad": _finite("yaw_rad", yaw_rad)}
+        if duration_s is not None:
+            p["duration_s"] = _finite("duration_s", duration_s)
+        return self.command("goto", p)
+
+    def trajectory(self, kind: str, **params: Any) -> dict:
+        """Fly a trajectory: ``kind`` step|figure8|helix|lemniscate with SI parameters named
+        with their unit (``ax_m``, ``period_s``, ``duration_s``, ...)."""
+        return self.command("trajectory", {"kind": kind, **params})
+
+    def stop(self) -> dict:
+        return self.command("stop")
+
+    def kill(self) -> dict:
+        """Stop the motors at once, from any state."""
+        return self.command("kill")
+
+    def gains(self, path: str | os.PathLike) -> dict:
+        """Swap the gain table (only while DISARMED)."""
+        return self.command("gains", {"path": str(path)})
+
+    def send_setpoint(self, setpoint: dict | None = None, **fields: Any) -> None:
+        """Stream one external setpoint (fire and forget; JSON object)."""
+        self.session  # noqa: B018
+        body = {**(setpoint or {}), **fields}
+        assert self._setpoint_pub is not None
+        self._setpoint_pub.put(json.dumps(body, allow_nan=False).encode())
+
+
+class AsyncVehicle:
+    """``async`` twin of :class:`Vehicle`: every blocking method runs in a worker thread.
+
+    >>> async with AsyncVehicle("spider1") as v:   # doctest: +SKIP
+    ...     await v.arm(); await v.takeoff(1.0)
+    """
+
+    _METHODS = ("open", "close", "command", "command_raw", "status", "schema", "arm",
+                "disarm", "takeoff", "land", "hold", "goto", "trajectory", "stop", "kill",
+                "gains", "send_setpoint", "wait_for_mode", "wait_for_state", "alive")
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.sync = Vehicle(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self._METHODS:
+            fn = getattr(self.sync, name)
+
+            async def call(*a: Any, **kw: Any) -> Any:
+                return await asyncio.to_thread(fn, *a, **kw)
+
+            call.__name__ = name
+            return call
+        return getattr(self.sync, name)
+
+    async def __aenter__(self) -> AsyncVehicle:
+        await asyncio.to_thread(self.sync.open)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await asyncio.to_thread(self.sync.close)
+
+
+def recent_states(maxlen: int = 100000) -> collections.deque:
+    """A bounded deque suited to collecting states from :meth:`Vehicle.subscribe_state`."""
+    return collections.deque(maxlen=maxlen)

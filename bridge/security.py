@@ -1,0 +1,329 @@
+"""Zenoh session configuration, authentication and access control for the flight bridge.
+
+Everything here builds plain JSON-able dicts for ``zenoh.Config.from_json5``; nothing opens
+a session. Facts this relies on (FIELD-NOTES, checked on zenoh-python 1.10.2):
+
+- ``transport.auth.usrpwd``: a listener checks connecting nodes against a dictionary file of
+  ``user:password`` lines; the connecting node presents ``user`` and ``password``.
+- ``access_control``: rules (message types, flows, key expressions) bound to subjects (here by
+  ``usernames``) through policies. A denied put is dropped silently; a denied query gets no
+  reply at all. The node that holds the policy enforces it on its *remote* links, so the
+  policy lives in the service session (clients connect to it directly) or in the router
+  (clients and services connect to the router).
+- With a wrong password a client-mode ``open`` fails, and a peer-mode ``open`` succeeds with
+  zero peers unless ``connect.exit_on_failure`` is set (with a finite ``timeout_ms``).
+
+Roles
+-----
+operator
+    May query ``cmd/**``, ``status`` and ``schema``, put ``setpoint``, and read all telemetry.
+observer
+    May read ``telemetry/**``, ``events``, ``status``, ``schema`` and the ``alive`` token; its
+    commands and setpoints are dropped by the policy before they reach the service.
+service
+    The vehicle's own service identity (needed when the policy lives in a router).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+from typing import Any, Literal
+
+__all__ = [
+    "COMMAND_KEYS",
+    "READ_KEYS",
+    "Roles",
+    "SecurityError",
+    "ServerAuth",
+    "access_control_policy",
+    "read_dictionary",
+    "server_auth",
+    "session_config",
+]
+
+#: Keys (relative to ``spider/<vehicle>``) an observer may read.
+READ_KEYS = ("telemetry/**", "events", "status", "schema", "alive")
+#: Keys (relative to ``spider/<vehicle>``) only an operator may use.
+COMMAND_KEYS = ("cmd/**", "setpoint")
+
+
+class SecurityError(ValueError):
+    """A security setting is invalid (missing dictionary file, unknown user, ...)."""
+
+
+def read_dictionary(path: pathlib.Path | str | None) -> dict[str, str]:
+    """Read a usrpwd dictionary file (``user:password`` per line, ``#`` comments).
+
+    Raises
+    ------
+    SecurityError
+        If the file is missing or a line is malformed (the message names the line).
+    """
+    if path is None:
+        raise SecurityError("zenoh.users_file is not set")
+    p = pathlib.Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SecurityError(f"zenoh.users_file: cannot read {p}: {exc.strerror}") from None
+    users: dict[str, str] = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        user, sep, pw = line.partition(":")
+        if not sep or not user or not pw:
+            raise SecurityError(f"{p}:{n}: expected 'user:password'")
+        users[user] = pw
+    return users
+
+
+
+
+@dataclasses.dataclass(frozen=True)
+class Roles:
+    """Usernames by role (see the module docstring)."""
+
+    operators: tuple[str, ...] = ()
+    observers: tuple[str, ...] = ()
+    services: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class ServerAuth:
+    """What a listening node (service or router) needs to authenticate and authorise.
+
+    Attributes
+    ----------
+    dictionary_file : Path
+        The ``user:password`` file zenoh reads: a private (0600) temporary merge of
+        ``users_file`` and inline passwords; :meth:`cleanup` removes it.
+    roles : Roles
+        Who may do what.
+    user, password : str or None
+        Credentials this node presents when it connects onwards (to a router).
+    """
+
+    dictionary_file: pathlib.Path
+    roles: Roles
+    user: str | None = None
+    password: str | None = None
+    temporary: bool = False
+
+    def cleanup(self) -> None:
+        """Remove the temporary merged dictionary file, if one was written."""
+        if self.temporary:
+            try:
+                self.dictionary_file.unlink()
+            except OSError:
+                pass
+
+
+def server_auth(zcfg: Any) -> ServerAuth | None:
+    """Derive authentication and roles from the ``[zenoh]`` section of the service config.
+
+    Parameters
+    ----------
+    zcfg : bridge.config.ZenohConfig
+        Uses ``users_file`` (``user:password`` lines), ``users`` (name, optional inline
+        password, role), ``service_user`` and ``service_password``.
+
+    Returns
+    -------
+    ServerAuth or None
+        None when neither ``users_file`` nor ``users`` is set (no authentication: anyone
+        reaching the endpoint is an operator — keep such endpoints on loopback).
+
+    Raises
+    ------
+    SecurityError
+        Unreadable dictionary, or a user listed in ``users`` without a password anywhere.
+
+    Notes
+    -----
+    A user present in ``users_file`` but not in ``users`` is an observer (least privilege).
+    """
+    users_file = getattr(zcfg, "users_file", None)
+    users = list(getattr(zcfg, "users", ()) or ())
+    if users_file is None and not users:
+        return None
+    passwords = read_dictionary(users_file) if users_file is not None else {}
+    role: dict[str, str] = {u: "observer" for u in passwords}
+    for u in users:
+        if u.password is not None:
+            passwords[u.name] = u.password
+        elif u.name not in passwords:
+            where = f" or in {users_file}" if users_file else ""
+            raise SecurityError(
+                f"zenoh.users: user {u.name!r} has no password (set password{where})"
+            )
+        role[u.name] = u.role
+    svc_user = getattr(zcfg, "service_user", None)
+    svc_pw = getattr(zcfg, "service_password", None)
+    if svc_user is not None and svc_pw is None:
+        svc_pw = passwords.get(svc_user)
+    if svc_user is not None and svc_pw is not None:
+        passwords[svc_user] = svc_pw
+    roles = Roles(
+        operators=tuple(sorted(u for u, r in role.items() if r == "operator")),
+        observers=tuple(sorted(u for u, r in role.items() if r == "observer")),
+        services=(svc_user,) if svc_user else (),
+    )
+    # zenoh's own parser accepts neither comments nor blank lines: always hand it a clean,
+    # private merge of the file and the inline passwords.
+    fd, name = tempfile.mkstemp(prefix="spider-hil-users-", suffix=".txt")
+    with os.fdopen(fd, "w") as fh:
+        fh.writelines(f"{u}:{p}\n" for u, p in passwords.items())
+    os.chmod(name, 0o600)
+    return ServerAuth(pathlib.Path(name), roles, svc_user, svc_pw, temporary=True)
+
+
+_ALL_MESSAGES = [
+    "put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber",
+]
+
+
+def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str, Any]:
+    """Generate the ``access_control`` section for the service's (or router's) session.
+
+    Parameters
+    ----------
+    roles : Roles
+        Operator, observer and service usernames.
+    namespace : str
+        Key prefix of the vehicles this node guards: ``spider/<vehicle>`` for a service,
+        ``spider/*`` for a router shared by several vehicles.
+
+    Returns
+    -------
+    dict
+        Deny-by-default policy: observers read; operators read and command; service
+        identities may do everything under ``namespace`` (needed behind a router).
+    """
+    ns = namespace.rstrip("/")
+    read = [f"{ns}/{k}" for k in READ_KEYS]
+    rules = [
+        # What flows from the vehicle to a reader: samples, replies, declarations.
+        {"id": "read_egress", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete", "reply", "declare_queryable", "liveliness_token"],
+         "key_exprs": read},
+        # What a reader may ask for.
+        {"id": "read_ingress", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "query", "liveliness_query",
+                      "declare_liveliness_subscriber"],
+         "key_exprs": read},
+        # Commands (queries on cmd/**) and their replies.
+        {"id": "command", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": ["query", "reply", "declare_queryable"], "key_exprs": [f"{ns}/cmd/**"]},
+        # Streamed setpoints: the operator's puts in, the service's subscriber out.
+        {"id": "setpoint", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": ["put", "declare_subscriber"], "key_exprs": [f"{ns}/setpoint"]},
+        {"id": "service_all", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": list(_ALL_MESSAGES), "key_exprs": [f"{ns}/**"]},
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    groups = (
+        ("services", roles.services, ["service_all"]),
+        ("operators", roles.operators, ["read_egress", "read_ingress", "command", "setpoint"]),
+        ("observers", roles.observers, ["read_egress", "read_ingress"]),
+    )
+    for name, members, rule_ids in groups:
+        if members:
+            subjects.append({"id": name, "usernames": list(members)})
+            policies.append({"id": name, "subjects": [name], "rules": rule_ids})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def session_config(
+    mode: Literal["peer", "client", "router"],
+    *,
+    listen: list[str] | tuple[str, ...] = (),
+    connect: list[str] | tuple[str, ...] = (),
+    multicast_scouting: bool = False,
+    gossip_scouting: bool = False,
+    connect_timeout_s: float | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    auth: ServerAuth | None = None,
+    acl_namespace: str = "spider/*",
+    tls: Any = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Build a zenoh session configuration (JSON-able dict for ``Config.from_json5``).
+
+    Parameters
+    ----------
+    mode : {"peer", "client", "router"}
+        Zenoh node mode.
+    listen, connect : sequence of str
+        Explicit endpoints (``tcp/127.0.0.1:7447``); nothing is listened on implicitly.
+    multicast_scouting, gossip_scouting : bool
+        Scouting; both off by default (no 224.0.0.224 traffic, no surprise peers).
+    connect_timeout_s : float or None
+        When set, ``open`` fails after this long if no connect endpoint answers (instead of
+        a peer opening silently with zero peers, or blocking forever).
+    user, password : str or None
+        Credentials this node presents when connecting (overrides ``auth.user``).
+    auth : ServerAuth or None
+        This node checks incoming links against ``auth.dictionary_file`` and enforces
+        :func:`access_control_policy` for ``acl_namespace``.
+    acl_namespace : str
+        Namespace guarded by the policy (``spider/<vehicle>`` or ``spider/*``).
+    tls : bridge.config.TlsConfig or None
+        Passed through to ``transport.link.tls`` (fields named as in zenoh).
+    extra : dict or None
+        Raw zenoh entries merged last (dotted keys allowed: ``{"transport.shared_memory":
+        {...}}``).
+    """
+    cfg: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {
+            "multicast": {"enabled": bool(multicast_scouting)},
+            "gossip": {"enabled": bool(gossip_scouting)},
+        },
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+    }
+    if connect and connect_timeout_s is not None:
+        cfg["connect"]["timeout_ms"] = int(max(connect_timeout_s, 0.05) * 1000)
+        cfg["connect"]["exit_on_failure"] = True
+    usrpwd: dict[str, str] = {}
+    if auth is not None:
+        usrpwd["dictionary_file"] = str(auth.dictionary_file)
+        if auth.user and auth.password:
+            usrpwd["user"] = auth.user
+            usrpwd["password"] = auth.password
+        cfg["access_control"] = access_control_policy(auth.roles, acl_namespace)
+    if user is not None:
+        usrpwd["user"] = user
+        usrpwd["password"] = password or ""
+    if usrpwd:
+        cfg.setdefault("transport", {})["auth"] = {"usrpwd": usrpwd}
+    if tls is not None:
+        fields = tls.model_dump() if hasattr(tls, "model_dump") else dict(tls)
+        t = {k: (str(v) if isinstance(v, pathlib.Path) else v)
+             for k, v in fields.items() if v not in (None, False)}
+        if t:
+            cfg.setdefault("transport", {}).setdefault("link", {})["tls"] = t
+    for key, value in (extra or {}).items():
+        d = cfg
+        parts = key.split(".")
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        if isinstance(value, dict) and isinstance(d.get(parts[-1]), dict):
+            d[parts[-1]] = {**d[parts[-1]], **value}
+        else:
+            d[parts[-1]] = value
+    return cfg
+
+
+def to_json5(cfg: dict[str, Any]) -> str:
+    """Serialise a configuration dict for ``zenoh.Config.from_json5``."""
+    return json.dumps(cfg)

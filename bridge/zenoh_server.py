@@ -1,0 +1,473 @@
+"""The Zenoh edge of the flight service: telemetry out, commands and setpoints in.
+
+:class:`ZenohServer` wraps a running :class:`bridge.service.FlightService` (or anything with
+the same methods) and exposes it under ``<namespace>/<vehicle>/…`` (see ``docs/zenoh-api.md``):
+
+========================  =========================================================
+``telemetry/state``       put, JSON ``{"t","x","ref","u","mode","seq"}`` at the state rate
+``telemetry/loop``        put, JSON loop timing statistics, at the loop rate (1 Hz)
+``events``                put, JSON ``{"seq","t","from","to","reason"}`` per transition
+``cmd/<verb>``            queryable → ``service.submit(verb, payload)``
+``status``, ``schema``    queryables
+``setpoint``              subscriber → ``service.put_setpoint(payload)``
+``alive``                 liveliness token
+========================  =========================================================
+
+Threads and timing (FIELD-NOTES): zenoh callbacks run on zenoh's threads and wait for the
+GIL, so they do nothing but a size check and a hand-off. Queries go to one worker thread
+(bounded queue; a full queue answers "busy" at once), which calls ``service.submit`` and
+always finalises the query. One publisher thread drains ``service.telemetry`` and
+``service.events`` (``popleft``, never blocking the loop that appends) and puts with
+congestion control DROP, so a slow subscriber can never push back into the service.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
+
+from .security import ServerAuth, server_auth, session_config, to_json5
+
+__all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES"]
+
+log = logging.getLogger(__name__)
+
+#: Largest command or setpoint payload accepted (bytes); larger ones are refused unparsed.
+DEFAULT_MAX_PAYLOAD_BYTES = 4096
+#: Queries waiting for the worker; beyond this the server answers "busy" immediately.
+QUERY_QUEUE_DEPTH = 64
+
+
+class ServerError(RuntimeError):
+    """The Zenoh side could not start (port in use, bad endpoint, bad security settings)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Keys:
+    """Key expressions of one vehicle.
+
+    Parameters
+    ----------
+    vehicle : str
+        Vehicle id (one key chunk).
+    namespace : str
+        First chunk, ``spider``.
+    """
+
+    vehicle: str
+    namespace: str = "spider"
+
+    @property
+    def root(self) -> str:
+        return f"{self.namespace}/{self.vehicle}"
+
+    @property
+    def state(self) -> str:
+        return f"{self.root}/telemetry/state"
+
+    @property
+    def loop(self) -> str:
+        return f"{self.root}/telemetry/loop"
+
+    @property
+    def events(self) -> str:
+        return f"{self.root}/events"
+
+    @property
+    def status(self) -> str:
+        return f"{self.root}/status"
+
+    @property
+    def schema(self) -> str:
+        return f"{self.root}/schema"
+
+    @property
+    def setpoint(self) -> str:
+        return f"{self.root}/setpoint"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.root}/alive"
+
+    def cmd(self, verb: str) -> str:
+        return f"{self.root}/cmd/{verb}"
+
+
+def _clean(obj: Any) -> Any:
+    """Make ``obj`` JSON-safe: arrays to lists, NaN/inf to None, numpy scalars to Python."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _clean(obj.tolist())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, bool | int | str) or obj is None:
+        return obj
+    return str(obj)
+
+
+def _default(obj: Any) -> Any:
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    if hasattr(obj, "name") and hasattr(obj, "value"):  # enums
+        return obj.name
+    return str(obj)
+
+
+def to_json_bytes(obj: Any) -> bytes:
+    """Serialise to strict JSON (no NaN literals; non-finite floats become ``null``)."""
+    try:
+        return json.dumps(obj, default=_default, allow_nan=False,
+                          separators=(",", ":")).encode()
+    except ValueError:
+        return json.dumps(_clean(obj), separators=(",", ":")).encode()
+
+
+def _command_verbs() -> list[str]:
+    from .commands import COMMAND_MODELS
+
+    # ``setpoint`` is streamed (a put on ``setpoint``), not a request.
+    return [v for v in COMMAND_MODELS if v != "setpoint"]
+
+
+def _command_schemas() -> dict:
+    from .commands import command_schemas
+
+    return command_schemas()
+
+
+class ZenohServer:
+    """Expose a flight service over Zenoh.
+
+    Parameters
+    ----------
+    service : FlightService
+        Needs ``vehicle_id``, ``submit(verb, payload) -> dict``, ``put_setpoint(payload)``,
+        ``status()``, ``loop_stats()``, and the deques ``telemetry`` and ``events``.
+    config : bridge.config.ServiceConfig
+        Uses ``vehicle``, ``zenoh`` (mode, listen, connect, scouting, namespace, users…),
+        ``telemetry.loop_hz``.
+    verbs : iterable of str or None
+        Command verbs to serve (default: ``bridge.commands.COMMAND_MODELS``).
+    schemas : callable or None
+        Returns the ``schema`` reply (default: ``bridge.commands.command_schemas``).
+    max_payload_bytes : int
+        Larger command/setpoint payloads are refused before parsing.
+    auth : ServerAuth or None
+        Override the authentication derived from ``config.zenoh``.
+
+    Notes
+    -----
+    The constructor opens nothing; :meth:`start` opens the session (raises
+    :class:`ServerError` with a one-line reason) and :meth:`stop` closes everything.
+    Usable as a context manager.
+    """
+
+    def __init__(
+        self,
+        service: Any,
+        config: Any,
+        *,
+        verbs: Iterable[str] | None = None,
+        schemas: Callable[[], dict] | None = None,
+        max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        auth: ServerAuth | None = None,
+    ) -> None:
+        self.service = service
+        self.config = config
+        zc = config.zenoh
+        self.keys = Keys(str(getattr(service, "vehicle_id", config.vehicle)),
+                         getattr(zc, "namespace", "spider"))
+        self._verbs = list(verbs) if verbs is not None else None
+        self._schemas = schemas
+        self.max_payload_bytes = int(max_payload_bytes)
+        self._auth = auth
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._queries: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        #: Counters (published in :meth:`stats`).
+        self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
+                         "queries": 0, "rejected_oversize": 0, "busy": 0,
+                         "setpoints": 0, "errors": 0}
+
+    # ------------------------------------------------------------------ lifecycle
+    def session_config(self) -> dict:
+        """The zenoh configuration this server opens (JSON-able dict)."""
+        zc = self.config.zenoh
+        if self._auth is None:
+            self._auth = server_auth(zc)
+        return session_config(
+            zc.mode,
+            listen=zc.listen,
+            connect=zc.connect,
+            multicast_scouting=zc.multicast_scouting,
+            gossip_scouting=zc.gossip_scouting,
+            connect_timeout_s=(getattr(zc, "timeout_ms", 5000) / 1000.0) if zc.connect else None,
+            user=getattr(zc, "service_user", None) if self._auth is None else None,
+            password=getattr(zc, "service_password", None) if self._auth is None else None,
+            auth=self._auth,
+            acl_namespace=self.keys.root,
+            tls=getattr(zc, "tls", None),
+            extra=getattr(zc, "extra", None),
+        )
+
+    def start(self) -> ZenohServer:
+        """Open the session and declare everything.
+
+        Raises
+        ------
+        ServerError
+            The session could not open (e.g. the listen port is in use); the message names
+            the endpoint.
+        """
+        if self._session is not None:
+            return self
+        cfg = self.session_config()
+        try:
+            zconf = zenoh.Config.from_json5(to_json5(cfg))
+            self._session = zenoh.open(zconf)
+        except Exception as exc:  # zenoh raises ZError for every failure
+            if self._auth is not None:
+                self._auth.cleanup()
+            raise ServerError(self._explain_open_error(exc)) from None
+        try:
+            self._declare()
+        except Exception:
+            self._close_session()
+            raise
+        self._stop.clear()
+        for target, name in ((self._query_worker, "zenoh-queries"),
+                             (self._publisher, "zenoh-publisher")):
+            t = threading.Thread(target=target, name=f"{name}-{self.keys.vehicle}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("zenoh: serving %s on %s", self.keys.root, ", ".join(self.config.zenoh.listen))
+        return self
+
+    def _explain_open_error(self, exc: Exception) -> str:
+        zc = self.config.zenoh
+        msg = str(exc).split(" at /", 1)[0]
+        if "Address already in use" in msg or "os error 98" in msg:
+            return (f"cannot listen on {', '.join(zc.listen)}: address already in use "
+                    f"(another service on that port? pick another with --listen)")
+        if "Unable to connect" in msg:
+            return (f"cannot connect to {', '.join(zc.connect)} within "
+                    f"{getattr(zc, 'timeout_ms', 5000)} ms: {msg}")
+        return f"zenoh session failed to open ({', '.join(zc.listen) or 'no listen'}): {msg}"
+
+    def _declare(self) -> None:
+        s = self._session
+        assert s is not None
+        k = self.keys
+        common = {"encoding": zenoh.Encoding.APPLICATION_JSON,
+                  "congestion_control": zenoh.CongestionControl.DROP}
+        self._pubs["state"] = s.declare_publisher(
+            k.state, priority=zenoh.Priority.REAL_TIME, express=True, **common)
+        self._pubs["loop"] = s.declare_publisher(k.loop, **common)
+        # Events are rare and matter: keep them reliable but never block the publisher.
+        self._pubs["events"] = s.declare_publisher(
+            k.events, priority=zenoh.Priority.INTERACTIVE_HIGH, **common)
+        verbs = self._verbs if self._verbs is not None else _command_verbs()
+        for verb in verbs:
+            self._decls.append(s.declare_queryable(k.cmd(verb), self._make_query_cb(verb)))
+        self._decls.append(s.declare_queryable(k.status, self._make_query_cb(":status")))
+        self._decls.append(s.declare_queryable(k.schema, self._make_query_cb(":schema")))
+        self._decls.append(s.declare_subscriber(k.setpoint, self._on_setpoint))
+        self._decls.append(s.liveliness().declare_token(k.alive))
+
+    def stop(self) -> None:
+        """Flush the last events, stop the threads, undeclare everything, close the session."""
+        if self._session is None:
+            return
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads.clear()
+        # Queries still waiting: finalise them so no caller waits its whole timeout.
+        while True:
+            try:
+                _verb, q = self._queries.get_nowait()
+            except queue.Empty:
+                break
+            self._finish(q, err={"ok": False, "error": "service stopping", "field": None})
+        self._close_session()
+
+    def _close_session(self) -> None:
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._decls.clear()
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+        if self._session is not None:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+        if self._auth is not None:
+            self._auth.cleanup()
+
+    def __enter__(self) -> ZenohServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (None before :meth:`start` / after :meth:`stop`)."""
+        return self._session
+
+    def stats(self) -> dict:
+        """Counters of the Zenoh edge (published, queries, rejected, busy, ...)."""
+        return dict(self.counters)
+
+    # ------------------------------------------------------------------ callbacks (short!)
+    def _make_query_cb(self, verb: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                self._queries.put_nowait((verb, query))
+            except queue.Full:
+                self.counters["busy"] += 1
+                self._finish(query, err={"ok": False, "error": "service busy, retry",
+                                         "field": None})
+
+        return on_query
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        if len(raw) > self.max_payload_bytes:
+            self.counters["rejected_oversize"] += 1
+            return
+        self.counters["setpoints"] += 1
+        try:
+            self.service.put_setpoint(raw)
+        except Exception:  # the service must never raise on bad input; count if it does
+            self.counters["errors"] += 1
+            log.exception("put_setpoint raised")
+
+    # ------------------------------------------------------------------ worker threads
+    def _finish(self, query: zenoh.Query, ok: Any = None, err: Any = None,
+                key: str | None = None) -> None:
+        try:
+            if err is not None:
+                query.reply_err(to_json_bytes(err), encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                query.reply(key or str(query.key_expr), to_json_bytes(ok),
+                            encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:
+            self.counters["errors"] += 1
+            log.exception("zenoh reply failed")
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+    def _handle(self, verb: str, query: zenoh.Query) -> None:
+        self.counters["queries"] += 1
+        payload = query.payload
+        raw = payload.to_bytes() if payload is not None else b""
+        if verb == ":status":
+            self._finish(query, ok=self._status(), key=self.keys.status)
+            return
+        if verb == ":schema":
+            sch = self._schemas() if self._schemas is not None else _command_schemas()
+            self._finish(query, ok=sch, key=self.keys.schema)
+            return
+        if len(raw) > self.max_payload_bytes:
+            self.counters["rejected_oversize"] += 1
+            self._finish(query, err={"ok": False, "field": None,
+                                     "error": f"payload too large: {len(raw)} bytes "
+                                              f"(max {self.max_payload_bytes})"})
+            return
+        try:
+            result = self.service.submit(verb, raw)
+        except Exception as exc:  # submit never raises for bad input; a bug must still reply
+            self.counters["errors"] += 1
+            log.exception("submit(%s) raised", verb)
+            result = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
+                      "field": None}
+        if isinstance(result, dict) and result.get("ok"):
+            self._finish(query, ok=result, key=self.keys.cmd(verb))
+        else:
+            if not isinstance(result, dict):
+                result = {"ok": False, "error": f"bad service reply {result!r}", "field": None}
+            result.setdefault("field", None)
+            self._finish(query, err=result)
+
+    def _status(self) -> dict:
+        st = dict(self.service.status())
+        st.setdefault("vehicle", self.keys.vehicle)
+        st["zenoh"] = self.stats()
+        return st
+
+    def _query_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                verb, q = self._queries.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._handle(verb, q)
+            except Exception:  # never let the worker die
+                self.counters["errors"] += 1
+                log.exception("query handler failed")
+                self._finish(q, err={"ok": False, "error": "internal error", "field": None})
+
+    def _publisher(self) -> None:
+        svc = self.service
+        tele = svc.telemetry
+        events = svc.events
+        state_hz = float(getattr(self.config.telemetry, "state_hz", 50.0))
+        loop_period = 1.0 / float(getattr(self.config.telemetry, "loop_hz", 1.0))
+        poll_s = min(0.005, 0.25 / state_hz)
+        next_loop = time.monotonic() + loop_period
+        pub_state = self._pubs["state"]
+        pub_events = self._pubs["events"]
+        pub_loop = self._pubs["loop"]
+        while True:
+            stopping = self._stop.is_set()
+            try:
+                while events:
+                    pub_events.put(to_json_bytes(events.popleft()))
+                    self.counters["events_published"] += 1
+                while tele:
+                    pub_state.put(to_json_bytes(tele.popleft()))
+                    self.counters["state_published"] += 1
+                now = time.monotonic()
+                if now >= next_loop:
+                    next_loop = max(next_loop + loop_period, now)
+                    pub_loop.put(to_json_bytes(svc.loop_stats()))
+                    self.counters["loop_published"] += 1
+            except IndexError:  # another consumer emptied the deque between test and pop
+                pass
+            except Exception:
+                self.counters["errors"] += 1
+                log.exception("telemetry publish failed")
+            if stopping:
+                return
+            self._stop.wait(poll_s)

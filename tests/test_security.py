@@ -1,0 +1,138 @@
+"""Roles, usrpwd authentication and the generated access-control policy, over real zenoh.
+
+An observer's kill/arm/setpoint must have no effect on the vehicle (the policy drops them
+before they reach the service); a wrong password must fail with a clear error, in client
+mode and in peer mode (where zenoh alone would open silently with zero peers).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_zenoh_server import StandInService, free_port, make_config, wait_until
+
+from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
+from bridge.config import load_config
+from bridge.security import (
+    Roles,
+    SecurityError,
+    access_control_policy,
+    read_dictionary,
+    server_auth,
+)
+from bridge.zenoh_server import ZenohServer
+
+pytestmark = pytest.mark.timeout(90)
+
+
+@pytest.fixture
+def secured(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("# lab identities\nalice:op-secret\nbob:obs-secret\n")
+    port = free_port()
+    cfg = make_config(port, users_file=str(users),
+                      users=[{"name": "alice", "role": "operator"},
+                             {"name": "bob", "role": "observer"}])
+    svc = StandInService()
+    server = ZenohServer(svc, cfg)
+    server.start()
+    try:
+        yield svc, f"tcp/127.0.0.1:{port}"
+    finally:
+        server.stop()
+
+
+def test_observer_commands_have_no_effect(secured):
+    svc, ep = secured
+    with Vehicle("spider1", connect=ep, timeout_s=2.0, user="bob", password="obs-secret") as obs, \
+            Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
+                    password="op-secret") as op:
+        # The observer reads status, schema, liveliness and telemetry ...
+        assert obs.status()["mode"] == "DISARMED"
+        assert "arm" in obs.schema()
+        assert obs.alive()
+        # ... but its commands are dropped by the policy: no reply, state unchanged.
+        with pytest.raises(AccessDenied, match="access denied for user 'bob'"):
+            obs.arm()
+        with pytest.raises(AccessDenied):
+            obs.kill()
+        obs.send_setpoint(x_m=9.0, y_m=9.0, z_m=-1.0)
+        assert svc.submitted == []
+        assert op.status()["mode"] == "DISARMED"
+        # The operator's setpoint arrives; the observer's (sent first) never does.
+        wait_until(lambda: (op.send_setpoint(x_m=1.0, y_m=0.0, z_m=-1.0), svc.setpoints)[1],
+                   what="operator setpoint")
+        assert all(json.loads(p)["x_m"] == 1.0 for p in svc.setpoints)
+        # The operator may command; the observer sees the result in its telemetry.
+        assert op.arm()["ok"]
+        assert obs.status()["mode"] == "ARMED"
+        seq = 0
+
+        def tick():
+            nonlocal seq
+            seq += 1
+            svc.telemetry.append({"t": 0.0, "x": [0.0] * 12, "ref": [0.0] * 4,
+                                  "u": [0.0] * 4, "mode": "ARMED", "seq": seq})
+            return obs.latest_state()
+
+        assert wait_until(tick, what="observer telemetry")["mode"] == "ARMED"
+        with pytest.raises(AccessDenied):
+            obs.kill()
+        assert op.status()["mode"] == "ARMED"
+        assert [v for v, _ in svc.submitted] == ["arm"]
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_wrong_password_fails_clearly(secured, mode):
+    _svc, ep = secured
+    with pytest.raises(AuthenticationFailed, match=f"{ep}.*user 'alice'.*wrong user or password"):
+        Vehicle("spider1", connect=ep, timeout_s=1.0, user="alice", password="nope",
+                mode=mode).open()
+    with pytest.raises(AuthenticationFailed, match="no credentials"):
+        Vehicle("spider1", connect=ep, timeout_s=1.0, mode=mode).open()
+    # and the right password, same mode, works
+    with Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice", password="op-secret",
+                 mode=mode) as v:
+        assert v.arm()["ok"]
+
+
+def test_inline_passwords_and_default_role(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("carol:c-pw\n")
+    cfg = make_config(free_port(), users_file=str(users),
+                      users=[{"name": "dave", "password": "d-pw", "role": "operator"}])
+    auth = server_auth(cfg.zenoh)
+    try:
+        assert auth.roles == Roles(operators=("dave",), observers=("carol",))
+        assert read_dictionary(auth.dictionary_file) == {"carol": "c-pw", "dave": "d-pw"}
+        assert (auth.dictionary_file.stat().st_mode & 0o077) == 0  # private temp file
+    finally:
+        auth.cleanup()
+    assert not auth.dictionary_file.exists()
+    assert server_auth(load_config(None, env={}).zenoh) is None  # no users: no auth
+
+
+def test_security_errors_are_clear(tmp_path):
+    bad = tmp_path / "users.txt"
+    bad.write_text("alice\n")
+    with pytest.raises(SecurityError, match="users.txt:1: expected 'user:password'"):
+        read_dictionary(bad)
+    cfg = make_config(free_port(), users=[{"name": "erin", "role": "operator"}])
+    with pytest.raises(SecurityError, match="user 'erin' has no password"):
+        server_auth(cfg.zenoh)
+    with pytest.raises(SecurityError, match="cannot read"):
+        read_dictionary(tmp_path / "missing.txt")
+
+
+def test_policy_shape():
+    pol = access_control_policy(Roles(operators=("a",), observers=("b",), services=("s",)),
+                                "spider/spider1")
+    assert pol["default_permission"] == "deny"
+    by_id = {p["id"]: p for p in pol["policies"]}
+    assert "command" in by_id["operators"]["rules"] and "setpoint" in by_id["operators"]["rules"]
+    assert "command" not in by_id["observers"]["rules"]
+    rules = {r["id"]: r for r in pol["rules"]}
+    assert rules["command"]["key_exprs"] == ["spider/spider1/cmd/**"]
+    # readers can never publish into the vehicle's namespace (no ingress put)
+    assert rules["read_ingress"]["messages"].count("put") == 0
