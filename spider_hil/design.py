@@ -3,7 +3,17 @@
 The inputs are ω² in rad²/s² (~3.5e6 at hover), which makes the Riccati equation badly
 scaled with the thesis's weights (python-control's default slycot ``dlqr`` fails on them).
 We solve the equivalent problem in scaled inputs ``v = u / ū`` (Γ_v = Γ ū, R_v = R ū²) and
-map back, K_u = ū K_v: the same optimum, well conditioned.
+map back, K_u = ū K_v: the same optimum.
+
+Accuracy. ``scipy.linalg.solve_discrete_are`` alone is *not* accurate enough on these
+weights: on preset ``step-1`` (closed-loop poles within 1.3e-4 of the unit circle) the
+scaled solve leaves a relative Riccati residual of 1.6e-6 and a K 0.27 % (Frobenius; a few
+% in single entries) away from the optimum, while the unscaled balanced solve (what
+``control.dlqr(method='scipy')`` does) happens to land within 4e-11 of it. We therefore
+polish every solution with Newton–Hewer iterations (solve the closed-loop Lyapunov equation
+for the cost of the current K, update K), which converge quadratically from any stabilising
+K to a residual at roundoff (~1e-16), whatever the starting solver. Newton from a nearby
+design's gain (``k_init``, e.g. the neighbouring yaw of a table) skips the DARE entirely.
 """
 
 from __future__ import annotations
@@ -17,7 +27,8 @@ from .airframe import ROLLING_SPIDER, Airframe
 from .conventions import C_OUTPUT, N_AUG, N_INPUTS, N_OUTPUTS, N_STATES, SAMPLE_TIME_S
 from .model import hover_equilibrium, jacobians
 
-__all__ = ["augmented_model", "discretize_zoh", "TrackingDesign", "design_tracking"]
+__all__ = ["augmented_model", "discretize_zoh", "TrackingDesign", "design_tracking",
+           "dare_residual", "solve_dlqr_refined"]
 
 
 def augmented_model(yaw_rad: float, af: Airframe = ROLLING_SPIDER
@@ -96,6 +107,11 @@ class TrackingDesign:
         Discrete augmented Γ (per rad²/s²).
     Q : ndarray, shape (16, 16)
     R : ndarray, shape (4, 4)
+    dare_residual : float
+        Relative residual of the discrete Riccati equation at the returned gain (scaled
+        inputs; see :func:`dare_residual`).
+    newton_steps : int
+        Newton–Hewer refinement steps taken.
     """
 
     yaw_rad: float
@@ -108,6 +124,8 @@ class TrackingDesign:
     gamma: np.ndarray
     Q: np.ndarray
     R: np.ndarray
+    dare_residual: float = float("nan")
+    newton_steps: int = 0
 
     @property
     def K(self) -> np.ndarray:
@@ -146,7 +164,8 @@ def _as_matrix(w, n: int, name: str) -> np.ndarray:
 
 def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
                     period_s: float = SAMPLE_TIME_S,
-                    position_ned_m=(2.0, 2.0, -2.0)) -> TrackingDesign:
+                    position_ned_m=(2.0, 2.0, -2.0), *,
+                    k_init: np.ndarray | None = None) -> TrackingDesign:
     """Digital LQR tracking design at hover with yaw ψ (SPEC §5).
 
     Parameters
@@ -163,6 +182,9 @@ def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
         Sample time T (s).
     position_ned_m : sequence of 3 float
         Position of the equilibrium x̄ (m, NED); the thesis uses (2, 2, −2).
+    k_init : ndarray, shape (4, 16), optional
+        A nearby stabilising gain ``[K1 | K2]`` (rad²/s² units) to start the Newton
+        iteration from instead of solving the DARE (same result, faster).
 
     Returns
     -------
@@ -174,13 +196,96 @@ def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
     phi, gamma = discretize_zoh(a_aug, b_aug, period_s)
     x_bar, u_bar = hover_equilibrium(yaw_rad, position_ned_m, af)
     scale = float(u_bar[0])
-    gamma_v = gamma * scale
-    r_v = r * scale**2
-    p = scipy.linalg.solve_discrete_are(phi, gamma_v, q, r_v)
-    k_v = np.linalg.solve(r_v + gamma_v.T @ p @ gamma_v, gamma_v.T @ p @ phi)
+    k0 = None if k_init is None else np.asarray(k_init, dtype=float) / scale
+    k_v, _p, res, steps = solve_dlqr_refined(phi, gamma * scale, q, r * scale**2, k0)
     k = k_v * scale
     k1 = k[:, :N_STATES].copy()
     k2 = k[:, N_STATES:].copy()
     assert k2.shape == (N_INPUTS, N_OUTPUTS)
     return TrackingDesign(float(yaw_rad), float(period_s), k1, k2, x_bar, u_bar, phi, gamma,
-                          q, r)
+                          q, r, res, steps)
+
+
+def _gain_from_p(phi, gamma, r, p):
+    return np.linalg.solve(r + gamma.T @ p @ gamma, gamma.T @ p @ phi)
+
+
+def dare_residual(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.ndarray,
+                  p: np.ndarray) -> float:
+    """Relative residual of the discrete algebraic Riccati equation.
+
+    ``‖Φᵀ P Φ − P − Φᵀ P Γ (R + Γᵀ P Γ)⁻¹ Γᵀ P Φ + Q‖_F / max(‖P‖_F, ‖Q‖_F)``.
+
+    Parameters
+    ----------
+    phi : ndarray, shape (n, n)
+    gamma : ndarray, shape (n, m)
+    q : ndarray, shape (n, n)
+    r : ndarray, shape (m, m)
+    p : ndarray, shape (n, n)
+
+    Returns
+    -------
+    float
+    """
+    pg = p @ gamma
+    res = phi.T @ p @ phi - p - phi.T @ pg @ np.linalg.solve(r + gamma.T @ pg, pg.T @ phi) + q
+    return float(np.linalg.norm(res) / max(np.linalg.norm(p), np.linalg.norm(q), 1e-300))
+
+
+def solve_dlqr_refined(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.ndarray,
+                       k_init: np.ndarray | None = None, rtol: float = 1e-13,
+                       max_newton: int = 12) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Discrete LQR gain, polished by Newton–Hewer iterations to roundoff.
+
+    Starts from ``k_init`` when it is given and stabilising, else from
+    ``scipy.linalg.solve_discrete_are``. Each Newton step solves
+    ``P = Φ_clᵀ P Φ_cl + Q + Kᵀ R K`` for the current ``K`` and sets
+    ``K = (R + Γᵀ P Γ)⁻¹ Γᵀ P Φ``; it stops when ``K`` changes by less than ``rtol``
+    (relative, Frobenius).
+
+    Parameters
+    ----------
+    phi : ndarray, shape (n, n)
+    gamma : ndarray, shape (n, m)
+    q : ndarray, shape (n, n)
+    r : ndarray, shape (m, m)
+    k_init : ndarray, shape (m, n), optional
+    rtol : float
+    max_newton : int
+
+    Returns
+    -------
+    K : ndarray, shape (m, n)
+    P : ndarray, shape (n, n)
+    residual : float
+        :func:`dare_residual` at ``P``.
+    steps : int
+        Newton steps taken.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When no stabilising solution is found.
+    """
+    k = None
+    if k_init is not None and np.all(np.isfinite(k_init)):
+        if np.max(np.abs(np.linalg.eigvals(phi - gamma @ k_init))) < 1.0:
+            k = k_init
+    if k is None:
+        p = scipy.linalg.solve_discrete_are(phi, gamma, q, r)
+        k = _gain_from_p(phi, gamma, r, p)
+    steps = 0
+    p = None
+    for steps in range(1, max_newton + 1):  # noqa: B007 (steps is returned)
+        acl = phi - gamma @ k
+        p = scipy.linalg.solve_discrete_lyapunov(acl.T, q + k.T @ r @ k)
+        p = 0.5 * (p + p.T)
+        k_new = _gain_from_p(phi, gamma, r, p)
+        change = np.linalg.norm(k_new - k) / max(np.linalg.norm(k_new), 1e-300)
+        k = k_new
+        if change < rtol:
+            break
+    if not np.all(np.isfinite(k)) or np.max(np.abs(np.linalg.eigvals(phi - gamma @ k))) >= 1:
+        raise np.linalg.LinAlgError("LQR design did not give a stabilising gain")
+    return k, p, dare_residual(phi, gamma, q, r, p), steps
