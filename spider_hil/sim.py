@@ -1,0 +1,590 @@
+"""Offline closed-loop simulation: :class:`~spider_hil.controller.TrackingController` + the
+nonlinear plant of :mod:`spider_hil.model` (the one source of physics).
+
+- :func:`simulate` — one vehicle on a pure-Python fast path: the controller's
+  :meth:`~spider_hil.controller.TrackingController.step_list`, the trajectory's scalar
+  :attr:`fast_ref`, and classical RK4 over :func:`spider_hil.model.dynamics_scalar` with
+  ``substeps`` sub-steps per control period, rotor limits, the optional first-order motor lag
+  (the same exact-exponential update as :func:`spider_hil.model.plant_step`) and the floor
+  (:func:`spider_hil.model.ground_contact`, called only near ``z = 0``).
+- :func:`simulate_batch` — N vehicles at once, vectorised numpy over ``(N, ·)``, RK4 over
+  :func:`spider_hil.model.dynamics` with per-vehicle airframes (Monte Carlo over airframe
+  uncertainty, initial offsets, constant disturbance forces).
+- :func:`monte_carlo` — draws those perturbations and runs the batch.
+- :func:`design_schedule` — an in-memory gain schedule straight from
+  :func:`spider_hil.design.design_tracking` (when no table file is at hand).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .airframe import Airframe
+from .controller import TrackingController
+from .conventions import N_INPUTS, N_REF, N_STATES, SAMPLE_TIME_S, State
+from .design import design_tracking
+from .model import PlantConstants, dynamics, dynamics_scalar, ground_contact
+from .presets import get_preset
+from .schedule import GainSchedule
+
+__all__ = [
+    "SimResult",
+    "BatchResult",
+    "simulate",
+    "simulate_batch",
+    "monte_carlo",
+    "design_schedule",
+    "initial_state",
+]
+
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class SimResult:
+    """One closed-loop run, sampled every control period.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        Time of each control step (s), ``k T``.
+    x : ndarray, shape (n, 12)
+        Plant state at ``t`` (before the step's command acts).
+    u : ndarray, shape (n, 4)
+        ω² commanded at ``t`` (rad²/s², clipped to the plant's limits).
+    ref : ndarray, shape (n, 11)
+        Reference at ``t`` (Ref order).
+    trajectory : object
+        The trajectory flown.
+    airframe : Airframe
+        The plant's airframe.
+    form, scheduling : str
+    wall_s : float
+        Wall-clock seconds spent in the simulation loop (set-up excluded).
+    x_final : ndarray, shape (12,)
+        State after the last step.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    ref: np.ndarray
+    trajectory: object = None
+    airframe: Airframe | None = None
+    form: str = "feedforward"
+    scheduling: str = "measured_yaw"
+    wall_s: float = 0.0
+    x_final: np.ndarray = field(default_factory=lambda: np.zeros(N_STATES))
+
+    @property
+    def omega_radps(self) -> np.ndarray:
+        """Rotor speeds ``sqrt(u)`` (n, 4) (rad/s; signs not applied)."""
+        return np.sqrt(np.maximum(self.u, 0.0))
+
+
+def design_schedule(preset: str = "schedule-penalties", n_points: int | None = 360,
+                    position_ned_m=(0.0, 0.0, -2.0), airframe: Airframe | None = None,
+                    scheduling: str = "measured_yaw") -> GainSchedule:
+    """Design a gain schedule in memory (no file) from a named preset's Q, R.
+
+    Parameters
+    ----------
+    preset : str
+        A :mod:`spider_hil.presets` name (e.g. ``"schedule-penalties"``).
+    n_points : int or None
+        Grid points over [0, 2π) (360 → Δ = 1°, 6 → π/3); ``None`` builds the exact
+        ``equivariant`` schedule (one design at ψ = 0).
+    position_ned_m : sequence of 3 float
+        Equilibrium position x̄ (m, NED).
+    airframe : Airframe, optional
+    scheduling : {"measured_yaw", "reference_yaw"}
+
+    Returns
+    -------
+    GainSchedule
+    """
+    from .airframe import ROLLING_SPIDER
+
+    af = airframe or ROLLING_SPIDER
+    p = get_preset(preset)
+    if n_points is None:
+        psis = np.zeros(1)
+        kind = "equivariant"
+    else:
+        if n_points < 1:
+            raise ValueError("n_points must be >= 1")
+        psis = np.arange(n_points) * (_TWO_PI / n_points)
+        kind = "grid"
+    designs = [design_tracking(float(s), p.Q, p.R, af, SAMPLE_TIME_S, position_ned_m)
+               for s in psis]
+    return GainSchedule(
+        kind=kind, psi_grid_rad=psis, K1=np.stack([d.K1 for d in designs]),
+        K2=np.stack([d.K2 for d in designs]), x_bar=np.stack([d.x_bar for d in designs]),
+        u_bar=designs[0].u_bar, period_s=SAMPLE_TIME_S, airframe=af, scheduling=scheduling,
+        spectral_radius=np.array([d.spectral_radius for d in designs]),
+        table_id=f"{preset}-{'exact' if n_points is None else n_points}")
+
+
+def initial_state(pose=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """A state at rest, level, at ``pose = (x, y, z, ψ)`` (m, rad); shape (12,)."""
+    x = np.zeros(N_STATES)
+    x[State.X], x[State.Y], x[State.Z], x[State.YAW] = (float(v) for v in pose)
+    return x
+
+
+def _check_duration(duration_s: float, period_s: float) -> int:
+    if not (isinstance(duration_s, int | float) and math.isfinite(duration_s)
+            and duration_s > 0):
+        raise ValueError(f"duration_s must be a positive number, got {duration_s!r}")
+    return max(1, int(round(duration_s / period_s)))
+
+
+def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
+             form: str = "feedforward", scheduling: str | None = None,
+             airframe: Airframe | None = None, substeps: int = 1, force_ned_n=None,
+             meas_noise_std=None, seed: int | None = None,
+             controller: TrackingController | None = None) -> SimResult:
+    """Closed-loop run of one vehicle (pure-Python fast path).
+
+    Parameters
+    ----------
+    schedule : GainSchedule
+        The controller's gains.
+    trajectory : trajectory (:mod:`spider_hil.trajectories`)
+        Reference; ``t = 0`` is its start.
+    duration_s : float
+        Simulated time (s).
+    x0 : array_like, shape (12,), optional
+        Initial state; default hovering at rest at the trajectory's start pose.
+    form : {"feedforward", "thesis"}
+    scheduling : {"measured_yaw", "reference_yaw"} or None
+        ``None`` takes ``schedule.scheduling``.
+    airframe : Airframe, optional
+        The plant's airframe (default: the schedule's design airframe).
+    substeps : int
+        RK4 sub-steps per control period T.
+    force_ned_n : array_like, shape (3,), optional
+        Constant external force (N, NED).
+    meas_noise_std : array_like, shape (12,), optional
+        White noise (per state unit) on the state the controller sees.
+    seed : int, optional
+        Seed of that noise.
+    controller : TrackingController, optional
+        Use (and keep the state of) this controller instead of a new one.
+
+    Returns
+    -------
+    SimResult
+    """
+    if substeps < 1:
+        raise ValueError("substeps must be >= 1")
+    ctrl = controller or TrackingController(schedule, form, scheduling)
+    af = airframe or schedule.airframe
+    period = schedule.period_s
+    n = _check_duration(duration_s, period)
+    pc = PlantConstants(af)
+    ref_fn = trajectory.fast_ref
+    xs = (initial_state(trajectory.start_pose()) if x0 is None
+          else np.asarray(x0, dtype=float).reshape(N_STATES)).tolist()
+    if not all(math.isfinite(v) for v in xs):
+        raise ValueError("x0 has NaN or infinite entries")
+    fx, fy, fz = (0.0, 0.0, 0.0) if force_ned_n is None else (
+        float(v) for v in np.asarray(force_ned_n, dtype=float).reshape(3))
+    force_arr = None if force_ned_n is None else np.array([fx, fy, fz])
+    noise = None
+    if meas_noise_std is not None:
+        std = np.asarray(meas_noise_std, dtype=float).reshape(N_STATES)
+        noise = (np.random.default_rng(seed).standard_normal((n, N_STATES)) * std).tolist()
+    umax = af.omega_sq_max
+    tau = af.motor_tau_s
+    lag = tau > 0.0
+    alpha = 1.0 - math.exp(-period / tau) if lag else 0.0
+    w = None
+    h = period / substeps
+    hh, h6 = 0.5 * h, h / 6.0
+    dyn = dynamics_scalar
+    step = ctrl.step_list
+    sqrt = math.sqrt
+    log_x, log_u, log_r = [None] * n, [None] * n, [None] * n
+
+    t_start = time.perf_counter()
+    for k in range(n):
+        t = k * period
+        rs = ref_fn(t)
+        if noise is None:
+            uc = step(xs, rs)
+        else:
+            uc = step([a + b for a, b in zip(xs, noise[k], strict=True)], rs)
+        u0, u1, u2, u3 = uc
+        # the plant's own rotor limits (the plant may differ from the design airframe)
+        u0 = 0.0 if u0 < 0.0 else (umax if u0 > umax else u0)
+        u1 = 0.0 if u1 < 0.0 else (umax if u1 > umax else u1)
+        u2 = 0.0 if u2 < 0.0 else (umax if u2 > umax else u2)
+        u3 = 0.0 if u3 < 0.0 else (umax if u3 > umax else u3)
+        ucmd = [u0, u1, u2, u3]
+        log_x[k], log_u[k], log_r[k] = xs, ucmd, rs
+        if lag:
+            wc = [sqrt(u0), sqrt(u1), sqrt(u2), sqrt(u3)]
+            if w is None:
+                w = wc
+            wn = [a + alpha * (b - a) for a, b in zip(w, wc, strict=True)]
+            u = [(0.5 * (a + b)) ** 2 for a, b in zip(w, wn, strict=True)]
+            w = wn
+        else:
+            u = ucmd
+        x = xs
+        for _ in range(substeps):
+            k1 = dyn(x, u, pc, fx, fy, fz)
+            k2 = dyn([a + hh * b for a, b in zip(x, k1, strict=True)], u, pc, fx, fy, fz)
+            k3 = dyn([a + hh * b for a, b in zip(x, k2, strict=True)], u, pc, fx, fy, fz)
+            k4 = dyn([a + h * b for a, b in zip(x, k3, strict=True)], u, pc, fx, fy, fz)
+            x = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
+                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+        if xs[2] >= -1e-9 or x[2] > 0.0:
+            x = ground_contact(np.array(xs), np.array(x), np.array(u), af, force_arr).tolist()
+        xs = x
+    wall = time.perf_counter() - t_start
+
+    return SimResult(t=np.arange(n) * period, x=np.array(log_x), u=np.array(log_u),
+                     ref=np.array(log_r), trajectory=trajectory, airframe=af, form=ctrl.form,
+                     scheduling=ctrl.scheduling, wall_s=wall, x_final=np.array(xs))
+
+
+# --------------------------------------------------------------------------------------
+# batched
+# --------------------------------------------------------------------------------------
+class _BatchAirframe:
+    """Per-vehicle airframe numbers as arrays of shape (N,) (duck-types Airframe for
+    :func:`spider_hil.model.dynamics` and :func:`spider_hil.model.ground_contact`)."""
+
+    _FIELDS = ("ka", "km", "arm_m", "mass_kg", "ixx_kgm2", "iyy_kgm2", "izz_kgm2", "g_mps2",
+               "omega_sq_max", "motor_tau_s")
+
+    def __init__(self, airframes: list[Airframe]):
+        for name in self._FIELDS:
+            setattr(self, name, np.array([float(getattr(a, name)) for a in airframes]))
+
+
+@dataclass
+class BatchResult:
+    """N vehicles flown at once.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+    ref : ndarray, shape (n, 11)
+        The common reference.
+    x : ndarray, shape (n, N, 12) or None
+        States (only with ``store=True``).
+    u : ndarray, shape (n, N, 4) or None
+    err_xy_m : ndarray, shape (n, N)
+        Horizontal tracking error at each step (always stored).
+    err_z_m : ndarray, shape (n, N)
+        Vertical error (signed, z − r_z).
+    tilt_max_rad : ndarray, shape (N,)
+    omega_min_radps, omega_max_radps : ndarray, shape (N,)
+    saturation_s : ndarray, shape (N,)
+        Time with any rotor at a limit.
+    x_final : ndarray, shape (N, 12)
+    finite : ndarray of bool, shape (N,)
+        The run stayed finite.
+    wall_s : float
+    trajectory : object
+    """
+
+    t: np.ndarray
+    ref: np.ndarray
+    x: np.ndarray | None
+    u: np.ndarray | None
+    err_xy_m: np.ndarray
+    err_z_m: np.ndarray
+    tilt_max_rad: np.ndarray
+    omega_min_radps: np.ndarray
+    omega_max_radps: np.ndarray
+    saturation_s: np.ndarray
+    x_final: np.ndarray
+    finite: np.ndarray
+    wall_s: float
+    trajectory: object = None
+
+    @property
+    def n_vehicles(self) -> int:
+        """N."""
+        return int(self.x_final.shape[0])
+
+
+class _BatchController:
+    """:class:`TrackingController`'s law vectorised over N vehicles (same schedule)."""
+
+    def __init__(self, schedule: GainSchedule, form: str, scheduling: str | None,
+                 n: int):
+        ref_ctrl = TrackingController(schedule, form, scheduling)  # validates the options
+        self.form, self.scheduling = ref_ctrl.form, ref_ctrl.scheduling
+        self.ctrl = ref_ctrl
+        self.period_s = schedule.period_s
+        self.u_max = schedule.airframe.omega_sq_max
+        g = np.concatenate([schedule.K1, -schedule.K2], axis=2)
+        self.equivariant = schedule.kind == "equivariant"
+        self.n_pts = schedule.n_points
+        if self.equivariant:
+            self.g0t = np.ascontiguousarray(g[0].T)  # (16, 4)
+        else:
+            self.inv_spacing = 1.0 / schedule.spacing_rad
+            self.ext = np.concatenate([g, np.roll(g, -1, axis=0) - g], axis=1)  # (P, 8, 16)
+        self.xbar = np.asarray(schedule.x_bar[:, :3], dtype=float)
+        self.dxbar = np.roll(self.xbar, -1, axis=0) - self.xbar
+        self.xa = np.zeros((n, 4))
+        self.e = np.zeros((n, 16))
+        self.saturated = np.zeros(n, dtype=bool)
+
+    def step(self, x: np.ndarray, rs: list) -> np.ndarray:
+        """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
+        rx, ry, rz, rpsi = rs[0], rs[1], rs[2], rs[3]
+        psi = x[:, State.YAW]
+        if self.scheduling == "measured_yaw":
+            s = np.mod(psi, _TWO_PI)
+        else:
+            s = np.full(psi.shape, rpsi % _TWO_PI)
+        if not self.equivariant:
+            f = s * self.inv_spacing
+            i = np.minimum(f.astype(np.intp), self.n_pts - 1)
+            c = f - i
+        if self.form == "feedforward":
+            # the shared x̄, ū of the reference (same arithmetic as the scalar controller)
+            xb = self.ctrl._ff_bar(rs)
+            bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = xb
+            bpsi = rpsi
+        else:
+            if self.equivariant:
+                bx, by, bz = self.xbar[0]
+            else:
+                xbv = self.xbar[i] + c[:, None] * self.dxbar[i]
+                bx, by, bz = xbv[:, 0], xbv[:, 1], xbv[:, 2]
+            bpsi, bphi, bth = rpsi, 0.0, 0.0
+            bvx = bvy = bvz = br = 0.0
+            ub = float(self.ctrl._u_hover)
+        e = self.e
+        ex = x[:, 0] - bx
+        ey = x[:, 1] - by
+        evx = x[:, 6] - bvx
+        evy = x[:, 7] - bvy
+        ixa, iya = self.xa[:, 0], self.xa[:, 1]
+        if self.equivariant:
+            cs, ss = np.cos(s), np.sin(s)
+            e[:, 0] = cs * ex + ss * ey
+            e[:, 1] = cs * ey - ss * ex
+            e[:, 6] = cs * evx + ss * evy
+            e[:, 7] = cs * evy - ss * evx
+            e[:, 12] = cs * ixa + ss * iya
+            e[:, 13] = cs * iya - ss * ixa
+        else:
+            e[:, 0], e[:, 1], e[:, 6], e[:, 7] = ex, ey, evx, evy
+            e[:, 12], e[:, 13] = ixa, iya
+        e[:, 2] = x[:, 2] - bz
+        e[:, 3] = x[:, 3] - bphi
+        e[:, 4] = x[:, 4] - bth
+        e[:, 5] = np.mod(psi - bpsi + math.pi, _TWO_PI) - math.pi
+        e[:, 8] = x[:, 8] - bvz
+        e[:, 9:11] = x[:, 9:11]
+        e[:, 11] = x[:, 11] - br
+        e[:, 14:16] = self.xa[:, 2:4]
+        if self.equivariant:
+            u = ub - e @ self.g0t
+        else:
+            v = np.einsum("nij,nj->ni", self.ext[i], e)
+            u = ub - v[:, :4] - c[:, None] * v[:, 4:]
+        sat = np.any((u < 0.0) | (u > self.u_max), axis=1)
+        np.clip(u, 0.0, self.u_max, out=u)
+        self.saturated = sat
+        h = self.period_s
+        de = np.empty((x.shape[0], 4))
+        de[:, 0] = rx - x[:, 0]
+        de[:, 1] = ry - x[:, 1]
+        de[:, 2] = rz - x[:, 2]
+        de[:, 3] = np.mod(rpsi - psi + math.pi, _TWO_PI) - math.pi
+        de[sat] = 0.0
+        self.xa += h * de
+        return u
+
+
+def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
+                   n_vehicles: int | None = None, x0=None, airframes=None, force_ned_n=None,
+                   form: str = "feedforward", scheduling: str | None = None,
+                   substeps: int = 1, store: bool = False, progress=None) -> BatchResult:
+    """Closed-loop runs of N vehicles at once (vectorised over vehicles).
+
+    Parameters
+    ----------
+    schedule : GainSchedule
+    trajectory : trajectory
+        The reference all vehicles fly.
+    duration_s : float
+    n_vehicles : int, optional
+        N; inferred from ``x0``/``airframes``/``force_ned_n`` if omitted.
+    x0 : array_like, shape (N, 12) or (12,), optional
+        Initial states; default at rest at the trajectory's start pose.
+    airframes : Airframe or list of N Airframe, optional
+        Plant airframes (default: the schedule's).
+    force_ned_n : array_like, shape (N, 3) or (3,), optional
+        Constant disturbance force per vehicle (N, NED).
+    form, scheduling :
+        As :func:`simulate`.
+    substeps : int
+        RK4 sub-steps per period.
+    store : bool
+        Keep full state/input histories (memory ``n × N × 16`` floats).
+    progress : callable, optional
+        Called as ``progress(k, n)`` every 100 steps.
+
+    Returns
+    -------
+    BatchResult
+    """
+    if substeps < 1:
+        raise ValueError("substeps must be >= 1")
+    sizes = [len(np.atleast_2d(a)) for a in (x0, force_ned_n) if a is not None]
+    if isinstance(airframes, list | tuple):
+        sizes.append(len(airframes))
+    if n_vehicles is None:
+        n_vehicles = max(sizes) if sizes else 1
+    nv = int(n_vehicles)
+    if nv < 1 or any(s not in (1, nv) for s in sizes):
+        raise ValueError(f"inconsistent vehicle counts {sizes} for n_vehicles={nv}")
+    if airframes is None:
+        afs = [schedule.airframe] * nv
+    elif isinstance(airframes, Airframe):
+        afs = [airframes] * nv
+    else:
+        afs = list(airframes) * (nv if len(airframes) == 1 else 1)
+    baf = _BatchAirframe(afs)
+    period = schedule.period_s
+    n = _check_duration(duration_s, period)
+    if x0 is None:
+        x = np.tile(initial_state(trajectory.start_pose()), (nv, 1))
+    else:
+        x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (nv, N_STATES)))
+    if not np.all(np.isfinite(x)):
+        raise ValueError("x0 has NaN or infinite entries")
+    force = None if force_ned_n is None else np.array(
+        np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)))
+    ctrl = _BatchController(schedule, form, scheduling, nv)
+    ref_fn = trajectory.fast_ref
+    umax = baf.omega_sq_max[:, None]
+    lag = bool(np.any(baf.motor_tau_s > 0.0))
+    if lag:
+        with np.errstate(divide="ignore"):
+            alpha = np.where(baf.motor_tau_s > 0.0,
+                             1.0 - np.exp(-period / np.maximum(baf.motor_tau_s, 1e-300)),
+                             1.0)[:, None]
+    w = None
+    h = period / substeps
+    refs = np.empty((n, N_REF))
+    err_xy = np.empty((n, nv))
+    err_z = np.empty((n, nv))
+    tilt_max = np.zeros(nv)
+    wmin = np.full(nv, np.inf)
+    wmax = np.zeros(nv)
+    sat_steps = np.zeros(nv)
+    xs_log = np.empty((n, nv, N_STATES)) if store else None
+    us_log = np.empty((n, nv, N_INPUTS)) if store else None
+    tmp = np.empty_like(x)
+
+    t_start = time.perf_counter()
+    for k in range(n):
+        rs = ref_fn(k * period)
+        refs[k] = rs
+        u = ctrl.step(x, rs)
+        np.minimum(u, umax, out=u)
+        err_xy[k] = np.hypot(x[:, 0] - rs[0], x[:, 1] - rs[1])
+        err_z[k] = x[:, 2] - rs[2]
+        np.maximum(tilt_max, np.arccos(np.clip(np.cos(x[:, 3]) * np.cos(x[:, 4]), -1, 1)),
+                   out=tilt_max)
+        umin_k, umax_k = u.min(axis=1), u.max(axis=1)
+        np.minimum(wmin, umin_k, out=wmin)
+        np.maximum(wmax, umax_k, out=wmax)
+        sat_steps += (umin_k <= 0.0) | (umax_k >= baf.omega_sq_max * (1 - 1e-12))
+        if store:
+            xs_log[k] = x
+            us_log[k] = u
+        if lag:
+            wc = np.sqrt(u)
+            if w is None:
+                w = wc
+            wn = w + alpha * (wc - w)
+            ua = (0.5 * (w + wn)) ** 2
+            w = wn
+        else:
+            ua = u
+        x_prev = x
+        for _ in range(substeps):
+            k1 = dynamics(x, ua, baf, force)
+            np.multiply(k1, 0.5 * h, out=tmp)
+            tmp += x
+            k2 = dynamics(tmp, ua, baf, force)
+            np.multiply(k2, 0.5 * h, out=tmp)
+            tmp += x
+            k3 = dynamics(tmp, ua, baf, force)
+            np.multiply(k3, h, out=tmp)
+            tmp += x
+            k4 = dynamics(tmp, ua, baf, force)
+            k2 += k3
+            k2 *= 2.0
+            k2 += k1
+            k2 += k4
+            k2 *= h / 6.0
+            x = x + k2
+        x = ground_contact(x_prev, x, ua, baf, force)
+        if progress is not None and k % 100 == 0:
+            progress(k, n)
+    wall = time.perf_counter() - t_start
+
+    finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(err_xy), axis=0)
+    return BatchResult(
+        t=np.arange(n) * period, ref=refs, x=xs_log, u=us_log, err_xy_m=err_xy, err_z_m=err_z,
+        tilt_max_rad=tilt_max, omega_min_radps=np.sqrt(np.maximum(wmin, 0.0)),
+        omega_max_radps=np.sqrt(wmax), saturation_s=sat_steps * period, x_final=x,
+        finite=finite, wall_s=wall, trajectory=trajectory)
+
+
+def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicles: int, *,
+                seed: int = 0, mass_rel: float = 0.1, inertia_rel: float = 0.1,
+                ct_rel: float = 0.05, offset_m: float = 0.3, offset_yaw_rad: float = 0.2,
+                force_n: float = 0.02, form: str = "feedforward",
+                scheduling: str | None = None, progress=None):
+    """Monte Carlo over airframe uncertainty, initial offsets and constant disturbances.
+
+    Each vehicle gets mass, inertias and thrust coefficient scaled by ``1 + U(−rel, rel)``,
+    an initial position offset ``U(−offset_m, offset_m)`` per axis and yaw offset
+    ``U(−offset_yaw_rad, offset_yaw_rad)`` from the trajectory's start (at rest), and a
+    constant force ``U(−force_n, force_n)`` per NED axis.
+
+    Returns
+    -------
+    BatchResult
+    """
+    rng = np.random.default_rng(seed)
+    base = schedule.airframe
+
+    def scale(rel):
+        return 1.0 + rng.uniform(-rel, rel, n_vehicles)
+
+    ms, ixs, iys, izs, cts = (scale(mass_rel), scale(inertia_rel), scale(inertia_rel),
+                              scale(inertia_rel), scale(ct_rel))
+    afs = [base.model_copy(update={"mass_kg": base.mass_kg * ms[j],
+                                   "ixx_kgm2": base.ixx_kgm2 * ixs[j],
+                                   "iyy_kgm2": base.iyy_kgm2 * iys[j],
+                                   "izz_kgm2": base.izz_kgm2 * izs[j],
+                                   "ct": base.ct * cts[j]})
+           for j in range(n_vehicles)]
+    x0 = np.tile(initial_state(trajectory.start_pose()), (n_vehicles, 1))
+    x0[:, 0:3] += rng.uniform(-offset_m, offset_m, (n_vehicles, 3))
+    x0[:, State.YAW] += rng.uniform(-offset_yaw_rad, offset_yaw_rad, n_vehicles)
+    x0[:, State.Z] = np.minimum(x0[:, State.Z], 0.0)
+    force = rng.uniform(-force_n, force_n, (n_vehicles, 3))
+    return simulate_batch(schedule, trajectory, duration_s, n_vehicles=n_vehicles, x0=x0,
+                          airframes=afs, force_ned_n=force, form=form, scheduling=scheduling,
+                          progress=progress)
