@@ -1,0 +1,366 @@
+"""``sim+udp://HOST:PORT[?lockstep=1&sign=KEYFILE]`` — the software plant, truth profile.
+
+Speaks the plant's MAVLink 2 protocol (``docs/protocol.md``) through :mod:`spider_link`:
+the plant sends ``ODOMETRY`` (full state, ``time_usec`` = plant time) every step and a
+``HEARTBEAT`` at 1 Hz; we send ``HIL_ACTUATOR_CONTROLS`` (``controls[0..3] = ω²/ω_max²``,
+``mode`` bit 128 armed, ``flags`` bit 0 lockstep, ``time_usec`` = plant time of the state the
+command answers) and a ``HEARTBEAT`` at 1 Hz.
+
+Lockstep: the plant owns the clock. A command for the newest state's time makes it step and
+answer with the next state; :meth:`SimUdpBackend.wait` re-sends the last command when that
+answer is late (``retransmit_s``), so a datagram lost in either direction never stalls the
+run (the plant treats a repeated command as a duplicate and re-sends its newest state).
+
+Query parameters: ``lockstep`` (``0``/``1``/``true``/``false``), ``sign`` (key file of 64 hex
+characters; MAVLink 2 signing both ways), ``retransmit_ms`` (lockstep re-send interval,
+default 20). Anything else is an error.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import urllib.parse
+
+import numpy as np
+
+from spider_hil.airframe import ROLLING_SPIDER
+from spider_hil.conventions import SAMPLE_TIME_S
+
+from .base import BackendError, IdentityEstimator, LinkHealth, Observation, register_backend
+
+__all__ = ["SimUdpBackend"]
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+_KNOWN = {"lockstep", "sign", "retransmit_ms"}
+
+
+def _flag(name: str, v: str) -> bool:
+    s = v.strip().lower()
+    if s in _TRUE:
+        return True
+    if s in _FALSE:
+        return False
+    raise BackendError(f"backend URI: {name}={v!r} must be 0/1/true/false")
+
+
+class SimUdpBackend:
+    """Link to the software plant over MAVLink/UDP (truth profile).
+
+    Parameters
+    ----------
+    parts : urllib.parse.SplitResult
+        The parsed URI (``sim+udp://HOST:PORT?...``).
+    uri : str
+        The URI text.
+    omega_sq_max : float
+        ω_max² (rad²/s²) for normalising commands.
+
+    Raises
+    ------
+    BackendError
+        Unknown or malformed query parameters (nothing is opened here).
+    """
+
+    def __init__(self, parts: urllib.parse.SplitResult, uri: str,
+                 omega_sq_max: float = ROLLING_SPIDER.omega_sq_max):
+        self.uri = uri
+        self.host = parts.hostname or "127.0.0.1"
+        self.port = int(parts.port or 0)
+        self.period_s = SAMPLE_TIME_S
+        self.lockstep = False
+        self.key_path: str | None = None
+        self.retransmit_s = 0.02
+        if parts.path not in ("", "/"):
+            raise BackendError(f"backend URI {uri!r}: unexpected path {parts.path!r}")
+        try:
+            query = urllib.parse.parse_qs(parts.query, keep_blank_values=True,
+                                          strict_parsing=bool(parts.query))
+        except ValueError as exc:
+            raise BackendError(f"backend URI {uri!r}: bad query: {exc}") from None
+        unknown = sorted(set(query) - _KNOWN)
+        if unknown:
+            raise BackendError(f"backend URI {uri!r}: unknown parameter(s) "
+                               f"{', '.join(unknown)}; known: {', '.join(sorted(_KNOWN))}")
+        for k, vals in query.items():
+            if len(vals) != 1:
+                raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
+        if "lockstep" in query:
+            self.lockstep = _flag("lockstep", query["lockstep"][0])
+        if "sign" in query:
+            if not query["sign"][0]:
+                raise BackendError(f"backend URI {uri!r}: sign= needs a key file path")
+            self.key_path = query["sign"][0]
+        if "retransmit_ms" in query:
+            try:
+                ms = float(query["retransmit_ms"][0])
+            except ValueError:
+                ms = math.nan
+            if not 0.5 <= ms <= 1000:
+                raise BackendError(f"backend URI {uri!r}: retransmit_ms must be 0.5..1000")
+            self.retransmit_s = ms * 1e-3
+        self._omega_sq_max = float(omega_sq_max)
+        self._link = None
+        self._codec = None
+        self._mav = None
+        self._remote = (self.host, self.port)
+        self._last_cmd = None  # the last HIL_ACTUATOR_CONTROLS message (for re-sends)
+        self._last_cmd_bytes = b""
+        self._last_t_usec = -1  # newest observation handed out
+        self._newest = None  # (t_usec, reset_counter, x, recv_ns) not yet handed out
+        self._reset_counter: int | None = None
+        self._last_rx_ns = 0
+        self._last_hb_ns = 0
+        self._send_ns = 0
+        self._rtt_ema_ms: float | None = None
+        self.rx_odometry = 0
+        self.rx_heartbeats = 0
+        self.retransmits = 0
+        self.rejected_odometry = 0
+        self.acks: list[tuple[int, int]] = []
+        self._u_norm = np.zeros(4)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def __enter__(self) -> SimUdpBackend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self, timeout_s: float = 5.0) -> None:
+        """Bind a UDP socket, greet the plant with a HEARTBEAT, wait for its first state.
+
+        Raises
+        ------
+        BackendError
+            Bad key file, socket error, or ``no plant answering at HOST:PORT within Ns``.
+        """
+        from spider_link import codec as mc
+        from spider_link.keys import load_key
+        from spider_link.udp import UdpLink
+
+        if self._link is not None:
+            return
+        key = None
+        if self.key_path is not None:
+            try:
+                key = load_key(self.key_path)
+            except (OSError, ValueError) as exc:
+                raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
+        self._mc = mc
+        self._mav = mc.mavlink
+        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
+        loopback = self.host.startswith("127.") or self.host == "localhost"
+        try:
+            self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
+                                 remote=self._remote).open()
+        except OSError as exc:
+            raise BackendError(f"backend {self.uri}: {exc}") from None
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        next_hb = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send_heartbeat()
+                next_hb = now + 0.2
+            self._drain(self._link.recv(min(0.05, max(0.0, deadline - now))))
+            if self._newest is not None:
+                return
+            if time.monotonic() >= deadline:
+                self.close()
+                raise BackendError(f"no plant answering at {self.host}:{self.port} within "
+                                   f"{timeout_s:g} s (is `spider-hil plant --bind "
+                                   f"{self.host}:{self.port}` running"
+                                   + (", with the same signing key" if key else "") + "?)")
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    # -- receive ---------------------------------------------------------------------------
+    def _drain(self, datagrams) -> None:
+        mav = self._mav
+        for data, addr in datagrams:
+            if addr[1] != self.port:
+                continue
+            for m in self._codec.decode(data):
+                mid = m.get_msgId()
+                if mid == mav.MAVLINK_MSG_ID_ODOMETRY:
+                    try:
+                        x = self._mc.odometry_to_x(m)
+                    except ValueError:
+                        self.rejected_odometry += 1
+                        continue
+                    self.rx_odometry += 1
+                    t = int(m.time_usec)
+                    rc = int(m.reset_counter)
+                    now = time.monotonic_ns()
+                    self._last_rx_ns = now
+                    new_run = self._reset_counter is not None and rc != self._reset_counter
+                    best = self._newest
+                    if new_run:
+                        self._reset_counter = rc
+                        self._last_t_usec = -1
+                        self._newest = (t, rc, x, now)
+                    elif self._reset_counter is None:
+                        self._reset_counter = rc
+                        self._newest = (t, rc, x, now)
+                    elif t > self._last_t_usec and (best is None or t >= best[0]):
+                        self._newest = (t, rc, x, now)
+                elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    self.rx_heartbeats += 1
+                    self._last_rx_ns = time.monotonic_ns()
+                elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+                    self.acks.append((int(m.command), int(m.result)))
+
+    def _take(self) -> Observation | None:
+        n = self._newest
+        if n is None:
+            return None
+        self._newest = None
+        self._last_t_usec = n[0]
+        if self._send_ns:
+            rtt = (n[3] - self._send_ns) * 1e-6
+            self._rtt_ema_ms = rtt if self._rtt_ema_ms is None else \
+                0.95 * self._rtt_ema_ms + 0.05 * rtt
+            self._send_ns = 0
+        return Observation(t_s=n[0] * 1e-6, recv_ns=n[3], x=n[2])
+
+    def poll(self) -> Observation | None:
+        """The newest state since the last call, or None (never blocks)."""
+        link = self._require()
+        self._drain(link.recv_all())
+        return self._take()
+
+    def wait(self, timeout_s: float) -> Observation | None:
+        """Block up to ``timeout_s`` for a state newer than the last one handed out.
+
+        Re-sends the last command (or a HEARTBEAT before the first command) every
+        ``retransmit_s`` while waiting.
+        """
+        link = self._require()
+        deadline = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
+        next_tx = time.monotonic_ns() + int(self.retransmit_s * 1e9)
+        while True:
+            self._drain(link.recv_all())
+            obs = self._take()
+            if obs is not None:
+                return obs
+            now = time.monotonic_ns()
+            if now >= deadline:
+                return None
+            if now >= next_tx:
+                if self._last_cmd is not None:
+                    # re-encode: a signed packet repeated byte for byte is a replay
+                    link.send(self._codec.encode(self._last_cmd) if self._codec.signing
+                              else self._last_cmd_bytes)
+                    self.retransmits += 1
+                else:
+                    self._send_heartbeat()
+                next_tx = now + int(self.retransmit_s * 1e9)
+            self._drain(link.recv((min(deadline, next_tx) - now) * 1e-9))
+            obs = self._take()
+            if obs is not None:
+                return obs
+
+    # -- send ------------------------------------------------------------------------------
+    def _send_heartbeat(self) -> None:
+        mav = self._mav
+        hb = self._mc.heartbeat(mav.MAV_TYPE_GCS, autopilot=mav.MAV_AUTOPILOT_INVALID)
+        self._link.send(self._codec.encode(hb))
+        self._last_hb_ns = time.monotonic_ns()
+
+    def send(self, t_s: float, u_omega_sq: np.ndarray, armed: bool) -> None:
+        """Send ``HIL_ACTUATOR_CONTROLS`` for plant time ``t_s``.
+
+        Parameters
+        ----------
+        t_s : float
+            Plant time (s) of the state this command answers.
+        u_omega_sq : ndarray, shape (4,)
+            ω² per rotor (rad²/s²); normalised by ω_max² and clipped to [0, 1].
+        armed : bool
+            False cuts the motors.
+        """
+        link = self._require()
+        un = self._u_norm
+        np.divide(u_omega_sq, self._omega_sq_max, out=un)
+        np.clip(un, 0.0, 1.0, out=un)
+        if not armed:
+            un[:] = 0.0
+        msg = self._mc.hil_actuator_controls(int(round(t_s * 1e6)), un, armed, self.lockstep)
+        data = self._codec.encode(msg)
+        now = time.monotonic_ns()
+        if now - self._last_hb_ns > 1_000_000_000:
+            mav = self._mav
+            hb = self._mc.heartbeat(mav.MAV_TYPE_GCS, armed=armed,
+                                    autopilot=mav.MAV_AUTOPILOT_INVALID)
+            data += self._codec.encode(hb)
+            self._last_hb_ns = now
+        self._last_cmd = msg
+        self._last_cmd_bytes = data
+        self._send_ns = now
+        link.send(data)
+
+    def reset(self, x0: np.ndarray | None = None, timeout_s: float = 2.0) -> None:
+        """Restart the plant's run (``COMMAND_LONG`` reset) at rest at ``x0``'s pose.
+
+        Raises
+        ------
+        BackendError
+            The plant did not acknowledge within ``timeout_s``.
+        """
+        link = self._require()
+        x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float)
+        msg = self._mc.reset_command(float(x[0]), float(x[1]), float(x[2]), float(x[5]))
+        data = self._codec.encode(msg)
+        self.acks.clear()
+        deadline = time.monotonic() + timeout_s
+        cmd = self._mc.RESET_COMMAND
+        while time.monotonic() < deadline:
+            link.send(data)
+            t_end = time.monotonic() + 0.1
+            while time.monotonic() < t_end:
+                self._drain(link.recv(0.02))
+                for c, result in self.acks:
+                    if c == cmd:
+                        if result != self._mav.MAV_RESULT_ACCEPTED:
+                            raise BackendError(f"plant refused the reset (MAV_RESULT {result})")
+                        self._last_cmd = None
+                        return
+        raise BackendError(f"plant at {self.host}:{self.port} did not acknowledge the reset "
+                           f"within {timeout_s:g} s")
+
+    # -- misc ------------------------------------------------------------------------------
+    def make_estimator(self) -> IdentityEstimator:
+        """Truth link: the identity estimator."""
+        return IdentityEstimator()
+
+    def health(self) -> LinkHealth:
+        """Link counters, age of the newest datagram and an RTT estimate."""
+        link = self._link
+        st = self._codec.stats if self._codec is not None else None
+        return LinkHealth(
+            connected=link is not None,
+            rx_packets=st.rx_packets if st else 0,
+            tx_packets=st.tx_packets if st else 0,
+            rx_dropped=st.dropped if st else 0,
+            bad_signatures=st.bad_signature if st else 0,
+            last_rx_age_s=(time.monotonic_ns() - self._last_rx_ns) * 1e-9
+            if self._last_rx_ns else math.inf,
+            rtt_ms=None if self._rtt_ema_ms is None else round(self._rtt_ema_ms, 4),
+            loss_pct=None,
+        )
+
+    def _require(self):
+        if self._link is None:
+            raise BackendError(f"backend {self.uri} is not open")
+        return self._link
+
+
+@register_backend("sim+udp")
+def _factory(parts: urllib.parse.SplitResult, uri: str) -> SimUdpBackend:
+    return SimUdpBackend(parts, uri)

@@ -1,0 +1,458 @@
+"""The service's configuration: one TOML file, validated, with environment overrides.
+
+Precedence (later wins): built-in defaults < the TOML file < environment variables <
+``overrides`` (the command-line flags of ``spider-hil serve``).
+
+Environment overrides
+---------------------
+``SPIDER_HIL_<FIELD>`` sets a top-level field (``SPIDER_HIL_VEHICLE=spider2``,
+``SPIDER_HIL_BACKEND=sim+udp://127.0.0.1:14561``, ``SPIDER_HIL_GAINS=...``).
+``SPIDER_HIL_<SECTION>__<FIELD>`` (two underscores) sets a field of a section
+(``SPIDER_HIL_SAFETY__MAX_TILT_RAD=0.5``, ``SPIDER_HIL_ZENOH__LISTEN='["tcp/127.0.0.1:7448"]'``).
+Names are case-insensitive. The value is read as JSON when it parses as JSON (numbers,
+booleans, lists), otherwise as a plain string. A variable whose first part names a section
+but whose field is unknown is an error; variables whose first part is not a config field
+(e.g. ``SPIDER_HIL_KEYFILE``) are left alone for other tools.
+
+Relative paths in a file (``gains``, ``recorder.directory``, ``zenoh.users_file``, TLS files)
+are resolved against the directory of that file; relative paths from the environment or
+overrides against the current directory.
+
+Errors
+------
+Anything invalid raises :class:`ConfigError` whose message names the field, e.g.
+``safety.max_tilt_rad: Input should be greater than 0 (got -1.0)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = [
+    "ConfigError",
+    "ControllerConfig",
+    "LoopConfig",
+    "RecorderConfig",
+    "SafetyConfig",
+    "ServiceConfig",
+    "TelemetryConfig",
+    "TlsConfig",
+    "ZenohConfig",
+    "ZenohUser",
+    "DEFAULT_GAINS",
+    "ENV_PREFIX",
+    "load_config",
+]
+
+ENV_PREFIX = "SPIDER_HIL_"
+#: The shipped gain table the service flies by default.
+DEFAULT_GAINS = Path(__file__).resolve().parent.parent / "gains" / "sched-1deg-vel.npz"
+
+
+class ConfigError(ValueError):
+    """The configuration is invalid; the message names the field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class ControllerConfig(_Model):
+    """Which controller law flies the gains.
+
+    Attributes
+    ----------
+    form : {"thesis", "feedforward"}
+        ``thesis``: x̄ as designed (SPEC §5); ``feedforward``: x̄ from the reference's
+        position, velocity and yaw rate.
+    scheduling : {"measured_yaw", "reference_yaw"}
+        The variable that indexes the gain schedule (SPEC §7).
+    """
+
+    form: Literal["thesis", "feedforward"] = "feedforward"
+    scheduling: Literal["measured_yaw", "reference_yaw"] = "measured_yaw"
+
+
+class ZenohUser(_Model):
+    """One Zenoh identity (usrpwd authentication) and its role.
+
+    Attributes
+    ----------
+    name : str
+        User name.
+    password : str or None
+        Password (inline); None when it comes from ``zenoh.users_file``.
+    role : {"operator", "observer"}
+        Operators may send ``cmd/**`` and ``setpoint``; observers only read.
+    """
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.@-]+$")
+    password: str | None = Field(None, min_length=1)
+    role: Literal["operator", "observer"] = "observer"
+
+
+class TlsConfig(_Model):
+    """TLS / mTLS for Zenoh links (``tls/host:port`` endpoints).
+
+    Attributes
+    ----------
+    root_ca_certificate : Path or None
+        CA that signs the peers' certificates.
+    listen_certificate, listen_private_key : Path or None
+        The service's certificate and key for its listening endpoints.
+    connect_certificate, connect_private_key : Path or None
+        Client-side certificate and key (mTLS).
+    enable_mtls : bool
+        Require client certificates.
+    """
+
+    root_ca_certificate: Path | None = None
+    listen_certificate: Path | None = None
+    listen_private_key: Path | None = None
+    connect_certificate: Path | None = None
+    connect_private_key: Path | None = None
+    enable_mtls: bool = False
+
+
+class ZenohConfig(_Model):
+    """The Zenoh session of the service (namespace ``<namespace>/<vehicle>/…``).
+
+    Attributes
+    ----------
+    namespace : str
+        First key chunk (``spider``).
+    mode : {"peer", "client"}
+        Session mode.
+    listen, connect : list of str
+        Explicit endpoints, e.g. ``tcp/127.0.0.1:7447``.
+    multicast_scouting, gossip_scouting : bool
+        Off by default (explicit endpoints only).
+    users_file : Path or None
+        A ``user:password`` dictionary file (usrpwd authentication).
+    users : list of ZenohUser
+        Identities and roles (inline passwords or names from ``users_file``).
+    service_user, service_password : str or None
+        The service's own credentials when it connects to an authenticating router/peer.
+    tls : TlsConfig or None
+        TLS settings.
+    timeout_ms : int
+        Connect timeout (ms) used with ``connect.exit_on_failure``.
+    extra : dict
+        Raw Zenoh config entries merged last (escape hatch; JSON5 keys as in Zenoh's docs).
+    """
+
+    namespace: str = Field("spider", pattern=r"^[A-Za-z0-9_-]+$")
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = False
+    gossip_scouting: bool = False
+    users_file: Path | None = None
+    users: list[ZenohUser] = Field(default_factory=list)
+    service_user: str | None = None
+    service_password: str | None = None
+    tls: TlsConfig | None = None
+    timeout_ms: int = Field(5000, gt=0)
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for ep in v:
+            if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$", ep):
+                raise ValueError(f"endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+        return v
+
+
+class TelemetryConfig(_Model):
+    """Publication rates.
+
+    Attributes
+    ----------
+    state_hz : float
+        ``telemetry/state`` rate (Hz), decimated from the 200 Hz loop; ≤ 200.
+    loop_hz : float
+        ``telemetry/loop`` (timing statistics) rate (Hz).
+    """
+
+    state_hz: float = Field(50.0, gt=0, le=200)
+    loop_hz: float = Field(1.0, gt=0, le=50)
+
+
+class SafetyConfig(_Model):
+    """Limits the supervisor enforces (SI units, NED).
+
+    Attributes
+    ----------
+    geofence_min_ned_m, geofence_max_ned_m : tuple of 3 float
+        The allowed box (m, NED; z down, so ``min z`` is the ceiling, e.g. −4 m is 4 m up).
+    max_tilt_rad : float
+        Roll or pitch beyond this is a breach (rad).
+    max_speed_mps : float
+        Ground-frame speed beyond this is a breach (m/s).
+    max_flight_time_s : float
+        Time armed (vehicle time) after which the vehicle lands.
+    link_timeout_s : float
+        No fresh observation for this long (wall time) → FAILSAFE.
+    on_link_loss : {"hold", "land"}
+        FAILSAFE action: hold the last pose or descend.
+    failsafe_disarm_s : float
+        Link still lost this long after entering FAILSAFE → disarm (motors off).
+    on_breach : {"land", "kill"}
+        Geofence / tilt / speed breach action.
+    max_join_distance_m : float
+        A trajectory or goto starting farther than this from the vehicle is refused.
+    join_speed_mps : float
+        Mean speed of the smooth joining segment flown before a far trajectory start.
+    join_tolerance_m : float
+        Closer than this, a trajectory starts at once (no joining segment).
+    setpoint_timeout_s : float
+        Streamed setpoints older than this (wall time) → HOLD.
+    idle_omega_frac : float
+        Rotor speed while ARMED on the ground, as a fraction of ω_max.
+    takeoff_speed_mps, landing_speed_mps : float
+        Mean climb / descent speed of the takeoff and landing segments.
+    max_altitude_m : float
+        Highest takeoff altitude accepted (m above ground).
+    landed_z_m : float
+        ``z`` above which (NED, ≥ −landed_z_m) the vehicle counts as on the ground.
+    """
+
+    geofence_min_ned_m: tuple[float, float, float] = (-5.0, -5.0, -4.0)
+    geofence_max_ned_m: tuple[float, float, float] = (5.0, 5.0, 0.5)
+    max_tilt_rad: float = Field(0.7, gt=0, le=math.pi / 2)
+    max_speed_mps: float = Field(4.0, gt=0)
+    max_flight_time_s: float = Field(600.0, gt=0)
+    link_timeout_s: float = Field(0.25, gt=0)
+    on_link_loss: Literal["hold", "land"] = "land"
+    failsafe_disarm_s: float = Field(2.0, gt=0)
+    on_breach: Literal["land", "kill"] = "land"
+    max_join_distance_m: float = Field(3.0, gt=0)
+    join_speed_mps: float = Field(0.5, gt=0)
+    join_tolerance_m: float = Field(0.05, ge=0)
+    setpoint_timeout_s: float = Field(0.5, gt=0)
+    idle_omega_frac: float = Field(0.15, ge=0, lt=0.6)
+    takeoff_speed_mps: float = Field(0.5, gt=0, le=3)
+    landing_speed_mps: float = Field(0.4, gt=0, le=3)
+    max_altitude_m: float = Field(3.5, gt=0)
+    landed_z_m: float = Field(0.02, gt=0)
+
+    @model_validator(mode="after")
+    def _box(self) -> SafetyConfig:
+        for i, axis in enumerate("xyz"):
+            lo, hi = self.geofence_min_ned_m[i], self.geofence_max_ned_m[i]
+            if not lo < hi:
+                raise ValueError(f"geofence {axis}: min {lo} must be < max {hi}")
+        if not self.geofence_min_ned_m[2] < 0.0 <= self.geofence_max_ned_m[2]:
+            raise ValueError("geofence must contain the ground (min z < 0 <= max z)")
+        return self
+
+
+class RecorderConfig(_Model):
+    """Flight recorder.
+
+    Attributes
+    ----------
+    directory : Path or None
+        Where flight files go (one per flight, ``<vehicle>-<UTC time>.flight``); None = off.
+    flush_interval_s : float
+        Buffered records are written and flushed at least this often (wall time, ≤ 1 s).
+    """
+
+    directory: Path | None = None
+    flush_interval_s: float = Field(0.25, gt=0, le=1.0)
+
+
+class LoopConfig(_Model):
+    """The control loop.
+
+    Attributes
+    ----------
+    spin_us : int
+        Spin this long before each real-time deadline instead of sleeping (µs).
+    lockstep_retransmit_s : float
+        Lockstep: re-send the last command when the next state is this late (s, wall).
+    gc_mode : {"freeze", "disable", "normal"}
+        Garbage-collector policy in the loop thread.
+    """
+
+    spin_us: int = Field(300, ge=0, le=4000)
+    lockstep_retransmit_s: float = Field(0.02, gt=0, le=1.0)
+    gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
+
+
+class ServiceConfig(_Model):
+    """Everything ``spider-hil serve`` needs.
+
+    Attributes
+    ----------
+    vehicle : str
+        Vehicle id, a single key chunk (``spider1``).
+    backend : str
+        Backend URI (``sim+udp://127.0.0.1:14560?lockstep=1``, ``spider+udp://…``).
+    gains : Path
+        Gain-table file.
+    """
+
+    vehicle: str = Field("spider1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    backend: str = "sim+udp://127.0.0.1:14560"
+    gains: Path = DEFAULT_GAINS
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+
+    @field_validator("backend")
+    @classmethod
+    def _uri(cls, v: str) -> str:
+        if not re.match(r"^[a-z][a-z0-9+.-]*://[^/?#]+", v):
+            raise ValueError(f"backend URI {v!r} must look like sim+udp://HOST:PORT")
+        return v
+
+
+_SECTIONS = {name for name, f in ServiceConfig.model_fields.items()
+             if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel)}
+_TOP = set(ServiceConfig.model_fields) - _SECTIONS
+_FILE_PATHS = (("gains",), ("recorder", "directory"), ("zenoh", "users_file"),
+               *(("zenoh", "tls", k) for k in TlsConfig.model_fields if k != "enable_mtls"))
+
+
+def _env_value(raw: str) -> Any:
+    try:
+        return json.loads(raw)
+    except ValueError:
+        return raw
+
+
+def _env_layer(env: Mapping[str, str]) -> dict:
+    out: dict[str, Any] = {}
+    for name, raw in env.items():
+        if not name.upper().startswith(ENV_PREFIX):
+            continue
+        rest = name[len(ENV_PREFIX):].lower()
+        if "__" in rest:
+            section, _, field = rest.partition("__")
+            if section not in _SECTIONS:
+                continue
+            if "__" in field:
+                sub, _, leaf = field.partition("__")
+                out.setdefault(section, {}).setdefault(sub, {})[leaf] = _env_value(raw)
+            else:
+                out.setdefault(section, {})[field] = _env_value(raw)
+        elif rest in _TOP:
+            out[rest] = raw
+    return out
+
+
+def _merge(base: dict, top: Mapping) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _undot(overrides: Mapping) -> dict:
+    out: dict[str, Any] = {}
+    for k, v in overrides.items():
+        if v is None:
+            continue
+        parts = str(k).split(".")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        if isinstance(v, Mapping):
+            d[parts[-1]] = _merge(d.get(parts[-1], {}), _undot(v))
+        else:
+            d[parts[-1]] = v
+    return out
+
+
+def _resolve_paths(layer: dict, base: Path) -> None:
+    for path in _FILE_PATHS:
+        d = layer
+        for p in path[:-1]:
+            d = d.get(p) if isinstance(d, dict) else None
+            if d is None:
+                break
+        if isinstance(d, dict) and isinstance(d.get(path[-1]), str):
+            p = Path(d[path[-1]]).expanduser()
+            d[path[-1]] = p if p.is_absolute() else base / p
+
+
+def _format_error(exc: ValidationError, source: str) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"].removeprefix("Value error, ")
+        got = err.get("input")
+        shown = "" if isinstance(got, dict | list) or err["type"] == "missing" else \
+            f" (got {got!r})"
+        lines.append(f"{loc}: {msg}{shown}")
+    return f"{source}: " + "; ".join(lines)
+
+
+def load_config(path: Path | None = None, overrides: Mapping | None = None,
+                env: Mapping[str, str] | None = None) -> ServiceConfig:
+    """Load and validate the service configuration.
+
+    Parameters
+    ----------
+    path : Path or None
+        TOML file; None = defaults only.
+    overrides : mapping or None
+        Highest-precedence values, nested (``{"safety": {"max_tilt_rad": 0.5}}``) or dotted
+        (``{"safety.max_tilt_rad": 0.5}``); None values are ignored (unset CLI flags).
+    env : mapping or None
+        Environment (default ``os.environ``); see the module docstring for the rule.
+
+    Returns
+    -------
+    ServiceConfig
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, TOML syntax error, or a field that fails validation (named).
+    """
+    env = os.environ if env is None else env
+    data: dict[str, Any] = {}
+    source = "configuration"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+        _resolve_paths(data, path.resolve().parent)
+    env_layer = _env_layer(env)
+    _resolve_paths(env_layer, Path.cwd())
+    over = _undot(overrides or {})
+    _resolve_paths(over, Path.cwd())
+    if env_layer:
+        source += " + environment"
+    if over:
+        source += " + overrides"
+    merged = _merge(_merge(data, env_layer), over)
+    try:
+        return ServiceConfig.model_validate(merged)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(exc, source)) from None

@@ -1,0 +1,421 @@
+"""The 5 ms control loop: one code path for real-time and lockstep backends.
+
+Each tick:
+
+1. the newest observation — real time: sleep (then spin) to the absolute deadline
+   ``t0 + k·T`` on the :class:`~spider_hil.clock.Clock`, then ``backend.poll()`` (never
+   blocks); lockstep: ``backend.wait()`` for the plant's next state (the plant's time is the
+   loop's time, so a flight runs as fast as the work allows);
+2. the estimator folds it in (identity for truth links);
+3. queued commands and the newest streamed setpoint are applied (:class:`Supervisor`);
+4. the supervisor's safety rules and mode progression;
+5. the reference at the loop time, the controller step (integrator frozen on the ground),
+   or motors off / idle by the supervisor;
+6. ``backend.send``; the flight recorder row; decimated telemetry into a deque (a
+   publisher drains it; nothing here can block on it); timing statistics.
+
+An overrun (the tick ends past the next deadline) is counted and the loop resumes on the
+next future deadline — no burst of catch-up ticks. The garbage collector is kept out of the
+hot path: ``gc.freeze()`` + ``gc.disable()`` in the loop thread, with young-generation
+collections only in the slack after a tick's work.
+
+In lockstep, while the vehicle is DISARMED (or KILLED) the loop is paced at the wall clock,
+so an idle service does not spin the plant at full speed.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from spider_hil.clock import Clock, MonotonicClock
+from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
+
+from .supervisor import Mode, MotorState, Supervisor
+
+__all__ = ["ControlLoop", "TimingStats", "Pending"]
+
+_MODE_CODE = {m: i for i, m in enumerate(Mode)}
+_MODES = list(Mode)
+
+
+class TimingStats:
+    """Loop timing, kept continuously without per-tick allocation.
+
+    Two views: a ring of the last ``window`` ticks (recent percentiles) and all-time
+    histograms with 10 µs bins up to ``hist_max_ms`` (percentiles over the whole run).
+
+    Parameters
+    ----------
+    window : int
+        Ring length (ticks).
+    hist_max_ms : float
+        Top of the histograms (ms); larger values land in the last bin (max kept exactly).
+    """
+
+    BIN_NS = 10_000
+
+    def __init__(self, window: int = 8192, hist_max_ms: float = 50.0):
+        self.window = int(window)
+        self._err = np.zeros(self.window, dtype=np.int64)
+        self._cpu = np.zeros(self.window, dtype=np.int64)
+        nb = int(hist_max_ms * 1e6 / self.BIN_NS) + 1
+        self._herr = np.zeros(nb, dtype=np.int64)
+        self._hcpu = np.zeros(nb, dtype=np.int64)
+        self._nb = nb
+        self.ticks = 0
+        self.overruns = 0
+        self.stale = 0
+        self.retransmits = 0
+        self.max_err_ns = 0
+        self.max_cpu_ns = 0
+        self.started_wall_ns = time.monotonic_ns()
+
+    def reset(self) -> None:
+        """Zero everything."""
+        self.__init__(self.window, (self._nb - 1) * self.BIN_NS / 1e6)
+
+    def add(self, period_err_ns: int, compute_ns: int) -> None:
+        """Record one tick (no allocation beyond small ints)."""
+        i = self.ticks % self.window
+        self._err[i] = period_err_ns
+        self._cpu[i] = compute_ns
+        e = period_err_ns if period_err_ns > 0 else -period_err_ns
+        b = e // self.BIN_NS
+        self._herr[b if b < self._nb else self._nb - 1] += 1
+        b = compute_ns // self.BIN_NS
+        self._hcpu[b if b < self._nb else self._nb - 1] += 1
+        if e > self.max_err_ns:
+            self.max_err_ns = e
+        if compute_ns > self.max_cpu_ns:
+            self.max_cpu_ns = compute_ns
+        self.ticks += 1
+
+    @staticmethod
+    def _hist_pct(h: np.ndarray, q: float, bin_ns: int) -> float:
+        n = int(h.sum())
+        if n == 0:
+            return 0.0
+        c = np.cumsum(h)
+        i = int(np.searchsorted(c, q * n, side="left"))
+        return (i + 1) * bin_ns * 1e-6  # upper edge of the bin (ms)
+
+    def snapshot(self) -> dict:
+        """Statistics now (allocates; call from any thread at a low rate).
+
+        Returns
+        -------
+        dict
+            ``ticks``, ``overruns``, ``stale_observations``, ``period_error_ms`` and
+            ``compute_ms`` (each ``p50``/``p99``/``max`` over the recent window, plus
+            ``p99_all`` from the all-time histogram, upper bin edge, 10 µs bins).
+        """
+        n = min(self.ticks, self.window)
+        err = np.abs(self._err[:n]) * 1e-6
+        cpu = self._cpu[:n] * 1e-6
+
+        def pct(a):
+            if a.size == 0:
+                return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+            p50, p99 = np.percentile(a, [50, 99])
+            return {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
+                    "max": round(float(a.max()), 4)}
+
+        pe, pc = pct(err), pct(cpu)
+        pe["p99_all"] = round(self._hist_pct(self._herr, 0.99, self.BIN_NS), 3)
+        pe["max_all"] = round(self.max_err_ns * 1e-6, 4)
+        pc["p99_all"] = round(self._hist_pct(self._hcpu, 0.99, self.BIN_NS), 3)
+        pc["max_all"] = round(self.max_cpu_ns * 1e-6, 4)
+        return {"ticks": self.ticks, "overruns": self.overruns,
+                "stale_observations": self.stale, "retransmits": self.retransmits,
+                "window_ticks": n, "period_error_ms": pe, "compute_ms": pc}
+
+
+class Pending:
+    """A command on its way to the loop thread, and its reply.
+
+    Attributes
+    ----------
+    verb : str
+    arg : object
+        Parsed payload (or prebuilt trajectory / controller for ``trajectory`` / ``gains``).
+    done : threading.Event
+    result : dict or None
+    """
+
+    __slots__ = ("verb", "arg", "done", "result", "cancelled", "lock", "extra")
+
+    def __init__(self, verb: str, arg, extra: dict | None = None):
+        self.verb = verb
+        self.arg = arg
+        self.extra = extra or {}
+        self.done = threading.Event()
+        self.result: dict | None = None
+        self.cancelled = False
+        self.lock = threading.Lock()
+
+
+class ControlLoop:
+    """The loop thread's body.
+
+    Parameters
+    ----------
+    backend : Backend
+        Opened backend.
+    estimator : Estimator
+    controller : TrackingController
+    supervisor : Supervisor
+    period_s : float
+        Control period T (s).
+    clock : Clock or None
+        Wall clock for real-time pacing (default :class:`MonotonicClock`).
+    commands : queue.SimpleQueue of Pending
+    telemetry : deque
+        Decimated telemetry dicts are appended here.
+    telemetry_every : int
+        Append telemetry every this many ticks.
+    recorder : object or None
+        Flight recorder (``begin``/``record``/``end``), see :mod:`bridge.recorder`.
+    gc_mode : {"freeze", "disable", "normal"}
+    on_gains : callable or None
+        Called in the loop thread as ``on_gains(pending)`` to swap the controller; returns
+        the reply dict.
+    """
+
+    def __init__(self, backend, estimator, controller, supervisor: Supervisor, period_s: float,
+                 clock: Clock | None = None, commands: queue.SimpleQueue | None = None,
+                 telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
+                 gc_mode: str = "freeze", on_gains: Callable | None = None,
+                 wait_timeout_s: float = 0.05):
+        self.backend = backend
+        self.estimator = estimator
+        self.controller = controller
+        self.sup = supervisor
+        self.period_s = float(period_s)
+        self.period_ns = int(round(period_s * 1e9))
+        self.clock = clock or MonotonicClock()
+        self.commands = commands if commands is not None else queue.SimpleQueue()
+        self.telemetry = telemetry if telemetry is not None else deque(maxlen=512)
+        self.telemetry_every = max(1, int(telemetry_every))
+        self.recorder = recorder
+        self.gc_mode = gc_mode
+        self.on_gains = on_gains
+        self.wait_timeout_s = float(wait_timeout_s)
+        self.lockstep = bool(getattr(backend, "lockstep", False))
+        self.stats = TimingStats()
+        self.x = np.zeros(N_STATES)  # estimate (published copy)
+        self.x_obs = np.full(N_STATES, np.nan)
+        self.ref = np.zeros(N_REF)
+        self.u = np.zeros(N_INPUTS)
+        self.u_prev = np.zeros(N_INPUTS)
+        self.t_s = 0.0  # loop (reference) time
+        self.t_cmd_s = 0.0  # vehicle time of the newest observation
+        self.last_obs_wall_ns = 0
+        self.seq = 0
+        self.running = False
+        self.error: BaseException | None = None
+        self._setpoint = None  # (Setpoint, wall_ns, n)
+        self._sp_seen = 0
+        self._sp_wall_ns = 0
+        self._sp_rejects = 0
+        self.setpoints_rejected = 0
+        self.setpoints_applied = 0
+        self.ticks_done = threading.Event()
+
+    # -- inputs from other threads ---------------------------------------------------------
+    def put_setpoint(self, sp) -> None:
+        """Hand over the newest validated setpoint (replaces any not yet applied)."""
+        n = (self._setpoint[2] + 1) if self._setpoint is not None else 1
+        self._setpoint = (sp, time.monotonic_ns(), n)
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        """Run until ``stop`` is set (call in the loop thread)."""
+        gc_was = gc.isenabled()
+        if self.gc_mode != "normal":
+            gc.collect()
+            if self.gc_mode == "freeze":
+                gc.freeze()
+            gc.disable()
+        self.running = True
+        try:
+            if self.lockstep:
+                self._run_lockstep(stop)
+            else:
+                self._run_realtime(stop)
+        except BaseException as exc:  # noqa: BLE001 - reported through status()
+            self.error = exc
+            raise
+        finally:
+            self.running = False
+            if self.recorder is not None:
+                self.recorder.end("loop stopped")
+            if self.gc_mode != "normal":
+                if self.gc_mode == "freeze":
+                    gc.unfreeze()
+                if gc_was:
+                    gc.enable()
+
+    def _run_realtime(self, stop: threading.Event) -> None:
+        clock = self.clock
+        period = self.period_ns
+        t0 = clock.now_ns()
+        k = 0
+        while not stop.is_set():
+            deadline = t0 + k * period
+            now = clock.sleep_until(deadline)
+            obs = self.backend.poll()
+            self.t_s = (deadline - t0) * 1e-9
+            self._tick(obs, now, now - deadline, self.t_s)
+            k += 1
+            end = clock.now_ns()
+            nxt = t0 + k * period
+            if end > nxt:
+                self.stats.overruns += 1
+                k = (end - t0) // period + 1
+            elif k % 20 == 0 and nxt - end > 1_500_000:
+                self._collect(k)
+
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        wall = self.clock
+        period = self.period_ns
+        w0 = wall.now_ns()
+        k = 0
+        paced = False
+        while not stop.is_set():
+            obs = self.backend.wait(self.wait_timeout_s)
+            now = wall.now_ns()
+            t = obs.t_s if obs is not None else self.t_s
+            self.t_s = t
+            self._tick(obs, now, 0, t)
+            if self.sup.mode in (Mode.DISARMED, Mode.KILLED):
+                # idle: pace at the wall clock (the plant waits for us; no busy stepping)
+                if not paced:
+                    paced, w0, k = True, wall.now_ns(), 0
+                k += 1
+                nxt = w0 + k * period
+                end = wall.now_ns()
+                if end > nxt:
+                    w0, k = end, 0
+                else:
+                    if k % 20 == 0:
+                        self._collect(k)
+                    wall.sleep_until(nxt)
+            else:
+                paced = False
+                if self.stats.ticks % 20 == 0:
+                    self._collect(self.stats.ticks)
+
+    def _collect(self, k: int) -> None:
+        if self.gc_mode == "normal":
+            return
+        gc.collect(1 if k % 2000 == 0 else 0)
+
+    def _tick(self, obs, now_ns: int, period_err_ns: int, t_s: float) -> None:
+        sup = self.sup
+        if obs is not None:
+            x = self.estimator.update(obs, self.u_prev)
+            self.x[:] = x
+            if obs.x is not None:
+                self.x_obs[:] = obs.x
+            self.last_obs_wall_ns = obs.recv_ns
+            self.t_cmd_s = obs.t_s
+            fresh_obs = True
+        else:
+            self.stats.stale += 1
+            fresh_obs = False
+        x = self.x
+        wall_s = now_ns * 1e-9
+        obs_age_s = (now_ns - self.last_obs_wall_ns) * 1e-9 if self.last_obs_wall_ns else \
+            math.inf
+        fresh = obs_age_s <= sup.safety.link_timeout_s
+        # commands (bounded per tick)
+        for _ in range(8):
+            try:
+                p = self.commands.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(p, t_s, wall_s, fresh)
+        sp = self._setpoint
+        if sp is not None and sp[2] != self._sp_seen:
+            self._sp_seen = sp[2]
+            self._sp_wall_ns = sp[1]
+            err = sup.setpoint(sp[0], t_s, wall_s, x)
+            if err is None:
+                self.setpoints_applied += 1
+                self._sp_rejects = 0
+            else:
+                self.setpoints_rejected += 1
+                self._sp_rejects += 1
+                if self._sp_rejects == 1:  # note the first of a run of rejections
+                    sup.on_event({"t": t_s, "from": sup.mode.value, "to": sup.mode.value,
+                                  "reason": f"rejected setpoint: {err['error']}",
+                                  "rejected": "setpoint"})
+        sp_age = (now_ns - self._sp_wall_ns) * 1e-9 if self._sp_wall_ns else math.inf
+        prev_mode = sup.mode
+        sup.tick(t_s, wall_s, x, obs_age_s, sp_age)
+        if sup.pop_controller_reset():
+            self.controller.reset()
+        sup.fill_ref(t_s, self.ref)
+        u = self.u
+        motors = sup.motors
+        ctrl = self.controller
+        if motors == MotorState.CONTROL:
+            ctrl.freeze_integrator = sup.freeze_integrator
+            u[:] = ctrl.step(x, self.ref)
+        elif motors == MotorState.IDLE:
+            ctrl.freeze_integrator = True
+            u[:] = sup.idle_omega_sq
+        else:
+            ctrl.freeze_integrator = True
+            u[:] = 0.0
+        self.backend.send(self.t_cmd_s, u, motors != MotorState.OFF)
+        self.u_prev[:] = u
+        mode = sup.mode
+        rec = self.recorder
+        compute_ns = self.clock.now_ns() - now_ns
+        if rec is not None:
+            if mode != Mode.DISARMED or prev_mode != Mode.DISARMED:
+                if not rec.active:
+                    rec.begin()
+                rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref, u,
+                           _MODE_CODE[mode], period_err_ns, compute_ns,
+                           ctrl.saturated and motors == MotorState.CONTROL)
+                if mode == Mode.DISARMED:
+                    rec.end("disarmed")
+            rec.service()
+        self.seq += 1
+        if self.seq % self.telemetry_every == 0:
+            self.telemetry.append({
+                "t": round(t_s, 6), "x": x.tolist(), "ref": self.ref[:4].tolist(),
+                "u": u.tolist(), "mode": mode.value, "seq": self.seq})
+        self.stats.add(period_err_ns, compute_ns)
+        if self.stats.ticks == 1:
+            self.ticks_done.set()
+
+    def _apply(self, p: Pending, t_s: float, wall_s: float, fresh: bool) -> None:
+        with p.lock:
+            if p.cancelled:
+                return
+            try:
+                if p.verb == "gains":
+                    if not self.sup.may_swap_gains():
+                        res = self.sup._refuse("gains", "gain tables can only be swapped while "
+                                               f"DISARMED (mode is {self.sup.mode.value})")
+                    else:
+                        res = self.on_gains(p) if self.on_gains else \
+                            {"ok": False, "error": "gain swap not supported", "field": None}
+                else:
+                    res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
+            except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop
+                res = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
+                       "field": None}
+            p.result = res
+            p.done.set()

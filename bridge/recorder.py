@@ -1,0 +1,281 @@
+"""The flight recorder: every tick of every flight, in a file that survives SIGKILL.
+
+File format (``*.flight``, little-endian)::
+
+    b"SPHILFLT"                magic (8 bytes)
+    uint32 header_len          length of the JSON header that follows (bytes)
+    header (UTF-8 JSON)        {"format": 1, "dtype": [...], "record_size": N, "vehicle", ...}
+    record × n                 fixed-size binary rows (numpy structured dtype RECORD_DTYPE)
+
+The loop fills a preallocated in-memory block (no allocation per tick); a writer thread
+appends full or ageing blocks to the file with ``os.write`` (the data is in the kernel once
+written, so a SIGKILL of the service loses only what was still in memory: at most
+``flush_interval_s``, ≤ 1 s) and ``fsync``\\ s about once a second. :func:`read_flight`
+ignores a torn last record.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .supervisor import Mode
+
+__all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "MAGIC", "MODE_NAMES"]
+
+MAGIC = b"SPHILFLT"
+FORMAT_VERSION = 1
+MODE_NAMES = [m.value for m in Mode]
+
+#: One row per tick. Flags: bit 0 fresh observation this tick, bit 1 controller saturated.
+RECORD_DTYPE = np.dtype([
+    ("t_s", "<f8"),            # loop time (plant time in lockstep) (s)
+    ("wall_s", "<f8"),         # monotonic wall time (s)
+    ("obs_t_s", "<f8"),        # vehicle time of the newest observation (s)
+    ("x_obs", "<f4", (12,)),   # observation's state (truth links; NaN otherwise)
+    ("x_est", "<f4", (12,)),   # state estimate
+    ("ref", "<f4", (11,)),     # reference (Ref order)
+    ("u", "<f4", (4,)),        # command ω² (rad²/s²)
+    ("period_err_us", "<f4"),  # deadline error (µs; 0 in lockstep)
+    ("compute_us", "<f4"),     # tick compute time (µs)
+    ("mode", "u1"),            # index into MODE_NAMES
+    ("flags", "u1"),
+    ("_pad", "u1", (2,)),
+])
+
+
+class FlightRecorder:
+    """Writes one ``.flight`` file per flight (``begin`` … ``end``).
+
+    Parameters
+    ----------
+    directory : Path
+        Created if missing.
+    vehicle : str
+    meta : dict
+        Extra header fields (gain table id/sha, config summary).
+    flush_interval_s : float
+        Blocks are handed to the writer at least this often (s, wall time).
+    block_rows : int
+        Rows per in-memory block.
+    """
+
+    def __init__(self, directory: Path, vehicle: str, meta: dict | None = None,
+                 flush_interval_s: float = 0.25, block_rows: int = 256):
+        self.directory = Path(directory)
+        self.vehicle = vehicle
+        self.meta = dict(meta or {})
+        self.flush_interval_ns = int(flush_interval_s * 1e9)
+        self.block_rows = int(block_rows)
+        self._blocks: queue.SimpleQueue = queue.SimpleQueue()  # free blocks
+        for _ in range(8):
+            self._blocks.put(np.zeros(self.block_rows, dtype=RECORD_DTYPE))
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()  # (fd, block, n) / (fd, None, 0)
+        self._block = None
+        self._n = 0
+        self._block_ns = 0
+        self._fd: int | None = None
+        self.active = False
+        self.path: Path | None = None
+        self.flights: list[Path] = []
+        self.rows = 0
+        self.dropped_rows = 0
+        self.write_errors = 0
+        self._seq = 0
+        self._writer = threading.Thread(target=self._write_loop, name="flight-recorder",
+                                        daemon=True)
+        self._writer.start()
+        self._closed = False
+
+    # -- loop-thread API -------------------------------------------------------------------
+    def begin(self) -> Path:
+        """Open a new flight file (header written at once)."""
+        if self.active:
+            self.end("new flight")
+        self.directory.mkdir(parents=True, exist_ok=True)
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+        self._seq += 1
+        path = self.directory / f"{self.vehicle}-{stamp}-{os.getpid()}-{self._seq}.flight"
+        header = {"format": FORMAT_VERSION, "vehicle": self.vehicle,
+                  "started_utc": stamp, "record_size": RECORD_DTYPE.itemsize,
+                  "dtype": [list(d) if len(d) == 2 else [d[0], d[1], list(d[2])]
+                            for d in RECORD_DTYPE.descr],
+                  "modes": MODE_NAMES, **self.meta}
+        hb = json.dumps(header, default=str).encode()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_TRUNC, 0o644)
+        os.write(fd, MAGIC + len(hb).to_bytes(4, "little") + hb)
+        self._fd = fd
+        self.path = path
+        self.flights.append(path)
+        self.active = True
+        self._new_block()
+        return path
+
+    def _new_block(self) -> None:
+        try:
+            self._block = self._blocks.get_nowait()
+        except queue.Empty:
+            self._block = None  # writer is behind: rows are dropped (counted)
+        self._n = 0
+        self._block_ns = time.monotonic_ns()
+
+    def record(self, t_s, wall_s, obs_t_s, fresh, x_obs, x_est, ref, u, mode_code,
+               period_err_ns, compute_ns, saturated) -> None:
+        """Append one row (loop thread)."""
+        if not self.active:
+            return
+        b = self._block
+        if b is None:
+            self.dropped_rows += 1
+            self._new_block()
+            return
+        r = b[self._n]
+        r["t_s"] = t_s
+        r["wall_s"] = wall_s
+        r["obs_t_s"] = obs_t_s
+        r["x_obs"] = x_obs
+        r["x_est"] = x_est
+        r["ref"] = ref
+        r["u"] = u
+        r["period_err_us"] = period_err_ns * 1e-3
+        r["compute_us"] = compute_ns * 1e-3
+        r["mode"] = mode_code
+        r["flags"] = (1 if fresh else 0) | (2 if saturated else 0)
+        self._n += 1
+        self.rows += 1
+        if self._n >= self.block_rows:
+            self._hand_over()
+
+    def service(self) -> None:
+        """Hand an ageing partial block to the writer (called every tick; cheap)."""
+        if self.active and self._n and \
+                time.monotonic_ns() - self._block_ns >= self.flush_interval_ns:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        if self._block is not None and self._n:
+            self._todo.put((self._fd, self._block, self._n))
+        elif self._block is not None:
+            self._blocks.put(self._block)
+        self._new_block()
+
+    def end(self, reason: str = "") -> None:
+        """Close the current flight (its rows are written by the writer thread)."""
+        if not self.active:
+            return
+        self._hand_over()
+        if self._block is not None:
+            self._blocks.put(self._block)
+            self._block = None
+        self._todo.put((self._fd, None, 0))
+        self._fd = None
+        self.active = False
+
+    # -- writer thread ---------------------------------------------------------------------
+    def _write_loop(self) -> None:
+        last_sync = time.monotonic()
+        dirty: set[int] = set()
+        while True:
+            try:
+                item = self._todo.get(timeout=0.5)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                break
+            if item:
+                fd, block, n = item
+                if block is None:
+                    try:
+                        os.fsync(fd)
+                    except OSError:
+                        pass
+                    os.close(fd)
+                    dirty.discard(fd)
+                else:
+                    try:
+                        os.write(fd, block[:n].tobytes())
+                        dirty.add(fd)
+                    except OSError:
+                        self.write_errors += 1
+                    self._blocks.put(block)
+            now = time.monotonic()
+            if dirty and now - last_sync >= 1.0:
+                for fd in list(dirty):
+                    try:
+                        os.fsync(fd)
+                    except OSError:
+                        dirty.discard(fd)
+                last_sync = now
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """End the flight, write everything, stop the writer (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.end("recorder closed")
+        self._todo.put(None)
+        self._writer.join(timeout_s)
+
+
+@dataclass
+class Flight:
+    """A flight read back.
+
+    Attributes
+    ----------
+    path : Path
+    header : dict
+    rows : ndarray of RECORD_DTYPE
+    torn_bytes : int
+        Bytes of an incomplete last record that were ignored.
+    """
+
+    path: Path
+    header: dict
+    rows: np.ndarray
+    torn_bytes: int
+
+    @property
+    def modes(self) -> list[str]:
+        """Mode name per row."""
+        names = self.header.get("modes", MODE_NAMES)
+        return [names[i] for i in self.rows["mode"]]
+
+
+def read_flight(path: str | Path) -> Flight:
+    """Read a ``.flight`` file, tolerating a torn last record.
+
+    Raises
+    ------
+    ValueError
+        Not a flight file, unknown format version, or a header that does not parse.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    if len(data) < 12 or data[:8] != MAGIC:
+        raise ValueError(f"{path}: not a spider-hil flight file (bad magic)")
+    hl = int.from_bytes(data[8:12], "little")
+    if 12 + hl > len(data):
+        raise ValueError(f"{path}: truncated header")
+    try:
+        header = json.loads(data[12:12 + hl])
+    except ValueError as exc:
+        raise ValueError(f"{path}: bad header: {exc}") from None
+    if header.get("format") != FORMAT_VERSION:
+        raise ValueError(f"{path}: flight format {header.get('format')!r}, this reader "
+                         f"reads {FORMAT_VERSION}")
+    if header.get("record_size") != RECORD_DTYPE.itemsize:
+        raise ValueError(f"{path}: record size {header.get('record_size')} != "
+                         f"{RECORD_DTYPE.itemsize}")
+    body = memoryview(data)[12 + hl:]
+    n = len(body) // RECORD_DTYPE.itemsize
+    rows = np.frombuffer(body[:n * RECORD_DTYPE.itemsize], dtype=RECORD_DTYPE).copy()
+    return Flight(path, header, rows, len(body) - n * RECORD_DTYPE.itemsize)

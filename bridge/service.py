@@ -1,0 +1,373 @@
+"""The flight service core: backend + estimator + controller + supervisor + loop thread.
+
+:class:`FlightService` is what the Zenoh edge (:mod:`bridge.server`) wraps. It is thread
+safe from the outside: :meth:`FlightService.submit` validates a command in the caller's
+thread (payload, geofence, gain-table file), queues it, and waits for the loop thread to
+apply it at its next tick; nothing a caller does can block or disturb the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from spider_hil.clock import Clock, MonotonicClock
+
+from .backends import create_backend
+from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
+from .config import ServiceConfig
+from .loop import ControlLoop, Pending
+from .supervisor import Supervisor, build_trajectory, check_reference
+
+__all__ = ["FlightService"]
+
+_REPLY_TIMEOUT_S = 3.0
+
+
+class FlightService:
+    """One vehicle's flight service.
+
+    Parameters
+    ----------
+    config : ServiceConfig
+    clock : Clock or None
+        Wall clock of the real-time loop (default :class:`MonotonicClock` with
+        ``config.loop.spin_us``).
+
+    Attributes
+    ----------
+    vehicle_id : str
+    telemetry : collections.deque
+        Dicts ``{"t", "x" (12), "ref" [x, y, z, ψ], "u" (4, ω²), "mode", "seq"}`` appended by
+        the loop at ``config.telemetry.state_hz`` (maxlen 512; the publisher pops from the
+        left).
+    events : collections.deque
+        Dicts ``{"seq", "t", "from", "to", "reason"}`` (plus ``"rejected": verb`` for state
+        refusals) on every supervisor transition (maxlen 512).
+
+    Raises
+    ------
+    BackendError
+        The backend URI is invalid (unknown scheme, bad parameters); nothing is opened.
+    """
+
+    def __init__(self, config: ServiceConfig, clock: Clock | None = None):
+        self.config = config
+        self.vehicle_id = config.vehicle
+        self.clock = clock or MonotonicClock(spin_ns=config.loop.spin_us * 1000)
+        self.telemetry: deque = deque(maxlen=512)
+        self.events: deque = deque(maxlen=512)
+        self.backend = create_backend(config.backend)
+        self._event_seq = 0
+        self._event_lock = threading.Lock()
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._loop: ControlLoop | None = None
+        self._schedule = None
+        self._gains_path: Path | None = None
+        self._supervisor: Supervisor | None = None
+        self._recorder = None
+        self._started = False
+        self._stopped = False
+        self._lock = threading.Lock()
+        self.rejected_commands = 0
+        self.accepted_commands = 0
+
+    # -- events ----------------------------------------------------------------------------
+    def _on_event(self, ev: dict) -> None:
+        with self._event_lock:
+            self._event_seq += 1
+            self.events.append({"seq": self._event_seq, **ev})
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def _make_controller(self, schedule):
+        from spider_hil.controller import TrackingController
+
+        c = self.config.controller
+        return TrackingController(schedule, form=c.form, scheduling=c.scheduling)
+
+    def start(self, timeout_s: float = 5.0) -> None:
+        """Load the gains, open the backend, start the loop thread.
+
+        Raises
+        ------
+        GainTableError
+            The gain table does not load (message names the problem).
+        BackendError
+            No vehicle answers within ``timeout_s``.
+        RuntimeError
+            Already started, or the loop did not tick within ``timeout_s``.
+        """
+        from spider_hil.gaintable import load_table
+
+        with self._lock:
+            if self._started:
+                raise RuntimeError("service already started")
+            self._started = True
+        cfg = self.config
+        self._schedule = load_table(cfg.gains)
+        self._gains_path = Path(cfg.gains)
+        controller = self._make_controller(self._schedule)
+        self.backend.open(timeout_s)
+        try:
+            estimator = self.backend.make_estimator()
+            sup = Supervisor(cfg.safety, self._schedule.airframe.omega_sq_max,
+                             on_event=self._on_event)
+            self._supervisor = sup
+            rec = None
+            if cfg.recorder.directory is not None:
+                from .recorder import FlightRecorder
+
+                rec = FlightRecorder(cfg.recorder.directory, cfg.vehicle,
+                                     meta=self._recorder_meta(),
+                                     flush_interval_s=cfg.recorder.flush_interval_s)
+                self._recorder = rec
+            period = float(self._schedule.period_s)
+            every = max(1, int(round(1.0 / (cfg.telemetry.state_hz * period))))
+            self._loop = ControlLoop(
+                self.backend, estimator, controller, sup, period, clock=self.clock,
+                commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
+                recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
+                wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2))
+            if hasattr(self.backend, "retransmit_s"):
+                self.backend.retransmit_s = min(self.backend.retransmit_s,
+                                                cfg.loop.lockstep_retransmit_s)
+            self._thread = threading.Thread(target=self._run, name=f"loop-{cfg.vehicle}",
+                                            daemon=True)
+            self._thread.start()
+            if not self._loop.ticks_done.wait(timeout_s):
+                raise RuntimeError("control loop did not start ticking within "
+                                   f"{timeout_s:g} s")
+        except BaseException:
+            self.stop()
+            raise
+
+    def _run(self) -> None:
+        try:
+            self._loop.run(self._stop)
+        except BaseException as exc:  # noqa: BLE001 - reported via status and an event
+            self._on_event({"t": self._loop.t_s, "from": self._supervisor.mode.value,
+                            "to": self._supervisor.mode.value,
+                            "reason": f"loop crashed: {type(exc).__name__}: {exc}"})
+
+    def _recorder_meta(self) -> dict:
+        s = self._schedule
+        return {"gains": {"id": s.table_id, "sha256": s.sha256, "path": str(self.config.gains)},
+                "backend": self.config.backend, "lockstep": bool(self.backend.lockstep),
+                "period_s": float(s.period_s),
+                "controller": self.config.controller.model_dump(),
+                "safety": self.config.safety.model_dump(mode="json")}
+
+    def stop(self) -> None:
+        """Stop the loop, close the backend and the recorder (idempotent)."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(5.0)
+        try:
+            self.backend.close()
+        finally:
+            if self._recorder is not None:
+                self._recorder.close()
+
+    def __enter__(self) -> FlightService:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        """True while the loop thread runs."""
+        return self._loop is not None and self._loop.running and not self._stop.is_set()
+
+    # -- commands --------------------------------------------------------------------------
+    def _reject(self, err: CommandError | dict) -> dict:
+        self.rejected_commands += 1
+        return err.as_reply() if isinstance(err, CommandError) else err
+
+    def _current_x(self) -> np.ndarray:
+        return self._loop.x.copy() if self._loop is not None else np.zeros(12)
+
+    def submit(self, verb: str, payload: bytes | str | dict | None = None) -> dict:
+        """Validate and execute a command at the loop's next tick.
+
+        Parameters
+        ----------
+        verb : str
+            ``arm``, ``disarm``, ``takeoff``, ``land``, ``hold``, ``goto``, ``trajectory``,
+            ``stop``, ``kill``, ``gains``, or ``setpoint``.
+        payload : bytes, str, dict or None
+            JSON object (empty = ``{}``).
+
+        Returns
+        -------
+        dict
+            ``{"ok": True, "mode": …, …}`` with what was done, or
+            ``{"ok": False, "error": …, "field": …}``. Never raises for bad input.
+        """
+        try:
+            if not isinstance(verb, str):
+                raise CommandError("verb must be a string", "verb")
+            model = parse_payload(verb, payload)
+        except CommandError as exc:
+            return self._reject(exc)
+        if verb == "setpoint":
+            err = self._put_model_setpoint(model)
+            return err if err is not None else {"ok": True, "queued": True}
+        if not self.running:
+            return self._reject({"ok": False, "error": "service not running", "field": None})
+        arg = model
+        try:
+            if verb == "trajectory":
+                assert isinstance(model, TrajectoryCmd)
+                traj = build_trajectory(model, float(self._current_x()[2]))
+                check_reference(traj, self.config.safety, model.spec.kind)
+                arg = traj
+            elif verb == "goto":
+                assert isinstance(model, Goto)
+            elif verb == "gains":
+                if not self._supervisor.may_swap_gains():
+                    raise CommandError("gain tables can only be swapped while DISARMED "
+                                       f"(mode is {self._supervisor.mode.value})")
+                arg = self._load_gains(model.path)
+        except CommandError as exc:
+            return self._reject(exc)
+        p = Pending(verb, arg)
+        self._commands.put(p)
+        if not p.done.wait(_REPLY_TIMEOUT_S):
+            with p.lock:
+                if not p.done.is_set():
+                    p.cancelled = True
+                    return self._reject({"ok": False, "error": "the control loop did not take "
+                                         f"the command within {_REPLY_TIMEOUT_S:g} s",
+                                         "field": None})
+        res = p.result or {"ok": False, "error": "no result", "field": None}
+        if res.get("ok"):
+            self.accepted_commands += 1
+        else:
+            self.rejected_commands += 1
+        return res
+
+    def _load_gains(self, path_text: str):
+        from spider_hil.gaintable import GainTableError, load_table
+
+        path = Path(path_text).expanduser()
+        try:
+            schedule = load_table(path)
+        except GainTableError as exc:
+            raise CommandError(str(exc), "path") from None
+        except OSError as exc:
+            raise CommandError(f"cannot read {path}: {exc.strerror}", "path") from None
+        try:
+            controller = self._make_controller(schedule)
+        except ValueError as exc:
+            raise CommandError(str(exc), "path") from None
+        if abs(schedule.period_s - self._schedule.period_s) > 1e-12:
+            raise CommandError(f"table period {schedule.period_s} s differs from the loop's "
+                               f"{self._schedule.period_s} s", "path")
+        return (schedule, controller, path)
+
+    def _swap_gains(self, p: Pending) -> dict:
+        schedule, controller, path = p.arg
+        self._loop.controller = controller
+        self._schedule = schedule
+        self._gains_path = path
+        self._on_event({"t": self._loop.t_s, "from": self._supervisor.mode.value,
+                        "to": self._supervisor.mode.value,
+                        "reason": f"gain table swapped to {schedule.table_id} ({path})"})
+        return {"ok": True, "mode": self._supervisor.mode.value,
+                "gains": {"id": schedule.table_id, "sha256": schedule.sha256, "path": str(path)}}
+
+    def _put_model_setpoint(self, model: Setpoint) -> dict | None:
+        if not self.running:
+            return self._reject({"ok": False, "error": "service not running", "field": None})
+        self._loop.put_setpoint(model)
+        return None
+
+    def put_setpoint(self, payload) -> dict | None:
+        """Stream a setpoint (fire and forget; applied at the next tick).
+
+        Returns
+        -------
+        dict or None
+            None when queued; an error reply for a malformed payload. State refusals
+            (not HOLD/TRACKING, outside the geofence) appear in :attr:`events` (the first
+            of a run) and in ``status()["setpoints"]``.
+        """
+        try:
+            model = parse_payload("setpoint", payload)
+        except CommandError as exc:
+            return self._reject(exc)
+        return self._put_model_setpoint(model)
+
+    # -- status ----------------------------------------------------------------------------
+    def loop_stats(self) -> dict:
+        """Timing statistics (period error and compute time p50/p99/max in ms, overruns,
+        stale observations, ticks)."""
+        if self._loop is None:
+            return {"ticks": 0}
+        d = self._loop.stats.snapshot()
+        d["lockstep"] = self._loop.lockstep
+        d["period_ms"] = self._loop.period_s * 1e3
+        d["t_s"] = round(self._loop.t_s, 6)
+        return d
+
+    def status(self) -> dict:
+        """Everything an operator wants to see, as a JSON-ready dict."""
+        sup = self._supervisor
+        loop = self._loop
+        out: dict = {"vehicle": self.vehicle_id, "backend": self.config.backend,
+                     "running": self.running,
+                     "mode": sup.mode.value if sup else "DISARMED",
+                     "armed": bool(sup.armed) if sup else False}
+        try:
+            h = self.backend.health().as_dict()
+        except Exception:  # noqa: BLE001 - status must always answer
+            h = {"connected": False}
+        if loop is not None and loop.last_obs_wall_ns:
+            age = (time.monotonic_ns() - loop.last_obs_wall_ns) * 1e-9
+            h["observation_age_s"] = round(age, 4)
+            h["fresh"] = age <= self.config.safety.link_timeout_s
+        else:
+            h["observation_age_s"] = None
+            h["fresh"] = False
+        out["link"] = h
+        s = self._schedule
+        out["gains"] = {"id": s.table_id, "sha256": s.sha256, "path": str(self._gains_path)} \
+            if s is not None else None
+        out["controller"] = self.config.controller.model_dump()
+        out["loop"] = self.loop_stats()
+        if loop is not None:
+            out["t_s"] = round(loop.t_s, 6)
+            x = loop.x
+            out["position_ned_m"] = [round(float(v), 4) for v in x[:3]]
+            out["yaw_rad"] = round(float(x[5]), 4) if math.isfinite(x[5]) else None
+            out["setpoints"] = {"applied": loop.setpoints_applied,
+                                "rejected": loop.setpoints_rejected}
+            if loop.error is not None:
+                out["loop_error"] = f"{type(loop.error).__name__}: {loop.error}"
+            try:
+                out["estimator"] = loop.estimator.health()
+            except Exception:  # noqa: BLE001
+                out["estimator"] = None
+        if sup is not None:
+            out["supervisor"] = sup.status()
+        out["commands"] = {"accepted": self.accepted_commands,
+                           "rejected": self.rejected_commands}
+        rec = self._recorder
+        out["recorder"] = None if rec is None else {
+            "directory": str(rec.directory), "active": rec.active,
+            "file": str(rec.path) if rec.path else None, "rows": rec.rows,
+            "dropped_rows": rec.dropped_rows}
+        return out

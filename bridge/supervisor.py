@@ -1,0 +1,574 @@
+"""The safety supervisor: a pure state machine (no IO, no clock of its own).
+
+States::
+
+    DISARMED → ARMED (motors idle) → TAKEOFF → HOLD ⇄ TRACKING → LANDING → DISARMED
+                 plus FAILSAFE (link lost) and KILLED (motors cut)
+
+The loop calls :meth:`Supervisor.tick` every period with the state estimate, the vehicle
+time ``t_s`` (plant time in lockstep, loop time in real time) and wall-clock ages (link,
+setpoint stream); commands come in through :meth:`Supervisor.request` and
+:meth:`Supervisor.setpoint`. The supervisor decides the mode, whether the motors are off,
+idle or under control, whether the controller's integrator is frozen, and the reference
+(:meth:`Supervisor.fill_ref`). Every transition is reported through ``on_event`` as
+``{"t", "from", "to", "reason"}``.
+
+Rules
+-----
+- only DISARMED accepts ``arm`` and gain-table swaps (:meth:`Supervisor.may_swap_gains`);
+- a trajectory that starts farther than ``join_tolerance_m`` from the vehicle is preceded
+  by a smooth joining segment, or refused (with the distance) beyond
+  ``max_join_distance_m``;
+- no fresh observation for ``link_timeout_s`` → FAILSAFE: the reference stops (hold the
+  last pose, or descend, by ``on_link_loss``); still no link ``failsafe_disarm_s`` later →
+  DISARMED;
+- geofence, tilt or speed breach → LANDING or KILLED by ``on_breach``;
+- ``kill`` → KILLED from any state, at once;
+- landing ends in DISARMED on the ground; a trajectory's end → HOLD at its end pose; a
+  setpoint stream older than ``setpoint_timeout_s`` → HOLD at the last setpoint.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from spider_hil import trajectories as tr
+from spider_hil.conventions import State
+
+from .commands import CommandError, Figure8Traj, Goto, Setpoint, TrajectoryCmd
+from .config import SafetyConfig
+
+__all__ = ["Mode", "Supervisor", "build_trajectory", "check_reference", "MotorState"]
+
+
+class Mode(enum.Enum):
+    """Supervisor states (published as the name in capitals)."""
+
+    DISARMED = "DISARMED"
+    ARMED = "ARMED"
+    TAKEOFF = "TAKEOFF"
+    HOLD = "HOLD"
+    TRACKING = "TRACKING"
+    LANDING = "LANDING"
+    FAILSAFE = "FAILSAFE"
+    KILLED = "KILLED"
+
+
+class MotorState(enum.IntEnum):
+    """What the loop sends: motors off, at idle, or the controller's command."""
+
+    OFF = 0
+    IDLE = 1
+    CONTROL = 2
+
+
+_FLYING = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.LANDING})
+_LAND_BELOW_M = 0.15  # the landing segment aims this far below the floor (m) to settle on it
+_LANDED_SETTLE_S = 0.3  # on the ground this long (vehicle time) → landed
+_CHECK_DT_S = 0.05  # reference sampling step for geofence / speed checks (s)
+
+
+def build_trajectory(cmd: TrajectoryCmd, z_now_m: float) -> tr._TrajectoryBase:
+    """Turn a validated ``trajectory`` command into a :mod:`spider_hil.trajectories` object.
+
+    Parameters
+    ----------
+    cmd : TrajectoryCmd
+    z_now_m : float
+        Current altitude (m, NED), used where the command leaves ``z_m`` unset.
+
+    Returns
+    -------
+    trajectory
+        Finite duration (a figure-8 without ``duration_s`` flies one loop).
+
+    Raises
+    ------
+    CommandError
+    """
+    spec = cmd.spec
+    d = spec.model_dump()
+    if "z_m" in d and d["z_m"] is None:
+        d["z_m"] = float(z_now_m)
+    if d.get("duration_s") is None and isinstance(spec, Figure8Traj):
+        d["duration_s"] = 2.0 * math.pi * spec.period_s
+    try:
+        return tr.parse_trajectory(d)
+    except tr.TrajectoryError as exc:
+        raise CommandError(str(exc)) from None
+
+
+_AXIS_FIELD = {"step": ("x_m", "y_m", "z_m"), "segment": ("x_m", "y_m", "z_m"),
+               "figure8": ("ax_m", "ay_m", "z_m"), "lemniscate": ("ax_m", "ay_m", "az_mps"),
+               "helix": ("ax_m", "ay_m", "az_mps")}
+
+
+def check_reference(traj, safety: SafetyConfig, kind: str | None = None) -> None:
+    """Refuse a reference that leaves the geofence or exceeds the speed limit anywhere.
+
+    Samples the whole trajectory every 50 ms (vectorised).
+
+    Parameters
+    ----------
+    traj : trajectory
+        Finite duration.
+    safety : SafetyConfig
+    kind : str or None
+        Command kind, to name the field that is out of range.
+
+    Raises
+    ------
+    CommandError
+        Naming the first point outside the box or the peak speed.
+    """
+    dur = traj.duration_s
+    if dur is None:
+        raise CommandError("trajectory must have a finite duration_s", "duration_s")
+    n = max(2, int(math.ceil(dur / _CHECK_DT_S)) + 1)
+    s = traj.sample(np.linspace(0.0, dur, n))
+    lo = np.asarray(safety.geofence_min_ned_m)
+    hi = np.asarray(safety.geofence_max_ned_m)
+    out = (s.pos_m < lo) | (s.pos_m > hi)
+    if np.any(out):
+        i, axis = (int(v[0]) for v in np.nonzero(out))
+        p = s.pos_m[i]
+        names = _AXIS_FIELD.get(kind or "", (None, None, None))
+        raise CommandError(
+            f"leaves the geofence at t={s.t_s[i]:.2f} s: {'xyz'[axis]}={p[axis]:.3f} m outside "
+            f"[{lo[axis]:g}, {hi[axis]:g}] (safety.geofence_*_ned_m)", names[axis])
+    speed = np.linalg.norm(s.vel_mps, axis=-1)
+    vmax = float(np.max(speed))
+    if vmax > safety.max_speed_mps:
+        raise CommandError(f"peak speed {vmax:.2f} m/s exceeds safety.max_speed_mps "
+                           f"{safety.max_speed_mps:g}", "duration_s" if kind in
+                           ("step", "segment", None) else "period_s")
+
+
+def _in_box(p, safety: SafetyConfig) -> str | None:
+    for i, axis in enumerate("xyz"):
+        lo, hi = safety.geofence_min_ned_m[i], safety.geofence_max_ned_m[i]
+        if not lo <= p[i] <= hi:
+            return f"{axis}={p[i]:.3f} m outside [{lo:g}, {hi:g}]"
+    return None
+
+
+class Supervisor:
+    """The safety state machine.
+
+    Parameters
+    ----------
+    safety : SafetyConfig
+    omega_sq_max : float
+        ω_max² (rad²/s²), for the idle command.
+    on_event : callable or None
+        Called with ``{"t": float, "from": str, "to": str, "reason": str}`` on every
+        transition (and, with ``"rejected": verb``, on state refusals).
+
+    Attributes
+    ----------
+    mode : Mode
+    motors : MotorState
+    freeze_integrator : bool
+        True while the vehicle is on the ground (no wind-up) or not under control.
+    idle_omega_sq : float
+        Per-rotor ω² at idle (rad²/s²).
+    """
+
+    def __init__(self, safety: SafetyConfig, omega_sq_max: float,
+                 on_event: Callable[[dict], None] | None = None):
+        self.safety = safety
+        self.idle_omega_sq = (safety.idle_omega_frac ** 2) * float(omega_sq_max)
+        self.on_event = on_event or (lambda ev: None)
+        self.mode = Mode.DISARMED
+        self.motors = MotorState.OFF
+        self.freeze_integrator = True
+        self._hold = [0.0, 0.0, 0.0, 0.0]  # hold pose x, y, z, yaw
+        self._traj = None  # active reference trajectory (time since _t0)
+        self._t0 = 0.0
+        self._traj_end_pose: tuple | None = None
+        self._setpoint = None  # list of 11 (Ref order) while streaming
+        self._t_s = 0.0
+        self._wall_s = 0.0
+        self._armed_t = 0.0
+        self._failsafe_wall = 0.0
+        self._landed_since: float | None = None
+        self._reset_controller = False
+        self._x = np.zeros(12)
+        self.fresh = False
+
+    # -- helpers ---------------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        """Motors may spin (idle or under control)."""
+        return self.motors != MotorState.OFF
+
+    def _go(self, to: Mode, reason: str) -> None:
+        frm = self.mode
+        self.mode = to
+        if to in (Mode.DISARMED, Mode.KILLED):
+            self.motors = MotorState.OFF
+            self._traj = None
+            self._setpoint = None
+        elif to == Mode.ARMED:
+            self.motors = MotorState.IDLE
+        else:
+            self.motors = MotorState.CONTROL
+        if to == Mode.TAKEOFF:
+            self._reset_controller = True
+        self._landed_since = None
+        self.on_event({"t": self._t_s, "from": frm.value, "to": to.value, "reason": reason})
+
+    def _refuse(self, verb: str, msg: str, field: str | None = None) -> dict:
+        self.on_event({"t": self._t_s, "from": self.mode.value, "to": self.mode.value,
+                       "reason": f"rejected {verb}: {msg}", "rejected": verb})
+        return {"ok": False, "error": msg, "field": field}
+
+    def _pose(self) -> tuple[float, float, float, float]:
+        x = self._x
+        return (float(x[State.X]), float(x[State.Y]), float(x[State.Z]), float(x[State.YAW]))
+
+    def _set_hold(self, pose) -> None:
+        self._traj = None
+        self._setpoint = None
+        self._hold[:] = [float(v) for v in pose[:4]]
+
+    def _start(self, traj, t_s: float) -> None:
+        self._setpoint = None
+        self._traj = traj
+        self._t0 = t_s
+        self._traj_end_pose = traj.end_pose()
+
+    def _landed(self) -> bool:
+        x = self._x
+        return x[State.Z] >= -self.safety.landed_z_m and abs(x[State.VZ]) < 0.1
+
+    def pop_controller_reset(self) -> bool:
+        """True once after a takeoff starts (the loop then resets the controller)."""
+        r = self._reset_controller
+        self._reset_controller = False
+        return r
+
+    def may_swap_gains(self) -> bool:
+        """Gain tables may be swapped only while DISARMED."""
+        return self.mode == Mode.DISARMED
+
+    def reference_pose(self) -> tuple[float, float, float, float]:
+        """The reference ``(x, y, z, ψ)`` now."""
+        buf = np.zeros(11)
+        self.fill_ref(self._t_s, buf)
+        return (float(buf[0]), float(buf[1]), float(buf[2]), float(buf[3]))
+
+    # -- reference -------------------------------------------------------------------------
+    def fill_ref(self, t_s: float, out: np.ndarray) -> np.ndarray:
+        """Write the reference 11-vector (:class:`spider_hil.conventions.Ref`) at ``t_s``.
+
+        Parameters
+        ----------
+        t_s : float
+            Vehicle time (s).
+        out : ndarray, shape (11,)
+            Written in place.
+        """
+        if self._traj is not None:
+            return self._traj.fill_ref(t_s - self._t0, out)
+        if self._setpoint is not None:
+            out[:8] = self._setpoint
+            out[8:] = 0.0
+            return out
+        h = self._hold
+        out[0], out[1], out[2], out[3] = h[0], h[1], h[2], h[3]
+        out[4:] = 0.0
+        return out
+
+    # -- commands --------------------------------------------------------------------------
+    def request(self, verb: str, cmd, t_s: float, wall_s: float, x: np.ndarray,
+                fresh: bool = True) -> dict:
+        """Apply a validated command.
+
+        Parameters
+        ----------
+        verb : str
+            ``arm``, ``disarm``, ``takeoff``, ``land``, ``hold``, ``stop``, ``goto``,
+            ``trajectory``, ``kill``.
+        cmd : BaseModel or trajectory
+            The parsed payload; for ``trajectory`` the built (and checked) trajectory
+            object (:func:`build_trajectory`, :func:`check_reference`).
+        t_s, wall_s : float
+            Vehicle time and wall time (s).
+        x : ndarray, shape (12,)
+            State estimate.
+        fresh : bool
+            Whether the link is currently fresh.
+
+        Returns
+        -------
+        dict
+            ``{"ok": True, "mode": …, …}`` or ``{"ok": False, "error": …, "field": …}``.
+        """
+        self._t_s, self._wall_s = t_s, wall_s
+        self._x = x
+        self.fresh = fresh
+        m = self.mode
+        s = self.safety
+        if verb == "kill":
+            prev = m.value
+            if m != Mode.KILLED:
+                self._go(Mode.KILLED, "kill command")
+            return {"ok": True, "mode": self.mode.value, "from": prev}
+        if verb == "arm":
+            if m != Mode.DISARMED:
+                return self._refuse(verb, f"only DISARMED accepts arm (mode is {m.value})")
+            if not fresh:
+                return self._refuse(verb, "no fresh observation from the vehicle (link down)")
+            if not self._landed():
+                return self._refuse(verb, f"vehicle not on the ground (z={x[State.Z]:.3f} m)")
+            tilt = max(abs(float(x[State.ROLL])), abs(float(x[State.PITCH])))
+            if tilt > 0.2:
+                return self._refuse(verb, f"vehicle not level (tilt {tilt:.2f} rad)")
+            self._set_hold(self._pose())
+            self._armed_t = t_s
+            self._go(Mode.ARMED, "arm command")
+            return {"ok": True, "mode": self.mode.value}
+        if verb == "disarm":
+            if m == Mode.DISARMED:
+                return {"ok": True, "mode": m.value, "note": "already disarmed"}
+            if m in (Mode.ARMED, Mode.KILLED) or (m == Mode.FAILSAFE and self._landed()):
+                self._go(Mode.DISARMED, "disarm command")
+                return {"ok": True, "mode": self.mode.value}
+            return self._refuse(verb, f"cannot disarm in flight (mode {m.value}); "
+                                      "use land, or kill to cut the motors")
+        if verb == "takeoff":
+            if m != Mode.ARMED:
+                return self._refuse(verb, f"only ARMED accepts takeoff (mode is {m.value})",)
+            alt = float(cmd.altitude_m)
+            if alt > s.max_altitude_m:
+                return self._refuse(verb, f"altitude {alt:g} m above safety.max_altitude_m "
+                                          f"{s.max_altitude_m:g}", "altitude_m")
+            if -alt < s.geofence_min_ned_m[2]:
+                return self._refuse(verb, f"altitude {alt:g} m is above the geofence ceiling "
+                                          f"z={s.geofence_min_ned_m[2]:g}", "altitude_m")
+            p0 = self._pose()
+            start = (p0[0], p0[1], min(p0[2], 0.0), p0[3])
+            end = (p0[0], p0[1], -alt, p0[3])
+            dur = tr.min_jerk_duration_s(start, end, s.takeoff_speed_mps * 1.875)
+            self._start(tr.Segment(start=start, end=end, duration_s=dur), t_s)
+            self._go(Mode.TAKEOFF, f"takeoff to {alt:g} m")
+            return {"ok": True, "mode": self.mode.value, "altitude_m": alt,
+                    "duration_s": round(dur, 3)}
+        if verb == "land":
+            if m == Mode.ARMED:
+                self._go(Mode.DISARMED, "land command while on the ground")
+                return {"ok": True, "mode": self.mode.value}
+            if m in (Mode.DISARMED, Mode.KILLED):
+                return self._refuse(verb, f"not flying (mode {m.value})")
+            if m == Mode.LANDING:
+                return {"ok": True, "mode": m.value, "note": "already landing"}
+            dur = self._begin_landing(t_s)
+            self._go(Mode.LANDING, "land command")
+            return {"ok": True, "mode": self.mode.value, "duration_s": round(dur, 3)}
+        if verb in ("hold", "stop"):
+            if m in (Mode.DISARMED, Mode.ARMED, Mode.KILLED):
+                return self._refuse(verb, f"not flying (mode {m.value})")
+            if m == Mode.FAILSAFE and not fresh:
+                return self._refuse(verb, "link still down; FAILSAFE continues")
+            self._set_hold(self._pose())
+            self._go(Mode.HOLD, f"{verb} command")
+            return {"ok": True, "mode": self.mode.value,
+                    "hold": [round(v, 4) for v in self._hold]}
+        if verb in ("goto", "trajectory"):
+            if m not in (Mode.HOLD, Mode.TRACKING):
+                return self._refuse(verb, f"only HOLD or TRACKING accept {verb} "
+                                          f"(mode is {m.value})")
+            p0 = self._pose()
+            if verb == "goto":
+                assert isinstance(cmd, Goto)
+                end = (cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad)
+                why = _in_box(end, s)
+                if why:
+                    return self._refuse(verb, f"target outside the geofence: {why}",
+                                        {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]])
+                yaw1 = p0[3] + ((end[3] - p0[3] + math.pi) % (2 * math.pi) - math.pi)
+                end = (end[0], end[1], end[2], yaw1)
+                dur = cmd.duration_s or tr.min_jerk_duration_s(p0, end, s.join_speed_mps * 1.875)
+                seg = tr.Segment(start=p0, end=end, duration_s=dur)
+                peak = 1.875 * math.dist(p0[:3], end[:3]) / dur
+                if peak > s.max_speed_mps:
+                    return self._refuse(verb, f"peak speed {peak:.2f} m/s exceeds "
+                                              f"safety.max_speed_mps {s.max_speed_mps:g}",
+                                        "duration_s")
+                self._start(seg, t_s)
+                self._go(Mode.TRACKING, f"goto ({end[0]:g}, {end[1]:g}, {end[2]:g})")
+                return {"ok": True, "mode": self.mode.value, "duration_s": round(dur, 3)}
+            traj = cmd
+            start = traj.start_pose()
+            dist = math.dist(p0[:3], start[:3])
+            joined = False
+            if dist > s.max_join_distance_m:
+                return self._refuse(verb, f"trajectory starts {dist:.2f} m from the vehicle "
+                                          f"(limit safety.max_join_distance_m "
+                                          f"{s.max_join_distance_m:g})")
+            if dist > s.join_tolerance_m or abs(_wrap(start[3] - p0[3])) > 0.1:
+                traj = tr.join(p0, traj, speed_mps=s.join_speed_mps * 1.875)
+                joined = True
+            self._start(traj, t_s)
+            self._go(Mode.TRACKING, f"trajectory {getattr(cmd, 'kind', '?')}"
+                                    + (f" (joining segment {dist:.2f} m first)" if joined else ""))
+            return {"ok": True, "mode": self.mode.value, "kind": getattr(cmd, "kind", None),
+                    "join_distance_m": round(dist, 3), "joined": joined,
+                    "duration_s": round(float(traj.duration_s), 3)}
+        return self._refuse(verb, f"unknown command {verb!r}", "verb")
+
+    def setpoint(self, sp: Setpoint, t_s: float, wall_s: float, x: np.ndarray) -> dict | None:
+        """Accept a streamed setpoint (HOLD or setpoint-TRACKING only).
+
+        Returns
+        -------
+        dict or None
+            None when accepted; an error reply otherwise.
+        """
+        self._t_s, self._wall_s, self._x = t_s, wall_s, x
+        m = self.mode
+        if m not in (Mode.HOLD, Mode.TRACKING) or (m == Mode.TRACKING and self._traj is not None):
+            what = "flying a trajectory; send stop first" if m == Mode.TRACKING else \
+                f"setpoints need HOLD or TRACKING (mode is {m.value})"
+            return {"ok": False, "error": what, "field": None}
+        p = (sp.x_m, sp.y_m, sp.z_m)
+        why = _in_box(p, self.safety)
+        if why:
+            return {"ok": False, "error": f"setpoint outside the geofence: {why}",
+                    "field": {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]]}
+        dist = math.dist(p, self._pose()[:3])
+        if dist > self.safety.max_join_distance_m:
+            return {"ok": False, "error": f"setpoint {dist:.2f} m from the vehicle (limit "
+                    f"safety.max_join_distance_m {self.safety.max_join_distance_m:g})",
+                    "field": None}
+        yaw = self._pose()[3] + _wrap(sp.yaw_rad - self._pose()[3])
+        self._setpoint = [sp.x_m, sp.y_m, sp.z_m, yaw, sp.vx_mps, sp.vy_mps, sp.vz_mps,
+                          sp.yaw_rate_radps]
+        if m == Mode.HOLD:
+            self._go(Mode.TRACKING, "setpoint stream")
+        return None
+
+    # -- the periodic step -----------------------------------------------------------------
+    def _begin_landing(self, t_s: float) -> float:
+        p0 = self._pose()
+        start = (p0[0], p0[1], min(p0[2], 0.0), p0[3])
+        end = (p0[0], p0[1], _LAND_BELOW_M, p0[3])
+        dur = tr.min_jerk_duration_s(start, end, self.safety.landing_speed_mps * 1.875)
+        self._start(tr.Segment(start=start, end=end, duration_s=dur), t_s)
+        return dur
+
+    def tick(self, t_s: float, wall_s: float, x: np.ndarray, obs_age_s: float,
+             setpoint_age_s: float = math.inf) -> None:
+        """Run the safety rules and mode progression for one period.
+
+        Parameters
+        ----------
+        t_s : float
+            Vehicle time (s).
+        wall_s : float
+            Wall time (s, monotonic) for the link and failsafe timers.
+        x : ndarray, shape (12,)
+            Newest state estimate.
+        obs_age_s : float
+            Wall time since the newest observation arrived (s).
+        setpoint_age_s : float
+            Wall time since the newest streamed setpoint (s).
+        """
+        self._t_s, self._wall_s, self._x = t_s, wall_s, x
+        s = self.safety
+        m = self.mode
+        fresh = obs_age_s <= s.link_timeout_s
+        self.fresh = fresh
+        landed = self._landed()
+        self.freeze_integrator = landed or not fresh or self.motors != MotorState.CONTROL
+        if m in (Mode.DISARMED, Mode.KILLED):
+            self._hold[:] = self._pose()
+            return
+        if not fresh:
+            if m == Mode.ARMED:
+                self._go(Mode.DISARMED, f"link lost on the ground: no observation for "
+                                        f"{obs_age_s:.2f} s")
+            elif m != Mode.FAILSAFE:
+                self._failsafe_wall = wall_s
+                if s.on_link_loss == "land":
+                    self._begin_landing(t_s)
+                else:
+                    self._set_hold(self.reference_pose())
+                self._go(Mode.FAILSAFE, f"no observation for {obs_age_s:.2f} s "
+                                        f"(link_timeout_s {s.link_timeout_s:g}); "
+                                        f"{s.on_link_loss}")
+            elif wall_s - self._failsafe_wall > s.failsafe_disarm_s:
+                self._go(Mode.DISARMED, f"link still lost {s.failsafe_disarm_s:g} s after "
+                                        "FAILSAFE: motors off")
+            return
+        if m == Mode.ARMED:
+            self._hold[:] = self._pose()
+            return
+        if m == Mode.FAILSAFE:
+            self._failsafe_wall = wall_s  # the disarm timer counts from the last fresh sample
+        # breaches (flying modes)
+        breach = self._breach(x)
+        if breach is not None:
+            if s.on_breach == "kill":
+                self._go(Mode.KILLED, f"{breach}; kill")
+                return
+            if m not in (Mode.LANDING, Mode.FAILSAFE):
+                self._begin_landing(t_s)
+                self._go(Mode.LANDING, f"{breach}; land")
+                return
+        if m in _FLYING and m != Mode.LANDING and t_s - self._armed_t > s.max_flight_time_s:
+            self._begin_landing(t_s)
+            self._go(Mode.LANDING, f"max flight time {s.max_flight_time_s:g} s reached")
+            return
+        traj_done = self._traj is not None and self._traj.duration_s is not None and \
+            t_s - self._t0 >= self._traj.duration_s
+        if m == Mode.TAKEOFF and traj_done:
+            end = self._traj_end_pose
+            self._set_hold(end)
+            self._go(Mode.HOLD, f"takeoff complete at z={end[2]:.2f} m")
+        elif m == Mode.TRACKING:
+            if traj_done:
+                end = self._traj_end_pose
+                self._set_hold(end)
+                self._go(Mode.HOLD, "trajectory complete; holding its end pose")
+            elif self._setpoint is not None and setpoint_age_s > s.setpoint_timeout_s:
+                self._set_hold(self._setpoint[:4])
+                self._go(Mode.HOLD, f"setpoint stream timed out ({setpoint_age_s:.2f} s > "
+                                    f"{s.setpoint_timeout_s:g} s)")
+        elif m == Mode.LANDING or (m == Mode.FAILSAFE and s.on_link_loss == "land"):
+            if landed:
+                if self._landed_since is None:
+                    self._landed_since = t_s
+                elif t_s - self._landed_since >= _LANDED_SETTLE_S or traj_done:
+                    self._go(Mode.DISARMED, "landed")
+            else:
+                self._landed_since = None
+
+    def _breach(self, x: np.ndarray) -> str | None:
+        s = self.safety
+        why = _in_box((x[0], x[1], x[2]), s)
+        if why:
+            return f"geofence breach: {why}"
+        tilt = max(abs(float(x[State.ROLL])), abs(float(x[State.PITCH])))
+        if tilt > s.max_tilt_rad:
+            return f"tilt breach: {tilt:.2f} rad > max_tilt_rad {s.max_tilt_rad:g}"
+        v = math.sqrt(float(x[6]) ** 2 + float(x[7]) ** 2 + float(x[8]) ** 2)
+        if v > s.max_speed_mps:
+            return f"speed breach: {v:.2f} m/s > max_speed_mps {s.max_speed_mps:g}"
+        return None
+
+    def status(self) -> dict:
+        """Mode, motors, reference summary (for ``status``)."""
+        return {"mode": self.mode.value, "armed": self.armed, "motors": self.motors.name,
+                "reference": self._traj.kind if self._traj is not None else
+                ("setpoint" if self._setpoint is not None else "hold"),
+                "hold": [round(v, 4) for v in self._hold]}
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
