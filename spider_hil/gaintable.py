@@ -149,13 +149,13 @@ def equivariant_gains(schedule: GainSchedule, yaw_rad: float
     if schedule.kind != "equivariant":
         raise ValueError("equivariant_gains needs an equivariant schedule")
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    # K T(ψ)⁻¹ = K T(−ψ): columns of each pair (i, j) mix as [c s; −s c].
+    # K T(ψ)⁻¹ = K T(−ψ), T(−ψ) = [[c, s], [−s, c]] on each pair (i, j) of columns.
     k1 = schedule.K1[0].copy()
     k2 = schedule.K2[0].copy()
     for kk, (i, j) in ((k1, (State.X, State.Y)), (k1, (State.VX, State.VY)), (k2, (0, 1))):
         ci, cj = kk[:, i].copy(), kk[:, j].copy()
-        kk[:, i] = c * ci + s * cj
-        kk[:, j] = -s * ci + c * cj
+        kk[:, i] = c * ci - s * cj
+        kk[:, j] = s * ci + c * cj
     xb = schedule.x_bar[0].copy()
     x0, y0 = xb[State.X], xb[State.Y]
     xb[State.X], xb[State.Y] = c * x0 - s * y0, s * x0 + c * y0

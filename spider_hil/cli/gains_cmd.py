@@ -49,6 +49,11 @@ def _build(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     sched = build_schedule(spec, progress=not args.no_progress)
     wall = time.perf_counter() - t0
+    worst = max(float(np.max(sched.spectral_radius)), float(np.max(sched.spectral_radius_mid)))
+    if worst >= 1.0:
+        where = "a grid point" if np.max(sched.spectral_radius) >= 1.0 else "a midpoint"
+        raise UserError(f"{args.spec}: not written: the closed loop is unstable at {where} "
+                        f"(spectral radius {worst:.6f} ≥ 1); use a finer spacing")
     digest = save_table(out, sched, spec)
     print(f"wrote {out}: {spec.kind}, {sched.n_points} design(s) in {wall:.2f} s, "
           f"spectral radius ≤ {float(np.max(sched.spectral_radius_mid)):.6f} "

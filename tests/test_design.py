@@ -1,0 +1,96 @@
+"""Tracking design (SPEC §5): accuracy of the LQR solution on every preset."""
+
+from __future__ import annotations
+
+import math
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+
+from spider_hil.design import dare_residual, design_tracking, solve_dlqr_refined
+from spider_hil.presets import PRESETS
+
+
+def _scaled(d):
+    s = float(d.u_bar[0])
+    return d.gamma * s, d.R * s * s, s
+
+
+def _cost_p(d, k):
+    """P of the quadratic cost of u = −K x (rad²/s² units), or None if unstable."""
+    acl = d.phi - d.gamma @ k
+    if np.max(np.abs(np.linalg.eigvals(acl))) >= 1:
+        return None
+    return scipy.linalg.solve_discrete_lyapunov(acl.T, d.Q + k.T @ d.R @ k)
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_design_is_the_accurate_riccati_solution(name):
+    pr = PRESETS[name]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    gv, rv, s = _scaled(d)
+    # Closed loop stable.
+    assert d.spectral_radius < 1.0
+    # Riccati residual of our P at roundoff (relative, scaled inputs): 1e-12 is ~1e4 ulp.
+    p = _cost_p(d, d.K)
+    assert dare_residual(d.phi, gv, d.Q, rv, p) < 1e-12
+    assert d.dare_residual < 1e-12
+    # python-control (scipy backend, unscaled) lands on the same optimum to 1e-8 relative.
+    kc, _, _ = control.dlqr(d.phi, d.gamma, d.Q, d.R, method="scipy")
+    assert np.linalg.norm(d.K - kc) / np.linalg.norm(kc) < 1e-8
+    # Optimality: our cost matrix is ≤ (in the trace) any nearby gain's (a stationary
+    # minimum: first-order change zero, so perturbations of 1e-3 raise it by ~1e-6).
+    rng = np.random.default_rng(1)
+    t0 = np.trace(p)
+    for _ in range(3):
+        kp = d.K * (1 + 1e-3 * rng.standard_normal(d.K.shape))
+        pp = _cost_p(d, kp)
+        assert pp is None or np.trace(pp) >= t0 * (1 - 1e-10)
+
+
+def test_plain_scaled_dare_is_less_accurate_on_step1():
+    """The discrepancy that motivated Newton refinement: the plain scaled DARE is off."""
+    pr = PRESETS["step-1"]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    gv, rv, s = _scaled(d)
+    p_raw = scipy.linalg.solve_discrete_are(d.phi, gv, d.Q, rv)
+    res_raw = dare_residual(d.phi, gv, d.Q, rv, p_raw)
+    # Ours is at least 100x closer to satisfying the Riccati equation than the raw solve.
+    assert d.dare_residual < res_raw / 100 or res_raw < 1e-14
+    # Refining the raw solution and refining python-control's agree (same fixed point).
+    k_raw = np.linalg.solve(rv + gv.T @ p_raw @ gv, gv.T @ p_raw @ d.phi)
+    k_ref, _, _, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv, k_raw)
+    assert np.linalg.norm(k_ref * s - d.K) / np.linalg.norm(d.K) < 1e-9
+
+
+def test_warm_start_gives_the_same_design():
+    pr = PRESETS["schedule"]
+    d0 = design_tracking(0.0, pr.Q, pr.R)
+    cold = design_tracking(math.radians(7), pr.Q, pr.R)
+    warm = design_tracking(math.radians(7), pr.Q, pr.R, k_init=d0.K)
+    assert np.linalg.norm(warm.K - cold.K) / np.linalg.norm(cold.K) < 1e-9
+    # An unstabilising guess is ignored (falls back to the DARE), not propagated.
+    bad = design_tracking(math.radians(7), pr.Q, pr.R, k_init=-d0.K)
+    assert np.linalg.norm(bad.K - cold.K) / np.linalg.norm(cold.K) < 1e-9
+
+
+def test_design_fields_and_sign_convention():
+    pr = PRESETS["step-4"]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    assert d.K1.shape == (4, 12) and d.K2.shape == (4, 4)
+    assert d.phi.shape == (16, 16) and d.gamma.shape == (16, 4)
+    assert d.x_bar[2] == -2.0 and d.x_bar[5] == pytest.approx(math.pi / 6)
+    assert np.allclose(d.phi_cl, d.phi - d.gamma @ np.hstack([d.K1, d.K2]))
+
+
+def test_bad_weights_raise():
+    with pytest.raises(ValueError, match="16"):
+        design_tracking(0.0, np.ones(15), np.ones(4))
+    with pytest.raises(ValueError, match="NaN"):
+        design_tracking(0.0, [math.nan] + [1.0] * 15, np.ones(4))
+    with pytest.raises(ValueError, match="symmetric"):
+        q = np.eye(16)
+        q[0, 1] = 1.0
+        design_tracking(0.0, q, np.ones(4))
