@@ -1,0 +1,353 @@
+/*
+ * spider-hil onboard relay: see relay.h. MAVLink C headers are generated at build time by
+ * pymavlink's mavgen from its common.xml (firmware/Makefile); nothing is vendored.
+ *
+ * Channels: MAVLINK_COMM_0 encodes what we send (signed when cfg.signing), MAVLINK_COMM_1
+ * parses what we receive with the library's own signing check OFF: we verify signatures
+ * ourselves, first and in constant time, and only an authentic packet may advance its
+ * stream's timestamp (so a forged far-future timestamp cannot lock the service out).
+ */
+#include <math.h>
+#include <string.h>
+
+#include "common/mavlink.h"
+
+#include "relay.h"
+
+#define CH_TX MAVLINK_COMM_0
+#define CH_RX MAVLINK_COMM_1
+#define TICKS_PER_S 200u
+#define G_MPS2 9.81f
+
+relay_t g_relay;
+static mavlink_signing_t s_tx_signing;
+
+void RSEDU_control(HAL_acquisition_t *acq, HAL_command_t *cmd) { relay_step(&g_relay, acq, cmd); }
+
+void relay_default_config(relay_config_t *cfg)
+{
+    memset(cfg, 0, sizeof(*cfg));
+    cfg->system_id = 1;
+    cfg->component_id = MAV_COMP_ID_AUTOPILOT1;
+    cfg->signing = true;
+    cfg->link_id = 1;
+    cfg->cmd_timeout_ticks = 10;          /* 50 ms */
+    cfg->max_flight_ticks = 20u * TICKS_PER_S;
+    cfg->max_tilt_arm_rad = 0.17453293f;  /* 10 deg */
+    cfg->max_horiz_acc_mps2 = 6.0f;
+    cfg->omega_sq_per_cmd = 13840.8f;
+    cfg->omega_sq_max = 13840.8f * (float)RELAY_MOTOR_MAX;
+}
+
+void relay_init(relay_t *r, const relay_config_t *cfg)
+{
+    memset(r, 0, sizeof(*r));
+    r->cfg = *cfg;
+    r->mode = RELAY_DISARMED;
+    memset(&s_tx_signing, 0, sizeof(s_tx_signing));
+    memcpy(s_tx_signing.secret_key, cfg->key, 32);
+    s_tx_signing.link_id = cfg->link_id;
+    s_tx_signing.flags = cfg->signing ? MAVLINK_SIGNING_FLAG_SIGN_OUTGOING : 0;
+    mavlink_status_t *tx = mavlink_get_channel_status(CH_TX);
+    memset(tx, 0, sizeof(*tx));
+    tx->signing = cfg->signing ? &s_tx_signing : NULL;
+    mavlink_status_t *rx = mavlink_get_channel_status(CH_RX);
+    memset(rx, 0, sizeof(*rx));
+    rx->signing = NULL;
+}
+
+int16_t relay_motor_cmd(const relay_config_t *cfg, float control)
+{
+    if (!(control > 0.0f)) return 0; /* also NaN */
+    float c = control * cfg->omega_sq_max / cfg->omega_sq_per_cmd;
+    if (c >= (float)RELAY_MOTOR_MAX) return RELAY_MOTOR_MAX;
+    return (int16_t)lroundf(c);
+}
+
+/* ------------------------------------------------------------------ signing */
+
+int relay_signature_ok(const uint8_t key[32], const uint8_t *frame, size_t len)
+{
+    if (len < MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_SIGNATURE_BLOCK_LEN) return 0;
+    mavlink_sha256_ctx ctx;
+    uint8_t sig[6];
+    mavlink_sha256_init(&ctx);
+    mavlink_sha256_update(&ctx, key, 32);
+    mavlink_sha256_update(&ctx, frame, (uint32_t)(len - 6));
+    mavlink_sha256_final_48(&ctx, sig);
+    uint8_t diff = 0;
+    for (int i = 0; i < 6; i++) diff |= (uint8_t)(sig[i] ^ frame[len - 6 + i]);
+    return diff == 0;
+}
+
+/* 1: authentic and fresh; 0: dropped (counted). */
+static int accept_signed(relay_t *r, const mavlink_message_t *msg)
+{
+    const bool signed_pkt = (msg->incompat_flags & MAVLINK_IFLAG_SIGNED) != 0;
+    if (!r->cfg.signing) return 1;
+    if (!signed_pkt) {
+        r->stats.unsigned_dropped++;
+        return 0;
+    }
+    uint8_t buf[MAVLINK_MAX_PACKET_LEN];
+    uint16_t n = mavlink_msg_to_send_buffer(buf, msg);
+    if (!relay_signature_ok(r->cfg.key, buf, n)) {
+        r->stats.bad_signature++;
+        return 0;
+    }
+    uint64_t ts = 0;
+    for (int i = 5; i >= 0; i--) ts = (ts << 8) | msg->signature[1 + i];
+    const uint8_t link = msg->signature[0];
+    int k;
+    for (k = 0; k < r->n_streams; k++)
+        if (r->rx_sign_key[k][0] == msg->sysid && r->rx_sign_key[k][1] == msg->compid &&
+            r->rx_sign_key[k][2] == link) break;
+    if (k < r->n_streams) {
+        if (ts <= r->rx_sign_ts[k]) {
+            r->stats.replayed++;
+            return 0;
+        }
+    } else {
+        if (r->n_streams >= 4) {
+            r->stats.replayed++;
+            return 0;
+        }
+        k = r->n_streams++;
+        r->rx_sign_key[k][0] = msg->sysid;
+        r->rx_sign_key[k][1] = msg->compid;
+        r->rx_sign_key[k][2] = link;
+    }
+    r->rx_sign_ts[k] = ts;
+    /* we have no clock: our own timestamps follow the newest authentic one */
+    if (ts > r->tx_sign_ts) r->tx_sign_ts = ts;
+    return 1;
+}
+
+/* ------------------------------------------------------------------ receive */
+
+static void send_datagram(relay_t *r, const uint8_t *buf, size_t n);
+
+static uint16_t pack_finish(relay_t *r, mavlink_message_t *msg, uint8_t *out)
+{
+    (void)r;
+    return mavlink_msg_to_send_buffer(out, msg);
+}
+
+static void on_message(relay_t *r, const mavlink_message_t *msg)
+{
+    if (msg->msgid == MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS) {
+        mavlink_hil_actuator_controls_t c;
+        mavlink_msg_hil_actuator_controls_decode(msg, &c);
+        for (int i = 0; i < 4; i++) {
+            if (!isfinite(c.controls[i]) || c.controls[i] < 0.0f || c.controls[i] > 1.0f) {
+                r->stats.cmd_invalid++;
+                return;
+            }
+        }
+        if (r->have_cmd && c.time_usec < r->last_cmd_time_usec) {
+            r->stats.cmd_stale++;
+            return;
+        }
+        memcpy(r->controls, c.controls, sizeof(r->controls));
+        r->cmd_armed = (c.mode & MAV_MODE_FLAG_SAFETY_ARMED) != 0;
+        r->last_cmd_time_usec = c.time_usec;
+        r->last_cmd_tick = r->tick;
+        r->have_cmd = true;
+        r->stats.cmd_accepted++;
+    } else if (msg->msgid == MAVLINK_MSG_ID_TIMESYNC) {
+        mavlink_timesync_t ts;
+        mavlink_msg_timesync_decode(msg, &ts);
+        if (ts.tc1 == 0) { /* a request: answer with our clock (ns), echo theirs */
+            mavlink_message_t out;
+            uint8_t buf[MAVLINK_MAX_PACKET_LEN];
+            s_tx_signing.timestamp = ++r->tx_sign_ts;
+            mavlink_msg_timesync_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, &out,
+                                           (int64_t)r->tick * RELAY_TICK_US * 1000, ts.ts1);
+            r->tx_sign_ts = s_tx_signing.timestamp;
+            send_datagram(r, buf, pack_finish(r, &out, buf));
+            r->stats.timesync_replies++;
+        }
+    }
+}
+
+static void receive_all(relay_t *r)
+{
+    uint8_t dg[RELAY_MAX_DATAGRAM];
+    for (int n_dg = 0; n_dg < 32 && r->cfg.recv; n_dg++) {
+        int n = r->cfg.recv(r->cfg.io_ctx, dg, sizeof(dg));
+        if (n <= 0) break;
+        r->stats.rx_datagrams++;
+        mavlink_status_t st;
+        mavlink_message_t msg;
+        mavlink_status_t *rx = mavlink_get_channel_status(CH_RX);
+        uint16_t drops_before = rx->packet_rx_drop_count;
+        for (int i = 0; i < n; i++) {
+            if (mavlink_parse_char(CH_RX, dg[i], &msg, &st) == MAVLINK_FRAMING_OK) {
+                if (accept_signed(r, &msg)) {
+                    r->stats.rx_packets++;
+                    if (r->cfg.on_authentic) r->cfg.on_authentic(r->cfg.io_ctx);
+                    on_message(r, &msg);
+                }
+            }
+        }
+        r->stats.parse_errors += (uint16_t)(rx->packet_rx_drop_count - drops_before);
+        /* a datagram is self-contained: forget a truncated tail */
+        mavlink_reset_channel_status(CH_RX);
+    }
+}
+
+/* ------------------------------------------------------------------ safety */
+
+static float tilt_rad(const HAL_acquisition_t *a)
+{
+    float ax = a->accel_mps2[0], ay = a->accel_mps2[1], az = a->accel_mps2[2];
+    float n = sqrtf(ax * ax + ay * ay + az * az);
+    if (!(n > 0.5f * G_MPS2 && n < 1.5f * G_MPS2)) return 3.14159265f; /* not at rest */
+    float c = -az / n;
+    if (c > 1.0f) c = 1.0f;
+    if (c < -1.0f) c = -1.0f;
+    return acosf(c);
+}
+
+static void cut(relay_t *r, uint8_t reason)
+{
+    r->mode = RELAY_CUT;
+    r->cut_reason |= reason;
+}
+
+static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
+{
+    const bool fresh = r->have_cmd && (r->tick - r->last_cmd_tick) <= r->cfg.cmd_timeout_ticks;
+    switch (r->mode) {
+    case RELAY_DISARMED:
+        if (fresh && r->cmd_armed) {
+            if (tilt_rad(acq) > r->cfg.max_tilt_arm_rad) {
+                cut(r, RELAY_CUT_NOT_LEVEL);
+            } else {
+                r->mode = RELAY_ARMED;
+                r->armed_since_tick = r->tick;
+            }
+        }
+        break;
+    case RELAY_ARMED:
+        if (!fresh) {
+            cut(r, RELAY_CUT_LINK_TIMEOUT);
+        } else if (!r->cmd_armed) {
+            r->mode = RELAY_DISARMED;
+        } else if (r->tick - r->armed_since_tick > r->cfg.max_flight_ticks) {
+            cut(r, RELAY_CUT_MAX_FLIGHT_TIME);
+        } else if (r->cfg.max_horiz_acc_mps2 > 0.0f &&
+                   hypotf(acq->accel_mps2[0], acq->accel_mps2[1]) > r->cfg.max_horiz_acc_mps2) {
+            cut(r, RELAY_CUT_HORIZ_ACC);
+        }
+        break;
+    case RELAY_CUT: /* latched until a fresh disarmed command */
+        if (fresh && !r->cmd_armed) {
+            r->mode = RELAY_DISARMED;
+            r->cut_reason = 0;
+        }
+        break;
+    }
+    for (int i = 0; i < 4; i++) {
+        out->motors_speed[i] = (r->mode == RELAY_ARMED) ? relay_motor_cmd(&r->cfg, r->controls[i]) : 0;
+        r->motors[i] = out->motors_speed[i];
+    }
+}
+
+/* ------------------------------------------------------------------ send */
+
+static void send_datagram(relay_t *r, const uint8_t *buf, size_t n)
+{
+    if (!r->cfg.send || n == 0) return;
+    if (r->cfg.send(r->cfg.io_ctx, buf, n) < 0) r->stats.tx_errors++;
+    else r->stats.tx_datagrams++;
+}
+
+static size_t put(relay_t *r, mavlink_message_t *msg, uint8_t *dg, size_t used)
+{
+    (void)r;
+    uint16_t n = mavlink_msg_to_send_buffer(dg + used, msg);
+    return used + n;
+}
+
+static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
+{
+    uint8_t dg[RELAY_MAX_DATAGRAM];
+    size_t used = 0;
+    mavlink_message_t m;
+    const uint8_t sys = r->cfg.system_id, comp = r->cfg.component_id;
+    const uint64_t t_us = (uint64_t)r->tick * RELAY_TICK_US;
+    s_tx_signing.timestamp = r->tx_sign_ts + 1;
+
+    /* flow and gyro integrate between flow samples (OPTICAL_FLOW_RAD is integrated) */
+    const float dt = RELAY_TICK_US * 1e-6f;
+    r->flow_int[0] += a->flow_radps[0] * dt;
+    r->flow_int[1] += a->flow_radps[1] * dt;
+    for (int i = 0; i < 3; i++) r->gyro_int[i] += a->gyro_radps[i] * dt;
+    r->flow_ticks++;
+
+    if (r->tick % TICKS_PER_S == 0) {
+        uint32_t custom = (uint32_t)r->mode | ((uint32_t)r->cut_reason << 8);
+        uint8_t base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED |
+                       (r->mode == RELAY_ARMED ? MAV_MODE_FLAG_SAFETY_ARMED : 0);
+        mavlink_msg_heartbeat_pack_chan(sys, comp, CH_TX, &m, MAV_TYPE_QUADROTOR,
+                                        MAV_AUTOPILOT_GENERIC, base, custom,
+                                        r->mode == RELAY_CUT ? MAV_STATE_CRITICAL : MAV_STATE_ACTIVE);
+        used = put(r, &m, dg, used);
+        uint16_t mv = (a->battery_v > 0.0f && a->battery_v < 60.0f)
+                          ? (uint16_t)lroundf(a->battery_v * 1000.0f) : UINT16_MAX;
+        mavlink_msg_sys_status_pack_chan(sys, comp, CH_TX, &m, 0, 0, 0, 0, mv, -1, -1,
+                                         0, (uint16_t)(r->stats.bad_signature + r->stats.unsigned_dropped),
+                                         0, 0, 0, 0, 0, 0, 0);
+        used = put(r, &m, dg, used);
+    }
+    if (r->tick % 10u == 0 || r->mode != r->reported_mode) {
+        /* the motor command as applied (0..500), the relay mode in `port` */
+        mavlink_msg_servo_output_raw_pack_chan(sys, comp, CH_TX, &m, (uint32_t)t_us,
+                                               (uint8_t)(r->mode | (r->cut_reason << 2)),
+                                               (uint16_t)r->motors[0], (uint16_t)r->motors[1],
+                                               (uint16_t)r->motors[2], (uint16_t)r->motors[3],
+                                               0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
+        used = put(r, &m, dg, used);
+        r->reported_mode = r->mode;
+    }
+    if (a->imu_samples > 0) {
+        mavlink_msg_highres_imu_pack_chan(sys, comp, CH_TX, &m, t_us, a->accel_mps2[0],
+                                          a->accel_mps2[1], a->accel_mps2[2], a->gyro_radps[0],
+                                          a->gyro_radps[1], a->gyro_radps[2], 0, 0, 0, 0, 0,
+                                          a->pressure_alt_m, 0, 0x083F, 0);
+        used = put(r, &m, dg, used);
+    }
+    if (a->sonar_new) {
+        float cm = a->sonar_m * 100.0f;
+        uint16_t cur = (cm > 0.0f && cm < 65535.0f) ? (uint16_t)lroundf(cm) : 0;
+        uint8_t quality = (cur >= 20 && cur <= 400) ? 100 : 1;
+        float q[4] = {0, 0, 0, 0};
+        mavlink_msg_distance_sensor_pack_chan(sys, comp, CH_TX, &m, (uint32_t)(t_us / 1000u), 20, 400,
+                                              cur, MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
+                                              MAV_SENSOR_ROTATION_PITCH_270, 50, 0, 0, q, quality);
+        used = put(r, &m, dg, used);
+    }
+    if (a->flow_new) {
+        uint32_t integ_us = r->flow_ticks * RELAY_TICK_US;
+        mavlink_msg_optical_flow_rad_pack_chan(sys, comp, CH_TX, &m, t_us, 0, integ_us,
+                                               r->flow_int[0], r->flow_int[1], r->gyro_int[0],
+                                               r->gyro_int[1], r->gyro_int[2], 0, a->flow_quality,
+                                               0, a->sonar_m);
+        used = put(r, &m, dg, used);
+        r->flow_int[0] = r->flow_int[1] = 0.0f;
+        r->gyro_int[0] = r->gyro_int[1] = r->gyro_int[2] = 0.0f;
+        r->flow_ticks = 0;
+    }
+    r->tx_sign_ts = s_tx_signing.timestamp;
+    send_datagram(r, dg, used);
+}
+
+void relay_step(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *cmd)
+{
+    receive_all(r);
+    decide(r, acq, cmd);
+    send_sensors(r, acq);
+    r->tick++;
+    r->tx_sign_ts += RELAY_TICK_US / 10u; /* signing time runs in 10 us units */
+}
