@@ -78,6 +78,15 @@ _SIG_LEN = 13  # link id (1) + timestamp (6) + signature (6)
 _NAN21 = [math.nan] + [0.0] * 20
 
 
+def _next_marker(data: bytes, start: int) -> int:
+    """Index of the next MAVLink start byte (0xFD or 0xFE) at or after ``start``, or len."""
+    a = data.find(b"\xfd", start)
+    b = data.find(b"\xfe", start)
+    if a < 0:
+        return len(data) if b < 0 else b
+    return a if b < 0 else min(a, b)
+
+
 def signing_timestamp_now() -> int:
     """The current MAVLink signing timestamp (10 µs units since 2015-01-01 UTC)."""
     return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
@@ -240,29 +249,49 @@ class MavCodec:
             True and ``get_link_id()`` the sender's link id.
         """
         st = self.stats
-        st.rx_bytes += len(data)
+        n = len(data)
+        st.rx_bytes += n
         rx = self._rx
         out: list[mavlink.MAVLink_message] = []
-        try:
-            msgs = rx.parse_buffer(data)
-        except Exception:  # noqa: BLE001 - a parser bug on hostile input must not kill us
-            msgs = None
-            st.parse_errors += 1
-        # A datagram is self-contained: whatever is left over is a truncated packet.
-        if rx.buf_len() > 0:
-            st.parse_errors += 1
-        rx.buf = bytearray()
-        rx.buf_index = 0
-        rx.expected_length = mavlink.HEADER_LEN_V1 + 2
-        rx.have_prefix_error = False
-        if not msgs:
-            return out
-        for m in msgs:
-            if isinstance(m, mavlink.MAVLink_bad_data):
-                if "CRC" in str(m.reason):
+        i = 0
+        # Frame it ourselves (a datagram is self-contained), then let pymavlink's generated
+        # decoder check the CRC and unpack each packet.
+        while i < n:
+            b0 = data[i]
+            if b0 == 0xFD:
+                if n - i < 12:
+                    st.parse_errors += 1
+                    break
+                flags = data[i + 2]
+                if flags & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                    st.parse_errors += 1
+                    i = _next_marker(data, i + 1)
+                    continue
+                total = 12 + data[i + 1] + (_SIG_LEN if flags & 1 else 0)
+            elif b0 == 0xFE:
+                if n - i < 8:
+                    st.parse_errors += 1
+                    break
+                total = 8 + data[i + 1]
+            else:
+                st.parse_errors += 1
+                i = _next_marker(data, i + 1)
+                continue
+            if i + total > n:
+                st.parse_errors += 1  # truncated packet
+                break
+            pkt = bytearray(data[i:i + total])
+            i += total
+            try:
+                m = rx.decode(pkt)
+            except mavlink.MAVError as exc:
+                if "CRC" in str(exc):
                     st.crc_errors += 1
                 else:
                     st.parse_errors += 1
+                continue
+            except Exception:  # noqa: BLE001 - hostile input must never kill the caller
+                st.parse_errors += 1
                 continue
             if isinstance(m, mavlink.MAVLink_unknown):
                 st.parse_errors += 1

@@ -227,6 +227,9 @@ class UdpLink:
             Possibly empty (timeout).
         """
         s = self._require()
+        if self.impairment is None:
+            r, _, _ = select.select([s], [], [], max(0.0, timeout_s))
+            return self.recv_all() if r else []
         deadline = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
         while True:
             got = self.recv_all()

@@ -1,0 +1,596 @@
+"""The software plant: N simulated Rolling Spiders, each on its own UDP port, speaking the
+spider-hil MAVLink protocol (``docs/protocol.md``) in lockstep or in real time.
+
+- :class:`PlantConfig` — every option, SI units, frozen and validated;
+- :class:`Vehicle` — physics, sensors and protocol state of one vehicle (no sockets): feed
+  it datagrams with :meth:`Vehicle.handle`, step it with :meth:`Vehicle.step`;
+- :class:`Plant` — the sockets and the loop (:meth:`Plant.serve_forever`), usable
+  in-process (tests) and from ``spider-hil plant``.
+"""
+
+from __future__ import annotations
+
+import array
+import ctypes
+import dataclasses
+import math
+import select
+import threading
+import time
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from spider_hil.airframe import ROLLING_SPIDER, Airframe
+from spider_link import codec as C
+from spider_link.codec import MavCodec, mavlink
+from spider_link.netem import LinkImpairment, parse_fault_spec
+from spider_link.udp import UdpLink
+
+from .physics import make_physics
+from .sensors import SensorModel, SensorParams
+
+__all__ = ["PlantConfig", "Vehicle", "VehicleStats", "Plant"]
+
+
+class PlantConfig(BaseModel):
+    """Everything the plant can be told (SI units).
+
+    Attributes
+    ----------
+    host : str
+        Bind address.
+    port : int
+        UDP port of vehicle 0; vehicle *i* binds ``port + i`` (0: each picks a free port).
+    vehicles : int
+        Number of independent vehicles.
+    lockstep : bool
+        Plant-owned clock, step on command (else real time at ``1/period_s``).
+    profile : {"truth", "sensors"}
+        What the plant sends each step.
+    emit_truth : bool
+        With the sensors profile, also send the truth ODOMETRY from component 25.
+    seed : int
+        Seed of all noise, gusts and fault injection.
+    faults : str
+        Fault spec (``spider_link.netem.parse_fault_spec``, ``rx.``/``tx.`` prefixes).
+    airframe : Airframe
+        Physics parameters (motor lag: ``airframe.motor_tau_s``).
+    wind_ned_n : tuple of 3 float
+        Constant disturbance force (N, NED).
+    gust_sigma_n : float
+        Std of the Gauss–Markov gust force per NED axis (N); 0 = none.
+    gust_tau_s : float
+        Gust correlation time (s).
+    period_s : float
+        Step T (s).
+    substeps : int
+        RK4 sub-steps per step.
+    physics : {"fast", "reference"}
+        Scalar fast path or :func:`spider_hil.model.plant_step` itself.
+    resend_timeout_s : float
+        Lockstep: re-send the newest state after this long without a valid message.
+    watchdog_s : float
+        Real time: cut the motors when the newest command is older than this.
+    heartbeat_period_s, stats_period_s : float
+        Own HEARTBEAT and stats-line periods (s).
+    spin_s : float
+        Real time: busy-wait this long before each deadline (s).
+    max_catchup_steps : int
+        Real time: at most this many missed steps are run back to back; beyond, the clock
+        re-anchors (counted ``skipped``).
+    initial_pose : tuple of 4 float
+        ``(x, y, z, yaw)`` at start (m NED, rad); ``z = 0`` landed.
+    sensors : SensorParams
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    host: str = "127.0.0.1"
+    port: int = Field(14560, ge=0, le=65535)
+    vehicles: int = Field(1, ge=1, le=1000)
+    lockstep: bool = False
+    profile: Literal["truth", "sensors"] = "truth"
+    emit_truth: bool = False
+    seed: int = 0
+    faults: str = ""
+    airframe: Airframe = ROLLING_SPIDER
+    wind_ned_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_sigma_n: float = Field(0.0, ge=0)
+    gust_tau_s: float = Field(1.0, gt=0)
+    period_s: float = Field(0.005, gt=0, le=1.0)
+    substeps: int = Field(1, ge=1, le=100)
+    physics: Literal["fast", "reference"] = "fast"
+    resend_timeout_s: float = Field(0.020, gt=0, le=10.0)
+    watchdog_s: float = Field(0.100, gt=0, le=10.0)
+    heartbeat_period_s: float = Field(1.0, gt=0)
+    stats_period_s: float = Field(1.0, gt=0)
+    spin_s: float = Field(0.0002, ge=0, le=0.005)
+    max_catchup_steps: int = Field(20, ge=1)
+    initial_pose: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    sensors: SensorParams = SensorParams()
+
+    @field_validator("faults")
+    @classmethod
+    def _check_faults(cls, v: str) -> str:
+        parse_fault_spec(v, ("rx", "tx"))
+        return v
+
+    @field_validator("initial_pose")
+    @classmethod
+    def _check_pose(cls, v):
+        if v[2] > 0.0:
+            raise ValueError("initial z must be <= 0 (NED: the floor is z = 0)")
+        return v
+
+    @property
+    def period_us(self) -> int:
+        return int(round(self.period_s * 1e6))
+
+
+@dataclasses.dataclass
+class VehicleStats:
+    """Protocol-level counts of one vehicle (the codec counts link-level drops)."""
+
+    steps: int = 0
+    commands: int = 0
+    rejected: int = 0
+    rejected_nan: int = 0
+    rejected_range: int = 0
+    mode_mismatch: int = 0
+    future: int = 0
+    duplicates: int = 0
+    resends: int = 0
+    watchdog: int = 0
+    resets: int = 0
+    heartbeats_rx: int = 0
+    ignored: int = 0
+    tx_datagrams: int = 0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Vehicle:
+    """One simulated vehicle: physics, sensors and the protocol, without sockets.
+
+    Parameters
+    ----------
+    index : int
+        Vehicle index (system id ``1 + index``).
+    cfg : PlantConfig
+    signing_key : bytes, optional
+        32-byte MAVLink signing key.
+    """
+
+    def __init__(self, index: int, cfg: PlantConfig, signing_key: bytes | None = None):
+        self.index = int(index)
+        self.cfg = cfg
+        self.system_id = 1 + self.index
+        if self.system_id > 255:
+            raise ValueError("at most 255 vehicles (MAVLink system ids)")
+        self.codec = MavCodec(self.system_id, C.PLANT_COMPONENT_ID, signing_key)
+        self.truth_codec = MavCodec(self.system_id, C.TRUTH_COMPONENT_ID, signing_key)
+        self.af = cfg.airframe
+        self.physics = make_physics(cfg.physics, self.af, cfg.substeps)
+        self.u_scale = self.af.omega_sq_max
+        self.dt_s = cfg.period_us * 1e-6
+        self.period_us = cfg.period_us
+        self.sensors = (SensorModel(cfg.sensors, [cfg.seed, self.index, 0], self.af.g_mps2)
+                        if cfg.profile == "sensors" else None)
+        self.stats = VehicleStats()
+        self.remote = None  # address that last sent a valid message
+        self.last_valid_ns = 0
+        self.last_tx_ns = 0
+        self.reset_counter = 0
+        self._gust_a = math.exp(-self.dt_s / cfg.gust_tau_s)
+        self._gust_b = cfg.gust_sigma_n * math.sqrt(1.0 - self._gust_a**2)
+        self.reset(*cfg.initial_pose, count=False)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, x_m: float = 0.0, y_m: float = 0.0, z_m: float = 0.0, yaw_rad: float = 0.0,
+              count: bool = True) -> None:
+        """Back to plant time 0, at rest and level at the pose, motors off, re-seeded."""
+        self.k = 0
+        self.x = [float(x_m), float(y_m), float(z_m), 0.0, 0.0, float(yaw_rad)] + [0.0] * 6
+        self.omega = [0.0] * 4
+        self.u_cmd = [0.0] * 4
+        self.armed = False
+        self.cmd_rx_ns = 0
+        self.watchdog_tripped = False
+        self._gust_rng = np.random.default_rng([self.cfg.seed, self.index, 1])
+        g0 = self._gust_rng.standard_normal(3) * self.cfg.gust_sigma_n
+        self.gust = [float(v) for v in g0]
+        if count:
+            self.stats.resets += 1
+            self.reset_counter += 1
+        if self.sensors is not None:
+            self.sensors.reset(self.x)
+        self._build_state()
+
+    @property
+    def t_usec(self) -> int:
+        """Plant time of the newest state (µs)."""
+        return self.k * self.period_us
+
+    def force_ned_n(self) -> tuple[float, float, float]:
+        w = self.cfg.wind_ned_n
+        g = self.gust
+        return (w[0] + g[0], w[1] + g[1], w[2] + g[2])
+
+    def step(self, u_omega_sq, armed: bool) -> None:
+        """Integrate one period with ``u`` (ω², rad²/s²; zero when disarmed)."""
+        u = u_omega_sq if armed else (0.0, 0.0, 0.0, 0.0)
+        self.x, self.omega = self.physics.step(self.x, u, self.dt_s, self.force_ned_n(),
+                                               self.omega)
+        if self._gust_b:
+            n = self._gust_rng.standard_normal(3)
+            a, b = self._gust_a, self._gust_b
+            self.gust = [a * g + b * float(v) for g, v in zip(self.gust, n, strict=True)]
+        self.k += 1
+        self.stats.steps += 1
+        self._build_state()
+
+    def _build_state(self) -> None:
+        t = self.t_usec
+        if self.sensors is None:
+            self._state_msgs = [(self.codec, C.odometry(t, self.x,
+                                                        reset_counter=self.reset_counter))]
+        else:
+            self._state_msgs = [(self.codec, m) for m in self.sensors.messages(t, self.x,
+                                                                               self.dt_s)]
+            if self.cfg.emit_truth:
+                self._state_msgs.append((self.truth_codec, C.odometry(
+                    t, self.x, C.mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN, self.reset_counter)))
+
+    def state_datagram(self) -> bytes:
+        """The newest state as one datagram (freshly encoded: new signature timestamps)."""
+        return b"".join(c.encode(m) for c, m in self._state_msgs)
+
+    def heartbeat_datagram(self) -> bytes:
+        return self.codec.encode(C.heartbeat(mavlink.MAV_TYPE_QUADROTOR, self.armed))
+
+    # ------------------------------------------------------------------ protocol
+    def _validate(self, m) -> list | None:
+        st = self.stats
+        c = m.controls
+        u = [float(c[0]), float(c[1]), float(c[2]), float(c[3])]
+        if not all(math.isfinite(v) for v in u):
+            st.rejected += 1
+            st.rejected_nan += 1
+            return None
+        if not all(0.0 <= v <= 1.0 for v in u):
+            st.rejected += 1
+            st.rejected_nan += 0
+            st.rejected_range += 1
+            return None
+        if bool(m.flags & C.LOCKSTEP_FLAG) != self.cfg.lockstep:
+            st.rejected += 1
+            st.mode_mismatch += 1
+            return None
+        s = self.u_scale
+        return [u[0] * s, u[1] * s, u[2] * s, u[3] * s]
+
+    def handle(self, data: bytes, addr, now_ns: int) -> list[bytes]:
+        """Process one received datagram; return the datagrams to send back to ``addr``.
+
+        Parameters
+        ----------
+        data : bytes
+        addr : (host, port)
+        now_ns : int
+            ``time.monotonic_ns()``.
+        """
+        msgs = self.codec.decode(data)
+        if not msgs:
+            return []
+        self.remote = addr
+        self.last_valid_ns = now_ns
+        out: list[bytes] = []
+        send_state = False
+        st = self.stats
+        lockstep = self.cfg.lockstep
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                st.commands += 1
+                u = self._validate(m)
+                if u is None:
+                    continue
+                t = self.t_usec
+                tc = int(m.time_usec)
+                armed = bool(m.mode & C.ARMED_FLAG)
+                if lockstep:
+                    if tc == t:
+                        self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
+                        self.step(u, armed)
+                        send_state = True
+                    elif tc < t:
+                        st.duplicates += 1
+                        send_state = True
+                    else:
+                        st.rejected += 1
+                        st.future += 1
+                        send_state = True
+                else:
+                    if tc > t:
+                        st.rejected += 1
+                        st.future += 1
+                        continue
+                    self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
+                    self.watchdog_tripped = False
+            elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                st.heartbeats_rx += 1
+                send_state = True
+            elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
+                out.append(self._command(m))
+                if m.command == C.RESET_COMMAND:
+                    send_state = True
+            else:
+                st.ignored += 1
+        if send_state:
+            out.append(self.state_datagram())
+        return out
+
+    def _command(self, m) -> bytes:
+        if m.target_system not in (0, self.system_id):
+            self.stats.ignored += 1
+            return b""
+        if m.command != C.RESET_COMMAND:
+            res = mavlink.MAV_RESULT_UNSUPPORTED
+        else:
+            p = (m.param1, m.param2, m.param3, m.param4)
+            if not all(math.isfinite(v) for v in p) or p[2] > 0.0:
+                res = mavlink.MAV_RESULT_DENIED
+            else:
+                self.reset(*p)
+                res = mavlink.MAV_RESULT_ACCEPTED
+        hdr = m.get_header()
+        return self.codec.encode(C.command_ack(m.command, res, hdr.srcSystem,
+                                               hdr.srcComponent))
+
+    def realtime_step(self, now_ns: int) -> None:
+        """Real time: one step with the held command, or motors off past the watchdog."""
+        fresh = self.cmd_rx_ns and now_ns - self.cmd_rx_ns <= self.cfg.watchdog_s * 1e9
+        if not fresh:
+            if self.cmd_rx_ns and not self.watchdog_tripped:
+                self.watchdog_tripped = True
+                self.stats.watchdog += 1
+            self.step(self.u_cmd, False)
+        else:
+            self.step(self.u_cmd, self.armed)
+
+    def link_stats(self) -> dict:
+        d = self.stats.as_dict()
+        cs = self.codec.stats
+        d.update(rx_packets=cs.rx_packets, crc_errors=cs.crc_errors,
+                 parse_errors=cs.parse_errors, bad_signature=cs.bad_signature,
+                 unsigned_dropped=cs.unsigned_dropped, replayed=cs.replayed,
+                 dropped=cs.crc_errors + cs.parse_errors, t_s=self.t_usec * 1e-6)
+        return d
+
+
+def _set_timer_slack_ns(ns: int) -> None:
+    """Linux: make sleeps wake within ``ns`` of their deadline (prctl PR_SET_TIMERSLACK)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, ctypes.c_ulong(int(ns)), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+class Plant:
+    """N vehicles on N UDP ports, one thread.
+
+    Parameters
+    ----------
+    cfg : PlantConfig
+    signing_key : bytes, optional
+        32-byte key: sign everything sent, require signatures on everything received.
+    log : callable, optional
+        ``log(line)`` for the once-a-second stats line.
+    record_timing : bool
+        Real time: keep every step's lateness (ns after its deadline) in
+        :attr:`lateness_ns` (for the benchmark).
+    """
+
+    def __init__(self, cfg: PlantConfig, signing_key: bytes | None = None,
+                 log: Callable[[str], None] | None = None, record_timing: bool = False):
+        self.cfg = cfg
+        self.vehicles = [Vehicle(i, cfg, signing_key) for i in range(cfg.vehicles)]
+        faults = parse_fault_spec(cfg.faults, ("rx", "tx"))
+        self.links = []
+        for i in range(cfg.vehicles):
+            port = cfg.port + i if cfg.port else 0
+            imp = None
+            if faults["rx"].active or faults["tx"].active:
+                imp = LinkImpairment(tx=faults["tx"], rx=faults["rx"],
+                                     seed=cfg.seed * 1000 + i)
+            self.links.append(UdpLink((cfg.host, port), impairment=imp))
+        self.log = log
+        self.record_timing = record_timing
+        self.lateness_ns = array.array("q")
+        self.step_times_ns = array.array("q")
+        self.late_steps = 0
+        self.skipped = 0
+        self._opened = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> Plant:
+        """Bind every vehicle's port (raises OSError naming the address)."""
+        try:
+            for link in self.links:
+                link.open()
+        except OSError:
+            self.close()
+            raise
+        self._opened = True
+        return self
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+        self._opened = False
+
+    def __enter__(self) -> Plant:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def addresses(self) -> list[tuple[str, int]]:
+        """Bound ``(host, port)`` of each vehicle."""
+        return [link.local_addr for link in self.links]
+
+    # ------------------------------------------------------------------ stats
+    def stats(self) -> dict:
+        """Summed and per-vehicle stats."""
+        per = [v.link_stats() for v in self.vehicles]
+        tot = {k: sum(d[k] for d in per) for k in per[0] if k != "t_s"}
+        tot["late_steps"] = self.late_steps
+        tot["skipped"] = self.skipped
+        return {"total": tot, "vehicles": per}
+
+    def stats_line(self) -> str:
+        s = self.stats()["total"]
+        t = self.vehicles[0].t_usec * 1e-6
+        return (f"plant v={len(self.vehicles)} t={t:.3f}s steps={s['steps']} "
+                f"rx={s['rx_packets']} rejected={s['rejected']} dup={s['duplicates']} "
+                f"resend={s['resends']} dropped={s['dropped']} badsig={s['bad_signature']} "
+                f"unsigned={s['unsigned_dropped']} replayed={s['replayed']} "
+                f"wd={s['watchdog']} late={s['late_steps']} skipped={s['skipped']}")
+
+    # ------------------------------------------------------------------ loop
+    def _send(self, i: int, data: bytes, addr=None) -> None:
+        if not data:
+            return
+        v = self.vehicles[i]
+        dest = addr if addr is not None else v.remote
+        if dest is None:
+            return
+        self.links[i].send(data, dest)
+        v.stats.tx_datagrams += 1
+        v.last_tx_ns = time.monotonic_ns()
+
+    def _receive(self, i: int, now_ns: int) -> None:
+        v = self.vehicles[i]
+        for data, addr in self.links[i].recv_all():
+            for out in v.handle(data, addr, now_ns):
+                self._send(i, out, addr)
+
+    def serve_forever(self, stop: threading.Event | None = None) -> None:
+        """Run until ``stop`` is set (checked at least every 20 ms)."""
+        if not self._opened:
+            self.open()
+        stop = stop or threading.Event()
+        if self.cfg.lockstep:
+            self._serve_lockstep(stop)
+        else:
+            self._serve_realtime(stop)
+
+    def _housekeeping(self, now_ns: int, hb_next: list, stats_next: list) -> None:
+        if now_ns >= hb_next[0]:
+            hb_next[0] = now_ns + int(self.cfg.heartbeat_period_s * 1e9)
+            for i, v in enumerate(self.vehicles):
+                if v.remote is not None:
+                    self._send(i, v.heartbeat_datagram())
+        if now_ns >= stats_next[0]:
+            stats_next[0] += int(self.cfg.stats_period_s * 1e9)
+            if stats_next[0] < now_ns:
+                stats_next[0] = now_ns + int(self.cfg.stats_period_s * 1e9)
+            if self.log is not None:
+                self.log(self.stats_line())
+
+    def _pending_due_ns(self) -> int | None:
+        due = None
+        for link in self.links:
+            if link.impairment is not None:
+                d = link.impairment.next_due_ns()
+                if d is not None and (due is None or d < due):
+                    due = d
+        return due
+
+    def _serve_lockstep(self, stop: threading.Event) -> None:
+        cfg = self.cfg
+        resend_ns = int(cfg.resend_timeout_s * 1e9)
+        idle_ns = 5_000_000_000  # after 5 s of silence, re-send only once a second
+        fds = {link.fileno(): i for i, link in enumerate(self.links)}
+        fdl = list(fds)
+        impaired = [i for i, link in enumerate(self.links) if link.impairment is not None]
+        now = time.monotonic_ns()
+        hb_next = [now + int(cfg.heartbeat_period_s * 1e9)]
+        stats_next = [now + int(cfg.stats_period_s * 1e9)]
+        vehicles = self.vehicles
+        while not stop.is_set():
+            timeout = cfg.resend_timeout_s
+            due = self._pending_due_ns() if impaired else None
+            if due is not None:
+                timeout = max(0.0, min(timeout, (due - time.monotonic_ns()) * 1e-9))
+            r, _, _ = select.select(fdl, [], [], timeout)
+            now = time.monotonic_ns()
+            ready = {fds[f] for f in r}
+            ready.update(impaired)
+            for i in ready:
+                self._receive(i, now)
+            for i, v in enumerate(vehicles):
+                if v.remote is None:
+                    continue
+                quiet = now - v.last_valid_ns
+                if quiet >= resend_ns and now - v.last_tx_ns >= (
+                        resend_ns if quiet < idle_ns else 1_000_000_000):
+                    v.stats.resends += 1
+                    self._send(i, v.state_datagram())
+            self._housekeeping(now, hb_next, stats_next)
+
+    def _serve_realtime(self, stop: threading.Event) -> None:
+        cfg = self.cfg
+        _set_timer_slack_ns(1000)
+        period_ns = cfg.period_us * 1000
+        spin_ns = int(cfg.spin_s * 1e9)
+        fds = {link.fileno(): i for i, link in enumerate(self.links)}
+        fdl = list(fds)
+        impaired = [i for i, link in enumerate(self.links) if link.impairment is not None]
+        vehicles = self.vehicles
+        now = time.monotonic_ns()
+        hb_next = [now + int(cfg.heartbeat_period_s * 1e9)]
+        stats_next = [now + int(cfg.stats_period_s * 1e9)]
+        deadline = now + period_ns
+        rec = self.record_timing
+        while not stop.is_set():
+            now = time.monotonic_ns()
+            if now >= deadline:
+                late = now - deadline
+                if rec:
+                    self.lateness_ns.append(late)
+                    self.step_times_ns.append(now)
+                missed = late // period_ns
+                if missed >= 1:
+                    self.late_steps += 1
+                if missed > cfg.max_catchup_steps:
+                    self.skipped += int(missed)
+                    deadline = now  # re-anchor: plant time now lags the wall clock
+                    missed = 0
+                for _ in range(int(missed) + 1):
+                    for i, v in enumerate(vehicles):
+                        v.realtime_step(now)
+                        if v.remote is not None:
+                            self._send(i, v.state_datagram())
+                    deadline += period_ns
+                continue
+            wait_ns = deadline - now - spin_ns
+            if wait_ns > 0:
+                if impaired:
+                    due = self._pending_due_ns()
+                    if due is not None:
+                        wait_ns = max(0, min(wait_ns, due - now))
+                r, _, _ = select.select(fdl, [], [], wait_ns * 1e-9)
+                now = time.monotonic_ns()
+                ready = {fds[f] for f in r}
+                ready.update(impaired)
+                for i in ready:
+                    self._receive(i, now)
+                self._housekeeping(now, hb_next, stats_next)
+            # else: spin until the deadline

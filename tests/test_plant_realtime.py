@@ -1,0 +1,114 @@
+"""The plant in real time (subprocess): it streams at its own clock, holds the command,
+and its watchdog cuts the motors when commands stop; the sensors profile over the wire."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_backend.driver import LockstepDriver
+from sim_backend.testing import PlantProcess
+from spider_hil.airframe import ROLLING_SPIDER as AF
+from spider_link import codec as C
+from spider_link.codec import MavCodec
+from spider_link.udp import UdpLink
+
+pytestmark = pytest.mark.timeout(120)
+HOVER = AF.hover_omega_sq / AF.omega_sq_max
+
+
+class _Peer:
+    def __init__(self, addr):
+        self.link = UdpLink(remote=addr).open()
+        self.codec = MavCodec(C.SERVICE_SYSTEM_ID, C.SERVICE_COMPONENT_ID)
+        self.t_usec = -1
+        self.x = None
+        self.acks = []
+
+    def poll(self, timeout_s=0.05) -> bool:
+        new = False
+        for data, _ in self.link.recv(timeout_s):
+            for m in self.codec.decode(data):
+                if m.get_type() == "ODOMETRY" and m.time_usec > self.t_usec:
+                    self.t_usec, self.x, new = m.time_usec, C.odometry_to_x(m), True
+                elif m.get_type() == "COMMAND_ACK":
+                    self.acks.append(m)
+        return new
+
+    def send(self, msg):
+        self.link.send(self.codec.encode(msg))
+
+
+def test_realtime_streams_holds_command_and_watchdog_cuts_motors():
+    with PlantProcess(["--watchdog-ms", "100"]) as p:
+        peer = _Peer(p.addresses[0])
+        peer.send(C.heartbeat(mavlink.MAV_TYPE_GCS))
+        deadline = time.monotonic() + 10
+        while not peer.poll() and time.monotonic() < deadline:
+            pass
+        assert peer.x is not None
+        # reset to 1 m up; wait for the ack, then for states from the new run
+        peer.send(C.reset_command(0.0, 0.0, -1.0, 0.0))
+        deadline = time.monotonic() + 10
+        while not peer.acks and time.monotonic() < deadline:
+            peer.poll()
+        assert peer.acks and peer.acks[0].result == mavlink.MAV_RESULT_ACCEPTED
+        peer.t_usec = -1
+        # fly 0.5 s of plant time on hover commands sent against each new state
+        deadline = time.monotonic() + 20
+        t_start = None
+        while time.monotonic() < deadline:
+            if peer.poll(0.02):
+                t_start = peer.t_usec if t_start is None else t_start
+                peer.send(C.hil_actuator_controls(peer.t_usec, [HOVER] * 4, True, False))
+                if peer.t_usec - t_start >= 500_000:
+                    break
+        assert peer.t_usec - t_start >= 500_000
+        # hovering: hardly moved (a few late commands at start cost little)
+        assert abs(peer.x[2] + 1.0) < 0.05 and abs(peer.x[8]) < 0.3
+        # stop commanding: the plant keeps streaming and, 100 ms later, cuts the motors
+        t_stop = peer.t_usec
+        deadline = time.monotonic() + 20
+        while peer.t_usec - t_stop < 400_000 and time.monotonic() < deadline:
+            peer.poll()
+        assert peer.t_usec - t_stop >= 400_000  # it streams on its own clock
+        assert peer.x[8] > 1.0  # free fall for ≥ 0.2 s after the cut: ≥ 2 m/s down
+        stats = p.stop()
+    assert stats["returncode"] == 0
+    assert stats["wd"] >= 1
+
+
+def test_sensors_profile_with_truth_over_the_wire():
+    with PlantProcess(["--lockstep", "--profile", "sensors", "--emit-truth",
+                       "--seed", "3"]) as p:
+        with LockstepDriver(p.addresses[0]) as d:
+            d.handshake()
+            d.reset(0.0, 0.0, -1.0, 0.0)
+            n_flow = 0
+            zacc = []
+            for _ in range(200):
+                d.step([HOVER] * 4)
+                types = [m.get_type() for m in d.msgs]
+                assert types[:2] == ["HIGHRES_IMU", "DISTANCE_SENSOR"]
+                assert types[-1] == "ODOMETRY"
+                truth = d.msgs[-1]
+                assert truth.get_srcComponent() == C.TRUTH_COMPONENT_ID
+                assert d.msgs[0].get_srcComponent() == C.PLANT_COMPONENT_ID
+                assert d.msgs[0].time_usec == d.t_usec == truth.time_usec
+                n_flow += "OPTICAL_FLOW_RAD" in types
+                zacc.append(d.msgs[0].zacc)
+            assert abs(n_flow - 60) <= 1  # 1 s at 60 Hz
+            # hovering: specific force ≈ (0, 0, -g); noise var 0.5 → 5 sigma of 200 samples
+            assert abs(np.mean(zacc) + AF.g_mps2) < 5 * np.sqrt(0.5 / 200)
+            assert d.msgs[1].signal_quality == 100
+            assert abs(d.msgs[1].current_distance - 100) < 40
+            np.testing.assert_allclose(d.x[2], -1.0, atol=1e-4)
+            first = [m.xacc for m in d.msgs if m.get_type() == "HIGHRES_IMU"]
+            # a reset re-seeds: the rerun is identical
+            d.reset(0.0, 0.0, -1.0, 0.0)
+            for _ in range(200):
+                d.step([HOVER] * 4)
+            assert [m.xacc for m in d.msgs if m.get_type() == "HIGHRES_IMU"] == first
