@@ -1,0 +1,177 @@
+"""docker/: what can be checked without a Docker engine.
+
+The compose file parses and names the services, ports and volumes the docs promise; the
+shipped service configs validate; and the image's build and run steps — the same commands —
+work in a fresh venv: ``pip install .`` of the repository, then the container's own commands
+(plant, ``serve --config docker/config/bridge.toml``, the health check) on loopback.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import sysconfig
+import time
+
+import pytest
+import yaml
+
+from bridge.config import load_config
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+
+
+def _compose() -> dict:
+    return yaml.safe_load((DOCKER / "compose.yaml").read_text())
+
+
+def _dockerfile() -> str:
+    return (DOCKER / "Dockerfile").read_text()
+
+
+def test_compose_names_services_ports_and_volumes():
+    c = _compose()
+    services = c["services"]
+    assert {"plant", "bridge", "bridge-lab"} <= set(services)
+    plant, bridge, lab = services["plant"], services["bridge"], services["bridge-lab"]
+    # The documented host endpoint: tcp 7447 published by the bridge.
+    assert "7447:7447" in bridge["ports"]
+    # Config and logs are mounted volumes.
+    targets = {v.split(":")[1] for v in bridge["volumes"]}
+    assert {"/etc/spider-hil", "/var/log/spider-hil"} <= targets
+    # The plant runs in real time (no --lockstep) and binds the port the bridge talks to.
+    assert plant["command"][0] == "plant" and "--lockstep" not in plant["command"]
+    bind = plant["command"][plant["command"].index("--bind") + 1]
+    cfg = load_config(DOCKER / "config" / "bridge.toml", env={})
+    assert cfg.backend == f"sim+udp://plant:{bind.rsplit(':', 1)[1]}"
+    assert bridge["depends_on"] == ["plant"] or "plant" in bridge["depends_on"]
+    # The lab override: real-drone backend with host networking, behind a profile.
+    assert lab["profiles"] == ["lab"] and lab["network_mode"] == "host"
+    lab_cfg_path = lab["command"][lab["command"].index("--config") + 1]
+    lab_cfg = load_config(DOCKER / "config" / pathlib.Path(lab_cfg_path).name, env={})
+    assert lab_cfg.backend.startswith("spider+udp://192.168.1.1:")
+    # Both service containers run a config that exists in docker/config.
+    for svc in (bridge, lab):
+        path = svc["command"][svc["command"].index("--config") + 1]
+        assert (DOCKER / "config" / pathlib.Path(path).name).is_file()
+
+
+def test_dockerfile_is_slim_nonroot_with_tables_and_healthcheck():
+    d = _dockerfile()
+    assert re.search(r"^FROM python:3\.1[1-9]-slim", d, re.M)
+    assert re.search(r"^USER (?!root)\S+", d, re.M)
+    assert re.search(r"^COPY gains ", d, re.M)
+    assert "HEALTHCHECK" in d and '"status"' in d
+    assert re.search(r"^RUN pip install \.", d, re.M)
+    # The gain table the shipped config names is copied into the image.
+    cfg = load_config(DOCKER / "config" / "bridge.toml", env={})
+    assert str(cfg.gains).startswith("/opt/spider-hil/gains/")
+    assert (ROOT / "gains" / cfg.gains.name).is_file()
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _healthcheck_argv() -> list[str]:
+    m = re.search(r'CMD \[(.*)\]\s*$', _dockerfile().split("HEALTHCHECK", 1)[1].split("\n\n")[0],
+                  re.M | re.S)
+    assert m, "HEALTHCHECK has no exec-form CMD"
+    return [a.strip().strip('"') for a in m.group(1).split(",")]
+
+
+@pytest.fixture(scope="module")
+def fresh_venv(tmp_path_factory) -> pathlib.Path:
+    """A new venv with the repository installed as the Dockerfile does (``pip install .``).
+
+    The image's third-party dependencies come from PyPI there; here they are taken from the
+    test run's environment (a ``.pth`` file) so the test needs no network, and the package
+    itself is installed — not linked — from a clean copy of the tracked sources.
+    """
+    tmp = tmp_path_factory.mktemp("image")
+    src = tmp / "src"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for rel in files:
+        p = ROOT / rel
+        if p.is_file():
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, src / rel)
+    venv = tmp / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    site = next((venv / "lib").glob("python3*/site-packages"))
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    # The Dockerfile's install step, without dependency resolution (no network here).
+    subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-deps",
+                    "--no-build-isolation", "."], cwd=src, check=True)
+    return venv
+
+
+def test_image_install_and_run_steps_work_in_a_fresh_venv(fresh_venv, tmp_path):
+    exe = fresh_venv / "bin" / "spider-hil"
+    assert exe.is_file()
+    src = fresh_venv.parent / "src"
+    c = _compose()
+    udp, tcp = _free_udp_port(), _free_tcp_port()
+    plant_argv = [a if not a.startswith("0.0.0.0:") else f"127.0.0.1:{udp}"
+                  for a in c["services"]["plant"]["command"]]
+    serve_argv = c["services"]["bridge"]["command"]
+    cfg_file = DOCKER / "config" / pathlib.Path(serve_argv[serve_argv.index("--config") + 1]).name
+    serve_argv = [a if a != serve_argv[serve_argv.index("--config") + 1] else str(cfg_file)
+                  for a in serve_argv]
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    # What differs between the container and loopback: host names, paths inside the image.
+    env.update({
+        "SPIDER_HIL_BACKEND": f"sim+udp://127.0.0.1:{udp}",
+        "SPIDER_HIL_ZENOH__LISTEN": f'["tcp/127.0.0.1:{tcp}"]',
+        "SPIDER_HIL_GAINS": str(src / "gains" / "sched-1deg-vel.npz"),
+        "SPIDER_HIL_RECORDER__DIRECTORY": str(tmp_path / "flights"),
+    })
+    procs = []
+    try:
+        procs.append(subprocess.Popen([str(exe), *plant_argv], cwd=tmp_path, env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        procs.append(subprocess.Popen([str(exe), *serve_argv], cwd=tmp_path, env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        health = _healthcheck_argv()
+        health = [a if not a.startswith("tcp/127.0.0.1:") else f"tcp/127.0.0.1:{tcp}"
+                  for a in health]
+        assert health[0] == "spider-hil"
+        deadline = time.monotonic() + 60.0
+        last = None
+        while time.monotonic() < deadline:
+            for p in procs:
+                assert p.poll() is None, p.stderr.read().decode(errors="replace")
+            last = subprocess.run([str(exe), *health[1:]], cwd=tmp_path, env=env,
+                                  capture_output=True, text=True, timeout=30)
+            if last.returncode == 0:
+                break
+            time.sleep(0.5)  # retry interval of a health check, not a wait for a result
+        assert last is not None and last.returncode == 0, (shlex.join(health), last.stdout,
+                                                            last.stderr)
+        assert "DISARMED" in last.stdout
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
