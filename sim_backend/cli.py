@@ -196,10 +196,12 @@ def cmd_netem(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     stop = threading.Event()
     _stop_on_signals(stop)
-    _err(f"netem {listen[0]}:{listen[1]} -> {target[0]}:{target[1]} up={d['up'].model_dump()} "
-         f"down={d['down'].model_dump()} seed={args.seed}")
+    def ready(addr):
+        _err(f"netem listening {addr[0]}:{addr[1]} -> {target[0]}:{target[1]} "
+             f"up={d['up'].model_dump()} down={d['down'].model_dump()} seed={args.seed}")
+
     try:
-        res = run_proxy(listen, target, d["up"], d["down"], args.seed, stop,
+        res = run_proxy(listen, target, d["up"], d["down"], args.seed, stop, ready=ready,
                         log=None if args.quiet else _err)
     except OSError as exc:
         raise UserError(str(exc)) from None

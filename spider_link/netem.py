@@ -298,8 +298,7 @@ def parse_fault_spec(spec: str | None, directions: tuple[str, str] = ("rx", "tx"
 
 def run_proxy(listen: tuple[str, int], target: tuple[str, int], up: NetemParams,
               down: NetemParams, seed: int = 0, stop: threading.Event | None = None,
-              ready: threading.Event | None = None, stats_period_s: float = 1.0,
-              log=None) -> dict:
+              ready=None, stats_period_s: float = 1.0, log=None) -> dict:
     """Forward UDP between one client and ``target``, impairing each direction.
 
     The client is whoever last sent a datagram to ``listen``; its datagrams go to
@@ -316,9 +315,9 @@ def run_proxy(listen: tuple[str, int], target: tuple[str, int], up: NetemParams,
     seed : int
     stop : threading.Event, optional
         Set to stop; runs forever otherwise.
-    ready : threading.Event, optional
-        Set once both sockets are bound (``proxy_addr`` then in the returned dict's
-        ``listen`` only after return; use ``listen`` with a fixed port to know it early).
+    ready : callable, optional
+        Called as ``ready((host, port))`` with the bound listen address once both sockets
+        are bound (``listen`` may use port 0).
     stats_period_s : float
         Interval of ``log`` calls (s).
     log : callable, optional
@@ -341,7 +340,7 @@ def run_proxy(listen: tuple[str, int], target: tuple[str, int], up: NetemParams,
                          else "127.0.0.1", 0), remote=target, impairment=up_imp)
     with front, back:
         if ready is not None:
-            ready.set()
+            ready(front.local_addr)
         client = None
         next_log = time.monotonic() + stats_period_s
         socks = [front.fileno(), back.fileno()]
