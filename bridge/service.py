@@ -238,8 +238,9 @@ class FlightService:
                 assert isinstance(model, Goto)
             elif verb == "gains":
                 if not self._supervisor.may_swap_gains():
-                    raise CommandError("gain tables can only be swapped while DISARMED "
-                                       f"(mode is {self._supervisor.mode.value})")
+                    return self._reject(self._supervisor._refuse(
+                        "gains", "gain tables can only be swapped while DISARMED "
+                        f"(mode is {self._supervisor.mode.value})"))
                 arg = self._load_gains(model.path)
         except CommandError as exc:
             return self._reject(exc)

@@ -1,0 +1,215 @@
+"""FlightService in-process against the real software plant (subprocess, real UDP).
+
+Lockstep runs are deterministic and faster than real time; one short real-time run checks
+behaviour only (no timing claims: those live in bench/bench_loop.py).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from bridge.backends import BackendError, create_backend
+from bridge.config import load_config
+from bridge.recorder import read_flight
+from bridge.service import FlightService
+from sim_backend.testing import PlantProcess
+from spider_hil.gaintable import GainTableError
+from spider_hil.metrics import tracking_metrics
+
+
+def wait_for(pred, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def mode_is(svc, mode):
+    return lambda: svc.status()["mode"] == mode
+
+
+def make_service(addr, lockstep=True, recorder=None, **safety) -> FlightService:
+    q = "?lockstep=1" if lockstep else ""
+    over = {"backend": f"sim+udp://{addr[0]}:{addr[1]}{q}", "vehicle": "t1",
+            "recorder.directory": str(recorder) if recorder else None}
+    over.update({f"safety.{k}": v for k, v in safety.items()})
+    return FlightService(load_config(None, over, env={}))
+
+
+@pytest.fixture
+def lockstep_plant():
+    with PlantProcess(["--lockstep", "--quiet"]) as p:
+        yield p
+
+
+class _Rows:
+    """Flight-file rows as a tracking_metrics result."""
+
+    def __init__(self, rows):
+        self.t = rows["t_s"].astype(float)
+        self.x = rows["x_est"].astype(float)
+        self.u = rows["u"].astype(float)
+        self.ref = rows["ref"].astype(float)
+
+
+def test_lockstep_figure8_flight_with_bad_commands_rejected(lockstep_plant, tmp_path):
+    svc = make_service(lockstep_plant.addresses[0], recorder=tmp_path)
+    with svc:
+        svc.start(timeout_s=20)
+        st = svc.status()
+        assert st["mode"] == "DISARMED" and st["gains"]["sha256"] and st["link"]["fresh"]
+        assert svc.submit("arm")["ok"]
+        assert svc.submit("takeoff", b'{"altitude_m": 2}')["ok"]
+        wait_for(mode_is(svc, "HOLD"), 60, "HOLD after takeoff")
+        assert svc.status()["position_ned_m"][2] == pytest.approx(-2.0, abs=0.05)
+        res = svc.submit("trajectory", {"kind": "figure8", "ax_m": 2, "ay_m": 2,
+                                        "period_s": 10, "z_m": -2})
+        assert res["ok"] and res["mode"] == "TRACKING", res
+        # bad commands mid-flight: each refused with a reason, the flight goes on
+        bad = [
+            ("goto", b"{bad json", None),
+            ("goto", b'{"x_m": "1", "y_m": 0, "z_m": -1}', "x_m"),
+            ("takeoff", b'{"altitude_m": NaN}', "altitude_m"),
+            ("goto", {"x_m": 0.0, "y_m": 0.0, "z_m": -9.0}, "z_m"),  # outside the geofence
+            ("trajectory", {"kind": "figure8", "ax_m": 8}, "ax_m"),  # leaves the geofence
+            ("arm", None, None),  # wrong state
+            ("disarm", None, None),  # in flight
+            ("takeoff", None, None),  # wrong state
+            ("gains", {"path": "gains/exact.npz"}, None),  # only while DISARMED
+            ("frobnicate", None, "verb"),
+            ("goto", b"x" * 10000, None),  # oversized
+        ]
+        for verb, payload, field in bad:
+            r = svc.submit(verb, payload)
+            assert r["ok"] is False and r["error"], (verb, r)
+            if field is not None:
+                assert r["field"] == field, (verb, r)
+            assert svc.status()["mode"] == "TRACKING", (verb, r)
+        assert svc.put_setpoint(b'{"x_m": 1}')["ok"] is False
+        wait_for(mode_is(svc, "HOLD"), 120, "HOLD after the figure-8")
+        assert any(e["reason"].startswith("trajectory complete") for e in svc.events)
+        assert svc.submit("land")["ok"]
+        wait_for(mode_is(svc, "DISARMED"), 60, "DISARMED after landing")
+        assert svc.status()["position_ned_m"][2] == pytest.approx(0.0, abs=0.02)
+        stats = svc.loop_stats()
+        assert stats["ticks"] > 60.0 / 0.005 and stats["lockstep"] is True
+        assert stats["stale_observations"] <= 5
+        flight_path = svc.status()["recorder"]["file"]
+        rejected = [e for e in svc.events if e.get("rejected")]
+        assert {e["rejected"] for e in rejected} >= {"arm", "disarm", "takeoff", "gains"}
+    fl = read_flight(flight_path)
+    modes = np.array(fl.modes)
+    assert modes[0] == "ARMED" and modes[-1] == "DISARMED"
+    tracking = fl.rows[modes == "TRACKING"]
+    # one figure-8 loop (2π·10 s) plus the yaw-joining segment, every tick recorded
+    assert len(tracking) * 0.005 == pytest.approx(2 * math.pi * 10, abs=3.0)
+    assert np.all(np.diff(fl.rows["t_s"]) > 0)
+    m = tracking_metrics(_Rows(tracking), skip_s=5.0)
+    # tolerance: the feedforward form tracks the thesis figure-8 to ~1-2 cm on the same
+    # plant offline; 5 cm RMS / 15 cm max leaves room for float32 on the wire
+    assert m["rms_xy_m"] < 0.05, m
+    assert m["max_xy_m"] < 0.15, m
+    assert m["rms_z_m"] < 0.05, m
+
+
+def test_kill_mid_air_cuts_motors_at_once(lockstep_plant):
+    svc = make_service(lockstep_plant.addresses[0])
+    with svc:
+        svc.start(timeout_s=20)
+        svc.submit("arm")
+        svc.submit("takeoff", {"altitude_m": 1.0})
+        wait_for(lambda: svc.status()["position_ned_m"][2] < -0.5, 60, "climb")
+        res = svc.submit("kill")
+        assert res["ok"] and res["mode"] == "KILLED"
+        st = svc.status()
+        assert st["mode"] == "KILLED" and st["armed"] is False
+        wait_for(lambda: any(t["mode"] == "KILLED" for t in list(svc.telemetry)), 10,
+                 "KILLED telemetry")
+        killed = [t for t in list(svc.telemetry) if t["mode"] == "KILLED"]
+        assert all(u == 0.0 for t in killed for u in t["u"])
+        # it falls to the floor (plant ground contact)
+        wait_for(lambda: svc.status()["position_ned_m"][2] > -0.01, 20, "fall to the ground")
+        ev = [e for e in svc.events if e["to"] == "KILLED"]
+        assert ev and ev[0]["reason"] == "kill command"
+        assert svc.submit("disarm")["ok"] and svc.status()["mode"] == "DISARMED"
+
+
+def test_plant_killed_mid_flight_failsafe_within_link_timeout():
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = make_service(plant.addresses[0], link_timeout_s=0.3, failsafe_disarm_s=1.0)
+        with svc:
+            svc.start(timeout_s=20)
+            svc.submit("arm")
+            svc.submit("takeoff", {"altitude_m": 1.0})
+            wait_for(mode_is(svc, "HOLD"), 60, "HOLD")
+            plant.proc.send_signal(signal.SIGKILL)
+            plant.proc.wait(10)
+            t_kill = time.monotonic()
+            wait_for(mode_is(svc, "FAILSAFE"), 10, "FAILSAFE")
+            # loaded-machine margin: the rule fires at link_timeout_s (0.3 s) after the last
+            # observation; allow 2 s for scheduling
+            assert time.monotonic() - t_kill < 2.0
+            ev = [e for e in svc.events if e["to"] == "FAILSAFE"][0]
+            assert "no observation" in ev["reason"] and ev["from"] == "HOLD"
+            assert svc.status()["link"]["fresh"] is False
+            wait_for(mode_is(svc, "DISARMED"), 10, "DISARMED after failsafe_disarm_s")
+            assert "link still lost" in svc.events[-1]["reason"]
+            assert svc.loop_stats()["stale_observations"] > 0
+            # the service is still answering
+            assert svc.submit("arm")["ok"] is False
+
+
+def test_realtime_takeoff_hold_land():
+    with PlantProcess(["--quiet"]) as plant:
+        svc = make_service(plant.addresses[0], lockstep=False)
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.status()["loop"]["lockstep"] is False
+            assert svc.submit("arm")["ok"]
+            assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
+            wait_for(mode_is(svc, "HOLD"), 30, "HOLD")
+            wait_for(lambda: abs(svc.status()["position_ned_m"][2] + 0.8) < 0.1, 10,
+                     "hover at 0.8 m")
+            assert svc.submit("land")["ok"]
+            wait_for(mode_is(svc, "DISARMED"), 30, "DISARMED")
+            st = svc.loop_stats()
+            assert st["ticks"] > 400  # ran on the wall clock for seconds
+            assert st["period_error_ms"]["p50"] < 5.0
+
+
+def test_start_errors_are_clear(tmp_path):
+    with pytest.raises(BackendError, match="unknown backend scheme"):
+        FlightService(load_config(None, {"backend": "tcp+x://127.0.0.1:1"}, env={}))
+    with pytest.raises(BackendError, match="unknown parameter"):
+        create_backend("sim+udp://127.0.0.1:14560?lockstep=1&speed=9")
+    with pytest.raises(BackendError, match="lockstep"):
+        create_backend("sim+udp://127.0.0.1:14560?lockstep=maybe")
+    # nobody at that port: a clear message within the timeout
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    svc = make_service(("127.0.0.1", port))
+    t0 = time.monotonic()
+    with pytest.raises(BackendError, match=f"no plant answering at 127.0.0.1:{port} within"):
+        svc.start(timeout_s=0.5)
+    assert time.monotonic() - t0 < 10
+    svc.stop()
+    svc.stop()  # idempotent
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a table")
+    svc = FlightService(load_config(None, {"backend": f"sim+udp://127.0.0.1:{port}",
+                                           "gains": str(bad)}, env={}))
+    with pytest.raises(GainTableError):
+        svc.start(timeout_s=0.5)
+    svc.stop()
+    assert svc.submit("arm")["ok"] is False
