@@ -78,6 +78,9 @@ class FlightRecorder:
         self._blocks: queue.SimpleQueue = queue.SimpleQueue()  # free blocks
         for _ in range(8):
             self._blocks.put(np.zeros(self.block_rows, dtype=RECORD_DTYPE))
+        self._allocated = 8
+        #: Most blocks ever held in memory (beyond that, rows are dropped and counted).
+        self.max_blocks = 256
         self._todo: queue.SimpleQueue = queue.SimpleQueue()  # (fd, block, n) / (fd, None, 0)
         self._block = None
         self._n = 0
@@ -123,7 +126,12 @@ class FlightRecorder:
         try:
             self._block = self._blocks.get_nowait()
         except queue.Empty:
-            self._block = None  # writer is behind: rows are dropped (counted)
+            if self._allocated < self.max_blocks:
+                # the writer is behind: grow the pool (rare) rather than lose rows
+                self._block = np.zeros(self.block_rows, dtype=RECORD_DTYPE)
+                self._allocated += 1
+            else:
+                self._block = None  # far behind: rows are dropped (counted)
         self._n = 0
         self._block_ns = time.monotonic_ns()
 

@@ -1,0 +1,245 @@
+"""``spider-hil log summary|plot|export FLIGHT``: read flight-recorder files.
+
+``FLIGHT`` is a ``.flight`` file, or a directory (its newest ``.flight`` file is used).
+
+- ``summary`` — duration, time per mode, tracking metrics
+  (:func:`spider_hil.metrics.tracking_metrics` over the TRACKING ticks, or the airborne
+  ones when there were none), loop timing; ``--json`` for one JSON object.
+- ``export`` — every tick as CSV (``--out FILE``, default stdout).
+- ``plot`` — thesis-style figures (xy path against the reference, per-axis responses,
+  rotor speeds) as PNG files in ``--out DIR`` (matplotlib, imported only here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .recorder import Flight, read_flight
+
+__all__ = ["register", "summarize", "export_csv", "plot_flight", "resolve_flight"]
+
+_STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r"]
+_REF_NAMES = ["x", "y", "z", "yaw", "vx", "vy", "vz", "yaw_rate", "ax", "ay", "az"]
+
+
+def resolve_flight(path: str | Path) -> Path:
+    """A flight file path (a directory → its newest ``.flight``)."""
+    from spider_hil.cli import UserError
+
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(p.glob("*.flight"), key=lambda f: f.stat().st_mtime)
+        if not files:
+            raise UserError(f"no .flight files in {p}")
+        return files[-1]
+    if not p.exists():
+        raise UserError(f"{p}: no such flight file")
+    return p
+
+
+def _load(path) -> Flight:
+    from spider_hil.cli import UserError
+
+    try:
+        return read_flight(resolve_flight(path))
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+class _Run:
+    def __init__(self, rows):
+        self.t = rows["t_s"].astype(float)
+        self.x = rows["x_est"].astype(float)
+        self.u = rows["u"].astype(float)
+        self.ref = rows["ref"].astype(float)
+
+
+def _pct(a: np.ndarray) -> dict:
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
+            "max": round(float(np.max(a)), 4)}
+
+
+def summarize(flight: Flight) -> dict:
+    """Summary of a flight as a JSON-ready dict.
+
+    Returns
+    -------
+    dict
+        ``file``, ``vehicle``, ``gains``, ``rows``, ``torn_bytes``, ``duration_s``
+        (vehicle time), ``wall_s``, ``modes`` (seconds per mode), ``max_altitude_m``,
+        ``tracking`` (metrics or None), ``timing`` (period error and compute time, ms).
+    """
+    from spider_hil.metrics import tracking_metrics
+
+    r = flight.rows
+    h = flight.header
+    out: dict = {"file": str(flight.path), "vehicle": h.get("vehicle"),
+                 "started_utc": h.get("started_utc"), "gains": h.get("gains"),
+                 "lockstep": h.get("lockstep"), "rows": int(r.size),
+                 "torn_bytes": flight.torn_bytes}
+    if r.size == 0:
+        out.update(duration_s=0.0, wall_s=0.0, modes={}, tracking=None, timing=None)
+        return out
+    period = float(h.get("period_s", 0.005))
+    out["duration_s"] = round(float(r["t_s"][-1] - r["t_s"][0]) + period, 4)
+    out["wall_s"] = round(float(r["wall_s"][-1] - r["wall_s"][0]), 4)
+    names = h.get("modes", [])
+    counts = np.bincount(r["mode"], minlength=len(names))
+    out["modes"] = {names[i]: round(int(c) * period, 3) for i, c in enumerate(counts) if c}
+    out["max_altitude_m"] = round(float(-np.min(r["x_est"][:, 2])), 4)
+    out["stale_ticks"] = int(np.count_nonzero((r["flags"] & 1) == 0))
+    modes = np.asarray(flight.modes)
+    sel = modes == "TRACKING"
+    if not np.any(sel):
+        sel = np.isin(modes, ["HOLD", "TRACKING", "TAKEOFF", "LANDING"])
+    tracking = None
+    if np.count_nonzero(sel) >= 2:
+        m = tracking_metrics(_Run(r[sel]), skip_s=0.0, step=False)
+        tracking = dict(m)
+        tracking["ticks"] = int(np.count_nonzero(sel))
+    out["tracking"] = tracking
+    out["timing"] = {"period_error_ms": _pct(np.abs(r["period_err_us"]) * 1e-3),
+                     "compute_ms": _pct(r["compute_us"] * 1e-3)}
+    return out
+
+
+def export_csv(flight: Flight, fh) -> int:
+    """Write every row as CSV to ``fh``; returns the number of rows."""
+    r = flight.rows
+    names = flight.header.get("modes", [])
+    cols = (["t_s", "wall_s", "obs_t_s"] + [f"obs_{n}" for n in _STATE_NAMES]
+            + [f"est_{n}" for n in _STATE_NAMES] + [f"ref_{n}" for n in _REF_NAMES]
+            + [f"u{i}_radps2" for i in range(1, 5)]
+            + ["period_err_us", "compute_us", "mode", "fresh", "saturated"])
+    w = csv.writer(fh)
+    w.writerow(cols)
+    for row in r:
+        w.writerow([repr(float(row["t_s"])), repr(float(row["wall_s"])),
+                    repr(float(row["obs_t_s"]))]
+                   + [f"{v:.7g}" for v in row["x_obs"]] + [f"{v:.7g}" for v in row["x_est"]]
+                   + [f"{v:.7g}" for v in row["ref"]] + [f"{v:.7g}" for v in row["u"]]
+                   + [f"{row['period_err_us']:.6g}", f"{row['compute_us']:.6g}",
+                      names[row["mode"]], int(row["flags"] & 1), int((row["flags"] >> 1) & 1)])
+    return int(r.size)
+
+
+def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
+    """Thesis-style figures as PNGs in ``out_dir``; returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    r = flight.rows
+    t = r["t_s"] - r["t_s"][0]
+    x, ref, u = r["x_est"], r["ref"], r["u"]
+    stem = flight.path.stem
+    files = []
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(ref[:, 1], ref[:, 0], "k--", lw=1, label="reference")
+    ax.plot(x[:, 1], x[:, 0], "b", lw=1, label="flown")
+    ax.set_xlabel("y east (m)")
+    ax.set_ylabel("x north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend()
+    ax.set_title(f"{stem}: path")
+    files.append(out_dir / f"{stem}-xy.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for i, (ax, name, unit) in enumerate(zip(axs, ["x", "y", "z", "yaw"],
+                                             ["m", "m", "m", "rad"], strict=True)):
+        xi = x[:, 5] if i == 3 else x[:, i]
+        ax.plot(t, ref[:, i], "k--", lw=1, label="reference")
+        ax.plot(t, xi, "b", lw=1, label="flown")
+        ax.set_ylabel(f"{name} ({unit})")
+    axs[0].legend(loc="upper right")
+    axs[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    files.append(out_dir / f"{stem}-axes.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    omega = np.sqrt(np.maximum(u, 0.0))
+    sign = np.array([1, -1, 1, -1])  # rotors 1, 3 one way; 2, 4 the other (SPEC §1)
+    for i in range(4):
+        ax.plot(t, sign[i] * omega[:, i], lw=1, label=f"ω{i + 1}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("rotor speed (rad/s)")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    files.append(out_dir / f"{stem}-rotors.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    return files
+
+
+def _cmd_summary(args) -> int:
+    s = summarize(_load(args.flight))
+    if args.json:
+        print(json.dumps(s, default=float))
+        return 0
+    print(f"flight {s['file']}  vehicle {s['vehicle']}  rows {s['rows']}"
+          + (f"  (torn tail {s['torn_bytes']} B ignored)" if s["torn_bytes"] else ""))
+    print(f"  duration {s.get('duration_s', 0):.2f} s (vehicle time), wall "
+          f"{s.get('wall_s', 0):.2f} s, max altitude {s.get('max_altitude_m', 0):.2f} m")
+    print("  modes: " + ", ".join(f"{k} {v:.2f} s" for k, v in s.get("modes", {}).items()))
+    tr = s.get("tracking")
+    if tr:
+        print(f"  tracking ({tr['ticks']} ticks): rms xy {tr['rms_xy_m'] * 100:.2f} cm, max xy "
+              f"{tr['max_xy_m'] * 100:.2f} cm, rms z {tr['rms_z_m'] * 100:.2f} cm, rms yaw "
+              f"{tr['rms_yaw_rad']:.4f} rad, max tilt {tr['max_tilt_rad']:.3f} rad")
+    tm = s.get("timing")
+    if tm:
+        pe, pc = tm["period_error_ms"], tm["compute_ms"]
+        print(f"  timing: period error p50/p99/max {pe['p50']}/{pe['p99']}/{pe['max']} ms, "
+              f"compute p50/p99/max {pc['p50']}/{pc['p99']}/{pc['max']} ms")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    fl = _load(args.flight)
+    if args.out in (None, "-"):
+        export_csv(fl, sys.stdout)
+    else:
+        with open(args.out, "w", newline="") as fh:
+            n = export_csv(fl, fh)
+        print(f"wrote {n} rows to {args.out}", file=sys.stderr)
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    fl = _load(args.flight)
+    for f in plot_flight(fl, Path(args.out)):
+        print(f)
+    return 0
+
+
+def register(sub) -> None:
+    """Add the ``log`` verb to the ``spider-hil`` sub-parsers."""
+    p = sub.add_parser("log", help="read flight-recorder files (summary, plot, export)",
+                       description=__doc__.split("\n\n")[1] if __doc__ else None,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    lsub = p.add_subparsers(dest="log_verb", metavar="ACTION", required=True)
+    s = lsub.add_parser("summary", help="duration, modes, tracking metrics, timing")
+    s.add_argument("flight", help=".flight file or a directory (newest file)")
+    s.add_argument("--json", action="store_true", help="one JSON object")
+    s.set_defaults(func=_cmd_summary)
+    e = lsub.add_parser("export", help="every tick as CSV")
+    e.add_argument("flight")
+    e.add_argument("--out", "-o", default=None, help="CSV file (default: stdout)")
+    e.set_defaults(func=_cmd_export)
+    g = lsub.add_parser("plot", help="xy path, per-axis responses, rotor speeds (PNG)")
+    g.add_argument("flight")
+    g.add_argument("--out", "-o", default="out/plots", help="directory (default out/plots)")
+    g.set_defaults(func=_cmd_plot)

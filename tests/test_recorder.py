@@ -1,0 +1,161 @@
+"""Flight recorder: round trip, torn tail, SIGKILL of a real service process, log verbs."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge import log_cli
+from bridge.recorder import MAGIC, RECORD_DTYPE, FlightRecorder, read_flight
+from bridge.supervisor import Mode
+from sim_backend.testing import PlantProcess
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _write_flight(directory: Path, n: int = 1000) -> Path:
+    rec = FlightRecorder(directory, "v1", meta={"period_s": 0.005, "gains": {"id": "g"}},
+                         flush_interval_s=0.1, block_rows=64)
+    path = rec.begin()
+    x = np.zeros(12)
+    ref = np.zeros(11)
+    u = np.full(4, 3.5e6)
+    modes = [Mode.ARMED, Mode.TAKEOFF, Mode.TRACKING, Mode.LANDING]
+    for i in range(n):
+        t = i * 0.005
+        ref[0], ref[1], ref[2] = np.sin(t), np.cos(t), -1.0
+        x[:3] = ref[:3] + 0.01  # 1 cm off on each axis
+        mode = modes[min(3, i * 4 // n)]
+        rec.record(t, 100.0 + t, t, i % 10 != 0, x, x, ref, u, list(Mode).index(mode),
+                   1500, 80_000, i % 7 == 0)
+        rec.service()
+    rec.close()
+    assert rec.rows == n and rec.dropped_rows == 0
+    return path
+
+
+def test_round_trip(tmp_path):
+    path = _write_flight(tmp_path, 1000)
+    fl = read_flight(path)
+    assert fl.rows.dtype == RECORD_DTYPE and fl.rows.size == 1000 and fl.torn_bytes == 0
+    assert fl.header["vehicle"] == "v1" and fl.header["gains"] == {"id": "g"}
+    assert np.allclose(fl.rows["t_s"], np.arange(1000) * 0.005)  # float64: exact to 1e-12
+    assert fl.modes[0] == "ARMED" and fl.modes[-1] == "LANDING"
+    assert fl.rows["compute_us"][3] == pytest.approx(80.0)
+    assert list(fl.rows["flags"][:2]) == [2, 1]  # row 0: stale + saturated; row 1: fresh
+    # float32 payload: 1e-6 relative
+    assert np.allclose(fl.rows["x_est"][:, 0] - fl.rows["ref"][:, 0], 0.01, atol=1e-6)
+
+
+def test_torn_last_record_is_ignored(tmp_path):
+    path = _write_flight(tmp_path, 100)
+    with open(path, "ab") as f:
+        f.write(b"\x01" * (RECORD_DTYPE.itemsize // 2))
+    fl = read_flight(path)
+    assert fl.rows.size == 100 and fl.torn_bytes == RECORD_DTYPE.itemsize // 2
+
+
+def test_not_a_flight_file(tmp_path):
+    p = tmp_path / "x.flight"
+    p.write_bytes(b"hello world, not a flight")
+    with pytest.raises(ValueError, match="bad magic"):
+        read_flight(p)
+    hdr = json.dumps({"format": 99, "record_size": RECORD_DTYPE.itemsize}).encode()
+    p.write_bytes(MAGIC + len(hdr).to_bytes(4, "little") + hdr)
+    with pytest.raises(ValueError, match="format 99"):
+        read_flight(p)
+
+
+def test_log_summary_export_plot(tmp_path, capsys):
+    path = _write_flight(tmp_path / "flights", 800)
+    s = log_cli.summarize(read_flight(path))
+    assert s["rows"] == 800
+    assert set(s["modes"]) == {"ARMED", "TAKEOFF", "TRACKING", "LANDING"}
+    assert s["modes"]["TRACKING"] == pytest.approx(1.0)  # 200 rows × 5 ms
+    # 1 cm on x and y → √2 cm in the plane (float32 tolerance)
+    assert s["tracking"]["rms_xy_m"] == pytest.approx(0.01 * np.sqrt(2), rel=1e-4)
+    assert s["timing"]["compute_ms"]["p50"] == pytest.approx(0.08)
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    log_cli.register(sub)
+    args = parser.parse_args(["log", "summary", str(tmp_path / "flights"), "--json"])
+    assert args.func(args) == 0
+    assert json.loads(capsys.readouterr().out)["rows"] == 800
+    out = tmp_path / "f.csv"
+    args = parser.parse_args(["log", "export", str(path), "--out", str(out)])
+    assert args.func(args) == 0
+    rows = list(csv.DictReader(io.StringIO(out.read_text())))
+    assert len(rows) == 800 and rows[-1]["mode"] == "LANDING"
+    assert float(rows[10]["est_x"]) == pytest.approx(float(rows[10]["ref_x"]) + 0.01, abs=1e-6)
+    args = parser.parse_args(["log", "plot", str(path), "--out", str(tmp_path / "plots")])
+    assert args.func(args) == 0
+    pngs = sorted((tmp_path / "plots").glob("*.png"))
+    assert len(pngs) == 3 and all(p.stat().st_size > 1000 for p in pngs)
+    from spider_hil.cli import UserError
+
+    with pytest.raises(UserError, match="no .flight files"):
+        log_cli.resolve_flight(tmp_path / "plots")
+
+
+_CHILD = textwrap.dedent("""
+    import sys, time
+    from bridge.config import load_config
+    from bridge.service import FlightService
+    cfg = load_config(None, {"backend": sys.argv[1], "recorder.directory": sys.argv[2],
+                             "recorder.flush_interval_s": 0.25}, env={})
+    svc = FlightService(cfg)
+    svc.start(timeout_s=20)
+    assert svc.submit("arm")["ok"]
+    assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+    while True:
+        st = svc.status()
+        print(time.monotonic(), st["mode"], st["recorder"]["rows"], flush=True)
+        time.sleep(0.02)
+""")
+
+
+def test_recorder_survives_sigkill_of_the_service(tmp_path):
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        host, port = plant.addresses[0]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        child = subprocess.Popen(
+            [sys.executable, "-c", _CHILD, f"sim+udp://{host}:{port}?lockstep=1",
+             str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        try:
+            deadline = time.monotonic() + 60
+            first = None
+            for line in child.stdout:
+                wall, mode, rows = line.split()
+                if mode in ("TAKEOFF", "HOLD") and first is None:
+                    first = float(wall)
+                if first is not None and float(wall) - first > 1.5:
+                    break
+                assert time.monotonic() < deadline, "service did not fly"
+            t_kill = time.monotonic()
+            child.send_signal(signal.SIGKILL)
+            child.wait(10)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait(10)
+    files = list(tmp_path.glob("*.flight"))
+    assert len(files) == 1
+    fl = read_flight(files[0])
+    assert fl.rows.size > 200
+    assert fl.modes[0] == "ARMED"
+    assert {"TAKEOFF"} <= set(fl.modes)
+    # lost at most the last second (wall clock; monotonic is system-wide)
+    assert t_kill - float(fl.rows["wall_s"][-1]) < 1.0
+    assert np.all(np.diff(fl.rows["t_s"]) > 0)
