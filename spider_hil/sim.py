@@ -492,6 +492,18 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     xs_log = np.empty((n, nv, N_STATES)) if store else None
     us_log = np.empty((n, nv, N_INPUTS)) if store else None
     tmp = np.empty_like(x)
+    if force is None:
+        def dyn(xx, uu):
+            return dynamics(xx, uu, baf)
+    else:
+        # model.dynamics divides the force by a scalar mass; with per-vehicle masses add the
+        # acceleration F/m here (the same term, per row)
+        acc_f = force / baf.mass_kg[:, None]
+
+        def dyn(xx, uu):
+            out = dynamics(xx, uu, baf)
+            out[:, 6:9] += acc_f
+            return out
 
     t_start = time.perf_counter()
     for k in range(n):
@@ -521,16 +533,16 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             ua = u
         x_prev = x
         for _ in range(substeps):
-            k1 = dynamics(x, ua, baf, force)
+            k1 = dyn(x, ua)
             np.multiply(k1, 0.5 * h, out=tmp)
             tmp += x
-            k2 = dynamics(tmp, ua, baf, force)
+            k2 = dyn(tmp, ua)
             np.multiply(k2, 0.5 * h, out=tmp)
             tmp += x
-            k3 = dynamics(tmp, ua, baf, force)
+            k3 = dyn(tmp, ua)
             np.multiply(k3, h, out=tmp)
             tmp += x
-            k4 = dynamics(tmp, ua, baf, force)
+            k4 = dyn(tmp, ua)
             k2 += k3
             k2 *= 2.0
             k2 += k1
@@ -554,13 +566,14 @@ def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicle
                 seed: int = 0, mass_rel: float = 0.1, inertia_rel: float = 0.1,
                 ct_rel: float = 0.05, offset_m: float = 0.3, offset_yaw_rad: float = 0.2,
                 force_n: float = 0.02, form: str = "feedforward",
-                scheduling: str | None = None, progress=None):
+                scheduling: str | None = None, x0=None, progress=None):
     """Monte Carlo over airframe uncertainty, initial offsets and constant disturbances.
 
     Each vehicle gets mass, inertias and thrust coefficient scaled by ``1 + U(−rel, rel)``,
     an initial position offset ``U(−offset_m, offset_m)`` per axis and yaw offset
-    ``U(−offset_yaw_rad, offset_yaw_rad)`` from the trajectory's start (at rest), and a
-    constant force ``U(−force_n, force_n)`` per NED axis.
+    ``U(−offset_yaw_rad, offset_yaw_rad)`` from ``x0`` (default: at rest at the trajectory's
+    start; never below the floor), and a constant force ``U(−force_n, force_n)`` per NED
+    axis.
 
     Returns
     -------
@@ -580,7 +593,8 @@ def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicle
                                    "izz_kgm2": base.izz_kgm2 * izs[j],
                                    "ct": base.ct * cts[j]})
            for j in range(n_vehicles)]
-    x0 = np.tile(initial_state(trajectory.start_pose()), (n_vehicles, 1))
+    base_x = initial_state(trajectory.start_pose()) if x0 is None else np.asarray(x0, float)
+    x0 = np.tile(base_x.reshape(N_STATES), (n_vehicles, 1))
     x0[:, 0:3] += rng.uniform(-offset_m, offset_m, (n_vehicles, 3))
     x0[:, State.YAW] += rng.uniform(-offset_yaw_rad, offset_yaw_rad, n_vehicles)
     x0[:, State.Z] = np.minimum(x0[:, State.Z], 0.0)

@@ -1,0 +1,185 @@
+"""Offline simulator: the fast path is the model's physics, the batch equals the single runs,
+the floor holds, tracking quality, Monte Carlo and the metrics."""
+
+import math
+
+import numpy as np
+import pytest
+
+from spider_hil import ROLLING_SPIDER
+from spider_hil.controller import TrackingController
+from spider_hil.metrics import first_loop_s, step_response, tracking_metrics
+from spider_hil.model import plant_step
+from spider_hil.scenarios import load_schedule
+from spider_hil.sim import (
+    SimResult,
+    initial_state,
+    monte_carlo,
+    simulate,
+    simulate_batch,
+)
+from spider_hil.trajectories import Figure8, Helix, Step, join
+
+
+@pytest.fixture(scope="module")
+def sched():
+    return load_schedule("sched-pi12-vel")
+
+
+def _reference_loop(schedule, traj, n, x0, af, substeps=1, force=None, form="feedforward"):
+    """The same closed loop through the public numpy API: controller.step + plant_step."""
+    c = TrackingController(schedule, form)
+    x = np.asarray(x0, dtype=float)
+    w = None
+    ref = np.zeros(11)
+    xs = []
+    for k in range(n):
+        traj.fill_ref(k * schedule.period_s, ref)
+        u = c.step(x, ref)
+        xs.append(x)
+        x, w = plant_step(x, u, schedule.period_s, af, substeps, force, w)
+    return np.array(xs), x
+
+
+@pytest.mark.parametrize(
+    ("af", "substeps", "force"),
+    [
+        (ROLLING_SPIDER, 1, None),
+        (ROLLING_SPIDER.model_copy(update={"motor_tau_s": 0.02}), 1, None),
+        (ROLLING_SPIDER.model_copy(update={"mass_kg": 0.075}), 3, np.array([0.01, -0.02, 0.005])),
+    ],
+    ids=["plain", "motor-lag", "heavier+force+substeps"],
+)
+def test_fast_path_equals_model_plant_step(sched, af, substeps, force):
+    traj = join((0.0, 0.0, 0.0, 0.0), Figure8(), speed_mps=1.0)  # takes off from the floor
+    n = 600
+    res = simulate(sched, traj, n * sched.period_s, x0=initial_state(), airframe=af,
+                   substeps=substeps, force_ned_n=force)
+    xs, x_last = _reference_loop(sched, traj, n, initial_state(), af, substeps, force)
+    # same operations on floats vs. numpy: agreement to roundoff growth (1e-9 m)
+    np.testing.assert_allclose(res.x, xs, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.x_final, x_last, rtol=0, atol=1e-9)
+    assert res.x.shape == (n, 12) and res.u.shape == (n, 4) and res.ref.shape == (n, 11)
+    assert np.min(res.x[:, 2]) < -0.5  # it did take off
+
+
+def test_batch_equals_single_runs(sched):
+    traj = Helix(duration_s=20.0)
+    start = traj.start_pose()
+    x0 = np.array([initial_state((start[0] + dx, start[1], start[2] + dz, start[3]))
+                   for dx, dz in ((0.0, 0.0), (0.5, 0.3), (-0.4, -0.2))])
+    afs = [ROLLING_SPIDER, ROLLING_SPIDER.model_copy(update={"mass_kg": 0.072}),
+           ROLLING_SPIDER.model_copy(update={"ixx_kgm2": 0.075e-3, "ct": 0.0105})]
+    force = np.array([[0, 0, 0], [0.01, 0, 0], [0, -0.01, 0.01]])
+    for form in ("feedforward", "thesis"):
+        b = simulate_batch(sched, traj, 4.0, x0=x0, airframes=afs, force_ned_n=force,
+                           form=form, store=True)
+        for j in range(3):
+            s = simulate(sched, traj, 4.0, x0=x0[j], airframe=afs[j], force_ned_n=force[j],
+                         form=form)
+            # vectorised vs scalar arithmetic, 800 steps: 1e-8 m
+            np.testing.assert_allclose(b.x[:, j], s.x, rtol=0, atol=1e-8)
+            np.testing.assert_allclose(b.x_final[j], s.x_final, rtol=0, atol=1e-8)
+            m = tracking_metrics(s)
+            assert b.tilt_max_rad[j] == pytest.approx(m["max_tilt_rad"], abs=1e-9)
+            assert b.omega_max_radps[j] == pytest.approx(m["omega_max_radps"], rel=1e-9)
+    assert b.n_vehicles == 3 and b.finite.all()
+
+
+def test_batch_with_equivariant_and_reference_scheduling():
+    ex = load_schedule("exact-vel")
+    traj = Figure8()
+    b = simulate_batch(ex, traj, 3.0, n_vehicles=2, scheduling="reference_yaw", store=True)
+    s = simulate(ex, traj, 3.0, scheduling="reference_yaw")
+    np.testing.assert_allclose(b.x[:, 1], s.x, rtol=0, atol=1e-8)
+
+
+def test_the_floor_holds_and_nothing_winds_up(sched):
+    # a target below the floor: the vehicle stays landed, never below z = 0
+    res = simulate(sched, Step(x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), 2.0, x0=initial_state())
+    assert np.max(res.x[:, 2]) <= 0.0
+    np.testing.assert_allclose(res.x[:, 3:], 0.0, atol=0)
+    # dropped from 1 m with the motors idle: lands, stays at z = 0, at rest
+    r2 = simulate(sched, Step(z_m=5.0), 2.0, x0=initial_state((0, 0, -1.0, 0)))
+    assert np.max(r2.x[:, 2]) <= 0.0
+    assert r2.x_final[2] == 0.0 and np.all(r2.x_final[6:] == 0.0)
+
+
+def test_feedforward_tracks_the_figure8_within_2cm():
+    ex = load_schedule("exact-vel")
+    f8 = Figure8()
+    res = simulate(ex, f8, 140.0, form="feedforward")
+    m = tracking_metrics(res)
+    assert m["window_s"][0] == pytest.approx(first_loop_s(f8), abs=0.01)
+    assert m["rms_xy_m"] < 0.02  # the issue's quality goal
+    assert m["max_tilt_rad"] < 0.3 and m["saturation_s"] == 0.0
+    assert m["omega_min_radps"] > 1700 and m["omega_max_radps"] < 2200
+    assert res.wall_s > 0
+
+
+def test_thesis_form_lags_but_stays_bounded():
+    grid = load_schedule("sched-pi3-vel")
+    res = simulate(grid, Figure8(), 70.0, form="thesis")
+    m = tracking_metrics(res)
+    assert 0.1 < m["rms_xy_m"] < 1.5  # integrators alone: lags the moving reference
+    assert m["max_tilt_rad"] < 0.3
+
+
+def test_monte_carlo_small_batch(sched):
+    # ±10 % mass, ±5 % thrust coefficient: the z integrator needs ~10 s to take it up
+    b = monte_carlo(sched, Figure8(), 12.0, 16, seed=3, offset_m=0.2)
+    assert b.finite.all()
+    assert np.all(b.tilt_max_rad < 0.6)
+    final = np.linalg.norm(b.x_final[:, :3] - b.ref[-1, :3], axis=1)
+    assert np.all(final < 0.1)
+    assert np.ptp(b.x_final[:, 0]) > 0  # the vehicles really differ
+    b2 = monte_carlo(sched, Figure8(), 12.0, 16, seed=3, offset_m=0.2)
+    np.testing.assert_array_equal(b.x_final, b2.x_final)  # seeded
+
+
+def test_bad_inputs_are_refused(sched):
+    with pytest.raises(ValueError, match="duration_s"):
+        simulate(sched, Figure8(), -1.0)
+    with pytest.raises(ValueError, match="duration_s"):
+        simulate(sched, Figure8(), float("nan"))
+    with pytest.raises(ValueError, match="x0"):
+        simulate(sched, Figure8(), 1.0, x0=[float("nan")] * 12)
+    with pytest.raises(ValueError, match="substeps"):
+        simulate(sched, Figure8(), 1.0, substeps=0)
+    with pytest.raises(ValueError, match="inconsistent"):
+        simulate_batch(sched, Figure8(), 1.0, n_vehicles=3, x0=np.zeros((2, 12)))
+
+
+def test_step_metrics_on_a_known_response():
+    t = np.arange(0, 20, 0.005)
+    y = 1.0 - np.exp(-t / 2.0)  # first order, τ = 2 s: 2 % band reached at τ ln 50
+    settle, over = step_response(t, y, 1.0, band_rel=0.02, band_abs=0.0)
+    assert settle == pytest.approx(2.0 * math.log(50), abs=0.01)
+    assert over == 0.0
+    y2 = 1.0 - np.exp(-t) * np.cos(2 * t)  # underdamped: peak where tan 2t = −1/2
+    _, over2 = step_response(t, y2, 1.0)
+    tp = (math.pi - math.atan(0.5)) / 2
+    # sampled at 5 ms: the peak is flat to 1e-5 relative there
+    assert over2 == pytest.approx(100 * math.exp(-tp) * 2 / math.sqrt(5), rel=1e-4)
+    assert step_response(t, y, 2.0)[0] is None  # never settles at 2
+
+
+def test_tracking_metrics_of_a_synthetic_result():
+    n = 1000
+    t = np.arange(n) * 0.005
+    ref = np.zeros((n, 11))
+    ref[:, 2] = -2.0
+    x = np.zeros((n, 12))
+    x[:, 0] = 0.03  # constant 3 cm x error
+    x[:, 2] = -2.0
+    x[:, 5] = 2 * np.pi + 0.01  # yaw a turn away: 0.01 rad error
+    u = np.full((n, 4), ROLLING_SPIDER.hover_omega_sq)
+    u[:100, 0] = ROLLING_SPIDER.omega_sq_max
+    m = tracking_metrics(SimResult(t, x, u, ref, airframe=ROLLING_SPIDER), step=True)
+    assert m["rms_xy_m"] == pytest.approx(0.03) and m["max_xy_m"] == pytest.approx(0.03)
+    assert m["rms_yaw_rad"] == pytest.approx(0.01, abs=1e-9)
+    assert m["saturation_s"] == pytest.approx(0.5)
+    assert m["omega_max_radps"] == pytest.approx(ROLLING_SPIDER.omega_max_radps)
+    assert set(m["settling_s"]) == {"x", "y", "z", "yaw"}
+    with pytest.raises(ValueError, match="needs"):
+        tracking_metrics(SimResult(t, x[:, :6], u, ref))
