@@ -1,0 +1,215 @@
+"""The control loop's own rules, deterministically: absolute deadlines, overrun policy (count,
+no catch-up burst), plant-time clock in lockstep, GC kept out, telemetry decimation, timing
+statistics. The vehicle is the real nonlinear model stepped in-process (no network here;
+the UDP path is covered by test_service_sim.py)."""
+
+from __future__ import annotations
+
+import gc
+import queue
+import threading
+from collections import deque
+
+import numpy as np
+import pytest
+
+from bridge.backends.base import IdentityEstimator, LinkHealth, Observation
+from bridge.config import SafetyConfig
+from bridge.loop import ControlLoop, Pending, TimingStats
+from bridge.supervisor import Mode, Supervisor
+from spider_hil.clock import ManualClock
+from spider_hil.controller import TrackingController
+from spider_hil.gaintable import load_table
+from spider_hil.model import plant_step
+
+PERIOD_NS = 5_000_000
+
+
+@pytest.fixture(scope="module")
+def schedule():
+    return load_table("gains/exact-vel.npz")
+
+
+class ModelBackend:
+    """The nonlinear model, stepped in-process; real time (poll) or lockstep (wait)."""
+
+    def __init__(self, clock: ManualClock, lockstep: bool, stop: threading.Event, n_ticks: int,
+                 cost_ns=lambda k: 100_000):
+        self.uri = "model://"
+        self.lockstep = lockstep
+        self.period_s = 0.005
+        self.clock = clock
+        self.stop = stop
+        self.n_ticks = n_ticks
+        self.cost_ns = cost_ns
+        self.x = np.zeros(12)
+        self.t_usec = 0
+        self.u = np.zeros(4)
+        self.armed = False
+        self.k = 0
+        self.tick_times: list[int] = []
+        self.gc_enabled: list[bool] = []
+        self.sent_times: list[float] = []
+
+    def _obs(self):
+        self.tick_times.append(self.clock.now_ns())
+        self.gc_enabled.append(gc.isenabled())
+        self.clock.advance_ns(self.cost_ns(self.k))  # the tick's compute time
+        self.k += 1
+        if self.k >= self.n_ticks:
+            self.stop.set()
+        return Observation(t_s=self.t_usec * 1e-6, recv_ns=self.clock.now_ns(), x=self.x.copy())
+
+    def poll(self):
+        if not self.lockstep:
+            self._step()
+        return self._obs()
+
+    def wait(self, timeout_s):
+        return self._obs()
+
+    def _step(self):
+        u = self.u if self.armed else np.zeros(4)
+        self.x, _ = plant_step(self.x, u, 0.005)
+        self.t_usec += 5000
+
+    def send(self, t_s, u, armed):
+        self.sent_times.append(t_s)
+        self.u = np.array(u, dtype=float)
+        self.armed = armed
+        if self.lockstep:
+            assert round(t_s * 1e6) == self.t_usec  # commands answer the newest state
+            self._step()
+
+    def open(self, timeout_s=5.0):
+        pass
+
+    def close(self):
+        pass
+
+    def reset(self, x0=None):
+        pass
+
+    def make_estimator(self):
+        return IdentityEstimator()
+
+    def health(self):
+        return LinkHealth(connected=True)
+
+
+def make_loop(schedule, lockstep, n_ticks, cost_ns=lambda k: 100_000, every=4):
+    clock = ManualClock(1_000_000_000)
+    stop = threading.Event()
+    be = ModelBackend(clock, lockstep, stop, n_ticks, cost_ns)
+    events: list = []
+    # link timeout in wall time: generous, the manual clock moves only as the loop works
+    sup = Supervisor(SafetyConfig(link_timeout_s=1.0), schedule.airframe.omega_sq_max,
+                     events.append)
+    cmds: queue.SimpleQueue = queue.SimpleQueue()
+    loop = ControlLoop(be, be.make_estimator(), TrackingController(schedule), sup, 0.005,
+                       clock=clock, commands=cmds, telemetry=deque(maxlen=100_000),
+                       telemetry_every=every)
+    return loop, be, stop, cmds, events
+
+
+def test_realtime_absolute_deadlines_and_no_catch_up_burst(schedule):
+    slow = {50: 12_100_000}  # one tick takes 12.1 ms (2.4 periods)
+    loop, be, stop, _, _ = make_loop(schedule, False, 100, lambda k: slow.get(k, 200_000))
+    loop.run(stop)
+    t = np.array(be.tick_times) - be.tick_times[0]
+    assert loop.stats.overruns == 1
+    # every tick starts exactly on a deadline t0 + k·T (no drift)
+    assert np.all(t % PERIOD_NS == 0)
+    d = np.diff(t) // PERIOD_NS
+    # the slow tick (250 ms → 262.1 ms) is followed by the next future deadline (265 ms):
+    # two deadlines skipped, then one period again — no burst of catch-up ticks
+    assert d[50] == 3 and np.all(np.delete(d, 50) == 1)
+    assert loop.stats.ticks == 100
+    snap = loop.stats.snapshot()
+    assert snap["overruns"] == 1 and snap["ticks"] == 100
+    assert snap["compute_ms"]["max"] == pytest.approx(12.1, abs=0.01)
+
+
+def test_gc_is_kept_out_of_the_loop_and_restored(schedule):
+    assert gc.isenabled()
+    loop, be, stop, _, _ = make_loop(schedule, False, 50)
+    loop.run(stop)
+    assert not any(be.gc_enabled)
+    assert gc.isenabled()
+
+
+def test_lockstep_loop_runs_on_plant_time_and_flies(schedule):
+    n = int(8.0 / 0.005)
+    loop, be, stop, cmds, events = make_loop(schedule, True, n)
+    script = {10: ("arm", None), 20: ("takeoff", None)}
+    from bridge.commands import parse_payload
+
+    orig = be._obs
+
+    def obs_with_commands():
+        k = be.k
+        if k in script:
+            verb, _ = script[k]
+            payload = {"altitude_m": 1.0} if verb == "takeoff" else None
+            cmds.put(Pending(verb, parse_payload(verb, payload)))
+        return orig()
+
+    be._obs = obs_with_commands
+    loop.run(stop)
+    # the loop time is the plant time: ticks at 0, 5, 10 ms …, commands stamped with it
+    assert be.sent_times[:3] == [0.0, 0.005, 0.01]
+    assert loop.t_s == pytest.approx((n - 1) * 0.005)
+    assert [e["to"] for e in events] == ["ARMED", "TAKEOFF", "HOLD"]
+    assert loop.sup.mode == Mode.HOLD
+    # the nonlinear vehicle climbed to 1 m and holds (tolerance 2 cm: transient after the
+    # min-jerk takeoff of ~3.8 s, 4 s of hold)
+    assert be.x[2] == pytest.approx(-1.0, abs=0.02)
+    tel = list(loop.telemetry)
+    assert [m["seq"] for m in tel[:3]] == [4, 8, 12]
+    assert len(tel) == n // 4
+    assert set(tel[-1]) == {"t", "x", "ref", "u", "mode", "seq"} and tel[-1]["mode"] == "HOLD"
+
+
+def test_stale_observations_counted_and_link_loss_failsafe(schedule):
+    loop, be, stop, cmds, events = make_loop(schedule, False, 500)
+    be.x[2] = 0.0
+    orig = be.poll
+    from bridge.commands import parse_payload
+
+    def poll():
+        if be.k == 5:
+            cmds.put(Pending("arm", parse_payload("arm", None)))
+        if be.k == 10:
+            cmds.put(Pending("takeoff", parse_payload("takeoff", {"altitude_m": 1.0})))
+        if be.k >= 200:  # the link goes silent
+            be.tick_times.append(be.clock.now_ns())
+            be.clock.advance_ns(100_000)
+            be.k += 1
+            if be.k >= be.n_ticks:
+                stop.set()
+            return None
+        return orig()
+
+    be.poll = poll
+    loop.run(stop)
+    assert loop.stats.stale == 300
+    # 1.0 s link timeout at 5 ms per tick: FAILSAFE after 200 of the 300 silent ticks
+    assert loop.sup.mode == Mode.FAILSAFE
+    assert events[-1]["to"] == "FAILSAFE"
+
+
+def test_timing_stats_percentiles():
+    st = TimingStats(window=1000)
+    for i in range(2000):
+        st.add(period_err_ns=(i % 100) * 10_000, compute_ns=50_000)
+    snap = st.snapshot()
+    assert snap["ticks"] == 2000 and snap["window_ticks"] == 1000
+    # errors uniform on 0…0.99 ms: p50 ≈ 0.5 ms, p99 ≈ 0.98 ms, max 0.99 (exact samples)
+    assert snap["period_error_ms"]["p50"] == pytest.approx(0.495, abs=0.01)
+    assert snap["period_error_ms"]["max"] == pytest.approx(0.99)
+    assert snap["period_error_ms"]["p99_all"] == pytest.approx(0.99, abs=0.011)  # 10 µs bins
+    assert snap["compute_ms"]["p50"] == pytest.approx(0.05)
+    st.add(-3_000_000, 60_000_000)  # late beyond the histogram: kept exactly in max
+    snap = st.snapshot()
+    assert snap["period_error_ms"]["max_all"] == pytest.approx(3.0)
+    assert snap["compute_ms"]["max_all"] == pytest.approx(60.0)
