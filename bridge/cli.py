@@ -1,0 +1,453 @@
+"""Verbs of the flight bridge: ``serve``, ``cmd``, ``fly``, ``watch``, ``router`` (and ``log``
+from :mod:`bridge.log_cli` when present).
+
+Errors a user can fix are one line (``spider_hil.cli.UserError``): bad config field, wrong
+path, port in use, no plant answering, no service answering, command rejected (with the
+reason and field), wrong password.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+__all__ = ["register", "cmd_serve", "cmd_cmd", "cmd_fly", "cmd_watch", "cmd_router",
+           "tracking_summary"]
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def _user_error(msg: str) -> Exception:
+    from spider_hil.cli import UserError
+
+    return UserError(msg)
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    def handler(signum, _frame):
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
+# ---------------------------------------------------------------------------- registration
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicle", default=os.environ.get("SPIDER_HIL_VEHICLE", "spider1"),
+                   help="vehicle id (default: $SPIDER_HIL_VEHICLE or spider1)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"service or router endpoint (repeatable; default {DEFAULT_CONNECT})")
+    p.add_argument("--timeout", type=float, default=3.0, metavar="S",
+                   help="per-call timeout (s)")
+    p.add_argument("--user", default=None, help="zenoh user (default $SPIDER_HIL_ZENOH_USER)")
+    p.add_argument("--password", default=None,
+                   help="zenoh password (default $SPIDER_HIL_ZENOH_PASSWORD)")
+    p.add_argument("--namespace", default="spider", help=argparse.SUPPRESS)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``serve``, ``cmd``, ``fly``, ``watch``, ``router`` (and ``log``) to the parser."""
+    s = sub.add_parser("serve", help="run the flight service (loop + supervisor + Zenoh API)",
+                       description="Run one vehicle's flight service until SIGINT/SIGTERM.")
+    s.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="service TOML (see config/example.toml); default: built-in defaults")
+    s.add_argument("--vehicle", default=None, help="override vehicle id")
+    s.add_argument("--backend", default=None, metavar="URI",
+                   help="override backend (sim+udp://HOST:PORT[?lockstep=1])")
+    s.add_argument("--gains", default=None, metavar="FILE", help="override gain table")
+    s.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="override zenoh listen endpoints (repeatable)")
+    s.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="override zenoh connect endpoints (e.g. a router; repeatable)")
+    s.add_argument("--recorder-dir", default=None, metavar="DIR",
+                   help="override recorder.directory")
+    s.add_argument("--start-timeout", type=float, default=5.0, metavar="S",
+                   help="how long to wait for the backend to answer (s)")
+    s.set_defaults(func=cmd_serve)
+
+    c = sub.add_parser("cmd", help="send one command to a vehicle (prints the JSON reply)",
+                       description="Send one command over Zenoh; exit 2 with the reason if "
+                                   "it is rejected.")
+    _client_args(c)
+    cs = c.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for verb, helptext in (("arm", "DISARMED → ARMED (motors idle)"), ("disarm", "disarm"),
+                           ("land", "land, then disarm"), ("hold", "hold position"),
+                           ("stop", "stop the trajectory (hold)"),
+                           ("kill", "motors off at once, from any state"),
+                           ("status", "print status"), ("schema", "print command schemas")):
+        cs.add_parser(verb, help=helptext)
+    t = cs.add_parser("takeoff", help="take off to an altitude")
+    t.add_argument("altitude_m", nargs="?", type=float, default=1.0, help="m above ground")
+    g = cs.add_parser("goto", help="fly to an NED position (z down: 1 m up is -1)")
+    g.add_argument("x_m", type=float)
+    g.add_argument("y_m", type=float)
+    g.add_argument("z_m", type=float)
+    g.add_argument("--yaw", type=float, default=0.0, dest="yaw_rad", help="rad")
+    g.add_argument("--duration", type=float, default=None, dest="duration_s", help="s")
+    tr = cs.add_parser("trajectory", help="fly a trajectory: KIND key=value ...")
+    tr.add_argument("kind", help="step|figure8|helix|lemniscate")
+    tr.add_argument("params", nargs="*", metavar="KEY=VALUE",
+                    help="SI parameters named with their unit, e.g. ax_m=2 period_s=10")
+    ga = cs.add_parser("gains", help="swap the gain table (only while DISARMED)")
+    ga.add_argument("path")
+    sp = cs.add_parser("setpoint", help="stream one setpoint: x_m y_m z_m [yaw_rad]")
+    sp.add_argument("x_m", type=float)
+    sp.add_argument("y_m", type=float)
+    sp.add_argument("z_m", type=float)
+    sp.add_argument("yaw_rad", type=float, nargs="?", default=0.0)
+    raw = cs.add_parser("raw", help="send VERB with a raw JSON payload")
+    raw.add_argument("raw_verb", metavar="VERB")
+    raw.add_argument("payload", nargs="?", default="{}")
+    c.set_defaults(func=cmd_cmd)
+
+    f = sub.add_parser("fly", help="arm, take off, fly a trajectory, land; print tracking",
+                       description="Arm, take off, fly KIND, land and print the tracking "
+                                   "summary computed from telemetry/state.")
+    _client_args(f)
+    f.add_argument("kind", choices=("figure8", "helix", "lemniscate"))
+    f.add_argument("--ax", type=float, default=2.0, help="x amplitude (m)")
+    f.add_argument("--ay", type=float, default=2.0, help="y amplitude (m)")
+    f.add_argument("--az", type=float, default=0.5, help="climb rate (m/s; helix/lemniscate)")
+    f.add_argument("--period", type=float, default=10.0, help="Tp (s); one loop is 2π·Tp")
+    f.add_argument("--loops", type=float, default=1.0, help="number of loops")
+    f.add_argument("--duration", type=float, default=None,
+                   help="flight time (s; overrides --loops)")
+    f.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude (m)")
+    f.add_argument("--no-land", action="store_true", help="stay in HOLD at the end")
+    f.add_argument("--json", action="store_true", help="print the summary as JSON")
+    f.set_defaults(func=cmd_fly)
+
+    w = sub.add_parser("watch", help="live terminal view of vehicles",
+                       description="Live view of telemetry/state and events.")
+    _client_args(w)
+    w.add_argument("--also", action="append", default=[], metavar="VEHICLE",
+                   help="watch more vehicles on the same connection")
+    w.add_argument("--refresh", type=float, default=0.2, metavar="S")
+    w.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="exit after S seconds")
+    w.add_argument("--plain", action="store_true", help="one line per refresh, no ANSI")
+    w.set_defaults(func=cmd_watch)
+
+    r = sub.add_parser("router", help="run a zenoh router (several machines / vehicles)",
+                       description="A Python zenoh session in router mode; with --config, "
+                                   "its [zenoh] users and roles are enforced for spider/*.")
+    r.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"listen endpoint (repeatable; default {DEFAULT_CONNECT})")
+    r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="other routers (repeatable)")
+    r.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="service-style TOML whose [zenoh] users/users_file/tls apply")
+    r.add_argument("--gossip", action="store_true", help="enable gossip scouting")
+    r.set_defaults(func=cmd_router)
+
+    try:
+        log_cli = importlib.import_module("bridge.log_cli")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("bridge.log_cli",):
+            raise
+    else:
+        log_cli.register(sub)
+
+
+# ---------------------------------------------------------------------------- serve
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Run the service until SIGINT/SIGTERM (exit 0), or fail with one line (exit 2)."""
+    from .backends.base import BackendError
+    from .config import ConfigError, load_config
+    from .security import SecurityError
+    from .zenoh_server import ServerError, ZenohServer
+
+    over: dict = {"vehicle": args.vehicle, "backend": args.backend, "gains": args.gains}
+    if args.listen:
+        over["zenoh.listen"] = args.listen
+    if args.connect:
+        over["zenoh.connect"] = args.connect
+    if args.recorder_dir:
+        over["recorder.directory"] = args.recorder_dir
+    try:
+        cfg = load_config(args.config, overrides=over)
+    except ConfigError as exc:
+        raise _user_error(str(exc)) from None
+    from .service import FlightService
+
+    try:
+        service = FlightService(cfg)
+    except (BackendError, ValueError) as exc:
+        raise _user_error(f"backend: {exc}") from None
+    server = ZenohServer(service, cfg)
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    try:
+        server.start()
+    except (ServerError, SecurityError) as exc:
+        service.stop()
+        raise _user_error(str(exc)) from None
+    try:
+        try:
+            service.start(timeout_s=args.start_timeout)
+        except BackendError as exc:
+            raise _user_error(f"no plant answering at {cfg.backend}: {exc}") from None
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise _user_error(f"cannot start: {exc}") from None
+        eps = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect)
+        print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
+              f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
+        while not stop.wait(0.5):
+            if not service.running:
+                print("spider-hil serve: control loop stopped", file=sys.stderr, flush=True)
+                return 1
+        return 0
+    finally:
+        service.stop()
+        server.stop()
+
+
+# ---------------------------------------------------------------------------- clients
+def _vehicle(args: argparse.Namespace, name: str | None = None):
+    from .client import Vehicle
+
+    return Vehicle(name or args.vehicle, connect=args.connect or [DEFAULT_CONNECT],
+                   timeout_s=args.timeout, user=args.user, password=args.password,
+                   namespace=args.namespace)
+
+
+def _client_call(fn):
+    """Run ``fn()`` and turn client errors into one-line UserErrors."""
+    from .client import ClientError
+
+    try:
+        return fn()
+    except ClientError as exc:
+        raise _user_error(str(exc)) from None
+    except TimeoutError as exc:
+        raise _user_error(str(exc)) from None
+
+
+def _parse_kv(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k:
+            raise _user_error(f"trajectory parameter {item!r}: expected KEY=VALUE")
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def cmd_cmd(args: argparse.Namespace) -> int:
+    """Send one command; print the JSON reply."""
+    def run() -> dict | None:
+        with _vehicle(args) as v:
+            c = args.command
+            if c == "status":
+                return v.status()
+            if c == "schema":
+                return v.schema()
+            if c == "takeoff":
+                return v.takeoff(args.altitude_m)
+            if c == "goto":
+                return v.goto(args.x_m, args.y_m, args.z_m, args.yaw_rad, args.duration_s)
+            if c == "trajectory":
+                return v.trajectory(args.kind, **_parse_kv(args.params))
+            if c == "gains":
+                return v.gains(args.path)
+            if c == "setpoint":
+                v.send_setpoint(x_m=args.x_m, y_m=args.y_m, z_m=args.z_m,
+                                yaw_rad=args.yaw_rad)
+                return {"ok": True, "sent": True}
+            if c == "raw":
+                return v.command_raw(args.raw_verb, args.payload)
+            return v.command(c)
+
+    reply = _client_call(run)
+    print(json.dumps(reply, indent=2))
+    return 0
+
+
+def tracking_summary(states: list[dict]) -> dict:
+    """Tracking metrics from ``telemetry/state`` samples.
+
+    Parameters
+    ----------
+    states : list of dict
+        Samples with ``t`` (s), ``x`` (12, NED) and ``ref`` ([x, y, z, ψ]).
+
+    Returns
+    -------
+    dict
+        ``samples``, ``duration_s`` (vehicle time), ``rms_error_m`` and ``max_error_m``
+        (3-D position error), ``rms_xy_error_m``, ``rms_z_error_m``, ``final_error_m``.
+    """
+    errs, exy, ez = [], [], []
+    for s in states:
+        x, r = s.get("x"), s.get("ref")
+        if not x or not r or any(v is None for v in (*x[:3], *r[:3])):
+            continue
+        dx, dy, dz = x[0] - r[0], x[1] - r[1], x[2] - r[2]
+        errs.append(math.sqrt(dx * dx + dy * dy + dz * dz))
+        exy.append(math.hypot(dx, dy))
+        ez.append(abs(dz))
+    if not errs:
+        return {"samples": 0}
+
+    def rms(v: list[float]) -> float:
+        return math.sqrt(sum(e * e for e in v) / len(v))
+
+    ts = [s["t"] for s in states if s.get("t") is not None]
+    return {"samples": len(errs), "duration_s": round(max(ts) - min(ts), 3) if ts else 0.0,
+            "rms_error_m": round(rms(errs), 4), "max_error_m": round(max(errs), 4),
+            "rms_xy_error_m": round(rms(exy), 4), "rms_z_error_m": round(rms(ez), 4),
+            "final_error_m": round(errs[-1], 4)}
+
+
+def _wait_tracking_done(v, seen: list[str], timeout_s: float) -> str:
+    """Wait until the vehicle has been TRACKING and left it; return the mode it left to."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if "TRACKING" in seen:
+            i = seen.index("TRACKING")
+            after = [m for m in seen[i:] if m != "TRACKING"]
+            if after:
+                return after[0]
+        st = v.latest_state()
+        if st is None:  # no telemetry reaching us: fall back to status
+            mode = v.status().get("mode")
+            if mode and (not seen or seen[-1] != mode):
+                seen.append(mode)
+        time.sleep(0.05)
+    raise TimeoutError(f"trajectory not finished within {timeout_s:g} s "
+                       f"(modes seen: {' → '.join(seen) or 'none'})")
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    """Arm, take off, fly, land; print the tracking summary."""
+    duration = args.duration if args.duration is not None else \
+        args.loops * 2 * math.pi * args.period
+    params: dict = {"ax_m": args.ax, "ay_m": args.ay, "period_s": args.period,
+                    "duration_s": round(duration, 6)}
+    if args.kind in ("helix", "lemniscate"):
+        params["az_mps"] = args.az
+    tracked: list[dict] = []
+    seen: list[str] = []
+    lock = threading.Lock()
+
+    def on_state(st: dict) -> None:
+        mode = st.get("mode")
+        with lock:
+            if not seen or seen[-1] != mode:
+                seen.append(mode)
+            if mode == "TRACKING":
+                tracked.append(st)
+
+    def run() -> dict:
+        with _vehicle(args) as v:
+            v.subscribe_state(on_state)
+            mode = v.status()["mode"]
+            if mode == "DISARMED":
+                _say(args, f"{args.vehicle}: arm")
+                v.arm()
+                mode = "ARMED"
+            if mode == "ARMED":
+                _say(args, f"{args.vehicle}: take off to {args.altitude:g} m")
+                v.takeoff(args.altitude)
+                v.wait_for_mode("HOLD", timeout_s=30 + 10 * args.altitude)
+            elif mode != "HOLD":
+                raise _user_error(f"{args.vehicle} is in {mode}; fly needs DISARMED, ARMED "
+                                  "or HOLD")
+            _say(args, f"{args.vehicle}: {args.kind} for {duration:.1f} s")
+            with lock:
+                seen.clear()
+            v.trajectory(args.kind, **params)
+            end = _wait_tracking_done(v, seen, timeout_s=duration * 3 + 60)
+            with lock:
+                summary = tracking_summary(list(tracked))
+            summary.update({"kind": args.kind, "params": params, "ended_in": end})
+            if end not in ("HOLD",):
+                summary["landed"] = False
+                return summary
+            if not args.no_land:
+                _say(args, f"{args.vehicle}: land")
+                v.land()
+                v.wait_for_mode(("DISARMED",), timeout_s=30 + 10 * args.altitude)
+                summary["landed"] = True
+            return summary
+
+    summary = _client_call(run)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.kind}: {summary.get('samples', 0)} samples over "
+              f"{summary.get('duration_s', 0)} s vehicle time; position error rms "
+              f"{summary.get('rms_error_m', float('nan'))} m, max "
+              f"{summary.get('max_error_m', float('nan'))} m (xy rms "
+              f"{summary.get('rms_xy_error_m', float('nan'))} m, z rms "
+              f"{summary.get('rms_z_error_m', float('nan'))} m); ended in "
+              f"{summary['ended_in']}{', landed' if summary.get('landed') else ''}")
+    return 0 if summary["ended_in"] == "HOLD" else 1
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not getattr(args, "json", False):
+        print(text, file=sys.stderr, flush=True)
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    """Live terminal view until Ctrl-C or ``--duration``."""
+    from .client import Vehicle
+    from .watch import watch
+
+    def run() -> int:
+        with _vehicle(args) as first:
+            others = [Vehicle(name, session=first.session, timeout_s=args.timeout,
+                              namespace=args.namespace).open() for name in args.also]
+            try:
+                return watch([first, *others], refresh_s=args.refresh,
+                             duration_s=args.duration, plain=args.plain or None)
+            finally:
+                for o in others:
+                    o.close()
+
+    return _client_call(run)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a zenoh router until SIGINT/SIGTERM."""
+    from .config import ConfigError, load_config
+    from .router import Router, RouterError
+    from .security import SecurityError
+
+    zc = None
+    namespace = "spider"
+    if args.config is not None:
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as exc:
+            raise _user_error(str(exc)) from None
+        zc, namespace = cfg.zenoh, cfg.zenoh.namespace
+    router = Router(args.listen or [DEFAULT_CONNECT], args.connect, zenoh_config=zc,
+                    namespace=namespace, gossip_scouting=args.gossip)
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    try:
+        router.start()
+    except (RouterError, SecurityError) as exc:
+        raise _user_error(str(exc)) from None
+    try:
+        auth = "users and roles enforced" if zc is not None and (zc.users or zc.users_file) \
+            else "no authentication"
+        print(f"spider-hil router: listening on {', '.join(router.listen)} ({auth})",
+              file=sys.stderr, flush=True)
+        stop.wait()
+        return 0
+    finally:
+        router.stop()

@@ -1,0 +1,73 @@
+"""Several vehicles behind one Python zenoh router, one client; the policy in the router."""
+
+from __future__ import annotations
+
+import pytest
+from test_zenoh_server import StandInService, free_port, make_config, wait_until
+
+from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
+from bridge.config import load_config
+from bridge.router import Router, RouterError
+from bridge.zenoh_server import ZenohServer
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _service_behind(router_ep: str, vehicle: str, **zenoh_over) -> tuple:
+    svc = StandInService(vehicle)
+    cfg = make_config(free_port(), vehicle, connect=[router_ep], listen=[], **zenoh_over)
+    return svc, ZenohServer(svc, cfg).start()
+
+
+def test_two_vehicles_one_client_via_router():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with Router([ep]):
+        a, sa = _service_behind(ep, "spider1")
+        b, sb = _service_behind(ep, "spider2")
+        try:
+            with Vehicle("spider1", connect=ep, timeout_s=5.0) as v1:
+                with Vehicle("spider2", session=v1.session, timeout_s=5.0) as v2:
+                    wait_until(lambda: v1.alive(0.5) and v2.alive(0.5), what="both alive")
+                    assert v1.arm()["ok"]
+                    assert v2.status()["mode"] == "DISARMED"  # namespaces are separate
+                    assert v2.kill()["ok"]
+                    assert (a.mode, b.mode) == ("ARMED", "KILLED")
+                # closing the borrowing client leaves the shared session usable
+                assert v1.status()["mode"] == "ARMED"
+            assert v1._session is None
+        finally:
+            sa.stop()
+            sb.stop()
+
+
+def test_router_enforces_roles(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("svc1:s-pw\nalice:a-pw\nbob:b-pw\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rcfg = load_config(None, env={}, overrides={"zenoh": {
+        "users_file": str(users), "service_user": "svc1",
+        "users": [{"name": "alice", "role": "operator"}, {"name": "bob", "role": "observer"}]}})
+    with Router([ep], zenoh_config=rcfg.zenoh):
+        svc, srv = _service_behind(ep, "spider1", service_user="svc1", service_password="s-pw")
+        try:
+            with Vehicle("spider1", connect=ep, timeout_s=2.0, user="bob",
+                         password="b-pw") as obs:
+                wait_until(lambda: obs.alive(0.5), what="alive via router")
+                assert obs.status()["mode"] == "DISARMED"
+                with pytest.raises(AccessDenied):
+                    obs.arm()
+            with Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
+                         password="a-pw") as op:
+                assert op.arm()["ok"]
+            assert [v for v, _ in svc.submitted] == ["arm"]
+            with pytest.raises(AuthenticationFailed):
+                Vehicle("spider1", connect=ep, timeout_s=1.0, user="alice",
+                        password="bad").open()
+        finally:
+            srv.stop()
+
+
+def test_router_port_in_use():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with Router([ep]), pytest.raises(RouterError, match="address already in use"):
+        Router([ep]).start()
