@@ -18,17 +18,28 @@ design's gain (``k_init``, e.g. the neighbouring yaw of a table) skips the DARE 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg
 
 from .airframe import ROLLING_SPIDER, Airframe
-from .conventions import C_OUTPUT, N_AUG, N_INPUTS, N_OUTPUTS, N_STATES, SAMPLE_TIME_S
+from .conventions import (
+    C_OUTPUT,
+    N_AUG,
+    N_INPUTS,
+    N_OUTPUTS,
+    N_STATES,
+    SAMPLE_TIME_S,
+    State,
+)
 from .model import hover_equilibrium, jacobians
 
-__all__ = ["augmented_model", "discretize_zoh", "TrackingDesign", "design_tracking",
-           "dare_residual", "solve_dlqr_refined"]
+__all__ = ["augmented_model", "discretize_zoh", "discretized_at_yaw", "TrackingDesign",
+           "design_tracking", "dare_residual", "solve_dlqr_refined", "yaw_rotation",
+           "yaw_rotation_aug"]
 
 
 def augmented_model(yaw_rad: float, af: Airframe = ROLLING_SPIDER
@@ -81,6 +92,75 @@ def discretize_zoh(a: np.ndarray, b: np.ndarray, period_s: float = SAMPLE_TIME_S
     blk[:n, n:] = b * period_s
     e = scipy.linalg.expm(blk)
     return e[:n, :n], e[:n, n:]
+
+
+def yaw_rotation(psi_rad: float) -> np.ndarray:
+    """``T(ψ)`` on the 12 plant states: rotates the (x, y) and (ẋ, ẏ) pairs by ψ.
+
+    ``A(ψ) = T(ψ) A(0) T(ψ)⁻¹`` and ``B = T(ψ) B`` (SPEC §7).
+
+    Parameters
+    ----------
+    psi_rad : float
+        Yaw ψ (rad).
+
+    Returns
+    -------
+    ndarray, shape (12, 12)
+    """
+    return _rotation(psi_rad, N_STATES, ((State.X, State.Y), (State.VX, State.VY)))
+
+
+def yaw_rotation_aug(psi_rad: float) -> np.ndarray:
+    """``T(ψ)`` on the 16 augmented states: the (x, y), (ẋ, ẏ) and (∫x, ∫y) pairs.
+
+    Parameters
+    ----------
+    psi_rad : float
+        Yaw ψ (rad).
+
+    Returns
+    -------
+    ndarray, shape (16, 16)
+    """
+    return _rotation(psi_rad, N_AUG, ((State.X, State.Y), (State.VX, State.VY),
+                                      (N_STATES, N_STATES + 1)))
+
+
+def _rotation(psi: float, n: int, pairs) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    t = np.eye(n)
+    for i, j in pairs:
+        t[i, i], t[i, j], t[j, i], t[j, j] = c, -s, s, c
+    return t
+
+
+@lru_cache(maxsize=32)
+def _discretized_yaw0(af: Airframe, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    a, b = augmented_model(0.0, af)
+    phi, gamma = discretize_zoh(a, b, period_s)
+    phi.setflags(write=False)
+    gamma.setflags(write=False)
+    return phi, gamma
+
+
+def discretized_at_yaw(yaw_rad: float, af: Airframe = ROLLING_SPIDER,
+                       period_s: float = SAMPLE_TIME_S) -> tuple[np.ndarray, np.ndarray]:
+    """ZOH-discretised augmented model ``(Φ(ψ), Γ(ψ))`` at hover with yaw ψ.
+
+    Uses ``A(ψ) = T A(0) T⁻¹``, ``B_aug = T B_aug`` (T = :func:`yaw_rotation_aug`), hence
+    ``Φ(ψ) = T Φ(0) T⁻¹`` and ``Γ(ψ) = T Γ(0)`` exactly; the ψ = 0 discretisation is
+    computed once per (airframe, T) and cached. Equal to :func:`discretize_zoh` of
+    :func:`augmented_model` to roundoff (a test checks 1e-13).
+
+    Returns
+    -------
+    phi : ndarray, shape (16, 16)
+    gamma : ndarray, shape (16, 4)
+    """
+    phi0, gamma0 = _discretized_yaw0(af, float(period_s))
+    t = yaw_rotation_aug(yaw_rad)
+    return t @ phi0 @ t.T, t @ gamma0
 
 
 @dataclass(frozen=True)
@@ -192,8 +272,9 @@ def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
     """
     q = _as_matrix(Q, N_AUG, "Q")
     r = _as_matrix(R, N_INPUTS, "R")
-    a_aug, b_aug = augmented_model(yaw_rad, af)
-    phi, gamma = discretize_zoh(a_aug, b_aug, period_s)
+    if not period_s > 0:
+        raise ValueError("period_s must be > 0")
+    phi, gamma = discretized_at_yaw(yaw_rad, af, period_s)
     x_bar, u_bar = hover_equilibrium(yaw_rad, position_ned_m, af)
     scale = float(u_bar[0])
     k0 = None if k_init is None else np.asarray(k_init, dtype=float) / scale

@@ -48,8 +48,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .airframe import ROLLING_SPIDER, Airframe
 from .conventions import N_AUG, N_INPUTS, N_OUTPUTS, N_STATES, SAMPLE_TIME_S, State
-from .design import augmented_model, design_tracking, discretize_zoh
-from .robustness import robustness_from_matrices
+from .design import design_tracking, discretized_at_yaw, yaw_rotation, yaw_rotation_aug
+from .robustness import robustness_batch
 from .schedule import GainSchedule
 
 __all__ = [
@@ -84,47 +84,6 @@ class GainTableError(ValueError):
 
 
 # --------------------------------------------------------------------------- rotations
-
-def yaw_rotation(psi_rad: float) -> np.ndarray:
-    """``T(ψ)`` on the 12 plant states: rotates the (x, y) and (ẋ, ẏ) pairs by ψ.
-
-    ``A(ψ) = T(ψ) A(0) T(ψ)⁻¹`` and ``B = T(ψ) B`` (SPEC §7).
-
-    Parameters
-    ----------
-    psi_rad : float
-        Yaw ψ (rad).
-
-    Returns
-    -------
-    ndarray, shape (12, 12)
-    """
-    return _rotation(psi_rad, N_STATES, ((State.X, State.Y), (State.VX, State.VY)))
-
-
-def yaw_rotation_aug(psi_rad: float) -> np.ndarray:
-    """``T(ψ)`` on the 16 augmented states: the (x, y), (ẋ, ẏ) and (∫x, ∫y) pairs.
-
-    Parameters
-    ----------
-    psi_rad : float
-        Yaw ψ (rad).
-
-    Returns
-    -------
-    ndarray, shape (16, 16)
-    """
-    return _rotation(psi_rad, N_AUG, ((State.X, State.Y), (State.VX, State.VY),
-                                      (N_STATES, N_STATES + 1)))
-
-
-def _rotation(psi: float, n: int, pairs) -> np.ndarray:
-    c, s = math.cos(psi), math.sin(psi)
-    t = np.eye(n)
-    for i, j in pairs:
-        t[i, i], t[i, j], t[j, i], t[j, j] = c, -s, s, c
-    return t
-
 
 def equivariant_gains(schedule: GainSchedule, yaw_rad: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -389,8 +348,9 @@ def build_schedule(spec: TableSpec, progress: bool = False) -> TableSchedule:
     """Design every point of a table (SPEC §5–§7).
 
     Grid points are designed in yaw order; each Newton–Hewer solve starts from the previous
-    point's gain rotated by Δ (see :func:`spider_hil.design.design_tracking`), and each H∞
-    computation from the previous peak frequency — same results as cold solves, faster.
+    point's gain rotated by Δ (see :func:`spider_hil.design.design_tracking`) — the same
+    result as a cold DARE solve, faster. The H∞ norms (δ1, δ2) of all points are then
+    computed at once (:func:`spider_hil.robustness.robustness_batch`).
 
     Parameters
     ----------
@@ -410,54 +370,51 @@ def build_schedule(spec: TableSpec, progress: bool = False) -> TableSchedule:
     k1 = np.empty((n, N_INPUTS, N_STATES))
     k2 = np.empty((n, N_INPUTS, N_OUTPUTS))
     xb = np.empty((n, N_STATES))
-    rho = np.empty(n)
-    d1 = np.empty(n)
-    d2 = np.empty(n)
+    phi = np.empty((n, N_AUG, N_AUG))
+    gamma = np.empty((n, N_AUG, N_INPUTS))
     q = np.diag(spec.q_diag)
     r = np.diag(spec.r_diag)
     k_prev = None
-    hints: tuple = (None, None)
     step_rot_inv = yaw_rotation_aug(-(grid[1] - grid[0])) if n > 1 else None
     u_bar = None
-    designs = []
-    with tqdm(total=n, desc=f"gains {spec.name}", unit="design", file=sys.stderr,
+    with tqdm(total=n + 1, desc=f"gains {spec.name}", unit="design", file=sys.stderr,
               disable=not progress, leave=False) as bar:
         for i, psi in enumerate(grid):
             k_init = None if k_prev is None else k_prev @ step_rot_inv
             d = design_tracking(float(psi), q, r, af, spec.period_s, spec.position_ned_m,
                                 k_init=k_init)
-            rb = robustness_from_matrices(d.phi, d.gamma, d.K, float(d.u_bar[0]), hints)
-            hints = (rb.theta_peak_h1_rad, rb.theta_peak_h2_rad)
             k1[i], k2[i], xb[i] = d.K1, d.K2, d.x_bar
-            rho[i], d1[i], d2[i] = rb.spectral_radius, rb.delta1, rb.delta2
+            phi[i], gamma[i] = d.phi, d.gamma
             u_bar = d.u_bar
             k_prev = d.K
-            designs.append(d)
             bar.update(1)
+        bar.set_postfix_str("H∞ norms")
+        rb = robustness_batch(phi, gamma, np.concatenate([k1, k2], axis=2), float(u_bar[0]))
+        bar.update(1)
+    rho = rb["spectral_radius"]
     sched = TableSchedule(kind=spec.kind, psi_grid_rad=grid, K1=k1, K2=k2, x_bar=xb,
                           u_bar=u_bar, period_s=spec.period_s, airframe=af,
                           scheduling=spec.scheduling, spectral_radius=rho,
-                          table_id=spec.name, delta1=d1, delta2=d2,
+                          table_id=spec.name, delta1=rb["delta1"], delta2=rb["delta2"],
                           spectral_radius_mid=rho.copy(), spec=spec)
     if spec.kind == "grid":
-        mid = midpoint_spectral_radius(sched)
-        object.__setattr__(sched, "spectral_radius_mid", mid)
+        object.__setattr__(sched, "spectral_radius_mid", midpoint_spectral_radius(sched))
     return sched
 
 
-def _closed_loop_rho(psi: float, k: np.ndarray, af: Airframe, period_s: float) -> float:
-    a, b = augmented_model(psi, af)
-    phi, gamma = discretize_zoh(a, b, period_s)
-    return float(np.max(np.abs(np.linalg.eigvals(phi - gamma @ k))))
+def _rho_batch(psi: np.ndarray, k: np.ndarray, af: Airframe, period_s: float) -> np.ndarray:
+    """Closed-loop spectral radius at yaws ``psi`` (N,) with gains ``k`` (N, 4, 16)."""
+    mats = [discretized_at_yaw(float(p_), af, period_s) for p_ in psi]
+    phi = np.array([m[0] for m in mats])
+    gamma = np.array([m[1] for m in mats])
+    return np.max(np.abs(np.linalg.eigvals(phi - gamma @ k)), axis=1)
 
 
 def grid_spectral_radius(schedule: GainSchedule) -> np.ndarray:
     """Closed-loop spectral radius at each grid point, recomputed from the gains and the
     airframe (not read from a file), shape (N,)."""
-    return np.array([
-        _closed_loop_rho(float(p), np.hstack([schedule.K1[i], schedule.K2[i]]),
-                         schedule.airframe, schedule.period_s)
-        for i, p in enumerate(schedule.psi_grid_rad)])
+    k = np.concatenate([schedule.K1, schedule.K2], axis=2)
+    return _rho_batch(schedule.psi_grid_rad, k, schedule.airframe, schedule.period_s)
 
 
 def midpoint_spectral_radius(schedule: GainSchedule) -> np.ndarray:
@@ -465,14 +422,10 @@ def midpoint_spectral_radius(schedule: GainSchedule) -> np.ndarray:
     linearised at the midpoint yaw and the gains interpolated as SPEC §7 does there
     (the average of the two neighbours, wrapping ψ_N ≡ ψ_0), shape (N,)."""
     n = schedule.n_points
-    delta = 2.0 * math.pi / n
-    out = np.empty(n)
-    for i in range(n):
-        j = (i + 1) % n
-        k = 0.5 * (np.hstack([schedule.K1[i], schedule.K2[i]])
-                   + np.hstack([schedule.K1[j], schedule.K2[j]]))
-        out[i] = _closed_loop_rho((i + 0.5) * delta, k, schedule.airframe, schedule.period_s)
-    return out
+    k = np.concatenate([schedule.K1, schedule.K2], axis=2)
+    k_mid = 0.5 * (k + np.roll(k, -1, axis=0))
+    psi_mid = (np.arange(n) + 0.5) * (2.0 * math.pi / n)
+    return _rho_batch(psi_mid, k_mid, schedule.airframe, schedule.period_s)
 
 
 # --------------------------------------------------------------------------- files

@@ -23,7 +23,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["hinf_norm", "HinfResult", "hinf_norm_detail", "Robustness", "robustness",
+__all__ = ["hinf_norm", "HinfResult", "hinf_norm_detail", "hinf_norm_batch", "Robustness",
+           "robustness", "robustness_batch",
            "margins_from_deltas", "sigma_max_discrete"]
 
 
@@ -220,7 +221,8 @@ def hinf_norm_detail(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray 
     s = sig(grid)
     i = int(np.argmax(s))
     th_best, lb = _zoom_peak(sig, float(grid[max(i - 1, 0)]),
-                             float(grid[min(i + 1, grid.size - 1)]))
+                             float(grid[min(i + 1, grid.size - 1)]),
+                             rounds=2 if theta_hint_rad is not None else 3)
     lb = max(lb, float(s[i]) if not sig.diag else 0.0)
 
     # 2. Bruinsma–Steinbuch level sets on the bilinear-transformed system.
@@ -377,3 +379,222 @@ def robustness(design) -> Robustness:
     """
     return robustness_from_matrices(design.phi, design.gamma, design.K,
                                     float(design.u_bar[0]))
+
+
+# --------------------------------------------------------------------------- batched
+
+def _residue_batch(cv, vib):
+    """Residues ``M[b, j] = cv[b, :, j] ⊗ vib[b, j, :]`` flattened: (B, n, p·m)."""
+    nb, p, n = cv.shape
+    m = vib.shape[-1]
+    return (np.swapaxes(cv, 1, 2)[:, :, :, None] * vib[:, :, None, :]).reshape(nb, n, p * m)
+
+
+def _sigma_batch(res, lam, d, theta):
+    """σ̄ for a batch of diagonalised systems at per-system frequencies.
+
+    ``G(z) = Σ_j M_j / (z − λ_j) + D``. res (B, n, p·m) from :func:`_residue_batch`,
+    lam (B, n), d (B, p, m), theta (B, G) → (B, G).
+    """
+    nb, p, m = d.shape
+    w = 1.0 / (np.exp(1j * theta)[:, :, None] - lam[:, None, :])            # (B, G, n)
+    g = (w @ res).reshape(nb, theta.shape[1], p, m) + d[:, None]            # (B, G, p, m)
+    gh = np.conj(np.swapaxes(g, -1, -2))
+    h = gh @ g if p >= m else g @ gh
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(h)[..., -1], 0.0))
+
+
+def _sigma_exact_batch(a, b, c, d, theta):
+    """σ̄ by direct solves, one frequency per system: a (B, n, n), theta (B,) → (B,)."""
+    n = a.shape[-1]
+    z = np.exp(1j * theta)[:, None, None]
+    x = np.linalg.solve(z * np.eye(n) - a, b.astype(complex))
+    return np.linalg.svd(c @ x + d, compute_uv=False)[:, 0]
+
+
+def hinf_norm_batch(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
+                    rtol: float = 1e-5, theta_hint_rad: np.ndarray | None = None,
+                    eig=None, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """H∞ norms of a batch of stable discrete systems (vectorised :func:`hinf_norm_detail`).
+
+    Same method and the same certificate (result within ``1 + 2 rtol`` of the true norm):
+    sweep, local zoom, then Bruinsma–Steinbuch level-set iterations, each step batched over
+    the systems that are not yet certified.
+
+    Parameters
+    ----------
+    a : ndarray, shape (N, n, n)
+    b : ndarray, shape (N, n, m)
+    c : ndarray, shape (N, p, n)
+    d : ndarray, shape (N, p, m)
+    rtol : float
+    theta_hint_rad : ndarray, shape (N,), optional
+        Extra sweep points (e.g. a neighbouring design's peak).
+    eig : tuple of ndarray, optional
+        ``np.linalg.eig(a)`` (batched) if already computed.
+    max_iter : int
+        Cap on level-set iterations; systems still uncertified then go to the scalar path.
+
+    Returns
+    -------
+    norm : ndarray, shape (N,)
+    theta_peak_rad : ndarray, shape (N,)
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    c = np.asarray(c, dtype=float)
+    d = np.asarray(d, dtype=float)
+    nb, n, _ = a.shape
+    lam, v = np.linalg.eig(a) if eig is None else eig
+    if np.any(np.max(np.abs(lam), axis=1) >= 1.0):
+        raise ValueError("hinf_norm_batch needs stable systems (spectral radius < 1)")
+    if np.any(np.min(np.abs(lam + 1.0), axis=1) < 1e-9):
+        raise np.linalg.LinAlgError("A has an eigenvalue at z = -1; bilinear map undefined")
+    ok = np.linalg.cond(v) < 1e8
+    norm = np.empty(nb)
+    peak = np.empty(nb)
+    idx = np.flatnonzero(ok)
+    for i in np.flatnonzero(~ok):  # ill-conditioned eigenvectors: the scalar path
+        r = hinf_norm_detail(a[i], b[i], c[i], d[i], rtol=rtol)
+        norm[i], peak[i] = r.norm, r.theta_peak_rad
+    if idx.size == 0:
+        return norm, peak
+    a, b, c, d, lam, v = a[idx], b[idx], c[idx], d[idx], lam[idx], v[idx]
+    res = _residue_batch(c @ v, np.linalg.solve(v, b.astype(complex)))
+
+    def sig(sel, theta):
+        return _sigma_batch(res[sel], lam[sel], d[sel], theta)
+
+    def zoom(sel, lo, hi):
+        """Batched local maximisation on [lo, hi] per system → (θ, exact σ̄)."""
+        rows = np.arange(sel.size)
+        for pts in (33, 9, 9, 9, 9):  # 33 first: resolves close double peaks
+            t = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, pts)
+            s_ = sig(sel, t)
+            j = np.argmax(s_, axis=1)
+            step = (hi - lo) / (pts - 1)
+            best = t[rows, j]
+            lo, hi = np.maximum(best - step, 0.0), np.minimum(best + step, math.pi)
+        jj = np.clip(j, 1, pts - 2)
+        y0, y1, y2 = s_[rows, jj - 1], s_[rows, jj], s_[rows, jj + 1]
+        den = y0 - 2.0 * y1 + y2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            vert = t[rows, jj] + 0.5 * (y0 - y2) / den * (t[:, 1] - t[:, 0])
+        use = (j > 0) & (j < pts - 1) & (den < 0) & np.isfinite(vert)
+        cand = np.clip(np.where(use, vert, best), 0.0, math.pi)
+        v_best = _sigma_exact_batch(a[sel], b[sel], c[sel], d[sel], best)
+        v_cand = _sigma_exact_batch(a[sel], b[sel], c[sel], d[sel], cand)
+        take = v_cand > v_best
+        return np.where(take, cand, best), np.where(take, v_cand, v_best)
+
+    # 1. Sweep: common log grid, each system's pole angles, the hint; then zoom.
+    every = np.arange(idx.size)
+    base = np.concatenate([[0.0, math.pi], np.geomspace(1e-5, math.pi, 24)])
+    cols = [np.broadcast_to(base, (idx.size, base.size)), np.abs(np.angle(lam))]
+    if theta_hint_rad is not None:
+        cols.append(np.clip(np.asarray(theta_hint_rad, dtype=float)[idx], 0, math.pi)[:, None])
+    grid = np.sort(np.concatenate(cols, axis=1), axis=1)
+    s0 = sig(every, grid)
+    j0 = np.argmax(s0, axis=1)
+    th_best, lb = zoom(every, grid[every, np.maximum(j0 - 1, 0)],
+                       grid[every, np.minimum(j0 + 1, grid.shape[1] - 1)])
+
+    # 2. Level sets on the bilinear-transformed systems (z = (1 + s)/(1 − s)).
+    eye = np.eye(n)
+    api = a + eye
+    inv_b = np.linalg.solve(api, b)
+    c_inv = np.swapaxes(np.linalg.solve(np.swapaxes(api, 1, 2), np.swapaxes(c, 1, 2)), 1, 2)
+    ac = np.linalg.solve(api, a - eye)
+    bc = math.sqrt(2.0) * inv_b
+    cc = math.sqrt(2.0) * c_inv
+    dc = d - c @ inv_b
+    lb = np.maximum(lb, np.linalg.svd(dc, compute_uv=False)[:, 0])
+    m, p = b.shape[-1], c.shape[-2]
+    active = every
+    for _ in range(max_iter):
+        gam = (1.0 + 2.0 * rtol) * lb[active]
+        g2 = (gam**2)[:, None, None]
+        acs, bcs, ccs, dcs = ac[active], bc[active], cc[active], dc[active]
+        dct = np.swapaxes(dcs, 1, 2)
+        r = g2 * np.eye(m) - dct @ dcs
+        sm = g2 * np.eye(p) - dcs @ dct
+        a11 = acs + bcs @ np.linalg.solve(r, dct @ ccs)
+        ham = np.concatenate([
+            np.concatenate([a11, bcs @ np.linalg.solve(r, np.swapaxes(bcs, 1, 2))], axis=2),
+            np.concatenate([-g2 * np.swapaxes(ccs, 1, 2) @ np.linalg.solve(sm, ccs),
+                            -np.swapaxes(a11, 1, 2)], axis=2)], axis=1)
+        ev = np.linalg.eigvals(ham)
+        scale = np.maximum(1.0, np.max(np.abs(ev), axis=1))
+        on_axis = (np.abs(ev.real) < 1e-8 * scale[:, None]) & (ev.imag >= 0.0)
+        crossing = np.any(on_axis, axis=1)
+        if not np.any(crossing):
+            active = active[:0]
+            break
+        # For each uncertified system: the best midpoint between consecutive crossings
+        # (or the single crossing), then a zoom between the crossings around it.
+        sel, lo_l, hi_l, t0_l = [], [], [], []
+        for row in np.flatnonzero(crossing):
+            th = np.sort(2.0 * np.arctan(ev[row].imag[on_axis[row]]))
+            cand = np.concatenate([th, 0.5 * (th[:-1] + th[1:])]) if th.size > 1 else th
+            sc = sig(np.array([active[row]]), cand[None])[0]
+            t0 = float(cand[int(np.argmax(sc))])
+            below, above = th[th < t0], th[th > t0]
+            sel.append(active[row])
+            t0_l.append(t0)
+            lo_l.append(float(below.max()) if below.size else max(0.0, t0 - 1e-3))
+            hi_l.append(float(above.min()) if above.size else min(math.pi, t0 + 1e-3))
+        sel_a = np.array(sel)
+        t1, v1 = zoom(sel_a, np.array(lo_l), np.array(hi_l))
+        better = v1 > lb[sel_a]
+        th_best[sel_a[better]] = t1[better]
+        lb[sel_a[better]] = v1[better]
+        active = sel_a[better]  # no improvement: crossings were roundoff at our level
+        if active.size == 0:
+            break
+    for k in active:  # still uncertified after max_iter: the scalar iteration
+        res = hinf_norm_detail(a[k], b[k], c[k], d[k], rtol=rtol,
+                               theta_hint_rad=float(th_best[k]), eig=(lam[k], v[k]))
+        th_best[k], lb[k] = res.theta_peak_rad, res.norm
+    norm[idx], peak[idx] = lb, th_best
+    return norm, peak
+
+
+def robustness_batch(phi: np.ndarray, gamma: np.ndarray, k: np.ndarray,
+                     u_scale: float = 1.0) -> dict[str, np.ndarray]:
+    """Spectral radius, δ1, δ2 of a batch of loops ``u = −K x`` (vectorised
+    :func:`robustness_from_matrices`).
+
+    Parameters
+    ----------
+    phi : ndarray, shape (N, n, n)
+    gamma : ndarray, shape (N, n, m)
+    k : ndarray, shape (N, m, n)
+    u_scale : float
+        Scalar input scaling for conditioning (does not change the norms).
+
+    Returns
+    -------
+    dict of ndarray, shape (N,)
+        ``spectral_radius``, ``delta1``, ``delta2``, ``hinf_h1``, ``hinf_h2``; unstable
+        loops get δ1 = δ2 = 0 and NaN norms.
+    """
+    gv = gamma * u_scale
+    kv = k / u_scale
+    acl = phi - gv @ kv
+    lam, v = np.linalg.eig(acl)
+    rho = np.max(np.abs(lam), axis=1)
+    nb, m = gv.shape[0], gv.shape[2]
+    h1 = np.full(nb, np.nan)
+    h2 = np.full(nb, np.nan)
+    st = np.flatnonzero(rho < 1.0)
+    if st.size:
+        e = (lam[st], v[st])
+        zero = np.zeros((st.size, m, m))
+        eye = np.broadcast_to(np.eye(m), (st.size, m, m))
+        h1[st], _ = hinf_norm_batch(acl[st], gv[st], kv[st], zero, eig=e)
+        h2[st], _ = hinf_norm_batch(acl[st], gv[st], -kv[st], eye, eig=e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = np.where(rho < 1.0, 1.0 / h1, 0.0)
+        d2 = np.where(rho < 1.0, 1.0 / h2, 0.0)
+    return {"spectral_radius": rho, "delta1": d1, "delta2": d2, "hinf_h1": h1,
+            "hinf_h2": h2}

@@ -94,3 +94,14 @@ def test_bad_weights_raise():
         q = np.eye(16)
         q[0, 1] = 1.0
         design_tracking(0.0, q, np.ones(4))
+
+
+def test_rotated_discretisation_equals_direct_expm():
+    from spider_hil.design import augmented_model, discretize_zoh, discretized_at_yaw
+
+    for psi in (0.0, 0.5, math.pi / 6, 3.0, -2.0):
+        phi, gamma = discretize_zoh(*augmented_model(psi), 0.005)
+        phi_r, gamma_r = discretized_at_yaw(psi, period_s=0.005)
+        # identity Φ(ψ) = T Φ(0) Tᵀ holds exactly; 1e-13 allows for roundoff
+        assert np.allclose(phi_r, phi, rtol=0, atol=1e-13)
+        assert np.allclose(gamma_r, gamma, rtol=1e-12, atol=1e-20)

@@ -140,3 +140,23 @@ def test_unstable_loop_reports_no_margins():
     d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
     rb = robustness_from_matrices(d.phi, d.gamma, -d.K, float(d.u_bar[0]))
     assert rb.spectral_radius > 1 and rb.delta1 == 0.0 and rb.delta2 == 0.0
+
+
+def test_batched_norms_equal_scalar_norms():
+    from spider_hil.robustness import robustness_batch
+
+    designs = [design_tracking(psi, PRESETS[n].Q, PRESETS[n].R)
+               for n, psi in (("step-1", 0.1), ("schedule", 0.0), ("schedule", 2.0),
+                              ("step-3", -1.0))]
+    phi = np.array([d.phi for d in designs])
+    gamma = np.array([d.gamma for d in designs])
+    k = np.array([d.K for d in designs])
+    k[3] = -k[3]  # an unstable loop in the batch
+    out = robustness_batch(phi, gamma, k, float(designs[0].u_bar[0]))
+    for i, d in enumerate(designs[:3]):
+        rb = robustness(d)
+        # both certified to 2e-5 relative (rtol 1e-5)
+        assert out["delta1"][i] == pytest.approx(rb.delta1, rel=4e-5)
+        assert out["delta2"][i] == pytest.approx(rb.delta2, rel=4e-5)
+        assert out["spectral_radius"][i] == pytest.approx(rb.spectral_radius, rel=1e-12)
+    assert out["spectral_radius"][3] > 1 and out["delta1"][3] == 0.0
