@@ -1,0 +1,641 @@
+"""``spider+udp://HOST:PORT`` — the real Rolling Spider's sensor-level link (or the plant's
+``sensors`` profile, which speaks the same messages).
+
+Inbound (MAVLink 2, common dialect, signed): ``HIGHRES_IMU`` every 5 ms (the clock of the
+link), ``DISTANCE_SENSOR``, ``OPTICAL_FLOW_RAD`` (60 Hz), ``HEARTBEAT``; from the onboard
+relay also ``SYS_STATUS`` (battery), ``SERVO_OUTPUT_RAW`` (the motor command as applied,
+relay mode in ``port``) and ``TIMESYNC`` answers; optionally ``ATT_POS_MOCAP`` and, from the
+plant with ``--emit-truth``, truth ``ODOMETRY`` (component 25, evaluation only). Outbound:
+``HIL_ACTUATOR_CONTROLS`` (``controls[0..3] = ω²/ω_max²``, armed bit 128), ``HEARTBEAT``
+(1 Hz) and ``TIMESYNC`` requests (round-trip time and clock offset).
+
+The estimator (:meth:`SpiderUdpBackend.make_estimator`) is
+:class:`spider_hil.estimation.SensorEstimator` behind :class:`SpiderEstimator`; an
+observation carries the new sensor samples in ``sensors`` (the estimator's dictionary) and
+``x = None``.
+
+Link quality is measured all the time (:meth:`SpiderUdpBackend.link_stats`): RTT from
+``TIMESYNC`` (median and p95 of the last 50; lockstep: command → next sample), loss from
+gaps in the IMU sample times over the last second, stale (duplicate or out-of-order)
+samples, bad signatures per second. :meth:`SpiderUdpBackend.arm_allowed` refuses to arm
+when any of them is worse than its limit, when the vehicle is not level, when the
+estimator is unhealthy or when the relay reports a cut.
+
+Defined failsafes. The service's supervisor goes to FAILSAFE when the newest observation
+is older than its link timeout; the backend uses that one path for every link failure:
+``Observation.recv_ns`` is the arrival time of the newest *trusted* sample. While the link
+is distrusted — a bad-signature flood (more than ``max_bad_sig_per_s``), an unhealthy
+estimator for longer than ``estimator_grace_ms`` (sensor dropout), or a relay that reports
+a cut — samples still reach the estimator (the landing flies on the best estimate) but
+``recv_ns`` stays at the last trusted sample, so the supervisor's FAILSAFE (land, then
+disarm) follows within its link timeout. A silent link simply stops the observations. The
+onboard relay adds its own: no valid signed command for 50 ms → motors cut.
+
+Query parameters (all optional except signing):
+
+``sign=KEYFILE``        signing key (64 hex characters); signing is on by default
+``unsigned=1``          allow an unsigned link (refused without it)
+``lockstep=0|1``        the plant's lockstep mode (sensors profile); the drone is real time
+``retransmit_ms``       lockstep re-send interval (20)
+``sensor_delay_ms``     age of a sample at its stamp (5: SPEC §9's one-sample delay)
+``max_rtt_ms``          arming limit on the RTT p95 (30)
+``max_loss_pct``        arming limit on IMU loss over 1 s (5)
+``max_age_ms``          arming limit on the age of the newest sample (100)
+``max_bad_sig_per_s``   bad signatures per second that distrust the link (20)
+``estimator_grace_ms``  unhealthy estimator for this long distrusts the link (200)
+``require_rtt=0|1``     refuse to arm while no RTT has been measured (1)
+``mocap=none|truth``    ``truth``: emulate motion capture from the plant's truth (sim only)
+``mocap_hz``            emulated mocap rate (100); ``mocap_noise_m`` (0.001); ``seed`` (0)
+``truth=0|1``           put the plant's truth state into ``sensors["truth"]`` (evaluation)
+``timesync_hz``         TIMESYNC request rate (2)
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+import urllib.parse
+import weakref
+
+import numpy as np
+
+from spider_hil.airframe import ROLLING_SPIDER
+from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
+
+from .base import BackendError, LinkHealth, Observation, register_backend
+
+__all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+#: SERVO_OUTPUT_RAW.port & 3 / HEARTBEAT custom_mode & 0xff of the onboard relay.
+RELAY_MODES = {0: "DISARMED", 1: "ARMED", 2: "CUT"}
+#: Relay cut-reason bits (``port >> 2``, ``custom_mode >> 8``), firmware/src/relay.h.
+RELAY_CUT_REASONS = {1: "link timeout", 2: "not level at arming", 4: "max flight time",
+                     8: "horizontal acceleration"}
+_NUM = {  # name: (default, lo, hi)
+    "retransmit_ms": (20.0, 0.5, 1000.0),
+    "sensor_delay_ms": (5.0, 0.0, 100.0),
+    "max_rtt_ms": (30.0, 0.1, 10000.0),
+    "max_loss_pct": (5.0, 0.0, 100.0),
+    "max_age_ms": (100.0, 1.0, 10000.0),
+    "max_bad_sig_per_s": (20.0, 0.0, 1e6),
+    "estimator_grace_ms": (200.0, 0.0, 60000.0),
+    "mocap_hz": (100.0, 1.0, 200.0),
+    "mocap_noise_m": (0.001, 0.0, 1.0),
+    "timesync_hz": (2.0, 0.0, 50.0),
+    "seed": (0.0, 0.0, 2**31),
+    "max_tilt_arm_deg": (10.0, 0.0, 90.0),
+}
+_FLAGS = {"unsigned": False, "lockstep": False, "require_rtt": True, "truth": False}
+_KNOWN = set(_NUM) | set(_FLAGS) | {"sign", "mocap"}
+
+
+def _flag(uri: str, name: str, v: str) -> bool:
+    s = v.strip().lower()
+    if s in _TRUE:
+        return True
+    if s in _FALSE:
+        return False
+    raise BackendError(f"backend URI {uri!r}: {name}={v!r} must be 0/1/true/false")
+
+
+class SpiderEstimator:
+    """The backend's estimator: :class:`~spider_hil.estimation.SensorEstimator` adapted to
+    the ``Estimator`` protocol of :mod:`bridge.backends.base` (reads ``obs.sensors``)."""
+
+    def __init__(self, params=None, af=ROLLING_SPIDER, period_s: float = SAMPLE_TIME_S):
+        from spider_hil.estimation import SensorEstimator
+
+        self.inner = SensorEstimator(params, af, period_s)
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        self.inner.reset(x0)
+
+    def update(self, obs: Observation, u_prev: np.ndarray) -> np.ndarray:
+        return self.inner.update_sensors(obs.t_s, obs.sensors, u_prev)
+
+    def health(self) -> dict:
+        return self.inner.health()
+
+
+class SpiderUdpBackend:
+    """Sensor-level MAVLink/UDP link to the Rolling Spider's onboard relay (or the plant's
+    ``sensors`` profile). See the module docstring for the URI and the failsafes.
+
+    Raises
+    ------
+    BackendError
+        Malformed URI, unknown parameters, or signing neither configured nor waived.
+    """
+
+    def __init__(self, parts: urllib.parse.SplitResult, uri: str,
+                 omega_sq_max: float = ROLLING_SPIDER.omega_sq_max):
+        self.uri = uri
+        self.host = parts.hostname or "127.0.0.1"
+        self.port = int(parts.port or 0)
+        self.period_s = SAMPLE_TIME_S
+        if parts.path not in ("", "/"):
+            raise BackendError(f"backend URI {uri!r}: unexpected path {parts.path!r}")
+        try:
+            query = urllib.parse.parse_qs(parts.query, keep_blank_values=True,
+                                          strict_parsing=bool(parts.query))
+        except ValueError as exc:
+            raise BackendError(f"backend URI {uri!r}: bad query: {exc}") from None
+        unknown = sorted(set(query) - _KNOWN)
+        if unknown:
+            raise BackendError(f"backend URI {uri!r}: unknown parameter(s) "
+                               f"{', '.join(unknown)}; known: {', '.join(sorted(_KNOWN))}")
+        for k, vals in query.items():
+            if len(vals) != 1:
+                raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
+        q = {k: v[0] for k, v in query.items()}
+        self.opts: dict[str, float] = {}
+        for name, (default, lo, hi) in _NUM.items():
+            if name in q:
+                try:
+                    val = float(q[name])
+                except ValueError:
+                    val = math.nan
+                if not lo <= val <= hi:
+                    raise BackendError(f"backend URI {uri!r}: {name} must be a number in "
+                                       f"{lo:g}..{hi:g}, got {q[name]!r}")
+            else:
+                val = default
+            self.opts[name] = val
+        flags = {k: _flag(uri, k, q[k]) if k in q else d for k, d in _FLAGS.items()}
+        self.lockstep = flags["lockstep"]
+        self.require_rtt = flags["require_rtt"]
+        self.pass_truth = flags["truth"]
+        self.key_path = q.get("sign")
+        if self.key_path == "":
+            raise BackendError(f"backend URI {uri!r}: sign= needs a key file path")
+        if self.key_path is None and not flags["unsigned"]:
+            raise BackendError(f"backend URI {uri!r}: signing is required: add "
+                               "?sign=KEYFILE (or ?unsigned=1 to fly an unsigned link, "
+                               "never on the real drone)")
+        if self.key_path is not None and flags["unsigned"]:
+            raise BackendError(f"backend URI {uri!r}: sign= and unsigned=1 exclude each other")
+        self.mocap_source = q.get("mocap", "none")
+        if self.mocap_source not in ("none", "truth"):
+            raise BackendError(f"backend URI {uri!r}: mocap must be none or truth")
+        if self.mocap_source == "truth" and not (self.host.startswith("127.")
+                                                  or self.host == "localhost"):
+            raise BackendError(f"backend URI {uri!r}: mocap=truth emulates motion capture "
+                               "from the software plant's truth; loopback only")
+        self.retransmit_s = self.opts["retransmit_ms"] * 1e-3
+        self._delay_s = self.opts["sensor_delay_ms"] * 1e-3
+        self._omega_sq_max = float(omega_sq_max)
+        self._link = None
+        self._codec = None
+        self._u_norm = np.zeros(4)
+        self._rng = np.random.default_rng(int(self.opts["seed"]))
+        self._mocap_every_us = int(round(1e6 / self.opts["mocap_hz"]))
+        self._estimator_ref = None
+        self._clear()
+
+    def _clear(self) -> None:
+        self._pending: dict = {}
+        self._pending_t_usec: int | None = None
+        self._pending_recv_ns = 0
+        self._newest_imu_usec = -1
+        self._imu_times: collections.deque = collections.deque(maxlen=400)
+        self._rtts_ms: collections.deque = collections.deque(maxlen=50)
+        self._bad_sig_marks: collections.deque = collections.deque(maxlen=64)
+        self._last_bad = 0
+        self._clock_offset_ms: float | None = None
+        self._last_rx_ns = 0
+        self._trusted_ns = 0
+        self._last_hb_ns = 0
+        self._next_ts_ns = 0
+        self._send_ns = 0
+        self._last_cmd = None
+        self._last_mocap_us = -10**12
+        self._unhealthy_since_ns: int | None = None
+        self._last_acc: np.ndarray | None = None
+        self.truth: np.ndarray | None = None
+        self.truth_t_s: float | None = None
+        self.battery_v: float | None = None
+        self.relay_mode: str | None = None
+        self.relay_cut: list[str] = []
+        self.relay_motors: tuple | None = None
+        self.vehicle_armed: bool | None = None
+        self.rx_imu = 0
+        self.stale = 0
+        self.retransmits = 0
+        self.timesync_sent = 0
+        self.acks: list[tuple[int, int]] = []
+        self.distrust_reason = ""
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def __enter__(self) -> SpiderUdpBackend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self, timeout_s: float = 5.0) -> None:
+        """Bind, greet the vehicle (HEARTBEAT, TIMESYNC), wait for its first IMU sample.
+
+        Raises
+        ------
+        BackendError
+            Bad key file, socket error, or no vehicle answering in time.
+        """
+        from spider_link import codec as mc
+        from spider_link.keys import load_key
+        from spider_link.udp import UdpLink
+
+        if self._link is not None:
+            return
+        key = None
+        if self.key_path is not None:
+            try:
+                key = load_key(self.key_path)
+            except (OSError, ValueError) as exc:
+                raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
+        self._mc = mc
+        self._mav = mc.mavlink
+        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
+        loopback = self.host.startswith("127.") or self.host == "localhost"
+        try:
+            self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
+                                 remote=(self.host, self.port)).open()
+        except OSError as exc:
+            raise BackendError(f"backend {self.uri}: {exc}") from None
+        self._clear()
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        next_hb = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send_heartbeat(False)
+                self._send_timesync()
+                next_hb = now + 0.2
+            self._drain(self._link.recv(min(0.05, max(0.0, deadline - now))))
+            if self._pending_t_usec is not None:
+                return
+            if time.monotonic() >= deadline:
+                self.close()
+                raise BackendError(
+                    f"no vehicle answering at {self.host}:{self.port} within {timeout_s:g} s "
+                    "(relay running / `spider-hil plant --profile sensors` running"
+                    + (", same signing key" if key else "") + "?)")
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    # -- receive ---------------------------------------------------------------------------
+    def _drain(self, datagrams) -> None:
+        mav = self._mav
+        for data, addr in datagrams:
+            if addr[1] != self.port:
+                continue
+            now = time.monotonic_ns()
+            for m in self._codec.decode(data):
+                mid = m.get_msgId()
+                if mid == mav.MAVLINK_MSG_ID_HIGHRES_IMU:
+                    self._on_imu(m, now)
+                elif mid == mav.MAVLINK_MSG_ID_DISTANCE_SENSOR:
+                    ok = m.signal_quality != 1 and m.min_distance <= m.current_distance \
+                        <= m.max_distance
+                    self._pending["sonar"] = {
+                        "t_s": m.time_boot_ms * 1e-3 - self._delay_s,
+                        "distance_m": m.current_distance * 0.01 if ok else -1.0,
+                        "min_m": m.min_distance * 0.01, "max_m": m.max_distance * 0.01}
+                elif mid == mav.MAVLINK_MSG_ID_OPTICAL_FLOW_RAD:
+                    self._pending["flow"] = {
+                        "t_s": m.time_usec * 1e-6 - self._delay_s,
+                        "integration_s": m.integration_time_us * 1e-6,
+                        "flow_xy_rad": (m.integrated_x, m.integrated_y),
+                        "gyro_xy_rad": (m.integrated_xgyro, m.integrated_ygyro),
+                        "quality": m.quality}
+                elif mid == mav.MAVLINK_MSG_ID_ATT_POS_MOCAP:
+                    self._pending["mocap"] = {"t_s": m.time_usec * 1e-6,
+                                              "pos_ned_m": (m.x, m.y, m.z),
+                                              "q_wxyz": tuple(m.q)}
+                elif mid == mav.MAVLINK_MSG_ID_ODOMETRY and \
+                        m.get_srcComponent() == self._mc.TRUTH_COMPONENT_ID:
+                    self._on_truth(m)
+                elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+                    if m.tc1 != 0 and m.ts1 > 0:
+                        rtt_ns = now - m.ts1
+                        if 0 <= rtt_ns < 10_000_000_000:
+                            self._rtts_ms.append(rtt_ns * 1e-6)
+                            self._clock_offset_ms = (m.tc1 - (m.ts1 + now) / 2) * 1e-6
+                elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    self.vehicle_armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                    self._last_rx_ns = now
+                elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
+                    if m.voltage_battery not in (0, 0xFFFF):
+                        self.battery_v = m.voltage_battery * 1e-3
+                elif mid == mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+                    self.relay_mode = RELAY_MODES.get(m.port & 3, "?")
+                    bits = m.port >> 2
+                    self.relay_cut = [v for b, v in RELAY_CUT_REASONS.items() if bits & b]
+                    self.relay_motors = (m.servo1_raw, m.servo2_raw, m.servo3_raw,
+                                         m.servo4_raw)
+                elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+                    self.acks.append((int(m.command), int(m.result)))
+        bad = self._codec.stats.bad_signature
+        if bad != self._last_bad:
+            self._bad_sig_marks.append((time.monotonic_ns(), bad - self._last_bad))
+            self._last_bad = bad
+
+    def _on_imu(self, m, now: int) -> None:
+        t = int(m.time_usec)
+        if t <= self._newest_imu_usec:
+            self.stale += 1  # duplicate or out of order: never used
+            return
+        self._newest_imu_usec = t
+        self.rx_imu += 1
+        self._imu_times.append(t)
+        self._last_rx_ns = now
+        acc = (m.xacc, m.yacc, m.zacc)
+        self._last_acc = np.array(acc)
+        imu = {"t_s": t * 1e-6 - self._delay_s, "acc_mps2": acc,
+               "gyro_radps": (m.xgyro, m.ygyro, m.zgyro)}
+        if m.fields_updated & 0x0800:
+            imu["pressure_alt_m"] = m.pressure_alt
+        self._pending["imu"] = imu
+        self._pending_t_usec = t
+        self._pending_recv_ns = now
+        if self._send_ns and self.lockstep:
+            self._rtts_ms.append((now - self._send_ns) * 1e-6)
+            self._send_ns = 0
+
+    def _on_truth(self, m) -> None:
+        try:
+            x = self._mc.odometry_to_x(m)
+        except ValueError:
+            return
+        t_us = int(m.time_usec)
+        self.truth, self.truth_t_s = x, t_us * 1e-6
+        if self.pass_truth:
+            self._pending["truth"] = x
+        if self.mocap_source == "truth" and t_us - self._last_mocap_us >= \
+                self._mocap_every_us - 100:
+            self._last_mocap_us = t_us
+            n = self.opts["mocap_noise_m"]
+            pos = x[0:3] + (self._rng.normal(0.0, n, 3) if n > 0 else 0.0)
+            self._pending["mocap"] = {"t_s": t_us * 1e-6, "pos_ned_m": pos,
+                                      "q_wxyz": euler_to_q_wxyz(x[3], x[4], x[5])}
+
+    def feed_mocap(self, t_s: float, pos_ned_m, q_wxyz) -> None:
+        """Hand an external motion-capture pose (e.g. from Zenoh ``spider/<v>/mocap``) to the
+        next observation (vehicle time ``t_s``, NED position m, quaternion ``[w, x, y, z]``)."""
+        self._pending["mocap"] = {"t_s": float(t_s), "pos_ned_m": tuple(pos_ned_m),
+                                  "q_wxyz": tuple(q_wxyz)}
+
+    def _take(self) -> Observation | None:
+        t = self._pending_t_usec
+        if t is None:
+            return None
+        sensors = self._pending
+        self._pending = {}
+        self._pending_t_usec = None
+        recv = self._pending_recv_ns
+        reason = self._distrust(recv)
+        self.distrust_reason = reason
+        if not reason:
+            self._trusted_ns = recv
+        return Observation(t_s=t * 1e-6, recv_ns=self._trusted_ns, x=None, sensors=sensors)
+
+    def _distrust(self, now_ns: int) -> str:
+        """Why the link is not trusted now ('' when it is)."""
+        lim = self.opts["max_bad_sig_per_s"]
+        if self._bad_sig_marks:
+            recent = sum(n for t, n in self._bad_sig_marks if now_ns - t < 1_000_000_000)
+            if recent > lim:
+                return f"bad-signature flood ({recent}/s > {lim:g}/s)"
+        if self.relay_mode == "CUT":
+            return "relay cut the motors: " + (", ".join(self.relay_cut) or "?")
+        est = self._estimator_ref() if self._estimator_ref is not None else None
+        if est is not None and self.rx_imu % 10 == 0:
+            h = est.health()
+            if h.get("ok", True):
+                self._unhealthy_since_ns = None
+            elif self._unhealthy_since_ns is None:
+                self._unhealthy_since_ns = now_ns
+        if self._unhealthy_since_ns is not None and \
+                now_ns - self._unhealthy_since_ns > self.opts["estimator_grace_ms"] * 1e6:
+            h = est.health() if est is not None else {}
+            return f"estimator unhealthy: {h.get('reason', '?')}"
+        return ""
+
+    def poll(self) -> Observation | None:
+        """The newest sensor sample (with everything new since the last call), or None."""
+        link = self._require()
+        self._drain(link.recv_all())
+        self._periodic()
+        return self._take()
+
+    def wait(self, timeout_s: float) -> Observation | None:
+        """Lockstep: block up to ``timeout_s`` for the next sample, re-sending the last
+        command every ``retransmit_s``; real time: the same, without re-sends."""
+        link = self._require()
+        deadline = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
+        next_tx = time.monotonic_ns() + int(self.retransmit_s * 1e9)
+        while True:
+            self._drain(link.recv_all())
+            obs = self._take()
+            if obs is not None:
+                return obs
+            now = time.monotonic_ns()
+            if now >= deadline:
+                return None
+            if now >= next_tx and self.lockstep:
+                if self._last_cmd is not None:
+                    link.send(self._codec.encode(self._last_cmd))
+                    self.retransmits += 1
+                else:
+                    self._send_heartbeat(False)
+                next_tx = now + int(self.retransmit_s * 1e9)
+            elif now >= next_tx:
+                next_tx = now + int(self.retransmit_s * 1e9)
+            self._drain(link.recv((min(deadline, next_tx) - now) * 1e-9))
+            obs = self._take()
+            if obs is not None:
+                return obs
+
+    # -- send ------------------------------------------------------------------------------
+    def _send_heartbeat(self, armed: bool) -> None:
+        mav = self._mav
+        hb = self._mc.heartbeat(mav.MAV_TYPE_GCS, armed=armed,
+                                autopilot=mav.MAV_AUTOPILOT_INVALID)
+        self._link.send(self._codec.encode(hb))
+        self._last_hb_ns = time.monotonic_ns()
+
+    def _send_timesync(self) -> None:
+        now = time.monotonic_ns()
+        self._link.send(self._codec.encode(self._mav.MAVLink_timesync_message(0, now)))
+        self.timesync_sent += 1
+
+    def _periodic(self) -> None:
+        hz = self.opts["timesync_hz"]
+        now = time.monotonic_ns()
+        if hz > 0 and now >= self._next_ts_ns:
+            self._send_timesync()
+            self._next_ts_ns = now + int(1e9 / hz)
+
+    def send(self, t_s: float, u_omega_sq: np.ndarray, armed: bool) -> None:
+        """Send ``HIL_ACTUATOR_CONTROLS`` (ω² / ω_max², clipped to [0, 1]) for sample time
+        ``t_s``; ``armed`` False cuts the motors. Adds a HEARTBEAT once a second."""
+        link = self._require()
+        un = self._u_norm
+        np.divide(u_omega_sq, self._omega_sq_max, out=un)
+        np.clip(un, 0.0, 1.0, out=un)
+        finite = bool(np.all(np.isfinite(un)))
+        if not armed or not finite:
+            un[:] = 0.0
+            armed = armed and finite
+        msg = self._mc.hil_actuator_controls(int(round(t_s * 1e6)), un, armed, self.lockstep)
+        data = self._codec.encode(msg)
+        now = time.monotonic_ns()
+        if now - self._last_hb_ns > 1_000_000_000:
+            mav = self._mav
+            data += self._codec.encode(self._mc.heartbeat(
+                mav.MAV_TYPE_GCS, armed=armed, autopilot=mav.MAV_AUTOPILOT_INVALID))
+            self._last_hb_ns = now
+        self._last_cmd = msg
+        self._send_ns = now
+        link.send(data)
+        if not self.lockstep:
+            self._periodic()
+
+    def reset(self, x0: np.ndarray | None = None, timeout_s: float = 2.0) -> None:
+        """Restart the software plant's run at ``x0``'s pose (plant only: the real drone
+        has no reset and answers nothing, which raises).
+
+        Raises
+        ------
+        BackendError
+            No (or a refusing) acknowledgement within ``timeout_s``.
+        """
+        link = self._require()
+        x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float)
+        data = self._codec.encode(self._mc.reset_command(float(x[0]), float(x[1]),
+                                                         float(x[2]), float(x[5])))
+        self.acks.clear()
+        deadline = time.monotonic() + timeout_s
+        cmd = self._mc.RESET_COMMAND
+        while time.monotonic() < deadline:
+            link.send(data)
+            t_end = time.monotonic() + 0.1
+            while time.monotonic() < t_end:
+                self._drain(link.recv(0.02))
+                for c, result in self.acks:
+                    if c == cmd:
+                        if result != self._mav.MAV_RESULT_ACCEPTED:
+                            raise BackendError(f"vehicle refused the reset (MAV_RESULT "
+                                               f"{result})")
+                        self._last_cmd = None
+                        self._newest_imu_usec = -1
+                        self._imu_times.clear()
+                        return
+        raise BackendError(f"vehicle at {self.host}:{self.port} did not acknowledge the "
+                           f"reset within {timeout_s:g} s (the real drone has no reset)")
+
+    # -- estimator, link quality, arming -----------------------------------------------
+    def make_estimator(self) -> SpiderEstimator:
+        """A fresh sensor-level estimator; the backend watches its health (failsafes)."""
+        est = SpiderEstimator(period_s=self.period_s)
+        self._estimator_ref = weakref.ref(est)
+        return est
+
+    def link_stats(self) -> dict:
+        """Measured link quality.
+
+        Returns
+        -------
+        dict
+            ``rtt_ms`` (median), ``rtt_p95_ms``, ``rtt_samples``, ``clock_offset_ms``
+            (vehicle − host, TIMESYNC), ``loss_pct`` (IMU over the last second),
+            ``last_rx_age_s``, ``stale`` (duplicate/out-of-order samples), ``bad_sig_per_s``,
+            ``rx_imu``, ``battery_v``, ``relay_mode``, ``relay_cut``, ``distrust``.
+        """
+        now = time.monotonic_ns()
+        r = sorted(self._rtts_ms)
+        loss = None
+        ts = [t for t in self._imu_times if t > self._newest_imu_usec - 1_000_000]
+        if len(ts) >= 10:
+            expected = (ts[-1] - ts[0]) / (self.period_s * 1e6) + 1
+            loss = max(0.0, 100.0 * (1.0 - len(ts) / expected))
+        bad = sum(n for t, n in self._bad_sig_marks if now - t < 1_000_000_000)
+        return {
+            "rtt_ms": r[len(r) // 2] if r else None,
+            "rtt_p95_ms": r[min(len(r) - 1, int(0.95 * len(r)))] if r else None,
+            "rtt_samples": len(r),
+            "clock_offset_ms": self._clock_offset_ms,
+            "loss_pct": loss,
+            "last_rx_age_s": (now - self._last_rx_ns) * 1e-9 if self._last_rx_ns else None,
+            "stale": self.stale, "bad_sig_per_s": bad, "rx_imu": self.rx_imu,
+            "battery_v": self.battery_v, "relay_mode": self.relay_mode,
+            "relay_cut": list(self.relay_cut), "distrust": self.distrust_reason,
+        }
+
+    def arm_allowed(self) -> tuple[bool, str]:
+        """May the vehicle arm now? ``(True, "")`` or ``(False, reason)``."""
+        if self._link is None:
+            return False, "link not open"
+        s = self.link_stats()
+        o = self.opts
+        if s["last_rx_age_s"] is None or s["last_rx_age_s"] * 1e3 > o["max_age_ms"]:
+            return False, f"no sensor data for {o['max_age_ms']:g} ms"
+        if s["loss_pct"] is None:
+            return False, "loss not measured yet (fewer than 10 samples in the last second)"
+        if s["loss_pct"] > o["max_loss_pct"]:
+            return False, f"loss {s['loss_pct']:.1f} % > {o['max_loss_pct']:g} %"
+        if s["rtt_p95_ms"] is None:
+            if self.require_rtt:
+                return False, ("RTT not measured (the vehicle does not answer TIMESYNC; "
+                               "require_rtt=0 to waive on the software plant)")
+        elif s["rtt_p95_ms"] > o["max_rtt_ms"]:
+            return False, f"RTT p95 {s['rtt_p95_ms']:.1f} ms > {o['max_rtt_ms']:g} ms"
+        if s["bad_sig_per_s"] > o["max_bad_sig_per_s"]:
+            return False, f"bad-signature flood ({s['bad_sig_per_s']}/s)"
+        if self.relay_mode == "CUT":
+            return False, ("relay cut the motors (" + ", ".join(self.relay_cut)
+                           + "): send a disarmed command to clear")
+        if self._last_acc is not None:
+            a = self._last_acc
+            n = float(np.linalg.norm(a))
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, -a[2] / n)))) if n > 0 else 180
+            if tilt > o["max_tilt_arm_deg"] * 1.5:  # noisy single sample: generous
+                return False, f"not level ({tilt:.0f}° > {o['max_tilt_arm_deg']:g}°)"
+        est = self._estimator_ref() if self._estimator_ref is not None else None
+        if est is not None:
+            h = est.health()
+            if not h.get("ok", True):
+                return False, f"estimator unhealthy: {h.get('reason')}"
+        return True, ""
+
+    def health(self) -> LinkHealth:
+        """Link counters, age of the newest sample, RTT and loss."""
+        st = self._codec.stats if self._codec is not None else None
+        s = self.link_stats() if self._codec is not None else {}
+        age = s.get("last_rx_age_s")
+        return LinkHealth(
+            connected=self._link is not None and not self.distrust_reason,
+            rx_packets=st.rx_packets if st else 0,
+            tx_packets=st.tx_packets if st else 0,
+            rx_dropped=st.dropped if st else 0,
+            bad_signatures=st.bad_signature if st else 0,
+            last_rx_age_s=math.inf if age is None else age,
+            rtt_ms=s.get("rtt_ms"),
+            loss_pct=s.get("loss_pct"),
+        )
+
+    def _require(self):
+        if self._link is None:
+            raise BackendError(f"backend {self.uri} is not open")
+        return self._link
+
+
+@register_backend("spider+udp")
+def _factory(parts: urllib.parse.SplitResult, uri: str) -> SpiderUdpBackend:
+    return SpiderUdpBackend(parts, uri)

@@ -1,0 +1,235 @@
+"""``spider+udp://`` against the real software plant (sensors profile, lockstep) over UDP.
+
+A small in-test UDP proxy sits between backend and plant where a test needs the path
+itself to misbehave: it drops one message type (sensor dropout), goes silent (link loss)
+or injects packets signed with the wrong key from the plant's address (a bad-signature
+flood). Everything else is the real thing: plant subprocess, pymavlink encoding, signing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from bridge.backends.base import BackendError, create_backend
+from sim_backend.testing import PlantProcess
+from spider_hil.airframe import ROLLING_SPIDER as AF
+from spider_hil.design import design_tracking
+from spider_hil.presets import get_preset
+from spider_link import codec as mc
+from spider_link.keys import write_key
+from spider_link.udp import UdpLink
+
+DES = design_tracking(0.0, get_preset("step-4").Q, get_preset("step-4").R,
+                      position_ned_m=(0.0, 0.0, -1.0))
+OPTICAL_FLOW_RAD_ID = 106
+
+
+@pytest.fixture(scope="module")
+def keyfile(tmp_path_factory):
+    p = tmp_path_factory.mktemp("key") / "link.key"
+    write_key(p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def plant(keyfile):
+    with PlantProcess(["--lockstep", "--profile", "sensors", "--emit-truth", "--seed", "5",
+                       "--sign", str(keyfile), "--quiet"]) as p:
+        yield p
+
+
+def _split_packets(data: bytes) -> list[bytes]:
+    """Split a datagram into raw MAVLink 2 packets (signatures kept byte for byte)."""
+    out, i = [], 0
+    while i + 12 <= len(data) and data[i] == 0xFD:
+        n = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        out.append(data[i:i + n])
+        i += n
+    return out
+
+
+class Proxy:
+    """backend ⇄ proxy ⇄ plant, with switchable misbehaviour on the plant → backend side."""
+
+    def __init__(self, target):
+        self.front = UdpLink(("127.0.0.1", 0)).open()
+        self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
+        self.client = None
+        self.drop_msgid: int | None = None
+        self.silent = False
+        self.forge_per_datagram = 0
+        self._forger = mc.MavCodec(1, 1, bytes(32 * [9]))
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    @property
+    def addr(self):
+        return self.front.local_addr
+
+    def _run(self):
+        while not self._stop.is_set():
+            for data, addr in self.front.recv(0.002):
+                self.client = addr
+                if not self.silent:
+                    self.back.send(data)
+            for data, _ in self.back.recv_all():
+                if self.silent or self.client is None:
+                    continue
+                if self.drop_msgid is not None:
+                    data = b"".join(p for p in _split_packets(data)
+                                    if int.from_bytes(p[7:10], "little") != self.drop_msgid)
+                if data:
+                    self.front.send(data, self.client)
+                for _ in range(self.forge_per_datagram):
+                    forged = mc.hil_actuator_controls(0, (1, 1, 1, 1), True, True)
+                    self.front.send(self._forger.encode(forged), self.client)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2)
+        self.front.close()
+        self.back.close()
+
+
+def _hover_controller():
+    xa = np.zeros(4)
+
+    def ctrl(x_hat, t, ref=(0.0, 0.0, -1.0, 0.0)):
+        xa[:] += 0.005 * (np.asarray(ref) - x_hat[[0, 1, 2, 5]])
+        return np.clip(DES.u_bar - DES.K1 @ (x_hat - DES.x_bar) + DES.K2 @ xa, 0,
+                       AF.omega_sq_max)
+
+    return ctrl
+
+
+def _fly(b, est, seconds, ctrl, u, on_obs=None):
+    """Closed loop on the estimate for ``seconds`` of plant time; returns errors vs truth."""
+    errs = []
+    t_end = None
+    while True:
+        obs = b.wait(2.0)
+        assert obs is not None, "the plant stopped answering"
+        t_end = obs.t_s + seconds if t_end is None else t_end
+        x_hat = est.update(obs, u)
+        truth = obs.sensors.get("truth")
+        if truth is not None:
+            errs.append(x_hat - truth)
+        if on_obs is not None:
+            on_obs(obs)
+        u[:] = ctrl(x_hat, obs.t_s)
+        b.send(obs.t_s, u, True)
+        if obs.t_s >= t_end:
+            return np.array(errs)
+
+
+def _fly_until(b, est, ctrl, u, cond, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached"
+        _fly(b, est, 0.25, ctrl, u)
+
+
+def test_uri_validation(keyfile):
+    with pytest.raises(BackendError, match="signing is required"):
+        create_backend("spider+udp://127.0.0.1:14560")
+    with pytest.raises(BackendError, match="exclude each other"):
+        create_backend(f"spider+udp://127.0.0.1:1?sign={keyfile}&unsigned=1")
+    with pytest.raises(BackendError, match="unknown parameter"):
+        create_backend("spider+udp://127.0.0.1:1?unsigned=1&colour=red")
+    with pytest.raises(BackendError, match="max_rtt_ms must be"):
+        create_backend("spider+udp://127.0.0.1:1?unsigned=1&max_rtt_ms=-3")
+    with pytest.raises(BackendError, match="loopback only"):
+        create_backend("spider+udp://192.168.1.1:14560?unsigned=1&mocap=truth")
+    b = create_backend(f"spider+udp://127.0.0.1:1?sign={keyfile}&lockstep=1")
+    assert b.lockstep and b.key_path == str(keyfile)  # constructed, nothing opened
+    with pytest.raises(BackendError, match="not open"):
+        b.poll()
+
+
+def test_wrong_key_does_not_open(plant, tmp_path):
+    other = tmp_path / "other.key"
+    write_key(other)
+    h, p = plant.addresses[0]
+    b = create_backend(f"spider+udp://{h}:{p}?sign={other}&lockstep=1")
+    with pytest.raises(BackendError, match="no vehicle answering.*same signing key"):
+        b.open(timeout_s=1.0)
+
+
+def test_takeoff_hover_on_estimate_with_link_measured(plant, keyfile):
+    h, p = plant.addresses[0]
+    with create_backend(f"spider+udp://{h}:{p}?sign={keyfile}&lockstep=1&truth=1") as b:
+        b.open(10.0)
+        b.reset(np.zeros(12))
+        est = b.make_estimator()
+        est.reset(np.zeros(12))
+        u = np.zeros(4)
+        errs = _fly(b, est, 4.0, _hover_controller(), u)
+        truth = b.truth
+        assert -1.6 < truth[2] < -0.7    # took off toward 1 m (step-4 overshoots ~40 %)
+        late = errs[len(errs) // 2:]
+        rms = np.sqrt(np.mean(late**2, axis=0))
+        assert np.all(rms[0:3] < 0.05), rms                     # position (m)
+        assert np.all(rms[3:6] < 0.02), rms                     # attitude (rad)
+        assert np.all(rms[6:9] < 0.06), rms                     # velocity (m/s)
+        s = b.link_stats()
+        assert s["loss_pct"] == 0.0 and s["rtt_samples"] > 10 and s["rtt_p95_ms"] < 500
+        assert s["bad_sig_per_s"] == 0 and b.health().connected
+        ok, why = b.arm_allowed()
+        assert ok, why
+        h_ = b.health()
+        assert h_.rx_packets > 500 and h_.bad_signatures == 0
+
+
+def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
+    proxy = Proxy(plant.addresses[0])
+    try:
+        h, p = proxy.addr
+        uri = f"spider+udp://{h}:{p}?sign={keyfile}&lockstep=1&truth=1&retransmit_ms=5"
+        with create_backend(uri) as b:
+            b.open(10.0)
+            b.reset(np.zeros(12))
+            est = b.make_estimator()
+            est.reset(np.zeros(12))
+            u = np.zeros(4)
+            ctrl = _hover_controller()
+            _fly(b, est, 3.0, ctrl, u)                   # take off, settle at 1 m
+            assert b.arm_allowed()[0] and not b.distrust_reason
+
+            # 1. a bad-signature flood: forged packets never act, the link is distrusted
+            proxy.forge_per_datagram = 1
+            seen = []
+            _fly(b, est, 1.0, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
+            assert "bad-signature flood" in b.distrust_reason
+            assert seen[-1] == seen[-2] == seen[-20]      # trusted time frozen → FAILSAFE
+            ok, why = b.arm_allowed()
+            assert not ok and "bad-signature" in why
+            assert b.health().bad_signatures > 100
+            proxy.forge_per_datagram = 0
+            _fly_until(b, est, ctrl, u, lambda: not b.distrust_reason)  # trusted again
+
+            # 2. sensor dropout: the flow disappears in flight
+            proxy.drop_msgid = OPTICAL_FLOW_RAD_ID
+            seen.clear()
+            _fly(b, est, 1.0, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
+            assert "estimator unhealthy" in b.distrust_reason
+            assert "no velocity source" in b.distrust_reason
+            assert seen[-1] == seen[-10]
+            assert est.health()["sensors"]["flow"]["status"] == "silent"
+
+            # 3. link loss: nothing arrives, the backend hands out nothing
+            proxy.drop_msgid = None
+            _fly_until(b, est, ctrl, u, lambda: not b.distrust_reason)
+            proxy.silent = True
+            deadline = time.monotonic() + 5.0
+            while b.wait(0.1) is not None and time.monotonic() < deadline:
+                pass  # what was already in flight
+            assert b.wait(0.3) is None
+            ok, why = b.arm_allowed()
+            assert not ok and "no sensor data" in why
+    finally:
+        proxy.close()
