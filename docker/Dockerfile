@@ -32,7 +32,7 @@ EXPOSE 7447/tcp 14560/udp
 
 # Healthy = the service answers its Zenoh `status` query (the plant container overrides it).
 HEALTHCHECK --interval=10s --timeout=5s --start-period=10s --retries=3 \
-    CMD ["spider-hil", "cmd", "status", "--vehicle", "spider1", "--connect", "tcp/127.0.0.1:7447", "--timeout", "3"]
+    CMD ["spider-hil", "cmd", "--vehicle", "spider1", "--connect", "tcp/127.0.0.1:7447", "--timeout", "3", "status"]
 
 ENTRYPOINT ["spider-hil"]
 CMD ["serve", "--config", "/etc/spider-hil/bridge.toml"]

@@ -1,0 +1,355 @@
+"""``make demo``: the main job on embedded defaults.
+
+Starts the software plant and the flight service as child processes on loopback (Zenoh
+peer, no router), flies take-off → figure-8 → landing through the Zenoh client (lockstep
+by default, so it takes seconds; ``--realtime`` for the wall clock), then writes a report —
+summary table and thesis-style plots — to ``out/demo/`` and says where it is. Every process
+it started is stopped, also on Ctrl-C or failure.
+
+Run it as ``python -m bridge.demo [--realtime] [--out DIR] [--loops N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.client import ClientError, Vehicle
+from bridge.config import DEFAULT_GAINS
+from bridge.recorder import Flight, read_flight
+from spider_hil.conventions import Ref, State, wrap_to_pi
+
+__all__ = ["main", "ChildProcesses", "flight_report"]
+
+VEHICLE = "demo"
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tcp_listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+class ChildProcesses:
+    """Start child processes and make sure every one of them is stopped.
+
+    Each child's output goes to ``<log_dir>/<name>.log``. On exit (normal, exception or
+    Ctrl-C) children get SIGTERM, then SIGKILL after ``grace_s``.
+    """
+
+    def __init__(self, log_dir: Path, grace_s: float = 10.0):
+        self.log_dir = log_dir
+        self.grace_s = grace_s
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+
+    def start(self, name: str, argv: list[str], env: dict | None = None) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 (closed in stop_all)
+        self._logs.append(log)
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                stdin=subprocess.DEVNULL)
+        self.procs[name] = proc
+        return proc
+
+    def check_alive(self) -> None:
+        """Raise if a child has exited, quoting the end of its log."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                tail = (self.log_dir / f"{name}.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"{name} exited with status {p.returncode}:\n{tail}")
+
+    def stop(self, name: str) -> int | None:
+        p = self.procs.get(name)
+        if p is None or p.poll() is not None:
+            return None if p is None else p.returncode
+        p.send_signal(signal.SIGTERM)
+        try:
+            return p.wait(timeout=self.grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait()
+
+    def stop_all(self) -> None:
+        for name in reversed(list(self.procs)):
+            self.stop(name)
+        for log in self._logs:
+            log.close()
+
+    def __enter__(self) -> ChildProcesses:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()
+
+
+def _wait_until(pred, timeout_s: float, what: str, children: ChildProcesses,
+                poll_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    last_exc: Exception | None = None
+    while time.monotonic() < deadline:
+        children.check_alive()
+        try:
+            out = pred()
+        except ClientError as exc:
+            last_exc = exc
+            out = None
+        if out:
+            return out
+        time.sleep(poll_s)  # polling a condition with a deadline
+    raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}"
+                       + (f" (last error: {last_exc})" if last_exc else ""))
+
+
+def wait_mode(v: Vehicle, mode: str, timeout_s: float, children: ChildProcesses) -> dict:
+    """Wait until the service's ``status`` (not a possibly stale telemetry sample) says
+    ``mode``."""
+    return _wait_until(lambda: (st := v.status(timeout_s=2.0)).get("mode") == mode and st,
+                       timeout_s, f"mode {mode}", children, poll_s=0.02)
+
+
+def fly(v: Vehicle, children: ChildProcesses, altitude_m: float, loops: int,
+        period_s: float, amplitude_m: float, timeout_s: float) -> dict:
+    """Arm, take off, fly ``loops`` figure-8 loops, land; return the trajectory's reply."""
+    _wait_until(lambda: v.status(timeout_s=1.0).get("running"), 60.0,
+                "the service's loop to run", children)
+    v.arm()
+    v.takeoff(altitude_m=altitude_m)
+    wait_mode(v, "HOLD", timeout_s, children)
+    duration_s = loops * 2.0 * math.pi * period_s
+    reply = v.trajectory(kind="figure8", ax_m=amplitude_m, ay_m=amplitude_m,
+                         period_s=period_s, z_m=-altitude_m, duration_s=duration_s)
+    wait_mode(v, "HOLD", timeout_s + duration_s * 2.0, children)
+    v.land()
+    wait_mode(v, "DISARMED", timeout_s, children)
+    return reply
+
+
+def flight_report(flight: Flight, out: Path, *, plots: bool = True) -> dict:
+    """Summary table and thesis-style plots of a recorded flight.
+
+    Parameters
+    ----------
+    flight : Flight
+        A flight read with :func:`bridge.recorder.read_flight`.
+    out : Path
+        Directory for ``report.md``, ``summary.json`` and the PNG figures.
+    plots : bool
+        Draw figures (needs matplotlib, the ``plot`` extra); skipped with a note if missing.
+
+    Returns
+    -------
+    dict
+        The summary (also written to ``summary.json``).
+    """
+    rows = flight.rows
+    modes = np.array(flight.modes)
+    t = rows["t_s"].astype(float)
+    x = rows["x_obs"].astype(float)
+    if not np.all(np.isfinite(x[:, :3])):
+        x = rows["x_est"].astype(float)
+    ref = rows["ref"].astype(float)
+    u = rows["u"].astype(float)
+    trk = modes == "TRACKING"
+    summary: dict = {"ticks": int(len(rows)), "flight_s": float(t[-1] - t[0]) if len(t) else 0.0,
+                     "modes": sorted(set(modes.tolist()))}
+    if np.any(trk):
+        e = x[trk][:, :3] - ref[trk][:, :3]
+        exy = np.hypot(e[:, 0], e[:, 1])
+        eyaw = wrap_to_pi(x[trk][:, State.YAW] - ref[trk][:, Ref.YAW])
+        tilt = np.hypot(x[trk][:, State.ROLL], x[trk][:, State.PITCH])
+        w = np.sqrt(np.clip(u[trk], 0.0, None))
+        summary.update({
+            "tracking_s": float(np.sum(trk) * 0.005),
+            "rms_xy_m": float(np.sqrt(np.mean(exy**2))),
+            "max_xy_m": float(np.max(exy)),
+            "rms_z_m": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            "rms_yaw_rad": float(np.sqrt(np.mean(eyaw**2))),
+            "max_tilt_rad": float(np.max(tilt)),
+            "omega_min_radps": float(np.min(w)),
+            "omega_max_radps": float(np.max(w)),
+        })
+    comp = rows["compute_us"].astype(float)
+    perr = rows["period_err_us"].astype(float)
+    summary.update({
+        "compute_us_p50": float(np.percentile(comp, 50)) if len(comp) else None,
+        "compute_us_p99": float(np.percentile(comp, 99)) if len(comp) else None,
+        "period_err_us_p99": float(np.percentile(np.abs(perr), 99)) if len(perr) else None,
+        "period_err_us_max": float(np.max(np.abs(perr))) if len(perr) else None,
+    })
+    figures: list[str] = []
+    if plots:
+        try:
+            figures = _plots(t, x, ref, u, comp, perr, trk, out)
+        except ImportError:
+            summary["plots"] = "skipped: matplotlib is not installed (pip install '.[plot]')"
+    summary["figures"] = figures
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines = ["# spider-hil demo flight", "",
+             f"Flight file: `{flight.path}`", "",
+             "| metric | value |", "|---|---|"]
+    for k, val in summary.items():
+        if k in ("figures",):
+            continue
+        lines.append(f"| {k} | {val:.4g} |" if isinstance(val, float) else f"| {k} | {val} |")
+    lines += [""] + [f"![{f}]({f})" for f in figures]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return summary
+
+
+def _plots(t, x, ref, u, comp, perr, trk, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(ref[trk, Ref.Y], ref[trk, Ref.X], "k--", lw=1, label="reference")
+    ax.plot(x[:, State.Y], x[:, State.X], "C0", lw=1.2, label="flown (whole flight)")
+    ax.set_xlabel("y east (m)")
+    ax.set_ylabel("x north (m)")
+    ax.set_title("xy path against the reference")
+    ax.axis("equal")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "xy.png", dpi=110)
+    plt.close(fig)
+    names.append("xy.png")
+
+    # The plant reports yaw in [-π, π); references are continuous. Unwrap the flown yaw and
+    # put it on the reference's branch so the two curves are comparable.
+    x = x.copy()
+    yaw = np.unwrap(x[:, State.YAW])
+    if len(yaw):
+        yaw += 2 * np.pi * np.round((ref[0, Ref.YAW] - yaw[0]) / (2 * np.pi))
+    x[:, State.YAW] = yaw
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    labels = [("x (m)", State.X, Ref.X), ("y (m)", State.Y, Ref.Y),
+              ("altitude −z (m)", State.Z, Ref.Z), ("yaw (rad)", State.YAW, Ref.YAW)]
+    for ax, (lab, si, ri) in zip(axes, labels, strict=True):
+        sign = -1.0 if si == State.Z else 1.0
+        ax.plot(t, sign * ref[:, ri], "k--", lw=1, label="reference")
+        ax.plot(t, sign * x[:, si], "C0", lw=1, label="flown")
+        ax.set_ylabel(lab)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(out / "axes.png", dpi=110)
+    plt.close(fig)
+    names.append("axes.png")
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    w = np.sqrt(np.clip(u, 0.0, None))
+    signs = (1, -1, 1, -1)  # rotors 1, 3 spin one way, 2, 4 the other (SPEC §1)
+    for i in range(4):
+        ax.plot(t, signs[i] * w[:, i], lw=0.8, label=f"ω{i + 1}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("rotor speed (rad/s)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(ncol=4, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "rotors.png", dpi=110)
+    plt.close(fig)
+    names.append("rotors.png")
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    axes[0].hist(comp, bins=60, color="C2")
+    axes[0].set_xlabel("tick compute time (µs)")
+    axes[0].set_yscale("log")
+    axes[1].hist(perr, bins=60, color="C3")
+    axes[1].set_xlabel("period error (µs; 0 in lockstep)")
+    axes[1].set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(out / "timing.png", dpi=110)
+    plt.close(fig)
+    names.append("timing.png")
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bridge.demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--realtime", action="store_true",
+                    help="fly on the wall clock (default: lockstep, faster than real time)")
+    ap.add_argument("--out", type=Path, default=Path("out/demo"), help="report directory")
+    ap.add_argument("--gains", type=Path, default=DEFAULT_GAINS, help="gain table")
+    ap.add_argument("--loops", type=int, default=1, help="figure-8 loops (62.8 s each)")
+    ap.add_argument("--altitude", type=float, default=2.0, help="flight altitude (m)")
+    ap.add_argument("--no-plots", action="store_true", help="summary only")
+    args = ap.parse_args(argv)
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    flights = out / "flights"
+    for old in flights.glob("*.flight"):
+        old.unlink()
+    udp, tcp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{tcp}"
+    lockstep = not args.realtime
+    exe = [sys.executable, "-m", "spider_hil"]
+    env = dict(os.environ, SPIDER_HIL_RECORDER__DIRECTORY=str(flights.resolve()))
+    mode = "lockstep" if lockstep else "real time"
+    print(f"demo: plant on udp 127.0.0.1:{udp} ({mode}), service on {endpoint}", flush=True)
+    t0 = time.monotonic()
+    try:
+        with ChildProcesses(out) as children:
+            children.start("plant", exe + ["plant", "--bind", f"127.0.0.1:{udp}"]
+                           + (["--lockstep"] if lockstep else []), env)
+            backend = f"sim+udp://127.0.0.1:{udp}" + ("?lockstep=1" if lockstep else "")
+            children.start("service", exe + ["serve", "--vehicle", VEHICLE, "--backend", backend,
+                                             "--listen", endpoint, "--gains", str(args.gains)],
+                           env)
+            _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
+                        children)
+            with Vehicle(VEHICLE, connect=endpoint, timeout_s=5.0) as v:
+                _wait_until(lambda: v.alive(timeout_s=1.0), 60.0, "the service to come up",
+                            children)
+                print("demo: arm → take off → figure-8 → land", flush=True)
+                fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
+            rc = children.stop("service")
+            if rc not in (0, None):
+                print(f"demo: warning: service exited with status {rc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("demo: interrupted; every process it started has been stopped", file=sys.stderr)
+        return 130
+    except (ClientError, RuntimeError, TimeoutError) as exc:
+        print(f"demo: failed: {exc}\n(logs in {out}/plant.log and {out}/service.log)",
+              file=sys.stderr)
+        return 1
+    wall_s = time.monotonic() - t0
+    files = sorted(flights.glob("*.flight"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        print(f"demo: failed: the service wrote no flight file in {flights}", file=sys.stderr)
+        return 1
+    flight = read_flight(files[-1])
+    summary = flight_report(flight, out, plots=not args.no_plots)
+    summary["wall_s"] = wall_s
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"demo: flew {summary['flight_s']:.1f} s of flight in {wall_s:.1f} s wall "
+          f"({mode}); xy RMS while tracking {summary.get('rms_xy_m', float('nan')) * 100:.2f} cm, "
+          f"max {summary.get('max_xy_m', float('nan')) * 100:.2f} cm")
+    print(f"demo: report written to {(out / 'report.md').resolve()}")
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(BrokenPipeError):
+        sys.exit(main())

@@ -1,0 +1,141 @@
+"""``make demo`` and the examples/ scripts, run as a user runs them (real subprocesses,
+real UDP, real Zenoh on loopback)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXE = [sys.executable, "-m", "spider_hil"]
+
+
+def _free(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie still answers kill(0); read its state.
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def test_demo_flies_figure8_and_writes_report(tmp_path):
+    out = tmp_path / "demo"
+    res = subprocess.run([sys.executable, "-m", "bridge.demo", "--out", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "report written to" in res.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    # One full figure-8 loop (62.8 s) was flown in TRACKING, then it landed and disarmed.
+    assert summary["tracking_s"] > 62.0
+    assert {"TAKEOFF", "HOLD", "TRACKING", "LANDING", "DISARMED"} <= set(summary["modes"])
+    # Feedforward form over the whole tracking phase (joining segment included): 10 cm.
+    assert summary["rms_xy_m"] < 0.10
+    assert summary["max_tilt_rad"] < 0.5
+    for fig in ("xy.png", "axes.png", "rotors.png", "timing.png"):
+        assert (out / fig).stat().st_size > 1000
+    assert "rms_xy_m" in (out / "report.md").read_text()
+
+
+def test_demo_stops_every_process_on_ctrl_c(tmp_path):
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.demo", "--out", str(out), "--realtime",
+                             "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        # Wait until it has started both children and is flying.
+        line = ""
+        deadline = time.monotonic() + 120
+        while "arm → take off" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, proc.stderr.read()
+        kids = _children(proc.pid)
+        assert len(kids) == 2, kids
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=60)
+        assert rc == 130, proc.stderr.read()
+        deadline = time.monotonic() + 15
+        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)  # polling for the children to be reaped
+        assert not any(_alive(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture
+def stack(tmp_path, request):
+    """A plant and a service as subprocesses; lockstep unless the test says real time."""
+    lockstep = getattr(request, "param", True)
+    udp, tcp = _free(socket.SOCK_DGRAM), _free(socket.SOCK_STREAM)
+    env = dict(os.environ, SPIDER_HIL_RECORDER__DIRECTORY=str(tmp_path / "flights"))
+    plant = subprocess.Popen(EXE + ["plant", "--bind", f"127.0.0.1:{udp}"]
+                             + (["--lockstep"] if lockstep else []), env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    uri = f"sim+udp://127.0.0.1:{udp}" + ("?lockstep=1" if lockstep else "")
+    service = subprocess.Popen(EXE + ["serve", "--vehicle", "ex", "--backend", uri, "--listen",
+                                      f"tcp/127.0.0.1:{tcp}"], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            assert service.poll() is None, service.stderr.read().decode()
+            r = subprocess.run(EXE + ["cmd", "--vehicle", "ex", "--connect",
+                                      f"tcp/127.0.0.1:{tcp}", "--timeout", "2", "status"],
+                               capture_output=True, text=True)
+            if r.returncode == 0 and '"running": true' in r.stdout:
+                break
+            time.sleep(0.2)  # retry interval while the service starts
+        else:
+            pytest.fail("service did not come up")
+        yield f"tcp/127.0.0.1:{tcp}"
+    finally:
+        for p in (service, plant):
+            p.terminate()
+        for p in (service, plant):
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_example_fly_figure8(stack):
+    res = subprocess.run([sys.executable, str(ROOT / "examples" / "fly_figure8.py"),
+                          "--vehicle", "ex", "--connect", stack, "--loops", "0.5"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "xy error RMS" in res.stdout
+
+
+@pytest.mark.parametrize("stack", [False], indirect=True)
+def test_example_stream_setpoints(stack):
+    res = subprocess.run([sys.executable, str(ROOT / "examples" / "stream_setpoints.py"),
+                          "--vehicle", "ex", "--connect", stack, "--seconds", "3"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "stream stopped → HOLD" in res.stdout
