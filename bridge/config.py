@@ -283,11 +283,16 @@ class LoopConfig(_Model):
         Lockstep: re-send the last command when the next state is this late (s, wall).
     gc_mode : {"freeze", "disable", "normal"}
         Garbage-collector policy in the loop thread.
+    switch_interval_us : int
+        The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
+        service: how long the loop thread can wait for the GIL when it wakes while another
+        thread computes (Python's default is 5000); 0 leaves it alone.
     """
 
     spin_us: int = Field(300, ge=0, le=4000)
     lockstep_retransmit_s: float = Field(0.02, gt=0, le=1.0)
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
+    switch_interval_us: int = Field(500, ge=0, le=100_000)
 
 
 class ServiceConfig(_Model):

@@ -52,6 +52,10 @@ RECORD_DTYPE = np.dtype([
 ])
 
 
+_COLS = ("t_s", "wall_s", "obs_t_s", "x_obs", "x_est", "ref", "u", "period_err_us",
+         "compute_us", "mode", "flags")
+
+
 class FlightRecorder:
     """Writes one ``.flight`` file per flight (``begin`` … ``end``).
 
@@ -134,6 +138,9 @@ class FlightRecorder:
                 self._block = None  # far behind: rows are dropped (counted)
         self._n = 0
         self._block_ns = time.monotonic_ns()
+        b = self._block
+        # column views of the block: one indexed store per field, no row object per tick
+        self._cols = None if b is None else tuple(b[n] for n in _COLS)
 
     def record(self, t_s, wall_s, obs_t_s, fresh, x_obs, x_est, ref, u, mode_code,
                period_err_ns, compute_ns, saturated) -> None:
@@ -145,19 +152,20 @@ class FlightRecorder:
             self.dropped_rows += 1
             self._new_block()
             return
-        r = b[self._n]
-        r["t_s"] = t_s
-        r["wall_s"] = wall_s
-        r["obs_t_s"] = obs_t_s
-        r["x_obs"] = x_obs
-        r["x_est"] = x_est
-        r["ref"] = ref
-        r["u"] = u
-        r["period_err_us"] = period_err_ns * 1e-3
-        r["compute_us"] = compute_ns * 1e-3
-        r["mode"] = mode_code
-        r["flags"] = (1 if fresh else 0) | (2 if saturated else 0)
-        self._n += 1
+        i = self._n
+        c = self._cols
+        c[0][i] = t_s
+        c[1][i] = wall_s
+        c[2][i] = obs_t_s
+        c[3][i] = x_obs
+        c[4][i] = x_est
+        c[5][i] = ref
+        c[6][i] = u
+        c[7][i] = period_err_ns * 1e-3
+        c[8][i] = compute_ns * 1e-3
+        c[9][i] = mode_code
+        c[10][i] = (1 if fresh else 0) | (2 if saturated else 0)
+        self._n = i + 1
         self.rows += 1
         if self._n >= self.block_rows:
             self._hand_over()

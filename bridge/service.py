@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -116,6 +117,8 @@ class FlightService:
         self._gains_path = Path(cfg.gains)
         controller = self._make_controller(self._schedule)
         self.backend.open(timeout_s)
+        if cfg.loop.switch_interval_us:
+            sys.setswitchinterval(cfg.loop.switch_interval_us * 1e-6)
         try:
             estimator = self.backend.make_estimator()
             sup = Supervisor(cfg.safety, self._schedule.airframe.omega_sq_max,

@@ -34,6 +34,7 @@ __all__ = ["SimUdpBackend"]
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off"}
 _KNOWN = {"lockstep", "sign", "retransmit_ms"}
+_ZERO4 = [0.0, 0.0, 0.0, 0.0]
 
 
 def _flag(name: str, v: str) -> bool:
@@ -119,7 +120,6 @@ class SimUdpBackend:
         self.retransmits = 0
         self.rejected_odometry = 0
         self.acks: list[tuple[int, int]] = []
-        self._u_norm = np.zeros(4)
 
     # -- lifecycle -------------------------------------------------------------------------
     def __enter__(self) -> SimUdpBackend:
@@ -286,11 +286,12 @@ class SimUdpBackend:
             False cuts the motors.
         """
         link = self._require()
-        un = self._u_norm
-        np.divide(u_omega_sq, self._omega_sq_max, out=un)
-        np.clip(un, 0.0, 1.0, out=un)
-        if not armed:
-            un[:] = 0.0
+        if armed:
+            inv = 1.0 / self._omega_sq_max
+            un = [v * inv for v in u_omega_sq.tolist()]
+            un = [v if 0.0 <= v <= 1.0 else (1.0 if v > 1.0 else 0.0) for v in un]  # NaN → 0
+        else:
+            un = _ZERO4
         msg = self._mc.hil_actuator_controls(int(round(t_s * 1e6)), un, armed, self.lockstep)
         data = self._codec.encode(msg)
         now = time.monotonic_ns()

@@ -1,0 +1,163 @@
+"""The service's control loop end to end against the real plant (subprocess, UDP loopback).
+
+1. Lockstep speed: arm, take off to 2 m, one thesis figure-8 loop (2π·10 s), land — plant
+   seconds per wall second for the figure-8 part, and for the whole flight.
+2. Real time at 200 Hz with telemetry at 200 Hz: take off, fly figure-8s for ``--duration``
+   seconds (default 60; the issue's 10-minute run is ``--duration 600``), land — deadline
+   error p50/p99/max, overruns, stale observations, compute per tick, and the loop
+   thread's CPU per tick (``pthread_getcpuclockid``).
+
+``python -m bench loop [--duration S] [--skip-realtime] [--skip-lockstep]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import threading
+import time
+
+from bridge.config import load_config
+from bridge.service import FlightService
+from sim_backend.testing import PlantProcess
+
+
+def _wait(pred, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise RuntimeError(f"timed out waiting for {what}")
+
+
+def _mode(svc: FlightService) -> str:
+    return svc._supervisor.mode.value
+
+
+def _thread_cpu_s(thread: threading.Thread) -> float:
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
+def lockstep_speed(recorder_dir: str | None) -> dict:
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1",
+                                 "recorder.directory": recorder_dir}, env={})
+        svc = FlightService(cfg)
+        with svc:
+            svc.start(timeout_s=30)
+            w0, t0 = time.monotonic(), svc._loop.t_s
+            svc.submit("arm")
+            svc.submit("takeoff", {"altitude_m": 2.0})
+            _wait(lambda: _mode(svc) == "HOLD", 120, "HOLD")
+            w1, t1 = time.monotonic(), svc._loop.t_s
+            res = svc.submit("trajectory", {"kind": "figure8", "ax_m": 2, "ay_m": 2,
+                                            "period_s": 10, "z_m": -2})
+            assert res["ok"], res
+            _wait(lambda: _mode(svc) == "HOLD", 300, "figure-8 end")
+            w2, t2 = time.monotonic(), svc._loop.t_s
+            svc.submit("land")
+            _wait(lambda: _mode(svc) == "DISARMED", 120, "DISARMED")
+            w3, t3 = time.monotonic(), svc._loop.t_s
+            st = svc.loop_stats()
+            cpu = _thread_cpu_s(svc._thread)
+            ticks = st["ticks"]
+    return {
+        "figure8_plant_s": round(t2 - t1, 3), "figure8_wall_s": round(w2 - w1, 3),
+        "figure8_speed_x": round((t2 - t1) / (w2 - w1), 2),
+        "flight_plant_s": round(t3 - t0, 3), "flight_wall_s": round(w3 - w0, 3),
+        "flight_speed_x": round((t3 - t0) / (w3 - w0), 2),
+        "compute_ms": st["compute_ms"], "loop_cpu_us_per_tick": round(cpu / ticks * 1e6, 1),
+        "ticks": ticks, "stale_observations": st["stale_observations"],
+        "recorder": recorder_dir is not None,
+    }
+
+
+def realtime(duration_s: float, recorder_dir: str | None) -> dict:
+    with PlantProcess(["--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}", "telemetry.state_hz": 200,
+                                 "recorder.directory": recorder_dir}, env={})
+        svc = FlightService(cfg)
+        with svc:
+            svc.start(timeout_s=30)
+            drained = [0]
+            stop = threading.Event()
+
+            def drain():  # a consumer like the Zenoh publisher: pops telemetry as it comes
+                while not stop.wait(0.005):
+                    while svc.telemetry:
+                        svc.telemetry.popleft()
+                        drained[0] += 1
+
+            th = threading.Thread(target=drain, daemon=True)
+            th.start()
+            svc.submit("arm")
+            svc.submit("takeoff", {"altitude_m": 1.0})
+            _wait(lambda: _mode(svc) == "HOLD", 60, "HOLD")
+            # measure from here: steady flight
+            svc._loop.stats.reset()
+            cpu0, w0 = _thread_cpu_s(svc._thread), time.monotonic()
+            end = w0 + duration_s
+            loops = 0
+            while time.monotonic() < end:
+                left = end - time.monotonic()
+                per = 5.0
+                dur = min(2 * math.pi * per, max(1.0, left))
+                svc.submit("trajectory", {"kind": "figure8", "ax_m": 1, "ay_m": 1,
+                                          "period_s": per, "z_m": -1, "duration_s": dur})
+                _wait(lambda: _mode(svc) == "HOLD", dur + 30, "figure-8 end")
+                loops += 1
+            wall = time.monotonic() - w0
+            cpu = _thread_cpu_s(svc._thread) - cpu0
+            st = svc.loop_stats()
+            svc.submit("land")
+            _wait(lambda: _mode(svc) == "DISARMED", 60, "DISARMED")
+            stop.set()
+            th.join(1)
+    ticks = st["ticks"]
+    return {"duration_s": round(wall, 2), "ticks": ticks, "expected_ticks": int(wall / 0.005),
+            "overruns": st["overruns"], "stale_observations": st["stale_observations"],
+            "period_error_ms": st["period_error_ms"], "compute_ms": st["compute_ms"],
+            "loop_cpu_us_per_tick": round(cpu / max(1, ticks) * 1e6, 1),
+            "loop_cpu_pct_of_core": round(100 * cpu / wall, 1),
+            "telemetry_samples": drained[0], "figure8_segments": loops,
+            "recorder": recorder_dir is not None}
+
+
+def main(argv: list[str]) -> dict:
+    ap = argparse.ArgumentParser(prog="bench loop")
+    ap.add_argument("--duration", type=float, default=60.0, help="real-time run (s)")
+    ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--skip-lockstep", action="store_true")
+    ap.add_argument("--no-recorder", action="store_true")
+    args = ap.parse_args(argv)
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = None if args.no_recorder else tmp
+        if not args.skip_lockstep:
+            r = lockstep_speed(rec)
+            out["lockstep"] = r
+            print(f"lockstep: figure-8 {r['figure8_plant_s']} s plant time in "
+                  f"{r['figure8_wall_s']} s wall = {r['figure8_speed_x']}x real time; whole "
+                  f"flight {r['flight_speed_x']}x; loop CPU {r['loop_cpu_us_per_tick']} us/tick",
+                  flush=True)
+        if not args.skip_realtime:
+            r = realtime(args.duration, rec)
+            out["realtime"] = r
+            pe, pc = r["period_error_ms"], r["compute_ms"]
+            print(f"real time {r['duration_s']} s: {r['ticks']} ticks, overruns "
+                  f"{r['overruns']}, stale {r['stale_observations']}, period error p50/p99/max "
+                  f"{pe['p50']}/{pe['p99_all']}/{pe['max_all']} ms, compute p50/p99/max "
+                  f"{pc['p50']}/{pc['p99_all']}/{pc['max_all']} ms, loop CPU "
+                  f"{r['loop_cpu_us_per_tick']} us/tick ({r['loop_cpu_pct_of_core']} % of a "
+                  f"core), telemetry {r['telemetry_samples']} samples", flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
