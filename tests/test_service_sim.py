@@ -213,3 +213,45 @@ def test_start_errors_are_clear(tmp_path):
         svc.start(timeout_s=0.5)
     svc.stop()
     assert svc.submit("arm")["ok"] is False
+
+
+def test_lossy_lockstep_link_never_stalls():
+    # 10 % of datagrams dropped each way: the backend re-sends its command, the plant
+    # re-sends its state; the flight proceeds deterministically in plant time
+    with PlantProcess(["--lockstep", "--quiet", "--faults", "drop=10", "--seed", "3"]) as plant:
+        svc = make_service(plant.addresses[0])
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"]
+            assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            wait_for(mode_is(svc, "HOLD"), 60, "HOLD over a lossy link")
+            assert svc.status()["position_ned_m"][2] == pytest.approx(-1.0, abs=0.05)
+            assert svc.backend.retransmits > 10
+            assert not any(e["to"] == "FAILSAFE" for e in svc.events)
+
+
+def test_signed_link(tmp_path):
+    from spider_link.keys import write_key
+
+    key = tmp_path / "k.hex"
+    write_key(key)
+    other = tmp_path / "other.hex"
+    write_key(other)
+    with PlantProcess(["--lockstep", "--quiet", "--sign", str(key)]) as plant:
+        h, p = plant.addresses[0]
+        cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1&sign={key}"},
+                          env={})
+        with FlightService(cfg) as svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"]
+            assert svc.submit("takeoff", {"altitude_m": 0.5})["ok"]
+            wait_for(mode_is(svc, "HOLD"), 60, "HOLD over a signed link")
+        bad = load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1&sign={other}"},
+                          env={})
+        svc = FlightService(bad)
+        with pytest.raises(BackendError, match="no plant answering.*signing key"):
+            svc.start(timeout_s=1.0)
+        svc.stop()
+        with pytest.raises(BackendError, match="signing key"):
+            FlightService(load_config(None, {
+                "backend": f"sim+udp://{h}:{p}?sign={tmp_path / 'missing'}"}, env={})).start(1)
