@@ -339,11 +339,13 @@ class _BatchController:
         self.dxbar = np.roll(self.xbar, -1, axis=0) - self.xbar
         self.xa = np.zeros((n, 4))
         self.e = np.zeros((n, 16))
+        self.de = np.zeros((n, 4))
+        self.xbar_vec = np.zeros(N_STATES)
         self.saturated = np.zeros(n, dtype=bool)
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
         """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
-        rx, ry, rz, rpsi = rs[0], rs[1], rs[2], rs[3]
+        rpsi = rs[3]
         psi = x[:, State.YAW]
         if self.scheduling == "measured_yaw":
             s = np.mod(psi, _TWO_PI)
@@ -351,63 +353,48 @@ class _BatchController:
             s = np.full(psi.shape, rpsi % _TWO_PI)
         if not self.equivariant:
             f = s * self.inv_spacing
-            i = np.minimum(f.astype(np.intp), self.n_pts - 1)
+            i = f.astype(np.intp)
+            np.minimum(i, self.n_pts - 1, out=i)
             c = f - i
+        xbar = self.xbar_vec
         if self.form == "feedforward":
-            # the shared x̄, ū of the reference (same arithmetic as the scalar controller)
-            xb = self.ctrl._ff_bar(rs)
-            bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = xb
-            bpsi = rpsi
+            # the shared x̄, ū of the reference (the scalar controller's own arithmetic)
+            bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self.ctrl._ff_bar(rs)
+            xbar[:] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, 0.0, 0.0, br)
         else:
-            if self.equivariant:
-                bx, by, bz = self.xbar[0]
-            else:
-                xbv = self.xbar[i] + c[:, None] * self.dxbar[i]
-                bx, by, bz = xbv[:, 0], xbv[:, 1], xbv[:, 2]
-            bpsi, bphi, bth = rpsi, 0.0, 0.0
-            bvx = bvy = bvz = br = 0.0
+            xbar[:] = 0.0
+            xbar[5] = rpsi
             ub = float(self.ctrl._u_hover)
         e = self.e
-        ex = x[:, 0] - bx
-        ey = x[:, 1] - by
-        evx = x[:, 6] - bvx
-        evy = x[:, 7] - bvy
-        ixa, iya = self.xa[:, 0], self.xa[:, 1]
+        np.subtract(x, xbar, out=e[:, :12])
+        if self.form == "thesis":
+            # x̄ position as designed (interpolated over the grid)
+            if self.equivariant:
+                e[:, 0:3] -= self.xbar[0]
+            else:
+                e[:, 0:3] -= self.xbar[i] + c[:, None] * self.dxbar[i]
+        e[:, 5] = np.mod(e[:, 5] + math.pi, _TWO_PI) - math.pi
+        e[:, 12:16] = self.xa
         if self.equivariant:
             cs, ss = np.cos(s), np.sin(s)
-            e[:, 0] = cs * ex + ss * ey
-            e[:, 1] = cs * ey - ss * ex
-            e[:, 6] = cs * evx + ss * evy
-            e[:, 7] = cs * evy - ss * evx
-            e[:, 12] = cs * ixa + ss * iya
-            e[:, 13] = cs * iya - ss * ixa
-        else:
-            e[:, 0], e[:, 1], e[:, 6], e[:, 7] = ex, ey, evx, evy
-            e[:, 12], e[:, 13] = ixa, iya
-        e[:, 2] = x[:, 2] - bz
-        e[:, 3] = x[:, 3] - bphi
-        e[:, 4] = x[:, 4] - bth
-        e[:, 5] = np.mod(psi - bpsi + math.pi, _TWO_PI) - math.pi
-        e[:, 8] = x[:, 8] - bvz
-        e[:, 9:11] = x[:, 9:11]
-        e[:, 11] = x[:, 11] - br
-        e[:, 14:16] = self.xa[:, 2:4]
-        if self.equivariant:
+            for a, b in ((0, 1), (6, 7), (12, 13)):
+                ea, eb = e[:, a].copy(), e[:, b]
+                e[:, a] = cs * ea + ss * eb
+                e[:, b] = cs * eb - ss * ea
             u = ub - e @ self.g0t
         else:
-            v = np.einsum("nij,nj->ni", self.ext[i], e)
+            v = np.matmul(self.ext[i], e[:, :, None])[:, :, 0]
             u = ub - v[:, :4] - c[:, None] * v[:, 4:]
         sat = np.any((u < 0.0) | (u > self.u_max), axis=1)
         np.clip(u, 0.0, self.u_max, out=u)
         self.saturated = sat
-        h = self.period_s
-        de = np.empty((x.shape[0], 4))
-        de[:, 0] = rx - x[:, 0]
-        de[:, 1] = ry - x[:, 1]
-        de[:, 2] = rz - x[:, 2]
+        de = self.de
+        np.subtract(rs[0:3], x[:, 0:3], out=de[:, 0:3])
         de[:, 3] = np.mod(rpsi - psi + math.pi, _TWO_PI) - math.pi
-        de[sat] = 0.0
-        self.xa += h * de
+        if sat.any():
+            de[sat] = 0.0
+        de *= self.period_s
+        self.xa += de
         return u
 
 
@@ -460,7 +447,11 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         afs = [airframes] * nv
     else:
         afs = list(airframes) * (nv if len(airframes) == 1 else 1)
-    baf = _BatchAirframe(afs)
+    # identical airframes: plain floats (fewer array operations in the dynamics)
+    baf = afs[0] if all(a == afs[0] for a in afs) else _BatchAirframe(afs)
+    mass = np.broadcast_to(np.asarray(baf.mass_kg, dtype=float), (nv,))
+    omega_sq_max = np.broadcast_to(np.asarray(baf.omega_sq_max, dtype=float), (nv,))
+    taus = np.broadcast_to(np.asarray(baf.motor_tau_s, dtype=float), (nv,))
     period = schedule.period_s
     n = _check_duration(duration_s, period)
     if x0 is None:
@@ -473,19 +464,20 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)))
     ctrl = _BatchController(schedule, form, scheduling, nv)
     ref_fn = trajectory.fast_ref
-    umax = baf.omega_sq_max[:, None]
-    lag = bool(np.any(baf.motor_tau_s > 0.0))
+    umax = omega_sq_max[:, None]
+    sat_level = omega_sq_max * (1 - 1e-12)
+    lag = bool(np.any(taus > 0.0))
     if lag:
         with np.errstate(divide="ignore"):
-            alpha = np.where(baf.motor_tau_s > 0.0,
-                             1.0 - np.exp(-period / np.maximum(baf.motor_tau_s, 1e-300)),
+            alpha = np.where(taus > 0.0,
+                             1.0 - np.exp(-period / np.maximum(taus, 1e-300)),
                              1.0)[:, None]
     w = None
     h = period / substeps
     refs = np.empty((n, N_REF))
     err_xy = np.empty((n, nv))
     err_z = np.empty((n, nv))
-    tilt_max = np.zeros(nv)
+    cos_tilt_min = np.ones(nv)  # tilt = arccos(cos φ cos θ), taken at the end
     wmin = np.full(nv, np.inf)
     wmax = np.zeros(nv)
     sat_steps = np.zeros(nv)
@@ -498,7 +490,7 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     else:
         # model.dynamics divides the force by a scalar mass; with per-vehicle masses add the
         # acceleration F/m here (the same term, per row)
-        acc_f = force / baf.mass_kg[:, None]
+        acc_f = force / mass[:, None]
 
         def dyn(xx, uu):
             out = dynamics(xx, uu, baf)
@@ -513,12 +505,11 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         np.minimum(u, umax, out=u)
         err_xy[k] = np.hypot(x[:, 0] - rs[0], x[:, 1] - rs[1])
         err_z[k] = x[:, 2] - rs[2]
-        np.maximum(tilt_max, np.arccos(np.clip(np.cos(x[:, 3]) * np.cos(x[:, 4]), -1, 1)),
-                   out=tilt_max)
+        np.minimum(cos_tilt_min, np.cos(x[:, 3]) * np.cos(x[:, 4]), out=cos_tilt_min)
         umin_k, umax_k = u.min(axis=1), u.max(axis=1)
         np.minimum(wmin, umin_k, out=wmin)
         np.maximum(wmax, umax_k, out=wmax)
-        sat_steps += (umin_k <= 0.0) | (umax_k >= baf.omega_sq_max * (1 - 1e-12))
+        sat_steps += (umin_k <= 0.0) | (umax_k >= sat_level)
         if store:
             xs_log[k] = x
             us_log[k] = u
@@ -557,7 +548,8 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(err_xy), axis=0)
     return BatchResult(
         t=np.arange(n) * period, ref=refs, x=xs_log, u=us_log, err_xy_m=err_xy, err_z_m=err_z,
-        tilt_max_rad=tilt_max, omega_min_radps=np.sqrt(np.maximum(wmin, 0.0)),
+        tilt_max_rad=np.arccos(np.clip(cos_tilt_min, -1.0, 1.0)),
+        omega_min_radps=np.sqrt(np.maximum(wmin, 0.0)),
         omega_max_radps=np.sqrt(wmax), saturation_s=sat_steps * period, x_final=x,
         finite=finite, wall_s=wall, trajectory=trajectory)
 
