@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import os
 import signal
 import sys
 import threading
@@ -60,6 +62,9 @@ def register(sub) -> None:
     p.add_argument("--watchdog-ms", type=float, default=100.0)
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="PRIO",
+                   help="run under SCHED_FIFO at this priority (1-99; needs the right; "
+                        "default 0 = normal scheduling)")
     p.add_argument("--quiet", action="store_true", help="no stats lines")
     p.set_defaults(func=cmd_plant)
 
@@ -151,8 +156,16 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant.open()
     except OSError as exc:
         raise UserError(str(exc.strerror or exc)) from None
+    if args.rt_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        except (OSError, ValueError) as exc:
+            plant.close()
+            raise UserError(f"--rt-priority {args.rt_priority}: {exc}") from None
     stop = threading.Event()
     _stop_on_signals(stop)
+    gc.collect()
+    gc.freeze()  # start-up objects are never scanned again: shorter GC pauses
     mode = "lockstep" if cfg.lockstep else "real time"
     addrs = " ".join(f"{h}:{p}" for h, p in plant.addresses)
     _err(f"plant listening {addrs} ({mode}, {cfg.profile}, {cfg.vehicles} vehicle(s), "

@@ -79,11 +79,10 @@ class ScalarPhysics:
         h6 = h / 6.0
         for _ in range(self.substeps):
             k1 = f(xs, u, c, fx, fy, fz)
-            k2 = f([a + hh * b for a, b in zip(xs, k1)], u, c, fx, fy, fz)  # noqa: B905
-            k3 = f([a + hh * b for a, b in zip(xs, k2)], u, c, fx, fy, fz)  # noqa: B905
-            k4 = f([a + h * b for a, b in zip(xs, k3)], u, c, fx, fy, fz)  # noqa: B905
-            xs = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                  for a, b1, b2, b3, b4 in zip(xs, k1, k2, k3, k4)]  # noqa: B905
+            k2 = f(_axpy(xs, hh, k1), u, c, fx, fy, fz)
+            k3 = f(_axpy(xs, hh, k2), u, c, fx, fy, fz)
+            k4 = f(_axpy(xs, h, k3), u, c, fx, fy, fz)
+            xs = _rk4_sum(xs, h6, k1, k2, k3, k4)
         # ground contact, as spider_hil.model.ground_contact
         thrust = self.ka * (u[0] + u[1] + u[2] + u[3])
         weight = self.mg + fz
@@ -92,6 +91,20 @@ class ScalarPhysics:
             src = list(x) if stays else xs
             xs = [src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         return xs, wn
+
+
+def _axpy(x, a: float, k) -> list:
+    """``x + a k`` for 12-vectors (unrolled: the hot path)."""
+    x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
+    k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11 = k
+    return [x0 + a * k0, x1 + a * k1, x2 + a * k2, x3 + a * k3, x4 + a * k4, x5 + a * k5,
+            x6 + a * k6, x7 + a * k7, x8 + a * k8, x9 + a * k9, x10 + a * k10, x11 + a * k11]
+
+
+def _rk4_sum(x, h6: float, k1, k2, k3, k4) -> list:
+    """``x + h/6 (k1 + 2 k2 + 2 k3 + k4)``, in :func:`spider_hil.model.rk4_step`'s order."""
+    return [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
 
 
 class ReferencePhysics:

@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
+from spider_hil.conventions import euler_to_q_wxyz
 from spider_link import codec as C
 from spider_link.codec import MavCodec, mavlink
 from spider_link.netem import LinkImpairment, parse_fault_spec
@@ -185,6 +186,7 @@ class Vehicle:
         self.last_valid_ns = 0
         self.last_tx_ns = 0
         self.reset_counter = 0
+        self._odo = None
         self._gust_a = math.exp(-self.dt_s / cfg.gust_tau_s)
         self._gust_b = cfg.gust_sigma_n * math.sqrt(1.0 - self._gust_a**2)
         self.reset(*cfg.initial_pose, count=False)
@@ -236,8 +238,12 @@ class Vehicle:
     def _build_state(self) -> None:
         t = self.t_usec
         if self.sensors is None:
-            self._state_msgs = [(self.codec, C.odometry(t, self.x,
-                                                        reset_counter=self.reset_counter))]
+            m = self._odo
+            if m is None:
+                m = self._odo = C.odometry(t, self.x, reset_counter=self.reset_counter)
+            else:
+                _fill_odometry(m, t, self.x, self.reset_counter)
+            self._state_msgs = [(self.codec, m)]
         else:
             self._state_msgs = [(self.codec, m) for m in self.sensors.messages(t, self.x,
                                                                                self.dt_s)]
@@ -372,6 +378,16 @@ class Vehicle:
         return d
 
 
+def _fill_odometry(m, t_usec: int, x, reset_counter: int) -> None:
+    """Refill a cached ODOMETRY message in place (as :func:`spider_link.codec.odometry`)."""
+    m.time_usec = t_usec
+    m.x, m.y, m.z = x[0], x[1], x[2]
+    m.q = euler_to_q_wxyz(x[3], x[4], x[5])
+    m.vx, m.vy, m.vz = x[6], x[7], x[8]
+    m.rollspeed, m.pitchspeed, m.yawspeed = x[9], x[10], x[11]
+    m.reset_counter = reset_counter & 0xFF
+
+
 def _set_timer_slack_ns(ns: int) -> None:
     """Linux: make sleeps wake within ``ns`` of their deadline (prctl PR_SET_TIMERSLACK)."""
     try:
@@ -477,7 +493,19 @@ class Plant:
 
     def _receive(self, i: int, now_ns: int) -> None:
         v = self.vehicles[i]
-        for data, addr in self.links[i].recv_all():
+        link = self.links[i]
+        if link.impairment is None:
+            # one datagram per wake-up: the next select returns at once if more are queued
+            try:
+                data, addr = link._sock.recvfrom(65535)  # noqa: SLF001
+            except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                return
+            link.stats.rx_datagrams += 1
+            link.stats.rx_bytes += len(data)
+            batch = ((data, addr),)
+        else:
+            batch = link.recv_all()
+        for data, addr in batch:
             for out in v.handle(data, addr, now_ns):
                 self._send(i, out, addr)
 
