@@ -29,7 +29,8 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None and shutil.which("cc
 
 @pytest.fixture(scope="module")
 def build(tmp_path_factory):
-    out = tmp_path_factory.mktemp("fw")
+    out = tmp_path_factory.getbasetemp() / "firmware-build"  # shared with test_lab
+    out.mkdir(exist_ok=True)
     res = subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), f"BUILD={out}",
                           f"PYTHON={sys.executable}", "test", "host"],
                          capture_output=True, text=True, timeout=240)

@@ -1,0 +1,116 @@
+"""``spider-hil lab check`` on loopback: against the C relay's host build (signed, answers
+TIMESYNC) and against the software plant's sensors profile; and its refusals."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from bridge.lab.check import run_check
+from sim_backend.testing import PlantProcess
+from spider_hil.cli import main
+from spider_link.keys import write_key
+from spider_link.udp import UdpLink
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def relay_bin(tmp_path_factory):
+    out = tmp_path_factory.getbasetemp() / "firmware-build"  # shared with test_firmware
+    out.mkdir(exist_ok=True)
+    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), f"BUILD={out}",
+                    f"PYTHON={sys.executable}", "host"], check=True, capture_output=True,
+                   timeout=240)
+    return out / "relay_host"
+
+
+@pytest.fixture(scope="module")
+def key(tmp_path_factory):
+    p = tmp_path_factory.mktemp("labkey") / "drone.key"
+    return p, write_key(p)
+
+
+def _free_port() -> int:
+    with UdpLink(("127.0.0.1", 0)) as probe:
+        return probe.local_addr[1]
+
+
+def _relay(relay_bin, key_bytes, *extra):
+    port = _free_port()
+    proc = subprocess.Popen([str(relay_bin), "--listen", f"127.0.0.1:{port}", "--key",
+                             key_bytes.hex(), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, port
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "spider_hil", "lab", "check", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_check_relay_ready_json(relay_bin, key):
+    path, k = key
+    proc, port = _relay(relay_bin, k)
+    try:
+        res = _cli("--drone", f"127.0.0.1:{port}", "--sign", str(path), "--duration", "1",
+                   "--json")
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+    assert res.returncode == 0, res.stdout + res.stderr
+    rep = json.loads(res.stdout)
+    items = {i["name"]: i for i in rep["items"]}
+    assert rep["ok"] and all(i["status"] == "PASS" for i in rep["items"]), rep
+    assert items["rtt/loss"]["values"]["loss_pct"] < 5.0       # 200 requests, loopback
+    assert items["rtt/loss"]["values"]["rtt_p95_ms"] < 30.0
+    assert items["battery"]["values"]["battery_v"] == pytest.approx(3.9)
+    assert items["sensor stream"]["values"]["imu_hz"] > 150     # 200 Hz relay clock
+
+
+def test_check_tilted_drone_and_wrong_key_fail(relay_bin, key, tmp_path):
+    path, k = key
+    proc, port = _relay(relay_bin, k, "--tilt-deg", "25", "--battery-v", "3.4")
+    try:
+        rep = run_check("127.0.0.1", port, k, duration_s=1.2)  # SYS_STATUS comes at 1 Hz
+        items = {i.name: i for i in rep.items}
+        assert not rep.ok
+        assert items["sensor sanity"].status == "FAIL" and "not level" in \
+            items["sensor sanity"].detail
+        assert items["battery"].status == "FAIL"
+        other = tmp_path / "other.key"
+        wrong = write_key(other)
+        rep = run_check("127.0.0.1", port, wrong, duration_s=0.5, reach_timeout_s=0.5)
+        assert not rep.ok and rep.items[0].name == "reachability"
+        assert "same key" in rep.items[0].detail
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+
+
+def test_check_plant_sensors_profile(capsys):
+    with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        rc = main(["lab", "check", "--drone", f"{h}:{p}", "--unsigned", "--duration", "1"])
+    out = capsys.readouterr().out
+    assert rc == 0, out  # WARNs only: ready
+    assert "PASS  reachability" in out and "PASS  sensor sanity" in out
+    assert "WARN  rtt/loss" in out and "does not answer TIMESYNC" in out
+    assert "=> ready" in out
+
+
+def test_check_nobody_there_and_bad_arguments(capsys):
+    port = _free_port()
+    rep = run_check("127.0.0.1", port, None, duration_s=0.2, reach_timeout_s=0.3)
+    assert not rep.ok and "nothing received" in rep.items[0].detail
+    for argv, msg in ((["--drone", "not-a-port", "--unsigned"], "--drone"),
+                      (["--drone", "127.0.0.1:14560"], "--sign KEYFILE"),
+                      (["--drone", "127.0.0.1:14560", "--sign", "/nonexistent.key"],
+                       "does not exist"),
+                      (["--drone", "127.0.0.1:14560", "--unsigned", "--rate", "0"], "--rate")):
+        assert main(["lab", "check", *argv]) == 2
+        assert msg in capsys.readouterr().err
