@@ -405,7 +405,20 @@ class ControlLoop:
             if p.cancelled:
                 return
             try:
-                if p.verb == "gains":
+                if p.verb == "reset":
+                    if self.sup.mode != Mode.DISARMED:
+                        res = self.sup._refuse("reset", "the vehicle can only be reset while "
+                                               f"DISARMED (mode is {self.sup.mode.value})")
+                    else:
+                        try:
+                            self.backend.reset(p.arg)
+                        except Exception as exc:  # noqa: BLE001 - BackendError, OSError
+                            res = {"ok": False, "error": f"reset failed: {exc}", "field": None}
+                        else:
+                            self.estimator.reset(None)
+                            self.controller.reset()
+                            res = {"ok": True, "mode": self.sup.mode.value}
+                elif p.verb == "gains":
                     if not self.sup.may_swap_gains():
                         res = self.sup._refuse("gains", "gain tables can only be swapped while "
                                                f"DISARMED (mode is {self.sup.mode.value})")

@@ -263,6 +263,42 @@ class FlightService:
             self.rejected_commands += 1
         return res
 
+    def reset_vehicle(self, pose_ned=(0.0, 0.0, 0.0, 0.0)) -> dict:
+        """Restart the vehicle's run where the backend supports it (the software plant).
+
+        Only while DISARMED; executed in the loop thread (it blocks the loop for the
+        plant's acknowledgement, at most ~2 s — harmless with the motors off).
+
+        Parameters
+        ----------
+        pose_ned : sequence of 4 float
+            ``(x_m, y_m, z_m, yaw_rad)`` of the new initial pose (``z = 0``: landed).
+
+        Returns
+        -------
+        dict
+            ``{"ok": True, …}`` or an error reply.
+        """
+        if not self.running:
+            return {"ok": False, "error": "service not running", "field": None}
+        try:
+            x, y, z, yaw = (float(v) for v in pose_ned)
+        except (TypeError, ValueError):
+            return {"ok": False, "error": "pose_ned must be 4 numbers", "field": "pose_ned"}
+        if not all(math.isfinite(v) for v in (x, y, z, yaw)) or z > 0.0:
+            return {"ok": False, "error": "pose must be finite with z <= 0", "field": "pose_ned"}
+        x0 = np.zeros(12)
+        x0[[0, 1, 2, 5]] = x, y, z, yaw
+        p = Pending("reset", x0)
+        self._commands.put(p)
+        if not p.done.wait(_REPLY_TIMEOUT_S + 2.0):
+            with p.lock:
+                if not p.done.is_set():
+                    p.cancelled = True
+                    return {"ok": False, "error": "the control loop did not take the reset",
+                            "field": None}
+        return p.result
+
     def _load_gains(self, path_text: str):
         from spider_hil.gaintable import GainTableError, load_table
 

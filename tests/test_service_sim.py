@@ -139,6 +139,14 @@ def test_kill_mid_air_cuts_motors_at_once(lockstep_plant):
         ev = [e for e in svc.events if e["to"] == "KILLED"]
         assert ev and ev[0]["reason"] == "kill command"
         assert svc.submit("disarm")["ok"] and svc.status()["mode"] == "DISARMED"
+        # restart the plant's run at a new pose (COMMAND_LONG reset), then fly again
+        assert svc.reset_vehicle((1.0, -1.0, 0.0, 0.5))["ok"]
+        wait_for(lambda: svc.status()["position_ned_m"][:2] == [1.0, -1.0], 10, "reset pose")
+        assert svc.status()["yaw_rad"] == pytest.approx(0.5, abs=1e-6)  # float32 wire
+        assert svc.submit("arm")["ok"]
+        assert not svc.reset_vehicle()["ok"]  # not while armed
+        assert svc.submit("takeoff", {"altitude_m": 0.5})["ok"]
+        wait_for(mode_is(svc, "HOLD"), 60, "HOLD after the reset")
 
 
 def test_plant_killed_mid_flight_failsafe_within_link_timeout():
