@@ -351,31 +351,41 @@ class Vehicle:
         modes = tuple(m.upper() for m in modes)
         deadline = time.monotonic() + timeout_s
         last = None
+        # Telemetry lags the service a little: a sample from before a command that was just
+        # accepted may still be in flight. ``status`` is answered by the service itself, so
+        # ask it first and then trust only samples stamped at or after its vehicle time.
+        t_ref = -math.inf
         next_status = time.monotonic()
         while True:
-            with self._state_lock:
-                st = self._latest
-                if st is not None and str(st.get("mode", "")).upper() in modes:
-                    return st
-                if st is not None:
-                    last = st.get("mode")
             now = time.monotonic()
-            if now >= next_status:  # telemetry may be off or filtered: ask now and then
+            if now >= next_status:  # also covers telemetry being off or filtered
                 next_status = now + 0.5
                 try:
                     status = self.status(timeout_s=min(self.timeout_s, 1.0))
                     last = status.get("mode", last)
                     if str(last).upper() in modes:
                         return status
+                    t = status.get("t_s")
+                    if isinstance(t, int | float) and t_ref == -math.inf:
+                        t_ref = float(t)
                 except VehicleUnavailable:
                     pass
+            with self._state_lock:
+                st = self._latest
+                if st is not None:
+                    t = st.get("t")
+                    fresh = not isinstance(t, int | float) or t >= t_ref
+                    if fresh and str(st.get("mode", "")).upper() in modes:
+                        return st
+                    if fresh:
+                        last = st.get("mode")
             left = deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutError(
                     f"{self.vehicle}: mode {'/'.join(modes)} not reached within "
                     f"{timeout_s:g} s (last mode {last})")
             with self._state_lock:
-                self._state_lock.wait(min(left, 0.1))
+                self._state_lock.wait(min(left, 0.1, max(next_status - time.monotonic(), 0)))
 
     # ------------------------------------------------------------------ queries
     def _get(self, key: str, payload: bytes | None, timeout_s: float | None) -> dict:
