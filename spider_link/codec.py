@@ -78,6 +78,78 @@ _SIG_LEN = 13  # link id (1) + timestamp (6) + signature (6)
 _NAN21 = [math.nan] + [0.0] * 20
 
 
+_CRC = mavlink.mcrf4xx
+_HDR2 = struct.Struct("<cBBBBBBHB")
+_CRC16 = struct.Struct("<H")
+#: Per message id: (class, decode plan) or None (pymavlink's decoder handles it).
+_PLANS: dict[int, tuple | None] = {}
+
+
+def _plan_for(msg_id: int):
+    """Precompute how to turn a message's unpacked payload tuple into constructor args.
+
+    pymavlink's generic decoder recomputes this for every packet (``sum(len_map[:order])``
+    per field); we do it once per message type. Types with char arrays keep pymavlink's
+    path (their string handling is kept exactly as is).
+    """
+    cls = mavlink.mavlink_map.get(msg_id)
+    if cls is None or any(t.startswith("char") for t in cls.fieldtypes):
+        plan = None
+    else:
+        order_map, len_map = cls.orders, cls.lengths
+        if sum(len_map) == len(len_map):
+            plan = (cls, tuple(order_map), None)
+        else:
+            spans = []
+            for order in order_map:
+                n = len_map[order]
+                tip = sum(len_map[:order])
+                spans.append((tip, n))
+            plan = (cls, None, tuple(spans))
+    _PLANS[msg_id] = plan
+    return plan
+
+
+def _fast_decode(pkt: bytearray):
+    """Decode one framed MAVLink 2 packet like ``MAVLink.decode`` (no signing), faster.
+
+    Returns None when the type is not on the fast path (the caller falls back to
+    pymavlink). Raises ``MAVError`` on a bad CRC, as pymavlink does.
+    """
+    (_, mlen, incompat, compat, seq, src_sys, src_comp, id_lo, id_hi) = _HDR2.unpack_from(pkt)
+    msg_id = id_lo | (id_hi << 16)
+    plan = _PLANS.get(msg_id, 0)
+    if plan == 0:
+        plan = _plan_for(msg_id)
+    if plan is None:
+        return None
+    cls, flat, spans = plan
+    end = 10 + mlen
+    crc = _CRC16.unpack_from(pkt, end)[0]
+    crc2 = _CRC(bytes((cls.crc_extra,)), _CRC(memoryview(pkt)[1:end], 0xFFFF))
+    if crc != crc2:
+        raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msg_id} 0x{crc:04x} should be "
+                               f"0x{crc2:04x}")
+    up = cls.unpacker
+    size = up.size
+    payload = pkt[10:end]
+    if mlen < size:
+        payload += bytes(size - mlen)
+    t = up.unpack_from(payload)
+    if flat is not None:
+        args = [t[o] for o in flat]
+    else:
+        args = [t[tip] if n == 1 else list(t[tip:tip + n]) for tip, n in spans]
+    m = cls(*args)
+    sig_len = _SIG_LEN if incompat & mavlink.MAVLINK_IFLAG_SIGNED else 0
+    m._signed = False
+    m._msgbuf = pkt
+    m._payload = pkt[6:len(pkt) - (2 + sig_len)]
+    m._crc = crc
+    m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, src_sys, src_comp)
+    return m
+
+
 def _next_marker(data: bytes, start: int) -> int:
     """Index of the next MAVLink start byte (0xFD or 0xFE) at or after ``start``, or len."""
     a = data.find(b"\xfd", start)
@@ -283,7 +355,9 @@ class MavCodec:
             pkt = bytearray(data[i:i + total])
             i += total
             try:
-                m = rx.decode(pkt)
+                m = _fast_decode(pkt) if b0 == 0xFD and _CRC is not None else None
+                if m is None:
+                    m = rx.decode(pkt)
             except mavlink.MAVError as exc:
                 if "CRC" in str(exc):
                     st.crc_errors += 1

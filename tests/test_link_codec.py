@@ -199,3 +199,38 @@ def test_fault_spec_parsing():
     for bad in ("drop", "foo=1", "up.drop=1", "drop=x", "drop=200"):
         with pytest.raises(ValueError):
             parse_fault_spec(bad)
+
+
+def test_fast_decode_equals_pymavlink_decode():
+    """Our per-type decode plan gives exactly pymavlink's messages (all protocol types)."""
+    rng = np.random.default_rng(5)
+    a = MavCodec(7, 3, KEY)
+    ref = mavlink.MAVLink(None)  # no key: pymavlink's decoder, no signature handling
+    msgs = []
+    for _ in range(50):
+        x = rng.normal(size=12)
+        msgs += [
+            C.odometry(int(rng.integers(0, 2**40)), x, reset_counter=int(rng.integers(256))),
+            C.hil_actuator_controls(int(rng.integers(0, 2**40)), rng.uniform(0, 1, 4),
+                                    bool(rng.integers(2)), bool(rng.integers(2))),
+            C.heartbeat(armed=bool(rng.integers(2))),
+            C.reset_command(*rng.normal(size=4)),
+            C.command_ack(31010, int(rng.integers(5))),
+            mavlink.MAVLink_highres_imu_message(5, *rng.normal(size=13), 2111, 0),
+            mavlink.MAVLink_distance_sensor_message(1, 20, 400, int(rng.integers(500)), 1, 0,
+                                                   25, 50, 0.0, 0.0, (0, 0, 0, 0), 100),
+            mavlink.MAVLink_optical_flow_rad_message(9, 0, 16000, *rng.normal(size=5), 0,
+                                                    255, 0, 1.5),
+            mavlink.MAVLink_hil_actuator_controls_message(0, [0.0] * 16, 0, 0),  # all zero
+            mavlink.MAVLink_statustext_message(6, b"hello"),  # char array: pymavlink path
+        ]
+    for msg in msgs:
+        pkt = a.encode(msg)
+        (mine,) = MavCodec(9, 9, KEY).decode(pkt)
+        theirs = ref.decode(bytearray(pkt))
+        assert mine.get_type() == theirs.get_type()
+        assert repr(mine.to_dict()) == repr(theirs.to_dict())  # repr: NaN-aware equality
+        h1, h2 = mine.get_header(), theirs.get_header()
+        assert (h1.msgId, h1.seq, h1.srcSystem, h1.srcComponent, h1.mlen, h1.incompat_flags) \
+            == (h2.msgId, h2.seq, h2.srcSystem, h2.srcComponent, h2.mlen, h2.incompat_flags)
+        assert mine.get_crc() == theirs.get_crc() and mine.get_signed()
