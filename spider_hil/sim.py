@@ -218,7 +218,7 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
         if noise is None:
             uc = step(xs, rs)
         else:
-            uc = step([a + b for a, b in zip(xs, noise[k], strict=True)], rs)
+            uc = step([a + b for a, b in zip(xs, noise[k], strict=False)], rs)
         u0, u1, u2, u3 = uc
         # the plant's own rotor limits (the plant may differ from the design airframe)
         u0 = 0.0 if u0 < 0.0 else (umax if u0 > umax else u0)
@@ -231,19 +231,19 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
             wc = [sqrt(u0), sqrt(u1), sqrt(u2), sqrt(u3)]
             if w is None:
                 w = wc
-            wn = [a + alpha * (b - a) for a, b in zip(w, wc, strict=True)]
-            u = [(0.5 * (a + b)) ** 2 for a, b in zip(w, wn, strict=True)]
+            wn = [a + alpha * (b - a) for a, b in zip(w, wc, strict=False)]
+            u = [(0.5 * (a + b)) ** 2 for a, b in zip(w, wn, strict=False)]
             w = wn
         else:
             u = ucmd
         x = xs
         for _ in range(substeps):
             k1 = dyn(x, u, pc, fx, fy, fz)
-            k2 = dyn([a + hh * b for a, b in zip(x, k1, strict=True)], u, pc, fx, fy, fz)
-            k3 = dyn([a + hh * b for a, b in zip(x, k2, strict=True)], u, pc, fx, fy, fz)
-            k4 = dyn([a + h * b for a, b in zip(x, k3, strict=True)], u, pc, fx, fy, fz)
+            k2 = dyn([a + hh * b for a, b in zip(x, k1, strict=False)], u, pc, fx, fy, fz)
+            k3 = dyn([a + hh * b for a, b in zip(x, k2, strict=False)], u, pc, fx, fy, fz)
+            k4 = dyn([a + h * b for a, b in zip(x, k3, strict=False)], u, pc, fx, fy, fz)
             x = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=False)]
         if xs[2] >= -1e-9 or x[2] > 0.0:
             x = ground_contact(np.array(xs), np.array(x), np.array(u), af, force_arr).tolist()
         xs = x

@@ -183,3 +183,14 @@ def test_tracking_metrics_of_a_synthetic_result():
     assert set(m["settling_s"]) == {"x", "y", "z", "yaw"}
     with pytest.raises(ValueError, match="needs"):
         tracking_metrics(SimResult(t, x[:, :6], u, ref))
+
+
+def test_measurement_noise_is_seeded(sched):
+    std = [0.01] * 3 + [0.002] * 3 + [0.02] * 3 + [0.01] * 3
+    a = simulate(sched, Figure8(), 3.0, meas_noise_std=std, seed=5)
+    b = simulate(sched, Figure8(), 3.0, meas_noise_std=std, seed=5)
+    c = simulate(sched, Figure8(), 3.0)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert np.max(np.abs(a.x[:, :3] - c.x[:, :3])) > 1e-4  # the noise reached the loop
+    m = tracking_metrics(a)
+    assert m["finite"] and m["max_xy_m"] < 0.5  # noisy but flying

@@ -27,13 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sim", help="offline closed-loop simulation (controller + nonlinear plant)",
         description="Fly a trajectory or a thesis scenario in the offline simulator and print "
-                    "tracking metrics (errors after the first loop for periodic paths).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "tracking metrics (errors after the first loop for periodic paths).")
     p.add_argument("--gains", default=None, metavar="FILE",
                    help=f"gain table (.npz path or shipped name); default gains/{DEFAULT_TABLE}"
                         ".npz (scenarios use their own)")
     p.add_argument("--trajectory", choices=("figure8", "helix", "lemniscate", "step"),
-                   default="figure8")
+                   default="figure8", help="reference (default figure8; thesis parameters)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS), default=None, metavar="NAME",
                    help="a named thesis run: " + ", ".join(SCENARIOS))
     p.add_argument("--duration", type=float, default=None,
@@ -57,12 +56,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--start", default=None, metavar="X,Y,Z,YAW",
                    help="initial pose at rest (default: step from the origin on the ground, "
                         "paths hovering at the reference start)")
-    p.add_argument("--substeps", type=int, default=1, help="RK4 sub-steps per 5 ms period")
+    p.add_argument("--substeps", type=int, default=1,
+                   help="RK4 sub-steps per 5 ms period (default 1)")
     p.add_argument("--plot", default=None, metavar="DIR", help="write figures into DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--monte-carlo", dest="monte_carlo", type=int, default=0, metavar="N",
                    help="fly N perturbed vehicles at once; print success rate and percentiles")
-    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.set_defaults(func=run)
 
 
