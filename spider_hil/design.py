@@ -7,13 +7,14 @@ map back, K_u = ū K_v: the same optimum.
 
 Accuracy. ``scipy.linalg.solve_discrete_are`` alone is *not* accurate enough on these
 weights: on preset ``step-1`` (closed-loop poles within 1.3e-4 of the unit circle) the
-scaled solve leaves a relative Riccati residual of 1.6e-6 and a K 0.27 % (Frobenius; a few
-% in single entries) away from the optimum, while the unscaled balanced solve (what
-``control.dlqr(method='scipy')`` does) happens to land within 4e-11 of it. We therefore
-polish every solution with Newton–Hewer iterations (solve the closed-loop Lyapunov equation
-for the cost of the current K, update K), which converge quadratically from any stabilising
-K to a residual at roundoff (~1e-16), whatever the starting solver. Newton from a nearby
-design's gain (``k_init``, e.g. the neighbouring yaw of a table) skips the DARE entirely.
+scaled solve leaves a relative Riccati residual of 3e-7…2e-6 and its K jumps by 0.05–0.7 %
+(Frobenius; a few % in single entries) when Φ changes in its last bits, while the problem is
+well conditioned (the refined K moves < 4e-11 under the same perturbations, and the unscaled
+balanced solve that ``control.dlqr(method='scipy')`` does lands within 1e-10 of it). We
+therefore polish every solution with Newton–Hewer iterations (solve the closed-loop Lyapunov
+equation for the cost of the current K, update K), which converge quadratically from any
+stabilising K to a residual at roundoff (~1e-16), whatever the starting solver. Newton from
+a nearby design's gain (``k_init``, e.g. the neighbouring yaw of a table) skips the DARE.
 """
 
 from __future__ import annotations

@@ -105,3 +105,17 @@ def test_rotated_discretisation_equals_direct_expm():
         # identity Φ(ψ) = T Φ(0) Tᵀ holds exactly; 1e-13 allows for roundoff
         assert np.allclose(phi_r, phi, rtol=0, atol=1e-13)
         assert np.allclose(gamma_r, gamma, rtol=1e-12, atol=1e-20)
+
+
+@pytest.mark.parametrize("name", ["step-1", "schedule"])
+def test_refined_gain_is_insensitive_to_roundoff_in_phi(name):
+    """The LQR problem is well conditioned; only the plain solver was not."""
+    pr = PRESETS[name]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    gv, rv, s = _scaled(d)
+    rng = np.random.default_rng(7)
+    phi_p = d.phi * (1 + 1e-14 * rng.standard_normal(d.phi.shape))
+    k_p, _, res, _ = solve_dlqr_refined(phi_p, gv, d.Q, rv)
+    # 1e-14 relative perturbation of Φ moves the refined K by < 1e-9 (measured ~4e-11)
+    assert np.linalg.norm(k_p * s - d.K) / np.linalg.norm(d.K) < 1e-9
+    assert res < 1e-12
