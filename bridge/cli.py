@@ -329,6 +329,21 @@ def _wait_tracking_done(v, seen: list[str], timeout_s: float) -> str:
                        f"(modes seen: {' → '.join(seen) or 'none'})")
 
 
+def _arm_when_settled(v, timeout_s: float = 10.0) -> dict:
+    """Arm, retrying while the vehicle is still settling after a landing."""
+    from .client import CommandRejected
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return v.arm()
+        except CommandRejected as exc:
+            settling = "not on the ground" in exc.error or "not level" in exc.error
+            if not settling or time.monotonic() > deadline:
+                raise
+        time.sleep(0.2)
+
+
 def cmd_fly(args: argparse.Namespace) -> int:
     """Arm, take off, fly, land; print the tracking summary."""
     duration = args.duration if args.duration is not None else \
@@ -355,7 +370,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             mode = v.status()["mode"]
             if mode == "DISARMED":
                 _say(args, f"{args.vehicle}: arm")
-                v.arm()
+                _arm_when_settled(v)
                 mode = "ARMED"
             if mode == "ARMED":
                 _say(args, f"{args.vehicle}: take off to {args.altitude:g} m")

@@ -105,6 +105,19 @@ def stack(tmp_path_factory):
         assert rc == 0, (tmp / "serve.log").read_text()
 
 
+def arm_when_settled(v: Vehicle) -> dict:
+    """Arm; right after a landing the vehicle may still be settling ("not on the ground")."""
+    def attempt():
+        try:
+            return v.arm()
+        except CommandRejected as exc:
+            if "not on the ground" in exc.error or "not level" in exc.error:
+                return None
+            raise
+
+    return wait_until(attempt, timeout_s=30, what="arm accepted")
+
+
 def operator(ep: str, timeout_s: float = 5.0) -> Vehicle:
     return Vehicle("spider1", connect=ep, timeout_s=timeout_s, user="alice", password="op-pw")
 
@@ -211,10 +224,31 @@ def test_cmd_cli_errors_are_one_line(stack):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_setpoint_stream_then_timeout_to_hold(stack):
+    ep, _tmp, _serve = stack
+    with operator(ep) as v:
+        assert arm_when_settled(v)["ok"]
+        assert v.takeoff(1.0)["ok"]
+        v.wait_for_mode("HOLD", timeout_s=60)
+
+        def stream_until_there():
+            v.send_setpoint(x_m=0.4, y_m=0.0, z_m=-1.0)
+            st = v.wait_for_state(timeout_s=5)
+            return st["mode"] == "TRACKING" and abs(st["x"][0] - 0.4) < 0.1
+
+        # Streamed setpoints move the vehicle (within 0.1 m of the setpoint) ...
+        wait_until(stream_until_there, timeout_s=60, what="vehicle follows the setpoints")
+        assert v.status()["setpoints"]["applied"] > 0
+        # ... and when the stream stops it falls back to HOLD (setpoint_timeout_s, wall).
+        v.wait_for_mode("HOLD", timeout_s=30)
+        assert v.land()["ok"]
+        v.wait_for_mode("DISARMED", timeout_s=60)
+
+
 def test_kill_from_flight(stack):
     ep, _tmp, _serve = stack
     with operator(ep) as v:
-        assert v.arm()["ok"]
+        assert arm_when_settled(v)["ok"]
         assert v.takeoff(1.0)["ok"]
         v.wait_for_mode("TAKEOFF", timeout_s=10)
         r = v.kill()
@@ -246,6 +280,15 @@ def test_serve_errors_are_one_line(tmp_path):
     bad.write_text("[safety]\nmax_tilt_rad = -1\n")
     r = serve("--config", str(bad))
     assert r.returncode == 2 and "safety.max_tilt_rad" in r.stderr
+    # zenoh port in use
+    import socket
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        r = serve("--listen", f"tcp/127.0.0.1:{held.getsockname()[1]}")
+    assert r.returncode == 2 and "address already in use" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
     # no plant answering: a free UDP port nobody serves
     zp = free_port()
     r = serve("--backend", f"sim+udp://127.0.0.1:{free_port()}?lockstep=1",
