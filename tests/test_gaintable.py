@@ -334,8 +334,8 @@ def test_jacobians_rotate_with_yaw():
         a, b = jacobians(psi)
         t = yaw_rotation(psi)
         assert np.allclose(t @ a0 @ np.linalg.inv(t), a, atol=1e-12)  # roundoff
-        assert np.allclose(t @ b0, b, atol=0)
-    assert np.allclose(yaw_rotation_aug(0.3)[:12, :12], yaw_rotation(0.3))
+        assert np.allclose(t @ b0, b, atol=0)  # exact: B has no rotated rows
+    assert np.allclose(yaw_rotation_aug(0.3)[:12, :12], yaw_rotation(0.3))  # same formula
 
 
 @pytest.mark.parametrize("stem,preset", [("exact", "schedule"),
@@ -349,7 +349,7 @@ def test_equivariant_gains_equal_direct_designs(stem, preset):
         k = np.hstack([k1, k2])
         # state tolerance: relative 1e-8 of the gain norm (designs are solved to ~1e-15)
         assert np.linalg.norm(k - d.K) / np.linalg.norm(d.K) < 1e-8
-        assert np.allclose(xb, d.x_bar, atol=1e-12)
+        assert np.allclose(xb, d.x_bar, atol=1e-12)  # roundoff of one rotation
         # and the formula K(ψ) = K(0) T(ψ)⁻¹ itself
         k0 = np.hstack([sched.K1[0], sched.K2[0]])
         assert np.allclose(k0 @ np.linalg.inv(yaw_rotation_aug(psi)), k, rtol=1e-12,
@@ -363,13 +363,13 @@ def test_grid_tables_agree_with_the_exact_schedule_at_grid_points():
         k1, k2, xb = equivariant_gains(exact, grid.psi_grid_rad[i])
         assert np.allclose(k1, grid.K1[i], rtol=1e-8, atol=1e-6)  # both solved to ~1e-15
         assert np.allclose(k2, grid.K2[i], rtol=1e-8, atol=1e-6)
-        assert np.allclose(xb, grid.x_bar[i], atol=1e-12)
+        assert np.allclose(xb, grid.x_bar[i], atol=1e-12)  # roundoff of one rotation
 
 
 def test_interpolation_wraps_around():
     grid = load_table(GAINS / "sched-pi3.npz")
     n = grid.n_points
-    # just below 2π: between the last point and point 0
+    # just below 2π: between the last point and point 0 (default allclose: roundoff only)
     s = 2 * math.pi - 0.25 * grid.spacing_rad
     k1, _ = interpolate_gains(grid, s)
     assert np.allclose(k1, 0.25 * grid.K1[n - 1] + 0.75 * grid.K1[0])
@@ -386,6 +386,7 @@ def test_equivariance_holds_with_unequal_inertias(tmp_path):
     sched = build_schedule(spec)
     k1, k2, _ = equivariant_gains(sched, 1.1)
     d = design_tracking(1.1, VEL.Q, VEL.R, af, position_ned_m=(0.0, 0.0, -2.0))
+    # relative 1e-8: both designs are solved to ~1e-15
     assert np.linalg.norm(np.hstack([k1, k2]) - d.K) / np.linalg.norm(d.K) < 1e-8
     path = tmp_path / "e.npz"
     save_table(path, sched, spec)
