@@ -75,11 +75,12 @@ def lockstep_speed(recorder_dir: str | None) -> dict:
     }
 
 
-def realtime(duration_s: float, recorder_dir: str | None) -> dict:
+def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> dict:
     with PlantProcess(["--quiet"]) as plant:
         h, p = plant.addresses[0]
         cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}", "telemetry.state_hz": 200,
-                                 "recorder.directory": recorder_dir}, env={})
+                                 "recorder.directory": recorder_dir,
+                                 "loop.realtime_priority": priority}, env={})
         svc = FlightService(cfg)
         with svc:
             svc.start(timeout_s=30)
@@ -124,6 +125,7 @@ def realtime(duration_s: float, recorder_dir: str | None) -> dict:
             "loop_cpu_us_per_tick": round(cpu / max(1, ticks) * 1e6, 1),
             "loop_cpu_pct_of_core": round(100 * cpu / wall, 1),
             "telemetry_samples": drained[0], "figure8_segments": loops,
+            "realtime_priority": st["realtime_priority"],
             "recorder": recorder_dir is not None}
 
 
@@ -133,6 +135,8 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--skip-lockstep", action="store_true")
     ap.add_argument("--no-recorder", action="store_true")
+    ap.add_argument("--priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the loop thread (0 = normal scheduling)")
     args = ap.parse_args(argv)
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -145,7 +149,7 @@ def main(argv: list[str]) -> dict:
                   f"flight {r['flight_speed_x']}x; loop CPU {r['loop_cpu_us_per_tick']} us/tick",
                   flush=True)
         if not args.skip_realtime:
-            r = realtime(args.duration, rec)
+            r = realtime(args.duration, rec, args.priority)
             out["realtime"] = r
             pe, pc = r["period_error_ms"], r["compute_ms"]
             print(f"real time {r['duration_s']} s: {r['ticks']} ticks, overruns "
@@ -153,7 +157,8 @@ def main(argv: list[str]) -> dict:
                   f"{pe['p50']}/{pe['p99_all']}/{pe['max_all']} ms, compute p50/p99/max "
                   f"{pc['p50']}/{pc['p99_all']}/{pc['max_all']} ms, loop CPU "
                   f"{r['loop_cpu_us_per_tick']} us/tick ({r['loop_cpu_pct_of_core']} % of a "
-                  f"core), telemetry {r['telemetry_samples']} samples", flush=True)
+                  f"core), telemetry {r['telemetry_samples']} samples, scheduling "
+                  f"{r['realtime_priority']}", flush=True)
     return out
 
 

@@ -283,6 +283,10 @@ class LoopConfig(_Model):
         Lockstep: re-send the last command when the next state is this late (s, wall).
     gc_mode : {"freeze", "disable", "normal"}
         Garbage-collector policy in the loop thread.
+    realtime_priority : int
+        ``SCHED_FIFO`` priority (1…99) for the loop thread on Linux, 0 = off (normal
+        scheduling). Needs CAP_SYS_NICE; when refused the loop runs normally and
+        ``status()["loop"]["realtime_priority"]`` says why.
     switch_interval_us : int
         The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
         service: how long the loop thread can wait for the GIL when it wakes while another
@@ -293,6 +297,7 @@ class LoopConfig(_Model):
     lockstep_retransmit_s: float = Field(0.02, gt=0, le=1.0)
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
     switch_interval_us: int = Field(500, ge=0, le=100_000)
+    realtime_priority: int = Field(0, ge=0, le=99)
 
 
 class ServiceConfig(_Model):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import queue
 import threading
 import time
@@ -193,7 +194,7 @@ class ControlLoop:
                  clock: Clock | None = None, commands: queue.SimpleQueue | None = None,
                  telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
-                 wait_timeout_s: float = 0.05):
+                 wait_timeout_s: float = 0.05, realtime_priority: int = 0):
         self.backend = backend
         self.estimator = estimator
         self.controller = controller
@@ -208,6 +209,9 @@ class ControlLoop:
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
+        self.realtime_priority = int(realtime_priority)
+        #: "off", "SCHED_FIFO <p>", or why it was refused.
+        self.priority_status = "off"
         self.lockstep = bool(getattr(backend, "lockstep", False))
         self.stats = TimingStats()
         self.x = np.zeros(N_STATES)  # estimate (published copy)
@@ -238,6 +242,12 @@ class ControlLoop:
     # -- the loop --------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set (call in the loop thread)."""
+        if self.realtime_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+                self.priority_status = f"SCHED_FIFO {self.realtime_priority}"
+            except (AttributeError, OSError) as exc:
+                self.priority_status = f"refused: {exc}"
         gc_was = gc.isenabled()
         if self.gc_mode != "normal":
             gc.collect()

@@ -138,7 +138,8 @@ class FlightService:
                 self.backend, estimator, controller, sup, period, clock=self.clock,
                 commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
                 recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
-                wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2))
+                wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2),
+                realtime_priority=cfg.loop.realtime_priority)
             if hasattr(self.backend, "retransmit_s"):
                 self.backend.retransmit_s = min(self.backend.retransmit_s,
                                                 cfg.loop.lockstep_retransmit_s)
@@ -359,6 +360,7 @@ class FlightService:
             return {"ticks": 0}
         d = self._loop.stats.snapshot()
         d["lockstep"] = self._loop.lockstep
+        d["realtime_priority"] = self._loop.priority_status
         d["period_ms"] = self._loop.period_s * 1e3
         d["t_s"] = round(self._loop.t_s, 6)
         return d
