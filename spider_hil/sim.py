@@ -42,6 +42,7 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
 
 
 @dataclass
@@ -318,7 +319,12 @@ class BatchResult:
 
 
 class _BatchController:
-    """:class:`TrackingController`'s law vectorised over N vehicles (same schedule)."""
+    """:class:`TrackingController`'s law vectorised over N vehicles (same schedule).
+
+    Works in a vehicles-last layout (rows of N contiguous floats). For a grid schedule the
+    per-vehicle gain pair ``[G_i; G_{i+1} − G_i]`` is cached as (8, 16, N) and re-gathered
+    only for the vehicles whose grid cell changed.
+    """
 
     def __init__(self, schedule: GainSchedule, form: str, scheduling: str | None,
                  n: int):
@@ -331,24 +337,30 @@ class _BatchController:
         self.equivariant = schedule.kind == "equivariant"
         self.n_pts = schedule.n_points
         if self.equivariant:
-            self.g0t = np.ascontiguousarray(g[0].T)  # (16, 4)
+            self.g0 = np.ascontiguousarray(g[0])  # (4, 16)
         else:
             self.inv_spacing = 1.0 / schedule.spacing_rad
-            self.ext = np.concatenate([g, np.roll(g, -1, axis=0) - g], axis=1)  # (P, 8, 16)
+            ext = np.concatenate([g, np.roll(g, -1, axis=0) - g], axis=1)  # (P, 8, 16)
+            self.ext_t = np.ascontiguousarray(ext.transpose(1, 2, 0))  # (8, 16, P)
+            self.gcache = np.zeros((8, 16, n))
+            self.icache = np.full(n, -1, dtype=np.intp)
         self.xbar = np.asarray(schedule.x_bar[:, :3], dtype=float)
         self.dxbar = np.roll(self.xbar, -1, axis=0) - self.xbar
-        self.xa = np.zeros((n, 4))
-        self.e = np.zeros((n, 16))
-        self.de = np.zeros((n, 4))
-        self.xbar_vec = np.zeros(N_STATES)
+        self.xa = np.zeros((4, n))
+        self.e = np.zeros((16, n))
+        self.de = np.zeros((4, n))
+        self.xbar_vec = np.zeros((N_STATES, 1))
         self.saturated = np.zeros(n, dtype=bool)
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
         """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
         rpsi = rs[3]
-        psi = x[:, State.YAW]
+        e = self.e
+        xt = e[:12]
+        xt[...] = x.T
+        psi = x[:, State.YAW].copy()
         if self.scheduling == "measured_yaw":
-            s = np.mod(psi, _TWO_PI)
+            s = psi - _TWO_PI * np.floor(psi * _INV_TWO_PI)  # [0, 2π); np.mod is slow
         else:
             s = np.full(psi.shape, rpsi % _TWO_PI)
         if not self.equivariant:
@@ -356,43 +368,53 @@ class _BatchController:
             i = f.astype(np.intp)
             np.minimum(i, self.n_pts - 1, out=i)
             c = f - i
+            changed = i != self.icache
+            if changed.any():
+                self.gcache[:, :, changed] = self.ext_t[:, :, i[changed]]
+                self.icache[changed] = i[changed]
         xbar = self.xbar_vec
         if self.form == "feedforward":
             # the shared x̄, ū of the reference (the scalar controller's own arithmetic)
             bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self.ctrl._ff_bar(rs)
-            xbar[:] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, 0.0, 0.0, br)
+            xbar[:, 0] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, 0.0, 0.0, br)
         else:
-            xbar[:] = 0.0
-            xbar[5] = rpsi
+            xbar[:, 0] = 0.0
+            xbar[5, 0] = rpsi
             ub = float(self.ctrl._u_hover)
-        e = self.e
-        np.subtract(x, xbar, out=e[:, :12])
+        ex, ey, ez = xt[0].copy(), xt[1].copy(), xt[2].copy()  # positions, for the integrators
+        xt -= xbar
         if self.form == "thesis":
             # x̄ position as designed (interpolated over the grid)
             if self.equivariant:
-                e[:, 0:3] -= self.xbar[0]
+                xt[0:3] -= self.xbar[0][:, None]
             else:
-                e[:, 0:3] -= self.xbar[i] + c[:, None] * self.dxbar[i]
-        e[:, 5] = np.mod(e[:, 5] + math.pi, _TWO_PI) - math.pi
-        e[:, 12:16] = self.xa
+                xt[0:3] -= (self.xbar[i] + c[:, None] * self.dxbar[i]).T
+        e[5] -= _TWO_PI * np.rint(e[5] * _INV_TWO_PI)  # shortest angle, [−π, π]
+        e[12:16] = self.xa
         if self.equivariant:
             cs, ss = np.cos(s), np.sin(s)
             for a, b in ((0, 1), (6, 7), (12, 13)):
-                ea, eb = e[:, a].copy(), e[:, b]
-                e[:, a] = cs * ea + ss * eb
-                e[:, b] = cs * eb - ss * ea
-            u = ub - e @ self.g0t
+                ea = e[a].copy()
+                e[a] *= cs
+                e[a] += ss * e[b]
+                e[b] *= cs
+                e[b] -= ss * ea
+            u = (ub - self.g0 @ e).T
         else:
-            v = np.matmul(self.ext[i], e[:, :, None])[:, :, 0]
-            u = ub - v[:, :4] - c[:, None] * v[:, 4:]
+            v = np.einsum("ijn,jn->in", self.gcache, e)
+            v[4:] *= c
+            u = (ub - v[:4] - v[4:]).T
         sat = np.any((u < 0.0) | (u > self.u_max), axis=1)
         np.clip(u, 0.0, self.u_max, out=u)
         self.saturated = sat
         de = self.de
-        np.subtract(rs[0:3], x[:, 0:3], out=de[:, 0:3])
-        de[:, 3] = np.mod(rpsi - psi + math.pi, _TWO_PI) - math.pi
+        np.subtract(rs[0], ex, out=de[0])
+        np.subtract(rs[1], ey, out=de[1])
+        np.subtract(rs[2], ez, out=de[2])
+        np.subtract(rpsi, psi, out=de[3])
+        de[3] -= _TWO_PI * np.rint(de[3] * _INV_TWO_PI)
         if sat.any():
-            de[sat] = 0.0
+            de[:, sat] = 0.0
         de *= self.period_s
         self.xa += de
         return u
