@@ -9,7 +9,6 @@ every shipped table, thesis and feedforward forms).
 
 from __future__ import annotations
 
-import math
 import statistics
 import time
 
@@ -95,10 +94,13 @@ def bench_single(quick: bool) -> dict:
     dur = 140.0
     for table in ("sched-1deg-vel", "exact-vel"):
         sched = load_schedule(table)
-        walls = []
+        walls, cpus = [], []
         for _ in range(1 if quick else 3):
+            c0 = time.process_time()
             walls.append(simulate(sched, f8, dur, form="feedforward").wall_s)
+            cpus.append(time.process_time() - c0)
         out[f"figure8_140s_wall_s[{table}]"] = min(walls)
+        out[f"figure8_140s_cpu_s[{table}]"] = min(cpus)  # incl. ~10 ms set-up/conversion
         out[f"realtime_factor[{table}]"] = dur / min(walls)
     # python-control: the same closed loop (nonlinear plant + gain-scheduled LQR with
     # integral action, interconnected by create_statefbk_iosystem) through
@@ -146,10 +148,17 @@ def bench_batch(quick: bool) -> dict:
         x0 = np.tile(np.r_[f8.start_pose()[:3], 0, 0, f8.start_pose()[3], np.zeros(6)], (n, 1))
         x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
         force = rng.uniform(-0.02, 0.02, (n, 3))
-        b = simulate_batch(sched, f8, dur, x0=x0, force_ned_n=force)
-        out[f"vehicle_s_per_wall_s[{table},offsets+forces]"] = n * dur / b.wall_s
-        b = monte_carlo(sched, f8, dur, n, seed=1)
-        out[f"vehicle_s_per_wall_s[{table},monte_carlo]"] = n * dur / b.wall_s
+        for label, run in (
+                ("offsets+forces", lambda sc=sched, x0=x0, fo=force: simulate_batch(
+                    sc, f8, dur, x0=x0, force_ned_n=fo)),
+                ("monte_carlo", lambda sc=sched: monte_carlo(sc, f8, dur, n, seed=1))):
+            walls, cpus = [], []
+            for _ in range(1 if quick else 2):
+                c0 = time.process_time()
+                walls.append(run().wall_s)
+                cpus.append(time.process_time() - c0)
+            out[f"vehicle_s_per_wall_s[{table},{label}]"] = n * dur / min(walls)
+            out[f"vehicle_s_per_cpu_s[{table},{label}]"] = n * dur / min(cpus)
     out["goal_vehicle_s_per_wall_s"] = 5000.0
     return out
 
@@ -176,11 +185,18 @@ def tracking_table() -> list[dict]:
 
 def main(argv: list[str]) -> dict:
     quick = "--quick" in argv
-    res = {"controller": bench_controller(quick), "single": bench_single(quick),
-           "batch": bench_batch(quick)}
+    import os
+
+    res = {"load_average_at_start": list(os.getloadavg())}
+    res["controller"] = bench_controller(quick)
+    res["single"] = bench_single(quick)
+    res["batch"] = bench_batch(quick)
     if "--no-quality" not in argv:
         res["figure8_quality"] = tracking_table()
+    res["load_average_at_end"] = list(os.getloadavg())
     c, s, b = res["controller"], res["single"], res["batch"]
+    print(f"load average {res['load_average_at_start'][0]:.2f} → "
+          f"{res['load_average_at_end'][0]:.2f} (2 cores shared: timings inflate with load)")
     print("controller step (median µs):")
     for k, v in c.items():
         if k.startswith("step_us"):
@@ -190,7 +206,7 @@ def main(argv: list[str]) -> dict:
           f"({c['ratio_python_control_over_ours']:.1f}× ours)")
     print("single vehicle, 140 s figure-8:")
     for k, v in s.items():
-        if k.startswith("figure8") or k.startswith("realtime"):
+        if k.startswith(("figure8", "realtime")):
             print(f"  {k:45s} {v:8.3f}")
     print(f"  python-control input_output_response ({s['python_control_horizon_s']:g} s, "
           f"scaled): {s['python_control_wall_s_scaled_to_140s']:.1f} s "
@@ -204,7 +220,6 @@ def main(argv: list[str]) -> dict:
         for r in res["figure8_quality"]:
             print(f"  {r['table']:16s} {r['rms_xy_m[thesis]'] * 100:8.2f} "
                   f"{r['rms_xy_m[feedforward]'] * 100:8.3f}")
-    _ = math
     return res
 
 
