@@ -137,7 +137,7 @@ def _realtime_run(n_vehicles: int, seconds: float, rt_priority: int = 0) -> dict
     """Real-time plant with N vehicles; every vehicle answered by a peer each state."""
     with tempfile.TemporaryDirectory() as tmp:
         log = os.path.join(tmp, "timing.json")
-        extra = ["--rt-priority", str(rt_priority)] if rt_priority else []
+        extra = ["--rt-priority", str(rt_priority)]
         with PlantProcess(["--vehicles", str(n_vehicles), "--timing-log", log,
                            "--quiet", *extra]) as plant:
             links = [UdpLink(remote=a).open() for a in plant.addresses]
@@ -192,64 +192,66 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--lockstep-steps", type=int, default=20000)
     ap.add_argument("--rt-seconds", type=float, default=60.0)
-    ap.add_argument("--vehicles", default="1,10,25,50,100")
+    ap.add_argument("--vehicles", default="1,10,25,50,75,100")
     ap.add_argument("--vehicle-seconds", type=float, default=5.0)
+    ap.add_argument("--only", default="lockstep,realtime,fifo,vehicles",
+                    help="comma list of parts to run (lockstep, realtime, fifo, vehicles)")
     ap.add_argument("--rt-priority", type=int, default=10,
                     help="also run the real-time timing under SCHED_FIFO at this priority "
                          "(0: skip)")
     a = ap.parse_args(argv)
     if a.quick:
         a.lockstep_steps, a.rt_seconds, a.vehicles, a.vehicle_seconds = 3000, 5.0, "1,10", 3.0
+    parts = set(a.only.split(","))
     res: dict = {"cpu_ref_us_before": _cpu_ref_us(), "load_avg_before": os.getloadavg()}
-    ls = bench_lockstep(a.lockstep_steps)
-    res["lockstep"] = ls
-    print(f"lockstep, 1 vehicle: {ls['speedup_x']:.1f}x real time (best of "
-          f"{len(ls['runs'])}; median {ls['speedup_x_median']:.1f}x; "
-          f"rtt p50 {ls['runs'][0]['rtt_us_p50']:.0f} us)", flush=True)
-    if a.rt_priority:
-        lf = bench_lockstep(a.lockstep_steps, rt_priority=a.rt_priority)
-        res["lockstep_fifo"] = lf
-        print(f"lockstep, 1 vehicle, plant and driver SCHED_FIFO {a.rt_priority}: "
-              f"{lf['speedup_x']:.1f}x real time (median {lf['speedup_x_median']:.1f}x)",
-              flush=True)
-    rt = _realtime_run(1, a.rt_seconds)
-    res["realtime"] = rt
-    pe, la = rt["period_err_ms"], rt["lateness_ms"]
-    print(f"real time {rt['seconds']:.0f} s, 1 vehicle: |period error| p50 {pe['p50']:.3f} "
-          f"p99 {pe['p99']:.3f} p99.9 {pe['p99.9']:.3f} max {pe['max']:.2f} ms; lateness "
-          f"p99 {la['p99']:.3f} max {la['max']:.2f} ms; late {rt['late_steps']} skipped "
-          f"{rt['skipped']}", flush=True)
-    if a.rt_priority:
-        rtp = _realtime_run(1, a.rt_seconds, a.rt_priority)
-        res["realtime_fifo"] = rtp
-        pe, la = rtp["period_err_ms"], rtp["lateness_ms"]
-        print(f"real time {rtp['seconds']:.0f} s, 1 vehicle, SCHED_FIFO {a.rt_priority}: "
+    if "lockstep" in parts:
+        ls = bench_lockstep(a.lockstep_steps)
+        res["lockstep"] = ls
+        print(f"lockstep, 1 vehicle: {ls['speedup_x']:.1f}x real time (best of "
+              f"{len(ls['runs'])}; median {ls['speedup_x_median']:.1f}x; "
+              f"rtt p50 {ls['runs'][0]['rtt_us_p50']:.0f} us)", flush=True)
+        if a.rt_priority:
+            lf = bench_lockstep(a.lockstep_steps, rt_priority=a.rt_priority)
+            res["lockstep_fifo"] = lf
+            print(f"lockstep, 1 vehicle, plant and driver SCHED_FIFO {a.rt_priority}: "
+                  f"{lf['speedup_x']:.1f}x real time (median {lf['speedup_x_median']:.1f}x)",
+                  flush=True)
+    for part, prio in (("realtime", 0), ("fifo", a.rt_priority)):
+        if part not in parts or (part == "fifo" and not prio):
+            continue
+        rt = _realtime_run(1, a.rt_seconds, prio)
+        res["realtime" if not prio else "realtime_fifo"] = rt
+        pe, la = rt["period_err_ms"], rt["lateness_ms"]
+        print(f"real time {rt['seconds']:.0f} s, 1 vehicle, "
+              f"{'SCHED_FIFO ' + str(prio) if prio else 'normal scheduling'}: "
               f"|period error| p50 {pe['p50']:.3f} p99 {pe['p99']:.3f} p99.9 "
               f"{pe['p99.9']:.3f} max {pe['max']:.2f} ms; lateness p99 {la['p99']:.3f} max "
-              f"{la['max']:.2f} ms; late {rtp['late_steps']} skipped {rtp['skipped']}",
+              f"{la['max']:.2f} ms; late {rt['late_steps']} skipped {rt['skipped']}",
               flush=True)
-    vs = []
-    for n in (int(v) for v in a.vehicles.split(",")):
-        r = _realtime_run(n, a.vehicle_seconds, a.rt_priority)
-        vs.append(r)
-        print(f"vehicles {n:4d} (fifo {a.rt_priority}): plant CPU "
-              f"{100 * r['plant_cpu_share']:5.1f} % of a core, "
-              f"{r['cpu_us_per_vehicle_step']:.0f} us/vehicle-step, period err p99 "
-              f"{r['period_err_ms']['p99']:.3f} ms, lateness p99 "
-              f"{r['lateness_ms']['p99']:.3f} ms, late {r['late_steps']}, skipped "
-              f"{r['skipped']}", flush=True)
-    res["vehicles"] = vs
-    big = vs[-1]
-    res["vehicles_per_core_est"] = PERIOD_S * 1e6 / big["cpu_us_per_vehicle_step"]
-    ok = [r["vehicles"] for r in vs if r["lateness_ms"].get("p99", 1e9) <= 0.5
-          and r["skipped"] == 0]
-    res["max_vehicles_p99_ok"] = max(ok) if ok else 0
+    if "vehicles" in parts:
+        vs = []
+        for n in (int(v) for v in a.vehicles.split(",")):
+            r = _realtime_run(n, a.vehicle_seconds, a.rt_priority)
+            vs.append(r)
+            print(f"vehicles {n:4d} (fifo {a.rt_priority}): plant CPU "
+                  f"{100 * r['plant_cpu_share']:5.1f} % of a core, "
+                  f"{r['cpu_us_per_vehicle_step']:.0f} us/vehicle-step, period err p99 "
+                  f"{r['period_err_ms']['p99']:.3f} ms, lateness p99 "
+                  f"{r['lateness_ms']['p99']:.3f} ms, late {r['late_steps']}, skipped "
+                  f"{r['skipped']}", flush=True)
+        res["vehicles"] = vs
+        ok = [r for r in vs if r["lateness_ms"].get("p99", 1e9) <= 0.5 and r["skipped"] == 0]
+        res["max_vehicles_p99_ok"] = max(r["vehicles"] for r in ok) if ok else 0
+        best = max(ok, key=lambda r: r["vehicles"]) if ok else vs[-1]
+        res["vehicles_per_core_est"] = PERIOD_S * 1e6 / best["cpu_us_per_vehicle_step"]
+        print(f"vehicles per core: largest N run with lateness p99 <= 0.5 ms: "
+              f"{res['max_vehicles_p99_ok']}; CPU estimate 5 ms / (CPU per vehicle-step at "
+              f"N={best['vehicles']}) = {res['vehicles_per_core_est']:.0f}", flush=True)
     res["cpu_ref_us_after"] = _cpu_ref_us()
     res["load_avg_after"] = os.getloadavg()
-    print(f"vehicles per core (CPU estimate at N={big['vehicles']}): "
-          f"{res['vehicles_per_core_est']:.0f}; largest N run with lateness p99 <= 0.5 ms: "
-          f"{res['max_vehicles_p99_ok']}; cpu_ref {res['cpu_ref_us_before']:.1f}/"
-          f"{res['cpu_ref_us_after']:.1f} us (idle ≈ 10)", flush=True)
+    print(f"cpu_ref {res['cpu_ref_us_before']:.1f}/{res['cpu_ref_us_after']:.1f} us "
+          f"(idle ≈ 10); load {res['load_avg_before'][0]:.1f}/{res['load_avg_after'][0]:.1f}",
+          flush=True)
     return res
 
 

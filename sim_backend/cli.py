@@ -10,7 +10,10 @@ import signal
 import sys
 import threading
 
-__all__ = ["register", "cmd_plant", "cmd_netem"]
+__all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
+
+#: SCHED_FIFO priority the real-time plant asks for by default (``--rt-priority auto``).
+AUTO_RT_PRIORITY = 10
 
 
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
@@ -62,9 +65,10 @@ def register(sub) -> None:
     p.add_argument("--watchdog-ms", type=float, default=100.0)
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="PRIO",
-                   help="run under SCHED_FIFO at this priority (1-99; needs the right; "
-                        "default 0 = normal scheduling)")
+    p.add_argument("--rt-priority", default="auto", metavar="PRIO",
+                   help="SCHED_FIFO priority 1-99, 0 = normal scheduling, auto (default) = "
+                        "try 10 in real time and fall back to normal if not permitted, "
+                        "normal in lockstep")
     p.add_argument("--quiet", action="store_true", help="no stats lines")
     p.set_defaults(func=cmd_plant)
 
@@ -156,12 +160,25 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant.open()
     except OSError as exc:
         raise UserError(str(exc.strerror or exc)) from None
-    if args.rt_priority:
+    sched = "normal"
+    if args.rt_priority == "auto":
+        prio, required = (0 if cfg.lockstep else AUTO_RT_PRIORITY), False
+    else:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        except (OSError, ValueError) as exc:
+            prio, required = int(args.rt_priority), True
+        except ValueError:
             plant.close()
-            raise UserError(f"--rt-priority {args.rt_priority}: {exc}") from None
+            raise UserError(f"--rt-priority must be auto or 0..99, got {args.rt_priority!r}"
+                            ) from None
+    if prio:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            sched = f"SCHED_FIFO {prio}"
+        except (OSError, ValueError, AttributeError) as exc:
+            if required:
+                plant.close()
+                raise UserError(f"--rt-priority {prio}: {exc}") from None
+            sched = "normal (SCHED_FIFO not permitted)"
     stop = threading.Event()
     _stop_on_signals(stop)
     gc.collect()
@@ -169,7 +186,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     mode = "lockstep" if cfg.lockstep else "real time"
     addrs = " ".join(f"{h}:{p}" for h, p in plant.addresses)
     _err(f"plant listening {addrs} ({mode}, {cfg.profile}, {cfg.vehicles} vehicle(s), "
-         f"signing {'on' if key else 'off'}, seed {cfg.seed})")
+         f"signing {'on' if key else 'off'}, seed {cfg.seed}, scheduling {sched})")
     try:
         plant.serve_forever(stop)
     finally:
