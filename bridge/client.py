@@ -36,12 +36,13 @@ import queue
 import socket
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
 
-from .security import session_config, to_json5
+from .security import register_exit_hook, session_config, to_json5
 from .zenoh_server import Keys
 
 __all__ = [
@@ -53,6 +54,22 @@ __all__ = [
     "AccessDenied",
     "AuthenticationFailed",
 ]
+
+
+#: Clients with an open session, closed at interpreter exit: a process that exits with a
+#: declared callback subscriber and an unclosed session hangs forever (FIELD-NOTES).
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_all() -> None:
+    for v in list(_OPEN):
+        try:
+            v.close()
+        except Exception:
+            pass
+
+
+register_exit_hook(_close_all)
 
 
 class ClientError(RuntimeError):
@@ -183,6 +200,7 @@ class Vehicle:
         if self._session is not None:
             if not self._decls:
                 self._declare()
+                _OPEN.add(self)
             return self
         cfg = session_config(self.mode, connect=self.endpoints,
                              connect_timeout_s=self.timeout_s,
@@ -198,6 +216,7 @@ class Vehicle:
             self._session = None
             raise self._open_error(None)
         self._declare()
+        _OPEN.add(self)
         return self
 
     def _open_error(self, exc: Exception | None) -> VehicleUnavailable:
@@ -233,6 +252,7 @@ class Vehicle:
             except Exception:
                 pass
         self._decls.clear()
+        _OPEN.discard(self)
         if self._session is not None and self._own_session:
             try:
                 self._session.close()

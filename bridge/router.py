@@ -16,11 +16,27 @@ receives the message, so behind a router the policy must live in the router).
 
 from __future__ import annotations
 
+import weakref
+
 import zenoh
 
-from .security import ServerAuth, server_auth, session_config, to_json5
+from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
 
 __all__ = ["Router", "RouterError"]
+
+
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+def _stop_all() -> None:
+    for r in list(_OPEN):
+        try:
+            r.stop()
+        except Exception:
+            pass
+
+
+register_exit_hook(_stop_all)
 
 
 class RouterError(RuntimeError):
@@ -80,10 +96,12 @@ class Router:
             if "Address already in use" in msg or "os error 98" in msg:
                 msg = "address already in use"
             raise RouterError(f"router on {', '.join(self.listen)}: {msg}") from None
+        _OPEN.add(self)
         return self
 
     def stop(self) -> None:
         """Close the session and remove the temporary users file."""
+        _OPEN.discard(self)
         if self._session is not None:
             try:
                 self._session.close()

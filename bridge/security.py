@@ -26,14 +26,18 @@ service
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import json
 import os
 import pathlib
 import tempfile
+import threading
+from collections.abc import Callable
 from typing import Any, Literal
 
 __all__ = [
+    "register_exit_hook",
     "COMMAND_KEYS",
     "READ_KEYS",
     "Roles",
@@ -49,6 +53,23 @@ __all__ = [
 READ_KEYS = ("telemetry/**", "events", "status", "schema", "alive")
 #: Keys (relative to ``spider/<vehicle>``) only an operator may use.
 COMMAND_KEYS = ("cmd/**", "setpoint")
+
+
+def register_exit_hook(fn: Callable[[], None]) -> None:
+    """Run ``fn`` at interpreter exit *before* non-daemon threads are joined.
+
+    zenoh's threads keep a process with an open session (and declared callbacks) alive
+    forever; ``atexit`` runs too late (after ``threading._shutdown`` joins those threads), so
+    use the hook :mod:`concurrent.futures` uses, falling back to ``atexit``.
+    """
+    reg = getattr(threading, "_register_atexit", None)
+    if reg is not None:
+        try:
+            reg(fn)
+            return
+        except RuntimeError:  # already shutting down
+            pass
+    atexit.register(fn)
 
 
 class SecurityError(ValueError):

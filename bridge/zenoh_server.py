@@ -30,12 +30,13 @@ import math
 import queue
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
 
-from .security import ServerAuth, server_auth, session_config, to_json5
+from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
 
 __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES"]
 
@@ -45,6 +46,22 @@ log = logging.getLogger(__name__)
 DEFAULT_MAX_PAYLOAD_BYTES = 4096
 #: Queries waiting for the worker; beyond this the server answers "busy" immediately.
 QUERY_QUEUE_DEPTH = 64
+
+
+#: Servers with an open session, stopped at interpreter exit (an unclosed session with
+#: declared callbacks hangs the process at exit).
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+def _stop_all() -> None:
+    for srv in list(_OPEN):
+        try:
+            srv.stop()
+        except Exception:
+            pass
+
+
+register_exit_hook(_stop_all)
 
 
 class ServerError(RuntimeError):
@@ -252,6 +269,7 @@ class ZenohServer:
         except Exception:
             self._close_session()
             raise
+        _OPEN.add(self)
         self._stop.clear()
         for target, name in ((self._query_worker, "zenoh-queries"),
                              (self._publisher, "zenoh-publisher")):
@@ -310,6 +328,7 @@ class ZenohServer:
         self._close_session()
 
     def _close_session(self) -> None:
+        _OPEN.discard(self)
         for d in reversed(self._decls):
             try:
                 d.undeclare()

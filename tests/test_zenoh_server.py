@@ -272,3 +272,31 @@ def test_to_json_bytes_strict():
 
     out = json.loads(to_json_bytes({"x": np.array([1.0, np.inf]), "k": np.float64(2.5)}))
     assert out == {"x": [1.0, None], "k": 2.5}
+
+
+def test_process_exits_without_explicit_close(tmp_path):
+    """Forgetting close() must not hang the process at exit (zenoh threads; FIELD-NOTES)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    here = pathlib.Path(__file__).resolve().parent
+    script = tmp_path / "forget.py"
+    script.write_text(f"""
+import sys
+sys.path.insert(0, {str(here)!r})
+from test_zenoh_server import StandInService, make_config
+from bridge.client import Vehicle
+from bridge.router import Router
+from bridge.zenoh_server import ZenohServer
+port = {free_port()}
+ZenohServer(StandInService(), make_config(port)).start()
+Router(["tcp/127.0.0.1:{free_port()}"]).start()
+v = Vehicle("spider1", connect=f"tcp/127.0.0.1:{{port}}", timeout_s=5.0).open()
+v.subscribe_state(lambda s: None)
+print(v.status()["mode"])
+""")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "DISARMED"
