@@ -269,7 +269,6 @@ class Vehicle:
             return None
         if not all(0.0 <= v <= 1.0 for v in u):
             st.rejected += 1
-            st.rejected_nan += 0
             st.rejected_range += 1
             return None
         if bool(m.flags & C.LOCKSTEP_FLAG) != self.cfg.lockstep:

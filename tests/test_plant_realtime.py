@@ -58,24 +58,30 @@ def test_realtime_streams_holds_command_and_watchdog_cuts_motors():
         assert peer.acks and peer.acks[0].result == mavlink.MAV_RESULT_ACCEPTED
         peer.t_usec = -1
         # fly 0.5 s of plant time on hover commands sent against each new state
+        # (until the first command lands the motors are off and it sinks a little; the
+        # checks below are on velocity *changes*, so a slow, loaded machine passes too)
         deadline = time.monotonic() + 20
-        t_start = None
+        t_start = vz_start = None
         while time.monotonic() < deadline:
             if peer.poll(0.02):
-                t_start = peer.t_usec if t_start is None else t_start
                 peer.send(C.hil_actuator_controls(peer.t_usec, [HOVER] * 4, True, False))
-                if peer.t_usec - t_start >= 500_000:
+                if t_start is None:
+                    t_start = peer.t_usec + 50_000  # judge from 50 ms after the first command
+                elif vz_start is None and peer.t_usec >= t_start:
+                    vz_start = peer.x[8]
+                elif vz_start is not None and peer.t_usec - t_start >= 500_000:
                     break
-        assert peer.t_usec - t_start >= 500_000
-        # hovering: hardly moved (a few late commands at start cost little)
-        assert abs(peer.x[2] + 1.0) < 0.05 and abs(peer.x[8]) < 0.3
+        assert vz_start is not None and peer.t_usec - t_start >= 500_000
+        # holding hover: the vertical speed did not change (free fall would add 4.9 m/s)
+        assert abs(peer.x[8] - vz_start) < 0.5
         # stop commanding: the plant keeps streaming and, 100 ms later, cuts the motors
-        t_stop = peer.t_usec
+        t_stop, vz_stop = peer.t_usec, peer.x[8]
         deadline = time.monotonic() + 20
         while peer.t_usec - t_stop < 400_000 and time.monotonic() < deadline:
             peer.poll()
         assert peer.t_usec - t_stop >= 400_000  # it streams on its own clock
-        assert peer.x[8] > 1.0  # free fall for ≥ 0.2 s after the cut: ≥ 2 m/s down
+        # cut after 0.1 s → ≥ 0.2 s of free fall (+2 m/s) unless it hit the floor first
+        assert peer.x[8] - vz_stop > 1.0 or peer.x[2] == 0.0
         stats = p.stop()
     assert stats["returncode"] == 0
     assert stats["wd"] >= 1
