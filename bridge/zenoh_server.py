@@ -215,7 +215,10 @@ class ZenohServer:
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._pubs: dict[str, Any] = {}
+        # Commands are applied in arrival order by one worker; reads (status, schema) have
+        # their own worker so a command waiting for the loop never delays them.
         self._queries: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
+        self._reads: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
@@ -271,9 +274,11 @@ class ZenohServer:
             raise
         _OPEN.add(self)
         self._stop.clear()
-        for target, name in ((self._query_worker, "zenoh-queries"),
-                             (self._publisher, "zenoh-publisher")):
-            t = threading.Thread(target=target, name=f"{name}-{self.keys.vehicle}", daemon=True)
+        for target, args, name in ((self._query_worker, (self._queries,), "zenoh-commands"),
+                                   (self._query_worker, (self._reads,), "zenoh-reads"),
+                                   (self._publisher, (), "zenoh-publisher")):
+            t = threading.Thread(target=target, args=args, name=f"{name}-{self.keys.vehicle}",
+                                 daemon=True)
             t.start()
             self._threads.append(t)
         log.info("zenoh: serving %s on %s", self.keys.root, ", ".join(self.config.zenoh.listen))
@@ -319,12 +324,13 @@ class ZenohServer:
             t.join(timeout=5.0)
         self._threads.clear()
         # Queries still waiting: finalise them so no caller waits its whole timeout.
-        while True:
-            try:
-                _verb, q = self._queries.get_nowait()
-            except queue.Empty:
-                break
-            self._finish(q, err={"ok": False, "error": "service stopping", "field": None})
+        for pending in (self._queries, self._reads):
+            while True:
+                try:
+                    _verb, q = pending.get_nowait()
+                except queue.Empty:
+                    break
+                self._finish(q, err={"ok": False, "error": "service stopping", "field": None})
         self._close_session()
 
     def _close_session(self) -> None:
@@ -366,9 +372,11 @@ class ZenohServer:
 
     # ------------------------------------------------------------------ callbacks (short!)
     def _make_query_cb(self, verb: str) -> Callable[[zenoh.Query], None]:
+        target = self._reads if verb.startswith(":") else self._queries
+
         def on_query(query: zenoh.Query) -> None:
             try:
-                self._queries.put_nowait((verb, query))
+                target.put_nowait((verb, query))
             except queue.Full:
                 self.counters["busy"] += 1
                 self._finish(query, err={"ok": False, "error": "service busy, retry",
@@ -444,10 +452,10 @@ class ZenohServer:
         st["zenoh"] = self.stats()
         return st
 
-    def _query_worker(self) -> None:
+    def _query_worker(self, pending: queue.Queue) -> None:
         while not self._stop.is_set():
             try:
-                verb, q = self._queries.get(timeout=0.1)
+                verb, q = pending.get(timeout=0.1)
             except queue.Empty:
                 continue
             try:

@@ -245,26 +245,28 @@ def test_port_in_use_is_a_clear_error(served):
         other.start()
 
 
-def test_queries_finalised_when_busy(served):
-    """A slow submit never makes other callers wait their whole timeout for nothing."""
+def test_slow_command_does_not_delay_status(served):
+    """A command waiting for the loop never delays status; commands stay in order."""
     svc, server, ep = served
     gate = threading.Event()
     orig = svc.submit
 
     def slow(verb, payload):
         if verb == "hold":
-            gate.wait(5.0)
+            gate.wait(10.0)
         return orig(verb, payload)
 
     svc.submit = slow
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        t = threading.Thread(target=lambda: v.hold(), daemon=True)
+        results = []
+        t = threading.Thread(target=lambda: results.append(v.hold()), daemon=True)
         t.start()
-        wait_until(lambda: server._queries.qsize() == 0 and t.is_alive(), what="hold in worker")
+        wait_until(lambda: server.counters["queries"] >= 1, what="hold taken by the worker")
+        assert v.status(timeout_s=2.0)["mode"] == "DISARMED"  # answered while hold waits
+        assert t.is_alive()
         gate.set()
         t.join(5.0)
-        assert not t.is_alive()
-        assert v.status()["mode"] == "DISARMED"
+        assert results and results[0]["ok"]
 
 
 def test_to_json_bytes_strict():
