@@ -50,6 +50,8 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--user", default=None, help="zenoh user (default $SPIDER_HIL_ZENOH_USER)")
     p.add_argument("--password", default=None,
                    help="zenoh password (default $SPIDER_HIL_ZENOH_PASSWORD)")
+    p.add_argument("--tls-ca", default=None, metavar="PEM",
+                   help="CA certificate for tls/ endpoints (default $SPIDER_HIL_ZENOH_TLS_ROOT_CA)")
     p.add_argument("--namespace", default="spider", help=argparse.SUPPRESS)
 
 
@@ -216,7 +218,7 @@ def _vehicle(args: argparse.Namespace, name: str | None = None):
 
     return Vehicle(name or args.vehicle, connect=args.connect or [DEFAULT_CONNECT],
                    timeout_s=args.timeout, user=args.user, password=args.password,
-                   namespace=args.namespace)
+                   namespace=args.namespace, tls_root_ca=args.tls_ca)
 
 
 def _client_call(fn):

@@ -119,9 +119,9 @@ def _finite(name: str, value: float) -> float:
 
 
 def _tcp_reachable(endpoint: str, timeout_s: float = 0.5) -> bool | None:
-    """True/False whether a ``tcp/host:port`` endpoint accepts TCP; None if not TCP."""
+    """True/False whether a ``tcp/`` or ``tls/`` endpoint accepts TCP; None for others."""
     proto, _, addr = endpoint.partition("/")
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         return None
     host, _, port = addr.rpartition(":")
     host = host.strip("[]")
@@ -153,6 +153,11 @@ class Vehicle:
     session : zenoh.Session or None
         Share an already open session (several vehicles, one connection); it is not closed
         by :meth:`close`.
+    tls_root_ca : str or None
+        CA certificate (PEM) that signed the service's/router's certificate, for
+        ``tls/host:port`` endpoints; default ``$SPIDER_HIL_ZENOH_TLS_ROOT_CA``.
+    tls_cert, tls_key : str or None
+        This client's certificate and key (PEM) when the listener requires mTLS.
     """
 
     def __init__(
@@ -166,6 +171,9 @@ class Vehicle:
         mode: str = "client",
         namespace: str = "spider",
         session: zenoh.Session | None = None,
+        tls_root_ca: str | os.PathLike | None = None,
+        tls_cert: str | os.PathLike | None = None,
+        tls_key: str | os.PathLike | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.endpoints = [connect] if isinstance(connect, str) else list(connect)
@@ -174,6 +182,12 @@ class Vehicle:
         self.password = (password if password is not None
                          else os.environ.get("SPIDER_HIL_ZENOH_PASSWORD"))
         self.mode = mode
+        ca = tls_root_ca if tls_root_ca is not None else \
+            os.environ.get("SPIDER_HIL_ZENOH_TLS_ROOT_CA")
+        tls = {"root_ca_certificate": ca, "connect_certificate": tls_cert,
+               "connect_private_key": tls_key, "enable_mtls": bool(tls_cert)}
+        self.tls = {k: str(v) if isinstance(v, os.PathLike) else v
+                    for k, v in tls.items() if v}
         self.keys = Keys(vehicle, namespace)
         self._session = session
         self._own_session = session is None
@@ -204,7 +218,7 @@ class Vehicle:
             return self
         cfg = session_config(self.mode, connect=self.endpoints,
                              connect_timeout_s=self.timeout_s,
-                             user=self.user, password=self.password)
+                             user=self.user, password=self.password, tls=self.tls or None)
         try:
             self._session = zenoh.open(zenoh.Config.from_json5(to_json5(cfg)))
         except Exception as exc:
@@ -225,9 +239,12 @@ class Vehicle:
         detail = f": {str(exc).split(' at /', 1)[0]}" if exc is not None else ""
         if any(r is True for r in reachable):
             who = f"user {self.user!r}" if self.user else "no credentials"
+            tls = any(ep.startswith("tls/") for ep in self.endpoints)
+            hint = (" or TLS not trusted (check --tls-ca / $SPIDER_HIL_ZENOH_TLS_ROOT_CA)"
+                    if tls else "")
             return AuthenticationFailed(
-                f"zenoh handshake with {eps} failed with {who}: wrong user or password "
-                f"(or the endpoint is not a zenoh node){detail}")
+                f"zenoh handshake with {eps} failed with {who}: wrong user or password"
+                f"{hint} (or the endpoint is not a zenoh node){detail}")
         return VehicleUnavailable(
             f"cannot reach {eps} within {self.timeout_s:g} s: nothing is listening there "
             f"(is `spider-hil serve` or `spider-hil router` running?){detail}")

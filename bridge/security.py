@@ -297,8 +297,10 @@ def session_config(
         :func:`access_control_policy` for ``acl_namespace``.
     acl_namespace : str
         Namespace guarded by the policy (``spider/<vehicle>`` or ``spider/*``).
-    tls : bridge.config.TlsConfig or None
-        Passed through to ``transport.link.tls`` (fields named as in zenoh).
+    tls : bridge.config.TlsConfig, dict or None
+        Passed through to ``transport.link.tls`` (fields named as in zenoh:
+        ``root_ca_certificate``, ``listen_certificate``, ``listen_private_key``,
+        ``connect_certificate``, ``connect_private_key``, ``enable_mtls``).
     extra : dict or None
         Raw zenoh entries merged last (dotted keys allowed: ``{"transport.shared_memory":
         {...}}``).
@@ -327,7 +329,7 @@ def session_config(
         usrpwd["password"] = password or ""
     if usrpwd:
         cfg.setdefault("transport", {})["auth"] = {"usrpwd": usrpwd}
-    if tls is not None:
+    if tls:
         fields = tls.model_dump() if hasattr(tls, "model_dump") else dict(tls)
         t = {k: (str(v) if isinstance(v, pathlib.Path) else v)
              for k, v in fields.items() if v not in (None, False)}

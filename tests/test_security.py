@@ -136,3 +136,45 @@ def test_policy_shape():
     assert rules["command"]["key_exprs"] == ["spider/spider1/cmd/**"]
     # readers can never publish into the vehicle's namespace (no ingress put)
     assert rules["read_ingress"]["messages"].count("put") == 0
+
+
+def _make_certs(d):
+    """A CA and a server certificate for localhost/127.0.0.1 (openssl CLI)."""
+    import subprocess
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=spider-test-ca")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "srv.key", "-out", "srv.csr",
+        "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+        "-CAcreateserial", "-out", "srv.pem", "-days", "2", "-extfile", "ext.cnf")
+    return d / "ca.pem", d / "srv.pem", d / "srv.key"
+
+
+def test_tls_with_usrpwd(tmp_path):
+    ca, cert, key = _make_certs(tmp_path)
+    (tmp_path / "users.txt").write_text("alice:op-secret\n")
+    port = free_port()
+    cfg = load_config(None, env={}, overrides={"zenoh": {
+        "listen": [f"tls/localhost:{port}"], "users_file": str(tmp_path / "users.txt"),
+        "users": [{"name": "alice", "role": "operator"}],
+        "tls": {"root_ca_certificate": str(ca), "listen_certificate": str(cert),
+                "listen_private_key": str(key)}}})
+    svc = StandInService()
+    server = ZenohServer(svc, cfg).start()
+    try:
+        ep = f"tls/localhost:{port}"
+        with Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
+                     password="op-secret", tls_root_ca=ca) as v:
+            assert v.arm()["ok"]
+        # a client that does not trust the CA cannot connect, and is told why
+        with pytest.raises(AuthenticationFailed, match="TLS not trusted"):
+            Vehicle("spider1", connect=ep, timeout_s=1.0, user="alice",
+                    password="op-secret").open()
+        assert [v for v, _ in svc.submitted] == ["arm"]
+    finally:
+        server.stop()
