@@ -378,8 +378,11 @@ class ControlLoop:
         motors = sup.motors
         ctrl = self.controller
         if motors == MotorState.CONTROL:
-            ctrl.freeze_integrator = sup.freeze_integrator
-            u[:] = ctrl.step(x, self.ref)
+            if fresh_obs or not self.lockstep:
+                ctrl.freeze_integrator = sup.freeze_integrator
+                u[:] = ctrl.step(x, self.ref)
+            # lockstep without a new state: plant time did not move, so the same command
+            # is re-sent (no second integration of the same sample)
         elif motors == MotorState.IDLE:
             ctrl.freeze_integrator = True
             u[:] = sup.idle_omega_sq

@@ -114,7 +114,8 @@ _CHILD = textwrap.dedent("""
     from bridge.config import load_config
     from bridge.service import FlightService
     cfg = load_config(None, {"backend": sys.argv[1], "recorder.directory": sys.argv[2],
-                             "recorder.flush_interval_s": 0.25}, env={})
+                             "recorder.flush_interval_s": 0.25,
+                             "safety.link_timeout_s": 2.0}, env={})
     svc = FlightService(cfg)
     svc.start(timeout_s=20)
     assert svc.submit("arm")["ok"]
@@ -158,4 +159,4 @@ def test_recorder_survives_sigkill_of_the_service(tmp_path):
     assert {"TAKEOFF"} <= set(fl.modes)
     # lost at most the last second (wall clock; monotonic is system-wide)
     assert t_kill - float(fl.rows["wall_s"][-1]) < 1.0
-    assert np.all(np.diff(fl.rows["t_s"]) > 0)
+    assert np.all(np.diff(fl.rows["t_s"][(fl.rows["flags"] & 1) == 1]) > 0)

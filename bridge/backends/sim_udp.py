@@ -166,6 +166,7 @@ class SimUdpBackend:
                 next_hb = now + 0.2
             self._drain(self._link.recv(min(0.05, max(0.0, deadline - now))))
             if self._newest is not None:
+                self._check_mode(deadline)
                 return
             if time.monotonic() >= deadline:
                 self.close()
@@ -173,6 +174,31 @@ class SimUdpBackend:
                                    f"{timeout_s:g} s (is `spider-hil plant --bind "
                                    f"{self.host}:{self.port}` running"
                                    + (", with the same signing key" if key else "") + "?)")
+
+    def _check_mode(self, deadline: float) -> None:
+        """Refuse a plant whose clock mode differs from ours (its commands would all be
+        rejected as ``mode_mismatch`` while its states look healthy)."""
+        t_first = self._newest[0]
+        seen = {t_first}
+        end = min(deadline, time.monotonic() + (0.08 if self.lockstep else 0.3))
+        while time.monotonic() < end:
+            for data, addr in self._link.recv(0.01):
+                if addr[1] != self.port:
+                    continue
+                for m in self._codec.decode(data):
+                    if m.get_msgId() == self._mav.MAVLINK_MSG_ID_ODOMETRY:
+                        seen.add(int(m.time_usec))
+            if self.lockstep and max(seen) > t_first + 2 * int(self.period_s * 1e6):
+                self.close()
+                raise BackendError(f"the plant at {self.host}:{self.port} runs in real time "
+                                   "but the URI asks for lockstep: drop ?lockstep=1 or start "
+                                   "the plant with --lockstep")
+            if not self.lockstep and len(seen) >= 3:
+                return
+        if not self.lockstep and len(seen) < 2:
+            self.close()
+            raise BackendError(f"the plant at {self.host}:{self.port} does not advance on its "
+                               "own (lockstep plant?): add ?lockstep=1 to the backend URI")
 
     def close(self) -> None:
         """Close the socket (idempotent)."""
