@@ -162,6 +162,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ---------------------------------------------------------------------------- serve
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the service until SIGINT/SIGTERM (exit 0), or fail with one line (exit 2)."""
+    from spider_hil.gaintable import GainTableError
+
     from .backends.base import BackendError
     from .config import ConfigError, load_config
     from .security import SecurityError
@@ -197,6 +199,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             service.start(timeout_s=args.start_timeout)
         except BackendError as exc:
             raise _user_error(f"no plant answering at {cfg.backend}: {exc}") from None
+        except GainTableError as exc:
+            raise _user_error(f"gain table: {exc}") from None
         except (OSError, ValueError, RuntimeError) as exc:
             raise _user_error(f"cannot start: {exc}") from None
         eps = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect)

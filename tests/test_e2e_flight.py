@@ -280,6 +280,9 @@ def test_serve_errors_are_one_line(tmp_path):
     bad.write_text("[safety]\nmax_tilt_rad = -1\n")
     r = serve("--config", str(bad))
     assert r.returncode == 2 and "safety.max_tilt_rad" in r.stderr
+    r = serve("--gains", str(tmp_path / "missing.npz"), "--listen",
+              f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 2 and "gain table" in r.stderr and "missing.npz" in r.stderr
     # zenoh port in use
     import socket
 
