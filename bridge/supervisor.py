@@ -326,6 +326,9 @@ class Supervisor:
                 return self._refuse(verb, "no fresh observation from the vehicle (link down)")
             if not self._landed():
                 return self._refuse(verb, f"vehicle not on the ground (z={x[State.Z]:.3f} m)")
+            why = _in_box((x[0], x[1], x[2]), s)
+            if why:
+                return self._refuse(verb, f"vehicle outside the geofence: {why}")
             tilt = max(abs(float(x[State.ROLL])), abs(float(x[State.PITCH])))
             if tilt > 0.2:
                 return self._refuse(verb, f"vehicle not level (tilt {tilt:.2f} rad)")
@@ -517,11 +520,13 @@ class Supervisor:
             if s.on_breach == "kill":
                 self._go(Mode.KILLED, f"{breach}; kill")
                 return
-            if m not in (Mode.LANDING, Mode.FAILSAFE):
+            descending = m == Mode.LANDING or (m == Mode.FAILSAFE and s.on_link_loss == "land")
+            if not descending:
                 self._begin_landing(t_s)
                 self._go(Mode.LANDING, f"{breach}; land")
                 return
-        if m in _FLYING and m != Mode.LANDING and t_s - self._armed_t > s.max_flight_time_s:
+        if m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.FAILSAFE) and \
+                t_s - self._armed_t > s.max_flight_time_s:
             self._begin_landing(t_s)
             self._go(Mode.LANDING, f"max flight time {s.max_flight_time_s:g} s reached")
             return

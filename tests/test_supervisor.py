@@ -131,6 +131,9 @@ def test_arm_refused_without_link_or_off_the_ground():
     r.obs_age = 0.0
     r.x[2] = -0.5
     assert "not on the ground" in r.cmd("arm")["error"]
+    r.x[2] = 0.0
+    r.x[0] = 7.0
+    assert "outside the geofence" in r.cmd("arm")["error"]
     assert r.sup.mode == Mode.DISARMED
 
 
@@ -351,3 +354,15 @@ def test_max_flight_time_lands():
     r.fly_to_hold(1.0)
     assert r.run_until(Mode.LANDING, max_s=10)
     assert "max flight time" in r.events[-1]["reason"]
+
+
+def test_breach_during_failsafe_hold_lands():
+    r = Rig(on_link_loss="hold", link_timeout_s=0.2, max_tilt_rad=0.5)
+    r.fly_to_hold(1.0)
+    r.obs_age = 0.3
+    r.step(follow=False)
+    assert r.sup.mode == Mode.FAILSAFE
+    r.obs_age = 0.0  # the link is back, the vehicle is tilted too far
+    r.x[3] = 0.6
+    r.step(follow=False)
+    assert r.sup.mode == Mode.LANDING and "tilt breach" in r.events[-1]["reason"]
