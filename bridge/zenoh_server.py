@@ -224,7 +224,7 @@ class ZenohServer:
         self._lock = threading.Lock()
         #: Counters (published in :meth:`stats`).
         self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
-                         "queries": 0, "rejected_oversize": 0, "busy": 0,
+                         "queries": 0, "rejected_oversize": 0, "rejected_wildcard": 0, "busy": 0,
                          "setpoints": 0, "errors": 0}
 
     # ------------------------------------------------------------------ lifecycle
@@ -425,6 +425,15 @@ class ZenohServer:
             sch = self._schemas() if self._schemas is not None else _command_schemas()
             self._finish(query, ok=sch, key=self.keys.schema)
             return
+        key = self.keys.cmd(verb)
+        if str(query.key_expr) != key:
+            # A wildcard query (``cmd/*``, ``spider/**``) reaches every command queryable at
+            # once: never let one get() arm, kill and land together.
+            self.counters["rejected_wildcard"] += 1
+            self._finish(query, err={"ok": False, "field": None,
+                                     "error": f"commands must be addressed exactly ({key}), "
+                                              f"not by the wildcard {query.key_expr}"})
+            return
         if len(raw) > self.max_payload_bytes:
             self.counters["rejected_oversize"] += 1
             self._finish(query, err={"ok": False, "field": None,
@@ -439,7 +448,7 @@ class ZenohServer:
             result = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
                       "field": None}
         if isinstance(result, dict) and result.get("ok"):
-            self._finish(query, ok=result, key=self.keys.cmd(verb))
+            self._finish(query, ok=result, key=key)
         else:
             if not isinstance(result, dict):
                 result = {"ok": False, "error": f"bad service reply {result!r}", "field": None}

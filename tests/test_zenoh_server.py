@@ -168,6 +168,21 @@ def test_commands_ok_and_rejected(served):
         assert v.trajectory("figure8", ax_m=2, ay_m=2, period_s=10, duration_s=62.8)["ok"]
 
 
+def test_wildcard_query_never_triggers_commands(served):
+    svc, server, ep = served
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        for selector in ("spider/spider1/cmd/*", "spider/**"):
+            replies = list(v.session.get(selector, payload=b"{}", timeout=5.0))
+            errs = [json.loads(r.err.payload.to_bytes()) for r in replies if r.err]
+            oks = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok]
+            assert len(errs) == 10  # every command queryable answered, all refused
+            assert all("addressed exactly" in e["error"] for e in errs)
+            if selector == "spider/**":
+                assert len(oks) == 2 and "DISARMED" in {o.get("mode") for o in oks}  # status+schema
+        assert svc.submitted == [] and svc.mode == "DISARMED"
+        assert server.stats()["rejected_wildcard"] == 20
+
+
 def test_oversized_payload_refused_before_parsing(served):
     svc, server, ep = served
     calls = []
