@@ -24,8 +24,13 @@ Two reference forms choose x̄ and ū:
     ``r_ψ̇`` (as body rate r), plus **attitude and thrust feedforward from the reference
     acceleration** (our addition): roll/pitch and collective thrust that produce the
     specific force ``(ẍ, ÿ, z̈ − g)`` at the reference yaw exactly (``x̄`` roll/pitch, and
-    ``ū`` = that thrust shared over the four rotors). With a perfect model it tracks a
-    moving reference with ~zero error and no integrator action.
+    ``ū`` = that thrust shared over the four rotors), and **yaw-acceleration
+    feedforward**: the yaw torque ``Izz ψ̈`` (``ψ̈`` from the backward difference of the
+    reference yaw rate between successive steps — the controller runs every T — clipped to
+    ±``YAW_ACC_FF_MAX`` so that a jump of the reference costs at most a small one-step
+    kick) added as the (+, −, +, −) rotor pattern. With a perfect model it tracks a moving
+    reference with ~zero error and no integrator action (figure-8: xy RMS ~1 mm, yaw RMS
+    ~0.02°; without the yaw-acceleration term 4 mm and 4.7°).
 
 The step runs on plain Python floats (one small numpy mat-vec); :meth:`TrackingController.step`
 wraps it for numpy arrays and returns an internal buffer (valid until the next call).
@@ -41,7 +46,10 @@ import numpy as np
 from .conventions import N_INPUTS, N_REF, N_STATES, State
 from .schedule import GainSchedule
 
-__all__ = ["TrackingController", "ControllerForm", "schedule_gains_at"]
+__all__ = ["TrackingController", "ControllerForm", "schedule_gains_at", "YAW_ACC_FF_MAX"]
+
+#: Bound on the yaw acceleration fed forward (rad/s²); the thesis paths need ≤ 0.9.
+YAW_ACC_FF_MAX = 3.0
 
 ControllerForm = Literal["thesis", "feedforward"]
 
@@ -124,6 +132,8 @@ class TrackingController:
         self._u_hover = float(schedule.u_bar[0])
         self._ff_per_rotor = af.mass_kg / (4.0 * af.ka)  # ω² per (m/s²) of specific force
         self._g = float(af.g_mps2)
+        self._yaw_acc_gain = af.izz_kgm2 / (4.0 * af.km)  # ω² per rotor per rad/s² of ψ̈
+        self._prev_yaw_rate: float | None = None
         g = np.concatenate([schedule.K1, -schedule.K2], axis=2)  # u = ū − G [x − x̄; xa]
         self._equivariant = schedule.kind == "equivariant"
         n = schedule.n_points
@@ -151,6 +161,7 @@ class TrackingController:
         """Zero the integrators and the saturation flag."""
         self._xa = [0.0, 0.0, 0.0, 0.0]
         self.saturated = False
+        self._prev_yaw_rate = None
 
     @property
     def xa(self) -> np.ndarray:
@@ -165,6 +176,18 @@ class TrackingController:
         self._xa = v
 
     # -- hot path -------------------------------------------------------------------------
+    def yaw_acc_ff(self, prev_yaw_rate: float, yaw_rate: float) -> float:
+        """ω² added to rotors 1, 3 (and taken from 2, 4) for the reference yaw acceleration.
+
+        ``Izz ψ̈ / (4 km)`` with ``ψ̈ = (ψ̇[k] − ψ̇[k−1]) / T`` clipped to ±``YAW_ACC_FF_MAX``.
+        """
+        acc = (yaw_rate - prev_yaw_rate) / self.period_s
+        if acc > YAW_ACC_FF_MAX:
+            acc = YAW_ACC_FF_MAX
+        elif acc < -YAW_ACC_FF_MAX:
+            acc = -YAW_ACC_FF_MAX
+        return self._yaw_acc_gain * acc
+
     def _ff_bar(self, rs: list) -> tuple:
         """Feedforward x̄ entries and ū per rotor from a reference list (Ref order).
 
@@ -265,6 +288,12 @@ class TrackingController:
             u1 = ub - v[1] - c * v[5]
             u2 = ub - v[2] - c * v[6]
             u3 = ub - v[3] - c * v[7]
+        if self.form == "feedforward":
+            prev = self._prev_yaw_rate
+            self._prev_yaw_rate = rs[7]
+            if prev is not None:
+                dz = self.yaw_acc_ff(prev, rs[7])
+                u0, u1, u2, u3 = u0 + dz, u1 - dz, u2 + dz, u3 - dz
         umax = self._u_max
         sat = False
         if u0 < 0.0:

@@ -9,13 +9,14 @@ step-1 … step-4        fixed-gain design of that preset (at (2, 2, −2, π/6)
 figure8-pi3 … -exact   figure-8 (Ax = Ay = 2 m, Tp = 10 s, 140 s) on the table of    ff
                        that Δ (``gains/sched-<Δ>-vel.npz``; ``exact-vel.npz``),
                        starting hovering 1 m off the reference start
-figure8-thesis-<Δ>     the same in the thesis form                                  thesis
 helix                  helix (15 m, 0.5 m/s climb, 70 s), starting 1 m off and      ff
                        0.5 m below the reference start
 lemniscate             lemniscate (2 m, 0.5 m/s climb, 70 s), starting 1 m off      ff
 =====================  ===========================================================  ======
 
-Gains come from the shipped tables when present (:func:`load_schedule`), otherwise the same
+Any scenario flies in the other form with ``--form`` (e.g. ``--scenario figure8-pi3 --form
+thesis``: the integrators alone follow the path, ~0.6–0.7 m RMS). Gains come from the shipped
+tables when present (:func:`load_schedule`), otherwise the same
 schedule is designed in memory (slower start, same numbers).
 """
 
@@ -184,9 +185,6 @@ def _build() -> dict[str, Scenario]:
         out[f"figure8-{tag}"] = Scenario(
             f"figure8-{tag}", f"figure-8, 140 s, table {table}, feedforward form", f8, 140.0,
             table, "feedforward", off, max_rms_xy_m=0.03, max_final_err_m=0.05)
-        out[f"figure8-thesis-{tag}"] = Scenario(
-            f"figure8-thesis-{tag}", f"figure-8, 140 s, table {table}, thesis form", f8,
-            140.0, table, "thesis", off, max_rms_xy_m=1.5, max_final_err_m=2.0)
     hx = Helix()
     h0 = hx.start_pose()
     out["helix"] = Scenario(

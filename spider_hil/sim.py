@@ -351,6 +351,7 @@ class _BatchController:
         self.de = np.zeros((4, n))
         self.xbar_vec = np.zeros((N_STATES, 1))
         self.saturated = np.zeros(n, dtype=bool)
+        self.prev_yaw_rate = None
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
         """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
@@ -404,6 +405,11 @@ class _BatchController:
             v = np.einsum("ijn,jn->in", self.gcache, e)
             v[4:] *= c
             u = (ub - v[:4] - v[4:]).T
+        if self.form == "feedforward":
+            prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
+            if prev is not None:
+                dz = self.ctrl.yaw_acc_ff(prev, rs[7])
+                u += (dz, -dz, dz, -dz)
         sat = np.any((u < 0.0) | (u > self.u_max), axis=1)
         np.clip(u, 0.0, self.u_max, out=u)
         self.saturated = sat

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from spider_hil import ROLLING_SPIDER
-from spider_hil.controller import TrackingController, schedule_gains_at
+from spider_hil.controller import YAW_ACC_FF_MAX, TrackingController, schedule_gains_at
 from spider_hil.conventions import SAMPLE_TIME_S, State
 from spider_hil.design import design_tracking
 from spider_hil.model import dynamics
@@ -79,6 +79,7 @@ def test_law_equals_reference_implementation(form, sched_name):
         ref[:4] = (0.2, -0.1, -2.05, x[State.YAW] + rng.uniform(-0.3, 0.3))
         ref[4:8] = rng.normal(0, 0.1, 4)
         xa = rng.normal(0, 1e-3, 4)
+        c.reset()  # no previous reference: no yaw-acceleration term (tested below)
         c.xa = xa
         u = c.step(x, ref).copy()
         want = _law(sched, x, ref, xa, x[State.YAW], form)
@@ -218,3 +219,38 @@ def test_fixed_schedule_and_in_memory_designs_agree():
     small = design_schedule("schedule-penalties", n_points=6)
     np.testing.assert_allclose(small.K1, load_schedule("sched-pi3-vel").K1, rtol=1e-6,
                                atol=1e-6 * np.max(np.abs(small.K1)))
+
+
+def test_yaw_acceleration_feedforward(exact):
+    """Feedforward form: Izz ψ̈/(4 km) on rotors 1, 3 (−) on 2, 4, ψ̈ from successive refs."""
+    af = exact.airframe
+    x = np.zeros(12)
+    x[2] = -2.0
+    ref = np.zeros(11)
+    ref[2] = -2.0
+    for acc, want in ((0.5, 0.5), (-2.0, -2.0), (40.0, YAW_ACC_FF_MAX)):
+        c = TrackingController(exact, "feedforward")
+        base = c.step(x, ref).copy()  # first step: no history
+        c2 = TrackingController(exact, "feedforward")
+        c2.step(x, ref)
+        c2.reset()
+        r1 = ref.copy()
+        c2.step(x, ref)
+        r1[7] = acc * exact.period_s  # ψ̇ grows by ψ̈ T in one period
+        u = c2.step(x, r1).copy()
+        c3 = TrackingController(exact, "feedforward")
+        c3.step(x, r1)
+        c3.reset()
+        plain = c3.step(x, r1).copy()  # same reference without history
+        dz = af.izz_kgm2 * want / (4 * af.km)
+        # exactly the torque pattern on top of the plain law (roundoff of ω² ~ 1e-6)
+        np.testing.assert_allclose(u - plain, [dz, -dz, dz, -dz], rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(base, exact.u_bar, atol=1e-6)
+    # the thesis form has no feedforward at all
+    t = TrackingController(exact, "thesis")
+    t.step(x, ref)
+    r1 = ref.copy()
+    r1[7] = 0.01
+    u_t = t.step(x, r1).copy()
+    t.reset()
+    np.testing.assert_allclose(u_t, t.step(x, r1), rtol=1e-12)

@@ -26,6 +26,14 @@ def test_scenario_stays_in_its_envelope(name):
         assert m["saturation_s"] == 0.0
 
 
+def test_figure8_scenario_in_the_thesis_form_lags_but_stays_sane():
+    res = run_scenario("figure8-pi3", form="thesis")
+    m = tracking_metrics(res)
+    assert m["finite"] and m["saturation_s"] == 0.0
+    assert 0.3 < m["rms_xy_m"] < 1.5  # integrators alone lag the moving reference
+    assert m["max_tilt_rad"] < 0.3
+
+
 def test_unknown_names_are_refused():
     with pytest.raises(ValueError, match="known: step-1"):
         get_scenario("loop-the-loop")
