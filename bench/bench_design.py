@@ -47,7 +47,12 @@ def main(argv: list[str]) -> dict:
     import scipy.linalg
     import scipy.optimize
 
-    from spider_hil.design import augmented_model, design_tracking, discretized_at_yaw
+    from spider_hil.design import (
+        augmented_model,
+        design_tracking,
+        discretized_at_yaw,
+        yaw_rotation_aug,
+    )
     from spider_hil.gaintable import build_schedule, load_spec
     from spider_hil.presets import PRESETS
     from spider_hil.robustness import hinf_norm, sigma_max_discrete
@@ -65,10 +70,13 @@ def main(argv: list[str]) -> dict:
     res["table_build_1deg_s"], res["table_build_1deg_cpu_s"] = _timed(
         lambda: build_schedule(spec), repeat)
 
-    def gains_only():
+    rot = yaw_rotation_aug(-(grid[1] - grid[0]))
+
+    def gains_only():  # the build's design loop: Newton from the rotated neighbour
         k = None
         for p in grid:
-            k = design_tracking(float(p), q, r, position_ned_m=pos, k_init=k).K
+            k = design_tracking(float(p), q, r, position_ned_m=pos,
+                                k_init=None if k is None else k @ rot).K
     res["gains_only_1deg_s"], res["gains_only_1deg_cpu_s"] = _timed(gains_only, repeat)
 
     def control_loop():
@@ -91,6 +99,12 @@ def main(argv: list[str]) -> dict:
     res["ratio_gains_only_vs_control_dlqr"] = (res["gains_only_1deg_s"]
                                                / res["control_dlqr_loop_s"])
     res["ratio_gains_only_vs_scipy_dare"] = res["gains_only_1deg_s"] / res["scipy_dare_loop_s"]
+    res["cpu_ratio_build_vs_control_dlqr"] = (res["table_build_1deg_cpu_s"]
+                                              / res["control_dlqr_loop_cpu_s"])
+    res["cpu_ratio_gains_only_vs_control_dlqr"] = (res["gains_only_1deg_cpu_s"]
+                                                   / res["control_dlqr_loop_cpu_s"])
+    res["cpu_ratio_gains_only_vs_scipy_dare"] = (res["gains_only_1deg_cpu_s"]
+                                                 / res["scipy_dare_loop_cpu_s"])
 
     # H∞ norm of H1 for step-4.
     pr = PRESETS["step-4"]
@@ -133,7 +147,10 @@ def main(argv: list[str]) -> dict:
           f"{res['control_dlqr_loop_s']:.3f} s; scipy DARE loop {res['scipy_dare_loop_s']:.3f} s")
     print(f"ratios: build/control {res['ratio_build_vs_control_dlqr']:.2f}, "
           f"gains-only/control {res['ratio_gains_only_vs_control_dlqr']:.2f}, "
-          f"gains-only/scipy {res['ratio_gains_only_vs_scipy_dare']:.2f}")
+          f"gains-only/scipy {res['ratio_gains_only_vs_scipy_dare']:.2f} (wall); CPU: "
+          f"{res['cpu_ratio_build_vs_control_dlqr']:.2f}, "
+          f"{res['cpu_ratio_gains_only_vs_control_dlqr']:.2f}, "
+          f"{res['cpu_ratio_gains_only_vs_scipy_dare']:.2f}")
     if "hinf_control_ms" in res:
         print(f"H∞ (step-4 H1): ours {res['hinf_ours_ms']:.2f} ms (rel err "
               f"{res['hinf_ours_rel_err']:.1e}), control.norm {res['hinf_control_ms']:.2f} ms "
