@@ -353,8 +353,20 @@ class SensorEstimator:
         if self._t is None:
             self._t = float(t_meas)
         self._predict_to(float(t_meas), du, thrust_sum)
-        self._landed = (self._x[State.Z] > -self.params.ground_height_m
-                        and self.af.ka * thrust_sum <= self.af.mass_kg * self.af.g_mps2)
+        weight = self.af.mass_kg * self.af.g_mps2
+        thrust = self.af.ka * thrust_sum
+        self._landed = (self._x[State.Z] > -self.params.ground_height_m and thrust <= weight)
+        resting = False
+        if imu is not None and thrust < 0.5 * weight:
+            # Motors (nearly) off yet the accelerometer feels ~1 g: something holds the
+            # vehicle up — it is on the ground, wherever the estimate thought it was.
+            a = imu["acc_mps2"]
+            a_norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+            resting = abs(a_norm - self.af.g_mps2) < 0.2 * self.af.g_mps2
+        if resting:
+            self._update("ground", self._h_sonar, np.zeros(1), np.eye(1) * 1e-4,
+                         np.array([-self._x[State.Z]]), gate=False)
+            self._landed = True
         if imu is not None:
             self._imu(imu, thrust_sum)
         if "sonar" in sensors:
@@ -538,6 +550,14 @@ class SensorEstimator:
                 self._P[i, i] = self._r_mocap[i, i] * 4.0
             sh.excluded = False
 
+    def _alive_unusable(self, name: str, t_s: float) -> None:
+        """A sample that cannot be used here (out of range, too low): alive, and any
+        rejection run or jump exclusion ends (there is nothing to disagree with)."""
+        sh = self._sens[name]
+        sh.last_t = t_s
+        sh.reject_since = None
+        sh.excluded = False
+
     # ------------------------------------------------------------------ sensors
 
     def _imu(self, imu: dict, thrust_sum: float) -> None:
@@ -579,7 +599,7 @@ class SensorEstimator:
         d = float(so["distance_m"])
         t_s = float(so["t_s"])
         if not (math.isfinite(d) and so.get("min_m", 0.0) < d < so.get("max_m", 10.0)):
-            self._sens["sonar"].last_t = t_s  # alive, out of range: nothing to use
+            self._alive_unusable("sonar", t_s)  # alive, out of range: nothing to use
             return
         tilt = math.cos(self._x[State.ROLL]) * math.cos(self._x[State.PITCH])
         y = np.array([d * tilt])
@@ -592,7 +612,7 @@ class SensorEstimator:
         dt = float(fl.get("integration_s", 0.0))
         if (fl.get("quality", 255) < self.params.flow_min_quality or dt <= 0.0
                 or height < self.params.flow_min_height_m):
-            self._sens["flow"].last_t = t_s
+            self._alive_unusable("flow", t_s)
             return
         tilt = math.cos(self._x[State.ROLL]) * math.cos(self._x[State.PITCH])
         vbx, vby = flow_to_body_velocity(fl["flow_xy_rad"], fl["gyro_xy_rad"], dt,

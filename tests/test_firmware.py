@@ -161,3 +161,49 @@ def test_host_relay_refuses_unsigned_and_tilted(build):
     finally:
         stats = r.stop()
     assert stats["unsigned_dropped"] >= 20
+
+
+def test_whole_path_backend_relay_plant(build, tmp_path):
+    """spider+udp backend ⇄ (signed UDP) ⇄ C relay ⇄ stub HAL fed by the plant (sensors
+    profile, real time): the whole physical path except the radio."""
+    import numpy as np
+
+    from bridge.backends.base import create_backend
+    from sim_backend.testing import PlantProcess
+    from spider_hil.airframe import ROLLING_SPIDER as AF
+    from spider_link.keys import write_key
+
+    out, _ = build
+    keyfile = tmp_path / "drone.key"
+    key = write_key(keyfile)
+    with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        relay = RelayHost(out, "--plant", f"{h}:{p}", key=key)
+        relay.link.close()  # the backend is the service here
+        port = relay.link.remote[1]
+        try:
+            with create_backend(f"spider+udp://127.0.0.1:{port}?sign={keyfile}") as b:
+                b.open(10.0)
+                alt0 = None
+                t_end = time.monotonic() + 1.0
+                while time.monotonic() < t_end:  # 1.3 × hover thrust for ~1 s
+                    o = b.wait(0.1)
+                    if o is None:
+                        continue
+                    alt = o.sensors["imu"]["pressure_alt_m"]
+                    alt0 = alt if alt0 is None else alt0
+                    b.send(o.t_s, np.full(4, 1.3 * AF.hover_omega_sq), True)
+                assert alt - alt0 > 0.3          # it climbed (pressure altitude, m)
+                assert b.relay_mode == "ARMED"
+                assert b.relay_motors == (332,) * 4  # 1.3 · ū / 13840.8, rounded
+                assert b.link_stats()["rtt_samples"] > 0
+                deadline = time.monotonic() + 5.0    # silence → the relay cuts by itself
+                while b.relay_mode != "CUT":
+                    assert time.monotonic() < deadline, b.relay_mode
+                    b.wait(0.05)
+                assert b.relay_cut == ["link timeout"] and b.relay_motors == (0,) * 4
+                ok, why = b.arm_allowed()
+                assert not ok and "relay cut" in why
+        finally:
+            relay.proc.terminate()
+            relay.proc.communicate(timeout=10)

@@ -6,7 +6,11 @@
  * drone.
  *
  *   relay_host --listen 127.0.0.1:PORT (--key HEX64 | --unsigned) [--duration S]
- *              [--max-flight S] [--tilt-deg D] [--battery-v V]
+ *              [--max-flight S] [--tilt-deg D] [--battery-v V] [--plant HOST:PORT]
+ *
+ * With --plant the stub HAL is fed by the software plant (`spider-hil plant --profile
+ * sensors`, real time, unsigned): its IMU/ultrasound/flow become HAL_acquisition_t and
+ * motors_speed goes back as HIL_ACTUATOR_CONTROLS — the whole physical path but the radio.
  *
  * Replies go to the address of the last datagram that held an authentic packet. On exit
  * (SIGINT/SIGTERM or --duration) it prints one JSON line of statistics to stdout.
@@ -23,7 +27,111 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "common/mavlink.h"
 #include "relay.h"
+
+/* ---- optional: the HAL fed by the software plant (sensors profile, real time) -------- */
+#define CH_PLANT MAVLINK_COMM_2
+typedef struct {
+    int fd;
+    struct sockaddr_in addr;
+    uint64_t newest_usec;
+    uint32_t rx, tx;
+} plant_t;
+
+static int plant_open(plant_t *pl, const char *hostport)
+{
+    char host[64];
+    const char *colon = strrchr(hostport, ':');
+    if (!colon || (size_t)(colon - hostport) >= sizeof(host)) return -1;
+    memcpy(host, hostport, (size_t)(colon - hostport));
+    host[colon - hostport] = 0;
+    memset(pl, 0, sizeof(*pl));
+    pl->fd = socket(AF_INET, SOCK_DGRAM, 0);
+    pl->addr.sin_family = AF_INET;
+    pl->addr.sin_port = htons((uint16_t)atoi(colon + 1));
+    if (inet_pton(AF_INET, host, &pl->addr.sin_addr) != 1) return -1;
+    struct sockaddr_in any;
+    memset(&any, 0, sizeof(any));
+    any.sin_family = AF_INET;
+    any.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    return bind(pl->fd, (struct sockaddr *)&any, sizeof(any));
+}
+
+static void plant_send(plant_t *pl, mavlink_message_t *m)
+{
+    uint8_t buf[MAVLINK_MAX_PACKET_LEN];
+    uint16_t n = mavlink_msg_to_send_buffer(buf, m);
+    if (sendto(pl->fd, buf, n, 0, (struct sockaddr *)&pl->addr, sizeof(pl->addr)) >= 0) pl->tx++;
+}
+
+/* Newest plant sensors → the stub HAL (what the firmware would hand the hook). */
+static void plant_read(plant_t *pl, HAL_acquisition_t *acq)
+{
+    uint8_t dg[2048];
+    acq->sonar_new = 0;
+    acq->flow_new = 0;
+    for (;;) {
+        ssize_t n = recv(pl->fd, dg, sizeof(dg), MSG_DONTWAIT);
+        if (n <= 0) break;
+        mavlink_message_t m;
+        mavlink_status_t st;
+        for (ssize_t i = 0; i < n; i++) {
+            if (mavlink_parse_char(CH_PLANT, dg[i], &m, &st) != MAVLINK_FRAMING_OK) continue;
+            pl->rx++;
+            if (m.msgid == MAVLINK_MSG_ID_HIGHRES_IMU) {
+                mavlink_highres_imu_t s;
+                mavlink_msg_highres_imu_decode(&m, &s);
+                if (s.time_usec < pl->newest_usec) continue;
+                pl->newest_usec = s.time_usec;
+                acq->accel_mps2[0] = s.xacc;
+                acq->accel_mps2[1] = s.yacc;
+                acq->accel_mps2[2] = s.zacc;
+                acq->gyro_radps[0] = s.xgyro;
+                acq->gyro_radps[1] = s.ygyro;
+                acq->gyro_radps[2] = s.zgyro;
+                acq->pressure_alt_m = s.pressure_alt;
+                acq->imu_samples = 1;
+            } else if (m.msgid == MAVLINK_MSG_ID_DISTANCE_SENSOR) {
+                uint16_t cm = mavlink_msg_distance_sensor_get_current_distance(&m);
+                acq->sonar_m = mavlink_msg_distance_sensor_get_signal_quality(&m) == 1 ? 0.0f : cm * 0.01f;
+                acq->sonar_new = 1;
+            } else if (m.msgid == MAVLINK_MSG_ID_OPTICAL_FLOW_RAD) {
+                mavlink_optical_flow_rad_t f;
+                mavlink_msg_optical_flow_rad_decode(&m, &f);
+                float dt = f.integration_time_us * 1e-6f;
+                if (dt > 0.0f) {
+                    acq->flow_radps[0] = f.integrated_x / dt;
+                    acq->flow_radps[1] = f.integrated_y / dt;
+                }
+                acq->flow_quality = f.quality;
+                acq->flow_new = 1;
+            }
+        }
+        mavlink_reset_channel_status(CH_PLANT);
+    }
+}
+
+/* motors_speed (0..500) → the plant's HIL_ACTUATOR_CONTROLS (omega^2 / omega_max^2). */
+static void plant_command(plant_t *pl, const HAL_command_t *cmd, const relay_config_t *cfg,
+                          int heartbeat)
+{
+    mavlink_message_t m;
+    if (heartbeat) {
+        mavlink_msg_heartbeat_pack_chan(1, 190, CH_PLANT, &m, MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID,
+                                        0, 0, MAV_STATE_ACTIVE);
+        plant_send(pl, &m);
+    }
+    float c[16] = {0};
+    int any = 0;
+    for (int i = 0; i < 4; i++) {
+        c[i] = (float)cmd->motors_speed[i] * cfg->omega_sq_per_cmd / cfg->omega_sq_max;
+        any |= cmd->motors_speed[i] != 0;
+    }
+    mavlink_msg_hil_actuator_controls_pack_chan(1, 190, CH_PLANT, &m, pl->newest_usec, c,
+                                                any ? MAV_MODE_FLAG_SAFETY_ARMED : 0, 0);
+    plant_send(pl, &m);
+}
 
 typedef struct {
     int fd;
@@ -72,13 +180,14 @@ static int parse_hex_key(const char *s, uint8_t key[32])
 static void usage(void)
 {
     fprintf(stderr, "usage: relay_host --listen HOST:PORT (--key HEX64 | --unsigned) "
-                    "[--duration S] [--max-flight S] [--tilt-deg D] [--battery-v V]\n");
+                    "[--duration S] [--max-flight S] [--tilt-deg D] [--battery-v V] "
+                    "[--plant HOST:PORT]\n");
     exit(2);
 }
 
 int main(int argc, char **argv)
 {
-    const char *listen = NULL, *key_hex = NULL;
+    const char *listen = NULL, *key_hex = NULL, *plant_addr = NULL;
     int unsigned_ok = 0;
     double duration_s = 0, max_flight_s = 20.0, tilt_deg = 0.0, battery_v = 3.9;
     for (int i = 1; i < argc; i++) {
@@ -87,6 +196,7 @@ int main(int argc, char **argv)
         if (!strcmp(a, "--listen") && v) { listen = v; i++; }
         else if (!strcmp(a, "--key") && v) { key_hex = v; i++; }
         else if (!strcmp(a, "--unsigned")) unsigned_ok = 1;
+        else if (!strcmp(a, "--plant") && v) { plant_addr = v; i++; }
         else if (!strcmp(a, "--duration") && v) { duration_s = atof(v); i++; }
         else if (!strcmp(a, "--max-flight") && v) { max_flight_s = atof(v); i++; }
         else if (!strcmp(a, "--tilt-deg") && v) { tilt_deg = atof(v); i++; }
@@ -144,15 +254,29 @@ int main(int argc, char **argv)
     acq.sonar_m = 0.0f; /* on the bench: below the ultrasound's range */
     acq.flow_quality = 0;
     HAL_command_t cmd;
+    memset(&cmd, 0, sizeof(cmd));
+    plant_t plant;
+    if (plant_addr) {
+        if (plant_open(&plant, plant_addr) != 0) {
+            fprintf(stderr, "relay_host: bad --plant %s\n", plant_addr);
+            return 2;
+        }
+        fprintf(stderr, "relay_host: HAL fed by the plant at %s\n", plant_addr);
+    }
 
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
     const long period_ns = (long)RELAY_TICK_US * 1000L;
     uint64_t max_ticks = duration_s > 0 ? (uint64_t)(duration_s * 200.0) : UINT64_MAX;
     for (uint64_t k = 0; k < max_ticks && !g_stop; k++) {
-        acq.sonar_new = 1;
-        acq.flow_new = ((k * 60u) / 200u) != (((k + 1) * 60u) / 200u);
+        if (plant_addr) {
+            plant_read(&plant, &acq);
+        } else {
+            acq.sonar_new = 1;
+            acq.flow_new = ((k * 60u) / 200u) != (((k + 1) * 60u) / 200u);
+        }
         RSEDU_control(&acq, &cmd);
+        if (plant_addr) plant_command(&plant, &cmd, &cfg, k % 200 == 0);
         next.tv_nsec += period_ns;
         while (next.tv_nsec >= 1000000000L) { next.tv_nsec -= 1000000000L; next.tv_sec++; }
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR && !g_stop) {}
