@@ -194,6 +194,10 @@ def main(argv: list[str]) -> dict:
     if "--no-quality" not in argv:
         res["figure8_quality"] = tracking_table()
     res["load_average_at_end"] = list(os.getloadavg())
+    pc_rate = 140.0 / res["single"]["python_control_wall_s_scaled_to_140s"]  # vehicle-s/s
+    res["batch"]["python_control_vehicle_s_per_wall_s"] = pc_rate
+    res["batch"]["ratio_over_python_control"] = (
+        res["batch"]["vehicle_s_per_wall_s[sched-1deg-vel,monte_carlo]"] / pc_rate)
     c, s, b = res["controller"], res["single"], res["batch"]
     print(f"load average {res['load_average_at_start'][0]:.2f} → "
           f"{res['load_average_at_end'][0]:.2f} (2 cores shared: timings inflate with load)")
@@ -215,6 +219,8 @@ def main(argv: list[str]) -> dict:
     for k, v in b.items():
         if k.startswith("vehicle_s"):
             print(f"  {k:55s} {v:8.0f}")
+    print(f"  python-control (one vehicle, input_output_response): {pc_rate:.1f} vehicle-s/s; "
+          f"Monte Carlo batch {b['ratio_over_python_control']:.0f}× that")
     if "figure8_quality" in res:
         print("figure-8 xy RMS after the first loop (cm): table | thesis | feedforward")
         for r in res["figure8_quality"]:
