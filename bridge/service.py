@@ -83,6 +83,8 @@ class FlightService:
 
     # -- events ----------------------------------------------------------------------------
     def _on_event(self, ev: dict) -> None:
+        if isinstance(ev.get("t"), float):
+            ev = {**ev, "t": round(ev["t"], 6)}
         with self._event_lock:
             self._event_seq += 1
             self.events.append({"seq": self._event_seq, **ev})
