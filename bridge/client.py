@@ -376,7 +376,8 @@ class Vehicle:
         Returns
         -------
         dict
-            The state sample (or status reply) that showed the mode.
+            A ``telemetry/state`` sample in that mode (stamped after the call began), or the
+            ``status`` reply when telemetry does not reach this client.
 
         Raises
         ------
@@ -391,20 +392,24 @@ class Vehicle:
         # Telemetry lags the service a little: a sample from before a command that was just
         # accepted may still be in flight. ``status`` is answered by the service itself, so
         # ask it first and then trust only samples stamped at or after its vehicle time.
+        # The answer is a telemetry sample whenever telemetry flows (callers read ``x``);
+        # the status reply only when no fresh sample in that mode follows within 1 s.
         t_ref = -math.inf
         next_status = time.monotonic()
+        confirmed: dict | None = None
+        confirmed_at = 0.0
         while True:
             now = time.monotonic()
-            if now >= next_status:  # also covers telemetry being off or filtered
+            if confirmed is None and now >= next_status:  # also covers filtered telemetry
                 next_status = now + 0.5
                 try:
                     status = self.status(timeout_s=min(self.timeout_s, 1.0))
                     last = status.get("mode", last)
-                    if str(last).upper() in modes:
-                        return status
                     t = status.get("t_s")
-                    if isinstance(t, int | float) and t_ref == -math.inf:
-                        t_ref = float(t)
+                    if isinstance(t, int | float):
+                        t_ref = max(t_ref, float(t))
+                    if str(last).upper() in modes:
+                        confirmed, confirmed_at = status, now
                 except VehicleUnavailable:
                     pass
             with self._state_lock:
@@ -414,15 +419,19 @@ class Vehicle:
                     fresh = not isinstance(t, int | float) or t >= t_ref
                     if fresh and str(st.get("mode", "")).upper() in modes:
                         return st
-                    if fresh:
+                    if fresh and confirmed is None:
                         last = st.get("mode")
+                if confirmed is not None and (st is None or now - confirmed_at > 1.0):
+                    return confirmed
             left = deadline - time.monotonic()
             if left <= 0:
+                if confirmed is not None:
+                    return confirmed
                 raise TimeoutError(
                     f"{self.vehicle}: mode {'/'.join(modes)} not reached within "
                     f"{timeout_s:g} s (last mode {last})")
             with self._state_lock:
-                self._state_lock.wait(min(left, 0.1, max(next_status - time.monotonic(), 0)))
+                self._state_lock.wait(min(left, 0.1, max(next_status - time.monotonic(), 0.01)))
 
     # ------------------------------------------------------------------ queries
     def _get(self, key: str, payload: bytes | None, timeout_s: float | None) -> dict:

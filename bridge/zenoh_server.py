@@ -36,6 +36,7 @@ from typing import Any
 
 import zenoh
 
+from .commands import MAX_PAYLOAD_BYTES
 from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
 
 __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES"]
@@ -43,7 +44,7 @@ __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_P
 log = logging.getLogger(__name__)
 
 #: Largest command or setpoint payload accepted (bytes); larger ones are refused unparsed.
-DEFAULT_MAX_PAYLOAD_BYTES = 4096
+DEFAULT_MAX_PAYLOAD_BYTES = MAX_PAYLOAD_BYTES
 #: Queries waiting for the worker; beyond this the server answers "busy" immediately.
 QUERY_QUEUE_DEPTH = 64
 

@@ -85,3 +85,19 @@ def test_tracking_summary():
     assert s["rms_error_m"] == pytest.approx(0.5)  # 3-4-5 triangle, exact to 1e-4 rounding
     assert s["rms_z_error_m"] == 0.0 and s["duration_s"] == pytest.approx(1.1)
     assert tracking_summary([]) == {"samples": 0}
+
+
+def test_wait_for_mode_prefers_state_samples(served):  # noqa: F811
+    svc, _server, ep = served
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        # no telemetry yet: the status reply answers
+        assert "x" not in v.wait_for_mode("DISARMED", timeout_s=5)
+
+        def publish():
+            svc.telemetry.append({"t": 1.0, "x": [0.5] + [0.0] * 11, "ref": [0.0] * 4,
+                                  "u": [0.0] * 4, "mode": "DISARMED", "seq": 1})
+            return v.latest_state()
+
+        wait_until(publish, what="telemetry")
+        st = v.wait_for_mode("DISARMED", timeout_s=5)
+        assert st["x"][0] == 0.5  # a state sample, so callers can read the pose
