@@ -1,8 +1,9 @@
 """Software plant benchmarks: lockstep speed, real-time step timing, vehicles per core.
 
 ``python -m bench plant`` (defaults: 20 000 lockstep steps, 60 s real time, vehicles
-1,10,25,50,100 for 5 s each); ``--quick`` for a short smoke run; ``--rt-seconds 600`` for
-the 10-minute timing run. The plant always runs as a subprocess (``spider-hil plant``); the
+1,10,25,50,75,100 for 5 s each); ``--quick`` for a smoke run; ``--only=fifo --rt-seconds=600``
+for the 10-minute timing run (options need ``=``: the bench runner takes bare words for
+benchmark names). The plant always runs as a subprocess (``spider-hil plant``); the
 driver/peers run in this process with bare ``pymavlink`` encoding via ``spider_link``.
 
 Figures (returned dict):

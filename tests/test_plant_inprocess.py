@@ -99,3 +99,24 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         assert cli_main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1, (argv, err)
+
+
+def test_vehicles_bind_consecutive_ports():
+    import socket
+
+    for base in range(47000, 48000, 7):  # find 3 free consecutive ports
+        socks = []
+        try:
+            for i in range(3):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        break
+    with Plant(PlantConfig(port=base, vehicles=3, lockstep=True)) as plant:
+        assert [p for _, p in plant.addresses] == [base, base + 1, base + 2]
+        assert [v.system_id for v in plant.vehicles] == [1, 2, 3]
