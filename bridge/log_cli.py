@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .recorder import Flight, read_flight
+from .recorder import Flight, read_events, read_flight
 
 __all__ = ["register", "summarize", "export_csv", "plot_flight", "resolve_flight"]
 
@@ -109,6 +109,7 @@ def summarize(flight: Flight) -> dict:
     out["tracking"] = tracking
     out["timing"] = {"period_error_ms": _pct(np.abs(r["period_err_us"]) * 1e-3),
                      "compute_ms": _pct(r["compute_us"] * 1e-3)}
+    out["events"] = read_events(flight.path)
     return out
 
 
@@ -199,6 +200,8 @@ def _cmd_summary(args) -> int:
         print(f"  tracking ({tr['ticks']} ticks): rms xy {tr['rms_xy_m'] * 100:.2f} cm, max xy "
               f"{tr['max_xy_m'] * 100:.2f} cm, rms z {tr['rms_z_m'] * 100:.2f} cm, rms yaw "
               f"{tr['rms_yaw_rad']:.4f} rad, max tilt {tr['max_tilt_rad']:.3f} rad")
+    for e in s.get("events", []):
+        print(f"  t={e.get('t', 0):9.3f} s  {e.get('from')} -> {e.get('to')}: {e.get('reason')}")
     tm = s.get("timing")
     if tm:
         pe, pc = tm["period_error_ms"], tm["compute_ms"]

@@ -29,7 +29,8 @@ import numpy as np
 
 from .supervisor import Mode
 
-__all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "MAGIC", "MODE_NAMES"]
+__all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_events", "MAGIC",
+           "MODE_NAMES"]
 
 MAGIC = b"SPHILFLT"
 FORMAT_VERSION = 1
@@ -183,6 +184,12 @@ class FlightRecorder:
             self._blocks.put(self._block)
         self._new_block()
 
+    def note_event(self, ev: dict) -> None:
+        """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread)."""
+        if self.active and self.path is not None:
+            self._todo.put(("event", self.path.with_suffix(".events.jsonl"),
+                            json.dumps(ev, default=str)))
+
     def end(self, reason: str = "") -> None:
         """Close the current flight (its rows are written by the writer thread)."""
         if not self.active:
@@ -206,7 +213,13 @@ class FlightRecorder:
                 item = ()
             if item is None:
                 break
-            if item:
+            if item and item[0] == "event":
+                try:
+                    with open(item[1], "a", encoding="utf-8") as fh:
+                        fh.write(item[2] + "\n")
+                except OSError:
+                    self.write_errors += 1
+            elif item:
                 fd, block, n = item
                 if block is None:
                     try:
@@ -264,6 +277,22 @@ class Flight:
         """Mode name per row."""
         names = self.header.get("modes", MODE_NAMES)
         return [names[i] for i in self.rows["mode"]]
+
+
+def read_events(path: str | Path) -> list[dict]:
+    """The supervisor events of a flight (its ``.events.jsonl`` sidecar; [] if none).
+
+    A torn last line (the service was killed mid-write) is ignored.
+    """
+    side = Path(path).with_suffix(".events.jsonl")
+    out = []
+    if side.exists():
+        for line in side.read_text(encoding="utf-8").splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                continue
+    return out
 
 
 def read_flight(path: str | Path) -> Flight:

@@ -87,7 +87,13 @@ class FlightService:
             ev = {**ev, "t": round(ev["t"], 6)}
         with self._event_lock:
             self._event_seq += 1
-            self.events.append({"seq": self._event_seq, **ev})
+            ev = {"seq": self._event_seq, **ev}
+            self.events.append(ev)
+        rec = self._recorder
+        if rec is not None:
+            if ev.get("from") == "DISARMED" and ev.get("to") == "ARMED" and not rec.active:
+                rec.begin()  # the flight starts with its first event (the loop records on)
+            rec.note_event(ev)
 
     # -- lifecycle -------------------------------------------------------------------------
     def _make_controller(self, schedule):

@@ -15,7 +15,7 @@ import pytest
 
 from bridge.backends import BackendError, create_backend
 from bridge.config import load_config
-from bridge.recorder import read_flight
+from bridge.recorder import read_events, read_flight
 from bridge.service import FlightService
 from sim_backend.testing import PlantProcess
 from spider_hil.gaintable import GainTableError
@@ -108,6 +108,10 @@ def test_lockstep_figure8_flight_with_bad_commands_rejected(lockstep_plant, tmp_
         rejected = [e for e in svc.events if e.get("rejected")]
         assert {e["rejected"] for e in rejected} >= {"arm", "disarm", "takeoff", "gains"}
     fl = read_flight(flight_path)
+    evs = read_events(flight_path)
+    assert [e["to"] for e in evs if not e.get("rejected")] == [
+        "ARMED", "TAKEOFF", "HOLD", "TRACKING", "HOLD", "LANDING", "DISARMED"]
+    assert any(e.get("rejected") == "arm" for e in evs)
     modes = np.array(fl.modes)
     assert modes[0] == "ARMED" and modes[-1] == "DISARMED"
     tracking = fl.rows[modes == "TRACKING"]
