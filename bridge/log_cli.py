@@ -213,7 +213,13 @@ def _cmd_summary(args) -> int:
 def _cmd_export(args) -> int:
     fl = _load(args.flight)
     if args.out in (None, "-"):
-        export_csv(fl, sys.stdout)
+        try:
+            export_csv(fl, sys.stdout)
+            sys.stdout.flush()
+        except BrokenPipeError:  # e.g. `| head`: the reader left; not an error
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     else:
         with open(args.out, "w", newline="") as fh:
             n = export_csv(fl, fh)
