@@ -326,7 +326,8 @@ class ControlLoop:
     def _collect(self, k: int) -> None:
         if self.gc_mode == "normal":
             return
-        gc.collect(1 if k % 2000 == 0 else 0)
+        # young generation every call (every 20 ticks), older ones now and then
+        gc.collect(2 if k % 12000 == 0 else (1 if k % 2000 == 0 else 0))
 
     def _tick(self, obs, now_ns: int, period_err_ns: int, t_s: float) -> None:
         sup = self.sup
