@@ -317,3 +317,23 @@ print(v.status()["mode"])
                        timeout=30)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "DISARMED"
+
+
+def test_flood_of_bad_commands_all_answered(served):
+    """300 malformed commands at once: every one is answered (error or busy), none applied."""
+    svc, server, ep = served
+    replies: list = []
+    lock = threading.Lock()
+
+    def on_reply(reply):
+        with lock:
+            replies.append(json.loads(reply.err.payload.to_bytes()) if reply.err else None)
+
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        for i in range(300):
+            v.session.get("spider/spider1/cmd/goto", on_reply, payload=b'{"x_m": NaN' + bytes(i),
+                          timeout=10.0)
+        wait_until(lambda: len(replies) >= 300, timeout_s=30, what="all 300 replies")
+        assert all(r is not None and r["ok"] is False and r["error"] for r in replies)
+        assert svc.submitted == []
+        assert v.status()["mode"] == "DISARMED" and v.arm()["ok"]  # still fully working
