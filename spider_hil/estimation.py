@@ -303,6 +303,11 @@ class SensorEstimator:
         self._h_tilt = _rows(3, 4)
         self._r_tilt = np.diag(self.params.accel_var_mps2_sq[:2]) / af.g_mps2**2
         self._h_vel0 = _rows(6, 7, 8)
+        # on the floor: at rest and no vertical disturbance; dx, dy stay free (on a slope
+        # the floor's reaction has a horizontal part that balances the tilt in the model)
+        self._i_ground = [6, 7, 8, _DZ]
+        self._h_ground = _rows(*self._i_ground)
+        self._r_ground = np.diag([1e-8] * 3 + [1e-2])
         self.reset()
 
     # ------------------------------------------------------------------ protocol
@@ -377,8 +382,9 @@ class SensorEstimator:
             self._mocap(sensors["mocap"])
         now = self._t
         if self._landed:
-            self._update("ground", self._h_vel0, np.zeros(3), np.eye(3) * 1e-4,
-                         self._x[6:9].copy(), gate=False)
+            # on the floor: at rest, and the floor's reaction is not a disturbance force
+            self._update("ground", self._h_ground, np.zeros(4), self._r_ground,
+                         self._x[self._i_ground].copy(), gate=False)
             if self._x[State.Z] > 0.0:
                 self._x[State.Z] = 0.0
         self._leash = not (self._fresh("flow", now) or self._fresh("mocap", now))
@@ -389,7 +395,7 @@ class SensorEstimator:
         out = self._out
         out[:] = self._x[:N_STATES]
         lead = t_s - self._t
-        if lead > 1e-9:
+        if lead > 1e-9 and not self._landed:
             steps = min(int(round(lead / self.period_s)), 4)
             xs = self._x.copy()
             for _ in range(steps):

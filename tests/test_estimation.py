@@ -294,3 +294,32 @@ def test_reset_rejects_bad_state(est):
         est.reset(np.full(12, np.nan))
     with pytest.raises(ValueError, match="12 finite"):
         est.reset(np.zeros(3))
+
+
+def test_motor_cut_fall_rest_and_takeoff_again(est):
+    """Motors cut at ~1 m (a failsafe): the fall, the impact and the rest on the floor must
+    not leave a bogus disturbance behind — the next take-off is estimated normally."""
+    sim = SensorSim(seed=8)
+    est.reset(sim.x)
+    errs = []
+
+    def run(duration_s, u_fn):
+        for _ in range(int(round(duration_s / T))):
+            t, sens = sim.sensors()
+            xh = est.update(types.SimpleNamespace(t_s=t, sensors=sens), sim.u)
+            errs.append(xh - sim.x)
+            if u_fn is None:
+                sim.control(xh, np.array([0.0, 0.0, -1.0, 0.0]))
+            else:
+                sim.u = u_fn()
+            sim.step()
+
+    run(3.0, None)                                    # up to ~1 m
+    run(1.5, lambda: np.zeros(4))                     # cut: fall, hit the floor, rest
+    assert sim.x[2] == 0.0 and est.health()["landed"]
+    n = len(errs)
+    run(0.6, lambda: np.full(4, 1.1 * AF.hover_omega_sq))  # take off again
+    e = np.array(errs[n:])
+    assert sim.x[2] < -0.05                            # it did lift off (m)
+    assert np.max(np.abs(e[:, 2])) < 0.05             # altitude (m)
+    assert np.max(np.abs(e[:, 8])) < 0.15             # vertical speed (m/s)

@@ -233,3 +233,76 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
             assert not ok and "no sensor data" in why
     finally:
         proxy.close()
+
+
+def test_service_failsafes_on_spider_link(plant, keyfile):
+    """Through the whole service: flood, flow dropout and link loss each → FAILSAFE."""
+    from bridge.config import load_config
+    from bridge.service import FlightService
+
+    proxy = Proxy(plant.addresses[0])
+    h, p = proxy.addr
+    uri = f"spider+udp://{h}:{p}?sign={keyfile}&lockstep=1&require_rtt=0&retransmit_ms=5"
+    over = {"backend": uri, "vehicle": "fs1", "safety.failsafe_disarm_s": 0.5,
+            "safety.takeoff_speed_mps": 1.0, "safety.link_timeout_s": 0.4}
+    svc = FlightService(load_config(None, over, env={}))
+
+    b = svc.backend
+
+    def wait_mode(*modes, timeout_s=60.0):
+        deadline = time.monotonic() + timeout_s
+        while svc.status()["mode"] not in modes:
+            if time.monotonic() > deadline:
+                for e in svc.events:
+                    print(e["t"], e["to"], e["reason"])
+                raise AssertionError(f"mode {svc.status()['mode']}, want {modes}; "
+                                     f"distrust: {b.distrust_reason!r}")
+            time.sleep(0.01)
+
+    def wait_ground_and_link(timeout_s=20.0):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st = svc.status()
+            if st["link"]["fresh"] and st["position_ned_m"][2] > -0.02:
+                return
+            assert time.monotonic() < deadline, st
+            time.sleep(0.01)
+
+    def fly_up():
+        r = svc.submit("arm")
+        assert r["ok"], (r, svc.status()["mode"], svc.status()["link"])
+        assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
+        wait_mode("HOLD")
+
+    def failsafe_after(n_events):
+        wait_mode("FAILSAFE", "LANDING", "DISARMED")
+        new = list(svc.events)[n_events:]
+        assert any(e["to"] == "FAILSAFE" for e in new), new
+        wait_mode("DISARMED")
+
+    try:
+        with svc:
+            svc.start(timeout_s=20)
+            b = svc.backend
+            assert svc.reset_vehicle()["ok"]
+            fly_up()
+            n = len(svc.events)
+            proxy.forge_per_datagram = 1                       # 1. bad-signature flood
+            failsafe_after(n)
+            assert "bad-signature flood" in b.distrust_reason
+            assert svc.submit("arm")["ok"] is False            # still distrusted: refused
+            proxy.forge_per_datagram = 0
+            wait_ground_and_link()
+            fly_up()
+            n = len(svc.events)
+            proxy.drop_msgid = OPTICAL_FLOW_RAD_ID             # 2. sensor dropout (flow)
+            failsafe_after(n)
+            assert "no velocity source" in b.distrust_reason
+            proxy.drop_msgid = None
+            wait_ground_and_link()
+            fly_up()
+            n = len(svc.events)
+            proxy.silent = True                                # 3. link loss
+            failsafe_after(n)
+    finally:
+        proxy.close()
