@@ -81,11 +81,18 @@ class _Recorder:
         return x
 
 
-def _wait(pred, timeout_s, what):
+class FlightAborted(RuntimeError):
+    """The supervisor left the flight plan (failsafe, breach); the message has its events."""
+
+
+def _wait(pred, timeout_s, what, svc=None, ok_modes=()):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
             return
+        if svc is not None and svc.status()["mode"] not in ok_modes:
+            ev = "; ".join(f"t={e['t']:.2f} {e['to']}: {e['reason']}" for e in svc.events)
+            raise FlightAborted(f"{what}: mode {svc.status()['mode']} ({ev})")
         time.sleep(0.01)
     raise RuntimeError(f"timed out waiting for {what}")
 
@@ -117,18 +124,19 @@ def _fly(uri: str, hover_s: float, fig8_s: float) -> dict:
         rec.phase = "takeoff"
         cmd("arm")
         cmd("takeoff", {"altitude_m": 1.0})
-        _wait(lambda: mode() == "HOLD", 300, "HOLD after takeoff")
+        fly = ("ARMED", "TAKEOFF", "HOLD", "TRACKING")
+        _wait(lambda: mode() == "HOLD", 300, "HOLD after takeoff", svc, fly)
         rec.phase = "hover"
         t0 = t_s()
-        _wait(lambda: t_s() >= t0 + hover_s, 600, "hover")
+        _wait(lambda: t_s() >= t0 + hover_s, 600, "hover", svc, fly)
         rec.phase = "step"
         cmd("trajectory", {"kind": "step", "x_m": 1.0, "y_m": 0.0, "z_m": -1.0,
                            "duration_s": 10.0})
-        _wait(lambda: mode() == "HOLD", 300, "HOLD after the step")
+        _wait(lambda: mode() == "HOLD", 300, "HOLD after the step", svc, fly)
         rec.phase = "figure8"
         cmd("trajectory", {"kind": "figure8", "ax_m": 2.0, "ay_m": 2.0, "period_s": 10.0,
                            "z_m": -1.0, "duration_s": fig8_s})
-        _wait(lambda: mode() == "HOLD", 900, "HOLD after the figure-8")
+        _wait(lambda: mode() == "HOLD", 900, "HOLD after the figure-8", svc, fly)
         rec.phase = "land"
         cmd("land")
         _wait(lambda: mode() == "DISARMED", 300, "DISARMED after landing")
@@ -175,7 +183,10 @@ def _flights(quick: bool) -> dict:
                 h, p = plant.addresses[0]
                 uri = (f"spider+udp://{h}:{p}?sign={key}&lockstep=1&truth=1&require_rtt=0"
                        + extra)
-                res[name] = _fly(uri, hover_s, fig8_s)
+                try:
+                    res[name] = _fly(uri, hover_s, fig8_s)
+                except FlightAborted as exc:
+                    res[name] = {"aborted": str(exc)}
     return res
 
 
@@ -189,6 +200,9 @@ def main(argv: list[str]) -> dict:
         print(f"{'run':6} {'phase':8} {'track RMS m':>12} {'est pos m':>10} {'est vel m/s':>12}"
               f" {'est att rad':>12}")
         for run, r in out["flights"].items():
+            if "aborted" in r:
+                print(f"{run:6} ABORTED: {r['aborted']}")
+                continue
             for ph in ("hover", "step", "figure8"):
                 m = r[ph]
                 print(f"{run:6} {ph:8} {m['track_rms_m']:12.4f} {m['est_pos_rms_m']:10.4f} "
