@@ -23,6 +23,7 @@ congestion control DROP, so a slow subscriber can never push back into the servi
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
@@ -63,6 +64,19 @@ def _stop_all() -> None:
 
 
 register_exit_hook(_stop_all)
+
+
+class _NotifyingDeque(collections.deque):
+    """A deque whose ``append`` also sets an event, so the publisher wakes at once instead of
+    polling (one ``Event.set`` per append, ~1 µs in the appending thread)."""
+
+    def __init__(self, iterable, maxlen: int | None, event: threading.Event) -> None:
+        super().__init__(iterable, maxlen)
+        self.event = event
+
+    def append(self, item: Any) -> None:
+        super().append(item)
+        self.event.set()
 
 
 class ServerError(RuntimeError):
@@ -221,6 +235,7 @@ class ZenohServer:
         self._queries: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._reads: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
         #: Counters (published in :meth:`stats`).
@@ -274,6 +289,7 @@ class ZenohServer:
             self._close_session()
             raise
         _OPEN.add(self)
+        self._hook_deques()
         self._stop.clear()
         for target, args, name in ((self._query_worker, (self._queries,), "zenoh-commands"),
                                    (self._query_worker, (self._reads,), "zenoh-reads"),
@@ -284,6 +300,20 @@ class ZenohServer:
             self._threads.append(t)
         log.info("zenoh: serving %s on %s", self.keys.root, ", ".join(self.config.zenoh.listen))
         return self
+
+    def _hook_deques(self) -> None:
+        """Before the service starts, swap its plain telemetry/events deques for notifying
+        ones (same contents and maxlen), so samples go out as soon as they are appended.
+        A service that already runs keeps its deques; the publisher then polls."""
+        if getattr(self.service, "running", False):
+            return
+        for name in ("telemetry", "events"):
+            d = getattr(self.service, name, None)
+            if type(d) is collections.deque:
+                try:
+                    setattr(self.service, name, _NotifyingDeque(d, d.maxlen, self._wake))
+                except AttributeError:  # read-only attribute: keep polling
+                    pass
 
     def _explain_open_error(self, exc: Exception) -> str:
         zc = self.config.zenoh
@@ -321,6 +351,7 @@ class ZenohServer:
         if self._session is None:
             return
         self._stop.set()
+        self._wake.set()
         for t in self._threads:
             t.join(timeout=5.0)
         self._threads.clear()
@@ -481,7 +512,10 @@ class ZenohServer:
         events = svc.events
         state_hz = float(getattr(self.config.telemetry, "state_hz", 50.0))
         loop_period = 1.0 / float(getattr(self.config.telemetry, "loop_hz", 1.0))
-        poll_s = min(0.005, 0.25 / state_hz)
+        # Woken by appends when the deques notify; otherwise (or as a fallback) poll.
+        notified = isinstance(tele, _NotifyingDeque)
+        poll_s = 0.05 if notified else min(0.005, 0.25 / state_hz)
+        poll_s = min(poll_s, loop_period)
         next_loop = time.monotonic() + loop_period
         pub_state = self._pubs["state"]
         pub_events = self._pubs["events"]
@@ -507,4 +541,5 @@ class ZenohServer:
                 log.exception("telemetry publish failed")
             if stopping:
                 return
-            self._stop.wait(poll_s)
+            self._wake.wait(poll_s)
+            self._wake.clear()

@@ -337,3 +337,21 @@ def test_flood_of_bad_commands_all_answered(served):
         assert all(r is not None and r["ok"] is False and r["error"] for r in replies)
         assert svc.submitted == []
         assert v.status()["mode"] == "DISARMED" and v.arm()["ok"]  # still fully working
+
+
+def test_deques_swapped_for_notifying_ones_before_start():
+    svc = StandInService()
+    svc.telemetry.append({"seq": 0})
+    before = svc.telemetry
+    server = ZenohServer(svc, make_config(free_port())).start()
+    try:
+        assert svc.telemetry is not before and list(svc.telemetry) in ([{"seq": 0}], [])
+        assert svc.telemetry.maxlen == before.maxlen
+        running = StandInService()
+        running.running = True  # a service already flying keeps its deques (publisher polls)
+        keep = running.telemetry
+        s2 = ZenohServer(running, make_config(free_port(), "spider2")).start()
+        assert running.telemetry is keep
+        s2.stop()
+    finally:
+        server.stop()
