@@ -3,6 +3,7 @@ future-timestamp packets are dropped and counted; the legitimate peer is never l
 
 from __future__ import annotations
 
+import signal
 import struct
 
 import numpy as np
@@ -53,7 +54,7 @@ def test_signing_end_to_end(tmp_path):
                 good.step([HOVER] * 4)
             assert good.t_usec == t_before + 20 * 5000
             np.testing.assert_allclose(good.x[:3], x_before[:3], atol=1e-6)
-        stats = p.stop()
+        stats = p.stop(signal.SIGINT)  # Ctrl-C: a clean exit with final stats
     assert stats["returncode"] == 0
     assert stats["unsigned"] >= 1
     assert stats["badsig"] >= 2  # wrong key + forged
