@@ -52,6 +52,8 @@ def _client_args(p: argparse.ArgumentParser) -> None:
                    help="zenoh password (default $SPIDER_HIL_ZENOH_PASSWORD)")
     p.add_argument("--tls-ca", default=None, metavar="PEM",
                    help="CA certificate for tls/ endpoints (default $SPIDER_HIL_ZENOH_TLS_ROOT_CA)")
+    p.add_argument("--mode", choices=("client", "peer"), default="client",
+                   help="zenoh mode of this client (peer: several --connect endpoints at once)")
     p.add_argument("--namespace", default="spider", help=argparse.SUPPRESS)
 
 
@@ -222,7 +224,7 @@ def _vehicle(args: argparse.Namespace, name: str | None = None):
 
     return Vehicle(name or args.vehicle, connect=args.connect or [DEFAULT_CONNECT],
                    timeout_s=args.timeout, user=args.user, password=args.password,
-                   namespace=args.namespace, tls_root_ca=args.tls_ca)
+                   namespace=args.namespace, tls_root_ca=args.tls_ca, mode=args.mode)
 
 
 def _client_call(fn):

@@ -71,3 +71,21 @@ def test_router_port_in_use():
     ep = f"tcp/127.0.0.1:{free_port()}"
     with Router([ep]), pytest.raises(RouterError, match="address already in use"):
         Router([ep]).start()
+
+
+def test_two_vehicles_without_router_peer_client():
+    """No router: a peer-mode client connects to both services' endpoints at once."""
+    p1, p2 = free_port(), free_port()
+    a, b = StandInService("spider1"), StandInService("spider2")
+    s1 = ZenohServer(a, make_config(p1, "spider1")).start()
+    s2 = ZenohServer(b, make_config(p2, "spider2")).start()
+    try:
+        eps = [f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"]
+        with Vehicle("spider1", connect=eps, mode="peer", timeout_s=5.0) as v1, \
+                Vehicle("spider2", session=v1.session, timeout_s=5.0) as v2:
+            wait_until(lambda: v1.alive(0.5) and v2.alive(0.5), what="both alive")
+            assert v1.arm()["ok"] and v2.kill()["ok"]
+        assert (a.mode, b.mode) == ("ARMED", "KILLED")
+    finally:
+        s1.stop()
+        s2.stop()
