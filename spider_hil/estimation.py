@@ -39,6 +39,11 @@ Design (assumptions, stated once)
   excluded until they agree again. A sensor older than its timeout is *silent*. Without
   flow and mocap a weak zero-velocity pseudo-measurement keeps the filter bounded and
   ``health()['ok']`` is False.
+- **The floor.** Landed (height below 3 cm with thrust ≤ weight, or motors below half of
+  the weight while the accelerometer feels 1 g, i.e. resting wherever the estimate
+  thought it was): velocity and vertical disturbance pinned to zero, the height to the
+  floor (z = 0, the plant's and the lab's flat floor), tilt from gravity. Flow below
+  15 cm and ultrasound out of range are alive but unused.
 - **Delay.** Samples are applied at their own time stamps; the returned estimate is
   propagated with ``u_prev`` to the observation time, which absorbs the one-sample sensor
   delay of SPEC §9 when the link stamps it.

@@ -297,7 +297,7 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             n = len(svc.events)
             proxy.drop_msgid = OPTICAL_FLOW_RAD_ID             # 2. sensor dropout (flow)
             failsafe_after(n)
-            assert "no velocity source" in b.distrust_reason
+            assert "flow silent" in b.distrust_reason
             proxy.drop_msgid = None
             wait_ground_and_link()
             fly_up()
@@ -306,3 +306,18 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             failsafe_after(n)
     finally:
         proxy.close()
+
+
+def test_external_mocap_reaches_the_estimator(plant, keyfile):
+    """``feed_mocap`` (e.g. from a Zenoh subscriber) goes into the next observation."""
+    h, p = plant.addresses[0]
+    with create_backend(f"spider+udp://{h}:{p}?sign={keyfile}&lockstep=1") as b:
+        b.open(10.0)
+        b.reset(np.zeros(12))
+        obs = b.wait(2.0)
+        b.send(obs.t_s, np.zeros(4), False)
+        b.feed_mocap(obs.t_s, (0.5, -0.25, 0.0), (1.0, 0.0, 0.0, 0.0))
+        obs2 = b.wait(2.0)
+        assert obs2.sensors["mocap"]["pos_ned_m"] == (0.5, -0.25, 0.0)
+        b.send(obs2.t_s, np.zeros(4), False)
+        assert "mocap" not in b.wait(2.0).sensors  # used once

@@ -197,6 +197,7 @@ class SpiderUdpBackend:
 
     def _clear(self) -> None:
         self._pending: dict = {}
+        self._ext_mocap: dict | None = None
         self._pending_t_usec: int | None = None
         self._pending_recv_ns = 0
         self._newest_imu_usec = -1
@@ -387,9 +388,13 @@ class SpiderUdpBackend:
 
     def feed_mocap(self, t_s: float, pos_ned_m, q_wxyz) -> None:
         """Hand an external motion-capture pose (e.g. from Zenoh ``spider/<v>/mocap``) to the
-        next observation (vehicle time ``t_s``, NED position m, quaternion ``[w, x, y, z]``)."""
-        self._pending["mocap"] = {"t_s": float(t_s), "pos_ned_m": tuple(pos_ned_m),
-                                  "q_wxyz": tuple(q_wxyz)}
+        next observation: vehicle time ``t_s`` (s), NED position (m), ``q = [w, x, y, z]``.
+
+        Safe to call from another thread (a subscriber callback): the newest pose is kept
+        in one attribute that the loop thread picks up (one assignment, atomic).
+        """
+        self._ext_mocap = {"t_s": float(t_s), "pos_ned_m": tuple(pos_ned_m),
+                           "q_wxyz": tuple(q_wxyz)}
 
     def _take(self) -> Observation | None:
         t = self._pending_t_usec
@@ -398,6 +403,9 @@ class SpiderUdpBackend:
         sensors = self._pending
         self._pending = {}
         self._pending_t_usec = None
+        ext, self._ext_mocap = self._ext_mocap, None
+        if ext is not None:
+            sensors["mocap"] = ext
         recv = self._pending_recv_ns
         reason = self._distrust(recv)
         self.distrust_reason = reason
