@@ -61,8 +61,13 @@ class ScalarPhysics:
         omega_next_radps : list of 4 float
         """
         umax = self.u_max
-        uc = [0.0 if v < 0.0 else (umax if v > umax else float(v)) for v in u_cmd]
-        wc = [math.sqrt(v) for v in uc]
+        u1, u2, u3, u4 = u_cmd
+        uc = [0.0 if u1 < 0.0 else (umax if u1 > umax else float(u1)),
+              0.0 if u2 < 0.0 else (umax if u2 > umax else float(u2)),
+              0.0 if u3 < 0.0 else (umax if u3 > umax else float(u3)),
+              0.0 if u4 < 0.0 else (umax if u4 > umax else float(u4))]
+        sq = math.sqrt
+        wc = [sq(uc[0]), sq(uc[1]), sq(uc[2]), sq(uc[3])]
         if self.tau_s > 0.0 and omega_radps is not None:
             alpha = 1.0 - math.exp(-dt_s / self.tau_s)
             wn = [w + alpha * (c - w) for w, c in zip(omega_radps, wc, strict=True)]
@@ -70,10 +75,11 @@ class ScalarPhysics:
         else:
             wn = wc
             u = uc
-        fx, fy, fz = (float(v) for v in force_ned_n)
+        fx, fy, fz = force_ned_n
+        fx, fy, fz = float(fx), float(fy), float(fz)
         c = self.c
         h = dt_s / self.substeps
-        xs = list(x)
+        xs = x
         f = dynamics_scalar
         hh = 0.5 * h
         h6 = h / 6.0
@@ -88,7 +94,7 @@ class ScalarPhysics:
         weight = self.mg + fz
         stays = x[2] >= -1e-9 and thrust <= weight
         if stays or xs[2] > 0.0:
-            src = list(x) if stays else xs
+            src = x if stays else xs
             xs = [src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         return xs, wn
 

@@ -262,12 +262,14 @@ class Vehicle:
     def _validate(self, m) -> list | None:
         st = self.stats
         c = m.controls
-        u = [float(c[0]), float(c[1]), float(c[2]), float(c[3])]
-        if not all(math.isfinite(v) for v in u):
+        u0, u1, u2, u3 = float(c[0]), float(c[1]), float(c[2]), float(c[3])
+        isf = math.isfinite
+        if not (isf(u0) and isf(u1) and isf(u2) and isf(u3)):
             st.rejected += 1
             st.rejected_nan += 1
             return None
-        if not all(0.0 <= v <= 1.0 for v in u):
+        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0
+                and 0.0 <= u3 <= 1.0):
             st.rejected += 1
             st.rejected_range += 1
             return None
@@ -276,7 +278,7 @@ class Vehicle:
             st.mode_mismatch += 1
             return None
         s = self.u_scale
-        return [u[0] * s, u[1] * s, u[2] * s, u[3] * s]
+        return [u0 * s, u1 * s, u2 * s, u3 * s]
 
     def handle(self, data: bytes, addr, now_ns: int) -> list[bytes]:
         """Process one received datagram; return the datagrams to send back to ``addr``.
