@@ -80,6 +80,7 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> 
         h, p = plant.addresses[0]
         cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}", "telemetry.state_hz": 200,
                                  "recorder.directory": recorder_dir,
+                                 "safety.max_flight_time_s": duration_s + 600,
                                  "loop.realtime_priority": priority}, env={})
         svc = FlightService(cfg)
         with svc:
@@ -109,7 +110,9 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> 
                 dur = min(2 * math.pi * per, max(1.0, left))
                 svc.submit("trajectory", {"kind": "figure8", "ax_m": 1, "ay_m": 1,
                                           "period_s": per, "z_m": -1, "duration_s": dur})
-                _wait(lambda: _mode(svc) == "HOLD", dur + 30, "figure-8 end")
+                _wait(lambda: _mode(svc) != "TRACKING", dur + 30, "figure-8 end")
+                if _mode(svc) != "HOLD":
+                    raise RuntimeError(f"flight ended in {_mode(svc)}: {list(svc.events)[-1]}")
                 loops += 1
             wall = time.monotonic() - w0
             cpu = _thread_cpu_s(svc._thread) - cpu0
