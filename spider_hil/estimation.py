@@ -84,6 +84,9 @@ __all__ = [
 #: Estimator state size: 12 states + disturbance specific force (3) + pressure bias (1).
 N_EST = 16
 _DX, _DY, _DZ, _BARO = 12, 13, 14, 15
+# the NED pairs that rotate with yaw: (x, y), (ẋ, ẏ), (dx, dy)
+_PAIR_A = np.array([0, 6, _DX])
+_PAIR_B = np.array([1, 7, _DY])
 #: Sensors the estimator knows, in health-report order.
 SENSORS = ("gyro", "accel", "baro", "sonar", "flow", "mocap")
 # χ² 99.99 % quantiles by degrees of freedom (scipy.stats.chi2.ppf(0.9999, k)).
@@ -296,6 +299,9 @@ class SensorEstimator:
         self._p_init[0, 0] = self._p_init[1, 1] = 1e-4
         self._p_init[State.YAW, State.YAW] = 1e-4
         self._h_gyro = _rows(9, 10, 11)
+        self._t_rot = np.eye(N_EST)
+        self._h_acc = np.zeros((3, N_EST))
+        self._h_acc[2, _DZ] = 1.0
         self._r_gyro = np.eye(3) * self.params.gyro_var_radps_sq
         self._r_acc = np.diag(self.params.accel_var_mps2_sq)
         self._h_baro = np.zeros((1, N_EST))
@@ -397,6 +403,7 @@ class SensorEstimator:
             self._update("leash", self._h_vel0[:2], np.zeros(2),
                          np.eye(2) * self.params.leash_vel_var_mps2, self._x[6:8].copy(),
                          gate=False)
+        self._P = 0.5 * (self._P + self._P.T)
         out = self._out
         out[:] = self._x[:N_STATES]
         lead = t_s - self._t
@@ -461,20 +468,24 @@ class SensorEstimator:
     def _rot(self) -> np.ndarray:
         """T(ψ̂) (16, 16): rotates the NED pairs (x,y), (ẋ,ẏ), (dx,dy) by ψ̂."""
         c, s = math.cos(self._x[State.YAW]), math.sin(self._x[State.YAW])
-        t = np.eye(N_EST)
+        t = self._t_rot
         for i, j in ((0, 1), (6, 7), (_DX, _DY)):
             t[i, i], t[i, j], t[j, i], t[j, j] = c, -s, s, c
         return t
 
     def _step_mean(self, x: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """Mean prediction: rotate into the heading frame, Φ0 x + Γ0 du, rotate back."""
         c, s = math.cos(x[State.YAW]), math.sin(x[State.YAW])
+        ia, ib = _PAIR_A, _PAIR_B
+        xa, xb = x[ia], x[ib]
         xh = x.copy()
-        for i, j in ((0, 1), (6, 7), (_DX, _DY)):
-            xh[i], xh[j] = c * x[i] + s * x[j], -s * x[i] + c * x[j]
+        xh[ia] = c * xa + s * xb
+        xh[ib] = c * xb - s * xa
         xh = self._phi0 @ xh + self._gam0 @ du
+        xa, xb = xh[ia], xh[ib]
         xn = xh.copy()
-        for i, j in ((0, 1), (6, 7), (_DX, _DY)):
-            xn[i], xn[j] = c * xh[i] - s * xh[j], s * xh[i] + c * xh[j]
+        xn[ia] = c * xa - s * xb
+        xn[ib] = s * xa + c * xb
         return xn
 
     def _predict_to(self, t_s: float, du: np.ndarray, thrust_sum: float) -> None:
@@ -515,10 +526,21 @@ class SensorEstimator:
         nu = y - y_pred
         ph = self._P @ h.T
         s = h @ ph + r
-        try:
-            s_inv = np.linalg.inv(s)
-        except np.linalg.LinAlgError:
-            return False
+        m = len(y)
+        if m == 1:
+            if not s[0, 0] > 0.0:
+                return False
+            s_inv = 1.0 / s
+        elif m == 2:
+            det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+            if not det > 0.0:
+                return False
+            s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / det
+        else:
+            try:
+                s_inv = np.linalg.inv(s)
+            except np.linalg.LinAlgError:
+                return False
         nis = float(nu @ s_inv @ nu)
         sh = self._sens.get(name)
         if sh is not None:
@@ -537,7 +559,6 @@ class SensorEstimator:
         k = ph @ s_inv
         self._x += k @ nu
         self._P -= k @ ph.T
-        self._P = 0.5 * (self._P + self._P.T)
         return True
 
     def _jumped(self, name: str, y: np.ndarray) -> None:
@@ -589,10 +610,9 @@ class SensorEstimator:
                              self._r_tilt, self._x[3:5].copy(), gate=False)
             else:
                 c, s = math.cos(self._x[State.YAW]), math.sin(self._x[State.YAW])
-                h = np.zeros((3, N_EST))
+                h = self._h_acc
                 h[0, _DX], h[0, _DY] = c, s
                 h[1, _DX], h[1, _DY] = -s, c
-                h[2, _DZ] = 1.0
                 dx, dy = self._x[_DX], self._x[_DY]
                 y_pred = np.array([c * dx + s * dy, -s * dx + c * dy,
                                    self._x[_DZ] - self._ka_m * thrust_sum])
