@@ -46,10 +46,13 @@ import numpy as np
 from .conventions import N_INPUTS, N_REF, N_STATES, State
 from .schedule import GainSchedule
 
-__all__ = ["TrackingController", "ControllerForm", "schedule_gains_at", "YAW_ACC_FF_MAX"]
+__all__ = ["TrackingController", "ControllerForm", "schedule_gains_at", "YAW_ACC_FF_MAX",
+           "RATE_FF_MAX"]
 
 #: Bound on the yaw acceleration fed forward (rad/s²); the thesis paths need ≤ 0.9.
 YAW_ACC_FF_MAX = 3.0
+#: Bound on the roll/pitch rates fed forward (rad/s) (a reference jump costs one small kick).
+RATE_FF_MAX = 2.0
 
 ControllerForm = Literal["thesis", "feedforward"]
 
@@ -134,6 +137,7 @@ class TrackingController:
         self._g = float(af.g_mps2)
         self._yaw_acc_gain = af.izz_kgm2 / (4.0 * af.km)  # ω² per rotor per rad/s² of ψ̈
         self._prev_yaw_rate: float | None = None
+        self._prev_att: tuple | None = None
         g = np.concatenate([schedule.K1, -schedule.K2], axis=2)  # u = ū − G [x − x̄; xa]
         self._equivariant = schedule.kind == "equivariant"
         n = schedule.n_points
@@ -162,6 +166,7 @@ class TrackingController:
         self._xa = [0.0, 0.0, 0.0, 0.0]
         self.saturated = False
         self._prev_yaw_rate = None
+        self._prev_att = None
 
     @property
     def xa(self) -> np.ndarray:
@@ -187,6 +192,28 @@ class TrackingController:
         elif acc < -YAW_ACC_FF_MAX:
             acc = -YAW_ACC_FF_MAX
         return self._yaw_acc_gain * acc
+
+    def rate_ff(self, prev_att: tuple | None, bphi: float, bth: float,
+                yaw_rate: float) -> tuple[float, float]:
+        """Body rates ``(p̄, q̄)`` of the feedforward attitude (rad/s).
+
+        ``φ̄̇, θ̄̇`` from the backward difference of the feedforward roll and pitch (clipped to
+        ±``RATE_FF_MAX``), mapped to body rates with the reference yaw rate (Z-Y-X
+        kinematics). Without it the rate feedback fights every change of the commanded tilt,
+        which costs centimetres whenever the reference's jerk is not small.
+        """
+        if prev_att is None:
+            return 0.0, 0.0
+        h = self.period_s
+        dphi = (bphi - prev_att[0]) / h
+        dth = (bth - prev_att[1]) / h
+        dphi = RATE_FF_MAX if dphi > RATE_FF_MAX else (-RATE_FF_MAX if dphi < -RATE_FF_MAX
+                                                       else dphi)
+        dth = RATE_FF_MAX if dth > RATE_FF_MAX else (-RATE_FF_MAX if dth < -RATE_FF_MAX
+                                                     else dth)
+        cf, sf = math.cos(bphi), math.sin(bphi)
+        return (dphi - math.sin(bth) * yaw_rate,
+                cf * dth + sf * math.cos(bth) * yaw_rate)
 
     def _ff_bar(self, rs: list) -> tuple:
         """Feedforward x̄ entries and ū per rotor from a reference list (Ref order).
@@ -248,6 +275,8 @@ class TrackingController:
         if self.form == "feedforward":
             bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self._ff_bar(rs)
             bpsi = rpsi
+            bp, bq = self.rate_ff(self._prev_att, bphi, bth, rs[7])
+            self._prev_att = (bphi, bth)
         else:
             if self._equivariant:
                 bx, by, bz = self._xbar[0]
@@ -261,7 +290,7 @@ class TrackingController:
                 dx, dy, dz = self._dxbar[i]
                 bx, by, bz = x0 + c * dx, y0 + c * dy, z0 + c * dz
             bpsi, bphi, bth = rpsi, 0.0, 0.0
-            bvx = bvy = bvz = br = 0.0
+            bvx = bvy = bvz = br = bp = bq = 0.0
             ub = self._u_hover
         ex, ey = x - bx, y - by
         evx, evy = vx - bvx, vy - bvy
@@ -272,7 +301,7 @@ class TrackingController:
             evx, evy = cs * evx + ss * evy, -ss * evx + cs * evy
             ixa, iya = cs * ixa + ss * iya, -ss * ixa + cs * iya
             e = [ex, ey, z - bz, phi - bphi, th - bth, (psi - bpsi + _PI) % _TWO_PI - _PI,
-                 evx, evy, vz - bvz, p, q, r - br, ixa, iya, xa[2], xa[3]]
+                 evx, evy, vz - bvz, p - bp, q - bq, r - br, ixa, iya, xa[2], xa[3]]
             v = self._gmat[0].dot(e).tolist()
             u0, u1, u2, u3 = ub - v[0], ub - v[1], ub - v[2], ub - v[3]
         else:
@@ -282,7 +311,7 @@ class TrackingController:
                 i = self._n - 1
             c = f - i
             e = [ex, ey, z - bz, phi - bphi, th - bth, (psi - bpsi + _PI) % _TWO_PI - _PI,
-                 evx, evy, vz - bvz, p, q, r - br, ixa, iya, xa[2], xa[3]]
+                 evx, evy, vz - bvz, p - bp, q - bq, r - br, ixa, iya, xa[2], xa[3]]
             v = self._gmat[i].dot(e).tolist()
             u0 = ub - v[0] - c * v[4]
             u1 = ub - v[1] - c * v[5]

@@ -378,6 +378,7 @@ class _BatchController:
         self.xbar_vec = np.zeros((N_STATES, 1))
         self.saturated = np.zeros(n, dtype=bool)
         self.prev_yaw_rate = None
+        self.prev_att = None
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
         """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
@@ -403,7 +404,9 @@ class _BatchController:
         if self.form == "feedforward":
             # the shared x̄, ū of the reference (the scalar controller's own arithmetic)
             bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self.ctrl._ff_bar(rs)
-            xbar[:, 0] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, 0.0, 0.0, br)
+            bp, bq = self.ctrl.rate_ff(self.prev_att, bphi, bth, rs[7])
+            self.prev_att = (bphi, bth)
+            xbar[:, 0] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, bp, bq, br)
         else:
             xbar[:, 0] = 0.0
             xbar[5, 0] = rpsi

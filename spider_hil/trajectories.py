@@ -1,5 +1,6 @@
 """Reference trajectories (SPEC §8): step/hover/goto, figure-8, helix, lemniscate, a smooth
-point-to-point segment, and the composites :class:`Shifted` and :class:`Chain`.
+point-to-point segment, and the composites :class:`Shifted`, :class:`Chain` and
+:class:`Eased` (ease in from rest and out to rest along the same path).
 
 Every trajectory is a frozen pydantic model (SI units in the field names, ``extra="forbid"``,
 no NaN/inf) with a ``kind`` discriminator, so it round-trips through JSON
@@ -44,6 +45,8 @@ __all__ = [
     "Segment",
     "Shifted",
     "Chain",
+    "Eased",
+    "eased",
     "Trajectory",
     "parse_trajectory",
     "join",
@@ -525,11 +528,152 @@ class Chain(_TrajectoryBase):
         return f
 
 
+class Eased(_TrajectoryBase):
+    """A trajectory flown along its own path, easing in from rest and out to rest.
+
+    Real vehicles cannot jump to a figure-8's start speed, nor stop dead at its end: a
+    reference with a velocity step makes the tracking error spike (≈ 25 cm for the thesis
+    figure-8 started from hover). ``Eased`` warps time instead of changing the path: the
+    reference is ``traj`` evaluated at ``σ(t)`` where the path speed ``σ'`` rises from 0 to
+    1 over ``ramp_in_s`` and falls back to 0 over ``ramp_out_s`` along a min-jerk profile
+    (``σ' = 10τ³ − 15τ⁴ + 6τ⁵``), so position, velocity and acceleration are continuous and
+    the path flown is exactly ``traj``'s. Between the ramps the reference is ``traj``
+    delayed by ``ramp_in_s / 2``; the whole flight lasts ``D + (ramp_in_s + ramp_out_s)/2``.
+
+    Velocity is ``v(σ)σ'``, acceleration ``a(σ)σ'² + v(σ)σ''``, yaw ``ψ(σ)``, yaw rate
+    ``ψ̇(σ)σ'``; peak extra acceleration ≈ ``1.875 |v| / ramp_s``.
+
+    Attributes
+    ----------
+    traj : trajectory
+        The trajectory to ease (an endless one has no ramp-out).
+    ramp_in_s, ramp_out_s : float
+        Ramp durations (s); 0 disables a ramp.
+    """
+
+    kind: Literal["eased"] = "eased"
+    traj: Trajectory
+    ramp_in_s: float = Field(2.0, ge=0)
+    ramp_out_s: float = Field(2.0, ge=0)
+
+    def __init__(self, traj=None, ramp_in_s: float = 2.0, ramp_out_s: float = 2.0, **kw):
+        if traj is not None:
+            kw["traj"] = traj
+        super().__init__(ramp_in_s=ramp_in_s, ramp_out_s=ramp_out_s, **kw)
+
+    @property
+    def duration_s(self) -> float | None:
+        d = self.traj.duration_s
+        return None if d is None else d + 0.5 * (self.ramp_in_s + self.ramp_out_s)
+
+    def _warp(self, t):
+        """``σ, σ', σ''`` at times ``t`` (array), inside ``[0, duration_s]``."""
+        ti, to = self.ramp_in_s, self.ramp_out_s
+        d_in = self.traj.duration_s
+        sig = t - 0.5 * ti
+        sd = np.ones_like(t)
+        sdd = np.zeros_like(t)
+        if ti > 0:
+            m = t < ti
+            tau = t[m] / ti
+            sig[m] = ti * tau**4 * (2.5 - 3.0 * tau + tau * tau)
+            sd[m] = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+            sdd[m] = 30.0 * tau * tau * (1.0 - tau) ** 2 / ti
+        if d_in is not None and to > 0:
+            ts = d_in + 0.5 * (ti - to)
+            m = t > max(ts, ti if ti > 0 else -np.inf)
+            u = np.clip((t[m] - ts) / to, 0.0, 1.0)
+            sig[m] = d_in - 0.5 * to + to * (u - u**4 * (2.5 - 3.0 * u + u * u))
+            sd[m] = 1.0 - u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+            sdd[m] = -30.0 * u * u * (1.0 - u) ** 2 / to
+        return sig, sd, sdd
+
+    def _eval(self, t):
+        t = np.asarray(t, dtype=float)
+        flat = np.atleast_1d(t).ravel()
+        sig, sd, sdd = self._warp(flat.copy())
+        s = self.traj.sample(sig)
+        vel = s.vel_mps * sd[:, None]
+        acc = s.acc_mps2 * (sd * sd)[:, None] + s.vel_mps * sdd[:, None]
+        shape = t.shape
+        return (s.pos_m.reshape(shape + (3,)), vel.reshape(shape + (3,)),
+                acc.reshape(shape + (3,)), s.yaw_rad.reshape(shape),
+                (s.yaw_rate_radps * sd).reshape(shape))
+
+    def _make_scalar(self):
+        g = self.traj.ref_function()
+        ti, to = self.ramp_in_s, self.ramp_out_s
+        d_in = self.traj.duration_s
+        ts = None if (d_in is None or to <= 0) else d_in + 0.5 * (ti - to)
+
+        def f(t: float) -> list:
+            if ti > 0 and t < ti:
+                tau = t / ti
+                sig = ti * tau**4 * (2.5 - 3.0 * tau + tau * tau)
+                sd = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+                sdd = 30.0 * tau * tau * (1.0 - tau) ** 2 / ti
+            elif ts is not None and t > ts:
+                u = min(1.0, (t - ts) / to)
+                sig = d_in - 0.5 * to + to * (u - u**4 * (2.5 - 3.0 * u + u * u))
+                sd = 1.0 - u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+                sdd = -30.0 * u * u * (1.0 - u) ** 2 / to
+            else:
+                sig, sd, sdd = t - 0.5 * ti, 1.0, 0.0
+            r = g(sig)
+            sd2 = sd * sd
+            return [r[0], r[1], r[2], r[3], r[4] * sd, r[5] * sd, r[6] * sd, r[7] * sd,
+                    r[8] * sd2 + r[4] * sdd, r[9] * sd2 + r[5] * sdd, r[10] * sd2 + r[6] * sdd]
+        return f
+
+
+def eased(traj: _TrajectoryBase, accel_mps2: float = 0.25, yaw_accel_radps2: float = 0.5,
+          min_s: float = 1.0) -> _TrajectoryBase:
+    """Wrap ``traj`` in :class:`Eased` with ramps sized for gentle accelerations.
+
+    Each ramp lasts ``max(min_s, 1.875 |v| / accel_mps2, 1.875 |ψ̇| / yaw_accel_radps2)``
+    for the speed ``v`` and yaw rate ``ψ̇`` at that end of ``traj``; an end at rest needs no
+    ramp (0 s). A trajectory that starts and ends at rest is returned as it is.
+
+    Parameters
+    ----------
+    traj : trajectory
+    accel_mps2 : float
+        Target peak extra acceleration of the ramps (m/s²).
+    yaw_accel_radps2 : float
+        Target peak extra yaw acceleration (rad/s²).
+    min_s : float
+        Shortest ramp (s) when a ramp is needed.
+
+    Returns
+    -------
+    trajectory
+    """
+    if not accel_mps2 > 0 or not yaw_accel_radps2 > 0:
+        raise TrajectoryError("accel_mps2 and yaw_accel_radps2 must be > 0")
+
+    def ramp(r: list) -> float:
+        v = math.sqrt(r[4] ** 2 + r[5] ** 2 + r[6] ** 2)
+        w = abs(r[7])
+        if v < 1e-6 and w < 1e-6:
+            return 0.0
+        return max(min_s, 1.875 * v / accel_mps2, 1.875 * w / yaw_accel_radps2)
+
+    g = traj.ref_function()
+    ti = ramp(g(0.0))
+    d = traj.duration_s
+    # The end of a finite trajectory: its last moving instant (after d it holds, at rest).
+    to = 0.0 if d is None else ramp(g(max(0.0, d - 1e-9)))
+    if ti == 0.0 and to == 0.0:
+        return traj
+    return Eased(traj, ramp_in_s=ti, ramp_out_s=to)
+
+
 Trajectory = Annotated[
-    Union[Step, Figure8, Helix, Lemniscate, Segment, Shifted, Chain],  # noqa: UP007
+    Union[Step, Figure8, Helix, Lemniscate, Segment, Shifted, Chain, Eased],  # noqa: UP007
     Field(discriminator="kind"),
 ]
 Shifted.model_rebuild()
+Eased.model_rebuild()
 Chain.model_rebuild()
 _ADAPTER: TypeAdapter = TypeAdapter(Trajectory)
 
