@@ -11,6 +11,8 @@ services:
     image: spider-hil:latest
     # Software plant in real time (200 Hz wall clock), truth profile.
     command: ["plant", "--bind", "0.0.0.0:14560", "--profile", "truth"]
+    # Real-time 200 Hz stepping asks for SCHED_FIFO (falls back, and says so, without it).
+    cap_add: ["SYS_NICE"]
     healthcheck:
       disable: true
     restart: unless-stopped
@@ -20,6 +22,7 @@ services:
     depends_on:
       - plant
     command: ["serve", "--config", "/etc/spider-hil/bridge.toml"]
+    cap_add: ["SYS_NICE"]
     ports:
       - "7447:7447"          # Zenoh endpoint for clients on the host: tcp/127.0.0.1:7447
     volumes:
