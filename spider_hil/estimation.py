@@ -39,6 +39,11 @@ Design (assumptions, stated once)
   excluded until they agree again. A sensor older than its timeout is *silent*. Without
   flow and mocap a weak zero-velocity pseudo-measurement keeps the filter bounded and
   ``health()['ok']`` is False.
+- **Gyro bias.** Calibrated on the floor with the motors off (the rates are zero there):
+  an exponential mean over ``gyro_cal_tau_s`` starting from zero, subtracted from every
+  gyro sample, held in flight (without a magnetometer the yaw-rate bias is not observable
+  in flight) and kept across :meth:`SensorEstimator.reset` (it belongs to the sensor).
+  Let the drone sit a few seconds before arming.
 - **The floor.** Landed (height below 3 cm with thrust ≤ weight, or motors below half of
   the weight while the accelerometer feels 1 g, i.e. resting wherever the estimate
   thought it was): velocity and vertical disturbance pinned to zero, the height to the
@@ -131,6 +136,8 @@ class EstimatorParams(BaseModel):
     max_gap_s: float = Field(0.5, gt=0)
     #: Landed: estimated height below this (m) with thrust below weight.
     ground_height_m: float = Field(0.03, ge=0)
+    #: Gyro bias calibration on the floor with the motors off: averaging time (s).
+    gyro_cal_tau_s: float = Field(2.0, gt=0)
 
 
 # --------------------------------------------------------------------------- the model
@@ -314,6 +321,8 @@ class SensorEstimator:
         self._h_tilt = _rows(3, 4)
         self._r_tilt = np.diag(self.params.accel_var_mps2_sq[:2]) / af.g_mps2**2
         self._h_vel0 = _rows(6, 7, 8)
+        self._gyro_bias = np.zeros(3)  # kept across reset(): a property of the sensor
+        self._gyro_cal_s = 0.0
         # on the floor: at rest and no vertical disturbance; dx, dy stay free (on a slope
         # the floor's reaction has a horizontal part that balances the tilt in the model)
         self._i_ground = [6, 7, 8, _DZ]
@@ -451,6 +460,8 @@ class SensorEstimator:
                 "landed": bool(self._landed), "velocity_source": vel,
                 "pos_std_m": [float(math.sqrt(max(self._P[i, i], 0.0))) for i in range(3)],
                 "baro_bias_m": float(self._x[_BARO]),
+                "gyro_bias_radps": self._gyro_bias.tolist(),
+                "gyro_cal_s": round(self._gyro_cal_s, 3),
                 "events": list(self._events[-10:]), "sensors": sens}
 
     @property
@@ -597,6 +608,12 @@ class SensorEstimator:
         gyro = np.asarray(imu["gyro_radps"], dtype=float)
         acc = np.asarray(imu["acc_mps2"], dtype=float)
         if gyro.shape == (3,) and np.all(np.isfinite(gyro)):
+            if self._landed and thrust_sum == 0.0 and float(gyro @ gyro) < 0.04:
+                # motors off on the floor: the rates are zero, the gyro reads its bias
+                self._gyro_cal_s += self.period_s
+                a = self.period_s / self.params.gyro_cal_tau_s  # EMA from 0: no jump
+                self._gyro_bias += a * (gyro - self._gyro_bias)
+            gyro = gyro - self._gyro_bias
             self._update("gyro", self._h_gyro, gyro, self._r_gyro, self._x[9:12].copy(),
                          t_s=t_s)
         if acc.shape == (3,) and np.all(np.isfinite(acc)):

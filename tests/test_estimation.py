@@ -38,12 +38,13 @@ class SensorSim:
     """
 
     def __init__(self, seed: int = 0, yaw_rad: float = 0.0, mocap_hz: float = 0.0,
-                 baro_bias_m: float = 0.7, faults: dict | None = None):
+                 baro_bias_m: float = 0.7, faults: dict | None = None, gyro_bias=(0, 0, 0)):
         pre = get_preset("step-4")
         self.des = design_tracking(yaw_rad, pre.Q, pre.R, position_ned_m=(0.0, 0.0, -1.0))
         self.rng = np.random.default_rng(seed)
         self.mocap_every = int(round(200 / mocap_hz)) if mocap_hz else 0
         self.baro_bias = baro_bias_m
+        self.gyro_bias = np.asarray(gyro_bias, dtype=float)
         self.faults = faults or {}
         self.x = np.zeros(12)
         self.x[State.YAW] = yaw_rad
@@ -66,7 +67,8 @@ class SensorSim:
         t = k * T
         ts = max(t - T, 0.0)
         out = {}
-        imu = {"t_s": ts, "gyro_radps": xs[9:12] + rng.normal(0, math.sqrt(0.002), 3),
+        imu = {"t_s": ts, "gyro_radps": xs[9:12] + self.gyro_bias
+               + rng.normal(0, math.sqrt(0.002), 3),
                "acc_mps2": self.acc_prev + rng.normal(0, np.sqrt([0.3, 0.3, 0.5])),
                "pressure_alt_m": -xs[2] + self.baro_bias + rng.normal(0, math.sqrt(0.001))}
         out["imu"] = self._fault("imu", t, imu)
@@ -323,3 +325,23 @@ def test_motor_cut_fall_rest_and_takeoff_again(est):
     assert sim.x[2] < -0.05                            # it did lift off (m)
     assert np.max(np.abs(e[:, 2])) < 0.05             # altitude (m)
     assert np.max(np.abs(e[:, 8])) < 0.15             # vertical speed (m/s)
+
+
+def test_gyro_bias_calibrated_on_the_floor():
+    """A biased gyro (MPU-6050: a few °/s): 10 s on the floor with the motors off calibrate
+    it; the following flight keeps its attitude and yaw."""
+    bias = np.array([0.03, -0.02, 0.04])  # rad/s
+    sim = SensorSim(seed=9, gyro_bias=bias)
+    est = SensorEstimator()  # its own: the calibration survives reset()
+    est.reset(sim.x)
+    for _ in range(int(10.0 / T)):  # sitting on the floor (5 τ)
+        t, sens = sim.sensors()
+        est.update(types.SimpleNamespace(t_s=t, sensors=sens), sim.u)
+        sim.step()
+    cal = np.array(est.health()["gyro_bias_radps"])
+    assert np.all(np.abs(cal - bias) < 0.003), cal   # 99 % after 5 τ, noise ≈ 1.6 mrad/s
+    ts, errs = fly(est, sim, lambda t: np.array([0.0, 0.0, -1.0, 0.0]), 8.0,
+                   feed_estimate=True)
+    rms = _rms(errs, ts, t0=0.5)
+    assert np.all(rms[3:5] < 0.02), rms            # roll, pitch (rad)
+    assert abs(errs[-1, 5]) < 0.03, errs[-1]       # yaw after 8 s (rad)
