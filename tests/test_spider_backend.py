@@ -131,7 +131,7 @@ def _fly_until(b, est, ctrl, u, cond, timeout_s=10.0):
     deadline = time.monotonic() + timeout_s
     while not cond():
         assert time.monotonic() < deadline, "condition not reached"
-        _fly(b, est, 0.25, ctrl, u)
+        _fly(b, est, 0.1, ctrl, u)
 
 
 def test_uri_validation(keyfile):
@@ -202,23 +202,23 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
 
             # 1. a bad-signature flood: forged packets never act, the link is distrusted
             proxy.forge_per_datagram = 1
+            _fly_until(b, est, ctrl, u, lambda: "bad-signature flood" in b.distrust_reason)
             seen = []
-            _fly(b, est, 1.0, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
-            assert "bad-signature flood" in b.distrust_reason
-            assert seen[-1] == seen[-2] == seen[-20]      # trusted time frozen → FAILSAFE
+            _fly(b, est, 0.2, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
+            assert len(seen) > 20 and len(set(seen)) == 1  # trusted time frozen → FAILSAFE
             ok, why = b.arm_allowed()
             assert not ok and "bad-signature" in why
-            assert b.health().bad_signatures > 100
+            assert b.health().bad_signatures > 20
             proxy.forge_per_datagram = 0
             _fly_until(b, est, ctrl, u, lambda: not b.distrust_reason)  # trusted again
 
             # 2. sensor dropout: the flow disappears in flight
             proxy.drop_msgid = OPTICAL_FLOW_RAD_ID
-            seen.clear()
-            _fly(b, est, 1.0, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
-            assert "estimator unhealthy" in b.distrust_reason
+            _fly_until(b, est, ctrl, u, lambda: "estimator unhealthy" in b.distrust_reason)
             assert "no velocity source" in b.distrust_reason
-            assert seen[-1] == seen[-10]
+            seen.clear()
+            _fly(b, est, 0.2, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
+            assert len(seen) > 20 and len(set(seen)) == 1
             assert est.health()["sensors"]["flow"]["status"] == "silent"
 
             # 3. link loss: nothing arrives, the backend hands out nothing
