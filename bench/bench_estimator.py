@@ -160,6 +160,8 @@ def _fly(uri: str, hover_s: float, fig8_s: float) -> dict:
             "est_pos_rms_m": float(np.sqrt(np.mean(np.sum(err[:, 0:3] ** 2, axis=1)))),
             "est_vel_rms_mps": float(np.sqrt(np.mean(np.sum(err[:, 6:9] ** 2, axis=1)))),
             "est_att_rms_rad": float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1)))),
+            "est_tilt_rms_rad": float(np.sqrt(np.mean(np.sum(err[:, 3:5] ** 2, axis=1)))),
+            "est_yaw_rms_rad": float(np.sqrt(np.mean(err[:, 5] ** 2))),
         }
     out["estimator_ok_at_end"] = bool(health.get("ok", True))
     return out
@@ -198,7 +200,7 @@ def main(argv: list[str]) -> dict:
     if "--no-flights" not in argv:
         out["flights"] = _flights(quick)
         print(f"{'run':6} {'phase':8} {'track RMS m':>12} {'est pos m':>10} {'est vel m/s':>12}"
-              f" {'est att rad':>12}")
+              f" {'est tilt rad':>12} {'est yaw rad':>12}")
         for run, r in out["flights"].items():
             if "aborted" in r:
                 print(f"{run:6} ABORTED: {r['aborted']}")
@@ -206,7 +208,8 @@ def main(argv: list[str]) -> dict:
             for ph in ("hover", "step", "figure8"):
                 m = r[ph]
                 print(f"{run:6} {ph:8} {m['track_rms_m']:12.4f} {m['est_pos_rms_m']:10.4f} "
-                      f"{m['est_vel_rms_mps']:12.4f} {m['est_att_rms_rad']:12.4f}")
+                      f"{m['est_vel_rms_mps']:12.4f} {m['est_tilt_rms_rad']:12.4f} "
+                      f"{m['est_yaw_rms_rad']:12.4f}")
             print(f"{run:6} sim {r['sim_s']} s in {r['wall_s']} s wall")
     return out
 
