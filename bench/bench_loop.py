@@ -138,12 +138,14 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--skip-lockstep", action="store_true")
     ap.add_argument("--no-recorder", action="store_true")
+    ap.add_argument("--keep", default=None, metavar="DIR",
+                    help="write the flight-recorder files here (default: a temporary dir)")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority of the loop thread (0 = normal scheduling)")
     args = ap.parse_args(argv)
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        rec = None if args.no_recorder else tmp
+        rec = None if args.no_recorder else (args.keep or tmp)
         if not args.skip_lockstep:
             r = lockstep_speed(rec)
             out["lockstep"] = r
