@@ -207,3 +207,49 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
         finally:
             relay.proc.terminate()
             relay.proc.communicate(timeout=10)
+
+
+def test_service_flies_through_the_relay(build, tmp_path):
+    """Real time, closed loop through the C relay: FlightService (spider+udp, estimator in
+    the loop) ⇄ signed UDP ⇄ relay ⇄ plant. Take off to 1 m, hold, land, disarm."""
+    from bridge.config import load_config
+    from bridge.service import FlightService
+    from sim_backend.testing import PlantProcess
+    from spider_link.keys import write_key
+
+    out, _ = build
+    keyfile = tmp_path / "drone.key"
+    key = write_key(keyfile)
+
+    def wait_mode(svc, mode, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while svc.status()["mode"] != mode:
+            assert time.monotonic() < deadline, [(e["to"], e["reason"]) for e in svc.events]
+            time.sleep(0.02)
+
+    with PlantProcess(["--profile", "sensors", "--quiet", "--seed", "2"]) as plant:
+        h, p = plant.addresses[0]
+        relay = RelayHost(out, "--plant", f"{h}:{p}", key=key)
+        relay.link.close()
+        port = relay.link.remote[1]
+        try:
+            cfg = load_config(None, {"backend": f"spider+udp://127.0.0.1:{port}?sign={keyfile}",
+                                     "vehicle": "relay1"}, env={})
+            with FlightService(cfg) as svc:
+                svc.start(timeout_s=20)
+                ok, why = svc.backend.arm_allowed()
+                assert ok, why
+                assert svc.submit("arm")["ok"]
+                assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+                wait_mode(svc, "HOLD", 30)
+                time.sleep(1.0)
+                z = svc.status()["position_ned_m"][2]
+                assert -1.2 < z < -0.8, z                    # estimated altitude (m)
+                assert svc.backend.relay_mode == "ARMED"
+                assert svc.submit("land")["ok"]
+                wait_mode(svc, "DISARMED", 30)
+                assert svc.events[-1]["reason"] == "landed"
+                assert not any(e["to"] == "FAILSAFE" for e in svc.events)
+        finally:
+            relay.proc.terminate()
+            relay.proc.communicate(timeout=10)

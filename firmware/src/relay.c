@@ -35,6 +35,7 @@ void relay_default_config(relay_config_t *cfg)
     cfg->max_flight_ticks = 20u * TICKS_PER_S;
     cfg->max_tilt_arm_rad = 0.17453293f;  /* 10 deg */
     cfg->max_horiz_acc_mps2 = 6.0f;
+    cfg->horiz_acc_ticks = 4;
     cfg->omega_sq_per_cmd = 13840.8f;
     cfg->omega_sq_max = 13840.8f * (float)RELAY_MOTOR_MAX;
 }
@@ -238,7 +239,10 @@ static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
             cut(r, RELAY_CUT_MAX_FLIGHT_TIME);
         } else if (r->cfg.max_horiz_acc_mps2 > 0.0f &&
                    hypotf(acq->accel_mps2[0], acq->accel_mps2[1]) > r->cfg.max_horiz_acc_mps2) {
-            cut(r, RELAY_CUT_HORIZ_ACC);
+            /* persistent, not a one-sample impact spike (touchdown, a bump) */
+            if (++r->horiz_acc_count >= r->cfg.horiz_acc_ticks) cut(r, RELAY_CUT_HORIZ_ACC);
+        } else {
+            r->horiz_acc_count = 0;
         }
         break;
     case RELAY_CUT: /* latched until a fresh disarmed command */

@@ -33,6 +33,7 @@ typedef struct {
     uint32_t max_flight_ticks;    /**< armed longer than this -> motors cut (4000 = 20 s) */
     float max_tilt_arm_rad;       /**< tilt above this when arming -> refused, cut (10 deg) */
     float max_horiz_acc_mps2;     /**< horizontal specific force above this -> cut (6; 0 off) */
+    uint8_t horiz_acc_ticks;      /**< ... for this many ticks in a row (4 = 20 ms: not an impact) */
     float omega_sq_max;           /**< controls = omega^2 / omega_sq_max (13840.8 * 500) */
     float omega_sq_per_cmd;       /**< omega^2 = omega_sq_per_cmd * motors_speed (13840.8) */
     relay_send_fn send;
@@ -76,6 +77,7 @@ typedef struct {
     uint32_t flow_ticks;          /**< ticks integrated into flow_int since the last sample */
     float flow_int[2], gyro_int[3];
     int16_t motors[4];            /**< the last motors_speed written */
+    uint8_t horiz_acc_count;      /**< consecutive ticks above max_horiz_acc_mps2 */
     relay_mode_t reported_mode;
     relay_stats_t stats;
 } relay_t;

@@ -204,8 +204,15 @@ static void test_max_flight_time_and_horizontal_acc(void) {
     setup(0);
     send_cmd(HALF, 1, 0); tick(&a);
     CHECK(R.mode == RELAY_ARMED);
-    a.accel_mps2[0] = 7.0f;
+    a.accel_mps2[0] = 30.0f;                 /* one-sample impact spike: no cut */
     send_cmd(HALF, 1, 5000); c = tick(&a);
+    a.accel_mps2[0] = 0.0f;
+    send_cmd(HALF, 1, 10000); c = tick(&a);
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
+    a.accel_mps2[0] = 7.0f;                  /* persistent: cut on the 4th tick */
+    for (int i = 0; i < 3; i++) { send_cmd(HALF, 1, 15000 + 5000 * (uint64_t)i); c = tick(&a); }
+    CHECK(R.mode == RELAY_ARMED);
+    send_cmd(HALF, 1, 30000); c = tick(&a);
     CHECK(R.mode == RELAY_CUT && (R.cut_reason & RELAY_CUT_HORIZ_ACC) && c.motors_speed[0] == 0);
 }
 
