@@ -86,6 +86,13 @@ class LockstepDriver:
         states = [m for m in msgs if m.get_msgId() in _STATE_IDS]
         if states:
             t = int(states[0].time_usec)
+            rc = getattr(states[0], "reset_counter", None)
+            if self._force_accept and rc is not None and rc == self._stale_counter:
+                # a state of the run before the reset, still in flight: not the new run's
+                self.repeats += 1
+                return False
+            if rc is not None:
+                self.reset_counter = rc
             if self.t_usec is None or t > self.t_usec or self._force_accept:
                 self._force_accept = False
                 self.t_usec = t
@@ -99,6 +106,8 @@ class LockstepDriver:
         return new
 
     _force_accept = False
+    _stale_counter: int | None = None
+    reset_counter: int | None = None
 
     def _wait_new(self, resend: bytes, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -143,7 +152,7 @@ class LockstepDriver:
         """Reset the plant to a pose; return the ``COMMAND_ACK`` result."""
         self.acks.clear()
         cmd = self.codec.encode(C.reset_command(x_m, y_m, z_m, yaw_rad))
-        self._force_accept = True
+        stale = self.reset_counter
         self.link.send(cmd)
         deadline = time.monotonic() + timeout_s
         next_retry = time.monotonic() + 0.2
@@ -155,7 +164,10 @@ class LockstepDriver:
             if not self.acks and time.monotonic() >= next_retry:
                 self.link.send(cmd)
                 next_retry = time.monotonic() + 0.2
-        if self.acks[-1].result == mavlink.MAV_RESULT_ACCEPTED and self._force_accept:
+        if self.acks[-1].result == mavlink.MAV_RESULT_ACCEPTED:
+            # The new run restarts at t = 0: accept its first state although its time is
+            # older, but not a state of the old run still in flight (same reset_counter).
+            self._force_accept, self._stale_counter = True, stale
             self._wait_new(self.codec.encode(C.heartbeat(mavlink.MAV_TYPE_GCS)), timeout_s)
-        self._force_accept = False
+        self._force_accept, self._stale_counter = False, None
         return int(self.acks[-1].result)

@@ -142,6 +142,7 @@ class VehicleStats:
     rejected_range: int = 0
     mode_mismatch: int = 0
     future: int = 0
+    stale: int = 0
     duplicates: int = 0
     resends: int = 0
     watchdog: int = 0
@@ -201,6 +202,7 @@ class Vehicle:
         self.u_cmd = [0.0] * 4
         self.armed = False
         self.cmd_rx_ns = 0
+        self.cmd_t_usec = -1
         self.watchdog_tripped = False
         self._gust_rng = np.random.default_rng([self.cfg.seed, self.index, 1])
         g0 = self._gust_rng.standard_normal(3) * self.cfg.gust_sigma_n
@@ -326,7 +328,14 @@ class Vehicle:
                         st.rejected += 1
                         st.future += 1
                         continue
+                    # A delayed or reordered datagram must never replace a newer command,
+                    # and a command for a state older than the watchdog is not applied.
+                    if tc < self.cmd_t_usec or t - tc > self.cfg.watchdog_s * 1e6:
+                        st.rejected += 1
+                        st.stale += 1
+                        continue
                     self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
+                    self.cmd_t_usec = tc
                     self.watchdog_tripped = False
             elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                 st.heartbeats_rx += 1
@@ -478,7 +487,8 @@ class Plant:
                 f"rx={s['rx_packets']} rejected={s['rejected']} dup={s['duplicates']} "
                 f"resend={s['resends']} dropped={s['dropped']} badsig={s['bad_signature']} "
                 f"unsigned={s['unsigned_dropped']} replayed={s['replayed']} "
-                f"wd={s['watchdog']} late={s['late_steps']} skipped={s['skipped']}")
+                f"stale={s['stale']} wd={s['watchdog']} late={s['late_steps']} "
+                f"skipped={s['skipped']}")
 
     # ------------------------------------------------------------------ loop
     def _send(self, i: int, data: bytes, addr=None) -> None:

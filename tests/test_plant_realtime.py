@@ -118,3 +118,45 @@ def test_sensors_profile_with_truth_over_the_wire():
             for _ in range(200):
                 d.step([HOVER] * 4)
             assert [m.xacc for m in d.msgs if m.get_type() == "HIGHRES_IMU"] == first
+
+
+def test_realtime_rejects_delayed_and_reordered_commands():
+    """A late datagram (older than the held command, or for a state older than the
+    watchdog) is rejected as stale: it neither replaces the newer command nor keeps the
+    watchdog from firing."""
+    with PlantProcess(["--watchdog-ms", "100"]) as p:
+        peer = _Peer(p.addresses[0])
+        peer.send(C.heartbeat(mavlink.MAV_TYPE_GCS))
+        deadline = time.monotonic() + 10
+        while not peer.poll() and time.monotonic() < deadline:
+            pass
+        peer.send(C.reset_command(0.0, 0.0, -1.0, 0.0))
+        deadline = time.monotonic() + 10
+        while not peer.acks and time.monotonic() < deadline:
+            peer.poll()
+        peer.t_usec = -1
+        deadline = time.monotonic() + 20
+        sent = []
+        while time.monotonic() < deadline and len(sent) < 60:
+            if peer.poll(0.02):
+                peer.send(C.hil_actuator_controls(peer.t_usec, [HOVER] * 4, True, False))
+                sent.append(peer.t_usec)
+        assert len(sent) == 60
+        # Motors-off commands stamped with older times: a reordered one (older than the
+        # newest accepted) and a delayed one (for a state 0.3 s old).
+        peer.send(C.hil_actuator_controls(sent[-5], [0.0] * 4, False, False))
+        peer.send(C.hil_actuator_controls(max(0, peer.t_usec - 300_000), [0.0] * 4, False,
+                                          False))
+        # Keep hovering a little: had a stale motors-off command been applied, it would
+        # fall (≥ 2 m/s within the 0.1 s until the next command... here we just look for it
+        # being counted and not applied).
+        vz0 = peer.x[8]
+        n = 0
+        while time.monotonic() < deadline and n < 20:
+            if peer.poll(0.02):
+                peer.send(C.hil_actuator_controls(peer.t_usec, [HOVER] * 4, True, False))
+                n += 1
+        assert abs(peer.x[8] - vz0) < 0.5
+        stats = p.stop()
+    assert stats["returncode"] == 0
+    assert stats["stale"] >= 2
