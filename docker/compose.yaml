@@ -24,10 +24,13 @@ services:
     command: ["serve", "--config", "/etc/spider-hil/bridge.toml"]
     cap_add: ["SYS_NICE"]
     ports:
-      - "7447:7447"          # Zenoh endpoint for clients on the host: tcp/127.0.0.1:7447
+      # Zenoh endpoint for clients on this host only: tcp/127.0.0.1:7447. bridge.toml has
+      # no users (every client is an operator), so do not publish it on other interfaces
+      # without configuring [zenoh] users (docs/zenoh-api.md, "Roles").
+      - "127.0.0.1:7447:7447"
     volumes:
       - ./config:/etc/spider-hil:ro          # service configuration (bridge.toml)
-      - ../flights:/var/log/spider-hil       # flight recorder files
+      - flights:/var/log/spider-hil          # flight recorder files (named volume)
     restart: unless-stopped
 
   bridge-lab:
@@ -37,6 +40,13 @@ services:
     # which only the host's network namespace sees.
     network_mode: host
     command: ["serve", "--config", "/etc/spider-hil/bridge-lab.toml"]
+    cap_add: ["SYS_NICE"]
     volumes:
       - ./config:/etc/spider-hil:ro
-      - ../flights:/var/log/spider-hil
+      - flights:/var/log/spider-hil
+
+# A named volume starts with the image's ownership of /var/log/spider-hil (the non-root
+# user), so the recorder can write; copy flights out with
+#   docker compose -f docker/compose.yaml cp bridge:/var/log/spider-hil ./flights
+volumes:
+  flights:

@@ -41,11 +41,14 @@ def test_compose_names_services_ports_and_volumes():
     services = c["services"]
     assert {"plant", "bridge", "bridge-lab"} <= set(services)
     plant, bridge, lab = services["plant"], services["bridge"], services["bridge-lab"]
-    # The documented host endpoint: tcp 7447 published by the bridge.
-    assert "7447:7447" in bridge["ports"]
-    # Config and logs are mounted volumes.
-    targets = {v.split(":")[1] for v in bridge["volumes"]}
-    assert {"/etc/spider-hil", "/var/log/spider-hil"} <= targets
+    # The documented host endpoint: tcp 7447 published by the bridge, on loopback only
+    # (the shipped config has no users: every client would be an operator).
+    assert "127.0.0.1:7447:7447" in bridge["ports"]
+    # Config and logs are mounted volumes; logs in a named volume the non-root user owns.
+    mounts = dict(v.split(":")[:2][::-1] for v in bridge["volumes"])
+    assert mounts["/etc/spider-hil"] == "./config"
+    assert mounts["/var/log/spider-hil"] in c["volumes"]
+    assert "chown spider /var/log/spider-hil" in _dockerfile()
     # The plant runs in real time (no --lockstep) and binds the port the bridge talks to.
     assert plant["command"][0] == "plant" and "--lockstep" not in plant["command"]
     bind = plant["command"][plant["command"].index("--bind") + 1]
