@@ -341,6 +341,9 @@ class ZenohServer:
         verbs = self._verbs if self._verbs is not None else _command_verbs()
         for verb in verbs:
             self._decls.append(s.declare_queryable(k.cmd(verb), self._make_query_cb(verb)))
+        # Catch-all: an unknown verb gets an error reply naming the known ones (without it
+        # the caller only sees silence, indistinguishable from an access-control denial).
+        self._decls.append(s.declare_queryable(k.cmd("*"), self._make_query_cb(":unknown")))
         self._decls.append(s.declare_queryable(k.status, self._make_query_cb(":status")))
         self._decls.append(s.declare_queryable(k.schema, self._make_query_cb(":schema")))
         self._decls.append(s.declare_subscriber(k.setpoint, self._on_setpoint))
@@ -456,6 +459,17 @@ class ZenohServer:
         if verb == ":schema":
             sch = self._schemas() if self._schemas is not None else _command_schemas()
             self._finish(query, ok=sch, key=self.keys.schema)
+            return
+        if verb == ":unknown":
+            expr = str(query.key_expr)
+            verbs = self._verbs if self._verbs is not None else _command_verbs()
+            asked = expr.rsplit("/", 1)[-1]
+            if "*" in expr or asked in verbs:
+                query.drop()  # a known verb's own queryable (or the wildcard rule) answers
+                return
+            self._finish(query, err={"ok": False, "field": None,
+                                     "error": f"unknown command {asked!r}; known: "
+                                              f"{', '.join(sorted(verbs))}"})
             return
         key = self.keys.cmd(verb)
         if str(query.key_expr) != key:

@@ -355,3 +355,14 @@ def test_deques_swapped_for_notifying_ones_before_start():
         s2.stop()
     finally:
         server.stop()
+
+
+def test_unknown_verb_gets_an_error_naming_the_known_ones(served):
+    svc, server, ep = served
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        with pytest.raises(CommandRejected, match="unknown command 'frobnicate'; known: arm"):
+            v.command("frobnicate", {})
+        # A known verb still gets exactly one answer (the catch-all stays silent for it).
+        replies = list(v.session.get("spider/spider1/cmd/arm", payload=b"{}", timeout=5.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+    assert [verb for verb, _ in svc.submitted] == ["arm"]
