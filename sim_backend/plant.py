@@ -148,6 +148,7 @@ class VehicleStats:
     watchdog: int = 0
     resets: int = 0
     heartbeats_rx: int = 0
+    timesync: int = 0
     ignored: int = 0
     tx_datagrams: int = 0
 
@@ -340,6 +341,13 @@ class Vehicle:
             elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                 st.heartbeats_rx += 1
                 send_state = True
+            elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+                # Answer requests (tc1 == 0) with plant time in ns, echoing ts1: the peer
+                # measures round-trip time and clock offset (what the onboard relay does).
+                if m.tc1 == 0:
+                    out.append(self.codec.encode(
+                        mavlink.MAVLink_timesync_message(self.t_usec * 1000, m.ts1)))
+                    st.timesync += 1
             elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
                 out.append(self._command(m))
                 if m.command == C.RESET_COMMAND:

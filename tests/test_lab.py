@@ -99,7 +99,8 @@ def test_check_plant_sensors_profile(capsys):
     out = capsys.readouterr().out
     assert rc == 0, out  # WARNs only: ready
     assert "PASS  reachability" in out and "PASS  sensor sanity" in out
-    assert "WARN  rtt/loss" in out and "does not answer TIMESYNC" in out
+    # The plant answers TIMESYNC (plant time), so RTT and loss are measured on loopback.
+    assert "PASS  rtt/loss" in out and "TIMESYNC answered" in out
     assert "=> ready" in out
 
 
