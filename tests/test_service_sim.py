@@ -115,8 +115,10 @@ def test_lockstep_figure8_flight_with_bad_commands_rejected(lockstep_plant, tmp_
     modes = np.array(fl.modes)
     assert modes[0] == "ARMED" and modes[-1] == "DISARMED"
     tracking = fl.rows[modes == "TRACKING"]
-    # one figure-8 loop (2π·10 s) plus the yaw-joining segment, every tick recorded
-    assert len(tracking) * 0.005 == pytest.approx(2 * math.pi * 10, abs=3.0)
+    # one figure-8 loop (2π·10 s) plus the joining segment (and easing, when the supervisor
+    # eases in/out): every tick recorded, as long as the reply said
+    assert res["duration_s"] >= 2 * math.pi * 10
+    assert len(tracking) * 0.005 == pytest.approx(res["duration_s"], abs=0.1)
     fresh = (fl.rows["flags"] & 1) == 1
     assert np.all(np.diff(fl.rows["t_s"]) >= 0)
     assert np.all(np.diff(fl.rows["t_s"][fresh]) > 0)  # one row per plant step

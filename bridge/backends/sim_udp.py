@@ -13,7 +13,8 @@ run (the plant treats a repeated command as a duplicate and re-sends its newest 
 
 Query parameters: ``lockstep`` (``0``/``1``/``true``/``false``), ``sign`` (key file of 64 hex
 characters; MAVLink 2 signing both ways), ``retransmit_ms`` (lockstep re-send interval,
-default 20). Anything else is an error.
+default 20), ``spin_us`` (how long :meth:`SimUdpBackend.wait` busy-polls before sleeping in
+``select``; default 1000 in lockstep, 0 otherwise). Anything else is an error.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ __all__ = ["SimUdpBackend"]
 
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off"}
-_KNOWN = {"lockstep", "sign", "retransmit_ms"}
+_KNOWN = {"lockstep", "sign", "retransmit_ms", "spin_us"}
 _ZERO4 = [0.0, 0.0, 0.0, 0.0]
 
 
@@ -93,6 +94,15 @@ class SimUdpBackend:
             if not query["sign"][0]:
                 raise BackendError(f"backend URI {uri!r}: sign= needs a key file path")
             self.key_path = query["sign"][0]
+        self.spin_ns = 1_000_000 if self.lockstep else 0
+        if "spin_us" in query:
+            try:
+                us = float(query["spin_us"][0])
+            except ValueError:
+                us = math.nan
+            if not 0 <= us <= 100_000:
+                raise BackendError(f"backend URI {uri!r}: spin_us must be 0..100000")
+            self.spin_ns = int(us * 1000)
         if "retransmit_ms" in query:
             try:
                 ms = float(query["retransmit_ms"][0])
@@ -268,8 +278,17 @@ class SimUdpBackend:
         ``retransmit_s`` while waiting.
         """
         link = self._require()
-        deadline = time.monotonic_ns() + int(max(0.0, timeout_s) * 1e9)
-        next_tx = time.monotonic_ns() + int(self.retransmit_s * 1e9)
+        now = time.monotonic_ns()
+        deadline = now + int(max(0.0, timeout_s) * 1e9)
+        next_tx = now + int(self.retransmit_s * 1e9)
+        # busy-poll first: the plant answers within a fraction of a millisecond, and sleeping
+        # in select costs a (virtual) CPU wake-up each way, which dominates lockstep speed
+        spin_end = min(deadline, now + self.spin_ns)
+        while time.monotonic_ns() < spin_end:
+            self._drain(link.recv_all())
+            obs = self._take()
+            if obs is not None:
+                return obs
         while True:
             self._drain(link.recv_all())
             obs = self._take()
