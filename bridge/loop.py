@@ -74,6 +74,7 @@ class TimingStats:
         self.ticks = 0
         self.overruns = 0
         self.stale = 0
+        self.nonfinite = 0
         self.retransmits = 0
         self.max_err_ns = 0
         self.max_cpu_ns = 0
@@ -135,7 +136,8 @@ class TimingStats:
         pc["p99_all"] = round(self._hist_pct(self._hcpu, 0.99, self.BIN_NS), 3)
         pc["max_all"] = round(self.max_cpu_ns * 1e-6, 4)
         return {"ticks": self.ticks, "overruns": self.overruns,
-                "stale_observations": self.stale, "retransmits": self.retransmits,
+                "stale_observations": self.stale, "nonfinite_estimates": self.nonfinite,
+                "retransmits": self.retransmits,
                 "window_ticks": n, "period_error_ms": pe, "compute_ms": pc}
 
 
@@ -333,6 +335,13 @@ class ControlLoop:
         sup = self.sup
         if obs is not None:
             x = self.estimator.update(obs, self.u_prev)
+        if obs is not None and not math.isfinite(float(np.sum(x))):
+            # A non-finite estimate is never fed to the controller (its integrators would
+            # stay NaN for good): the tick counts as a stale observation, so a persisting
+            # fault ends in the link-timeout FAILSAFE.
+            self.stats.nonfinite += 1
+            obs = None
+        if obs is not None:
             self.x[:] = x
             if obs.x is not None:
                 self.x_obs[:] = obs.x
@@ -414,6 +423,14 @@ class ControlLoop:
         if self.stats.ticks == 1:
             self.ticks_done.set()
 
+    def _arm_allowed(self) -> str | None:
+        """Why the backend refuses to arm (link worse than its limits), or None."""
+        check = getattr(self.backend, "arm_allowed", None)
+        if check is None:
+            return None
+        ok, why = check()
+        return None if ok else f"link not ready to arm: {why}"
+
     def _apply(self, p: Pending, t_s: float, wall_s: float, fresh: bool) -> None:
         with p.lock:
             if p.cancelled:
@@ -439,6 +456,8 @@ class ControlLoop:
                     else:
                         res = self.on_gains(p) if self.on_gains else \
                             {"ok": False, "error": "gain swap not supported", "field": None}
+                elif p.verb == "arm" and (ready := self._arm_allowed()) is not None:
+                    res = self.sup._refuse("arm", ready)
                 else:
                     res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop

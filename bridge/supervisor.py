@@ -406,7 +406,12 @@ class Supervisor:
                 self._start(seg, t_s)
                 self._go(Mode.TRACKING, f"goto ({end[0]:g}, {end[1]:g}, {end[2]:g})")
                 return {"ok": True, "mode": self.mode.value, "duration_s": round(dur, 3)}
-            traj = cmd
+            # Fly the path easing in from rest and out to rest (same geometry, time-warped):
+            # no velocity step at the start nor a dead stop at the end (SPEC §8 paths start
+            # at speed; a step of 0.45 m/s costs ≈ 25 cm of tracking error).
+            traj = tr.eased(cmd)
+            ramps = ([round(traj.ramp_in_s, 3), round(traj.ramp_out_s, 3)]
+                     if isinstance(traj, tr.Eased) else [0.0, 0.0])
             start = traj.start_pose()
             dist = math.dist(p0[:3], start[:3])
             joined = False
@@ -422,7 +427,7 @@ class Supervisor:
                                     + (f" (joining segment {dist:.2f} m first)" if joined else ""))
             return {"ok": True, "mode": self.mode.value, "kind": getattr(cmd, "kind", None),
                     "join_distance_m": round(dist, 3), "joined": joined,
-                    "duration_s": round(float(traj.duration_s), 3)}
+                    "ease_s": ramps, "duration_s": round(float(traj.duration_s), 3)}
         return self._refuse(verb, f"unknown command {verb!r}", "verb")
 
     def setpoint(self, sp: Setpoint, t_s: float, wall_s: float, x: np.ndarray) -> dict | None:

@@ -149,8 +149,12 @@ def test_figure8_with_bad_commands_while_flying(stack):
         # One figure-8 loop: 2π·Tp s of vehicle time (lockstep: faster than real time).
         period = 10.0
         duration = 2 * math.pi * period
-        assert v.trajectory("figure8", ax_m=2, ay_m=2, period_s=period,
-                            duration_s=duration)["ok"]
+        reply = v.trajectory("figure8", ax_m=2, ay_m=2, period_s=period, duration_s=duration)
+        assert reply["ok"]
+        # Flown eased in from rest and out to rest (plus a short joining turn to the
+        # path's tangent yaw): the reply says how long the whole reference lasts.
+        assert reply["duration_s"] > duration
+        duration = reply["duration_s"]
         v.wait_for_mode("TRACKING", timeout_s=30)
         # Bad commands while flying: each rejected with a reason; the flight goes on.
         bad = [
@@ -187,8 +191,9 @@ def test_figure8_with_bad_commands_while_flying(stack):
     assert span == pytest.approx(duration, abs=2.0)  # flew the whole loop (±2 s)
     err = [math.dist(s["x"][:3], s["ref"][:3]) for s in tracking]
     rms = math.sqrt(sum(e * e for e in err) / len(err))
-    # Thesis-size figure-8 (2 m, Tp 10 s): bounded tracking error, 0.3 m rms / 0.8 m max.
-    assert rms < 0.3 and max(err) < 0.8, (rms, max(err))
+    # Thesis-size figure-8 (2 m, Tp 10 s), feedforward form, eased: 0.3 cm rms / 1.4 cm max
+    # measured; bounds 3 cm rms / 10 cm max.
+    assert rms < 0.03 and max(err) < 0.10, (rms, max(err))
     seqs = [s["seq"] for s in states]
     assert seqs == sorted(seqs)
     reasons = [e.get("to") for e in events]

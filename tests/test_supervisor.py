@@ -142,7 +142,11 @@ def test_trajectory_near_start_flies_directly():
     r.fly_to_hold(2.0)
     traj = Figure8(z_m=-2.0, yaw="fixed", yaw_rad=0.0, duration_s=10.0)
     res = r.cmd("trajectory", arg=traj)
-    assert res["ok"] and not res["joined"] and res["duration_s"] == pytest.approx(10.0)
+    # Flown eased in from rest and out to rest: the duration grows by half of each ramp.
+    ramp_in, ramp_out = res["ease_s"]
+    assert ramp_in > 0 and ramp_out > 0
+    assert res["ok"] and not res["joined"]
+    assert res["duration_s"] == pytest.approx(10.0 + 0.5 * (ramp_in + ramp_out), abs=1e-3)
 
 
 def test_trajectory_far_start_gets_a_smooth_joining_segment():
