@@ -208,6 +208,7 @@ class ControlLoop:
         self.telemetry = telemetry if telemetry is not None else deque(maxlen=512)
         self.telemetry_every = max(1, int(telemetry_every))
         self.recorder = recorder
+        self.recorder_error: str | None = None
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
@@ -405,15 +406,21 @@ class ControlLoop:
         rec = self.recorder
         compute_ns = self.clock.now_ns() - now_ns
         if rec is not None:
-            if mode != Mode.DISARMED or prev_mode != Mode.DISARMED:
-                if not rec.active:
-                    rec.begin()
-                rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref, u,
-                           _MODE_CODE[mode], period_err_ns, compute_ns,
-                           ctrl.saturated and motors == MotorState.CONTROL)
-                if mode == Mode.DISARMED:
-                    rec.end("disarmed")
-            rec.service()
+            try:
+                if mode != Mode.DISARMED or prev_mode != Mode.DISARMED:
+                    if not rec.active:
+                        rec.begin()
+                    rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
+                               u, _MODE_CODE[mode], period_err_ns, compute_ns,
+                               ctrl.saturated and motors == MotorState.CONTROL)
+                    if mode == Mode.DISARMED:
+                        rec.end("disarmed")
+                rec.service()
+            except OSError as exc:
+                # A full disk or a vanished folder must never stop the vehicle: stop
+                # recording, say so in status.
+                self.recorder = None
+                self.recorder_error = f"{type(exc).__name__}: {exc}"
         self.seq += 1
         if self.seq % self.telemetry_every == 0:
             self.telemetry.append({

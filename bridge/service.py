@@ -9,6 +9,7 @@ apply it at its next tick; nothing a caller does can block or disturb the loop.
 from __future__ import annotations
 
 import math
+import os
 import queue
 import sys
 import threading
@@ -121,6 +122,8 @@ class FlightService:
                 raise RuntimeError("service already started")
             self._started = True
         cfg = self.config
+        if cfg.recorder.directory is not None:
+            _check_writable(cfg.recorder.directory)
         self._schedule = load_table(cfg.gains)
         self._gains_path = Path(cfg.gains)
         controller = self._make_controller(self._schedule)
@@ -419,5 +422,24 @@ class FlightService:
         out["recorder"] = None if rec is None else {
             "directory": str(rec.directory), "active": rec.active,
             "file": str(rec.path) if rec.path else None, "rows": rec.rows,
-            "dropped_rows": rec.dropped_rows}
+            "dropped_rows": rec.dropped_rows,
+            "error": getattr(self._loop, "recorder_error", None)}
         return out
+
+
+def _check_writable(directory) -> None:
+    """Refuse to start when the recorder cannot write its folder (say which and why)."""
+    from pathlib import Path
+
+    from .config import ConfigError
+
+    d = Path(directory)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        probe = d / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"recorder.directory: cannot write flight files to {d}: "
+                          f"{exc.strerror or exc}") from None
+
