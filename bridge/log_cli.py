@@ -135,7 +135,13 @@ def export_csv(flight: Flight, fh) -> int:
 
 def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
     """Thesis-style figures as PNGs in ``out_dir``; returns the files written."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        from spider_hil.cli import UserError
+
+        raise UserError("plots need matplotlib: pip install 'spider-hil[plot]' "
+                        "(summary and export work without it)") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
