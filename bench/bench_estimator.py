@@ -122,7 +122,9 @@ def _fly(uri: str, hover_s: float, fig8_s: float) -> dict:
                 raise RuntimeError(f"{verb} refused: {r}")
 
         rec.phase = "takeoff"
-        cmd("arm")
+        # the backend arms only once it has measured the link (≥ 10 samples in 1 s)
+        _wait(lambda: svc.submit("arm").get("ok"), 30, "arm (link measured)", svc,
+              ("DISARMED", "ARMED"))
         cmd("takeoff", {"altitude_m": 1.0})
         fly = ("ARMED", "TAKEOFF", "HOLD", "TRACKING")
         _wait(lambda: mode() == "HOLD", 300, "HOLD after takeoff", svc, fly)

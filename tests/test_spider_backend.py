@@ -269,7 +269,12 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             time.sleep(0.01)
 
     def fly_up():
-        r = svc.submit("arm")
+        # The backend refuses to arm until it has measured the link (≥ 10 samples in the
+        # last second): poll until it is ready.
+        deadline = time.monotonic() + 20.0
+        while not (r := svc.submit("arm"))["ok"] and "link not ready" in r["error"]:
+            assert time.monotonic() < deadline, r
+            time.sleep(0.05)
         assert r["ok"], (r, svc.status()["mode"], svc.status()["link"])
         assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
         wait_mode("HOLD")
