@@ -32,6 +32,7 @@ __all__ = [
     "create_backend",
     "available_schemes",
     "parse_uri",
+    "parse_query",
 ]
 
 
@@ -224,6 +225,32 @@ def parse_uri(uri: str) -> urllib.parse.SplitResult:
     if not parts.hostname or port is None:
         raise BackendError(f"backend URI {uri!r} needs HOST:PORT")
     return parts
+
+
+def parse_query(parts: urllib.parse.SplitResult, uri: str, known: set[str] | frozenset[str]
+                ) -> dict[str, str]:
+    """The URI's query as ``{name: value}``, strictly: no path, no unknown or repeated names.
+
+    Raises
+    ------
+    BackendError
+        Naming the URI and what is wrong with it.
+    """
+    if parts.path not in ("", "/"):
+        raise BackendError(f"backend URI {uri!r}: unexpected path {parts.path!r}")
+    try:
+        query = urllib.parse.parse_qs(parts.query, keep_blank_values=True,
+                                      strict_parsing=bool(parts.query))
+    except ValueError as exc:
+        raise BackendError(f"backend URI {uri!r}: bad query: {exc}") from None
+    unknown = sorted(set(query) - set(known))
+    if unknown:
+        raise BackendError(f"backend URI {uri!r}: unknown parameter(s) "
+                           f"{', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    for k, vals in query.items():
+        if len(vals) != 1:
+            raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
+    return {k: v[0] for k, v in query.items()}
 
 
 def create_backend(uri: str) -> Backend:

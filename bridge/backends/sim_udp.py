@@ -28,7 +28,14 @@ import numpy as np
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S
 
-from .base import BackendError, IdentityEstimator, LinkHealth, Observation, register_backend
+from .base import (
+    BackendError,
+    IdentityEstimator,
+    LinkHealth,
+    Observation,
+    parse_query,
+    register_backend,
+)
 
 __all__ = ["SimUdpBackend"]
 
@@ -74,20 +81,7 @@ class SimUdpBackend:
         self.lockstep = False
         self.key_path: str | None = None
         self.retransmit_s = 0.02
-        if parts.path not in ("", "/"):
-            raise BackendError(f"backend URI {uri!r}: unexpected path {parts.path!r}")
-        try:
-            query = urllib.parse.parse_qs(parts.query, keep_blank_values=True,
-                                          strict_parsing=bool(parts.query))
-        except ValueError as exc:
-            raise BackendError(f"backend URI {uri!r}: bad query: {exc}") from None
-        unknown = sorted(set(query) - _KNOWN)
-        if unknown:
-            raise BackendError(f"backend URI {uri!r}: unknown parameter(s) "
-                               f"{', '.join(unknown)}; known: {', '.join(sorted(_KNOWN))}")
-        for k, vals in query.items():
-            if len(vals) != 1:
-                raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
+        query = {k: [v] for k, v in parse_query(parts, uri, _KNOWN).items()}
         if "lockstep" in query:
             self.lockstep = _flag("lockstep", query["lockstep"][0])
         if "sign" in query:

@@ -63,7 +63,7 @@ import numpy as np
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
 
-from .base import BackendError, LinkHealth, Observation, register_backend
+from .base import BackendError, LinkHealth, Observation, parse_query, register_backend
 
 __all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
 
@@ -136,21 +136,7 @@ class SpiderUdpBackend:
         self.host = parts.hostname or "127.0.0.1"
         self.port = int(parts.port or 0)
         self.period_s = SAMPLE_TIME_S
-        if parts.path not in ("", "/"):
-            raise BackendError(f"backend URI {uri!r}: unexpected path {parts.path!r}")
-        try:
-            query = urllib.parse.parse_qs(parts.query, keep_blank_values=True,
-                                          strict_parsing=bool(parts.query))
-        except ValueError as exc:
-            raise BackendError(f"backend URI {uri!r}: bad query: {exc}") from None
-        unknown = sorted(set(query) - _KNOWN)
-        if unknown:
-            raise BackendError(f"backend URI {uri!r}: unknown parameter(s) "
-                               f"{', '.join(unknown)}; known: {', '.join(sorted(_KNOWN))}")
-        for k, vals in query.items():
-            if len(vals) != 1:
-                raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
-        q = {k: v[0] for k, v in query.items()}
+        q = parse_query(parts, uri, _KNOWN)
         self.opts: dict[str, float] = {}
         for name, (default, lo, hi) in _NUM.items():
             if name in q:
