@@ -52,7 +52,7 @@ __all__ = [
 #: Keys (relative to ``spider/<vehicle>``) an observer may read.
 READ_KEYS = ("telemetry/**", "events", "status", "schema", "alive")
 #: Keys (relative to ``spider/<vehicle>``) only an operator may use.
-COMMAND_KEYS = ("cmd/**", "setpoint")
+COMMAND_KEYS = ("cmd/**", "setpoint", "mocap")
 
 
 def register_exit_hook(fn: Callable[[], None]) -> None:
@@ -241,9 +241,11 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
         # Commands (queries on cmd/**) and their replies.
         {"id": "command", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["query", "reply", "declare_queryable"], "key_exprs": [f"{ns}/cmd/**"]},
-        # Streamed setpoints: the operator's puts in, the service's subscriber out.
+        # Streamed setpoints and motion-capture poses: the operator's puts in, the service's
+        # subscribers out.
         {"id": "setpoint", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["put", "declare_subscriber"], "key_exprs": [f"{ns}/setpoint"]},
+         "messages": ["put", "declare_subscriber"],
+         "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
         {"id": "service_all", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": list(_ALL_MESSAGES), "key_exprs": [f"{ns}/**"]},
     ]

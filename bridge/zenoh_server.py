@@ -127,6 +127,10 @@ class Keys:
         return f"{self.root}/setpoint"
 
     @property
+    def mocap(self) -> str:
+        return f"{self.root}/mocap"
+
+    @property
     def alive(self) -> str:
         return f"{self.root}/alive"
 
@@ -241,7 +245,7 @@ class ZenohServer:
         #: Counters (published in :meth:`stats`).
         self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
                          "queries": 0, "rejected_oversize": 0, "rejected_wildcard": 0, "busy": 0,
-                         "setpoints": 0, "errors": 0}
+                         "setpoints": 0, "mocap": 0, "mocap_rejected": 0, "errors": 0}
 
     # ------------------------------------------------------------------ lifecycle
     def session_config(self) -> dict:
@@ -347,6 +351,7 @@ class ZenohServer:
         self._decls.append(s.declare_queryable(k.status, self._make_query_cb(":status")))
         self._decls.append(s.declare_queryable(k.schema, self._make_query_cb(":schema")))
         self._decls.append(s.declare_subscriber(k.setpoint, self._on_setpoint))
+        self._decls.append(s.declare_subscriber(k.mocap, self._on_mocap))
         self._decls.append(s.liveliness().declare_token(k.alive))
 
     def stop(self) -> None:
@@ -430,6 +435,25 @@ class ZenohServer:
         except Exception:  # the service must never raise on bad input; count if it does
             self.counters["errors"] += 1
             log.exception("put_setpoint raised")
+
+    def _on_mocap(self, sample: zenoh.Sample) -> None:
+        """``mocap``: ``{"t_s", "pos_ned_m": [3], "q_wxyz": [4]}`` → the backend's estimator.
+
+        Only backends that fuse motion capture (``spider+udp``) take it; malformed poses are
+        counted and dropped (a callback never raises, never blocks).
+        """
+        raw = sample.payload.to_bytes()
+        feed = getattr(getattr(self.service, "backend", None), "feed_mocap", None)
+        pose = _parse_mocap(raw, self.max_payload_bytes)
+        if pose is None or feed is None:
+            self.counters["mocap_rejected"] += 1
+            return
+        try:
+            feed(*pose)
+            self.counters["mocap"] += 1
+        except Exception:  # noqa: BLE001 - never let a callback raise into zenoh
+            self.counters["errors"] += 1
+            log.exception("feed_mocap raised")
 
     # ------------------------------------------------------------------ worker threads
     def _finish(self, query: zenoh.Query, ok: Any = None, err: Any = None,
@@ -557,3 +581,26 @@ class ZenohServer:
                 return
             self._wake.wait(poll_s)
             self._wake.clear()
+
+
+def _parse_mocap(raw: bytes, max_bytes: int):
+    """``(t_s, pos_ned_m, q_wxyz)`` from a mocap JSON payload, or None if malformed."""
+    if len(raw) > max_bytes:
+        return None
+    try:
+        d = json.loads(raw, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    except ValueError:
+        return None
+    if not isinstance(d, dict) or set(d) != {"t_s", "pos_ned_m", "q_wxyz"}:
+        return None
+    t, p, q = d["t_s"], d["pos_ned_m"], d["q_wxyz"]
+    try:
+        vals = [float(t)] + [float(v) for v in p] + [float(v) for v in q]
+    except (TypeError, ValueError):
+        return None
+    if len(p) != 3 or len(q) != 4 or not all(math.isfinite(v) for v in vals):
+        return None
+    if abs(math.sqrt(sum(v * v for v in vals[4:])) - 1.0) > 0.05:
+        return None  # not a unit quaternion
+    return vals[0], tuple(vals[1:4]), tuple(vals[4:])
+

@@ -366,3 +366,31 @@ def test_unknown_verb_gets_an_error_naming_the_known_ones(served):
         replies = list(v.session.get("spider/spider1/cmd/arm", payload=b"{}", timeout=5.0))
         assert len(replies) == 1 and replies[0].ok is not None
     assert [verb for verb, _ in svc.submitted] == ["arm"]
+
+
+def test_mocap_poses_reach_the_backend_and_bad_ones_are_dropped():
+    port = free_port()
+    svc = StandInService()
+
+    class _Backend:
+        poses: list = []
+
+        def feed_mocap(self, t_s, pos, q):
+            self.poses.append((t_s, pos, q))
+
+    svc.backend = _Backend()
+    server = ZenohServer(svc, make_config(port))
+    server.start()
+    try:
+        with Vehicle("spider1", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v:
+            good = {"t_s": 1.5, "pos_ned_m": [0.1, -0.2, -1.0], "q_wxyz": [1, 0, 0, 0]}
+            bad = [b"not json", b'{"t_s": 1}', json.dumps({**good, "q_wxyz": [2, 0, 0, 0]}),
+                   b'{"t_s": NaN, "pos_ned_m": [0,0,0], "q_wxyz": [1,0,0,0]}']
+            for b in bad:
+                v.session.put("spider/spider1/mocap", b)
+            v.session.put("spider/spider1/mocap", json.dumps(good))
+            wait_until(lambda: server.stats()["mocap"] == 1, what="the pose delivered")
+            wait_until(lambda: server.stats()["mocap_rejected"] == len(bad), what="rejections")
+        assert svc.backend.poses == [(1.5, (0.1, -0.2, -1.0), (1.0, 0.0, 0.0, 0.0))]
+    finally:
+        server.stop()
