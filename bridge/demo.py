@@ -23,12 +23,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bridge.client import ClientError, Vehicle
 from bridge.config import DEFAULT_GAINS
+from bridge.log_cli import plot_flight, summarize
 from bridge.recorder import Flight, read_flight
-from spider_hil.conventions import Ref, State, wrap_to_pi
+from spider_hil.cli import UserError
 
 __all__ = ["main", "ChildProcesses", "flight_report"]
 
@@ -144,6 +143,10 @@ def fly(v: Vehicle, children: ChildProcesses, altitude_m: float, loops: int,
 def flight_report(flight: Flight, out: Path, *, plots: bool = True) -> dict:
     """Summary table and thesis-style plots of a recorded flight.
 
+    The metrics are :func:`bridge.log_cli.summarize`'s (``spider-hil log summary``) and the
+    figures :func:`bridge.log_cli.plot_flight`'s (``spider-hil log plot``), plus a histogram
+    of the loop's timing.
+
     Parameters
     ----------
     flight : Flight
@@ -158,47 +161,29 @@ def flight_report(flight: Flight, out: Path, *, plots: bool = True) -> dict:
     dict
         The summary (also written to ``summary.json``).
     """
-    rows = flight.rows
-    modes = np.array(flight.modes)
-    t = rows["t_s"].astype(float)
-    x = rows["x_obs"].astype(float)
-    if not np.all(np.isfinite(x[:, :3])):
-        x = rows["x_est"].astype(float)
-    ref = rows["ref"].astype(float)
-    u = rows["u"].astype(float)
-    trk = modes == "TRACKING"
-    summary: dict = {"ticks": int(len(rows)), "flight_s": float(t[-1] - t[0]) if len(t) else 0.0,
-                     "modes": sorted(set(modes.tolist()))}
-    if np.any(trk):
-        e = x[trk][:, :3] - ref[trk][:, :3]
-        exy = np.hypot(e[:, 0], e[:, 1])
-        eyaw = wrap_to_pi(x[trk][:, State.YAW] - ref[trk][:, Ref.YAW])
-        tilt = np.hypot(x[trk][:, State.ROLL], x[trk][:, State.PITCH])
-        w = np.sqrt(np.clip(u[trk], 0.0, None))
-        summary.update({
-            "tracking_s": float(np.sum(trk) * 0.005),
-            "rms_xy_m": float(np.sqrt(np.mean(exy**2))),
-            "max_xy_m": float(np.max(exy)),
-            "rms_z_m": float(np.sqrt(np.mean(e[:, 2] ** 2))),
-            "rms_yaw_rad": float(np.sqrt(np.mean(eyaw**2))),
-            "max_tilt_rad": float(np.max(tilt)),
-            "omega_min_radps": float(np.min(w)),
-            "omega_max_radps": float(np.max(w)),
-        })
-    comp = rows["compute_us"].astype(float)
-    perr = rows["period_err_us"].astype(float)
-    summary.update({
-        "compute_us_p50": float(np.percentile(comp, 50)) if len(comp) else None,
-        "compute_us_p99": float(np.percentile(comp, 99)) if len(comp) else None,
-        "period_err_us_p99": float(np.percentile(np.abs(perr), 99)) if len(perr) else None,
-        "period_err_us_max": float(np.max(np.abs(perr))) if len(perr) else None,
-    })
+    s = summarize(flight)
+    tr = s["tracking"] or {}
+    timing = s["timing"] or {"compute_ms": {}, "period_error_ms": {}}
+
+    def us(d: dict, k: str) -> float | None:
+        return None if d.get(k) is None else d[k] * 1e3
+
+    summary: dict = {"ticks": s["rows"], "flight_s": s["duration_s"],
+                     "modes": sorted(s["modes"]), "tracking_s": s["modes"].get("TRACKING", 0.0)}
+    summary.update({k: tr[k] for k in ("rms_xy_m", "max_xy_m", "rms_z_m", "rms_yaw_rad",
+                                       "max_tilt_rad", "omega_min_radps", "omega_max_radps")
+                    if k in tr})
+    summary.update({"compute_us_p50": us(timing["compute_ms"], "p50"),
+                    "compute_us_p99": us(timing["compute_ms"], "p99"),
+                    "period_err_us_p99": us(timing["period_error_ms"], "p99"),
+                    "period_err_us_max": us(timing["period_error_ms"], "max")})
     figures: list[str] = []
     if plots:
         try:
-            figures = _plots(t, x, ref, u, comp, perr, trk, out)
-        except ImportError:
-            summary["plots"] = "skipped: matplotlib is not installed (pip install '.[plot]')"
+            figures = [p.name for p in plot_flight(flight, out, prefix="")]
+            figures.append(_timing_plot(flight, out))
+        except UserError as exc:
+            summary["plots"] = f"skipped: {exc}"
     summary["figures"] = figures
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     lines = ["# spider-hil demo flight", "",
@@ -213,76 +198,25 @@ def flight_report(flight: Flight, out: Path, *, plots: bool = True) -> dict:
     return summary
 
 
-def _plots(t, x, ref, u, comp, perr, trk, out: Path) -> list[str]:
+def _timing_plot(flight: Flight, out: Path) -> str:
+    """Histograms of the tick compute time and the period error; returns the file name."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = []
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(ref[trk, Ref.Y], ref[trk, Ref.X], "k--", lw=1, label="reference")
-    ax.plot(x[:, State.Y], x[:, State.X], "C0", lw=1.2, label="flown (whole flight)")
-    ax.set_xlabel("y east (m)")
-    ax.set_ylabel("x north (m)")
-    ax.set_title("xy path against the reference")
-    ax.axis("equal")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / "xy.png", dpi=110)
-    plt.close(fig)
-    names.append("xy.png")
-
-    # The plant reports yaw in [-π, π); references are continuous. Unwrap the flown yaw and
-    # put it on the reference's branch so the two curves are comparable.
-    x = x.copy()
-    yaw = np.unwrap(x[:, State.YAW])
-    if len(yaw):
-        yaw += 2 * np.pi * np.round((ref[0, Ref.YAW] - yaw[0]) / (2 * np.pi))
-    x[:, State.YAW] = yaw
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
-    labels = [("x (m)", State.X, Ref.X), ("y (m)", State.Y, Ref.Y),
-              ("altitude −z (m)", State.Z, Ref.Z), ("yaw (rad)", State.YAW, Ref.YAW)]
-    for ax, (lab, si, ri) in zip(axes, labels, strict=True):
-        sign = -1.0 if si == State.Z else 1.0
-        ax.plot(t, sign * ref[:, ri], "k--", lw=1, label="reference")
-        ax.plot(t, sign * x[:, si], "C0", lw=1, label="flown")
-        ax.set_ylabel(lab)
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="upper right")
-    axes[-1].set_xlabel("t (s)")
-    fig.tight_layout()
-    fig.savefig(out / "axes.png", dpi=110)
-    plt.close(fig)
-    names.append("axes.png")
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    w = np.sqrt(np.clip(u, 0.0, None))
-    signs = (1, -1, 1, -1)  # rotors 1, 3 spin one way, 2, 4 the other (SPEC §1)
-    for i in range(4):
-        ax.plot(t, signs[i] * w[:, i], lw=0.8, label=f"ω{i + 1}")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("rotor speed (rad/s)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(ncol=4, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / "rotors.png", dpi=110)
-    plt.close(fig)
-    names.append("rotors.png")
-
+    rows = flight.rows
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    axes[0].hist(comp, bins=60, color="C2")
+    axes[0].hist(rows["compute_us"], bins=60, color="C2")
     axes[0].set_xlabel("tick compute time (µs)")
     axes[0].set_yscale("log")
-    axes[1].hist(perr, bins=60, color="C3")
+    axes[1].hist(rows["period_err_us"], bins=60, color="C3")
     axes[1].set_xlabel("period error (µs; 0 in lockstep)")
     axes[1].set_yscale("log")
     fig.tight_layout()
     fig.savefig(out / "timing.png", dpi=110)
     plt.close(fig)
-    names.append("timing.png")
-    return names
+    return "timing.png"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -133,8 +133,12 @@ def export_csv(flight: Flight, fh) -> int:
     return int(r.size)
 
 
-def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
-    """Thesis-style figures as PNGs in ``out_dir``; returns the files written."""
+def plot_flight(flight: Flight, out_dir: Path, prefix: str | None = None) -> list[Path]:
+    """Thesis-style figures as PNGs in ``out_dir``; returns the files written.
+
+    Files are ``<prefix>xy.png``, ``<prefix>axes.png``, ``<prefix>rotors.png``; the prefix
+    defaults to the flight file's stem and a dash.
+    """
     try:
         import matplotlib
     except ImportError:
@@ -149,8 +153,15 @@ def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     r = flight.rows
     t = r["t_s"] - r["t_s"][0]
-    x, ref, u = r["x_est"], r["ref"], r["u"]
+    x, ref, u = r["x_est"].astype(float), r["ref"], r["u"]
+    # The vehicle reports yaw in [-π, π); references are continuous. Unwrap the flown yaw and
+    # put it on the reference's branch so the two curves are comparable.
+    yaw = np.unwrap(x[:, 5])
+    if len(yaw):
+        yaw += 2 * np.pi * np.round((ref[0, 3] - yaw[0]) / (2 * np.pi))
+    x[:, 5] = yaw
     stem = flight.path.stem
+    prefix = f"{stem}-" if prefix is None else prefix
     files = []
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(ref[:, 1], ref[:, 0], "k--", lw=1, label="reference")
@@ -160,7 +171,7 @@ def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend()
     ax.set_title(f"{stem}: path")
-    files.append(out_dir / f"{stem}-xy.png")
+    files.append(out_dir / f"{prefix}xy.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
@@ -173,7 +184,7 @@ def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
     axs[0].legend(loc="upper right")
     axs[-1].set_xlabel("t (s)")
     fig.tight_layout()
-    files.append(out_dir / f"{stem}-axes.png")
+    files.append(out_dir / f"{prefix}axes.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -185,7 +196,7 @@ def plot_flight(flight: Flight, out_dir: Path) -> list[Path]:
     ax.set_ylabel("rotor speed (rad/s)")
     ax.legend(loc="upper right")
     fig.tight_layout()
-    files.append(out_dir / f"{stem}-rotors.png")
+    files.append(out_dir / f"{prefix}rotors.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     return files
