@@ -36,6 +36,7 @@ from .base import (
     parse_query,
     register_backend,
 )
+from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SimUdpBackend"]
 
@@ -54,7 +55,7 @@ def _flag(name: str, v: str) -> bool:
     raise BackendError(f"backend URI: {name}={v!r} must be 0/1/true/false")
 
 
-class SimUdpBackend:
+class SimUdpBackend(MavlinkUdpBackend):
     """Link to the software plant over MAVLink/UDP (truth profile).
 
     Parameters
@@ -109,7 +110,6 @@ class SimUdpBackend:
         self._link = None
         self._codec = None
         self._mav = None
-        self._remote = (self.host, self.port)
         self._last_cmd = None  # the last HIL_ACTUATOR_CONTROLS message (for re-sends)
         self._last_cmd_bytes = b""
         self._last_t_usec = -1  # newest observation handed out
@@ -126,12 +126,6 @@ class SimUdpBackend:
         self.acks: list[tuple[int, int]] = []
 
     # -- lifecycle -------------------------------------------------------------------------
-    def __enter__(self) -> SimUdpBackend:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def open(self, timeout_s: float = 5.0) -> None:
         """Bind a UDP socket, greet the plant with a HEARTBEAT, wait for its first state.
 
@@ -140,27 +134,9 @@ class SimUdpBackend:
         BackendError
             Bad key file, socket error, or ``no plant answering at HOST:PORT within Ns``.
         """
-        from spider_link import codec as mc
-        from spider_link.keys import load_key
-        from spider_link.udp import UdpLink
-
         if self._link is not None:
             return
-        key = None
-        if self.key_path is not None:
-            try:
-                key = load_key(self.key_path)
-            except (OSError, ValueError) as exc:
-                raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
-        self._mc = mc
-        self._mav = mc.mavlink
-        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
-        loopback = self.host.startswith("127.") or self.host == "localhost"
-        try:
-            self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
-                                 remote=self._remote).open()
-        except OSError as exc:
-            raise BackendError(f"backend {self.uri}: {exc}") from None
+        self._open_link()
         deadline = time.monotonic() + max(0.0, timeout_s)
         next_hb = 0.0
         while True:
@@ -177,7 +153,8 @@ class SimUdpBackend:
                 raise BackendError(f"no plant answering at {self.host}:{self.port} within "
                                    f"{timeout_s:g} s (is `spider-hil plant --bind "
                                    f"{self.host}:{self.port}` running"
-                                   + (", with the same signing key" if key else "") + "?)")
+                                   + (", with the same signing key" if self.key_path else "")
+                                   + "?)")
 
     def _check_mode(self, deadline: float) -> None:
         """Refuse a plant whose clock mode differs from ours (its commands would all be
@@ -203,12 +180,6 @@ class SimUdpBackend:
             self.close()
             raise BackendError(f"the plant at {self.host}:{self.port} does not advance on its "
                                "own (lockstep plant?): add ?lockstep=1 to the backend URI")
-
-    def close(self) -> None:
-        """Close the socket (idempotent)."""
-        if self._link is not None:
-            self._link.close()
-            self._link = None
 
     # -- receive ---------------------------------------------------------------------------
     def _drain(self, datagrams) -> None:
@@ -353,26 +324,8 @@ class SimUdpBackend:
         BackendError
             The plant did not acknowledge within ``timeout_s``.
         """
-        link = self._require()
-        x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float)
-        msg = self._mc.reset_command(float(x[0]), float(x[1]), float(x[2]), float(x[5]))
-        data = self._codec.encode(msg)
-        self.acks.clear()
-        deadline = time.monotonic() + timeout_s
-        cmd = self._mc.RESET_COMMAND
-        while time.monotonic() < deadline:
-            link.send(data)
-            t_end = time.monotonic() + 0.1
-            while time.monotonic() < t_end:
-                self._drain(link.recv(0.02))
-                for c, result in self.acks:
-                    if c == cmd:
-                        if result != self._mav.MAV_RESULT_ACCEPTED:
-                            raise BackendError(f"plant refused the reset (MAV_RESULT {result})")
-                        self._last_cmd = None
-                        return
-        raise BackendError(f"plant at {self.host}:{self.port} did not acknowledge the reset "
-                           f"within {timeout_s:g} s")
+        self._send_reset(x0, timeout_s, "plant")
+        self._last_cmd = None
 
     # -- misc ------------------------------------------------------------------------------
     def make_estimator(self) -> IdentityEstimator:
@@ -395,10 +348,6 @@ class SimUdpBackend:
             loss_pct=None,
         )
 
-    def _require(self):
-        if self._link is None:
-            raise BackendError(f"backend {self.uri} is not open")
-        return self._link
 
 
 @register_backend("sim+udp")

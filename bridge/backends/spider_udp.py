@@ -64,6 +64,7 @@ from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
 
 from .base import BackendError, LinkHealth, Observation, parse_query, register_backend
+from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
 
@@ -120,7 +121,7 @@ class SpiderEstimator:
         return self.inner.health()
 
 
-class SpiderUdpBackend:
+class SpiderUdpBackend(MavlinkUdpBackend):
     """Sensor-level MAVLink/UDP link to the Rolling Spider's onboard relay (or the plant's
     ``sensors`` profile). See the module docstring for the URI and the failsafes.
 
@@ -216,12 +217,6 @@ class SpiderUdpBackend:
         self.distrust_reason = ""
 
     # -- lifecycle -------------------------------------------------------------------------
-    def __enter__(self) -> SpiderUdpBackend:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def open(self, timeout_s: float = 5.0) -> None:
         """Bind, greet the vehicle (HEARTBEAT, TIMESYNC), wait for its first IMU sample.
 
@@ -230,27 +225,9 @@ class SpiderUdpBackend:
         BackendError
             Bad key file, socket error, or no vehicle answering in time.
         """
-        from spider_link import codec as mc
-        from spider_link.keys import load_key
-        from spider_link.udp import UdpLink
-
         if self._link is not None:
             return
-        key = None
-        if self.key_path is not None:
-            try:
-                key = load_key(self.key_path)
-            except (OSError, ValueError) as exc:
-                raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
-        self._mc = mc
-        self._mav = mc.mavlink
-        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
-        loopback = self.host.startswith("127.") or self.host == "localhost"
-        try:
-            self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
-                                 remote=(self.host, self.port)).open()
-        except OSError as exc:
-            raise BackendError(f"backend {self.uri}: {exc}") from None
+        self._open_link()
         self._clear()
         deadline = time.monotonic() + max(0.0, timeout_s)
         next_hb = 0.0
@@ -268,13 +245,7 @@ class SpiderUdpBackend:
                 raise BackendError(
                     f"no vehicle answering at {self.host}:{self.port} within {timeout_s:g} s "
                     "(relay running / `spider-hil plant --profile sensors` running"
-                    + (", same signing key" if key else "") + "?)")
-
-    def close(self) -> None:
-        """Close the socket (idempotent)."""
-        if self._link is not None:
-            self._link.close()
-            self._link = None
+                    + (", same signing key" if self.key_path else "") + "?)")
 
     # -- receive ---------------------------------------------------------------------------
     def _drain(self, datagrams) -> None:
@@ -510,29 +481,10 @@ class SpiderUdpBackend:
         BackendError
             No (or a refusing) acknowledgement within ``timeout_s``.
         """
-        link = self._require()
-        x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float)
-        data = self._codec.encode(self._mc.reset_command(float(x[0]), float(x[1]),
-                                                         float(x[2]), float(x[5])))
-        self.acks.clear()
-        deadline = time.monotonic() + timeout_s
-        cmd = self._mc.RESET_COMMAND
-        while time.monotonic() < deadline:
-            link.send(data)
-            t_end = time.monotonic() + 0.1
-            while time.monotonic() < t_end:
-                self._drain(link.recv(0.02))
-                for c, result in self.acks:
-                    if c == cmd:
-                        if result != self._mav.MAV_RESULT_ACCEPTED:
-                            raise BackendError(f"vehicle refused the reset (MAV_RESULT "
-                                               f"{result})")
-                        self._last_cmd = None
-                        self._newest_imu_usec = -1
-                        self._imu_times.clear()
-                        return
-        raise BackendError(f"vehicle at {self.host}:{self.port} did not acknowledge the "
-                           f"reset within {timeout_s:g} s (the real drone has no reset)")
+        self._send_reset(x0, timeout_s, "vehicle", " (the real drone has no reset)")
+        self._last_cmd = None
+        self._newest_imu_usec = -1
+        self._imu_times.clear()
 
     # -- estimator, link quality, arming -----------------------------------------------
     def make_estimator(self) -> SpiderEstimator:
@@ -624,10 +576,6 @@ class SpiderUdpBackend:
             loss_pct=s.get("loss_pct"),
         )
 
-    def _require(self):
-        if self._link is None:
-            raise BackendError(f"backend {self.uri} is not open")
-        return self._link
 
 
 @register_backend("spider+udp")

@@ -1,0 +1,101 @@
+"""What the MAVLink-over-UDP backends share (``sim+udp``, ``spider+udp``): the service-side
+codec and socket, their lifecycle, and the acknowledged reset of the software plant."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .base import BackendError
+
+__all__ = ["MavlinkUdpBackend"]
+
+
+class MavlinkUdpBackend:
+    """Base of a backend speaking MAVLink 2 over UDP to one vehicle.
+
+    Subclasses set ``uri``, ``host``, ``port``, ``key_path`` and ``acks`` (list of
+    ``(command, result)``) in their constructor, and implement ``_drain(datagrams)``, which
+    appends ``COMMAND_ACK``\\ s to ``acks``.
+    """
+
+    uri: str
+    host: str
+    port: int
+    key_path: str | None
+    acks: list
+    _link = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _open_link(self) -> None:
+        """Load the signing key, make the codec, bind the socket (raises BackendError)."""
+        from spider_link import codec as mc
+        from spider_link.keys import load_key
+        from spider_link.udp import UdpLink
+
+        key = None
+        if self.key_path is not None:
+            try:
+                key = load_key(self.key_path)
+            except (OSError, ValueError) as exc:
+                raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
+        self._mc = mc
+        self._mav = mc.mavlink
+        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
+        loopback = self.host.startswith("127.") or self.host == "localhost"
+        try:
+            self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
+                                 remote=(self.host, self.port)).open()
+        except OSError as exc:
+            raise BackendError(f"backend {self.uri}: {exc}") from None
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    def _require(self):
+        if self._link is None:
+            raise BackendError(f"backend {self.uri} is not open")
+        return self._link
+
+    def _send_reset(self, x0: np.ndarray | None, timeout_s: float, who: str,
+                    hint: str = "") -> None:
+        """Send the plant's reset ``COMMAND_LONG`` until acknowledged.
+
+        Raises
+        ------
+        BackendError
+            A refusing acknowledgement, or none within ``timeout_s`` (``who`` names the
+            peer in the message, ``hint`` is appended to it).
+        """
+        link = self._require()
+        x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float)
+        data = self._codec.encode(self._mc.reset_command(float(x[0]), float(x[1]),
+                                                         float(x[2]), float(x[5])))
+        self.acks.clear()
+        deadline = time.monotonic() + timeout_s
+        cmd = self._mc.RESET_COMMAND
+        while time.monotonic() < deadline:
+            link.send(data)
+            t_end = time.monotonic() + 0.1
+            while time.monotonic() < t_end:
+                self._drain(link.recv(0.02))
+                for c, result in self.acks:
+                    if c == cmd:
+                        if result != self._mav.MAV_RESULT_ACCEPTED:
+                            raise BackendError(f"{who} refused the reset (MAV_RESULT "
+                                               f"{result})")
+                        return
+        raise BackendError(f"{who} at {self.host}:{self.port} did not acknowledge the reset "
+                           f"within {timeout_s:g} s{hint}")
+
+    def _drain(self, datagrams) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
