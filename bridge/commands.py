@@ -17,11 +17,13 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = [
     "COMMAND_MODELS",
     "CommandError",
+    "Mocap",
+    "parse_mocap",
     "parse_payload",
     "command_schemas",
     "Arm", "Disarm", "Takeoff", "Land", "Hold", "Goto", "Stop", "Kill", "Gains", "Setpoint",
@@ -383,6 +385,45 @@ def parse_payload(verb: str, raw: bytes | str | dict | None,
             raise _first_error(exc) from None
     try:
         return model.model_validate(obj, strict=True)
+    except ValidationError as exc:
+        raise _first_error(exc) from None
+
+
+class Mocap(_Cmd):
+    """``mocap`` (streamed): an external motion-capture pose for the estimator.
+
+    Attributes
+    ----------
+    t_s : float
+        Vehicle time of the pose (s).
+    pos_ned_m : list of 3 float
+        NED position (m).
+    q_wxyz : list of 4 float
+        Unit quaternion ``[w, x, y, z]`` of ``R_ned_frd`` (norm within 0.05 of 1).
+    """
+
+    t_s: Finite
+    pos_ned_m: list[Finite] = Field(min_length=3, max_length=3)
+    q_wxyz: list[Finite] = Field(min_length=4, max_length=4)
+
+    @model_validator(mode="after")
+    def _unit(self) -> Mocap:
+        if abs(math.sqrt(sum(v * v for v in self.q_wxyz)) - 1.0) > 0.05:
+            raise ValueError("q_wxyz must be a unit quaternion")
+        return self
+
+
+def parse_mocap(raw: bytes | str | dict | None, max_bytes: int = MAX_PAYLOAD_BYTES) -> Mocap:
+    """Validate a ``mocap`` payload (the same JSON rules as commands).
+
+    Raises
+    ------
+    CommandError
+    """
+    obj = _decode(raw, max_bytes)
+    _check_finite(obj)
+    try:
+        return Mocap.model_validate(obj, strict=True)
     except ValidationError as exc:
         raise _first_error(exc) from None
 

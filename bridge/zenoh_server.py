@@ -37,7 +37,7 @@ from typing import Any
 
 import zenoh
 
-from .commands import MAX_PAYLOAD_BYTES
+from .commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
 from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
 
 __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES"]
@@ -442,14 +442,16 @@ class ZenohServer:
         Only backends that fuse motion capture (``spider+udp``) take it; malformed poses are
         counted and dropped (a callback never raises, never blocks).
         """
-        raw = sample.payload.to_bytes()
         feed = getattr(getattr(self.service, "backend", None), "feed_mocap", None)
-        pose = _parse_mocap(raw, self.max_payload_bytes)
+        try:
+            pose = parse_mocap(sample.payload.to_bytes(), self.max_payload_bytes)
+        except CommandError:
+            pose = None
         if pose is None or feed is None:
             self.counters["mocap_rejected"] += 1
             return
         try:
-            feed(*pose)
+            feed(pose.t_s, tuple(pose.pos_ned_m), tuple(pose.q_wxyz))
             self.counters["mocap"] += 1
         except Exception:  # noqa: BLE001 - never let a callback raise into zenoh
             self.counters["errors"] += 1
@@ -581,26 +583,3 @@ class ZenohServer:
                 return
             self._wake.wait(poll_s)
             self._wake.clear()
-
-
-def _parse_mocap(raw: bytes, max_bytes: int):
-    """``(t_s, pos_ned_m, q_wxyz)`` from a mocap JSON payload, or None if malformed."""
-    if len(raw) > max_bytes:
-        return None
-    try:
-        d = json.loads(raw, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
-    except ValueError:
-        return None
-    if not isinstance(d, dict) or set(d) != {"t_s", "pos_ned_m", "q_wxyz"}:
-        return None
-    t, p, q = d["t_s"], d["pos_ned_m"], d["q_wxyz"]
-    try:
-        vals = [float(t)] + [float(v) for v in p] + [float(v) for v in q]
-    except (TypeError, ValueError):
-        return None
-    if len(p) != 3 or len(q) != 4 or not all(math.isfinite(v) for v in vals):
-        return None
-    if abs(math.sqrt(sum(v * v for v in vals[4:])) - 1.0) > 0.05:
-        return None  # not a unit quaternion
-    return vals[0], tuple(vals[1:4]), tuple(vals[4:])
-
