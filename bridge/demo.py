@@ -28,16 +28,11 @@ from bridge.config import DEFAULT_GAINS
 from bridge.log_cli import plot_flight, summarize
 from bridge.recorder import Flight, read_flight
 from spider_hil.cli import UserError
+from spider_link.udp import free_port
 
 __all__ = ["main", "ChildProcesses", "flight_report"]
 
 VEHICLE = "demo"
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _tcp_listening(port: int) -> bool:
@@ -235,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     flights = out / "flights"
     for old in flights.glob("*.flight"):
         old.unlink()
-    udp, tcp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    udp, tcp = free_port("udp"), free_port("tcp")
     endpoint = f"tcp/127.0.0.1:{tcp}"
     lockstep = not args.realtime
     exe = [sys.executable, "-m", "spider_hil"]

@@ -17,9 +17,25 @@ import time
 
 from .netem import LinkImpairment
 
-__all__ = ["UdpLink", "UdpStats", "parse_hostport"]
+__all__ = ["UdpLink", "UdpStats", "free_port", "parse_hostport"]
 
 Addr = tuple[str, int]
+
+
+def free_port(kind: str = "udp", host: str = "127.0.0.1") -> int:
+    """A port free on ``host`` right now (the OS picks it): for tests and child processes.
+
+    Parameters
+    ----------
+    kind : {"udp", "tcp"}
+    host : str
+    """
+    if kind not in ("udp", "tcp"):
+        raise ValueError(f"kind must be 'udp' or 'tcp', got {kind!r}")
+    stype = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
+    with socket.socket(socket.AF_INET, stype) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def parse_hostport(text: str, default_host: str = "127.0.0.1") -> Addr:

@@ -13,7 +13,6 @@ import pathlib
 import re
 import shlex
 import shutil
-import socket
 import subprocess
 import sys
 import sysconfig
@@ -23,6 +22,7 @@ import pytest
 import yaml
 
 from bridge.config import load_config
+from spider_link.udp import free_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -79,18 +79,6 @@ def test_dockerfile_is_slim_nonroot_with_tables_and_healthcheck():
     assert (ROOT / "gains" / cfg.gains.name).is_file()
 
 
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _healthcheck_argv() -> list[str]:
     m = re.search(r'CMD \[(.*)\]\s*$', _dockerfile().split("HEALTHCHECK", 1)[1].split("\n\n")[0],
                   re.M | re.S)
@@ -130,7 +118,7 @@ def test_image_install_and_run_steps_work_in_a_fresh_venv(fresh_venv, tmp_path):
     assert exe.is_file()
     src = fresh_venv.parent / "src"
     c = _compose()
-    udp, tcp = _free_udp_port(), _free_tcp_port()
+    udp, tcp = free_port("udp"), free_port("tcp")
     plant_argv = [a if not a.startswith("0.0.0.0:") else f"127.0.0.1:{udp}"
                   for a in c["services"]["plant"]["command"]]
     serve_argv = c["services"]["bridge"]["command"]

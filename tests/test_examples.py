@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,14 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from spider_link.udp import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "spider_hil"]
-
-
-def _free(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _children(pid: int) -> list[int]:
@@ -91,7 +86,7 @@ def test_demo_stops_every_process_on_ctrl_c(tmp_path):
 def stack(tmp_path, request):
     """A plant and a service as subprocesses; lockstep unless the test says real time."""
     lockstep = getattr(request, "param", True)
-    udp, tcp = _free(socket.SOCK_DGRAM), _free(socket.SOCK_STREAM)
+    udp, tcp = free_port("udp"), free_port("tcp")
     env = dict(os.environ, SPIDER_HIL_RECORDER__DIRECTORY=str(tmp_path / "flights"))
     plant = subprocess.Popen(EXE + ["plant", "--bind", f"127.0.0.1:{udp}"]
                              + (["--lockstep"] if lockstep else []), env=env,

@@ -17,7 +17,7 @@ import time
 import pytest
 
 from spider_link import codec as mc
-from spider_link.udp import UdpLink
+from spider_link.udp import UdpLink, free_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEY = bytes(range(1, 33))
@@ -50,7 +50,7 @@ class RelayHost:
 
     def __init__(self, build_dir, *args, key=KEY):
         self.link = UdpLink(("127.0.0.1", 0)).open()
-        port = self._free_port()
+        port = free_port()
         cmd = [str(build_dir / "relay_host"), "--listen", f"127.0.0.1:{port}", *args]
         cmd += ["--key", key.hex()] if key is not None else ["--unsigned"]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -58,11 +58,6 @@ class RelayHost:
         self.link.remote = ("127.0.0.1", port)
         self.codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, KEY)
         self.msgs: list = []
-
-    @staticmethod
-    def _free_port() -> int:
-        with UdpLink(("127.0.0.1", 0)) as probe:
-            return probe.local_addr[1]
 
     def send(self, msg, codec=None) -> None:
         self.link.send((codec or self.codec).encode(msg))

@@ -14,7 +14,7 @@ from bridge.lab.check import run_check
 from sim_backend.testing import PlantProcess
 from spider_hil.cli import main
 from spider_link.keys import write_key
-from spider_link.udp import UdpLink
+from spider_link.udp import free_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -35,13 +35,8 @@ def key(tmp_path_factory):
     return p, write_key(p)
 
 
-def _free_port() -> int:
-    with UdpLink(("127.0.0.1", 0)) as probe:
-        return probe.local_addr[1]
-
-
 def _relay(relay_bin, key_bytes, *extra):
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen([str(relay_bin), "--listen", f"127.0.0.1:{port}", "--key",
                              key_bytes.hex(), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -105,7 +100,7 @@ def test_check_plant_sensors_profile(capsys):
 
 
 def test_check_nobody_there_and_bad_arguments(capsys):
-    port = _free_port()
+    port = free_port()
     rep = run_check("127.0.0.1", port, None, duration_s=0.2, reach_timeout_s=0.3)
     assert not rep.ok and "nothing received" in rep.items[0].detail
     for argv, msg in ((["--drone", "not-a-port", "--unsigned"], "--drone"),

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import collections
 import json
-import socket
 import threading
 import time
 
@@ -21,15 +20,14 @@ from bridge.commands import COMMAND_MODELS, CommandError, parse_payload
 from bridge.config import load_config
 from bridge.security import session_config, to_json5
 from bridge.zenoh_server import ServerError, ZenohServer, to_json_bytes
+from spider_link.udp import free_port as _free_port
 
 pytestmark = pytest.mark.timeout(60)
 
 
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return _free_port("tcp")
 
 
 def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):
