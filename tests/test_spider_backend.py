@@ -270,11 +270,12 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
 
     def fly_up():
         # The backend refuses to arm until it has measured the link (≥ 10 samples in the
-        # last second): poll until it is ready.
+        # last second): wait until it is ready and the estimate is on the ground, then arm.
         deadline = time.monotonic() + 20.0
-        while not (r := svc.submit("arm"))["ok"] and "link not ready" in r["error"]:
-            assert time.monotonic() < deadline, r
+        while not (b.arm_allowed()[0] and svc.status()["position_ned_m"][2] > -0.02):
+            assert time.monotonic() < deadline, (b.arm_allowed(), svc.status())
             time.sleep(0.05)
+        r = svc.submit("arm")
         assert r["ok"], (r, svc.status()["mode"], svc.status()["link"])
         assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
         wait_mode("HOLD")
