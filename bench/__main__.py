@@ -15,6 +15,27 @@ import sys
 import time
 
 
+def cpu_times() -> dict[str, int] | None:
+    """The machine's aggregate CPU counters from ``/proc/stat`` (jiffies), or None."""
+    try:
+        fields = pathlib.Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return None
+    names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return dict(zip(names, (int(v) for v in fields), strict=False))
+
+
+def steal_share(before: dict | None, after: dict | None) -> float | None:
+    """Fraction of the machine's CPU time the hypervisor gave to others (steal) between two
+    :func:`cpu_times` readings: on a shared VM, wall-clock figures inflate by about
+    ``1 / (1 − 2 × steal)`` for a single-threaded benchmark on 2 vCPUs, so every result
+    records it."""
+    if not before or not after:
+        return None
+    total = sum(after.values()) - sum(before.values())
+    return (after.get("steal", 0) - before.get("steal", 0)) / total if total > 0 else None
+
+
 def main(argv: list[str]) -> int:
     here = pathlib.Path(__file__).resolve().parent
     names = [p.stem[len("bench_"):] for p in sorted(here.glob("bench_*.py"))]
@@ -31,9 +52,15 @@ def main(argv: list[str]) -> int:
     for name in wanted:
         print(f"== bench {name}", flush=True)
         mod = importlib.import_module(f"bench.bench_{name}")
+        t0 = cpu_times()
         res = mod.main([a for a in argv if a.startswith("-")])
-        (out / f"{name}.json").write_text(json.dumps({"machine": machine, "result": res},
-                                                     indent=2, default=float))
+        steal = steal_share(t0, cpu_times())
+        if steal is not None:
+            print(f"-- host steal during bench {name}: {steal * 100:.1f} % of CPU time "
+                  "(others' load on the shared host)")
+        (out / f"{name}.json").write_text(json.dumps(
+            {"machine": machine, "steal_share": steal, "result": res}, indent=2,
+            default=float))
     return 0
 
 

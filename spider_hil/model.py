@@ -23,6 +23,11 @@ __all__ = [
     "rk4_step",
     "plant_step",
     "PlantConstants",
+    "plant_constants",
+    "forcing_rows",
+    "dynamics_rows",
+    "ground_contact",
+    "ground_contact_rows",
 ]
 
 
@@ -45,43 +50,45 @@ def dynamics(x: np.ndarray, u: np.ndarray, af: Airframe = ROLLING_SPIDER,
     -------
     ndarray, shape (..., 12)
         ``ẋ``.
+
+    Notes
+    -----
+    A wrapper of :func:`dynamics_rows` (the one implementation of the vector field for
+    arrays), which works on component-first arrays.
     """
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    phi, th, psi = x[..., 3], x[..., 4], x[..., 5]
-    p, q, r = x[..., 9], x[..., 10], x[..., 11]
-    u1, u2, u3, u4 = u[..., 0], u[..., 1], u[..., 2], u[..., 3]
-    ka, km, d, m = af.ka, af.km, af.arm_m, af.mass_kg
-    ixx, iyy, izz = af.ixx_kgm2, af.iyy_kgm2, af.izz_kgm2
-
-    thrust_per_m = ka * (u1 + u2 + u3 + u4) / m
-    tau_x = ka * d * (u4 - u2)
-    tau_y = ka * d * (u1 - u3)
-    tau_z = km * (u1 - u2 + u3 - u4)
-
-    sf, cf = np.sin(phi), np.cos(phi)
-    st, ct = np.sin(th), np.cos(th)
-    sp, cp = np.sin(psi), np.cos(psi)
-    tt = st / ct
-
-    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (N_STATES,)))
-    out[..., 0:3] = x[..., 6:9]
-    out[..., 3] = p + sf * tt * q + cf * tt * r
-    out[..., 4] = cf * q - sf * r
-    out[..., 5] = (sf * q + cf * r) / ct
-    out[..., 6] = -thrust_per_m * (cf * st * cp + sf * sp)
-    out[..., 7] = -thrust_per_m * (cf * st * sp - sf * cp)
-    out[..., 8] = af.g_mps2 - thrust_per_m * cf * ct
-    out[..., 9] = (tau_x + (iyy - izz) * q * r) / ixx
-    out[..., 10] = (tau_y + (izz - ixx) * p * r) / iyy
-    out[..., 11] = (tau_z + (ixx - iyy) * p * q) / izz
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    c = plant_constants(af)
+    xr = np.moveaxis(np.broadcast_to(x, shape + (N_STATES,)), -1, 0)
+    ur = np.moveaxis(np.broadcast_to(u, shape + (N_INPUTS,)), -1, 0)
+    out = np.empty((N_STATES,) + shape)
+    dynamics_rows(xr, forcing_rows(ur, c), c, out)
     if force_ned_n is not None:
-        out[..., 6:9] += np.asarray(force_ned_n, dtype=float) / m
-    return out
+        out[6:9] += np.moveaxis(np.asarray(force_ned_n, dtype=float), -1, 0) / c.m
+    return np.moveaxis(out, 0, -1)
 
 
 class PlantConstants:
-    """Airframe numbers unpacked into plain floats for the scalar fast path."""
+    """Airframe numbers unpacked for the fast paths: plain floats, or arrays of shape (N,)
+    when built from per-vehicle airframes (any object with :class:`Airframe`'s field names
+    holding arrays).
+
+    Attributes
+    ----------
+    ka_m : float
+        ``ka / m`` (N per rad²/s² per kg).
+    kad_ixx, kad_iyy : float
+        ``ka d / Ixx``, ``ka d / Iyy`` (angular acceleration per rad²/s²).
+    km_izz : float
+        ``km / Izz``.
+    g : float
+        Gravity (m/s²).
+    a_p, a_q, a_r : float
+        Gyroscopic coefficients ``(Iyy − Izz)/Ixx``, ``(Izz − Ixx)/Iyy``, ``(Ixx − Iyy)/Izz``.
+    m : float
+        Mass (kg).
+    """
 
     __slots__ = ("ka_m", "kad_ixx", "kad_iyy", "km_izz", "g", "a_p", "a_q", "a_r", "m")
 
@@ -96,6 +103,108 @@ class PlantConstants:
         self.a_q = (izz - ixx) / iyy
         self.a_r = (ixx - iyy) / izz
         self.m = af.mass_kg
+
+
+_CONSTANTS: dict[Airframe, PlantConstants] = {}
+
+
+def plant_constants(af) -> PlantConstants:
+    """:class:`PlantConstants` of an airframe, cached for (hashable) :class:`Airframe` s."""
+    if not isinstance(af, Airframe):
+        return PlantConstants(af)
+    c = _CONSTANTS.get(af)
+    if c is None:
+        if len(_CONSTANTS) > 256:
+            _CONSTANTS.clear()
+        c = _CONSTANTS[af] = PlantConstants(af)
+    return c
+
+
+def forcing_rows(u: np.ndarray, c: PlantConstants, out: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """Specific thrust and angular accelerations produced by the rotors.
+
+    Parameters
+    ----------
+    u : ndarray, shape (4, ...)
+        ω² per rotor (rad²/s²), component first.
+    c : PlantConstants
+    out : ndarray, shape (4, ...), optional
+        Written in place when given.
+
+    Returns
+    -------
+    ndarray, shape (4, ...)
+        ``[T/m (m/s²), τx/Ixx, τy/Iyy, τz/Izz (rad/s²)]``: the input's whole effect on
+        :func:`dynamics_rows` (constant over a zero-order-hold step, so computed once).
+    """
+    u1, u2, u3, u4 = u[0], u[1], u[2], u[3]
+    if out is None:
+        out = np.empty((4,) + np.broadcast_shapes(u.shape[1:], np.shape(c.ka_m)))
+    np.multiply(c.ka_m, (u1 + u2) + (u3 + u4), out=out[0, ...])
+    np.multiply(c.kad_ixx, u4 - u2, out=out[1, ...])
+    np.multiply(c.kad_iyy, u1 - u3, out=out[2, ...])
+    np.multiply(c.km_izz, (u1 + u3) - (u2 + u4), out=out[3, ...])
+    return out
+
+
+def dynamics_rows(x: np.ndarray, f: np.ndarray, c: PlantConstants,
+                  out: np.ndarray, trig: np.ndarray | None = None) -> np.ndarray:
+    """SPEC §3's vector field on component-first arrays (the batched simulator's layout).
+
+    Parameters
+    ----------
+    x : ndarray, shape (12, ...)
+        State, component first (``x[3]`` holds every vehicle's roll), SPEC §1 order.
+    f : ndarray, shape (4, ...)
+        :func:`forcing_rows` of the input.
+    c : PlantConstants
+        Floats, or arrays broadcasting against ``x[0]``.
+    out : ndarray, shape (12, ...)
+        Written with ``ẋ``; must not alias ``x``.
+    trig : ndarray, shape (6, ...), optional
+        Work buffer, left holding ``[sin φ, sin θ, sin ψ, cos φ, cos θ, cos ψ]``.
+
+    Returns
+    -------
+    ndarray
+        ``out``.
+    """
+    phi = x[3]
+    p, q, r = x[9], x[10], x[11]
+    if trig is None:
+        trig = np.empty((6,) + np.shape(phi))
+    np.sin(x[3:6], out=trig[0:3])
+    np.cos(x[3:6], out=trig[3:6])
+    sf, st, sp, cf, ct, cp = trig
+    out[0:3] = x[6:9]
+    w = sf * q
+    w += cf * r  # sφ q + cφ r
+    np.divide(w, ct, out=out[5, ...])  # ψ̇
+    np.multiply(st, out[5], out=out[3, ...])  # φ̇ = p + tθ (sφ q + cφ r)
+    out[3] += p
+    np.multiply(cf, q, out=out[4, ...])
+    out[4] -= sf * r
+    tm = -f[0]
+    cfst = cf * st
+    np.multiply(cfst, cp, out=out[6, ...])
+    out[6] += sf * sp
+    out[6] *= tm
+    np.multiply(cfst, sp, out=out[7, ...])
+    out[7] -= sf * cp
+    out[7] *= tm
+    np.multiply(tm, cf * ct, out=out[8, ...])
+    out[8] += c.g
+    np.multiply(q, r, out=out[9, ...])
+    out[9] *= c.a_p
+    out[9] += f[1]
+    np.multiply(p, r, out=out[10, ...])
+    out[10] *= c.a_q
+    out[10] += f[2]
+    np.multiply(p, q, out=out[11, ...])
+    out[11] *= c.a_r
+    out[11] += f[3]
+    return out
 
 
 def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
@@ -309,32 +418,54 @@ def ground_contact(x_prev: np.ndarray, x_next: np.ndarray, u: np.ndarray,
     Returns
     -------
     ndarray, shape (..., 12)
+        ``x_next`` itself when no vehicle touches the floor, else a new array.
     """
-    thrust = af.ka * np.sum(u, axis=-1)
+    fz = None if force_ned_n is None else np.asarray(force_ned_n, dtype=float)[..., 2]
+    out = ground_contact_rows(np.moveaxis(np.asarray(x_prev), -1, 0),
+                              np.moveaxis(np.asarray(x_next), -1, 0),
+                              np.moveaxis(np.asarray(u, dtype=float), -1, 0), af, fz)
+    return x_next if out is None else np.moveaxis(out, 0, -1)
+
+
+def ground_contact_rows(x_prev: np.ndarray, x_next: np.ndarray, u: np.ndarray, af,
+                        force_down_n=None) -> np.ndarray | None:
+    """:func:`ground_contact` on component-first arrays.
+
+    Parameters
+    ----------
+    x_prev, x_next : ndarray, shape (12, ...)
+    u : ndarray, shape (4, ...)
+        ω² applied over the step (rad²/s²).
+    af : Airframe
+        Or an object with its fields as arrays broadcasting against ``x[0]``.
+    force_down_n : float or ndarray, optional
+        External force's NED z component (N).
+
+    Returns
+    -------
+    ndarray, shape (12, ...) or None
+        The corrected state, or None when no vehicle touches the floor (``x_next`` stands).
+    """
     weight = af.mass_kg * af.g_mps2
-    if force_ned_n is not None:
-        weight = weight + np.asarray(force_ned_n, dtype=float)[..., 2]
-    on_floor = x_prev[..., State.Z] >= -1e-9
+    if force_down_n is not None:
+        weight = weight + force_down_n
+    below = x_next[State.Z] > 0.0
+    on_floor = x_prev[State.Z] >= -1e-9
+    if not (np.any(below) or np.any(on_floor)):
+        return None
+    thrust = af.ka * (((u[0] + u[1]) + u[2]) + u[3])
     stays = on_floor & (thrust <= weight)
-    below = x_next[..., State.Z] > 0.0
     landed = stays | below
     if not np.any(landed):
-        return x_next
-    out = np.array(x_next, copy=True)
-    if out.ndim == 1:
-        landed_state = np.array(x_prev if stays else x_next, copy=True)
-        _pin(landed_state)
-        return landed_state
-    src = np.where(stays[..., None], x_prev, x_next)
-    pinned = np.array(src, copy=True)
+        return None
+    pinned = np.where(stays, x_prev, x_next)
     _pin(pinned)
-    out[landed] = pinned[landed]
-    return out
+    return np.where(landed, pinned, x_next)
 
 
 def _pin(x: np.ndarray) -> None:
-    """Put state(s) on the floor at rest, level, keeping x, y and yaw (in place)."""
-    x[..., State.Z] = 0.0
-    x[..., State.ROLL] = 0.0
-    x[..., State.PITCH] = 0.0
-    x[..., 6:12] = 0.0
+    """Put state(s) (component first) on the floor at rest, level, keeping x, y and yaw."""
+    x[State.Z] = 0.0
+    x[State.ROLL] = 0.0
+    x[State.PITCH] = 0.0
+    x[6:12] = 0.0

@@ -7,8 +7,9 @@ nonlinear plant of :mod:`spider_hil.model` (the one source of physics).
   ``substeps`` sub-steps per control period, rotor limits, the optional first-order motor lag
   (the same exact-exponential update as :func:`spider_hil.model.plant_step`) and the floor
   (:func:`spider_hil.model.ground_contact`, called only near ``z = 0``).
-- :func:`simulate_batch` — N vehicles at once, vectorised numpy over ``(N, ·)``, RK4 over
-  :func:`spider_hil.model.dynamics` with per-vehicle airframes (Monte Carlo over airframe
+- :func:`simulate_batch` — N vehicles at once, vectorised numpy in a component-first
+  layout ``(12, N)``, RK4 over :func:`spider_hil.model.dynamics_rows` with per-vehicle
+  airframes (Monte Carlo over airframe
   uncertainty, initial offsets, constant disturbance forces).
 - :func:`monte_carlo` — draws those perturbations and runs the batch.
 - :func:`design_schedule` — an in-memory gain schedule straight from
@@ -27,7 +28,15 @@ from .airframe import Airframe
 from .controller import TrackingController
 from .conventions import N_INPUTS, N_REF, N_STATES, SAMPLE_TIME_S, State
 from .design import design_tracking
-from .model import PlantConstants, dynamics, dynamics_scalar, ground_contact
+from .model import (
+    PlantConstants,
+    dynamics_rows,
+    dynamics_scalar,
+    forcing_rows,
+    ground_contact,
+    ground_contact_rows,
+    plant_constants,
+)
 from .presets import get_preset
 from .schedule import GainSchedule
 
@@ -347,9 +356,10 @@ class BatchResult:
 class _BatchController:
     """:class:`TrackingController`'s law vectorised over N vehicles (same schedule).
 
-    Works in a vehicles-last layout (rows of N contiguous floats). For a grid schedule the
-    per-vehicle gain pair ``[G_i; G_{i+1} − G_i]`` is cached as (8, 16, N) and re-gathered
-    only for the vehicles whose grid cell changed.
+    Works in the component-first layout of the batched simulator: states ``(12, N)``,
+    inputs ``(4, N)``, every row N contiguous floats. For a grid schedule the per-vehicle
+    gain pair ``[G_i; G_{i+1} − G_i]`` is cached as (8, 16, N) and re-gathered only for the
+    vehicles whose grid cell changed.
     """
 
     def __init__(self, schedule: GainSchedule, form: str, scheduling: str | None,
@@ -375,22 +385,28 @@ class _BatchController:
         self.xa = np.zeros((4, n))
         self.e = np.zeros((16, n))
         self.de = np.zeros((4, n))
+        self.s = np.empty(n)
         self.xbar_vec = np.zeros((N_STATES, 1))
+        self.ref_vec = np.zeros((3, 1))
         self.saturated = np.zeros(n, dtype=bool)
+        self.lo, self.lo2, self.hi = np.empty(n), np.empty(n), np.empty(n)
         self.prev_yaw_rate = None
         self.prev_att = None
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
-        """``u`` (N, 4) for states ``x`` (N, 12) and one shared reference (list of 11)."""
+        """``u`` (4, N) for states ``x`` (12, N) and one shared reference (list of 11)."""
         rpsi = rs[3]
         e = self.e
         xt = e[:12]
-        xt[...] = x.T
-        psi = x[:, State.YAW].copy()
+        psi = x[State.YAW]
+        s = self.s
         if self.scheduling == "measured_yaw":
-            s = psi - _TWO_PI * np.floor(psi * _INV_TWO_PI)  # [0, 2π); np.mod is slow
+            np.multiply(psi, _INV_TWO_PI, out=s)  # s = ψ mod 2π in [0, 2π); np.mod is slow
+            np.floor(s, out=s)
+            s *= -_TWO_PI
+            s += psi
         else:
-            s = np.full(psi.shape, rpsi % _TWO_PI)
+            s.fill(rpsi % _TWO_PI)
         if not self.equivariant:
             f = s * self.inv_spacing
             i = f.astype(np.intp)
@@ -398,8 +414,10 @@ class _BatchController:
             c = f - i
             changed = i != self.icache
             if changed.any():
-                self.gcache[:, :, changed] = self.ext_t[:, :, i[changed]]
-                self.icache[changed] = i[changed]
+                idx = np.flatnonzero(changed)
+                ii = i[idx]
+                self.gcache[:, :, idx] = self.ext_t[:, :, ii]
+                self.icache[idx] = ii
         xbar = self.xbar_vec
         if self.form == "feedforward":
             # the shared x̄, ū of the reference (the scalar controller's own arithmetic)
@@ -411,8 +429,7 @@ class _BatchController:
             xbar[:, 0] = 0.0
             xbar[5, 0] = rpsi
             ub = float(self.ctrl._u_hover)
-        ex, ey, ez = xt[0].copy(), xt[1].copy(), xt[2].copy()  # positions, for the integrators
-        xt -= xbar
+        np.subtract(x, xbar, out=xt)
         if self.form == "thesis":
             # x̄ position as designed (interpolated over the grid)
             if self.equivariant:
@@ -429,23 +446,36 @@ class _BatchController:
                 e[a] += ss * e[b]
                 e[b] *= cs
                 e[b] -= ss * ea
-            u = (ub - self.g0 @ e).T
+            u = self.g0 @ e
+            np.subtract(ub, u, out=u)
         else:
             v = np.einsum("ijn,jn->in", self.gcache, e)
+            u = v[:4]
             v[4:] *= c
-            u = (ub - v[:4] - v[4:]).T
+            u += v[4:]
+            np.subtract(ub, u, out=u)
         if self.form == "feedforward":
             prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
             if prev is not None:
                 dz = self.ctrl.yaw_acc_ff(prev, rs[7])
-                u += (dz, -dz, dz, -dz)
-        sat = np.any((u < 0.0) | (u > self.u_max), axis=1)
-        np.clip(u, 0.0, self.u_max, out=u)
-        self.saturated = sat
+                u[0] += dz
+                u[1] -= dz
+                u[2] += dz
+                u[3] -= dz
+        lo = np.minimum(u[0], u[1], out=self.lo)
+        lo2 = np.minimum(u[2], u[3], out=self.lo2)
+        np.minimum(lo, lo2, out=lo)
+        hi = np.maximum(u[0], u[1], out=self.hi)
+        np.maximum(u[2], u[3], out=lo2)
+        np.maximum(hi, lo2, out=hi)
+        sat = np.less(lo, 0.0, out=self.saturated)
+        sat |= hi > self.u_max
+        np.maximum(u, 0.0, out=u)
+        np.minimum(u, self.u_max, out=u)
         de = self.de
-        np.subtract(rs[0], ex, out=de[0])
-        np.subtract(rs[1], ey, out=de[1])
-        np.subtract(rs[2], ez, out=de[2])
+        rv = self.ref_vec
+        rv[:, 0] = rs[0:3]
+        np.subtract(rv, x[0:3], out=de[0:3])
         np.subtract(rpsi, psi, out=de[3])
         de[3] -= _TWO_PI * np.rint(de[3] * _INV_TWO_PI)
         if sat.any():
@@ -460,6 +490,10 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                    form: str = "feedforward", scheduling: str | None = None,
                    substeps: int = 1, store: bool = False, progress=None) -> BatchResult:
     """Closed-loop runs of N vehicles at once (vectorised over vehicles).
+
+    Internally component-first (states ``(12, N)``): the vector field is
+    :func:`spider_hil.model.dynamics_rows` (the array implementation behind
+    :func:`spider_hil.model.dynamics`), with the rotor forcing computed once per step.
 
     Parameters
     ----------
@@ -506,29 +540,35 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         afs = list(airframes) * (nv if len(airframes) == 1 else 1)
     # identical airframes: plain floats (fewer array operations in the dynamics)
     baf = afs[0] if all(a == afs[0] for a in afs) else _BatchAirframe(afs)
+    pc = plant_constants(baf)
     mass = np.broadcast_to(np.asarray(baf.mass_kg, dtype=float), (nv,))
     omega_sq_max = np.broadcast_to(np.asarray(baf.omega_sq_max, dtype=float), (nv,))
     taus = np.broadcast_to(np.asarray(baf.motor_tau_s, dtype=float), (nv,))
     period = schedule.period_s
     n = _check_duration(duration_s, period)
     if x0 is None:
-        x = np.tile(initial_state(trajectory.start_pose()), (nv, 1))
+        x_rows = np.tile(initial_state(trajectory.start_pose()), (nv, 1))
     else:
-        x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (nv, N_STATES)))
-    if not np.all(np.isfinite(x)):
+        x_rows = np.broadcast_to(np.asarray(x0, dtype=float), (nv, N_STATES))
+    if not np.all(np.isfinite(x_rows)):
         raise ValueError("x0 has NaN or infinite entries")
-    force = None if force_ned_n is None else np.array(
-        np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)))
+    x = np.ascontiguousarray(x_rows.T)  # (12, N)
+    if force_ned_n is None:
+        force_z, acc_f = None, None
+    else:
+        force = np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)).T
+        force_z = np.ascontiguousarray(force[2])
+        acc_f = force / mass  # (3, N), the term F/m of model.dynamics, per vehicle
     ctrl = _BatchController(schedule, form, scheduling, nv)
     ref_fn = trajectory.fast_ref
-    umax = omega_sq_max[:, None]
+    umax = omega_sq_max[None, :] if np.ndim(baf.omega_sq_max) else float(baf.omega_sq_max)
     sat_level = omega_sq_max * (1 - 1e-12)
     lag = bool(np.any(taus > 0.0))
     if lag:
         with np.errstate(divide="ignore"):
             alpha = np.where(taus > 0.0,
                              1.0 - np.exp(-period / np.maximum(taus, 1e-300)),
-                             1.0)[:, None]
+                             1.0)[None, :]
     w = None
     h = period / substeps
     refs = np.empty((n, N_REF))
@@ -540,36 +580,42 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     sat_steps = np.zeros(nv)
     xs_log = np.empty((n, nv, N_STATES)) if store else None
     us_log = np.empty((n, nv, N_INPUTS)) if store else None
-    tmp = np.empty_like(x)
-    if force is None:
-        def dyn(xx, uu):
-            return dynamics(xx, uu, baf)
-    else:
-        # model.dynamics divides the force by a scalar mass; with per-vehicle masses add the
-        # acceleration F/m here (the same term, per row)
-        acc_f = force / mass[:, None]
+    k1, k2, k3, k4, tmp = (np.empty_like(x) for _ in range(5))
+    frc = np.empty((4, nv))
+    ctilt = np.empty(nv)
+    trig = np.empty((6, nv))
+    dxy = np.empty((2, nv))
+    per_vehicle_umax = np.ndim(baf.omega_sq_max) > 0 or (
+        float(baf.omega_sq_max) != ctrl.u_max)
 
-        def dyn(xx, uu):
-            out = dynamics(xx, uu, baf)
-            out[:, 6:9] += acc_f
-            return out
+    def dyn(xx, out):
+        dynamics_rows(xx, frc, pc, out, trig)
+        if acc_f is not None:
+            out[6:9] += acc_f
+        return out
 
     t_start = time.perf_counter()
     for k in range(n):
         rs = ref_fn(k * period)
         refs[k] = rs
         u = ctrl.step(x, rs)
-        np.minimum(u, umax, out=u)
-        err_xy[k] = np.hypot(x[:, 0] - rs[0], x[:, 1] - rs[1])
-        err_z[k] = x[:, 2] - rs[2]
-        np.minimum(cos_tilt_min, np.cos(x[:, 3]) * np.cos(x[:, 4]), out=cos_tilt_min)
-        umin_k, umax_k = u.min(axis=1), u.max(axis=1)
+        if per_vehicle_umax:
+            np.minimum(u, umax, out=u)
+            umin_k, umax_k = u.min(axis=0), u.max(axis=0)
+        else:  # the controller's own clip; its pre-clip extremes, clipped the same way
+            umin_k = np.maximum(ctrl.lo, 0.0, out=ctrl.lo)
+            umax_k = np.minimum(ctrl.hi, umax, out=ctrl.hi)
+        np.subtract(x[0], rs[0], out=dxy[0])
+        np.subtract(x[1], rs[1], out=dxy[1])
+        dxy *= dxy
+        np.add(dxy[0], dxy[1], out=err_xy[k])  # squared; the root is taken at the end
+        np.subtract(x[2], rs[2], out=err_z[k])
         np.minimum(wmin, umin_k, out=wmin)
         np.maximum(wmax, umax_k, out=wmax)
         sat_steps += (umin_k <= 0.0) | (umax_k >= sat_level)
         if store:
-            xs_log[k] = x
-            us_log[k] = u
+            xs_log[k] = x.T
+            us_log[k] = u.T
         if lag:
             wc = np.sqrt(u)
             if w is None:
@@ -579,35 +625,43 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             w = wn
         else:
             ua = u
+        forcing_rows(ua, pc, out=frc)
         x_prev = x
-        for _ in range(substeps):
-            k1 = dyn(x, ua)
+        for sub in range(substeps):
+            dyn(x, k1)
+            if sub == 0:  # tilt of the state at the step's start, from k1's cos φ, cos θ
+                np.multiply(trig[3], trig[4], out=ctilt)
+                np.minimum(cos_tilt_min, ctilt, out=cos_tilt_min)
             np.multiply(k1, 0.5 * h, out=tmp)
             tmp += x
-            k2 = dyn(tmp, ua)
+            dyn(tmp, k2)
             np.multiply(k2, 0.5 * h, out=tmp)
             tmp += x
-            k3 = dyn(tmp, ua)
+            dyn(tmp, k3)
             np.multiply(k3, h, out=tmp)
             tmp += x
-            k4 = dyn(tmp, ua)
+            dyn(tmp, k4)
             k2 += k3
             k2 *= 2.0
             k2 += k1
             k2 += k4
             k2 *= h / 6.0
             x = x + k2
-        x = ground_contact(x_prev, x, ua, baf, force)
+        landed = ground_contact_rows(x_prev, x, ua, baf, force_z)
+        if landed is not None:
+            x = landed
         if progress is not None and k % 100 == 0:
             progress(k, n)
     wall = time.perf_counter() - t_start
 
-    finite = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(err_xy), axis=0)
+    np.sqrt(err_xy, out=err_xy)
+    x_final = np.ascontiguousarray(x.T)
+    finite = np.all(np.isfinite(x_final), axis=1) & np.all(np.isfinite(err_xy), axis=0)
     return BatchResult(
         t=np.arange(n) * period, ref=refs, x=xs_log, u=us_log, err_xy_m=err_xy, err_z_m=err_z,
         tilt_max_rad=np.arccos(np.clip(cos_tilt_min, -1.0, 1.0)),
         omega_min_radps=np.sqrt(np.maximum(wmin, 0.0)),
-        omega_max_radps=np.sqrt(wmax), saturation_s=sat_steps * period, x_final=x,
+        omega_max_radps=np.sqrt(wmax), saturation_s=sat_steps * period, x_final=x_final,
         finite=finite, wall_s=wall, trajectory=trajectory)
 
 

@@ -86,6 +86,44 @@ def test_batch_equals_single_runs(sched):
     assert b.n_vehicles == 3 and b.finite.all()
 
 
+def test_batch_metrics_equal_single_run_metrics_on_one_airframe(sched):
+    # one shared airframe takes the batch's fast path (the controller's own clip gives the
+    # rotor extremes); every per-step metric must still be the single run's
+    traj = Figure8()
+    start = traj.start_pose()
+    x0 = np.array([initial_state(start),
+                   initial_state((start[0] + 0.3, start[1] - 0.2, start[2], start[3] + 0.2))])
+    b = simulate_batch(sched, traj, 3.0, x0=x0, store=True)
+    for j in range(2):
+        s = simulate(sched, traj, 3.0, x0=x0[j])
+        np.testing.assert_allclose(b.x[:, j], s.x, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(b.u[:, j], s.u, rtol=1e-9, atol=1e-3)  # ω² ~ 3.5e6
+        err = np.hypot(s.x[:, 0] - s.ref[:, 0], s.x[:, 1] - s.ref[:, 1])
+        np.testing.assert_allclose(b.err_xy_m[:, j], err, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(b.err_z_m[:, j], s.x[:, 2] - s.ref[:, 2], rtol=0, atol=1e-8)
+        w = np.sqrt(s.u)
+        assert b.omega_min_radps[j] == pytest.approx(w.min(), rel=1e-9)
+        assert b.omega_max_radps[j] == pytest.approx(w.max(), rel=1e-9)
+        tilt = np.arccos(np.cos(s.x[:, 3]) * np.cos(s.x[:, 4])).max()
+        assert b.tilt_max_rad[j] == pytest.approx(tilt, abs=1e-9)
+    assert b.saturation_s[0] == 0.0 and b.finite.all()
+
+
+def test_batch_ground_contact_equals_single_runs(sched):
+    # take-off from the floor, a vehicle held on it (target below the floor) and one
+    # dropped from 1 m with idle motors: the batch's floor is the model's
+    cases = [(Step(x_m=0.0, y_m=0.0, z_m=-1.0, yaw_rad=0.0), initial_state()),
+             (Step(x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), initial_state()),
+             (Step(z_m=5.0), initial_state((0, 0, -1.0, 0)))]
+    for traj, x0 in cases:
+        b = simulate_batch(sched, traj, 2.0, x0=np.array([x0, x0]), store=True)
+        s = simulate(sched, traj, 2.0, x0=x0)
+        assert np.max(b.x[:, :, 2]) <= 0.0
+        for j in range(2):
+            np.testing.assert_allclose(b.x[:, j], s.x, rtol=0, atol=1e-8)
+    assert b.x_final[0, 2] == 0.0 and np.all(b.x_final[0, 6:] == 0.0)
+
+
 def test_batch_with_equivariant_and_reference_scheduling():
     ex = load_schedule("exact-vel")
     traj = Figure8()
