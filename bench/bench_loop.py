@@ -7,7 +7,9 @@
    error p50/p99/max, overruns, stale observations, compute per tick, and the loop
    thread's CPU per tick (``pthread_getcpuclockid``).
 
-``python -m bench loop [--duration S] [--skip-realtime] [--skip-lockstep]``
+``python -m bench loop [--duration S] [--skip-realtime] [--skip-lockstep] [--cpu N]
+[--lockstep-runs K]`` — lockstep flights alternate between the plant and the loop thread on
+any CPU and both pinned to CPU ``N`` (``spider-hil plant --cpu N``, ``loop.cpu = N``).
 """
 
 from __future__ import annotations
@@ -40,11 +42,14 @@ def _thread_cpu_s(thread: threading.Thread) -> float:
     return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
 
 
-def lockstep_speed(recorder_dir: str | None) -> dict:
-    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+def lockstep_speed(recorder_dir: str | None, cpu: int | None = None) -> dict:
+    """One lockstep flight; ``cpu`` pins the plant and the loop thread to that CPU."""
+    pin = [] if cpu is None else [f"--cpu={cpu}"]
+    with PlantProcess(["--lockstep", "--quiet", *pin]) as plant:
         h, p = plant.addresses[0]
         cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1",
-                                 "recorder.directory": recorder_dir}, env={})
+                                 "recorder.directory": recorder_dir, "loop.cpu": cpu},
+                          env={})
         svc = FlightService(cfg)
         with svc:
             svc.start(timeout_s=30)
@@ -71,7 +76,7 @@ def lockstep_speed(recorder_dir: str | None) -> dict:
         "flight_speed_x": round((t3 - t0) / (w3 - w0), 2),
         "compute_ms": st["compute_ms"], "loop_cpu_us_per_tick": round(cpu / ticks * 1e6, 1),
         "ticks": ticks, "stale_observations": st["stale_observations"],
-        "recorder": recorder_dir is not None,
+        "recorder": recorder_dir is not None, "cpu": cpu,
     }
 
 
@@ -140,6 +145,10 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--no-recorder", action="store_true")
     ap.add_argument("--keep", default=None, metavar="DIR",
                     help="write the flight-recorder files here (default: a temporary dir)")
+    ap.add_argument("--cpu", type=int, default=0,
+                    help="CPU for the pinned lockstep runs (plant --cpu and loop.cpu)")
+    ap.add_argument("--lockstep-runs", type=int, default=2,
+                    help="lockstep flights per placement (alternating)")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority of the loop thread (0 = normal scheduling)")
     args = ap.parse_args(argv)
@@ -147,12 +156,23 @@ def main(argv: list[str]) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         rec = None if args.no_recorder else (args.keep or tmp)
         if not args.skip_lockstep:
-            r = lockstep_speed(rec)
-            out["lockstep"] = r
-            print(f"lockstep: figure-8 {r['figure8_plant_s']} s plant time in "
-                  f"{r['figure8_wall_s']} s wall = {r['figure8_speed_x']}x real time; whole "
-                  f"flight {r['flight_speed_x']}x; loop CPU {r['loop_cpu_us_per_tick']} us/tick",
-                  flush=True)
+            # alternate the placements so both see the same host load
+            runs: dict = {"spread": [], "pinned": []}
+            for _ in range(args.lockstep_runs):
+                runs["spread"].append(lockstep_speed(rec))
+                runs["pinned"].append(lockstep_speed(rec, args.cpu))
+            for name, rs in runs.items():
+                r = max(rs, key=lambda d: d["flight_speed_x"])
+                r["flight_speed_x_all"] = [d["flight_speed_x"] for d in rs]
+                out["lockstep" if name == "spread" else "lockstep_pinned"] = r
+                where = ("plant and loop thread on CPU " f"{args.cpu}" if name == "pinned"
+                         else "plant and loop on any CPU")
+                print(f"lockstep ({where}; best of {len(rs)}): figure-8 "
+                      f"{r['figure8_plant_s']} s plant time in {r['figure8_wall_s']} s wall = "
+                      f"{r['figure8_speed_x']}x real time; whole flight {r['flight_speed_x']}x "
+                      f"(all runs {r['flight_speed_x_all']}); compute p50 "
+                      f"{r['compute_ms']['p50']} ms/tick; loop CPU "
+                      f"{r['loop_cpu_us_per_tick']} us/tick", flush=True)
         if not args.skip_realtime:
             r = realtime(args.duration, rec, args.priority)
             out["realtime"] = r

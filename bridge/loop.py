@@ -38,6 +38,7 @@ import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
+from spider_link.scheduling import pin_cpus
 
 from .supervisor import Mode, MotorState, Supervisor
 
@@ -196,7 +197,8 @@ class ControlLoop:
                  clock: Clock | None = None, commands: queue.SimpleQueue | None = None,
                  telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
-                 wait_timeout_s: float = 0.05, realtime_priority: int = 0):
+                 wait_timeout_s: float = 0.05, realtime_priority: int = 0,
+                 cpu: int | None = None):
         self.backend = backend
         self.estimator = estimator
         self.controller = controller
@@ -215,6 +217,9 @@ class ControlLoop:
         self.realtime_priority = int(realtime_priority)
         #: "off", "SCHED_FIFO <p>", or why it was refused.
         self.priority_status = "off"
+        self.cpu = cpu
+        #: "any" or the CPU the loop thread is pinned to, or why pinning was refused.
+        self.cpu_status = "any"
         self.lockstep = bool(getattr(backend, "lockstep", False))
         self.stats = TimingStats()
         self.x = np.zeros(N_STATES)  # estimate (published copy)
@@ -245,6 +250,11 @@ class ControlLoop:
     # -- the loop --------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set (call in the loop thread)."""
+        if self.cpu is not None:
+            try:
+                self.cpu_status = ",".join(str(c) for c in sorted(pin_cpus(self.cpu)))
+            except ValueError as exc:
+                self.cpu_status = f"refused: {exc}"
         if self.realtime_priority > 0:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))

@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
+from spider_link.scheduling import parse_cpus
 
 from .backends import create_backend
 from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
-from .config import ServiceConfig
+from .config import ConfigError, ServiceConfig
 from .loop import ControlLoop, Pending
 from .supervisor import Supervisor, build_trajectory, check_reference
 
@@ -124,6 +125,11 @@ class FlightService:
         cfg = self.config
         if cfg.recorder.directory is not None:
             _check_writable(cfg.recorder.directory)
+        if cfg.loop.cpu is not None:
+            try:
+                parse_cpus(cfg.loop.cpu)
+            except ValueError as exc:
+                raise ConfigError(f"loop.cpu: {exc}") from None
         self._schedule = load_table(cfg.gains)
         self._gains_path = Path(cfg.gains)
         controller = self._make_controller(self._schedule)
@@ -150,7 +156,9 @@ class FlightService:
                 commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
                 recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
                 wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2),
-                realtime_priority=cfg.loop.realtime_priority)
+                realtime_priority=cfg.loop.realtime_priority, cpu=cfg.loop.cpu)
+            if cfg.loop.cpu is not None and getattr(self.backend, "spin_explicit", True) is False:
+                self.backend.spin_ns = 0  # busy-polling would take the CPU from the plant
             if hasattr(self.backend, "retransmit_s"):
                 self.backend.retransmit_s = min(self.backend.retransmit_s,
                                                 cfg.loop.lockstep_retransmit_s)
@@ -372,6 +380,7 @@ class FlightService:
         d = self._loop.stats.snapshot()
         d["lockstep"] = self._loop.lockstep
         d["realtime_priority"] = self._loop.priority_status
+        d["cpu"] = self._loop.cpu_status
         d["period_ms"] = self._loop.period_s * 1e3
         d["t_s"] = round(self._loop.t_s, 6)
         return d

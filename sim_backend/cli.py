@@ -10,6 +10,8 @@ import signal
 import sys
 import threading
 
+from spider_link.scheduling import pin_cpus
+
 __all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
 
 #: SCHED_FIFO priority the real-time plant asks for by default (``--rt-priority auto``).
@@ -62,6 +64,10 @@ def register(sub) -> None:
     p.add_argument("--physics", choices=("fast", "reference"), default="fast")
     p.add_argument("--substeps", type=int, default=1)
     p.add_argument("--resend-timeout-ms", type=float, default=20.0)
+    p.add_argument("--cpu", default=None, metavar="LIST",
+                   help="pin the plant to these CPUs (e.g. 0 or 0,1). Lockstep: pin it to "
+                        "the CPU of the service's loop (loop.cpu) — a round trip on one CPU "
+                        "is a context switch, across vCPUs a virtual IPI each way")
     p.add_argument("--watchdog-ms", type=float, default=100.0)
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")
@@ -160,6 +166,12 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant.open()
     except OSError as exc:
         raise UserError(str(exc.strerror or exc)) from None
+    if args.cpu is not None:
+        try:
+            pin_cpus(args.cpu)
+        except ValueError as exc:
+            plant.close()
+            raise UserError(f"--cpu: {exc}") from None
     sched = "normal"
     if args.rt_priority == "auto":
         prio, required = (0 if cfg.lockstep else AUTO_RT_PRIORITY), False
@@ -185,8 +197,10 @@ def cmd_plant(args: argparse.Namespace) -> int:
     gc.freeze()  # start-up objects are never scanned again: shorter GC pauses
     mode = "lockstep" if cfg.lockstep else "real time"
     addrs = " ".join(f"{h}:{p}" for h, p in plant.addresses)
+    cpus = ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))
     _err(f"plant listening {addrs} ({mode}, {cfg.profile}, {cfg.vehicles} vehicle(s), "
-         f"signing {'on' if key else 'off'}, seed {cfg.seed}, scheduling {sched})")
+         f"signing {'on' if key else 'off'}, seed {cfg.seed}, scheduling {sched}, "
+         f"cpus {cpus})")
     try:
         plant.serve_forever(stop)
     finally:

@@ -7,6 +7,7 @@ behaviour only (no timing claims: those live in bench/bench_loop.py).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
 
@@ -35,10 +36,16 @@ def mode_is(svc, mode):
     return lambda: svc.status()["mode"] == mode
 
 
+#: lockstep runs put the plant and the loop thread on one CPU (the recommended placement,
+#: see spider_link.scheduling); real-time runs stay unpinned
+PIN_CPU = min(os.sched_getaffinity(0))
+
+
 def make_service(addr, lockstep=True, recorder=None, **safety) -> FlightService:
     q = "?lockstep=1" if lockstep else ""
     over = {"backend": f"sim+udp://{addr[0]}:{addr[1]}{q}", "vehicle": "t1",
-            "recorder.directory": str(recorder) if recorder else None}
+            "recorder.directory": str(recorder) if recorder else None,
+            "loop.cpu": PIN_CPU if lockstep else None}
     # a generous link timeout: a loaded test machine can starve the plant for a while; the
     # link-loss test sets its own
     safety.setdefault("link_timeout_s", 2.0)
@@ -48,7 +55,7 @@ def make_service(addr, lockstep=True, recorder=None, **safety) -> FlightService:
 
 @pytest.fixture
 def lockstep_plant():
-    with PlantProcess(["--lockstep", "--quiet"]) as p:
+    with PlantProcess(["--lockstep", "--quiet", f"--cpu={PIN_CPU}"]) as p:
         yield p
 
 
@@ -68,6 +75,7 @@ def test_lockstep_figure8_flight_with_bad_commands_rejected(lockstep_plant, tmp_
         svc.start(timeout_s=20)
         st = svc.status()
         assert st["mode"] == "DISARMED" and st["gains"]["sha256"] and st["link"]["fresh"]
+        assert st["loop"]["cpu"] == str(PIN_CPU)
         assert svc.submit("arm")["ok"]
         assert svc.submit("takeoff", b'{"altitude_m": 2}')["ok"]
         wait_for(mode_is(svc, "HOLD"), 60, "HOLD after takeoff")

@@ -90,6 +90,7 @@ class SimUdpBackend(MavlinkUdpBackend):
                 raise BackendError(f"backend URI {uri!r}: sign= needs a key file path")
             self.key_path = query["sign"][0]
         self.spin_ns = 1_000_000 if self.lockstep else 0
+        self.spin_explicit = "spin_us" in query
         if "spin_us" in query:
             try:
                 us = float(query["spin_us"][0])

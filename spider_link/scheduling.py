@@ -1,0 +1,76 @@
+"""CPU placement of the time-critical threads (plant process, service loop thread).
+
+On a virtual machine a UDP round trip between two threads on *different* vCPUs costs a
+virtual inter-processor interrupt and a halt/wake-up of the idle vCPU each way — hundreds of
+microseconds on a shared host — while on *one* CPU it is a plain context switch. Lockstep
+runs therefore pin the plant and the service's loop thread to the same CPU
+(``spider-hil plant --cpu N``, ``loop.cpu = N``); measured in ``docs/BENCHMARKS.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["parse_cpus", "pin_cpus"]
+
+
+def parse_cpus(spec: str | int | list[int]) -> set[int]:
+    """CPU numbers from ``"0"``, ``"0,2"``, ``"0-3"``, an int or a list of ints.
+
+    Raises
+    ------
+    ValueError
+        Malformed, empty, negative, or not a CPU this process may run on.
+    """
+    if isinstance(spec, int):
+        cpus = {spec}
+    elif isinstance(spec, list | tuple | set):
+        cpus = {int(c) for c in spec}
+    else:
+        cpus = set()
+        for part in str(spec).split(","):
+            part = part.strip()
+            if not part:
+                raise ValueError(f"empty entry in CPU list {spec!r}")
+            lo, _, hi = part.partition("-")
+            try:
+                a, b = int(lo), int(hi) if hi else int(lo)
+            except ValueError:
+                raise ValueError(f"CPU list {spec!r}: {part!r} is not a number or a "
+                                 "range like 0-3") from None
+            if a > b:
+                raise ValueError(f"CPU list {spec!r}: range {part!r} runs backwards")
+            cpus.update(range(a, b + 1))
+    if not cpus or min(cpus) < 0:
+        raise ValueError(f"CPU list {spec!r} must name CPUs >= 0")
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else cpus
+    bad = sorted(cpus - allowed)
+    if bad:
+        raise ValueError(f"CPU(s) {bad} not available to this process (allowed: "
+                         f"{','.join(str(c) for c in sorted(allowed))})")
+    return cpus
+
+
+def pin_cpus(spec: str | int | list[int]) -> set[int]:
+    """Pin the *calling thread* (Linux ``sched_setaffinity(0, …)``) to the CPUs of ``spec``.
+
+    Threads started afterwards inherit the mask; threads already running keep theirs.
+
+    Returns
+    -------
+    set of int
+        The CPUs now in the mask.
+
+    Raises
+    ------
+    ValueError
+        As :func:`parse_cpus`, or the OS refused.
+    """
+    cpus = parse_cpus(spec)
+    if not hasattr(os, "sched_setaffinity"):
+        raise ValueError("CPU pinning is not supported on this OS")
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as exc:
+        raise ValueError(f"sched_setaffinity({sorted(cpus)}): {exc.strerror or exc}") from None
+    return set(os.sched_getaffinity(0))
