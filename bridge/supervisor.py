@@ -198,6 +198,8 @@ class Supervisor:
         self._landed_since: float | None = None
         self._reset_controller = False
         self._x = np.zeros(12)
+        self._xl = [0.0] * 12  # the same state as plain floats (read by the rules)
+        self._traj_dur: float | None = None
         self.fresh = False
 
     # -- helpers ---------------------------------------------------------------------------
@@ -212,6 +214,7 @@ class Supervisor:
         if to in (Mode.DISARMED, Mode.KILLED):
             self.motors = MotorState.OFF
             self._traj = None
+            self._traj_dur = None
             self._setpoint = None
         elif to == Mode.ARMED:
             self.motors = MotorState.IDLE
@@ -227,24 +230,30 @@ class Supervisor:
                        "reason": f"rejected {verb}: {msg}", "rejected": verb})
         return {"ok": False, "error": msg, "field": field}
 
+    def _set_x(self, x: np.ndarray) -> None:
+        self._x = x
+        self._xl = x.tolist()
+
     def _pose(self) -> tuple[float, float, float, float]:
-        x = self._x
-        return (float(x[State.X]), float(x[State.Y]), float(x[State.Z]), float(x[State.YAW]))
+        x = self._xl
+        return (x[0], x[1], x[2], x[5])  # x, y, z, ψ (State order)
 
     def _set_hold(self, pose) -> None:
         self._traj = None
+        self._traj_dur = None
         self._setpoint = None
         self._hold[:] = [float(v) for v in pose[:4]]
 
     def _start(self, traj, t_s: float) -> None:
         self._setpoint = None
         self._traj = traj
+        self._traj_dur = traj.duration_s  # trajectories are immutable
         self._t0 = t_s
         self._traj_end_pose = traj.end_pose()
 
     def _landed(self) -> bool:
-        x = self._x
-        return x[State.Z] >= -self.safety.landed_z_m and abs(x[State.VZ]) < 0.1
+        x = self._xl
+        return x[2] >= -self.safety.landed_z_m and abs(x[8]) < 0.1  # z, ż
 
     def pop_controller_reset(self) -> bool:
         """True once after a takeoff starts (the loop then resets the controller)."""
@@ -310,7 +319,7 @@ class Supervisor:
             ``{"ok": True, "mode": …, …}`` or ``{"ok": False, "error": …, "field": …}``.
         """
         self._t_s, self._wall_s = t_s, wall_s
-        self._x = x
+        self._set_x(x)
         self.fresh = fresh
         m = self.mode
         s = self.safety
@@ -438,7 +447,8 @@ class Supervisor:
         dict or None
             None when accepted; an error reply otherwise.
         """
-        self._t_s, self._wall_s, self._x = t_s, wall_s, x
+        self._t_s, self._wall_s = t_s, wall_s
+        self._set_x(x)
         m = self.mode
         if m not in (Mode.HOLD, Mode.TRACKING) or (m == Mode.TRACKING and self._traj is not None):
             what = "flying a trajectory; send stop first" if m == Mode.TRACKING else \
@@ -487,7 +497,8 @@ class Supervisor:
         setpoint_age_s : float
             Wall time since the newest streamed setpoint (s).
         """
-        self._t_s, self._wall_s, self._x = t_s, wall_s, x
+        self._t_s, self._wall_s = t_s, wall_s
+        self._set_x(x)
         s = self.safety
         m = self.mode
         fresh = obs_age_s <= s.link_timeout_s
@@ -520,7 +531,7 @@ class Supervisor:
         if m == Mode.FAILSAFE:
             self._failsafe_wall = wall_s  # the disarm timer counts from the last fresh sample
         # breaches (flying modes)
-        breach = self._breach(x)
+        breach = self._breach(self._xl)
         if breach is not None:
             if s.on_breach == "kill":
                 self._go(Mode.KILLED, f"{breach}; kill")
@@ -535,8 +546,8 @@ class Supervisor:
             self._begin_landing(t_s)
             self._go(Mode.LANDING, f"max flight time {s.max_flight_time_s:g} s reached")
             return
-        traj_done = self._traj is not None and self._traj.duration_s is not None and \
-            t_s - self._t0 >= self._traj.duration_s
+        dur = self._traj_dur
+        traj_done = dur is not None and self._traj is not None and t_s - self._t0 >= dur
         if m == Mode.TAKEOFF and traj_done:
             end = self._traj_end_pose
             self._set_hold(end)
@@ -559,15 +570,15 @@ class Supervisor:
             else:
                 self._landed_since = None
 
-    def _breach(self, x: np.ndarray) -> str | None:
+    def _breach(self, x: list) -> str | None:
         s = self.safety
-        why = _in_box((x[0], x[1], x[2]), s)
+        why = _in_box(x, s)
         if why:
             return f"geofence breach: {why}"
-        tilt = max(abs(float(x[State.ROLL])), abs(float(x[State.PITCH])))
+        tilt = max(abs(x[3]), abs(x[4]))  # roll, pitch
         if tilt > s.max_tilt_rad:
             return f"tilt breach: {tilt:.2f} rad > max_tilt_rad {s.max_tilt_rad:g}"
-        v = math.sqrt(float(x[6]) ** 2 + float(x[7]) ** 2 + float(x[8]) ** 2)
+        v = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])
         if v > s.max_speed_mps:
             return f"speed breach: {v:.2f} m/s > max_speed_mps {s.max_speed_mps:g}"
         return None

@@ -64,6 +64,9 @@ def register(sub) -> None:
     p.add_argument("--physics", choices=("fast", "reference"), default="fast")
     p.add_argument("--substeps", type=int, default=1)
     p.add_argument("--resend-timeout-ms", type=float, default=20.0)
+    p.add_argument("--lockstep-spin-us", type=float, default=None, metavar="US",
+                   help="lockstep: busy-poll this long for the next command before sleeping "
+                        "while the peer answers that fast (default 2000; 0 with --cpu)")
     p.add_argument("--cpu", default=None, metavar="LIST",
                    help="pin the plant to these CPUs (e.g. 0 or 0,1). Lockstep: pin it to "
                         "the CPU of the service's loop (loop.cpu) — a round trip on one CPU "
@@ -153,6 +156,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
                           profile=args.profile, emit_truth=args.emit_truth, seed=args.seed,
                           faults=args.faults, physics=args.physics, substeps=args.substeps,
                           resend_timeout_s=args.resend_timeout_ms * 1e-3,
+                          lockstep_spin_s=(args.lockstep_spin_us if args.lockstep_spin_us
+                                           is not None else (0.0 if args.cpu else 2000.0))
+                          * 1e-6,
                           watchdog_s=args.watchdog_ms * 1e-3, **kw)
     except ValidationError as exc:
         e = exc.errors()[0]

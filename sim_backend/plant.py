@@ -24,7 +24,6 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
-from spider_hil.conventions import euler_to_q_wxyz
 from spider_link import codec as C
 from spider_link.codec import MavCodec, mavlink
 from spider_link.netem import LinkImpairment, parse_fault_spec
@@ -32,6 +31,8 @@ from spider_link.udp import UdpLink
 
 from .physics import make_physics
 from .sensors import SensorModel, SensorParams
+
+_ODOMETRY = mavlink.MAVLink_odometry_message
 
 __all__ = ["PlantConfig", "Vehicle", "VehicleStats", "Plant"]
 
@@ -79,6 +80,13 @@ class PlantConfig(BaseModel):
         Own HEARTBEAT and stats-line periods (s).
     spin_s : float
         Real time: busy-wait this long before each deadline (s).
+    lockstep_spin_s : float
+        Lockstep: after answering, busy-poll the sockets this long for the next command
+        before sleeping in ``select`` (s), only while the peer has been answering within that
+        window (a paced or silent peer costs no CPU). Two processes on two CPUs that both
+        busy-poll trade a datagram in ~10 µs; one that sleeps costs a (virtual) CPU wake-up
+        per datagram. Use 0 when the plant shares its CPU with the service's loop
+        (``--cpu``): spinning there only takes the CPU from the peer.
     max_catchup_steps : int
         Real time: at most this many missed steps are run back to back; beyond, the clock
         re-anchors (counted ``skipped``).
@@ -109,6 +117,7 @@ class PlantConfig(BaseModel):
     heartbeat_period_s: float = Field(1.0, gt=0)
     stats_period_s: float = Field(1.0, gt=0)
     spin_s: float = Field(0.0002, ge=0, le=0.005)
+    lockstep_spin_s: float = Field(0.002, ge=0, le=0.05)
     max_catchup_steps: int = Field(20, ge=1)
     initial_pose: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     sensors: SensorParams = SensorParams()
@@ -188,7 +197,8 @@ class Vehicle:
         self.last_valid_ns = 0
         self.last_tx_ns = 0
         self.reset_counter = 0
-        self._odo = None
+        self._state_vals: tuple = ()
+        self._state_msgs: list | None = None
         self._gust_a = math.exp(-self.dt_s / cfg.gust_tau_s)
         self._gust_b = cfg.gust_sigma_n * math.sqrt(1.0 - self._gust_a**2)
         self.reset(*cfg.initial_pose, count=False)
@@ -241,12 +251,9 @@ class Vehicle:
     def _build_state(self) -> None:
         t = self.t_usec
         if self.sensors is None:
-            m = self._odo
-            if m is None:
-                m = self._odo = C.odometry(t, self.x, reset_counter=self.reset_counter)
-            else:
-                _fill_odometry(m, t, self.x, self.reset_counter)
-            self._state_msgs = [(self.codec, m)]
+            # truth profile: one ODOMETRY, packed straight from its wire values
+            self._state_vals = C.odometry_values(t, self.x, reset_counter=self.reset_counter)
+            self._state_msgs = None
         else:
             self._state_msgs = [(self.codec, m) for m in self.sensors.messages(t, self.x,
                                                                                self.dt_s)]
@@ -256,6 +263,8 @@ class Vehicle:
 
     def state_datagram(self) -> bytes:
         """The newest state as one datagram (freshly encoded: new signature timestamps)."""
+        if self._state_msgs is None:
+            return self.codec.encode_payload(_ODOMETRY, self._state_vals)
         return b"".join(c.encode(m) for c, m in self._state_msgs)
 
     def heartbeat_datagram(self) -> bytes:
@@ -394,16 +403,6 @@ class Vehicle:
                  unsigned_dropped=cs.unsigned_dropped, replayed=cs.replayed,
                  dropped=cs.crc_errors + cs.parse_errors, t_s=self.t_usec * 1e-6)
         return d
-
-
-def _fill_odometry(m, t_usec: int, x, reset_counter: int) -> None:
-    """Refill a cached ODOMETRY message in place (as :func:`spider_link.codec.odometry`)."""
-    m.time_usec = t_usec
-    m.x, m.y, m.z = x[0], x[1], x[2]
-    m.q = euler_to_q_wxyz(x[3], x[4], x[5])
-    m.vx, m.vy, m.vz = x[6], x[7], x[8]
-    m.rollspeed, m.pitchspeed, m.yawspeed = x[9], x[10], x[11]
-    m.reset_counter = reset_counter & 0xFF
 
 
 def _set_timer_slack_ns(ns: int) -> None:
@@ -571,14 +570,28 @@ class Plant:
         hb_next = [now + int(cfg.heartbeat_period_s * 1e9)]
         stats_next = [now + int(cfg.stats_period_s * 1e9)]
         vehicles = self.vehicles
+        spin_ns = int(cfg.lockstep_spin_s * 1e9)
+        poller = select.poll()
+        for link in self.links:
+            if link.impairment is None:
+                poller.register(link.fileno(), select.POLLIN)
+        spinning = False  # the peer answered within the spin window last time
         while not stop.is_set():
-            timeout = cfg.resend_timeout_s
-            due = self._pending_due_ns() if impaired else None
-            if due is not None:
-                timeout = max(0.0, min(timeout, (due - time.monotonic_ns()) * 1e-9))
-            r, _, _ = select.select(fdl, [], [], timeout)
+            ready: set[int] = set()
+            if spinning:
+                ready = self._spin_lockstep(poller, fds, spin_ns)
+                spinning = bool(ready)
+            if not ready:
+                timeout = cfg.resend_timeout_s
+                due = self._pending_due_ns() if impaired else None
+                if due is not None:
+                    timeout = max(0.0, min(timeout, (due - time.monotonic_ns()) * 1e-9))
+                t_sel = time.monotonic_ns()
+                r, _, _ = select.select(fdl, [], [], timeout)
+                ready = {fds[f] for f in r}
+                # would spinning have caught it? (the peer answered within the window)
+                spinning = bool(ready) and time.monotonic_ns() - t_sel < spin_ns
             now = time.monotonic_ns()
-            ready = {fds[f] for f in r}
             ready.update(impaired)
             for i in ready:
                 self._receive(i, now)
@@ -591,6 +604,18 @@ class Plant:
                     v.stats.resends += 1
                     self._send(i, v.state_datagram())
             self._housekeeping(now, hb_next, stats_next)
+
+    @staticmethod
+    def _spin_lockstep(poller, fds: dict, spin_ns: int) -> set[int]:
+        """Busy-poll (``poll(0)``) up to ``spin_ns``; the vehicle indices with data."""
+        end = time.monotonic_ns() + spin_ns
+        poll = poller.poll
+        while True:
+            ev = poll(0)
+            if ev:
+                return {fds[fd] for fd, _ in ev}
+            if time.monotonic_ns() >= end:
+                return set()
 
     def _serve_realtime(self, stop: threading.Event) -> None:
         cfg = self.cfg

@@ -227,7 +227,8 @@ def q_wxyz_to_euler(q_wxyz) -> tuple:
     tuple of 3 float
         ``(roll_rad, pitch_rad, yaw_rad)``; yaw in ``[-π, π]``.
     """
-    w, x, y, z = (float(v) for v in q_wxyz)
+    w, x, y, z = q_wxyz
+    w, x, y, z = float(w), float(x), float(y), float(z)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not n > 0.0:
         raise ValueError("quaternion has zero norm")

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from spider_hil.conventions import N_STATES, euler_to_q_wxyz, q_wxyz_to_euler
+from spider_hil.conventions import euler_to_q_wxyz, q_wxyz_to_euler
 
 __all__ = [
     "mavlink",
@@ -45,6 +45,7 @@ __all__ = [
     "heartbeat",
     "odometry",
     "odometry_to_x",
+    "odometry_values",
     "hil_actuator_controls",
     "reset_command",
     "command_ack",
@@ -108,6 +109,25 @@ def _plan_for(msg_id: int):
             plan = (cls, None, tuple(spans))
     _PLANS[msg_id] = plan
     return plan
+
+
+_EXTRA: dict[int, bytes] = {}  # crc_extra byte per message id
+
+
+def _from_wire_values(cls: type, values: Sequence):
+    """The message object of payload values in wire order (inverse of its ``pack``)."""
+    plan = _PLANS.get(cls.id, 0)
+    if plan == 0:
+        plan = _plan_for(cls.id)
+    if plan is None:
+        raise ValueError(f"no wire plan for {cls.__name__}")
+    _, flat, spans = plan
+    t = tuple(values)
+    if flat is not None:
+        args = [t[o] for o in flat]
+    else:
+        args = [t[tip] if n == 1 else list(t[tip:tip + n]) for tip, n in spans]
+    return cls(*args)
 
 
 def _fast_decode(pkt: bytearray):
@@ -296,6 +316,46 @@ class MavCodec:
         tx.seq = (tx.seq + 1) & 0xFF
         self.stats.tx_packets += 1
         return buf
+
+    def encode_payload(self, cls: type, values: Sequence) -> bytes:
+        """Pack one message straight from its payload values (the hot-path encoder).
+
+        Byte for byte what :meth:`encode` makes of ``cls(...)`` (MAVLink 2, trailing zeros
+        of the payload trimmed, CRC with the dialect's ``crc_extra``) without building the
+        message object. With a signing key it falls back to :meth:`encode`.
+
+        Parameters
+        ----------
+        cls : type
+            A generated message class of the dialect, e.g.
+            ``mavlink.MAVLink_hil_actuator_controls_message``.
+        values : sequence
+            The payload fields in wire order (``cls.unpacker``'s format, arrays expanded),
+            as the generated ``pack`` passes them.
+
+        Returns
+        -------
+        bytes
+            The packet.
+        """
+        if self._key is not None:
+            return self.encode(_from_wire_values(cls, values))
+        tx = self._tx
+        payload = cls.unpacker.pack(*values)
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:
+            n -= 1
+        msg_id = cls.id
+        head = _HDR2.pack(b"\xfd", n, 0, 0, tx.seq, self.system_id, self.component_id,
+                          msg_id & 0xFFFF, msg_id >> 16)
+        body = head[1:] + payload[:n]
+        extra = _EXTRA.get(msg_id)
+        if extra is None:
+            extra = _EXTRA[msg_id] = bytes((cls.crc_extra,))
+        crc = _CRC(extra, _CRC(body, 0xFFFF))
+        tx.seq = (tx.seq + 1) & 0xFF
+        self.stats.tx_packets += 1
+        return b"\xfd" + body + _CRC16.pack(crc)
 
     def encode_many(self, msgs: Sequence[mavlink.MAVLink_message]) -> bytes:
         """Pack several messages into one datagram's bytes."""
@@ -493,6 +553,32 @@ def odometry(t_usec: int, x12, estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_
         _NAN21, _NAN21, int(reset_counter) & 0xFF, int(estimator_type), 100)
 
 
+_ODOM_TAIL = (math.nan, *([0.0] * 20), math.nan, *([0.0] * 20))  # "unknown" covariances
+
+
+def odometry_values(t_usec: int, x12, estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN,
+                    reset_counter: int = 0) -> tuple:
+    """:func:`odometry`'s payload in wire order, for :meth:`MavCodec.encode_payload`.
+
+    Parameters
+    ----------
+    t_usec, x12, estimator_type, reset_counter :
+        As :func:`odometry` (``x12`` a sequence of 12 floats).
+
+    Returns
+    -------
+    tuple
+        61 values: time, position, quaternion, velocity, rates, both covariances, frames,
+        reset counter, estimator type, quality.
+    """
+    x = x12
+    q0, q1, q2, q3 = euler_to_q_wxyz(float(x[3]), float(x[4]), float(x[5]))
+    return (int(t_usec), float(x[0]), float(x[1]), float(x[2]), q0, q1, q2, q3,
+            float(x[6]), float(x[7]), float(x[8]), float(x[9]), float(x[10]), float(x[11]),
+            *_ODOM_TAIL, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+            int(reset_counter) & 0xFF, int(estimator_type), 100)
+
+
 def odometry_to_x(msg) -> np.ndarray:
     """Turn a received ``ODOMETRY`` (as sent by :func:`odometry`) into the state.
 
@@ -515,11 +601,13 @@ def odometry_to_x(msg) -> np.ndarray:
         raise ValueError(f"ODOMETRY frames {msg.frame_id}/{msg.child_frame_id}, expected "
                          "LOCAL_NED/BODY_FRD")
     roll, pitch, yaw = q_wxyz_to_euler(msg.q)
-    x = np.array([msg.x, msg.y, msg.z, roll, pitch, yaw, msg.vx, msg.vy, msg.vz,
-                  msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-    if x.shape != (N_STATES,) or not np.all(np.isfinite(x)):
+    v = [float(msg.x), float(msg.y), float(msg.z), roll, pitch, yaw, float(msg.vx),
+         float(msg.vy), float(msg.vz), float(msg.rollspeed), float(msg.pitchspeed),
+         float(msg.yawspeed)]
+    # float32 values cannot overflow a sum of 12: any NaN/inf shows in it
+    if not math.isfinite(sum(v)):
         raise ValueError("ODOMETRY holds non-finite values")
-    return x
+    return np.array(v)
 
 
 def hil_actuator_controls(t_usec: int, u_norm4, armed: bool, lockstep: bool

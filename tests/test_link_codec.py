@@ -234,3 +234,52 @@ def test_fast_decode_equals_pymavlink_decode():
         assert (h1.msgId, h1.seq, h1.srcSystem, h1.srcComponent, h1.mlen, h1.incompat_flags) \
             == (h2.msgId, h2.seq, h2.srcSystem, h2.srcComponent, h2.mlen, h2.incompat_flags)
         assert mine.get_crc() == theirs.get_crc() and mine.get_signed()
+
+
+def _wire_values(msg):
+    """A message's payload values in wire order (as its generated ``pack`` passes them)."""
+    cls = type(msg)
+    vals = []
+    for name in cls.ordered_fieldnames:
+        v = getattr(msg, name)
+        vals.extend(v if isinstance(v, list | tuple) else [v])
+    return vals
+
+
+@pytest.mark.parametrize("make", [
+    lambda: C.hil_actuator_controls(987_654_321, [0.1, 0.0, 1.0, 0.5], True, True),
+    lambda: C.hil_actuator_controls(5, [0.0, 0.0, 0.0, 0.0], False, False),  # trims zeros
+    lambda: C.odometry(123_000, np.linspace(-1, 1, 12), reset_counter=7),
+    lambda: C.heartbeat(mavlink.MAV_TYPE_GCS),
+])
+def test_encode_payload_is_byte_identical_to_pymavlink(make):
+    a, b = MavCodec(7, 3), MavCodec(7, 3)
+    for _ in range(3):  # sequence numbers advance the same way
+        msg = make()
+        fast = a.encode_payload(type(msg), _wire_values(msg))
+        assert fast == b.encode(msg)
+    assert a.stats.tx_packets == b.stats.tx_packets == 3
+    # and a plain pymavlink parser takes it
+    m = mavlink.MAVLink(None).parse_buffer(fast)[0]
+    assert m.get_msgId() == msg.get_msgId() and m.get_seq() == 2
+
+
+def test_encode_payload_signs_when_keyed():
+    tx, rx = MavCodec(7, 3, KEY), MavCodec(255, 190, KEY)
+    msg = C.hil_actuator_controls(42, [0.25, 0.5, 0.75, 1.0], True, True)
+    got = rx.decode(tx.encode_payload(type(msg), _wire_values(msg)))
+    assert len(got) == 1 and got[0].get_signed() and got[0].time_usec == 42
+    assert list(got[0].controls[:4]) == [0.25, 0.5, 0.75, 1.0]
+    # a second encode carries a newer signature timestamp: not a replay
+    assert len(rx.decode(tx.encode_payload(type(msg), _wire_values(msg)))) == 1
+
+
+def test_odometry_values_encode_like_the_odometry_builder():
+    x = np.linspace(-0.9, 0.9, 12)
+    a, b = MavCodec(2, 1), MavCodec(2, 1)
+    fast = a.encode_payload(mavlink.MAVLink_odometry_message,
+                            C.odometry_values(5_000, x, reset_counter=300))
+    assert fast == b.encode(C.odometry(5_000, x, reset_counter=300))
+    m = MavCodec(255, 190).decode(fast)[0]
+    assert m.reset_counter == 300 & 0xFF
+    np.testing.assert_allclose(C.odometry_to_x(m), x, atol=1e-6)  # float32 wire

@@ -194,3 +194,31 @@ def test_raw_pymavlink_peer_and_heartbeat(plant):
                     if m.get_type() == "HEARTBEAT":
                         hb = m
         assert hb is not None and hb.type == mavlink.MAV_TYPE_QUADROTOR
+
+
+def _proc_cpu_s(pid: int) -> float:
+    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_busy_poll_only_while_the_peer_answers_fast():
+    # A paced peer (one command every 10 ms, beyond the 2 ms spin window) must not make
+    # the plant spin: it sleeps in select. A peer answering at once gets a spinning plant.
+    # CPU shares, not times: 10 ms pacing with spinning would cost >= 20 % of a core.
+    with PlantProcess(["--lockstep", "--quiet", "--lockstep-spin-us=2000"]) as p, \
+            LockstepDriver(p.addresses[0]) as d:
+        d.handshake()
+        pid = p.proc.pid
+        c0, w0 = _proc_cpu_s(pid), time.monotonic()
+        for _ in range(100):
+            d.step([HOVER] * 4)
+            time.sleep(0.01)
+        paced = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
+        assert paced < 0.10, f"plant used {paced:.0%} of a core for a paced peer"
+        c0, w0 = _proc_cpu_s(pid), time.monotonic()
+        t0 = d.t_usec
+        while time.monotonic() - w0 < 1.0:
+            d.step([HOVER] * 4)
+        fast = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
+        assert d.t_usec > t0  # it stepped throughout
+        assert fast > paced

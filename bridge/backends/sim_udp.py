@@ -43,7 +43,7 @@ __all__ = ["SimUdpBackend"]
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off"}
 _KNOWN = {"lockstep", "sign", "retransmit_ms", "spin_us"}
-_ZERO4 = [0.0, 0.0, 0.0, 0.0]
+_ZERO12 = (0.0,) * 12
 
 
 def _flag(name: str, v: str) -> bool:
@@ -108,10 +108,14 @@ class SimUdpBackend(MavlinkUdpBackend):
                 raise BackendError(f"backend URI {uri!r}: retransmit_ms must be 0.5..1000")
             self.retransmit_s = ms * 1e-3
         self._omega_sq_max = float(omega_sq_max)
+        self._inv_omega_sq_max = 1.0 / self._omega_sq_max
+        self._hac = None  # HIL_ACTUATOR_CONTROLS class, once the codec is loaded (open)
+        self._lockstep_bit = 0
+        self._armed_bit = 0
         self._link = None
         self._codec = None
         self._mav = None
-        self._last_cmd = None  # the last HIL_ACTUATOR_CONTROLS message (for re-sends)
+        self._last_cmd = None  # the last HIL_ACTUATOR_CONTROLS payload values (re-sends)
         self._last_cmd_bytes = b""
         self._last_t_usec = -1  # newest observation handed out
         self._newest = None  # (t_usec, reset_counter, x, recv_ns) not yet handed out
@@ -138,6 +142,10 @@ class SimUdpBackend(MavlinkUdpBackend):
         if self._link is not None:
             return
         self._open_link()
+        mc = self._mc
+        self._hac = mc.mavlink.MAVLink_hil_actuator_controls_message
+        self._lockstep_bit = mc.LOCKSTEP_FLAG if self.lockstep else 0
+        self._armed_bit = mc.ARMED_FLAG
         deadline = time.monotonic() + max(0.0, timeout_s)
         next_hb = 0.0
         while True:
@@ -266,8 +274,8 @@ class SimUdpBackend(MavlinkUdpBackend):
             if now >= next_tx:
                 if self._last_cmd is not None:
                     # re-encode: a signed packet repeated byte for byte is a replay
-                    link.send(self._codec.encode(self._last_cmd) if self._codec.signing
-                              else self._last_cmd_bytes)
+                    link.send(self._codec.encode_payload(self._hac, self._last_cmd)
+                              if self._codec.signing else self._last_cmd_bytes)
                     self.retransmits += 1
                 else:
                     self._send_heartbeat()
@@ -298,13 +306,20 @@ class SimUdpBackend(MavlinkUdpBackend):
         """
         link = self._require()
         if armed:
-            inv = 1.0 / self._omega_sq_max
-            un = [v * inv for v in u_omega_sq.tolist()]
-            un = [v if 0.0 <= v <= 1.0 else (1.0 if v > 1.0 else 0.0) for v in un]  # NaN → 0
+            inv = self._inv_omega_sq_max
+            u0, u1, u2, u3 = u_omega_sq.tolist()
+            u0, u1, u2, u3 = u0 * inv, u1 * inv, u2 * inv, u3 * inv
+            # clip to [0, 1]; NaN → 0
+            u0 = u0 if 0.0 <= u0 <= 1.0 else (1.0 if u0 > 1.0 else 0.0)
+            u1 = u1 if 0.0 <= u1 <= 1.0 else (1.0 if u1 > 1.0 else 0.0)
+            u2 = u2 if 0.0 <= u2 <= 1.0 else (1.0 if u2 > 1.0 else 0.0)
+            u3 = u3 if 0.0 <= u3 <= 1.0 else (1.0 if u3 > 1.0 else 0.0)
         else:
-            un = _ZERO4
-        msg = self._mc.hil_actuator_controls(int(round(t_s * 1e6)), un, armed, self.lockstep)
-        data = self._codec.encode(msg)
+            u0 = u1 = u2 = u3 = 0.0
+        # HIL_ACTUATOR_CONTROLS in wire order: time_usec, flags, controls[16], mode
+        vals = (int(round(t_s * 1e6)), self._lockstep_bit, u0, u1, u2, u3, *_ZERO12,
+                self._armed_bit if armed else 0)
+        data = self._codec.encode_payload(self._hac, vals)
         now = time.monotonic_ns()
         if now - self._last_hb_ns > 1_000_000_000:
             mav = self._mav
@@ -312,7 +327,7 @@ class SimUdpBackend(MavlinkUdpBackend):
                                     autopilot=mav.MAV_AUTOPILOT_INVALID)
             data += self._codec.encode(hb)
             self._last_hb_ns = now
-        self._last_cmd = msg
+        self._last_cmd = vals
         self._last_cmd_bytes = data
         self._send_ns = now
         link.send(data)
