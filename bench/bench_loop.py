@@ -16,11 +16,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import pathlib
 import tempfile
 import threading
 import time
 
+import numpy as np
+
+from bench.host import cpu_times, steal_share
 from bridge.config import load_config
+from bridge.recorder import read_flight
 from bridge.service import FlightService
 from sim_backend.testing import PlantProcess
 
@@ -107,6 +112,7 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> 
             # measure from here: steady flight
             svc._loop.stats.reset()
             cpu0, w0 = _thread_cpu_s(svc._thread), time.monotonic()
+            host0 = cpu_times()
             end = w0 + duration_s
             loops = 0
             while time.monotonic() < end:
@@ -121,13 +127,17 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> 
                 loops += 1
             wall = time.monotonic() - w0
             cpu = _thread_cpu_s(svc._thread) - cpu0
+            steal = steal_share(host0, cpu_times())
             st = svc.loop_stats()
+            w_end = time.monotonic()
             svc.submit("land")
             _wait(lambda: _mode(svc) == "DISARMED", 60, "DISARMED")
             stop.set()
             th.join(1)
     ticks = st["ticks"]
+    stalls = _late_ticks(recorder_dir, w0, w_end) if recorder_dir else None
     return {"duration_s": round(wall, 2), "ticks": ticks, "expected_ticks": int(wall / 0.005),
+            "host_steal_share": steal, "late_ticks": stalls,
             "overruns": st["overruns"], "stale_observations": st["stale_observations"],
             "period_error_ms": st["period_error_ms"], "compute_ms": st["compute_ms"],
             "loop_cpu_us_per_tick": round(cpu / max(1, ticks) * 1e6, 1),
@@ -135,6 +145,31 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> 
             "telemetry_samples": drained[0], "figure8_segments": loops,
             "realtime_priority": st["realtime_priority"],
             "recorder": recorder_dir is not None}
+
+
+def _late_ticks(recorder_dir: str, w0: float, w1: float) -> dict | None:
+    """Classify the ticks that ended past the next deadline, from the flight file.
+
+    A tick is late when its wake-up error plus its compute time exceed the 5 ms period.
+    ``wake`` counts those whose wake-up alone was > 1 ms late (the thread was not run at its
+    deadline), ``compute`` those whose ~0.1 ms of work took > 1 ms (the thread was stopped
+    mid-tick): on an otherwise idle machine both mean the VM was not running.
+    """
+    files = sorted(pathlib.Path(recorder_dir).glob("*.flight"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        return None
+    rows = read_flight(files[-1]).rows
+    rows = rows[(rows["wall_s"] >= w0) & (rows["wall_s"] <= w1)]
+    err, cpu = np.abs(rows["period_err_us"].astype(float)), rows["compute_us"].astype(float)
+    late = err + cpu > 5000.0
+    gaps = np.diff(rows["wall_s"].astype(float))
+    return {"ticks": int(len(rows)), "late": int(late.sum()),
+            "late_by_wake_gt_1ms": int((late & (err > 1000)).sum()),
+            "late_by_compute_gt_1ms": int((late & (cpu > 1000)).sum()),
+            "compute_us_p50_p99": [round(float(np.percentile(cpu, q)), 1) for q in (50, 99)]
+            if len(cpu) else None,
+            "longest_gap_between_ticks_ms": round(float(gaps.max()) * 1e3, 2)
+            if len(gaps) else None}
 
 
 def main(argv: list[str]) -> dict:
@@ -184,6 +219,9 @@ def main(argv: list[str]) -> dict:
                   f"{r['loop_cpu_us_per_tick']} us/tick ({r['loop_cpu_pct_of_core']} % of a "
                   f"core), telemetry {r['telemetry_samples']} samples, scheduling "
                   f"{r['realtime_priority']}", flush=True)
+            if r["host_steal_share"] is not None:
+                print(f"  host steal during the run {r['host_steal_share'] * 100:.1f} % of CPU "
+                      f"time; late ticks {r['late_ticks']}", flush=True)
     return out
 
 

@@ -1,0 +1,28 @@
+"""The shared host's CPU accounting, recorded beside every benchmark."""
+
+from __future__ import annotations
+
+import pathlib
+
+__all__ = ["cpu_times", "steal_share"]
+
+
+def cpu_times() -> dict[str, int] | None:
+    """The machine's aggregate CPU counters from ``/proc/stat`` (jiffies), or None."""
+    try:
+        fields = pathlib.Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return None
+    names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return dict(zip(names, (int(v) for v in fields), strict=False))
+
+
+def steal_share(before: dict | None, after: dict | None) -> float | None:
+    """Fraction of the machine's CPU time the hypervisor gave to others (steal) between two
+    :func:`cpu_times` readings: on a shared VM, wall-clock figures inflate by about
+    ``1 / (1 − 2 × steal)`` for a single-threaded benchmark on 2 vCPUs, so every result
+    records it."""
+    if not before or not after:
+        return None
+    total = sum(after.values()) - sum(before.values())
+    return (after.get("steal", 0) - before.get("steal", 0)) / total if total > 0 else None
