@@ -25,6 +25,7 @@ so an idle service does not spin the plant at full speed.
 
 from __future__ import annotations
 
+import array
 import gc
 import math
 import os
@@ -66,11 +67,13 @@ class TimingStats:
 
     def __init__(self, window: int = 8192, hist_max_ms: float = 50.0):
         self.window = int(window)
-        self._err = np.zeros(self.window, dtype=np.int64)
-        self._cpu = np.zeros(self.window, dtype=np.int64)
+        # typed arrays: a per-tick item write is a few times cheaper than to an ndarray, and
+        # snapshot() reads them as ndarrays without converting
+        self._err = array.array("q", bytes(8 * self.window))
+        self._cpu = array.array("q", bytes(8 * self.window))
         nb = int(hist_max_ms * 1e6 / self.BIN_NS) + 1
-        self._herr = np.zeros(nb, dtype=np.int64)
-        self._hcpu = np.zeros(nb, dtype=np.int64)
+        self._herr = array.array("q", bytes(8 * nb))
+        self._hcpu = array.array("q", bytes(8 * nb))
         self._nb = nb
         self.ticks = 0
         self.overruns = 0
@@ -102,7 +105,8 @@ class TimingStats:
         self.ticks += 1
 
     @staticmethod
-    def _hist_pct(h: np.ndarray, q: float, bin_ns: int) -> float:
+    def _hist_pct(h, q: float, bin_ns: int) -> float:
+        h = np.frombuffer(h, dtype=np.int64).copy()  # the loop thread keeps counting
         n = int(h.sum())
         if n == 0:
             return 0.0
@@ -121,8 +125,8 @@ class TimingStats:
             ``p99_all`` from the all-time histogram, upper bin edge, 10 µs bins).
         """
         n = min(self.ticks, self.window)
-        err = np.abs(self._err[:n]) * 1e-6
-        cpu = self._cpu[:n] * 1e-6
+        err = np.abs(np.frombuffer(self._err, dtype=np.int64)[:n]) * 1e-6
+        cpu = np.frombuffer(self._cpu, dtype=np.int64)[:n] * 1e-6
 
         def pct(a):
             if a.size == 0:
@@ -346,7 +350,7 @@ class ControlLoop:
         sup = self.sup
         if obs is not None:
             x = self.estimator.update(obs, self.u_prev)
-        if obs is not None and not math.isfinite(float(np.sum(x))):
+        if obs is not None and not math.isfinite(x.sum()):
             # A non-finite estimate is never fed to the controller (its integrators would
             # stay NaN for good): the tick counts as a stale observation, so a persisting
             # fault ends in the link-timeout FAILSAFE.
@@ -368,9 +372,12 @@ class ControlLoop:
             math.inf
         fresh = obs_age_s <= sup.safety.link_timeout_s
         # commands (bounded per tick)
+        cq = self.commands
         for _ in range(8):
+            if cq.empty():
+                break
             try:
-                p = self.commands.get_nowait()
+                p = cq.get_nowait()
             except queue.Empty:
                 break
             self._apply(p, t_s, wall_s, fresh)
