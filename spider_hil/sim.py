@@ -603,8 +603,8 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             np.minimum(u, umax, out=u)
             umin_k, umax_k = u.min(axis=0), u.max(axis=0)
         else:  # the controller's own clip; its pre-clip extremes, clipped the same way
-            umin_k = np.maximum(ctrl.lo, 0.0, out=ctrl.lo)
-            umax_k = np.minimum(ctrl.hi, umax, out=ctrl.hi)
+            umin_k = np.minimum(np.maximum(ctrl.lo, 0.0, out=ctrl.lo), umax, out=ctrl.lo)
+            umax_k = np.minimum(np.maximum(ctrl.hi, 0.0, out=ctrl.hi), umax, out=ctrl.hi)
         np.subtract(x[0], rs[0], out=dxy[0])
         np.subtract(x[1], rs[1], out=dxy[1])
         dxy *= dxy

@@ -124,6 +124,22 @@ def test_batch_ground_contact_equals_single_runs(sched):
     assert b.x_final[0, 2] == 0.0 and np.all(b.x_final[0, 6:] == 0.0)
 
 
+def test_batch_saturation_metrics_equal_single_run(sched):
+    # recovering from a 10 rad/s tumble saturates rotors at both limits: the batch's fast
+    # path must report the single run's rotor range and saturation time
+    traj = Step(x_m=0.0, y_m=0.0, z_m=-2.0, yaw_rad=0.0)
+    x0 = initial_state((0, 0, -2.0, 0))
+    x0[3], x0[9], x0[11] = 0.3, 10.0, -10.0  # roll (rad), p, r (rad/s)
+    s = simulate(sched, traj, 3.0, x0=x0, form="thesis")
+    m = tracking_metrics(s)
+    assert m["saturation_s"] > 0.05  # the case does saturate
+    b = simulate_batch(sched, traj, 3.0, x0=np.array([x0, x0]), form="thesis")
+    for j in range(2):
+        assert b.saturation_s[j] == pytest.approx(m["saturation_s"], abs=1e-9)
+        assert b.omega_min_radps[j] == pytest.approx(m["omega_min_radps"], abs=1e-6)
+        assert b.omega_max_radps[j] == pytest.approx(m["omega_max_radps"], rel=1e-9)
+
+
 def test_batch_with_equivariant_and_reference_scheduling():
     ex = load_schedule("exact-vel")
     traj = Figure8()
