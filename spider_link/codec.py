@@ -46,6 +46,7 @@ __all__ = [
     "odometry",
     "odometry_to_x",
     "odometry_values",
+    "odometry_values_to_x",
     "hil_actuator_controls",
     "reset_command",
     "command_ack",
@@ -436,6 +437,51 @@ class MavCodec:
             out.append(m)
         return out
 
+    def decode_values(self, data: bytes, msg_id: int) -> tuple | None:
+        """The payload values (wire order) of a datagram that is exactly one unsigned
+        MAVLink 2 packet of type ``msg_id`` with a good CRC — the hot-path decoder.
+
+        Anything else (another type, several packets, signing in use, a bad CRC) returns
+        None and counts nothing: the caller then uses :meth:`decode`, which accounts for it.
+
+        Parameters
+        ----------
+        data : bytes
+            One datagram.
+        msg_id : int
+            The expected message id (a type without char fields).
+
+        Returns
+        -------
+        tuple or None
+            ``cls.unpacker.unpack`` of the payload (zero-extended like MAVLink 2 requires).
+        """
+        if self._key is not None:
+            return None
+        n = len(data)
+        if n < 12 or data[0] != 0xFD or data[2] != 0 or n != 12 + data[1]:
+            return None
+        if (data[7] | (data[8] << 8) | (data[9] << 16)) != msg_id:
+            return None
+        cls = mavlink.mavlink_map.get(msg_id)
+        if cls is None:
+            return None
+        extra = _EXTRA.get(msg_id)
+        if extra is None:
+            extra = _EXTRA[msg_id] = bytes((cls.crc_extra,))
+        end = n - 2
+        if _CRC(extra, _CRC(memoryview(data)[1:end], 0xFFFF)) != \
+                (data[end] | (data[end + 1] << 8)):
+            return None
+        up = cls.unpacker
+        payload = data[10:end]
+        if len(payload) < up.size:
+            payload = payload + bytes(up.size - len(payload))
+        st = self.stats
+        st.rx_bytes += n
+        st.rx_packets += 1
+        return up.unpack_from(payload)
+
     def _check_signing(self, m: mavlink.MAVLink_message) -> bool:
         st = self.stats
         hdr = m.get_header()
@@ -577,6 +623,30 @@ def odometry_values(t_usec: int, x12, estimator_type: int = mavlink.MAV_ESTIMATO
             float(x[6]), float(x[7]), float(x[8]), float(x[9]), float(x[10]), float(x[11]),
             *_ODOM_TAIL, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
             int(reset_counter) & 0xFF, int(estimator_type), 100)
+
+
+def odometry_values_to_x(v: tuple) -> tuple[np.ndarray, int, int]:
+    """:func:`odometry_to_x` for ODOMETRY payload values in wire order (see
+    :meth:`MavCodec.decode_values`).
+
+    Returns
+    -------
+    x : ndarray, shape (12,)
+    time_usec : int
+    reset_counter : int
+
+    Raises
+    ------
+    ValueError
+        As :func:`odometry_to_x`.
+    """
+    if v[56] != mavlink.MAV_FRAME_LOCAL_NED or v[57] != mavlink.MAV_FRAME_BODY_FRD:
+        raise ValueError(f"ODOMETRY frames {v[56]}/{v[57]}, expected LOCAL_NED/BODY_FRD")
+    roll, pitch, yaw = q_wxyz_to_euler(v[4:8])
+    x = [v[1], v[2], v[3], roll, pitch, yaw, v[8], v[9], v[10], v[11], v[12], v[13]]
+    if not math.isfinite(sum(x)):
+        raise ValueError("ODOMETRY holds non-finite values")
+    return np.array(x), v[0], v[58]
 
 
 def odometry_to_x(msg) -> np.ndarray:

@@ -283,3 +283,34 @@ def test_odometry_values_encode_like_the_odometry_builder():
     m = MavCodec(255, 190).decode(fast)[0]
     assert m.reset_counter == 300 & 0xFF
     np.testing.assert_allclose(C.odometry_to_x(m), x, atol=1e-6)  # float32 wire
+
+
+def test_decode_values_fast_path_and_its_refusals():
+    odom = mavlink.MAVLINK_MSG_ID_ODOMETRY
+    x = np.linspace(-0.9, 0.9, 12)
+    tx, rx = MavCodec(2, 1), MavCodec(255, 190)
+    pkt = tx.encode(C.odometry(7_000, x, reset_counter=3))
+    v = rx.decode_values(pkt, odom)
+    assert v is not None and len(v) == 61 and rx.stats.rx_packets == 1
+    xv, t, rc = C.odometry_values_to_x(v)
+    assert (t, rc) == (7_000, 3)
+    np.testing.assert_array_equal(xv, C.odometry_to_x(MavCodec(255, 190).decode(pkt)[0]))
+    # everything else is left to decode() (which counts it): None, nothing counted
+    bad_crc = bytearray(pkt)
+    bad_crc[20] ^= 0xFF
+    hb = tx.encode(C.heartbeat())
+    for data in (bytes(bad_crc), pkt + hb, hb, pkt[:-3], b"", pkt[:5]):
+        assert rx.decode_values(data, odom) is None
+    assert rx.decode_values(pkt, mavlink.MAVLINK_MSG_ID_HEARTBEAT) is None
+    assert MavCodec(255, 190, KEY).decode_values(MavCodec(2, 1, KEY).encode(
+        C.odometry(1, x)), odom) is None  # signing: verified by decode() only
+    assert rx.stats.rx_packets == 1 and rx.stats.crc_errors == 0
+    # non-finite values are refused like odometry_to_x does
+    nan = list(v)
+    nan[1] = math.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        C.odometry_values_to_x(tuple(nan))
+    frames = list(v)
+    frames[57] = mavlink.MAV_FRAME_LOCAL_NED
+    with pytest.raises(ValueError, match="frames"):
+        C.odometry_values_to_x(tuple(frames))

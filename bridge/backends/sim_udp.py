@@ -191,35 +191,49 @@ class SimUdpBackend(MavlinkUdpBackend):
                                "own (lockstep plant?): add ?lockstep=1 to the backend URI")
 
     # -- receive ---------------------------------------------------------------------------
+    def _odometry(self, x: np.ndarray, t: int, rc: int) -> None:
+        self.rx_odometry += 1
+        now = time.monotonic_ns()
+        self._last_rx_ns = now
+        new_run = self._reset_counter is not None and rc != self._reset_counter
+        best = self._newest
+        if new_run:
+            self._reset_counter = rc
+            self._last_t_usec = -1
+            self._newest = (t, rc, x, now)
+        elif self._reset_counter is None:
+            self._reset_counter = rc
+            self._newest = (t, rc, x, now)
+        elif t > self._last_t_usec and (best is None or t >= best[0]):
+            self._newest = (t, rc, x, now)
+
     def _drain(self, datagrams) -> None:
         mav = self._mav
+        mc = self._mc
+        codec = self._codec
+        odom_id = mav.MAVLINK_MSG_ID_ODOMETRY
         for data, addr in datagrams:
             if addr[1] != self.port:
                 continue
-            for m in self._codec.decode(data):
+            # the plant's usual datagram, one unsigned ODOMETRY: straight from its values
+            v = codec.decode_values(data, odom_id)
+            if v is not None:
+                try:
+                    x, t, rc = mc.odometry_values_to_x(v)
+                except ValueError:
+                    self.rejected_odometry += 1
+                    continue
+                self._odometry(x, t, rc)
+                continue
+            for m in codec.decode(data):
                 mid = m.get_msgId()
-                if mid == mav.MAVLINK_MSG_ID_ODOMETRY:
+                if mid == odom_id:
                     try:
-                        x = self._mc.odometry_to_x(m)
+                        x = mc.odometry_to_x(m)
                     except ValueError:
                         self.rejected_odometry += 1
                         continue
-                    self.rx_odometry += 1
-                    t = int(m.time_usec)
-                    rc = int(m.reset_counter)
-                    now = time.monotonic_ns()
-                    self._last_rx_ns = now
-                    new_run = self._reset_counter is not None and rc != self._reset_counter
-                    best = self._newest
-                    if new_run:
-                        self._reset_counter = rc
-                        self._last_t_usec = -1
-                        self._newest = (t, rc, x, now)
-                    elif self._reset_counter is None:
-                        self._reset_counter = rc
-                        self._newest = (t, rc, x, now)
-                    elif t > self._last_t_usec and (best is None or t >= best[0]):
-                        self._newest = (t, rc, x, now)
+                    self._odometry(x, int(m.time_usec), int(m.reset_counter))
                 elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
                     self.rx_heartbeats += 1
                     self._last_rx_ns = time.monotonic_ns()
