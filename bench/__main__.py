@@ -14,7 +14,7 @@ import platform
 import sys
 import time
 
-from bench.host import cpu_times, steal_share
+from bench.host import cpu_ref_us, cpu_times, steal_share
 
 
 def main(argv: list[str]) -> int:
@@ -33,15 +33,16 @@ def main(argv: list[str]) -> int:
     for name in wanted:
         print(f"== bench {name}", flush=True)
         mod = importlib.import_module(f"bench.bench_{name}")
-        t0 = cpu_times()
+        ref0, t0 = cpu_ref_us(), cpu_times()
         res = mod.main([a for a in argv if a.startswith("-")])
         steal = steal_share(t0, cpu_times())
-        if steal is not None:
-            print(f"-- host steal during bench {name}: {steal * 100:.1f} % of CPU time "
-                  "(others' load on the shared host)")
+        ref1 = cpu_ref_us()
+        print(f"-- host during bench {name}: cpu_ref {ref0:.1f} → {ref1:.1f} µs (≈ 10 when the "
+              "host is idle)" + ("" if steal is None else
+                                 f", steal {steal * 100:.1f} % of CPU time"))
         (out / f"{name}.json").write_text(json.dumps(
-            {"machine": machine, "steal_share": steal, "result": res}, indent=2,
-            default=float))
+            {"machine": machine, "steal_share": steal, "cpu_ref_us": [ref0, ref1],
+             "result": res}, indent=2, default=float))
     return 0
 
 

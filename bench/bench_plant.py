@@ -25,10 +25,10 @@ import os
 import select
 import tempfile
 import time
-import timeit
 
 import numpy as np
 
+from bench.host import cpu_ref_us
 from sim_backend.testing import PlantProcess
 from spider_hil.airframe import ROLLING_SPIDER as AF
 from spider_link import codec as C
@@ -40,7 +40,7 @@ PERIOD_S = 0.005
 
 
 def _cpu_ref_us() -> float:
-    return min(timeit.repeat("sum(range(1000))", number=2000, repeat=5)) / 2000 * 1e6
+    return cpu_ref_us()
 
 
 def _proc_cpu_s(pid: int) -> float:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import pathlib
+import timeit
 
-__all__ = ["cpu_times", "steal_share"]
+__all__ = ["cpu_ref_us", "cpu_times", "steal_share"]
 
 
 def cpu_times() -> dict[str, int] | None:
@@ -26,3 +27,10 @@ def steal_share(before: dict | None, after: dict | None) -> float | None:
         return None
     total = sum(after.values()) - sum(before.values())
     return (after.get("steal", 0) - before.get("steal", 0)) / total if total > 0 else None
+
+
+def cpu_ref_us() -> float:
+    """A fixed pure-Python workload (``sum(range(1000))``, best of 5): ≈ 10 µs on this VM
+    when its host is idle, 20+ µs when the host is loaded — the speed of the machine at the
+    moment a figure was taken."""
+    return min(timeit.repeat("sum(range(1000))", number=2000, repeat=5)) / 2000 * 1e6
