@@ -294,3 +294,35 @@ def test_clock_mode_mismatch_is_refused_at_open():
         h, p = ls.addresses[0]
         with pytest.raises(BackendError, match="add \\?lockstep=1"):
             create_backend(f"sim+udp://{h}:{p}").open(5.0)
+
+
+def _takeoff_rows(tmp_path, name):
+    """One lockstep flight: arm, take off to 1 m, hold; the flight file's TAKEOFF rows."""
+    with PlantProcess(["--lockstep", "--quiet", f"--cpu={PIN_CPU}"]) as plant:
+        svc = make_service(plant.addresses[0], recorder=tmp_path / name)
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"]
+            assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            wait_for(mode_is(svc, "HOLD"), 60, "HOLD")
+            path = svc.status()["recorder"]["file"]
+    fl = read_flight(path)
+    return fl.rows[np.array(fl.modes) == "TAKEOFF"]
+
+
+def test_lockstep_flights_are_deterministic(tmp_path):
+    # The loop runs on plant time: the same commands give the same flight, tick for tick,
+    # however the wall clock (or the machine's load) went. Arming happens at a different
+    # plant time in each run (the disarmed loop is paced by the wall clock), so the flights
+    # are compared from the take-off on.
+    a, b = _takeoff_rows(tmp_path, "a"), _takeoff_rows(tmp_path, "b")
+    assert len(a) == len(b) > 200
+    np.testing.assert_array_equal(np.diff(a["t_s"]), np.diff(b["t_s"]))
+    if a["t_s"][0] == b["t_s"][0]:  # armed at the same plant time: bit for bit
+        np.testing.assert_array_equal(a["x_obs"], b["x_obs"])
+        np.testing.assert_array_equal(a["u"], b["u"])
+    else:  # the reference is evaluated at t − t0 of another t0: last bits only (float32
+        # wire: 1e-6 m/rad; ω² ~3.5e6 rad²/s²: 1e-3)
+        np.testing.assert_allclose(a["x_obs"], b["x_obs"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(a["u"], b["u"], rtol=1e-9, atol=1e-3)
+    assert np.ptp(a["x_obs"][:, 2]) > 0.5  # it did climb
