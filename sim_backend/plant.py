@@ -33,6 +33,7 @@ from .physics import make_physics
 from .sensors import SensorModel, SensorParams
 
 _ODOMETRY = mavlink.MAVLink_odometry_message
+_HAC_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 
 __all__ = ["PlantConfig", "Vehicle", "VehicleStats", "Plant"]
 
@@ -271,10 +272,10 @@ class Vehicle:
         return self.codec.encode(C.heartbeat(mavlink.MAV_TYPE_QUADROTOR, self.armed))
 
     # ------------------------------------------------------------------ protocol
-    def _validate(self, m) -> list | None:
+    def _validate(self, c0, c1, c2, c3, flags: int) -> list | None:
+        """ω² from a command's first four normalised controls, or None (counted) if bad."""
         st = self.stats
-        c = m.controls
-        u0, u1, u2, u3 = float(c[0]), float(c[1]), float(c[2]), float(c[3])
+        u0, u1, u2, u3 = float(c0), float(c1), float(c2), float(c3)
         isf = math.isfinite
         if not (isf(u0) and isf(u1) and isf(u2) and isf(u3)):
             st.rejected += 1
@@ -285,12 +286,48 @@ class Vehicle:
             st.rejected += 1
             st.rejected_range += 1
             return None
-        if bool(m.flags & C.LOCKSTEP_FLAG) != self.cfg.lockstep:
+        if bool(flags & C.LOCKSTEP_FLAG) != self.cfg.lockstep:
             st.rejected += 1
             st.mode_mismatch += 1
             return None
         s = self.u_scale
         return [u0 * s, u1 * s, u2 * s, u3 * s]
+
+    def _on_command(self, tc: int, flags: int, c0, c1, c2, c3, mode: int,
+                    now_ns: int) -> bool:
+        """Apply one ``HIL_ACTUATOR_CONTROLS``; True if the newest state is to be sent."""
+        st = self.stats
+        st.commands += 1
+        u = self._validate(c0, c1, c2, c3, flags)
+        if u is None:
+            return False
+        t = self.t_usec
+        tc = int(tc)
+        armed = bool(mode & C.ARMED_FLAG)
+        if self.cfg.lockstep:
+            if tc == t:
+                self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
+                self.step(u, armed)
+            elif tc < t:
+                st.duplicates += 1
+            else:
+                st.rejected += 1
+                st.future += 1
+            return True
+        if tc > t:
+            st.rejected += 1
+            st.future += 1
+            return False
+        # A delayed or reordered datagram must never replace a newer command, and a
+        # command for a state older than the watchdog is not applied.
+        if tc < self.cmd_t_usec or t - tc > self.cfg.watchdog_s * 1e6:
+            st.rejected += 1
+            st.stale += 1
+            return False
+        self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
+        self.cmd_t_usec = tc
+        self.watchdog_tripped = False
+        return False
 
     def handle(self, data: bytes, addr, now_ns: int) -> list[bytes]:
         """Process one received datagram; return the datagrams to send back to ``addr``.
@@ -302,6 +339,15 @@ class Vehicle:
         now_ns : int
             ``time.monotonic_ns()``.
         """
+        # the usual datagram, one unsigned HIL_ACTUATOR_CONTROLS: straight from its values
+        # (time_usec, flags, controls[16], mode)
+        v = self.codec.decode_values(data, _HAC_ID)
+        if v is not None:
+            self.remote = addr
+            self.last_valid_ns = now_ns
+            if self._on_command(v[0], v[1], v[2], v[3], v[4], v[5], v[18], now_ns):
+                return [self.state_datagram()]
+            return []
         msgs = self.codec.decode(data)
         if not msgs:
             return []
@@ -310,43 +356,12 @@ class Vehicle:
         out: list[bytes] = []
         send_state = False
         st = self.stats
-        lockstep = self.cfg.lockstep
         for m in msgs:
             mid = m.get_msgId()
-            if mid == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
-                st.commands += 1
-                u = self._validate(m)
-                if u is None:
-                    continue
-                t = self.t_usec
-                tc = int(m.time_usec)
-                armed = bool(m.mode & C.ARMED_FLAG)
-                if lockstep:
-                    if tc == t:
-                        self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
-                        self.step(u, armed)
-                        send_state = True
-                    elif tc < t:
-                        st.duplicates += 1
-                        send_state = True
-                    else:
-                        st.rejected += 1
-                        st.future += 1
-                        send_state = True
-                else:
-                    if tc > t:
-                        st.rejected += 1
-                        st.future += 1
-                        continue
-                    # A delayed or reordered datagram must never replace a newer command,
-                    # and a command for a state older than the watchdog is not applied.
-                    if tc < self.cmd_t_usec or t - tc > self.cfg.watchdog_s * 1e6:
-                        st.rejected += 1
-                        st.stale += 1
-                        continue
-                    self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
-                    self.cmd_t_usec = tc
-                    self.watchdog_tripped = False
+            if mid == _HAC_ID:
+                c = m.controls
+                send_state |= self._on_command(m.time_usec, m.flags, c[0], c[1], c[2], c[3],
+                                               m.mode, now_ns)
             elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                 st.heartbeats_rx += 1
                 send_state = True
