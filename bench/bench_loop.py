@@ -85,13 +85,16 @@ def lockstep_speed(recorder_dir: str | None, cpu: int | None = None) -> dict:
     }
 
 
-def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0) -> dict:
+def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0,
+             switch_us: int | None = None) -> dict:
     with PlantProcess(["--quiet"]) as plant:
         h, p = plant.addresses[0]
         cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}", "telemetry.state_hz": 200,
                                  "recorder.directory": recorder_dir,
                                  "safety.max_flight_time_s": duration_s + 600,
-                                 "loop.realtime_priority": priority}, env={})
+                                 "loop.realtime_priority": priority,
+                                 **({} if switch_us is None else
+                                    {"loop.switch_interval_us": switch_us})}, env={})
         svc = FlightService(cfg)
         with svc:
             svc.start(timeout_s=30)
@@ -184,6 +187,8 @@ def main(argv: list[str]) -> dict:
                     help="CPU for the pinned lockstep runs (plant --cpu and loop.cpu)")
     ap.add_argument("--lockstep-runs", type=int, default=2,
                     help="lockstep flights per placement (alternating)")
+    ap.add_argument("--switch-us", type=int, default=None,
+                    help="loop.switch_interval_us for the real-time run (default: config's)")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority of the loop thread (0 = normal scheduling)")
     args = ap.parse_args(argv)
@@ -209,7 +214,7 @@ def main(argv: list[str]) -> dict:
                       f"{r['compute_ms']['p50']} ms/tick; loop CPU "
                       f"{r['loop_cpu_us_per_tick']} us/tick", flush=True)
         if not args.skip_realtime:
-            r = realtime(args.duration, rec, args.priority)
+            r = realtime(args.duration, rec, args.priority, args.switch_us)
             out["realtime"] = r
             pe, pc = r["period_error_ms"], r["compute_ms"]
             print(f"real time {r['duration_s']} s: {r['ticks']} ticks, overruns "
