@@ -48,12 +48,13 @@ def _thread_cpu_s(thread: threading.Thread) -> float:
 
 
 def lockstep_speed(recorder_dir: str | None, cpu: int | None = None) -> dict:
-    """One lockstep flight; ``cpu`` pins the plant and the loop thread to that CPU."""
-    pin = [] if cpu is None else [f"--cpu={cpu}"]
-    with PlantProcess(["--lockstep", "--quiet", *pin]) as plant:
+    """One lockstep flight; ``cpu`` pins the plant and the loop thread to that CPU, None
+    leaves both unpinned (both then busy-poll)."""
+    pin = "off" if cpu is None else cpu
+    with PlantProcess(["--lockstep", "--quiet", f"--cpu={pin}"]) as plant:
         h, p = plant.addresses[0]
         cfg = load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1",
-                                 "recorder.directory": recorder_dir, "loop.cpu": cpu},
+                                 "recorder.directory": recorder_dir, "loop.cpu": pin},
                           env={})
         svc = FlightService(cfg)
         with svc:

@@ -33,7 +33,7 @@ import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -291,12 +291,14 @@ class LoopConfig(_Model):
         The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
         service: how long the loop thread can wait for the GIL when it wakes while another
         thread computes (Python's default is 5000); 0 leaves it alone.
-    cpu : int or None
-        Pin the loop thread to this CPU (Linux). For lockstep, pin the plant to the same
-        CPU (``spider-hil plant --cpu N``): on a VM a round trip between two vCPUs costs a
-        virtual wake-up each way, on one CPU only a context switch (see
-        ``docs/BENCHMARKS.md``). Pinned, the lockstep backend does not busy-poll (that
-        would take the CPU from the plant) unless its URI sets ``spin_us``.
+    cpu : int or "auto" or "off"
+        Pin the loop thread to this CPU (Linux). ``"auto"`` (default): with a lockstep
+        backend the lowest CPU available — where ``spider-hil plant --lockstep`` (its
+        ``--cpu auto``) runs too: on a VM a round trip between two vCPUs costs a virtual
+        wake-up each way, on one CPU only a context switch (``docs/BENCHMARKS.md``); with a
+        real-time backend unpinned. ``"off"``: never pin. Pinned, the lockstep backend
+        does not busy-poll (that would take the CPU from the plant) unless its URI sets
+        ``spin_us``.
     """
 
     spin_us: int = Field(300, ge=0, le=4000)
@@ -304,7 +306,7 @@ class LoopConfig(_Model):
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
     switch_interval_us: int = Field(500, ge=0, le=100_000)
     realtime_priority: int = Field(0, ge=0, le=99)
-    cpu: int | None = Field(None, ge=0, le=4095)
+    cpu: Literal["auto", "off"] | Annotated[int, Field(ge=0, le=4095)] = "auto"
 
 
 class ServiceConfig(_Model):

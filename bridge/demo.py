@@ -235,20 +235,13 @@ def main(argv: list[str] | None = None) -> int:
     lockstep = not args.realtime
     exe = [sys.executable, "-m", "spider_hil"]
     env = dict(os.environ, SPIDER_HIL_RECORDER__DIRECTORY=str(flights.resolve()))
-    pin: list[str] = []
-    if lockstep:
-        # plant and loop thread on one CPU: a round trip is a context switch, not a
-        # cross-CPU wake-up (spider_link.scheduling)
-        cpu = min(os.sched_getaffinity(0))
-        pin = [f"--cpu={cpu}"]
-        env.setdefault("SPIDER_HIL_LOOP__CPU", str(cpu))
     mode = "lockstep" if lockstep else "real time"
     print(f"demo: plant on udp 127.0.0.1:{udp} ({mode}), service on {endpoint}", flush=True)
     t0 = time.monotonic()
     try:
         with ChildProcesses(out) as children:
             children.start("plant", exe + ["plant", "--bind", f"127.0.0.1:{udp}"]
-                           + (["--lockstep", *pin] if lockstep else []), env)
+                           + (["--lockstep"] if lockstep else []), env)
             backend = f"sim+udp://127.0.0.1:{udp}" + ("?lockstep=1" if lockstep else "")
             children.start("service", exe + ["serve", "--vehicle", VEHICLE, "--backend", backend,
                                              "--listen", endpoint, "--gains", str(args.gains)],

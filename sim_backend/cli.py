@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from spider_link.scheduling import pin_cpus
+from spider_link.scheduling import lockstep_cpu, pin_cpus
 
 __all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
 
@@ -66,11 +66,13 @@ def register(sub) -> None:
     p.add_argument("--resend-timeout-ms", type=float, default=20.0)
     p.add_argument("--lockstep-spin-us", type=float, default=None, metavar="US",
                    help="lockstep: busy-poll this long for the next command before sleeping "
-                        "while the peer answers that fast (default 2000; 0 with --cpu)")
-    p.add_argument("--cpu", default=None, metavar="LIST",
-                   help="pin the plant to these CPUs (e.g. 0 or 0,1). Lockstep: pin it to "
-                        "the CPU of the service's loop (loop.cpu) — a round trip on one CPU "
-                        "is a context switch, across vCPUs a virtual IPI each way")
+                        "while the peer answers that fast (default 0 when pinned, else 2000)")
+    p.add_argument("--cpu", default="auto", metavar="auto|off|LIST",
+                   help="pin the plant to these CPUs (e.g. 0 or 0,1). auto (default): in "
+                        "lockstep the lowest CPU available, where the service's loop.cpu = "
+                        "auto puts its loop thread too (a round trip on one CPU is a context "
+                        "switch, across vCPUs a wake-up each way); in real time unpinned. "
+                        "off: never pin")
     p.add_argument("--watchdog-ms", type=float, default=100.0)
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")
@@ -151,13 +153,20 @@ def cmd_plant(args: argparse.Namespace) -> int:
             kw["gust_tau_s"] = g[1]
     if args.initial_pose:
         kw["initial_pose"] = _floats(args.initial_pose, (4,), "--initial-pose")
+    cpu_spec = args.cpu.strip().lower()
+    if cpu_spec == "auto":
+        cpu_spec = str(lockstep_cpu()) if args.lockstep else ""
+    elif cpu_spec == "off":
+        cpu_spec = ""
+    else:
+        cpu_spec = args.cpu
     try:
         cfg = PlantConfig(host=host, port=port, vehicles=args.vehicles, lockstep=args.lockstep,
                           profile=args.profile, emit_truth=args.emit_truth, seed=args.seed,
                           faults=args.faults, physics=args.physics, substeps=args.substeps,
                           resend_timeout_s=args.resend_timeout_ms * 1e-3,
                           lockstep_spin_s=(args.lockstep_spin_us if args.lockstep_spin_us
-                                           is not None else (0.0 if args.cpu else 2000.0))
+                                           is not None else (0.0 if cpu_spec else 2000.0))
                           * 1e-6,
                           watchdog_s=args.watchdog_ms * 1e-3, **kw)
     except ValidationError as exc:
@@ -172,9 +181,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant.open()
     except OSError as exc:
         raise UserError(str(exc.strerror or exc)) from None
-    if args.cpu is not None:
+    if cpu_spec:
         try:
-            pin_cpus(args.cpu)
+            pin_cpus(cpu_spec)
         except ValueError as exc:
             plant.close()
             raise UserError(f"--cpu: {exc}") from None

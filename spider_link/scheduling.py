@@ -11,7 +11,15 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["parse_cpus", "pin_cpus"]
+__all__ = ["parse_cpus", "pin_cpus", "lockstep_cpu"]
+
+
+def lockstep_cpu() -> int:
+    """The CPU both sides pick for a lockstep run by default (``auto``): the lowest one this
+    process may use, so a plant and a service started alike land on the same CPU."""
+    if hasattr(os, "sched_getaffinity"):
+        return min(os.sched_getaffinity(0))
+    return 0
 
 
 def parse_cpus(spec: str | int | list[int]) -> set[int]:

@@ -61,3 +61,40 @@ def test_service_refuses_a_cpu_it_cannot_use():
     with pytest.raises(ConfigError, match=r"loop\.cpu: CPU\(s\) \[4095\] not available"):
         svc.start(timeout_s=0.5)
     svc.stop()
+
+
+def test_loop_cpu_setting_validates():
+    assert load_config(None, {}, env={}).loop.cpu == "auto"
+    assert load_config(None, {"loop.cpu": "off"}, env={}).loop.cpu == "off"
+    assert load_config(None, {}, env={"SPIDER_HIL_LOOP__CPU": str(FIRST)}).loop.cpu == FIRST
+    for bad in ("fast", -1, 5000):
+        with pytest.raises(ConfigError, match=r"loop\.cpu"):
+            load_config(None, {"loop.cpu": bad}, env={})
+
+
+def _plant_line(args):
+    """Start a plant, return its 'plant listening' line, stop it."""
+    from sim_backend.testing import PlantProcess
+
+    with PlantProcess(["--quiet", *args]) as p:
+        return next(line for line in p.lines if "plant listening" in line)
+
+
+def test_lockstep_plant_and_loop_share_the_lowest_cpu_by_default():
+    from sim_backend.testing import PlantProcess
+
+    allowed = ",".join(str(c) for c in sorted(ALLOWED))
+    assert f"cpus {FIRST})" in _plant_line(["--lockstep"])  # auto, lockstep: pinned
+    assert f"cpus {allowed})" in _plant_line([])  # auto, real time: not pinned
+    assert f"cpus {allowed})" in _plant_line(["--lockstep", "--cpu", "off"])
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        h, port = plant.addresses[0]
+        for setting, want in (("auto", str(FIRST)), ("off", "any")):
+            svc = FlightService(load_config(None, {
+                "backend": f"sim+udp://{h}:{port}?lockstep=1", "loop.cpu": setting},
+                env={}))
+            with svc:
+                svc.start(timeout_s=20)
+                assert svc.status()["loop"]["cpu"] == want
+                # pinned: the backend does not busy-poll (it would starve the plant)
+                assert (svc.backend.spin_ns == 0) == (setting == "auto")
