@@ -291,14 +291,15 @@ class LoopConfig(_Model):
         The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
         service: how long the loop thread can wait for the GIL when it wakes while another
         thread computes (Python's default is 5000); 0 leaves it alone.
-    cpu : int or "auto" or "off"
-        Pin the loop thread to this CPU (Linux). ``"auto"`` (default): with a lockstep
-        backend the lowest CPU available — where ``spider-hil plant --lockstep`` (its
-        ``--cpu auto``) runs too: on a VM a round trip between two vCPUs costs a virtual
-        wake-up each way, on one CPU only a context switch (``docs/BENCHMARKS.md``); with a
-        real-time backend unpinned. ``"off"``: never pin. Pinned, the lockstep backend
-        does not busy-poll (that would take the CPU from the plant) unless its URI sets
-        ``spin_us``.
+    cpu : "off" or "auto" or int
+        Pin the loop thread to a CPU (Linux). ``"off"`` (default): not pinned; in lockstep
+        the backend and the plant then busy-poll on two CPUs (fastest with two free
+        cores). ``"auto"``: with a lockstep backend the lowest CPU available — where
+        ``spider-hil plant --lockstep --cpu auto`` runs too: a round trip on one CPU is a
+        context switch, between two (virtual) CPUs a wake-up each way, so on a small or
+        loaded machine this is the faster and steadier choice (``docs/BENCHMARKS.md``);
+        with a real-time backend unpinned. Pinned, the lockstep backend does not busy-poll
+        (that would take the CPU from the plant) unless its URI sets ``spin_us``.
     """
 
     spin_us: int = Field(300, ge=0, le=4000)
@@ -306,7 +307,7 @@ class LoopConfig(_Model):
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
     switch_interval_us: int = Field(500, ge=0, le=100_000)
     realtime_priority: int = Field(0, ge=0, le=99)
-    cpu: Literal["auto", "off"] | Annotated[int, Field(ge=0, le=4095)] = "auto"
+    cpu: Literal["off", "auto"] | Annotated[int, Field(ge=0, le=4095)] = "off"
 
 
 class ServiceConfig(_Model):

@@ -67,12 +67,13 @@ def register(sub) -> None:
     p.add_argument("--lockstep-spin-us", type=float, default=None, metavar="US",
                    help="lockstep: busy-poll this long for the next command before sleeping "
                         "while the peer answers that fast (default 0 when pinned, else 2000)")
-    p.add_argument("--cpu", default="auto", metavar="auto|off|LIST",
-                   help="pin the plant to these CPUs (e.g. 0 or 0,1). auto (default): in "
-                        "lockstep the lowest CPU available, where the service's loop.cpu = "
-                        "auto puts its loop thread too (a round trip on one CPU is a context "
-                        "switch, across vCPUs a wake-up each way); in real time unpinned. "
-                        "off: never pin")
+    p.add_argument("--cpu", default="off", metavar="off|auto|LIST",
+                   help="pin the plant to these CPUs (e.g. 0 or 0,1); auto: in lockstep the "
+                        "lowest CPU available, where the service's loop.cpu = auto puts its "
+                        "loop thread too (one CPU: a round trip is a context switch, no "
+                        "busy-polling — the choice on a small or loaded machine); in real "
+                        "time unpinned. off (default): not pinned; in lockstep both sides "
+                        "then busy-poll on two CPUs (fastest with two free cores)")
     p.add_argument("--watchdog-ms", type=float, default=100.0)
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")

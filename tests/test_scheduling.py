@@ -64,8 +64,8 @@ def test_service_refuses_a_cpu_it_cannot_use():
 
 
 def test_loop_cpu_setting_validates():
-    assert load_config(None, {}, env={}).loop.cpu == "auto"
-    assert load_config(None, {"loop.cpu": "off"}, env={}).loop.cpu == "off"
+    assert load_config(None, {}, env={}).loop.cpu == "off"
+    assert load_config(None, {"loop.cpu": "auto"}, env={}).loop.cpu == "auto"
     assert load_config(None, {}, env={"SPIDER_HIL_LOOP__CPU": str(FIRST)}).loop.cpu == FIRST
     for bad in ("fast", -1, 5000):
         with pytest.raises(ConfigError, match=r"loop\.cpu"):
@@ -80,14 +80,14 @@ def _plant_line(args):
         return next(line for line in p.lines if "plant listening" in line)
 
 
-def test_lockstep_plant_and_loop_share_the_lowest_cpu_by_default():
+def test_auto_puts_lockstep_plant_and_loop_on_the_lowest_cpu():
     from sim_backend.testing import PlantProcess
 
     allowed = ",".join(str(c) for c in sorted(ALLOWED))
-    assert f"cpus {FIRST})" in _plant_line(["--lockstep"])  # auto, lockstep: pinned
-    assert f"cpus {allowed})" in _plant_line([])  # auto, real time: not pinned
-    assert f"cpus {allowed})" in _plant_line(["--lockstep", "--cpu", "off"])
-    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+    assert f"cpus {FIRST})" in _plant_line(["--lockstep", "--cpu", "auto"])
+    assert f"cpus {allowed})" in _plant_line(["--cpu", "auto"])  # real time: not pinned
+    assert f"cpus {allowed})" in _plant_line(["--lockstep"])  # default off
+    with PlantProcess(["--lockstep", "--quiet", "--cpu", "auto"]) as plant:
         h, port = plant.addresses[0]
         for setting, want in (("auto", str(FIRST)), ("off", "any")):
             svc = FlightService(load_config(None, {
