@@ -202,7 +202,7 @@ class ControlLoop:
                  telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
                  wait_timeout_s: float = 0.05, realtime_priority: int = 0,
-                 cpu: int | None = None):
+                 cpu: set[int] | None = None):
         self.backend = backend
         self.estimator = estimator
         self.controller = controller
@@ -254,7 +254,7 @@ class ControlLoop:
     # -- the loop --------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set (call in the loop thread)."""
-        if self.cpu is not None:
+        if self.cpu:
             try:
                 self.cpu_status = ",".join(str(c) for c in sorted(pin_cpus(self.cpu)))
             except ValueError as exc:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
-from spider_link.scheduling import lockstep_cpu, parse_cpus
+from spider_link.scheduling import placement
 
 from .backends import create_backend
 from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
@@ -125,16 +125,10 @@ class FlightService:
         cfg = self.config
         if cfg.recorder.directory is not None:
             _check_writable(cfg.recorder.directory)
-        loop_cpu = cfg.loop.cpu
-        if isinstance(loop_cpu, int):
-            try:
-                parse_cpus(loop_cpu)
-            except ValueError as exc:
-                raise ConfigError(f"loop.cpu: {exc}") from None
-        elif loop_cpu == "auto" and getattr(self.backend, "lockstep", False):
-            loop_cpu = lockstep_cpu()  # where the lockstep plant's --cpu auto goes
-        else:
-            loop_cpu = None
+        try:  # "auto" in lockstep: the CPU the lockstep plant's --cpu auto takes too
+            loop_cpus = placement(cfg.loop.cpu, bool(getattr(self.backend, "lockstep", False)))
+        except ValueError as exc:
+            raise ConfigError(f"loop.cpu: {exc}") from None
         self._schedule = load_table(cfg.gains)
         self._gains_path = Path(cfg.gains)
         controller = self._make_controller(self._schedule)
@@ -161,9 +155,9 @@ class FlightService:
                 commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
                 recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
                 wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2),
-                realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpu)
-            if loop_cpu is not None and getattr(self.backend, "spin_explicit", True) is False:
-                self.backend.spin_ns = 0  # busy-polling would take the CPU from the plant
+                realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpus)
+            if loop_cpus and hasattr(self.backend, "share_cpu_with_plant"):
+                self.backend.share_cpu_with_plant()
             if hasattr(self.backend, "retransmit_s"):
                 self.backend.retransmit_s = min(self.backend.retransmit_s,
                                                 cfg.loop.lockstep_retransmit_s)

@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from spider_link.scheduling import lockstep_cpu, pin_cpus
+from spider_link.scheduling import pin_cpus, placement
 
 __all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
 
@@ -154,20 +154,17 @@ def cmd_plant(args: argparse.Namespace) -> int:
             kw["gust_tau_s"] = g[1]
     if args.initial_pose:
         kw["initial_pose"] = _floats(args.initial_pose, (4,), "--initial-pose")
-    cpu_spec = args.cpu.strip().lower()
-    if cpu_spec == "auto":
-        cpu_spec = str(lockstep_cpu()) if args.lockstep else ""
-    elif cpu_spec == "off":
-        cpu_spec = ""
-    else:
-        cpu_spec = args.cpu
+    try:
+        cpus = placement(args.cpu, args.lockstep)
+    except ValueError as exc:
+        raise UserError(f"--cpu: {exc}") from None
     try:
         cfg = PlantConfig(host=host, port=port, vehicles=args.vehicles, lockstep=args.lockstep,
                           profile=args.profile, emit_truth=args.emit_truth, seed=args.seed,
                           faults=args.faults, physics=args.physics, substeps=args.substeps,
                           resend_timeout_s=args.resend_timeout_ms * 1e-3,
                           lockstep_spin_s=(args.lockstep_spin_us if args.lockstep_spin_us
-                                           is not None else (0.0 if cpu_spec else 2000.0))
+                                           is not None else (0.0 if cpus else 2000.0))
                           * 1e-6,
                           watchdog_s=args.watchdog_ms * 1e-3, **kw)
     except ValidationError as exc:
@@ -182,9 +179,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant.open()
     except OSError as exc:
         raise UserError(str(exc.strerror or exc)) from None
-    if cpu_spec:
+    if cpus:
         try:
-            pin_cpus(cpu_spec)
+            pin_cpus(cpus)
         except ValueError as exc:
             plant.close()
             raise UserError(f"--cpu: {exc}") from None

@@ -2,24 +2,43 @@
 
 On a virtual machine a UDP round trip between two threads on *different* vCPUs costs a
 virtual inter-processor interrupt and a halt/wake-up of the idle vCPU each way — hundreds of
-microseconds on a shared host — while on *one* CPU it is a plain context switch. Lockstep
-runs therefore pin the plant and the service's loop thread to the same CPU
-(``spider-hil plant --cpu N``, ``loop.cpu = N``); measured in ``docs/BENCHMARKS.md``.
+microseconds on a shared host — unless both busy-poll — while on *one* CPU it is a plain
+context switch. So a lockstep run either leaves both unpinned and busy-polling (the
+default: fastest with two free cores) or pins the plant and the service's loop thread to
+the same CPU (``spider-hil plant --cpu auto``, ``loop.cpu = "auto"``: steadier on a small
+or loaded machine); measured in ``docs/BENCHMARKS.md``.
 """
 
 from __future__ import annotations
 
 import os
 
-__all__ = ["parse_cpus", "pin_cpus", "lockstep_cpu"]
+__all__ = ["parse_cpus", "pin_cpus", "placement"]
 
 
-def lockstep_cpu() -> int:
-    """The CPU both sides pick for a lockstep run by default (``auto``): the lowest one this
-    process may use, so a plant and a service started alike land on the same CPU."""
-    if hasattr(os, "sched_getaffinity"):
-        return min(os.sched_getaffinity(0))
-    return 0
+def placement(spec: str | int, lockstep: bool) -> set[int] | None:
+    """The CPUs a plant or a service loop should be pinned to, or None for "not pinned".
+
+    Parameters
+    ----------
+    spec : str or int
+        ``"off"``; ``"auto"`` — in lockstep the lowest CPU this process may use (so a plant
+        and a service started alike land on the same CPU), in real time not pinned; or a
+        CPU list as :func:`parse_cpus` reads it.
+    lockstep : bool
+        Whether the run is lockstep.
+
+    Raises
+    ------
+    ValueError
+        As :func:`parse_cpus`.
+    """
+    if isinstance(spec, str) and spec.strip().lower() in ("off", "auto"):
+        if spec.strip().lower() == "off" or not lockstep:
+            return None
+        allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else {0}
+        return {min(allowed)}
+    return parse_cpus(spec)
 
 
 def parse_cpus(spec: str | int | list[int]) -> set[int]:

@@ -12,7 +12,7 @@ import pytest
 
 from bridge.config import ConfigError, load_config
 from bridge.service import FlightService
-from spider_link.scheduling import parse_cpus, pin_cpus
+from spider_link.scheduling import parse_cpus, pin_cpus, placement
 
 ALLOWED = os.sched_getaffinity(0)
 FIRST = min(ALLOWED)
@@ -98,3 +98,12 @@ def test_auto_puts_lockstep_plant_and_loop_on_the_lowest_cpu():
                 assert svc.status()["loop"]["cpu"] == want
                 # pinned: the backend does not busy-poll (it would starve the plant)
                 assert (svc.backend.spin_ns == 0) == (setting == "auto")
+
+
+def test_placement_resolves_off_auto_and_lists():
+    assert placement("off", True) is None and placement("OFF", False) is None
+    assert placement("auto", True) == {FIRST}  # lockstep: the lowest CPU
+    assert placement(" Auto ", False) is None  # real time: not pinned
+    assert placement(FIRST, False) == {FIRST} and placement(str(FIRST), True) == {FIRST}
+    with pytest.raises(ValueError, match="not available"):
+        placement("4095", True)

@@ -15,6 +15,7 @@ Rules (Crazyflie-style drivers, made stricter):
 from __future__ import annotations
 
 import dataclasses
+import math
 import urllib.parse
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
@@ -33,6 +34,8 @@ __all__ = [
     "available_schemes",
     "parse_uri",
     "parse_query",
+    "query_flag",
+    "query_number",
 ]
 
 
@@ -251,6 +254,51 @@ def parse_query(parts: urllib.parse.SplitResult, uri: str, known: set[str] | fro
         if len(vals) != 1:
             raise BackendError(f"backend URI {uri!r}: {k} given {len(vals)} times")
     return {k: v[0] for k, v in query.items()}
+
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+
+
+def query_flag(query: dict[str, str], name: str, default: bool, uri: str) -> bool:
+    """A boolean query parameter (``1/0/true/false/yes/no/on/off``) of :func:`parse_query`'s
+    result, or ``default`` when absent.
+
+    Raises
+    ------
+    BackendError
+        Any other value, naming the URI and the parameter.
+    """
+    if name not in query:
+        return default
+    v = query[name]
+    s = v.strip().lower()
+    if s in _TRUE:
+        return True
+    if s in _FALSE:
+        return False
+    raise BackendError(f"backend URI {uri!r}: {name}={v!r} must be 0/1/true/false")
+
+
+def query_number(query: dict[str, str], name: str, default: float, lo: float, hi: float,
+                 uri: str) -> float:
+    """A numeric query parameter within ``[lo, hi]``, or ``default`` when absent.
+
+    Raises
+    ------
+    BackendError
+        Not a number, or out of range, naming the URI, the parameter and the range.
+    """
+    if name not in query:
+        return default
+    try:
+        val = float(query[name])
+    except ValueError:
+        val = math.nan
+    if not lo <= val <= hi:
+        raise BackendError(f"backend URI {uri!r}: {name} must be a number in "
+                           f"{lo:g}..{hi:g}, got {query[name]!r}")
+    return val
 
 
 def create_backend(uri: str) -> Backend:

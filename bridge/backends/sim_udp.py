@@ -34,25 +34,16 @@ from .base import (
     LinkHealth,
     Observation,
     parse_query,
+    query_flag,
+    query_number,
     register_backend,
 )
 from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SimUdpBackend"]
 
-_TRUE = {"1", "true", "yes", "on"}
-_FALSE = {"0", "false", "no", "off"}
 _KNOWN = {"lockstep", "sign", "retransmit_ms", "spin_us"}
 _ZERO12 = (0.0,) * 12
-
-
-def _flag(name: str, v: str) -> bool:
-    s = v.strip().lower()
-    if s in _TRUE:
-        return True
-    if s in _FALSE:
-        return False
-    raise BackendError(f"backend URI: {name}={v!r} must be 0/1/true/false")
 
 
 class SimUdpBackend(MavlinkUdpBackend):
@@ -79,34 +70,17 @@ class SimUdpBackend(MavlinkUdpBackend):
         self.host = parts.hostname or "127.0.0.1"
         self.port = int(parts.port or 0)
         self.period_s = SAMPLE_TIME_S
-        self.lockstep = False
         self.key_path: str | None = None
-        self.retransmit_s = 0.02
-        query = {k: [v] for k, v in parse_query(parts, uri, _KNOWN).items()}
-        if "lockstep" in query:
-            self.lockstep = _flag("lockstep", query["lockstep"][0])
-        if "sign" in query:
-            if not query["sign"][0]:
+        q = parse_query(parts, uri, _KNOWN)
+        self.lockstep = query_flag(q, "lockstep", False, uri)
+        if "sign" in q:
+            if not q["sign"]:
                 raise BackendError(f"backend URI {uri!r}: sign= needs a key file path")
-            self.key_path = query["sign"][0]
-        self.spin_ns = 1_000_000 if self.lockstep else 0
-        self.spin_explicit = "spin_us" in query
-        if "spin_us" in query:
-            try:
-                us = float(query["spin_us"][0])
-            except ValueError:
-                us = math.nan
-            if not 0 <= us <= 100_000:
-                raise BackendError(f"backend URI {uri!r}: spin_us must be 0..100000")
-            self.spin_ns = int(us * 1000)
-        if "retransmit_ms" in query:
-            try:
-                ms = float(query["retransmit_ms"][0])
-            except ValueError:
-                ms = math.nan
-            if not 0.5 <= ms <= 1000:
-                raise BackendError(f"backend URI {uri!r}: retransmit_ms must be 0.5..1000")
-            self.retransmit_s = ms * 1e-3
+            self.key_path = q["sign"]
+        self._spin_from_uri = "spin_us" in q
+        self.spin_ns = int(query_number(q, "spin_us", 1000.0 if self.lockstep else 0.0, 0.0,
+                                        100_000.0, uri) * 1000)
+        self.retransmit_s = query_number(q, "retransmit_ms", 20.0, 0.5, 1000.0, uri) * 1e-3
         self._omega_sq_max = float(omega_sq_max)
         self._inv_omega_sq_max = 1.0 / self._omega_sq_max
         self._hac = None  # HIL_ACTUATOR_CONTROLS class, once the codec is loaded (open)
@@ -189,6 +163,12 @@ class SimUdpBackend(MavlinkUdpBackend):
             self.close()
             raise BackendError(f"the plant at {self.host}:{self.port} does not advance on its "
                                "own (lockstep plant?): add ?lockstep=1 to the backend URI")
+
+    def share_cpu_with_plant(self) -> None:
+        """The loop thread runs on the plant's CPU (``loop.cpu``): do not busy-poll for its
+        answers, which would only take the CPU from it — unless the URI set ``spin_us``."""
+        if not self._spin_from_uri:
+            self.spin_ns = 0
 
     # -- receive ---------------------------------------------------------------------------
     def _odometry(self, x: np.ndarray, t: int, rc: int) -> None:

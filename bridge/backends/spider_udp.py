@@ -63,13 +63,19 @@ import numpy as np
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
 
-from .base import BackendError, LinkHealth, Observation, parse_query, register_backend
+from .base import (
+    BackendError,
+    LinkHealth,
+    Observation,
+    parse_query,
+    query_flag,
+    query_number,
+    register_backend,
+)
 from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
 
-_TRUE = {"1", "true", "yes", "on"}
-_FALSE = {"0", "false", "no", "off"}
 #: SERVO_OUTPUT_RAW.port & 3 / HEARTBEAT custom_mode & 0xff of the onboard relay.
 RELAY_MODES = {0: "DISARMED", 1: "ARMED", 2: "CUT"}
 #: Relay cut-reason bits (``port >> 2``, ``custom_mode >> 8``), firmware/src/relay.h.
@@ -91,15 +97,6 @@ _NUM = {  # name: (default, lo, hi)
 }
 _FLAGS = {"unsigned": False, "lockstep": False, "require_rtt": True, "truth": False}
 _KNOWN = set(_NUM) | set(_FLAGS) | {"sign", "mocap"}
-
-
-def _flag(uri: str, name: str, v: str) -> bool:
-    s = v.strip().lower()
-    if s in _TRUE:
-        return True
-    if s in _FALSE:
-        return False
-    raise BackendError(f"backend URI {uri!r}: {name}={v!r} must be 0/1/true/false")
 
 
 class SpiderEstimator:
@@ -138,20 +135,10 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.port = int(parts.port or 0)
         self.period_s = SAMPLE_TIME_S
         q = parse_query(parts, uri, _KNOWN)
-        self.opts: dict[str, float] = {}
-        for name, (default, lo, hi) in _NUM.items():
-            if name in q:
-                try:
-                    val = float(q[name])
-                except ValueError:
-                    val = math.nan
-                if not lo <= val <= hi:
-                    raise BackendError(f"backend URI {uri!r}: {name} must be a number in "
-                                       f"{lo:g}..{hi:g}, got {q[name]!r}")
-            else:
-                val = default
-            self.opts[name] = val
-        flags = {k: _flag(uri, k, q[k]) if k in q else d for k, d in _FLAGS.items()}
+        self.opts: dict[str, float] = {
+            name: query_number(q, name, default, lo, hi, uri)
+            for name, (default, lo, hi) in _NUM.items()}
+        flags = {k: query_flag(q, k, d, uri) for k, d in _FLAGS.items()}
         self.lockstep = flags["lockstep"]
         self.require_rtt = flags["require_rtt"]
         self.pass_truth = flags["truth"]
