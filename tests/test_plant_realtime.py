@@ -42,21 +42,27 @@ class _Peer:
         self.link.send(self.codec.encode(msg))
 
 
+def _peer_reset_to_1m(p) -> _Peer:
+    """A peer that has seen the plant's state and reset its run to 1 m up (ack received);
+    it then takes the new run's states."""
+    peer = _Peer(p.addresses[0])
+    peer.send(C.heartbeat(mavlink.MAV_TYPE_GCS))
+    deadline = time.monotonic() + 10
+    while not peer.poll() and time.monotonic() < deadline:
+        pass
+    assert peer.x is not None
+    peer.send(C.reset_command(0.0, 0.0, -1.0, 0.0))
+    deadline = time.monotonic() + 10
+    while not peer.acks and time.monotonic() < deadline:
+        peer.poll()
+    assert peer.acks and peer.acks[0].result == mavlink.MAV_RESULT_ACCEPTED
+    peer.t_usec = -1
+    return peer
+
+
 def test_realtime_streams_holds_command_and_watchdog_cuts_motors():
     with PlantProcess(["--watchdog-ms", "100"]) as p:
-        peer = _Peer(p.addresses[0])
-        peer.send(C.heartbeat(mavlink.MAV_TYPE_GCS))
-        deadline = time.monotonic() + 10
-        while not peer.poll() and time.monotonic() < deadline:
-            pass
-        assert peer.x is not None
-        # reset to 1 m up; wait for the ack, then for states from the new run
-        peer.send(C.reset_command(0.0, 0.0, -1.0, 0.0))
-        deadline = time.monotonic() + 10
-        while not peer.acks and time.monotonic() < deadline:
-            peer.poll()
-        assert peer.acks and peer.acks[0].result == mavlink.MAV_RESULT_ACCEPTED
-        peer.t_usec = -1
+        peer = _peer_reset_to_1m(p)
         # fly 0.5 s of plant time on hover commands sent against each new state
         # (until the first command lands the motors are off and it sinks a little; the
         # checks below are on velocity *changes*, so a slow, loaded machine passes too)
@@ -125,16 +131,7 @@ def test_realtime_rejects_delayed_and_reordered_commands():
     watchdog) is rejected as stale: it neither replaces the newer command nor keeps the
     watchdog from firing."""
     with PlantProcess(["--watchdog-ms", "100"]) as p:
-        peer = _Peer(p.addresses[0])
-        peer.send(C.heartbeat(mavlink.MAV_TYPE_GCS))
-        deadline = time.monotonic() + 10
-        while not peer.poll() and time.monotonic() < deadline:
-            pass
-        peer.send(C.reset_command(0.0, 0.0, -1.0, 0.0))
-        deadline = time.monotonic() + 10
-        while not peer.acks and time.monotonic() < deadline:
-            peer.poll()
-        peer.t_usec = -1
+        peer = _peer_reset_to_1m(p)
         deadline = time.monotonic() + 20
         sent = []
         while time.monotonic() < deadline and len(sent) < 60:
