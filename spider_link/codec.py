@@ -77,7 +77,6 @@ LOCKSTEP_FLAG = 1
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 _SIG_LEN = 13  # link id (1) + timestamp (6) + signature (6)
-_NAN21 = [math.nan] + [0.0] * 20
 
 
 _CRC = mavlink.mcrf4xx
@@ -115,20 +114,42 @@ def _plan_for(msg_id: int):
 _EXTRA: dict[int, bytes] = {}  # crc_extra byte per message id
 
 
+def _plan(msg_id: int):
+    """The cached decode plan of a message id (see :func:`_plan_for`)."""
+    plan = _PLANS.get(msg_id, 0)
+    return _plan_for(msg_id) if plan == 0 else plan
+
+
+def _ctor_args(flat, spans, t: tuple) -> list:
+    """Constructor arguments of a message from its unpacked payload tuple (per its plan)."""
+    if flat is not None:
+        return [t[o] for o in flat]
+    return [t[tip] if n == 1 else list(t[tip:tip + n]) for tip, n in spans]
+
+
+def _crc_of(buf, cls: type, end: int) -> int:
+    """MAVLink 2 CRC of ``buf[1:end]`` (header and payload) with the type's ``crc_extra``."""
+    extra = _EXTRA.get(cls.id)
+    if extra is None:
+        extra = _EXTRA[cls.id] = bytes((cls.crc_extra,))
+    return _CRC(extra, _CRC(memoryview(buf)[1:end], 0xFFFF))
+
+
+def _unpack(buf, cls: type, end: int) -> tuple:
+    """The payload ``buf[10:end]`` unpacked, zero-extended as MAVLink 2 requires."""
+    up = cls.unpacker
+    payload = buf[10:end]
+    if len(payload) < up.size:
+        payload = bytes(payload) + bytes(up.size - len(payload))
+    return up.unpack_from(payload)
+
+
 def _from_wire_values(cls: type, values: Sequence):
     """The message object of payload values in wire order (inverse of its ``pack``)."""
-    plan = _PLANS.get(cls.id, 0)
-    if plan == 0:
-        plan = _plan_for(cls.id)
+    plan = _plan(cls.id)
     if plan is None:
         raise ValueError(f"no wire plan for {cls.__name__}")
-    _, flat, spans = plan
-    t = tuple(values)
-    if flat is not None:
-        args = [t[o] for o in flat]
-    else:
-        args = [t[tip] if n == 1 else list(t[tip:tip + n]) for tip, n in spans]
-    return cls(*args)
+    return cls(*_ctor_args(plan[1], plan[2], tuple(values)))
 
 
 def _fast_decode(pkt: bytearray):
@@ -139,29 +160,17 @@ def _fast_decode(pkt: bytearray):
     """
     (_, mlen, incompat, compat, seq, src_sys, src_comp, id_lo, id_hi) = _HDR2.unpack_from(pkt)
     msg_id = id_lo | (id_hi << 16)
-    plan = _PLANS.get(msg_id, 0)
-    if plan == 0:
-        plan = _plan_for(msg_id)
+    plan = _plan(msg_id)
     if plan is None:
         return None
     cls, flat, spans = plan
     end = 10 + mlen
     crc = _CRC16.unpack_from(pkt, end)[0]
-    crc2 = _CRC(bytes((cls.crc_extra,)), _CRC(memoryview(pkt)[1:end], 0xFFFF))
+    crc2 = _crc_of(pkt, cls, end)
     if crc != crc2:
         raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msg_id} 0x{crc:04x} should be "
                                f"0x{crc2:04x}")
-    up = cls.unpacker
-    size = up.size
-    payload = pkt[10:end]
-    if mlen < size:
-        payload += bytes(size - mlen)
-    t = up.unpack_from(payload)
-    if flat is not None:
-        args = [t[o] for o in flat]
-    else:
-        args = [t[tip] if n == 1 else list(t[tip:tip + n]) for tip, n in spans]
-    m = cls(*args)
+    m = cls(*_ctor_args(flat, spans, _unpack(pkt, cls, end)))
     sig_len = _SIG_LEN if incompat & mavlink.MAVLINK_IFLAG_SIGNED else 0
     m._signed = False
     m._msgbuf = pkt
@@ -349,14 +358,10 @@ class MavCodec:
         msg_id = cls.id
         head = _HDR2.pack(b"\xfd", n, 0, 0, tx.seq, self.system_id, self.component_id,
                           msg_id & 0xFFFF, msg_id >> 16)
-        body = head[1:] + payload[:n]
-        extra = _EXTRA.get(msg_id)
-        if extra is None:
-            extra = _EXTRA[msg_id] = bytes((cls.crc_extra,))
-        crc = _CRC(extra, _CRC(body, 0xFFFF))
+        pkt = head + payload[:n]
         tx.seq = (tx.seq + 1) & 0xFF
         self.stats.tx_packets += 1
-        return b"\xfd" + body + _CRC16.pack(crc)
+        return pkt + _CRC16.pack(_crc_of(pkt, cls, len(pkt)))
 
     def encode_many(self, msgs: Sequence[mavlink.MAVLink_message]) -> bytes:
         """Pack several messages into one datagram's bytes."""
@@ -466,21 +471,13 @@ class MavCodec:
         cls = mavlink.mavlink_map.get(msg_id)
         if cls is None:
             return None
-        extra = _EXTRA.get(msg_id)
-        if extra is None:
-            extra = _EXTRA[msg_id] = bytes((cls.crc_extra,))
         end = n - 2
-        if _CRC(extra, _CRC(memoryview(data)[1:end], 0xFFFF)) != \
-                (data[end] | (data[end + 1] << 8)):
+        if _crc_of(data, cls, end) != (data[end] | (data[end + 1] << 8)):
             return None
-        up = cls.unpacker
-        payload = data[10:end]
-        if len(payload) < up.size:
-            payload = payload + bytes(up.size - len(payload))
         st = self.stats
         st.rx_bytes += n
         st.rx_packets += 1
-        return up.unpack_from(payload)
+        return _unpack(data, cls, end)
 
     def _check_signing(self, m: mavlink.MAVLink_message) -> bool:
         st = self.stats
@@ -589,14 +586,8 @@ def odometry(t_usec: int, x12, estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_
     reset_counter : int
         Incremented by the plant on each reset (wraps at 256).
     """
-    x = x12
-    q = euler_to_q_wxyz(float(x[3]), float(x[4]), float(x[5]))
-    return mavlink.MAVLink_odometry_message(
-        int(t_usec), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-        float(x[0]), float(x[1]), float(x[2]), q,
-        float(x[6]), float(x[7]), float(x[8]),
-        float(x[9]), float(x[10]), float(x[11]),
-        _NAN21, _NAN21, int(reset_counter) & 0xFF, int(estimator_type), 100)
+    return _from_wire_values(mavlink.MAVLink_odometry_message,
+                             odometry_values(t_usec, x12, estimator_type, reset_counter))
 
 
 _ODOM_TAIL = (math.nan, *([0.0] * 20), math.nan, *([0.0] * 20))  # "unknown" covariances
@@ -640,13 +631,22 @@ def odometry_values_to_x(v: tuple) -> tuple[np.ndarray, int, int]:
     ValueError
         As :func:`odometry_to_x`.
     """
-    if v[56] != mavlink.MAV_FRAME_LOCAL_NED or v[57] != mavlink.MAV_FRAME_BODY_FRD:
-        raise ValueError(f"ODOMETRY frames {v[56]}/{v[57]}, expected LOCAL_NED/BODY_FRD")
-    roll, pitch, yaw = q_wxyz_to_euler(v[4:8])
-    x = [v[1], v[2], v[3], roll, pitch, yaw, v[8], v[9], v[10], v[11], v[12], v[13]]
-    if not math.isfinite(sum(x)):
+    return (_odometry_state(v[56], v[57], v[4:8], v[1], v[2], v[3], v[8], v[9], v[10], v[11],
+                            v[12], v[13]), v[0], v[58])
+
+
+def _odometry_state(frame_id, child_frame_id, q, x, y, z, vx, vy, vz, p, q_, r) -> np.ndarray:
+    """The 12-state of ODOMETRY fields, checked (frames, finite values)."""
+    if frame_id != mavlink.MAV_FRAME_LOCAL_NED or child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
+        raise ValueError(f"ODOMETRY frames {frame_id}/{child_frame_id}, expected "
+                         "LOCAL_NED/BODY_FRD")
+    roll, pitch, yaw = q_wxyz_to_euler(q)
+    s = [float(x), float(y), float(z), roll, pitch, yaw, float(vx), float(vy), float(vz),
+         float(p), float(q_), float(r)]
+    # float32 values cannot overflow a sum of 12: any NaN/inf shows in it
+    if not math.isfinite(sum(s)):
         raise ValueError("ODOMETRY holds non-finite values")
-    return np.array(x), v[0], v[58]
+    return np.array(s)
 
 
 def odometry_to_x(msg) -> np.ndarray:
@@ -666,18 +666,9 @@ def odometry_to_x(msg) -> np.ndarray:
     ValueError
         Wrong frames, a zero quaternion or non-finite values.
     """
-    if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED or \
-            msg.child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
-        raise ValueError(f"ODOMETRY frames {msg.frame_id}/{msg.child_frame_id}, expected "
-                         "LOCAL_NED/BODY_FRD")
-    roll, pitch, yaw = q_wxyz_to_euler(msg.q)
-    v = [float(msg.x), float(msg.y), float(msg.z), roll, pitch, yaw, float(msg.vx),
-         float(msg.vy), float(msg.vz), float(msg.rollspeed), float(msg.pitchspeed),
-         float(msg.yawspeed)]
-    # float32 values cannot overflow a sum of 12: any NaN/inf shows in it
-    if not math.isfinite(sum(v)):
-        raise ValueError("ODOMETRY holds non-finite values")
-    return np.array(v)
+    return _odometry_state(msg.frame_id, msg.child_frame_id, msg.q, msg.x, msg.y, msg.z,
+                           msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed,
+                           msg.yawspeed)
 
 
 def hil_actuator_controls(t_usec: int, u_norm4, armed: bool, lockstep: bool
