@@ -39,10 +39,6 @@ HOVER = AF.hover_omega_sq / AF.omega_sq_max
 PERIOD_S = 0.005
 
 
-def _cpu_ref_us() -> float:
-    return cpu_ref_us()
-
-
 def _proc_cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -204,7 +200,7 @@ def main(argv: list[str]) -> dict:
     if a.quick:
         a.lockstep_steps, a.rt_seconds, a.vehicles, a.vehicle_seconds = 3000, 5.0, "1,10", 3.0
     parts = set(a.only.split(","))
-    res: dict = {"cpu_ref_us_before": _cpu_ref_us(), "load_avg_before": os.getloadavg()}
+    res: dict = {"cpu_ref_us_before": cpu_ref_us(), "load_avg_before": os.getloadavg()}
     if "lockstep" in parts:
         ls = bench_lockstep(a.lockstep_steps)
         res["lockstep"] = ls
@@ -248,7 +244,7 @@ def main(argv: list[str]) -> dict:
         print(f"vehicles per core: largest N run with lateness p99 <= 0.5 ms: "
               f"{res['max_vehicles_p99_ok']}; CPU estimate 5 ms / (CPU per vehicle-step at "
               f"N={best['vehicles']}) = {res['vehicles_per_core_est']:.0f}", flush=True)
-    res["cpu_ref_us_after"] = _cpu_ref_us()
+    res["cpu_ref_us_after"] = cpu_ref_us()
     res["load_avg_after"] = os.getloadavg()
     print(f"cpu_ref {res['cpu_ref_us_before']:.1f}/{res['cpu_ref_us_after']:.1f} us "
           f"(idle ≈ 10); load {res['load_avg_before'][0]:.1f}/{res['load_avg_after'][0]:.1f}",
