@@ -542,12 +542,13 @@ class Supervisor:
                 self._go(Mode.LANDING, f"{breach}; land")
                 return
         if m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.FAILSAFE) and \
-                t_s - self._armed_t > s.max_flight_time_s:
+                _elapsed_us(t_s, self._armed_t) > s.max_flight_time_s * 1e6:
             self._begin_landing(t_s)
             self._go(Mode.LANDING, f"max flight time {s.max_flight_time_s:g} s reached")
             return
         dur = self._traj_dur
-        traj_done = dur is not None and self._traj is not None and t_s - self._t0 >= dur
+        traj_done = dur is not None and self._traj is not None and \
+            _elapsed_us(t_s, self._t0) >= dur * 1e6
         if m == Mode.TAKEOFF and traj_done:
             end = self._traj_end_pose
             self._set_hold(end)
@@ -565,7 +566,8 @@ class Supervisor:
             if landed:
                 if self._landed_since is None:
                     self._landed_since = t_s
-                elif t_s - self._landed_since >= _LANDED_SETTLE_S or traj_done:
+                elif _elapsed_us(t_s, self._landed_since) >= _LANDED_SETTLE_S * 1e6 or \
+                        traj_done:
                     self._go(Mode.DISARMED, "landed")
             else:
                 self._landed_since = None
@@ -589,6 +591,16 @@ class Supervisor:
                 "reference": self._traj.kind if self._traj is not None else
                 ("setpoint" if self._setpoint is not None else "hold"),
                 "hold": [round(v, 4) for v in self._hold]}
+
+
+def _elapsed_us(t_s: float, since_s: float) -> int:
+    """Vehicle time elapsed since ``since_s``, in whole microseconds (the plant's clock).
+
+    Vehicle times are microsecond counts in seconds; a difference of two floats is off by
+    roundoff that depends on where the flight started, so a duration compared in floats can
+    end one tick earlier or later in one flight than in the same flight started elsewhere.
+    """
+    return round((t_s - since_s) * 1e6)
 
 
 def _wrap(a: float) -> float:

@@ -317,7 +317,10 @@ def test_lockstep_flights_are_deterministic(tmp_path):
     # are compared from the take-off on.
     a, b = _takeoff_rows(tmp_path, "a"), _takeoff_rows(tmp_path, "b")
     assert len(a) == len(b) > 200
-    np.testing.assert_array_equal(np.diff(a["t_s"]), np.diff(b["t_s"]))
+    # tick spacing on the plant's clock (whole µs: differences of float seconds carry
+    # roundoff that depends on where the flight started)
+    np.testing.assert_array_equal(np.diff(np.rint(a["t_s"] * 1e6).astype(np.int64)),
+                                  np.diff(np.rint(b["t_s"] * 1e6).astype(np.int64)))
     if a["t_s"][0] == b["t_s"][0]:  # armed at the same plant time: bit for bit
         np.testing.assert_array_equal(a["x_obs"], b["x_obs"])
         np.testing.assert_array_equal(a["u"], b["u"])
