@@ -88,9 +88,14 @@ class PlantConstants:
         Gyroscopic coefficients ``(Iyy − Izz)/Ixx``, ``(Izz − Ixx)/Iyy``, ``(Ixx − Iyy)/Izz``.
     m : float
         Mass (kg).
+    kad_pq : ndarray, shape (2,) or (2, N)
+        ``[kad_ixx, kad_iyy]`` stacked.
+    a_pqr : ndarray, shape (3,) or (3, N)
+        ``[a_p, a_q, a_r]`` stacked.
     """
 
-    __slots__ = ("ka_m", "kad_ixx", "kad_iyy", "km_izz", "g", "a_p", "a_q", "a_r", "m")
+    __slots__ = ("ka_m", "kad_ixx", "kad_iyy", "km_izz", "g", "a_p", "a_q", "a_r", "m",
+                 "kad_pq", "a_pqr")
 
     def __init__(self, af: Airframe = ROLLING_SPIDER):
         ixx, iyy, izz = af.ixx_kgm2, af.iyy_kgm2, af.izz_kgm2
@@ -103,6 +108,22 @@ class PlantConstants:
         self.a_q = (izz - ixx) / iyy
         self.a_r = (ixx - iyy) / izz
         self.m = af.mass_kg
+        # stacked forms for the row kernels: shape (2,) / (3,) for floats, (2, N) / (3, N)
+        # for per-vehicle arrays
+        self.kad_pq = np.array([self.kad_ixx, self.kad_iyy], dtype=float)
+        self.a_pqr = np.array([self.a_p, self.a_q, self.a_r], dtype=float)
+
+    def tiled(self, n: int) -> PlantConstants:
+        """A copy whose stacked constants are full ``(k, n)`` rows (no broadcasting in the
+        row kernels: numpy buffers a broadcast operand, a copy per call)."""
+        c = PlantConstants.__new__(PlantConstants)
+        for name in self.__slots__:
+            setattr(c, name, getattr(self, name))
+        for name in ("kad_pq", "a_pqr"):
+            v = getattr(self, name)
+            setattr(c, name, np.ascontiguousarray(np.broadcast_to(
+                v if v.ndim == 2 else v[:, None], (len(v), n))))
+        return c
 
 
 _CONSTANTS: dict[Airframe, PlantConstants] = {}
@@ -138,18 +159,23 @@ def forcing_rows(u: np.ndarray, c: PlantConstants, out: np.ndarray | None = None
         ``[T/m (m/s²), τx/Ixx, τy/Iyy, τz/Izz (rad/s²)]``: the input's whole effect on
         :func:`dynamics_rows` (constant over a zero-order-hold step, so computed once).
     """
-    u1, u2, u3, u4 = u[0], u[1], u[2], u[3]
     if out is None:
         out = np.empty((4,) + np.broadcast_shapes(u.shape[1:], np.shape(c.ka_m)))
-    np.multiply(c.ka_m, (u1 + u2) + (u3 + u4), out=out[0, ...])
-    np.multiply(c.kad_ixx, u4 - u2, out=out[1, ...])
-    np.multiply(c.kad_iyy, u1 - u3, out=out[2, ...])
-    np.multiply(c.km_izz, (u1 + u3) - (u2 + u4), out=out[3, ...])
+    # few whole-row operations (this runs once per step for every vehicle at once):
+    # pair sums [u1 + u3, u2 + u4] and differences [u4 − u2, u1 − u3] on strided row views
+    pair = np.add(u[0:2], u[2:4])
+    np.add(pair[0], pair[1], out=out[0, ...])
+    out[0, ...] *= c.ka_m
+    np.subtract(u[3::-3], u[1:3], out=out[1:3, ...])
+    out[1:3, ...] *= _stacked(c.kad_pq, out.ndim)
+    np.subtract(pair[0], pair[1], out=out[3, ...])
+    out[3, ...] *= c.km_izz
     return out
 
 
 def dynamics_rows(x: np.ndarray, f: np.ndarray, c: PlantConstants,
-                  out: np.ndarray, trig: np.ndarray | None = None) -> np.ndarray:
+                  out: np.ndarray, trig: np.ndarray | None = None,
+                  work: np.ndarray | None = None) -> np.ndarray:
     """SPEC §3's vector field on component-first arrays (the batched simulator's layout).
 
     Parameters
@@ -164,47 +190,53 @@ def dynamics_rows(x: np.ndarray, f: np.ndarray, c: PlantConstants,
         Written with ``ẋ``; must not alias ``x``.
     trig : ndarray, shape (6, ...), optional
         Work buffer, left holding ``[sin φ, sin θ, sin ψ, cos φ, cos θ, cos ψ]``.
+    work : ndarray, shape (6, ...), optional
+        Scratch rows (allocated when omitted).
 
     Returns
     -------
     ndarray
         ``out``.
     """
-    phi = x[3]
-    p, q, r = x[9], x[10], x[11]
+    shape = x.shape[1:]
     if trig is None:
-        trig = np.empty((6,) + np.shape(phi))
+        trig = np.empty((6,) + shape)
+    if work is None:
+        work = np.empty((6,) + shape)
+    # Whole-row (and two-row, on strided views of trig) operations: the batched simulator
+    # is bound by the count of numpy calls, ~23 here.
     np.sin(x[3:6], out=trig[0:3])
     np.cos(x[3:6], out=trig[3:6])
-    sf, st, sp, cf, ct, cp = trig
-    out[0:3] = x[6:9]
-    w = sf * q
-    w += cf * r  # sφ q + cφ r
-    np.divide(w, ct, out=out[5, ...])  # ψ̇
-    np.multiply(st, out[5], out=out[3, ...])  # φ̇ = p + tθ (sφ q + cφ r)
-    out[3] += p
-    np.multiply(cf, q, out=out[4, ...])
-    out[4] -= sf * r
-    tm = -f[0]
-    cfst = cf * st
-    np.multiply(cfst, cp, out=out[6, ...])
-    out[6] += sf * sp
-    out[6] *= tm
-    np.multiply(cfst, sp, out=out[7, ...])
-    out[7] -= sf * cp
-    out[7] *= tm
-    np.multiply(tm, cf * ct, out=out[8, ...])
-    out[8] += c.g
-    np.multiply(q, r, out=out[9, ...])
-    out[9] *= c.a_p
-    out[9] += f[1]
-    np.multiply(p, r, out=out[10, ...])
-    out[10] *= c.a_q
-    out[10] += f[2]
-    np.multiply(p, q, out=out[11, ...])
-    out[11] *= c.a_r
-    out[11] += f[3]
+    sf, st, _, cf, ct, _ = trig
+    pair, pair2, cfst, tm = work[0:2], work[2:4], work[4, ...], work[5, ...]
+    np.copyto(out[0:3], x[6:9])
+    qr = x[10:12]
+    np.multiply(trig[0::3], qr, out=pair)  # [sφ q, cφ r]
+    np.multiply(trig[3::-3], qr, out=pair2)  # [cφ q, sφ r]
+    np.add(pair[0], pair[1], out=out[5, ...])
+    out[5, ...] /= ct  # ψ̇ = (sφ q + cφ r) / cθ
+    np.subtract(pair2[0], pair2[1], out=out[4, ...])  # θ̇ = cφ q − sφ r
+    np.multiply(st, out[5], out=out[3, ...])
+    out[3, ...] += x[9]  # φ̇ = p + tθ (sφ q + cφ r)
+    np.multiply(cf, st, out=cfst)
+    np.multiply(cfst, trig[5::-3], out=out[6:8])  # [cφ sθ cψ, cφ sθ sψ]
+    np.multiply(sf, trig[2::3], out=pair)  # [sφ sψ, sφ cψ]
+    out[6, ...] += pair[0]
+    out[7, ...] -= pair[1]
+    np.multiply(cf, ct, out=out[8, ...])
+    np.negative(f[0], out=tm)
+    out[6:9] *= tm
+    out[8, ...] += c.g
+    np.multiply(x[10:8:-1], x[11], out=out[9:11])  # [q r, p r]
+    np.multiply(x[9], x[10], out=out[11, ...])  # p q
+    out[9:12] *= _stacked(c.a_pqr, out.ndim)
+    out[9:12] += f[1:4]
     return out
+
+
+def _stacked(a: np.ndarray, ndim: int) -> np.ndarray:
+    """Stacked constants ``(k,)`` or ``(k, N)`` shaped to broadcast over ``(k, ...)`` rows."""
+    return a if a.ndim == ndim else a.reshape(a.shape + (1,) * (ndim - a.ndim))
 
 
 def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,

@@ -389,7 +389,9 @@ class _BatchController:
         self.xbar_vec = np.zeros((N_STATES, 1))
         self.ref_vec = np.zeros((3, 1))
         self.saturated = np.zeros(n, dtype=bool)
-        self.lo, self.lo2, self.hi = np.empty(n), np.empty(n), np.empty(n)
+        self.lo, self.hi = np.empty(n), np.empty(n)
+        self.pair = np.empty((2, n))
+        self.ub_vec = np.empty((4, 1))
         self.prev_yaw_rate = None
         self.prev_att = None
 
@@ -438,6 +440,14 @@ class _BatchController:
                 xt[0:3] -= (self.xbar[i] + c[:, None] * self.dxbar[i]).T
         e[5] -= _TWO_PI * np.rint(e[5] * _INV_TWO_PI)  # shortest angle, [−π, π]
         e[12:16] = self.xa
+        ubv = self.ub_vec  # ū per rotor, the yaw-acceleration feedforward folded in
+        ubv[:, 0] = ub
+        if self.form == "feedforward":
+            prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
+            if prev is not None:
+                dz = self.ctrl.yaw_acc_ff(prev, rs[7])
+                ubv[0::2, 0] += dz
+                ubv[1::2, 0] -= dz
         if self.equivariant:
             cs, ss = np.cos(s), np.sin(s)
             for a, b in ((0, 1), (6, 7), (12, 13)):
@@ -447,27 +457,18 @@ class _BatchController:
                 e[b] *= cs
                 e[b] -= ss * ea
             u = self.g0 @ e
-            np.subtract(ub, u, out=u)
+            np.subtract(ubv, u, out=u)
         else:
             v = np.einsum("ijn,jn->in", self.gcache, e)
             u = v[:4]
             v[4:] *= c
             u += v[4:]
-            np.subtract(ub, u, out=u)
-        if self.form == "feedforward":
-            prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
-            if prev is not None:
-                dz = self.ctrl.yaw_acc_ff(prev, rs[7])
-                u[0] += dz
-                u[1] -= dz
-                u[2] += dz
-                u[3] -= dz
-        lo = np.minimum(u[0], u[1], out=self.lo)
-        lo2 = np.minimum(u[2], u[3], out=self.lo2)
-        np.minimum(lo, lo2, out=lo)
-        hi = np.maximum(u[0], u[1], out=self.hi)
-        np.maximum(u[2], u[3], out=lo2)
-        np.maximum(hi, lo2, out=hi)
+            np.subtract(ubv, u, out=u)
+        pair = self.pair
+        np.minimum(u[0:2], u[2:4], out=pair)
+        lo = np.minimum(pair[0], pair[1], out=self.lo)
+        np.maximum(u[0:2], u[2:4], out=pair)
+        hi = np.maximum(pair[0], pair[1], out=self.hi)
         sat = np.less(lo, 0.0, out=self.saturated)
         sat |= hi > self.u_max
         np.maximum(u, 0.0, out=u)
@@ -476,8 +477,7 @@ class _BatchController:
         rv = self.ref_vec
         rv[:, 0] = rs[0:3]
         np.subtract(rv, x[0:3], out=de[0:3])
-        np.subtract(rpsi, psi, out=de[3])
-        de[3] -= _TWO_PI * np.rint(de[3] * _INV_TWO_PI)
+        np.negative(e[5], out=de[3])  # ψ_ref − ψ, shortest: exactly −e[5] (rint is odd)
         if sat.any():
             de[:, sat] = 0.0
         de *= self.period_s
@@ -540,7 +540,7 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         afs = list(airframes) * (nv if len(airframes) == 1 else 1)
     # identical airframes: plain floats (fewer array operations in the dynamics)
     baf = afs[0] if all(a == afs[0] for a in afs) else _BatchAirframe(afs)
-    pc = plant_constants(baf)
+    pc = plant_constants(baf).tiled(nv)
     mass = np.broadcast_to(np.asarray(baf.mass_kg, dtype=float), (nv,))
     omega_sq_max = np.broadcast_to(np.asarray(baf.omega_sq_max, dtype=float), (nv,))
     taus = np.broadcast_to(np.asarray(baf.motor_tau_s, dtype=float), (nv,))
@@ -580,16 +580,19 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     sat_steps = np.zeros(nv)
     xs_log = np.empty((n, nv, N_STATES)) if store else None
     us_log = np.empty((n, nv, N_INPUTS)) if store else None
-    k1, k2, k3, k4, tmp = (np.empty_like(x) for _ in range(5))
+    k1, k2, k3, k4 = (np.empty_like(x) for _ in range(4))
+    tmp = np.zeros_like(x)  # RK4 stage state; rows 0..2 stay unused
     frc = np.empty((4, nv))
     ctilt = np.empty(nv)
     trig = np.empty((6, nv))
+    work = np.empty((6, nv))
     dxy = np.empty((2, nv))
+    r_xy = np.empty((2, 1))
     per_vehicle_umax = np.ndim(baf.omega_sq_max) > 0 or (
         float(baf.omega_sq_max) != ctrl.u_max)
 
     def dyn(xx, out):
-        dynamics_rows(xx, frc, pc, out, trig)
+        dynamics_rows(xx, frc, pc, out, trig, work)
         if acc_f is not None:
             out[6:9] += acc_f
         return out
@@ -605,8 +608,8 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         else:  # the controller's own clip; its pre-clip extremes, clipped the same way
             umin_k = np.minimum(np.maximum(ctrl.lo, 0.0, out=ctrl.lo), umax, out=ctrl.lo)
             umax_k = np.minimum(np.maximum(ctrl.hi, 0.0, out=ctrl.hi), umax, out=ctrl.hi)
-        np.subtract(x[0], rs[0], out=dxy[0])
-        np.subtract(x[1], rs[1], out=dxy[1])
+        r_xy[:, 0] = rs[0:2]
+        np.subtract(x[0:2], r_xy, out=dxy)
         dxy *= dxy
         np.add(dxy[0], dxy[1], out=err_xy[k])  # squared; the root is taken at the end
         np.subtract(x[2], rs[2], out=err_z[k])
@@ -632,14 +635,15 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             if sub == 0:  # tilt of the state at the step's start, from k1's cos φ, cos θ
                 np.multiply(trig[3], trig[4], out=ctilt)
                 np.minimum(cos_tilt_min, ctilt, out=cos_tilt_min)
-            np.multiply(k1, 0.5 * h, out=tmp)
-            tmp += x
+            # stage states: rows 3..11 only (the vector field never reads the position)
+            np.multiply(k1[3:], 0.5 * h, out=tmp[3:])
+            tmp[3:] += x[3:]
             dyn(tmp, k2)
-            np.multiply(k2, 0.5 * h, out=tmp)
-            tmp += x
+            np.multiply(k2[3:], 0.5 * h, out=tmp[3:])
+            tmp[3:] += x[3:]
             dyn(tmp, k3)
-            np.multiply(k3, h, out=tmp)
-            tmp += x
+            np.multiply(k3[3:], h, out=tmp[3:])
+            tmp[3:] += x[3:]
             dyn(tmp, k4)
             k2 += k3
             k2 *= 2.0

@@ -99,6 +99,36 @@ def test_batched_dynamics_matches_loop():
         np.testing.assert_allclose(batched[i], dynamics(x[i], u[i]), rtol=1e-14)
 
 
+
+def test_row_kernels_with_per_vehicle_airframes_match_the_scalar_path():
+    """dynamics_rows/forcing_rows on (12, N) rows, airframe numbers per vehicle as (N,)
+    arrays, plain and tiled (the batched simulator's form), equal dynamics_scalar per
+    vehicle (rtol 1e-12: only the summation order of the rotor terms differs)."""
+    from spider_hil.model import dynamics_rows, forcing_rows
+    from spider_hil.sim import _BatchAirframe
+
+    rng = np.random.default_rng(3)
+    n = 7
+    afs = [ROLLING_SPIDER.model_copy(update={
+        "mass_kg": ROLLING_SPIDER.mass_kg * (1 + 0.1 * rng.uniform(-1, 1)),
+        "ixx_kgm2": ROLLING_SPIDER.ixx_kgm2 * (1 + 0.1 * rng.uniform(-1, 1)),
+        "izz_kgm2": ROLLING_SPIDER.izz_kgm2 * (1 + 0.1 * rng.uniform(-1, 1))})
+        for _ in range(n)]
+    x = rng.normal(size=(12, n)) * 0.4
+    u = ROLLING_SPIDER.hover_omega_sq * (1 + 0.2 * rng.normal(size=(4, n)))
+    per_vehicle = PlantConstants(_BatchAirframe(afs))
+    for c in (per_vehicle, per_vehicle.tiled(n)):
+        out = dynamics_rows(x, forcing_rows(u, c), c, np.empty((12, n)))
+        for j in range(n):
+            want = dynamics_scalar(x[:, j], u[:, j], PlantConstants(afs[j]))
+            np.testing.assert_allclose(out[:, j], want, rtol=1e-12, atol=1e-9)
+    shared = PlantConstants(afs[0])
+    for c in (shared, shared.tiled(n)):
+        out = dynamics_rows(x, forcing_rows(u, c), c, np.empty((12, n)))
+        for j in range(n):
+            np.testing.assert_allclose(out[:, j], dynamics_scalar(x[:, j], u[:, j], shared),
+                                       rtol=1e-12, atol=1e-9)
+
 def test_ground_holds_a_landed_vehicle_and_stops_falling():
     x0, _ = hover_equilibrium(0.4, (0.0, 0.0, 0.0))
     x1, _ = plant_step(x0, np.zeros(4), 0.005)
