@@ -134,6 +134,7 @@ def bench_single(quick: bool) -> dict:
 
 
 def bench_batch(quick: bool) -> dict:
+    from spider_hil.batch_kernel import available
     from spider_hil.scenarios import load_schedule
     from spider_hil.sim import monte_carlo, simulate_batch
     from spider_hil.trajectories import Figure8
@@ -141,24 +142,27 @@ def bench_batch(quick: bool) -> dict:
     n = 1000
     dur = 2.0 if quick else 5.0
     f8 = Figure8()
-    out = {"n_vehicles": n, "sim_s": dur}
+    engines = ["numba", "numpy"] if available() else ["numpy"]
+    out = {"n_vehicles": n, "sim_s": dur, "engines": engines, "default_engine": engines[0]}
     for table in ("sched-1deg-vel", "exact-vel"):
         sched = load_schedule(table)
         rng = np.random.default_rng(0)
         x0 = np.tile(np.r_[f8.start_pose()[:3], 0, 0, f8.start_pose()[3], np.zeros(6)], (n, 1))
         x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
         force = rng.uniform(-0.02, 0.02, (n, 3))
-        for label, run in (
-                ("offsets+forces", lambda sc=sched, x0=x0, fo=force: simulate_batch(
-                    sc, f8, dur, x0=x0, force_ned_n=fo)),
-                ("monte_carlo", lambda sc=sched: monte_carlo(sc, f8, dur, n, seed=1))):
-            walls, cpus = [], []
-            for _ in range(1 if quick else 2):
-                c0 = time.process_time()
-                walls.append(run().wall_s)
-                cpus.append(time.process_time() - c0)
-            out[f"vehicle_s_per_wall_s[{table},{label}]"] = n * dur / min(walls)
-            out[f"vehicle_s_per_cpu_s[{table},{label}]"] = n * dur / min(cpus)
+        for engine in engines:
+            for label, run in (
+                    ("offsets+forces", lambda sc=sched, x0=x0, fo=force, e=engine: simulate_batch(
+                        sc, f8, dur, x0=x0, force_ned_n=fo, engine=e)),
+                    ("monte_carlo", lambda sc=sched, e=engine: monte_carlo(
+                        sc, f8, dur, n, seed=1, engine=e))):
+                walls, cpus = [], []
+                for _ in range(1 if quick else 2):
+                    c0 = time.process_time()
+                    walls.append(run().wall_s)
+                    cpus.append(time.process_time() - c0)
+                out[f"vehicle_s_per_wall_s[{table},{label},{engine}]"] = n * dur / min(walls)
+                out[f"vehicle_s_per_cpu_s[{table},{label},{engine}]"] = n * dur / min(cpus)
     out["goal_vehicle_s_per_wall_s"] = 5000.0
     return out
 
@@ -197,7 +201,8 @@ def main(argv: list[str]) -> dict:
     pc_rate = 140.0 / res["single"]["python_control_wall_s_scaled_to_140s"]  # vehicle-s/s
     res["batch"]["python_control_vehicle_s_per_wall_s"] = pc_rate
     res["batch"]["ratio_over_python_control"] = (
-        res["batch"]["vehicle_s_per_wall_s[sched-1deg-vel,monte_carlo]"] / pc_rate)
+        res["batch"]["vehicle_s_per_wall_s[sched-1deg-vel,monte_carlo,"
+                     f"{res['batch']['default_engine']}]"] / pc_rate)
     c, s, b = res["controller"], res["single"], res["batch"]
     print(f"load average {res['load_average_at_start'][0]:.2f} → "
           f"{res['load_average_at_end'][0]:.2f} (2 cores shared: timings inflate with load)")
@@ -215,12 +220,13 @@ def main(argv: list[str]) -> dict:
     print(f"  python-control input_output_response ({s['python_control_horizon_s']:g} s, "
           f"scaled): {s['python_control_wall_s_scaled_to_140s']:.1f} s "
           f"({s['ratio_python_control_over_ours']:.0f}× ours)")
-    print(f"batched, {b['n_vehicles']} vehicles × {b['sim_s']:g} s:")
+    print(f"batched, {b['n_vehicles']} vehicles × {b['sim_s']:g} s (engines: "
+          f"{', '.join(b['engines'])}; default {b['default_engine']}):")
     for k, v in b.items():
         if k.startswith("vehicle_s"):
             print(f"  {k:55s} {v:8.0f}")
     print(f"  python-control (one vehicle, input_output_response): {pc_rate:.1f} vehicle-s/s; "
-          f"Monte Carlo batch {b['ratio_over_python_control']:.0f}× that")
+          f"Monte Carlo batch ({b['default_engine']}) {b['ratio_over_python_control']:.0f}× that")
     if "figure8_quality" in res:
         print("figure-8 xy RMS after the first loop (cm): table | thesis | feedforward")
         for r in res["figure8_quality"]:

@@ -240,7 +240,7 @@ def _stacked(a: np.ndarray, ndim: int) -> np.ndarray:
 
 
 def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
-                    fz: float = 0.0) -> list:
+                    fz: float = 0.0) -> tuple:
     """:func:`dynamics` for one vehicle on plain floats (the single-vehicle hot path).
 
     Parameters
@@ -256,8 +256,16 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
 
     Returns
     -------
-    list of 12 float
+    tuple of 12 float
         ``ẋ``.
+
+    Notes
+    -----
+    Written in the subset of Python that numba compiles (a tuple out, only ``math``):
+    :mod:`spider_hil.batch_kernel` compiles this very function for its vehicle loop, so the
+    single-vehicle simulator, the software plant and the compiled batch share one source.
+    ``c`` may be any object with the :class:`PlantConstants` float fields (the kernel
+    passes a named tuple).
     """
     _, _, _, phi, th, psi, vx, vy, vz, p, q, r = x
     u1, u2, u3, u4 = u
@@ -267,7 +275,7 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
     tt = st / ct
     tm = c.ka_m * (u1 + u2 + u3 + u4)
     inv_m = 1.0 / c.m
-    return [
+    return (
         vx,
         vy,
         vz,
@@ -280,7 +288,7 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
         c.kad_ixx * (u4 - u2) + c.a_p * q * r,
         c.kad_iyy * (u1 - u3) + c.a_q * p * r,
         c.km_izz * (u1 - u2 + u3 - u4) + c.a_r * p * q,
-    ]
+    )
 
 
 def hover_equilibrium(yaw_rad: float = 0.0, position_ned_m=(0.0, 0.0, 0.0),

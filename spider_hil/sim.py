@@ -7,10 +7,12 @@ nonlinear plant of :mod:`spider_hil.model` (the one source of physics).
   ``substeps`` sub-steps per control period, rotor limits, the optional first-order motor lag
   (the same exact-exponential update as :func:`spider_hil.model.plant_step`) and the floor
   (:func:`spider_hil.model.ground_contact`, called only near ``z = 0``).
-- :func:`simulate_batch` — N vehicles at once, vectorised numpy in a component-first
-  layout ``(12, N)``, RK4 over :func:`spider_hil.model.dynamics_rows` with per-vehicle
-  airframes (Monte Carlo over airframe
-  uncertainty, initial offsets, constant disturbance forces).
+- :func:`simulate_batch` — N vehicles at once (Monte Carlo over airframe uncertainty,
+  initial offsets, constant disturbance forces), on one of two engines that agree to
+  rounding: ``"numpy"``, vectorised in a component-first layout ``(12, N)`` with RK4 over
+  :func:`spider_hil.model.dynamics_rows`, and ``"numba"`` (:mod:`spider_hil.batch_kernel`,
+  the ``fast`` extra), a compiled vehicle loop over
+  :func:`spider_hil.model.dynamics_scalar`; the default picks numba when installed.
 - :func:`monte_carlo` — draws those perturbations and runs the batch.
 - :func:`design_schedule` — an in-memory gain schedule straight from
   :func:`spider_hil.design.design_tracking` (when no table file is at hand).
@@ -45,6 +47,8 @@ __all__ = [
     "BatchResult",
     "simulate",
     "simulate_batch",
+    "resolve_engine",
+    "ENGINES",
     "monte_carlo",
     "design_schedule",
     "initial_state",
@@ -377,6 +381,7 @@ class _BatchController:
         else:
             self.inv_spacing = 1.0 / schedule.spacing_rad
             ext = np.concatenate([g, np.roll(g, -1, axis=0) - g], axis=1)  # (P, 8, 16)
+            self.ext = np.ascontiguousarray(ext)  # (P, 8, 16), the compiled engine's
             self.ext_t = np.ascontiguousarray(ext.transpose(1, 2, 0))  # (8, 16, P)
             self.gcache = np.zeros((8, 16, n))
             self.icache = np.full(n, -1, dtype=np.intp)
@@ -394,6 +399,33 @@ class _BatchController:
         self.ub_vec = np.empty((4, 1))
         self.prev_yaw_rate = None
         self.prev_att = None
+
+    def shared(self, rs: list) -> tuple[np.ndarray, np.ndarray]:
+        """What every vehicle shares this step: x̄ ``(12, 1)`` and ū per rotor ``(4, 1)``.
+
+        Feedforward form: x̄/ū of the reference (the scalar controller's own arithmetic),
+        the yaw-acceleration feedforward folded into ū; thesis form: x̄ = 0 but ψ̄ (its
+        designed position is per vehicle), ū = hover. Advances the feedforward's memory
+        (previous attitude and yaw rate): call once per step.
+        """
+        rpsi = rs[3]
+        xbar, ubv = self.xbar_vec, self.ub_vec
+        if self.form == "feedforward":
+            bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self.ctrl._ff_bar(rs)
+            bp, bq = self.ctrl.rate_ff(self.prev_att, bphi, bth, rs[7])
+            self.prev_att = (bphi, bth)
+            xbar[:, 0] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, bp, bq, br)
+            ubv[:, 0] = ub
+            prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
+            if prev is not None:
+                dz = self.ctrl.yaw_acc_ff(prev, rs[7])
+                ubv[0::2, 0] += dz
+                ubv[1::2, 0] -= dz
+        else:
+            xbar[:, 0] = 0.0
+            xbar[5, 0] = rpsi
+            ubv[:, 0] = float(self.ctrl._u_hover)
+        return xbar, ubv
 
     def step(self, x: np.ndarray, rs: list) -> np.ndarray:
         """``u`` (4, N) for states ``x`` (12, N) and one shared reference (list of 11)."""
@@ -420,17 +452,7 @@ class _BatchController:
                 ii = i[idx]
                 self.gcache[:, :, idx] = self.ext_t[:, :, ii]
                 self.icache[idx] = ii
-        xbar = self.xbar_vec
-        if self.form == "feedforward":
-            # the shared x̄, ū of the reference (the scalar controller's own arithmetic)
-            bx, by, bz, bphi, bth, bvx, bvy, bvz, br, ub = self.ctrl._ff_bar(rs)
-            bp, bq = self.ctrl.rate_ff(self.prev_att, bphi, bth, rs[7])
-            self.prev_att = (bphi, bth)
-            xbar[:, 0] = (bx, by, bz, bphi, bth, rpsi, bvx, bvy, bvz, bp, bq, br)
-        else:
-            xbar[:, 0] = 0.0
-            xbar[5, 0] = rpsi
-            ub = float(self.ctrl._u_hover)
+        xbar, ubv = self.shared(rs)
         np.subtract(x, xbar, out=xt)
         if self.form == "thesis":
             # x̄ position as designed (interpolated over the grid)
@@ -440,14 +462,6 @@ class _BatchController:
                 xt[0:3] -= (self.xbar[i] + c[:, None] * self.dxbar[i]).T
         e[5] -= _TWO_PI * np.rint(e[5] * _INV_TWO_PI)  # shortest angle, [−π, π]
         e[12:16] = self.xa
-        ubv = self.ub_vec  # ū per rotor, the yaw-acceleration feedforward folded in
-        ubv[:, 0] = ub
-        if self.form == "feedforward":
-            prev, self.prev_yaw_rate = self.prev_yaw_rate, rs[7]
-            if prev is not None:
-                dz = self.ctrl.yaw_acc_ff(prev, rs[7])
-                ubv[0::2, 0] += dz
-                ubv[1::2, 0] -= dz
         if self.equivariant:
             cs, ss = np.cos(s), np.sin(s)
             for a, b in ((0, 1), (6, 7), (12, 13)):
@@ -485,10 +499,28 @@ class _BatchController:
         return u
 
 
+ENGINES = ("auto", "numba", "numpy")
+
+
+def resolve_engine(engine: str = "auto") -> str:
+    """The batched simulator's engine: ``"numba"`` or ``"numpy"`` (``"auto"``: numba when
+    installed). An unknown name, or ``"numba"`` without numba, is a ValueError saying so."""
+    from . import batch_kernel
+
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, not {engine!r}")
+    if engine == "auto":
+        return "numba" if batch_kernel.available() else "numpy"
+    if engine == "numba" and not batch_kernel.available():
+        raise ValueError("engine 'numba' needs numba: pip install 'spider-hil[fast]'")
+    return engine
+
+
 def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                    n_vehicles: int | None = None, x0=None, airframes=None, force_ned_n=None,
                    form: str = "feedforward", scheduling: str | None = None,
-                   substeps: int = 1, store: bool = False, progress=None) -> BatchResult:
+                   substeps: int = 1, store: bool = False, progress=None,
+                   engine: str = "auto") -> BatchResult:
     """Closed-loop runs of N vehicles at once (vectorised over vehicles).
 
     Internally component-first (states ``(12, N)``): the vector field is
@@ -517,11 +549,16 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         Keep full state/input histories (memory ``n × N × 16`` floats).
     progress : callable, optional
         Called as ``progress(k, n)`` every 100 steps.
+    engine : {"auto", "numba", "numpy"}
+        ``"numba"``: one compiled call a step (:mod:`spider_hil.batch_kernel`, needs the
+        ``fast`` extra); ``"numpy"``: vectorised numpy; ``"auto"``: numba when installed.
+        Both agree to rounding.
 
     Returns
     -------
     BatchResult
     """
+    engine = resolve_engine(engine)
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     sizes = [len(np.atleast_2d(a)) for a in (x0, force_ned_n) if a is not None]
@@ -563,7 +600,8 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     ref_fn = trajectory.fast_ref
     umax = omega_sq_max[None, :] if np.ndim(baf.omega_sq_max) else float(baf.omega_sq_max)
     sat_level = omega_sq_max * (1 - 1e-12)
-    lag = bool(np.any(taus > 0.0))
+    lagged = taus > 0.0
+    lag, all_lagged = bool(np.any(lagged)), bool(np.all(lagged))
     if lag:
         with np.errstate(divide="ignore"):
             alpha = np.where(taus > 0.0,
@@ -597,66 +635,106 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             out[6:9] += acc_f
         return out
 
-    t_start = time.perf_counter()
-    for k in range(n):
-        rs = ref_fn(k * period)
-        refs[k] = rs
-        u = ctrl.step(x, rs)
-        if per_vehicle_umax:
-            np.minimum(u, umax, out=u)
-            umin_k, umax_k = u.min(axis=0), u.max(axis=0)
-        else:  # the controller's own clip; its pre-clip extremes, clipped the same way
-            umin_k = np.minimum(np.maximum(ctrl.lo, 0.0, out=ctrl.lo), umax, out=ctrl.lo)
-            umax_k = np.minimum(np.maximum(ctrl.hi, 0.0, out=ctrl.hi), umax, out=ctrl.hi)
-        r_xy[:, 0] = rs[0:2]
-        np.subtract(x[0:2], r_xy, out=dxy)
-        dxy *= dxy
-        np.add(dxy[0], dxy[1], out=err_xy[k])  # squared; the root is taken at the end
-        np.subtract(x[2], rs[2], out=err_z[k])
-        np.minimum(wmin, umin_k, out=wmin)
-        np.maximum(wmax, umax_k, out=wmax)
-        sat_steps += (umin_k <= 0.0) | (umax_k >= sat_level)
-        if store:
-            xs_log[k] = x.T
-            us_log[k] = u.T
-        if lag:
-            wc = np.sqrt(u)
-            if w is None:
-                w = wc
-            wn = w + alpha * (wc - w)
-            ua = (0.5 * (w + wn)) ** 2
-            w = wn
-        else:
-            ua = u
-        forcing_rows(ua, pc, out=frc)
-        x_prev = x
-        for sub in range(substeps):
-            dyn(x, k1)
-            if sub == 0:  # tilt of the state at the step's start, from k1's cos φ, cos θ
-                np.multiply(trig[3], trig[4], out=ctilt)
-                np.minimum(cos_tilt_min, ctilt, out=cos_tilt_min)
-            # stage states: rows 3..11 only (the vector field never reads the position)
-            np.multiply(k1[3:], 0.5 * h, out=tmp[3:])
-            tmp[3:] += x[3:]
-            dyn(tmp, k2)
-            np.multiply(k2[3:], 0.5 * h, out=tmp[3:])
-            tmp[3:] += x[3:]
-            dyn(tmp, k3)
-            np.multiply(k3[3:], h, out=tmp[3:])
-            tmp[3:] += x[3:]
-            dyn(tmp, k4)
-            k2 += k3
-            k2 *= 2.0
-            k2 += k1
-            k2 += k4
-            k2 *= h / 6.0
-            x = x + k2
-        landed = ground_contact_rows(x_prev, x, ua, baf, force_z)
-        if landed is not None:
-            x = landed
-        if progress is not None and k % 100 == 0:
-            progress(k, n)
-    wall = time.perf_counter() - t_start
+    if engine == "numba":
+        from . import batch_kernel as bk
+
+        bk.warm_up()  # compile or load the cached kernel before the clock starts
+        # the arguments that stay the same every step, in batch_step's order
+        fixed = (bk.constants_rows(pc, np.asarray(baf.ka, dtype=float), nv),
+                 np.zeros((3, nv)) if force_ned_n is None else np.ascontiguousarray(force),
+                 np.ascontiguousarray(omega_sq_max, dtype=float),
+                 np.ascontiguousarray(sat_level, dtype=float),
+                 np.ascontiguousarray(np.broadcast_to(alpha[0], (nv,))) if lag
+                 else np.zeros(nv),
+                 np.ascontiguousarray(lagged),
+                 np.zeros((1, 8, 16)) if ctrl.equivariant else ctrl.ext,
+                 ctrl.g0 if ctrl.equivariant else np.zeros((4, 16)),
+                 np.ascontiguousarray(ctrl.xbar), np.ascontiguousarray(ctrl.dxbar))
+        flags = np.array([ctrl.equivariant, ctrl.form == "thesis",
+                          ctrl.scheduling == "measured_yaw", lag])
+        inv_spacing = 1.0 if ctrl.equivariant else ctrl.inv_spacing
+        x = np.array(x, order="C")  # advanced in place
+        w_lag = np.zeros((4, nv))
+        u_k = np.empty((4, nv))
+        t_start = time.perf_counter()
+        for k in range(n):
+            rs = ref_fn(k * period)
+            refs[k] = rs
+            if store:
+                xs_log[k] = x.T
+            xbar, ubv = ctrl.shared(rs)
+            bk.batch_step(x, ctrl.xa, w_lag, u_k, *fixed, xbar.ravel(), ubv.ravel(),
+                          np.asarray(rs), rs[3] % _TWO_PI, flags, ctrl.n_pts, inv_spacing,
+                          period, ctrl.u_max, h, substeps, k, err_xy, err_z, cos_tilt_min,
+                          wmin, wmax, sat_steps)
+            if store:
+                us_log[k] = u_k.T
+            if progress is not None and k % 100 == 0:
+                progress(k, n)
+        wall = time.perf_counter() - t_start
+    else:
+        t_start = time.perf_counter()
+        for k in range(n):
+            rs = ref_fn(k * period)
+            refs[k] = rs
+            u = ctrl.step(x, rs)
+            if per_vehicle_umax:
+                np.minimum(u, umax, out=u)
+                umin_k, umax_k = u.min(axis=0), u.max(axis=0)
+            else:  # the controller's own clip; its pre-clip extremes, clipped the same way
+                umin_k = np.minimum(np.maximum(ctrl.lo, 0.0, out=ctrl.lo), umax, out=ctrl.lo)
+                umax_k = np.minimum(np.maximum(ctrl.hi, 0.0, out=ctrl.hi), umax, out=ctrl.hi)
+            r_xy[:, 0] = rs[0:2]
+            np.subtract(x[0:2], r_xy, out=dxy)
+            dxy *= dxy
+            np.add(dxy[0], dxy[1], out=err_xy[k])  # squared; the root is taken at the end
+            np.subtract(x[2], rs[2], out=err_z[k])
+            np.minimum(wmin, umin_k, out=wmin)
+            np.maximum(wmax, umax_k, out=wmax)
+            sat_steps += (umin_k <= 0.0) | (umax_k >= sat_level)
+            if store:
+                xs_log[k] = x.T
+                us_log[k] = u.T
+            if lag:
+                wc = np.sqrt(u)
+                if w is None:
+                    w = wc
+                wn = w + alpha * (wc - w)
+                ua = (0.5 * (w + wn)) ** 2
+                if not all_lagged:  # vehicles without a lag fly the command itself
+                    ua = np.where(lagged, ua, u)
+                w = wn
+            else:
+                ua = u
+            forcing_rows(ua, pc, out=frc)
+            x_prev = x
+            for sub in range(substeps):
+                dyn(x, k1)
+                if sub == 0:  # tilt of the state at the step's start, from k1's cos φ, cos θ
+                    np.multiply(trig[3], trig[4], out=ctilt)
+                    np.minimum(cos_tilt_min, ctilt, out=cos_tilt_min)
+                # stage states: rows 3..11 only (the vector field never reads the position)
+                np.multiply(k1[3:], 0.5 * h, out=tmp[3:])
+                tmp[3:] += x[3:]
+                dyn(tmp, k2)
+                np.multiply(k2[3:], 0.5 * h, out=tmp[3:])
+                tmp[3:] += x[3:]
+                dyn(tmp, k3)
+                np.multiply(k3[3:], h, out=tmp[3:])
+                tmp[3:] += x[3:]
+                dyn(tmp, k4)
+                k2 += k3
+                k2 *= 2.0
+                k2 += k1
+                k2 += k4
+                k2 *= h / 6.0
+                x = x + k2
+            landed = ground_contact_rows(x_prev, x, ua, baf, force_z)
+            if landed is not None:
+                x = landed
+            if progress is not None and k % 100 == 0:
+                progress(k, n)
+        wall = time.perf_counter() - t_start
 
     np.sqrt(err_xy, out=err_xy)
     x_final = np.ascontiguousarray(x.T)
@@ -673,7 +751,8 @@ def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicle
                 seed: int = 0, mass_rel: float = 0.1, inertia_rel: float = 0.1,
                 ct_rel: float = 0.05, offset_m: float = 0.3, offset_yaw_rad: float = 0.2,
                 force_n: float = 0.02, form: str = "feedforward",
-                scheduling: str | None = None, x0=None, progress=None):
+                scheduling: str | None = None, x0=None, progress=None,
+                engine: str = "auto"):
     """Monte Carlo over airframe uncertainty, initial offsets and constant disturbances.
 
     Each vehicle gets mass, inertias and thrust coefficient scaled by ``1 + U(−rel, rel)``,
@@ -708,4 +787,4 @@ def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicle
     force = rng.uniform(-force_n, force_n, (n_vehicles, 3))
     return simulate_batch(schedule, trajectory, duration_s, n_vehicles=n_vehicles, x0=x0,
                           airframes=afs, force_ned_n=force, form=form, scheduling=scheduling,
-                          progress=progress)
+                          progress=progress, engine=engine)

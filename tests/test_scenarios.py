@@ -86,6 +86,16 @@ def test_cli_monte_carlo(capsys):
     m = json.loads(out)
     assert m["n_vehicles"] == 20 and 0.0 <= m["success_rate"] <= 1.0
     assert set(m["rms_xy_m_percentiles"]) == {"p50", "p90", "p99"}
+    from spider_hil.batch_kernel import available
+
+    assert m["engine"] == ("numba" if available() else "numpy")
+    rc, out, _ = _run_cli(capsys, "--trajectory", "figure8", "--duration", "3",
+                          "--monte-carlo", "20", "--json", "--engine", "numpy")
+    m2 = json.loads(out)
+    assert rc == 0 and m2["engine"] == "numpy"
+    for key in ("rms_xy_m_percentiles", "max_xy_m_percentiles"):  # engines agree (1e-9 m)
+        for p, v in m[key].items():
+            assert abs(m2[key][p] - v) < 1e-9
 
 
 def test_cli_plots(capsys, tmp_path):

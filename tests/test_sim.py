@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from spider_hil import ROLLING_SPIDER
+from spider_hil import ROLLING_SPIDER, batch_kernel
 from spider_hil.controller import TrackingController
 from spider_hil.metrics import first_loop_s, step_response, tracking_metrics
 from spider_hil.model import plant_step
@@ -15,6 +15,7 @@ from spider_hil.sim import (
     SimResult,
     initial_state,
     monte_carlo,
+    resolve_engine,
     simulate,
     simulate_batch,
 )
@@ -24,6 +25,16 @@ from spider_hil.trajectories import Figure8, Helix, Step, join
 @pytest.fixture(scope="module")
 def sched():
     return load_schedule("sched-pi12-vel")
+
+
+NEEDS_NUMBA = pytest.mark.skipif(not batch_kernel.available(),
+                                 reason="numba not installed (the 'fast' extra; dev has it)")
+
+
+@pytest.fixture(params=["numpy", pytest.param("numba", marks=NEEDS_NUMBA)])
+def engine(request):
+    """Both engines of the batched simulator must pass every batch test."""
+    return request.param
 
 
 def _reference_loop(schedule, traj, n, x0, af, substeps=1, force=None, form="feedforward"):
@@ -63,7 +74,7 @@ def test_fast_path_equals_model_plant_step(sched, af, substeps, force):
     assert np.min(res.x[:, 2]) < -0.5  # it did take off
 
 
-def test_batch_equals_single_runs(sched):
+def test_batch_equals_single_runs(sched, engine):
     traj = Helix(duration_s=20.0)
     start = traj.start_pose()
     x0 = np.array([initial_state((start[0] + dx, start[1], start[2] + dz, start[3]))
@@ -73,7 +84,7 @@ def test_batch_equals_single_runs(sched):
     force = np.array([[0, 0, 0], [0.01, 0, 0], [0, -0.01, 0.01]])
     for form in ("feedforward", "thesis"):
         b = simulate_batch(sched, traj, 4.0, x0=x0, airframes=afs, force_ned_n=force,
-                           form=form, store=True)
+                           form=form, store=True, engine=engine)
         for j in range(3):
             s = simulate(sched, traj, 4.0, x0=x0[j], airframe=afs[j], force_ned_n=force[j],
                          form=form)
@@ -86,14 +97,14 @@ def test_batch_equals_single_runs(sched):
     assert b.n_vehicles == 3 and b.finite.all()
 
 
-def test_batch_metrics_equal_single_run_metrics_on_one_airframe(sched):
+def test_batch_metrics_equal_single_run_metrics_on_one_airframe(sched, engine):
     # one shared airframe takes the batch's fast path (the controller's own clip gives the
     # rotor extremes); every per-step metric must still be the single run's
     traj = Figure8()
     start = traj.start_pose()
     x0 = np.array([initial_state(start),
                    initial_state((start[0] + 0.3, start[1] - 0.2, start[2], start[3] + 0.2))])
-    b = simulate_batch(sched, traj, 3.0, x0=x0, store=True)
+    b = simulate_batch(sched, traj, 3.0, x0=x0, store=True, engine=engine)
     for j in range(2):
         s = simulate(sched, traj, 3.0, x0=x0[j])
         np.testing.assert_allclose(b.x[:, j], s.x, rtol=0, atol=1e-8)
@@ -109,14 +120,14 @@ def test_batch_metrics_equal_single_run_metrics_on_one_airframe(sched):
     assert b.saturation_s[0] == 0.0 and b.finite.all()
 
 
-def test_batch_ground_contact_equals_single_runs(sched):
+def test_batch_ground_contact_equals_single_runs(sched, engine):
     # take-off from the floor, a vehicle held on it (target below the floor) and one
     # dropped from 1 m with idle motors: the batch's floor is the model's
     cases = [(Step(x_m=0.0, y_m=0.0, z_m=-1.0, yaw_rad=0.0), initial_state()),
              (Step(x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), initial_state()),
              (Step(z_m=5.0), initial_state((0, 0, -1.0, 0)))]
     for traj, x0 in cases:
-        b = simulate_batch(sched, traj, 2.0, x0=np.array([x0, x0]), store=True)
+        b = simulate_batch(sched, traj, 2.0, x0=np.array([x0, x0]), store=True, engine=engine)
         s = simulate(sched, traj, 2.0, x0=x0)
         assert np.max(b.x[:, :, 2]) <= 0.0
         for j in range(2):
@@ -124,7 +135,7 @@ def test_batch_ground_contact_equals_single_runs(sched):
     assert b.x_final[0, 2] == 0.0 and np.all(b.x_final[0, 6:] == 0.0)
 
 
-def test_batch_saturation_metrics_equal_single_run(sched):
+def test_batch_saturation_metrics_equal_single_run(sched, engine):
     # recovering from a 10 rad/s tumble saturates rotors at both limits: the batch's fast
     # path must report the single run's rotor range and saturation time
     traj = Step(x_m=0.0, y_m=0.0, z_m=-2.0, yaw_rad=0.0)
@@ -133,20 +144,100 @@ def test_batch_saturation_metrics_equal_single_run(sched):
     s = simulate(sched, traj, 3.0, x0=x0, form="thesis")
     m = tracking_metrics(s)
     assert m["saturation_s"] > 0.05  # the case does saturate
-    b = simulate_batch(sched, traj, 3.0, x0=np.array([x0, x0]), form="thesis")
+    b = simulate_batch(sched, traj, 3.0, x0=np.array([x0, x0]), form="thesis", engine=engine)
     for j in range(2):
         assert b.saturation_s[j] == pytest.approx(m["saturation_s"], abs=1e-9)
         assert b.omega_min_radps[j] == pytest.approx(m["omega_min_radps"], abs=1e-6)
         assert b.omega_max_radps[j] == pytest.approx(m["omega_max_radps"], rel=1e-9)
 
 
-def test_batch_with_equivariant_and_reference_scheduling():
+def test_batch_with_equivariant_and_reference_scheduling(engine):
     ex = load_schedule("exact-vel")
     traj = Figure8()
-    b = simulate_batch(ex, traj, 3.0, n_vehicles=2, scheduling="reference_yaw", store=True)
+    b = simulate_batch(ex, traj, 3.0, n_vehicles=2, scheduling="reference_yaw", store=True,
+                       engine=engine)
     s = simulate(ex, traj, 3.0, scheduling="reference_yaw")
     np.testing.assert_allclose(b.x[:, 1], s.x, rtol=0, atol=1e-8)
 
+
+
+def test_batch_with_mixed_motor_lags_equals_single_runs(sched, engine):
+    # a vehicle without a motor lag flies its command even when others have one (the lag
+    # path used to blend its rotor speeds too), with two RK4 sub-steps and a force
+    traj = Figure8()
+    x0 = initial_state(traj.start_pose())
+    afs = [ROLLING_SPIDER.model_copy(update={"motor_tau_s": 0.03}), ROLLING_SPIDER,
+           ROLLING_SPIDER.model_copy(update={"motor_tau_s": 0.01, "mass_kg": 0.07})]
+    force = np.array([0.0, 0.01, -0.005])
+    b = simulate_batch(sched, traj, 3.0, x0=np.array([x0] * 3), airframes=afs,
+                       force_ned_n=force, substeps=2, store=True, engine=engine)
+    for j, af in enumerate(afs):
+        s = simulate(sched, traj, 3.0, x0=x0, airframe=af, force_ned_n=force, substeps=2)
+        np.testing.assert_allclose(b.x[:, j], s.x, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(b.u[:, j], s.u, rtol=1e-9, atol=1e-3)
+
+
+@NEEDS_NUMBA
+@pytest.mark.parametrize("form", ["feedforward", "thesis"])
+@pytest.mark.parametrize("table", ["sched-pi12-vel", "exact-vel"])
+def test_numba_engine_equals_numpy_engine(table, form):
+    # every output of a Monte Carlo batch (airframes, offsets, forces, motor lag, a vehicle
+    # taking off from the floor), the two engines to rounding: 1e-9 m / rad, ω² rel 1e-12
+    sched = load_schedule(table)
+    traj = join((0.0, 0.0, -1.0, 0.0), Figure8(), speed_mps=1.0)
+    kw = {"seed": 4, "form": form}
+    lagged = sched.airframe.model_copy(update={"motor_tau_s": 0.02})
+    runs = {}
+    for eng in ("numpy", "numba"):
+        mc = monte_carlo(sched, traj, 4.0, 12, engine=eng, **kw)
+        x0 = np.array([initial_state(), initial_state((0.2, 0.1, -1.0, 0.3))])
+        bl = simulate_batch(sched, traj, 4.0, x0=x0, airframes=[lagged, lagged],
+                            store=True, form=form, engine=eng)
+        runs[eng] = (mc, bl)
+    for a, b in zip(runs["numpy"], runs["numba"], strict=True):
+        np.testing.assert_allclose(b.x_final, a.x_final, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.err_xy_m, a.err_xy_m, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.err_z_m, a.err_z_m, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.tilt_max_rad, a.tilt_max_rad, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.omega_min_radps, a.omega_min_radps, rtol=1e-12)
+        np.testing.assert_allclose(b.omega_max_radps, a.omega_max_radps, rtol=1e-12)
+        np.testing.assert_array_equal(b.saturation_s, a.saturation_s)
+        np.testing.assert_array_equal(b.finite, a.finite)
+        np.testing.assert_array_equal(b.ref, a.ref)
+    a, b = runs["numpy"][1], runs["numba"][1]
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.u, a.u, rtol=1e-12, atol=1e-6)
+    assert a.x[0, 0, 2] == 0.0 and a.x[-1, 0, 2] < -0.5  # vehicle 0 took off from the floor
+
+
+
+@NEEDS_NUMBA
+def test_numba_kernel_is_checked_against_the_interpreted_physics(monkeypatch):
+    # numba's cache tracks batch_kernel.py only: warm_up flies one period against the
+    # interpreted dynamics_scalar and recompiles on a mismatch; physics the kernel cannot
+    # reproduce even after recompiling is refused
+    assert batch_kernel._matches_interpreted_physics()
+    real = batch_kernel.dynamics_scalar
+
+    def edited(x, u, c, fx=0.0, fy=0.0, fz=0.0):
+        return tuple(1.001 * v for v in real(x, u, c, fx, fy, fz))
+
+    monkeypatch.setattr(batch_kernel, "dynamics_scalar", edited)
+    monkeypatch.setattr(batch_kernel, "_checked", False)
+    assert not batch_kernel._matches_interpreted_physics()
+    with pytest.raises(RuntimeError, match="disagrees with spider_hil.model.dynamics_scalar"):
+        batch_kernel.warm_up()
+
+def test_engine_choice_is_validated(sched, monkeypatch):
+    with pytest.raises(ValueError, match="engine must be one of auto, numba, numpy"):
+        simulate_batch(sched, Figure8(), 0.1, n_vehicles=2, engine="cuda")
+    assert resolve_engine("numpy") == "numpy"
+    monkeypatch.setattr(batch_kernel, "numba", None)  # as on a machine without the extra
+    assert resolve_engine("auto") == "numpy"
+    with pytest.raises(ValueError, match=r"pip install 'spider-hil\[fast\]'"):
+        resolve_engine("numba")
+    b = simulate_batch(sched, Figure8(), 0.1, n_vehicles=2)  # auto falls back and flies
+    assert b.finite.all()
 
 def test_the_floor_holds_and_nothing_winds_up(sched):
     # a target below the floor: the vehicle stays landed, never below z = 0

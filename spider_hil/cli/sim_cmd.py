@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--monte-carlo", dest="monte_carlo", type=int, default=0, metavar="N",
                    help="fly N perturbed vehicles at once; print success rate and percentiles")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--engine", choices=("auto", "numba", "numpy"), default="auto",
+                   help="Monte Carlo engine: numba (compiled; the 'fast' extra), numpy, or "
+                        "auto = numba when installed (default)")
     p.set_defaults(func=run)
 
 
@@ -197,11 +200,15 @@ def run(args) -> int:
 
 def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
     from ..metrics import first_loop_s
-    from ..sim import monte_carlo
+    from ..sim import monte_carlo, resolve_engine
 
     n = args.monte_carlo
     if n < 1 or n > 100_000:
         raise UserError("--monte-carlo N must be in 1..100000")
+    try:
+        engine = resolve_engine(args.engine)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -216,7 +223,7 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
             last[0] = k
 
     res = monte_carlo(sched, traj, duration, n, seed=args.seed, form=form, x0=x0,
-                      scheduling=args.scheduling, progress=progress)
+                      scheduling=args.scheduling, progress=progress, engine=engine)
     if bar is not None:
         bar.close()
     skip = min(first_loop_s(traj), 0.75 * duration)
@@ -235,7 +242,7 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
         "max_tilt_rad_percentiles": {f"p{p}": float(np.percentile(res.tilt_max_rad, p))
                                      for p in pct},
         "wall_s": res.wall_s, "vehicle_s_per_wall_s": n * duration / res.wall_s,
-        "gains": sched.table_id, "trajectory": traj.kind, "form": form,
+        "gains": sched.table_id, "trajectory": traj.kind, "form": form, "engine": engine,
         "window_s": [float(skip), float(res.t[-1])],
     }
     if args.json:

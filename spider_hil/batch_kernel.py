@@ -1,0 +1,305 @@
+"""The batched simulator's control step compiled with numba (optional: ``spider-hil[fast]``).
+
+:func:`spider_hil.sim.simulate_batch` with ``engine="numba"`` (the default ``"auto"`` when
+numba is installed) runs one control period of every vehicle in one call of
+:func:`batch_step`: the per-vehicle part of the tracking law, the rotor limits and motor
+lag, RK4 over :func:`spider_hil.model.dynamics_scalar` (that very function, compiled — the
+vector field keeps one source), the floor and the metrics. What all vehicles share (the
+reference, the feedforward x̄ and ū) is still computed once a step in Python by
+:class:`spider_hil.sim._BatchController`, so both engines take it from the same code.
+
+Why: the numpy engine is bound by numpy's per-call overhead (~190 calls a step) and by
+scalar-libm sin/cos; a compiled loop keeps only the latter (``python -m bench core`` and
+``python -m bench instructions`` measure both engines). Results agree with the numpy
+engine to rounding (tests: 1e-9 m over a figure-8 with offsets, forces, per-vehicle
+airframes and motor lag; ground contact and saturation alike).
+
+Compiled code is cached next to this file (``cache=True``); the first call in a fresh
+install compiles for a few seconds (:func:`warm_up` does it outside any timed region).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import namedtuple
+
+import numpy as np
+
+from .model import dynamics_scalar
+
+try:  # optional dependency
+    import numba
+except ImportError:  # pragma: no cover - exercised where numba is absent
+    numba = None
+
+__all__ = ["available", "batch_step", "constants_rows", "warm_up", "N_CONST_ROWS"]
+
+_TWO_PI = 2.0 * math.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
+
+#: the PlantConstants float fields dynamics_scalar reads, as a numba-friendly named tuple
+_Consts = namedtuple("_Consts", "ka_m kad_ixx kad_iyy km_izz g a_p a_q a_r m")
+#: rows of the per-vehicle constants array: the 9 fields above, then ka (N per rad²/s²)
+N_CONST_ROWS = 10
+
+
+def available() -> bool:
+    """numba is importable (``pip install 'spider-hil[fast]'``)."""
+    return numba is not None
+
+
+def constants_rows(pc, ka, n: int) -> np.ndarray:
+    """Per-vehicle constants ``(10, n)``: PlantConstants' float fields, then ``ka``.
+
+    Parameters
+    ----------
+    pc : PlantConstants
+        Floats or ``(n,)`` arrays.
+    ka : float or ndarray, shape (n,)
+        Thrust coefficient (N per rad²/s²), for the floor's thrust-versus-weight rule.
+    n : int
+    """
+    rows = [pc.ka_m, pc.kad_ixx, pc.kad_iyy, pc.km_izz, pc.g, pc.a_p, pc.a_q, pc.a_r, pc.m, ka]
+    return np.ascontiguousarray(np.array([np.broadcast_to(np.asarray(r, float), (n,))
+                                          for r in rows]))
+
+
+if numba is not None:
+    _dyn = numba.njit(cache=True, inline="always")(dynamics_scalar)
+
+    @numba.njit(cache=True, inline="always")
+    def _axpy(x, a, k):
+        """``x + a k`` on 12-tuples."""
+        return (x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],
+                x[4] + a * k[4], x[5] + a * k[5], x[6] + a * k[6], x[7] + a * k[7],
+                x[8] + a * k[8], x[9] + a * k[9], x[10] + a * k[10], x[11] + a * k[11])
+
+    @numba.njit(cache=True)
+    def batch_step(x, xa, w, u_out, cs, force, umax_plant, sat_level, alpha, lagged, gext, g0,
+                   xbar_pos, dxbar_pos, xbar_sh, ubv, ref, s_ref, flags, n_pts, inv_spacing,
+                   period, u_max, h, substeps, k, err_xy, err_z, cos_tilt_min, wmin, wmax,
+                   sat_steps):
+        """One control period for every vehicle (states advanced in place).
+
+        Parameters
+        ----------
+        x : ndarray, shape (12, N)
+            States, component first; overwritten with the states one period later.
+        xa : ndarray, shape (4, N)
+            Controller integrators; updated (anti-windup as the scalar controller).
+        w : ndarray, shape (4, N)
+            Rotor speeds of the motor lag (rad/s); used and updated when ``flags[3]``.
+        u_out : ndarray, shape (4, N)
+            Written with the ω² command after the plant's limits (rad²/s²).
+        cs : ndarray, shape (10, N)
+            :func:`constants_rows`.
+        force : ndarray, shape (3, N)
+            Constant external force (N, NED).
+        umax_plant, sat_level, alpha : ndarray, shape (N,)
+            Plant ω² limit, the level counted as saturated, motor-lag blend per period.
+        lagged : ndarray of bool, shape (N,)
+            The vehicle's motor has a lag (``motor_tau_s > 0``).
+        gext : ndarray, shape (P, 8, 16)
+            Table gains ``[G_i; G_{i+1} − G_i]`` with ``G = [K1, −K2]``.
+        g0 : ndarray, shape (4, 16)
+            The equivariant schedule's gain at ψ = 0.
+        xbar_pos, dxbar_pos : ndarray, shape (P, 3)
+            Designed x̄ position per grid point and its difference to the next.
+        xbar_sh : ndarray, shape (12,)
+            The shared x̄ of this step (thesis form: zeros but ψ̄).
+        ubv : ndarray, shape (4,)
+            ū per rotor (yaw-acceleration feedforward included).
+        ref : ndarray, shape (11,)
+            This step's reference (Ref order).
+        s_ref : float
+            Reference yaw mod 2π (the scheduling variable when not measured).
+        flags : ndarray of bool, shape (4,)
+            ``[equivariant, thesis form, measured-yaw scheduling, motor lag]``.
+        n_pts : int
+        inv_spacing, period, u_max, h : float
+            1/grid spacing (1/rad), T (s), the controller's ω² limit, RK4 step (s).
+        substeps : int
+        k : int
+            Step index (row of ``err_xy``/``err_z``).
+        err_xy, err_z : ndarray, shape (n, N)
+            Squared horizontal error and vertical error, row ``k`` written.
+        cos_tilt_min, wmin, wmax, sat_steps : ndarray, shape (N,)
+            Running metrics, updated.
+        """
+        equivariant, thesis, measured, lag = flags[0], flags[1], flags[2], flags[3]
+        n = x.shape[1]
+        e = np.empty(16)
+        u = np.empty(4)
+        for j in range(n):
+            x0, x1, x2, x3, x4, x5 = x[0, j], x[1, j], x[2, j], x[3, j], x[4, j], x[5, j]
+            xs = (x0, x1, x2, x3, x4, x5, x[6, j], x[7, j], x[8, j], x[9, j], x[10, j],
+                  x[11, j])
+            # ---- controller (TrackingController's law, per vehicle)
+            if measured:
+                s = math.floor(x5 * _INV_TWO_PI) * -_TWO_PI + x5
+            else:
+                s = s_ref
+            i = 0
+            c = 0.0
+            if not equivariant:
+                f = s * inv_spacing
+                i = int(f)
+                if i > n_pts - 1:
+                    i = n_pts - 1
+                c = f - i
+            for m in range(12):
+                e[m] = xs[m] - xbar_sh[m]
+            if thesis:
+                if equivariant:
+                    for m in range(3):
+                        e[m] -= xbar_pos[0, m]
+                else:
+                    for m in range(3):
+                        e[m] -= xbar_pos[i, m] + c * dxbar_pos[i, m]
+            e[5] -= _TWO_PI * np.rint(e[5] * _INV_TWO_PI)
+            for m in range(4):
+                e[12 + m] = xa[m, j]
+            if equivariant:
+                cz, sz = math.cos(s), math.sin(s)
+                for a in (0, 6, 12):
+                    ea, eb = e[a], e[a + 1]
+                    e[a] = ea * cz + sz * eb
+                    e[a + 1] = eb * cz - sz * ea
+                for r in range(4):
+                    acc = 0.0
+                    for m in range(16):
+                        acc += g0[r, m] * e[m]
+                    u[r] = ubv[r] - acc
+            else:
+                for r in range(4):
+                    acc = 0.0
+                    dacc = 0.0
+                    for m in range(16):
+                        acc += gext[i, r, m] * e[m]
+                        dacc += gext[i, r + 4, m] * e[m]
+                    u[r] = ubv[r] - (acc + dacc * c)
+            lo = min(min(u[0], u[1]), min(u[2], u[3]))
+            hi = max(max(u[0], u[1]), max(u[2], u[3]))
+            sat = lo < 0.0 or hi > u_max
+            umx = min(u_max, umax_plant[j])
+            for r in range(4):
+                u[r] = min(max(u[r], 0.0), umx)
+                u_out[r, j] = u[r]
+            if not sat:
+                xa[0, j] += (ref[0] - x0) * period
+                xa[1, j] += (ref[1] - x1) * period
+                xa[2, j] += (ref[2] - x2) * period
+                xa[3, j] += -e[5] * period
+            # ---- metrics of the state at the step's start
+            dx, dy = x0 - ref[0], x1 - ref[1]
+            err_xy[k, j] = dx * dx + dy * dy
+            err_z[k, j] = x2 - ref[2]
+            ct = math.cos(x3) * math.cos(x4)
+            if ct < cos_tilt_min[j]:
+                cos_tilt_min[j] = ct
+            ulo = min(min(u[0], u[1]), min(u[2], u[3]))
+            uhi = max(max(u[0], u[1]), max(u[2], u[3]))
+            wmin[j] = min(wmin[j], ulo)
+            wmax[j] = max(wmax[j], uhi)
+            if ulo <= 0.0 or uhi >= sat_level[j]:
+                sat_steps[j] += 1.0
+            # ---- plant: motor lag, RK4, floor
+            if lag and lagged[j]:
+                aj = alpha[j]
+                for r in range(4):
+                    wc = math.sqrt(u[r])
+                    if k == 0:  # the lag starts at the first command
+                        w[r, j] = wc
+                    wn = w[r, j] + aj * (wc - w[r, j])
+                    u[r] = (0.5 * (w[r, j] + wn)) ** 2
+                    w[r, j] = wn
+            ut = (u[0], u[1], u[2], u[3])
+            cj = _Consts(cs[0, j], cs[1, j], cs[2, j], cs[3, j], cs[4, j], cs[5, j],
+                         cs[6, j], cs[7, j], cs[8, j])
+            fx, fy, fz = force[0, j], force[1, j], force[2, j]
+            hh, h6 = 0.5 * h, h / 6.0
+            xn = xs
+            for _ in range(substeps):
+                k1 = _dyn(xn, ut, cj, fx, fy, fz)
+                k2 = _dyn(_axpy(xn, hh, k1), ut, cj, fx, fy, fz)
+                k3 = _dyn(_axpy(xn, hh, k2), ut, cj, fx, fy, fz)
+                k4 = _dyn(_axpy(xn, h, k3), ut, cj, fx, fy, fz)
+                xn = (xn[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
+                      xn[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
+                      xn[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
+                      xn[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
+                      xn[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
+                      xn[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
+                      xn[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
+                      xn[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
+                      xn[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
+                      xn[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
+                      xn[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
+                      xn[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]))
+            # the floor, as spider_hil.model.ground_contact
+            thrust = cs[9, j] * (((u[0] + u[1]) + u[2]) + u[3])
+            weight = cs[8, j] * cs[4, j] + fz
+            stays = x2 >= -1e-9 and thrust <= weight
+            if stays or xn[2] > 0.0:
+                src = xs if stays else xn
+                xn = (src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            for m in range(12):
+                x[m, j] = xn[m]
+else:  # pragma: no cover - exercised where numba is absent
+    batch_step = None
+
+
+def _probe(u_sq: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """One period of :func:`batch_step` for one tumbling vehicle with zero gains (so
+    ``u = ū`` flies open loop) and the same period by RK4 over the interpreted
+    :func:`~spider_hil.model.dynamics_scalar`: ``(kernel state, reference state)``."""
+    from .model import PlantConstants
+
+    c = PlantConstants()
+    x = np.array([[0.1], [-0.2], [-1.5], [0.3], [-0.2], [1.0], [0.5], [-0.4], [0.2],
+                  [2.0], [-1.5], [0.7]])
+    x_ref = tuple(float(v) for v in x[:, 0])
+    hh, h = 0.0025, 0.005
+    k1 = dynamics_scalar(x_ref, u_sq, c)
+    k2 = dynamics_scalar(tuple(a + hh * b for a, b in zip(x_ref, k1, strict=True)), u_sq, c)
+    k3 = dynamics_scalar(tuple(a + hh * b for a, b in zip(x_ref, k2, strict=True)), u_sq, c)
+    k4 = dynamics_scalar(tuple(a + h * b for a, b in zip(x_ref, k3, strict=True)), u_sq, c)
+    want = np.array([a + h / 6.0 * (p + 2.0 * (q + r) + s)
+                     for a, p, q, r, s in zip(x_ref, k1, k2, k3, k4, strict=True)])
+    z = np.zeros
+    one = np.ones(1)
+    cs = constants_rows(c, 1.0, 1)
+    batch_step(x, z((4, 1)), z((4, 1)), z((4, 1)), cs, z((3, 1)), one * 1e12, one * 1e12,
+               z(1), np.zeros(1, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)),
+               z((1, 3)), z(12), np.array(u_sq), z(11), 0.0, np.zeros(4, dtype=np.bool_), 1,
+               1.0, h, 1e12, h, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
+               np.ones(1), z(1))
+    return x[:, 0], want
+
+
+def _matches_interpreted_physics() -> bool:
+    """The compiled kernel flies :func:`~spider_hil.model.dynamics_scalar` as it is now
+    (numba's cache tracks this file only: a kernel compiled before an edit of the model
+    would otherwise be loaded with the old physics inlined)."""
+    got, want = _probe((3.3e6, 3.7e6, 3.4e6, 3.6e6))
+    return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12))
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) :func:`batch_step` and check it against the
+    interpreted physics, recompiling a stale cache entry, so that the first real call
+    neither pays for compiling nor flies an old model."""
+    if numba is None:
+        raise RuntimeError("numba is not installed: pip install 'spider-hil[fast]'")
+    global _checked
+    if _checked:
+        return
+    if not _matches_interpreted_physics():
+        batch_step.recompile()
+        if not _matches_interpreted_physics():
+            raise RuntimeError("the compiled batch kernel disagrees with "
+                               "spider_hil.model.dynamics_scalar")
+    _checked = True
+
+
+_checked = False
