@@ -84,24 +84,28 @@ def bench_single(quick: bool) -> dict:
     import control as ct
 
     from spider_hil.conventions import C_OUTPUT
+    from spider_hil.kernels import available
     from spider_hil.model import dynamics
     from spider_hil.scenarios import load_schedule
     from spider_hil.sim import simulate
     from spider_hil.trajectories import Figure8
 
     f8 = Figure8()
-    out = {}
+    engines = ["numba", "numpy"] if available() else ["numpy"]
+    out = {"engines": engines, "default_engine": engines[0]}
     dur = 140.0
     for table in ("sched-1deg-vel", "exact-vel"):
         sched = load_schedule(table)
-        walls, cpus = [], []
-        for _ in range(1 if quick else 3):
-            c0 = time.process_time()
-            walls.append(simulate(sched, f8, dur, form="feedforward").wall_s)
-            cpus.append(time.process_time() - c0)
-        out[f"figure8_140s_wall_s[{table}]"] = min(walls)
-        out[f"figure8_140s_cpu_s[{table}]"] = min(cpus)  # incl. ~10 ms set-up/conversion
-        out[f"realtime_factor[{table}]"] = dur / min(walls)
+        for engine in engines:
+            walls, cpus = [], []
+            for _ in range(1 if quick else 3):
+                c0 = time.process_time()
+                walls.append(simulate(sched, f8, dur, form="feedforward", engine=engine).wall_s)
+                cpus.append(time.process_time() - c0)
+            key = f"{table},{engine}"
+            out[f"figure8_140s_wall_s[{key}]"] = min(walls)
+            out[f"figure8_140s_cpu_s[{key}]"] = min(cpus)  # incl. ~10 ms set-up/conversion
+            out[f"realtime_factor[{key}]"] = dur / min(walls)
     # python-control: the same closed loop (nonlinear plant + gain-scheduled LQR with
     # integral action, interconnected by create_statefbk_iosystem) through
     # input_output_response (solve_ivp), over a short horizon, scaled to 140 s
@@ -127,14 +131,15 @@ def bench_single(quick: bool) -> dict:
     pc_wall = time.perf_counter() - t0
     out["python_control_horizon_s"] = horizon
     out["python_control_wall_s_scaled_to_140s"] = pc_wall * dur / horizon
-    out["ratio_python_control_over_ours"] = (out["python_control_wall_s_scaled_to_140s"]
-                                             / out["figure8_140s_wall_s[sched-1deg-vel]"])
+    out["ratio_python_control_over_ours"] = (
+        out["python_control_wall_s_scaled_to_140s"]
+        / out[f"figure8_140s_wall_s[sched-1deg-vel,{engines[0]}]"])
     out["goal_wall_s"] = 0.7
     return out
 
 
 def bench_batch(quick: bool) -> dict:
-    from spider_hil.batch_kernel import available
+    from spider_hil.kernels import available
     from spider_hil.scenarios import load_schedule
     from spider_hil.sim import monte_carlo, simulate_batch
     from spider_hil.trajectories import Figure8

@@ -86,10 +86,14 @@ def main(argv: list[str]) -> dict:
     only = [a.split("=", 1)[1] for a in argv if a.startswith("--only=")]
     out: dict = {"tool": "valgrind --tool=callgrind", "env": "OPENBLAS_NUM_THREADS=1, "
                  "PYTHONHASHSEED=0"}
-    from spider_hil.batch_kernel import available, warm_up
+    from spider_hil.kernels import available, warm_up
 
-    if available():
-        warm_up()  # a fresh (or stale) numba cache would be compiled inside the first count
+    if available() and any(k == "batch-numba" and (not only or any(o in n for o in only))
+                           for n, (k, *_rest) in WORKLOADS.items()):
+        # numba keys its cache by CPU, and valgrind's virtual CPU is another one: load (or
+        # compile) the kernel once here and once under valgrind, outside any count
+        warm_up()
+        _count("batch-numba", "exact-vel", 0.005)
     for name, (kind, table, short_s, long_s) in WORKLOADS.items():
         if only and not any(o in name for o in only):
             continue

@@ -262,7 +262,7 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
     Notes
     -----
     Written in the subset of Python that numba compiles (a tuple out, only ``math``):
-    :mod:`spider_hil.batch_kernel` compiles this very function for its vehicle loop, so the
+    :mod:`spider_hil.kernels` compiles this very function for its vehicle loop, so the
     single-vehicle simulator, the software plant and the compiled batch share one source.
     ``c`` may be any object with the :class:`PlantConstants` float fields (the kernel
     passes a named tuple).

@@ -10,7 +10,7 @@ nonlinear plant of :mod:`spider_hil.model` (the one source of physics).
 - :func:`simulate_batch` — N vehicles at once (Monte Carlo over airframe uncertainty,
   initial offsets, constant disturbance forces), on one of two engines that agree to
   rounding: ``"numpy"``, vectorised in a component-first layout ``(12, N)`` with RK4 over
-  :func:`spider_hil.model.dynamics_rows`, and ``"numba"`` (:mod:`spider_hil.batch_kernel`,
+  :func:`spider_hil.model.dynamics_rows`, and ``"numba"`` (:mod:`spider_hil.kernels`,
   the ``fast`` extra), a compiled vehicle loop over
   :func:`spider_hil.model.dynamics_scalar`; the default picks numba when installed.
 - :func:`monte_carlo` — draws those perturbations and runs the batch.
@@ -161,7 +161,7 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
              form: str = "feedforward", scheduling: str | None = None,
              airframe: Airframe | None = None, substeps: int = 1, force_ned_n=None,
              meas_noise_std=None, seed: int | None = None,
-             controller: TrackingController | None = None) -> SimResult:
+             controller: TrackingController | None = None, engine: str = "auto") -> SimResult:
     """Closed-loop run of one vehicle (pure-Python fast path).
 
     Parameters
@@ -189,11 +189,17 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
         Seed of that noise.
     controller : TrackingController, optional
         Use (and keep the state of) this controller instead of a new one.
+    engine : {"auto", "numba", "numpy"}
+        The plant's RK4: compiled (:func:`spider_hil.kernels.rk4_scalar`, the ``fast``
+        extra) or interpreted; ``"auto"``: compiled when numba is installed. Same
+        arithmetic in the same order (tests: equal to 1e-12 m). The controller runs
+        interpreted either way.
 
     Returns
     -------
     SimResult
     """
+    compiled = resolve_engine(engine) == "numba"
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     ctrl = controller or TrackingController(schedule, form, scheduling)
@@ -219,11 +225,15 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     alpha = 1.0 - math.exp(-period / tau) if lag else 0.0
     w = None
     h = period / substeps
-    hh, h6 = 0.5 * h, h / 6.0
-    dyn = dynamics_scalar
     step = ctrl.step_list
     sqrt = math.sqrt
     log_x, log_u, log_r = [None] * n, [None] * n, [None] * n
+    if compiled:
+        from . import kernels
+
+        kernels.warm_up()
+        rk4, consts = kernels.rk4_scalar, kernels.constants(pc)
+        xs = tuple(xs)
 
     t_start = time.perf_counter()
     for k in range(n):
@@ -250,48 +260,62 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
             w = wn
         else:
             u = ucmd
-        x = xs
-        for _ in range(substeps):
-            # classical RK4, unrolled on local floats (no per-stage list building)
-            x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
-            a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dyn(x, u, pc, fx, fy, fz)
-            b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dyn(
-                (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5,
-                 x6 + hh * a6, x7 + hh * a7, x8 + hh * a8,
-                 x9 + hh * a9, x10 + hh * a10, x11 + hh * a11),
-                u, pc, fx, fy, fz)
-            c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dyn(
-                (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5,
-                 x6 + hh * b6, x7 + hh * b7, x8 + hh * b8,
-                 x9 + hh * b9, x10 + hh * b10, x11 + hh * b11),
-                u, pc, fx, fy, fz)
-            d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dyn(
-                (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5,
-                 x6 + h * c6, x7 + h * c7, x8 + h * c8,
-                 x9 + h * c9, x10 + h * c10, x11 + h * c11),
-                u, pc, fx, fy, fz)
-            x = [
-                x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0),
-                x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
-                x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
-                x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
-                x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
-                x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
-                x6 + h6 * (a6 + 2.0 * (b6 + c6) + d6),
-                x7 + h6 * (a7 + 2.0 * (b7 + c7) + d7),
-                x8 + h6 * (a8 + 2.0 * (b8 + c8) + d8),
-                x9 + h6 * (a9 + 2.0 * (b9 + c9) + d9),
-                x10 + h6 * (a10 + 2.0 * (b10 + c10) + d10),
-                x11 + h6 * (a11 + 2.0 * (b11 + c11) + d11),
-            ]
+        if compiled:
+            x = rk4(xs, tuple(u), consts, h, substeps, fx, fy, fz)
+        else:
+            x = _rk4_interpreted(xs, u, pc, h, substeps, fx, fy, fz)
         if xs[2] >= -1e-9 or x[2] > 0.0:
             x = ground_contact(np.array(xs), np.array(x), np.array(u), af, force_arr).tolist()
+            if compiled:
+                x = tuple(x)
         xs = x
     wall = time.perf_counter() - t_start
 
     return SimResult(t=np.arange(n) * period, x=np.array(log_x), u=np.array(log_u),
                      ref=np.array(log_r), trajectory=trajectory, airframe=af, form=ctrl.form,
                      scheduling=ctrl.scheduling, wall_s=wall, x_final=np.array(xs))
+
+
+def _rk4_interpreted(x, u, pc: PlantConstants, h: float, substeps: int, fx: float, fy: float,
+                     fz: float) -> list:
+    """:func:`simulate`'s plant step without numba: classical RK4 over
+    :func:`~spider_hil.model.dynamics_scalar`, unrolled on local floats."""
+    dyn = dynamics_scalar
+    hh, h6 = 0.5 * h, h / 6.0
+    for _ in range(substeps):
+        # classical RK4, unrolled on local floats (no per-stage list building)
+        x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dyn(x, u, pc, fx, fy, fz)
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dyn(
+            (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5,
+             x6 + hh * a6, x7 + hh * a7, x8 + hh * a8,
+             x9 + hh * a9, x10 + hh * a10, x11 + hh * a11),
+            u, pc, fx, fy, fz)
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dyn(
+            (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5,
+             x6 + hh * b6, x7 + hh * b7, x8 + hh * b8,
+             x9 + hh * b9, x10 + hh * b10, x11 + hh * b11),
+            u, pc, fx, fy, fz)
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dyn(
+            (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5,
+             x6 + h * c6, x7 + h * c7, x8 + h * c8,
+             x9 + h * c9, x10 + h * c10, x11 + h * c11),
+            u, pc, fx, fy, fz)
+        x = [
+            x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0),
+            x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
+            x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+            x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
+            x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
+            x6 + h6 * (a6 + 2.0 * (b6 + c6) + d6),
+            x7 + h6 * (a7 + 2.0 * (b7 + c7) + d7),
+            x8 + h6 * (a8 + 2.0 * (b8 + c8) + d8),
+            x9 + h6 * (a9 + 2.0 * (b9 + c9) + d9),
+            x10 + h6 * (a10 + 2.0 * (b10 + c10) + d10),
+            x11 + h6 * (a11 + 2.0 * (b11 + c11) + d11),
+        ]
+    return x
 
 
 # --------------------------------------------------------------------------------------
@@ -505,13 +529,13 @@ ENGINES = ("auto", "numba", "numpy")
 def resolve_engine(engine: str = "auto") -> str:
     """The batched simulator's engine: ``"numba"`` or ``"numpy"`` (``"auto"``: numba when
     installed). An unknown name, or ``"numba"`` without numba, is a ValueError saying so."""
-    from . import batch_kernel
+    from . import kernels
 
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, not {engine!r}")
     if engine == "auto":
-        return "numba" if batch_kernel.available() else "numpy"
-    if engine == "numba" and not batch_kernel.available():
+        return "numba" if kernels.available() else "numpy"
+    if engine == "numba" and not kernels.available():
         raise ValueError("engine 'numba' needs numba: pip install 'spider-hil[fast]'")
     return engine
 
@@ -550,7 +574,7 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     progress : callable, optional
         Called as ``progress(k, n)`` every 100 steps.
     engine : {"auto", "numba", "numpy"}
-        ``"numba"``: one compiled call a step (:mod:`spider_hil.batch_kernel`, needs the
+        ``"numba"``: one compiled call a step (:mod:`spider_hil.kernels`, needs the
         ``fast`` extra); ``"numpy"``: vectorised numpy; ``"auto"``: numba when installed.
         Both agree to rounding.
 
@@ -636,7 +660,7 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         return out
 
     if engine == "numba":
-        from . import batch_kernel as bk
+        from . import kernels as bk
 
         bk.warm_up()  # compile or load the cached kernel before the clock starts
         # the arguments that stay the same every step, in batch_step's order

@@ -86,7 +86,7 @@ def test_cli_monte_carlo(capsys):
     m = json.loads(out)
     assert m["n_vehicles"] == 20 and 0.0 <= m["success_rate"] <= 1.0
     assert set(m["rms_xy_m_percentiles"]) == {"p50", "p90", "p99"}
-    from spider_hil.batch_kernel import available
+    from spider_hil.kernels import available
 
     assert m["engine"] == ("numba" if available() else "numpy")
     rc, out, _ = _run_cli(capsys, "--trajectory", "figure8", "--duration", "3",

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from spider_hil import ROLLING_SPIDER, batch_kernel
+from spider_hil import ROLLING_SPIDER, kernels
 from spider_hil.controller import TrackingController
 from spider_hil.metrics import first_loop_s, step_response, tracking_metrics
 from spider_hil.model import plant_step
@@ -27,7 +27,7 @@ def sched():
     return load_schedule("sched-pi12-vel")
 
 
-NEEDS_NUMBA = pytest.mark.skipif(not batch_kernel.available(),
+NEEDS_NUMBA = pytest.mark.skipif(not kernels.available(),
                                  reason="numba not installed (the 'fast' extra; dev has it)")
 
 
@@ -61,11 +61,11 @@ def _reference_loop(schedule, traj, n, x0, af, substeps=1, force=None, form="fee
     ],
     ids=["plain", "motor-lag", "heavier+force+substeps"],
 )
-def test_fast_path_equals_model_plant_step(sched, af, substeps, force):
+def test_fast_path_equals_model_plant_step(sched, af, substeps, force, engine):
     traj = join((0.0, 0.0, 0.0, 0.0), Figure8(), speed_mps=1.0)  # takes off from the floor
     n = 600
     res = simulate(sched, traj, n * sched.period_s, x0=initial_state(), airframe=af,
-                   substeps=substeps, force_ned_n=force)
+                   substeps=substeps, force_ned_n=force, engine=engine)
     xs, x_last = _reference_loop(sched, traj, n, initial_state(), af, substeps, force)
     # same operations on floats vs. numpy: agreement to roundoff growth (1e-9 m)
     np.testing.assert_allclose(res.x, xs, rtol=0, atol=1e-9)
@@ -73,6 +73,20 @@ def test_fast_path_equals_model_plant_step(sched, af, substeps, force):
     assert res.x.shape == (n, 12) and res.u.shape == (n, 4) and res.ref.shape == (n, 11)
     assert np.min(res.x[:, 2]) < -0.5  # it did take off
 
+
+
+@NEEDS_NUMBA
+def test_single_vehicle_engines_agree():
+    # compiled and interpreted RK4 do the same IEEE operations in the same order (bit for
+    # bit on this machine); the test allows 1e-12 m for another compiler's choices
+    sched = load_schedule("sched-1deg-vel")
+    traj = join((0.0, 0.0, 0.0, 0.0), Figure8(), speed_mps=1.0)
+    af = ROLLING_SPIDER.model_copy(update={"motor_tau_s": 0.02})
+    runs = [simulate(sched, traj, 20.0, x0=initial_state(), airframe=af, substeps=2,
+                     force_ned_n=[0.01, 0.0, -0.01], engine=e) for e in ("numpy", "numba")]
+    np.testing.assert_allclose(runs[1].x, runs[0].x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(runs[1].u, runs[0].u, rtol=1e-12, atol=0)
+    assert runs[0].x[0, 2] == 0.0 and runs[0].x[-1, 2] < -0.5  # took off from the floor
 
 def test_batch_equals_single_runs(sched, engine):
     traj = Helix(duration_s=20.0)
@@ -213,26 +227,26 @@ def test_numba_engine_equals_numpy_engine(table, form):
 
 @NEEDS_NUMBA
 def test_numba_kernel_is_checked_against_the_interpreted_physics(monkeypatch):
-    # numba's cache tracks batch_kernel.py only: warm_up flies one period against the
+    # numba's cache tracks kernels.py only: warm_up flies one period against the
     # interpreted dynamics_scalar and recompiles on a mismatch; physics the kernel cannot
     # reproduce even after recompiling is refused
-    assert batch_kernel._matches_interpreted_physics()
-    real = batch_kernel.dynamics_scalar
+    assert kernels._matches_interpreted_physics()
+    real = kernels.dynamics_scalar
 
     def edited(x, u, c, fx=0.0, fy=0.0, fz=0.0):
         return tuple(1.001 * v for v in real(x, u, c, fx, fy, fz))
 
-    monkeypatch.setattr(batch_kernel, "dynamics_scalar", edited)
-    monkeypatch.setattr(batch_kernel, "_checked", False)
-    assert not batch_kernel._matches_interpreted_physics()
+    monkeypatch.setattr(kernels, "dynamics_scalar", edited)
+    monkeypatch.setattr(kernels, "_checked", False)
+    assert not kernels._matches_interpreted_physics()
     with pytest.raises(RuntimeError, match="disagrees with spider_hil.model.dynamics_scalar"):
-        batch_kernel.warm_up()
+        kernels.warm_up()
 
 def test_engine_choice_is_validated(sched, monkeypatch):
     with pytest.raises(ValueError, match="engine must be one of auto, numba, numpy"):
         simulate_batch(sched, Figure8(), 0.1, n_vehicles=2, engine="cuda")
     assert resolve_engine("numpy") == "numpy"
-    monkeypatch.setattr(batch_kernel, "numba", None)  # as on a machine without the extra
+    monkeypatch.setattr(kernels, "numba", None)  # as on a machine without the extra
     assert resolve_engine("auto") == "numpy"
     with pytest.raises(ValueError, match=r"pip install 'spider-hil\[fast\]'"):
         resolve_engine("numba")

@@ -64,8 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fly N perturbed vehicles at once; print success rate and percentiles")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--engine", choices=("auto", "numba", "numpy"), default="auto",
-                   help="Monte Carlo engine: numba (compiled; the 'fast' extra), numpy, or "
-                        "auto = numba when installed (default)")
+                   help="simulator engine: numba (compiled plant step / vehicle loop; the "
+                        "'fast' extra), numpy (interpreted), or auto = numba when installed "
+                        "(default); both give the same flight to rounding")
     p.set_defaults(func=run)
 
 
@@ -150,11 +151,12 @@ def run(args) -> int:
     if args.monte_carlo:
         return _run_mc(args, traj, sched, form, duration, x0, label)
     from ..metrics import tracking_metrics
-    from ..sim import simulate
+    from ..sim import resolve_engine, simulate
 
     try:
+        engine = resolve_engine(args.engine)
         res = simulate(sched, traj, duration, x0=x0, form=form, scheduling=args.scheduling,
-                       substeps=args.substeps)
+                       substeps=args.substeps, engine=engine)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     m = tracking_metrics(res)
@@ -164,6 +166,7 @@ def run(args) -> int:
     m["trajectory"] = traj.kind
     m["form"] = res.form
     m["scheduling"] = res.scheduling
+    m["engine"] = engine
     if args.plot:
         from ..plotting import plot_result
 
@@ -192,7 +195,8 @@ def run(args) -> int:
           f"{math.degrees(m['max_pitch_rad']):.2f}°, tilt {math.degrees(m['max_tilt_rad']):.2f}°")
     print(f"  rotor speed {m['omega_min_radps']:.1f} … {m['omega_max_radps']:.1f} rad/s, "
           f"saturated {m['saturation_s']:.3f} s")
-    print(f"  simulated in {res.wall_s:.3f} s ({m['realtime_factor']:.0f}× real time)")
+    print(f"  simulated in {res.wall_s:.3f} s ({m['realtime_factor']:.0f}× real time, "
+          f"{engine} engine)")
     for f in m.get("plots", []):
         print(f"  wrote {f}")
     return 0
@@ -258,5 +262,6 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
     v = out["max_tilt_rad_percentiles"]
     print(f"  max tilt p50 {math.degrees(v['p50']):.1f}°  p90 {math.degrees(v['p90']):.1f}°  "
           f"p99 {math.degrees(v['p99']):.1f}°")
-    print(f"  simulated in {res.wall_s:.2f} s ({out['vehicle_s_per_wall_s']:.0f} vehicle-s/s)")
+    print(f"  simulated in {res.wall_s:.2f} s ({out['vehicle_s_per_wall_s']:.0f} vehicle-s/s, "
+          f"{engine} engine)")
     return 0

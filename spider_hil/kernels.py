@@ -32,7 +32,8 @@ try:  # optional dependency
 except ImportError:  # pragma: no cover - exercised where numba is absent
     numba = None
 
-__all__ = ["available", "batch_step", "constants_rows", "warm_up", "N_CONST_ROWS"]
+__all__ = ["available", "batch_step", "rk4_scalar", "constants", "constants_rows", "warm_up",
+           "N_CONST_ROWS"]
 
 _TWO_PI = 2.0 * math.pi
 _INV_TWO_PI = 1.0 / _TWO_PI
@@ -73,6 +74,55 @@ if numba is not None:
         return (x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],
                 x[4] + a * k[4], x[5] + a * k[5], x[6] + a * k[6], x[7] + a * k[7],
                 x[8] + a * k[8], x[9] + a * k[9], x[10] + a * k[10], x[11] + a * k[11])
+
+    @numba.njit(cache=True, inline="always")
+    def _rk4(x, u, c, h, substeps, fx, fy, fz):
+        """``substeps`` classical RK4 steps of length ``h`` on a 12-tuple, the input held."""
+        hh, h6 = 0.5 * h, h / 6.0
+        for _ in range(substeps):
+            k1 = _dyn(x, u, c, fx, fy, fz)
+            k2 = _dyn(_axpy(x, hh, k1), u, c, fx, fy, fz)
+            k3 = _dyn(_axpy(x, hh, k2), u, c, fx, fy, fz)
+            k4 = _dyn(_axpy(x, h, k3), u, c, fx, fy, fz)
+            x = (x[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
+                 x[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
+                 x[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
+                 x[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
+                 x[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
+                 x[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
+                 x[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
+                 x[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
+                 x[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
+                 x[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
+                 x[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
+                 x[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]))
+        return x
+
+    @numba.njit(cache=True)
+    def rk4_scalar(x, u, c, h, substeps, fx, fy, fz):
+        """One plant step of the single-vehicle simulator, compiled: ``substeps`` RK4
+        steps of :func:`~spider_hil.model.dynamics_scalar` (the same arithmetic, in the
+        same order, as :func:`spider_hil.sim.simulate`'s interpreted loop).
+
+        Parameters
+        ----------
+        x : tuple of 12 float
+            State (SPEC §1 order).
+        u : tuple of 4 float
+            ω² applied (rad²/s²).
+        c : named tuple
+            :func:`constants` of the airframe.
+        h : float
+            RK4 step (s).
+        substeps : int
+        fx, fy, fz : float
+            External force (N, NED).
+
+        Returns
+        -------
+        tuple of 12 float
+        """
+        return _rk4(x, u, c, h, substeps, fx, fy, fz)
 
     @numba.njit(cache=True)
     def batch_step(x, xa, w, u_out, cs, force, umax_plant, sat_level, alpha, lagged, gext, g0,
@@ -217,25 +267,7 @@ if numba is not None:
             cj = _Consts(cs[0, j], cs[1, j], cs[2, j], cs[3, j], cs[4, j], cs[5, j],
                          cs[6, j], cs[7, j], cs[8, j])
             fx, fy, fz = force[0, j], force[1, j], force[2, j]
-            hh, h6 = 0.5 * h, h / 6.0
-            xn = xs
-            for _ in range(substeps):
-                k1 = _dyn(xn, ut, cj, fx, fy, fz)
-                k2 = _dyn(_axpy(xn, hh, k1), ut, cj, fx, fy, fz)
-                k3 = _dyn(_axpy(xn, hh, k2), ut, cj, fx, fy, fz)
-                k4 = _dyn(_axpy(xn, h, k3), ut, cj, fx, fy, fz)
-                xn = (xn[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
-                      xn[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
-                      xn[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
-                      xn[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
-                      xn[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
-                      xn[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
-                      xn[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
-                      xn[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
-                      xn[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
-                      xn[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
-                      xn[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
-                      xn[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]))
+            xn = _rk4(xs, ut, cj, h, substeps, fx, fy, fz)
             # the floor, as spider_hil.model.ground_contact
             thrust = cs[9, j] * (((u[0] + u[1]) + u[2]) + u[3])
             weight = cs[8, j] * cs[4, j] + fz
@@ -246,13 +278,19 @@ if numba is not None:
             for m in range(12):
                 x[m, j] = xn[m]
 else:  # pragma: no cover - exercised where numba is absent
-    batch_step = None
+    batch_step = rk4_scalar = None
 
 
-def _probe(u_sq: tuple) -> tuple[np.ndarray, np.ndarray]:
+def constants(pc) -> tuple:
+    """The float fields of a :class:`~spider_hil.model.PlantConstants` as the named tuple
+    the compiled kernels take."""
+    return _Consts(*(float(getattr(pc, f)) for f in _Consts._fields))
+
+
+def _probe(u_sq: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One period of :func:`batch_step` for one tumbling vehicle with zero gains (so
-    ``u = ū`` flies open loop) and the same period by RK4 over the interpreted
-    :func:`~spider_hil.model.dynamics_scalar`: ``(kernel state, reference state)``."""
+    ``u = ū`` flies open loop), the same by :func:`rk4_scalar`, and by RK4 over the
+    interpreted :func:`~spider_hil.model.dynamics_scalar`: ``(batch, scalar, reference)``."""
     from .model import PlantConstants
 
     c = PlantConstants()
@@ -274,15 +312,17 @@ def _probe(u_sq: tuple) -> tuple[np.ndarray, np.ndarray]:
                z((1, 3)), z(12), np.array(u_sq), z(11), 0.0, np.zeros(4, dtype=np.bool_), 1,
                1.0, h, 1e12, h, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
                np.ones(1), z(1))
-    return x[:, 0], want
+    got_scalar = np.array(rk4_scalar(x_ref, u_sq, constants(c), h, 1, 0.0, 0.0, 0.0))
+    return x[:, 0], got_scalar, want
 
 
 def _matches_interpreted_physics() -> bool:
     """The compiled kernel flies :func:`~spider_hil.model.dynamics_scalar` as it is now
     (numba's cache tracks this file only: a kernel compiled before an edit of the model
     would otherwise be loaded with the old physics inlined)."""
-    got, want = _probe((3.3e6, 3.7e6, 3.4e6, 3.6e6))
-    return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12))
+    got, got_scalar, want = _probe((3.3e6, 3.7e6, 3.4e6, 3.6e6))
+    return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12)
+                and np.allclose(got_scalar, want, rtol=1e-12, atol=1e-12))
 
 
 def warm_up() -> None:
@@ -296,6 +336,7 @@ def warm_up() -> None:
         return
     if not _matches_interpreted_physics():
         batch_step.recompile()
+        rk4_scalar.recompile()
         if not _matches_interpreted_physics():
             raise RuntimeError("the compiled batch kernel disagrees with "
                                "spider_hil.model.dynamics_scalar")
