@@ -14,7 +14,7 @@ randomisation are pinned (``OPENBLAS_NUM_THREADS=1``, ``PYTHONHASHSEED=0``) so t
 repeat. Workloads: the batched simulator with 1,000 vehicles (1° table and exact
 schedule, initial offsets + constant forces, as ``bench core``; numpy and numba engines —
 the compiled kernel is loaded from numba's cache in both runs, so compiling cancels out)
-and the single-vehicle figure-8.
+and the single-vehicle figure-8 (both engines).
 
 Without valgrind on the machine the bench says so and records nothing.
 """
@@ -36,7 +36,8 @@ WORKLOADS = {
     "batch-1000[exact-vel,numpy]": ("batch-numpy", "exact-vel", 0.005, 0.5),
     "batch-1000[sched-1deg-vel,numba]": ("batch-numba", "sched-1deg-vel", 0.005, 0.5),
     "batch-1000[exact-vel,numba]": ("batch-numba", "exact-vel", 0.005, 0.5),
-    "single[sched-1deg-vel]": ("single", "sched-1deg-vel", 0.005, 5.0),
+    "single[sched-1deg-vel,numpy]": ("single-numpy", "sched-1deg-vel", 0.005, 5.0),
+    "single[sched-1deg-vel,numba]": ("single-numba", "sched-1deg-vel", 0.005, 5.0),
 }
 PERIOD_S = 0.005
 
@@ -51,16 +52,16 @@ def _run_workload(kind: str, table: str, duration_s: float) -> None:
 
     sched = load_schedule(table)
     f8 = Figure8()
-    if kind == "single":
-        simulate(sched, f8, duration_s)
+    engine = kind.split("-", 1)[1]
+    if kind.startswith("single"):
+        simulate(sched, f8, duration_s, engine=engine)
         return
     n = 1000
     rng = np.random.default_rng(0)
     x0 = np.tile(np.r_[f8.start_pose()[:3], 0, 0, f8.start_pose()[3], np.zeros(6)], (n, 1))
     x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
     force = rng.uniform(-0.02, 0.02, (n, 3))
-    simulate_batch(sched, f8, duration_s, x0=x0, force_ned_n=force,
-                   engine=kind.split("-", 1)[1])
+    simulate_batch(sched, f8, duration_s, x0=x0, force_ned_n=force, engine=engine)
 
 
 def _count(kind: str, table: str, duration_s: float) -> int:
@@ -88,7 +89,7 @@ def main(argv: list[str]) -> dict:
                  "PYTHONHASHSEED=0"}
     from spider_hil.kernels import available, warm_up
 
-    if available() and any(k == "batch-numba" and (not only or any(o in n for o in only))
+    if available() and any(k.endswith("-numba") and (not only or any(o in n for o in only))
                            for n, (k, *_rest) in WORKLOADS.items()):
         # numba keys its cache by CPU, and valgrind's virtual CPU is another one: load (or
         # compile) the kernel once here and once under valgrind, outside any count
@@ -97,7 +98,7 @@ def main(argv: list[str]) -> dict:
     for name, (kind, table, short_s, long_s) in WORKLOADS.items():
         if only and not any(o in name for o in only):
             continue
-        if kind == "batch-numba" and not available():
+        if kind.endswith("-numba") and not available():
             print(f"  {name}: numba not installed (the 'fast' extra)")
             continue
         if quick:

@@ -1,21 +1,28 @@
-"""The batched simulator's control step compiled with numba (optional: ``spider-hil[fast]``).
+"""The simulators' hot loops compiled with numba (optional: ``spider-hil[fast]``).
 
-:func:`spider_hil.sim.simulate_batch` with ``engine="numba"`` (the default ``"auto"`` when
-numba is installed) runs one control period of every vehicle in one call of
-:func:`batch_step`: the per-vehicle part of the tracking law, the rotor limits and motor
-lag, RK4 over :func:`spider_hil.model.dynamics_scalar` (that very function, compiled — the
-vector field keeps one source), the floor and the metrics. What all vehicles share (the
-reference, the feedforward x̄ and ū) is still computed once a step in Python by
-:class:`spider_hil.sim._BatchController`, so both engines take it from the same code.
+- :func:`batch_step` — :func:`spider_hil.sim.simulate_batch` with ``engine="numba"`` (the
+  default ``"auto"`` when numba is installed) runs one control period of every vehicle in
+  one call: the per-vehicle part of the tracking law, the rotor limits and motor lag, RK4,
+  the floor and the metrics. What all vehicles share (the reference, the feedforward x̄
+  and ū) is still computed once a step in Python by
+  :meth:`spider_hil.sim._BatchController.shared`, so both engines take it from one place.
+- :func:`rk4_scalar` — :func:`spider_hil.sim.simulate`'s plant step (the controller stays
+  interpreted: it is the service's code).
 
-Why: the numpy engine is bound by numpy's per-call overhead (~190 calls a step) and by
-scalar-libm sin/cos; a compiled loop keeps only the latter (``python -m bench core`` and
-``python -m bench instructions`` measure both engines). Results agree with the numpy
-engine to rounding (tests: 1e-9 m over a figure-8 with offsets, forces, per-vehicle
-airframes and motor lag; ground contact and saturation alike).
+Both integrate :func:`spider_hil.model.dynamics_scalar` itself, compiled (one RK4,
+``_rk4``, inlined in both): the vector field keeps one source.
+
+Why: the numpy batch is bound by numpy's per-call overhead (~190 calls a step) and
+scalar-libm sin/cos, the interpreted single run by Python's float arithmetic; compiled,
+only the sin/cos are left (``python -m bench core`` and ``python -m bench instructions``
+measure both engines). Results: the single run is bit for bit the interpreted one here;
+the batch agrees with the numpy engine to rounding (tests: 1e-9 m with offsets, forces,
+per-vehicle airframes, motor lag, take-off; saturation alike).
 
 Compiled code is cached next to this file (``cache=True``); the first call in a fresh
-install compiles for a few seconds (:func:`warm_up` does it outside any timed region).
+install compiles for a few seconds. :func:`warm_up` does that outside any timed region and
+checks the kernels against the interpreted physics: numba's cache tracks this file only,
+so after an edit of :mod:`spider_hil.model` a stale kernel is recompiled, not flown.
 """
 
 from __future__ import annotations
