@@ -200,9 +200,9 @@ if numba is not None:
             c = 0.0
             if not equivariant:
                 f = s * inv_spacing
-                i = int(f)
-                if i > n_pts - 1:
-                    i = n_pts - 1
+                if not f >= 0.0:  # NaN: a vehicle already lost (its outputs are NaN)
+                    f = 0.0
+                i = int(f) if f < n_pts else n_pts - 1
                 c = f - i
             for m in range(12):
                 e[m] = xs[m] - xbar_sh[m]

@@ -467,8 +467,9 @@ class _BatchController:
             s.fill(rpsi % _TWO_PI)
         if not self.equivariant:
             f = s * self.inv_spacing
-            i = f.astype(np.intp)
-            np.minimum(i, self.n_pts - 1, out=i)
+            with np.errstate(invalid="ignore"):  # NaN: a vehicle already lost
+                i = f.astype(np.intp)
+            np.clip(i, 0, self.n_pts - 1, out=i)
             c = f - i
             changed = i != self.icache
             if changed.any():

@@ -253,6 +253,20 @@ def test_engine_choice_is_validated(sched, monkeypatch):
     b = simulate_batch(sched, Figure8(), 0.1, n_vehicles=2)  # auto falls back and flies
     assert b.finite.all()
 
+
+def test_a_lost_vehicle_does_not_stop_the_batch(sched, engine):
+    # one vehicle pitched to 90° and spinning at 1000 rad/s goes NaN within steps: the
+    # batch flies on, reports it not finite, and its neighbour flies as alone (the table
+    # lookup of a NaN yaw used to raise IndexError, or in the kernel read out of bounds)
+    traj = Figure8()
+    x0 = np.array([initial_state(traj.start_pose())] * 2)
+    x0[1, 4], x0[1, 9:12] = 1.5707963, 1e3
+    with np.errstate(over="ignore", invalid="ignore"):  # numpy says what went NaN
+        b = simulate_batch(sched, traj, 2.0, x0=x0, engine=engine)
+    assert b.finite.tolist() == [True, False]
+    s = simulate(sched, traj, 2.0, x0=x0[0])
+    np.testing.assert_allclose(b.x_final[0], s.x_final, rtol=0, atol=1e-8)
+
 def test_the_floor_holds_and_nothing_winds_up(sched):
     # a target below the floor: the vehicle stays landed, never below z = 0
     res = simulate(sched, Step(x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), 2.0, x0=initial_state())
