@@ -93,8 +93,10 @@ def main(argv: list[str]) -> dict:
                            for n, (k, *_rest) in WORKLOADS.items()):
         # numba keys its cache by CPU, and valgrind's virtual CPU is another one: load (or
         # compile) the kernel once here and once under valgrind, outside any count
-        warm_up()
+        warm_up("batch")
+        warm_up("scalar")
         _count("batch-numba", "exact-vel", 0.005)
+        _count("single-numba", "sched-1deg-vel", 0.005)
     for name, (kind, table, short_s, long_s) in WORKLOADS.items():
         if only and not any(o in name for o in only):
             continue

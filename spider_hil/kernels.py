@@ -185,6 +185,21 @@ if numba is not None:
         """
         equivariant, thesis, measured, lag = flags[0], flags[1], flags[2], flags[3]
         n = x.shape[1]
+        # numba checks no bounds: every shape the loop relies on, once
+        if (x.shape[0] != 12 or xa.shape != (4, n) or w.shape != (4, n)
+                or u_out.shape != (4, n) or cs.shape != (N_CONST_ROWS, n)
+                or force.shape != (3, n) or umax_plant.shape[0] != n
+                or sat_level.shape[0] != n or alpha.shape[0] != n or lagged.shape[0] != n
+                or cos_tilt_min.shape[0] != n or wmin.shape[0] != n or wmax.shape[0] != n
+                or sat_steps.shape[0] != n or err_xy.shape[1] != n or err_z.shape[1] != n
+                or not 0 <= k < min(err_xy.shape[0], err_z.shape[0])
+                or xbar_sh.shape[0] != 12 or ubv.shape[0] != 4 or ref.shape[0] < 4
+                or flags.shape[0] != 4 or substeps < 1 or n_pts < 1
+                or g0.shape != (4, 16) or gext.shape[1:] != (8, 16)
+                or (not equivariant and gext.shape[0] < n_pts)
+                or xbar_pos.shape[0] < (1 if equivariant else n_pts)
+                or dxbar_pos.shape[0] < (1 if equivariant else n_pts)):
+            raise ValueError("batch_step: inconsistent array shapes")
         e = np.empty(16)
         u = np.empty(4)
         for j in range(n):
@@ -193,7 +208,7 @@ if numba is not None:
                   x[11, j])
             # ---- controller (TrackingController's law, per vehicle)
             if measured:
-                s = math.floor(x5 * _INV_TWO_PI) * -_TWO_PI + x5
+                s = np.floor(x5 * _INV_TWO_PI) * -_TWO_PI + x5  # a float, as numpy's
             else:
                 s = s_ref
             i = 0
@@ -251,13 +266,19 @@ if numba is not None:
             dx, dy = x0 - ref[0], x1 - ref[1]
             err_xy[k, j] = dx * dx + dy * dy
             err_z[k, j] = x2 - ref[2]
+            # running extremes propagate NaN like numpy's minimum/maximum (a lost vehicle
+            # reports NaN metrics on both engines)
             ct = math.cos(x3) * math.cos(x4)
-            if ct < cos_tilt_min[j]:
+            if ct < cos_tilt_min[j] or ct != ct:
                 cos_tilt_min[j] = ct
             ulo = min(min(u[0], u[1]), min(u[2], u[3]))
             uhi = max(max(u[0], u[1]), max(u[2], u[3]))
-            wmin[j] = min(wmin[j], ulo)
-            wmax[j] = max(wmax[j], uhi)
+            if u[0] != u[0] or u[1] != u[1] or u[2] != u[2] or u[3] != u[3]:
+                ulo = uhi = math.nan
+            if ulo < wmin[j] or ulo != ulo:
+                wmin[j] = ulo
+            if uhi > wmax[j] or uhi != uhi:
+                wmax[j] = uhi
             if ulo <= 0.0 or uhi >= sat_level[j]:
                 sat_steps[j] += 1.0
             # ---- plant: motor lag, RK4, floor
@@ -294,60 +315,73 @@ def constants(pc) -> tuple:
     return _Consts(*(float(getattr(pc, f)) for f in _Consts._fields))
 
 
-def _probe(u_sq: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One period of :func:`batch_step` for one tumbling vehicle with zero gains (so
-    ``u = ū`` flies open loop), the same by :func:`rk4_scalar`, and by RK4 over the
-    interpreted :func:`~spider_hil.model.dynamics_scalar`: ``(batch, scalar, reference)``."""
+_FORCE_PROBE_N = (0.01, -0.02, 0.03)
+
+
+def _probe_reference(x0: tuple, u_sq: tuple, c) -> np.ndarray:
+    """One 5 ms RK4 period over the interpreted :func:`~spider_hil.model.dynamics_scalar`
+    with the probe force."""
+    fx, fy, fz = _FORCE_PROBE_N
+    hh, h = 0.0025, 0.005
+
+    def f(xx):
+        return dynamics_scalar(xx, u_sq, c, fx, fy, fz)
+
+    k1 = f(x0)
+    k2 = f(tuple(a + hh * b for a, b in zip(x0, k1, strict=True)))
+    k3 = f(tuple(a + hh * b for a, b in zip(x0, k2, strict=True)))
+    k4 = f(tuple(a + h * b for a, b in zip(x0, k3, strict=True)))
+    return np.array([a + h / 6.0 * (p + 2.0 * (q + r) + s)
+                     for a, p, q, r, s in zip(x0, k1, k2, k3, k4, strict=True)])
+
+
+def _probe(kernel: str) -> tuple[np.ndarray, np.ndarray]:
+    """One period of a tumbling vehicle under a force by a compiled kernel — ``"batch"``:
+    :func:`batch_step` with zero gains (``u = ū`` open loop); ``"scalar"``:
+    :func:`rk4_scalar` — and by the interpreted physics: ``(kernel, reference)``."""
     from .model import PlantConstants
 
     c = PlantConstants()
-    x = np.array([[0.1], [-0.2], [-1.5], [0.3], [-0.2], [1.0], [0.5], [-0.4], [0.2],
-                  [2.0], [-1.5], [0.7]])
-    x_ref = tuple(float(v) for v in x[:, 0])
-    hh, h = 0.0025, 0.005
-    k1 = dynamics_scalar(x_ref, u_sq, c)
-    k2 = dynamics_scalar(tuple(a + hh * b for a, b in zip(x_ref, k1, strict=True)), u_sq, c)
-    k3 = dynamics_scalar(tuple(a + hh * b for a, b in zip(x_ref, k2, strict=True)), u_sq, c)
-    k4 = dynamics_scalar(tuple(a + h * b for a, b in zip(x_ref, k3, strict=True)), u_sq, c)
-    want = np.array([a + h / 6.0 * (p + 2.0 * (q + r) + s)
-                     for a, p, q, r, s in zip(x_ref, k1, k2, k3, k4, strict=True)])
+    u_sq = (3.3e6, 3.7e6, 3.4e6, 3.6e6)
+    x0 = (0.1, -0.2, -1.5, 0.3, -0.2, 1.0, 0.5, -0.4, 0.2, 2.0, -1.5, 0.7)
+    want = _probe_reference(x0, u_sq, c)
+    if kernel == "scalar":
+        return np.array(rk4_scalar(x0, u_sq, constants(c), 0.005, 1, *_FORCE_PROBE_N)), want
     z = np.zeros
-    one = np.ones(1)
-    cs = constants_rows(c, 1.0, 1)
-    batch_step(x, z((4, 1)), z((4, 1)), z((4, 1)), cs, z((3, 1)), one * 1e12, one * 1e12,
-               z(1), np.zeros(1, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)),
-               z((1, 3)), z(12), np.array(u_sq), z(11), 0.0, np.zeros(4, dtype=np.bool_), 1,
-               1.0, h, 1e12, h, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
+    x = np.array(x0).reshape(12, 1)
+    big = np.full(1, 1e12)
+    batch_step(x, z((4, 1)), z((4, 1)), z((4, 1)), constants_rows(c, 1.0, 1),
+               np.array(_FORCE_PROBE_N).reshape(3, 1), big, big.copy(), z(1),
+               np.zeros(1, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)), z((1, 3)),
+               z(12), np.array(u_sq), z(11), 0.0, np.zeros(4, dtype=np.bool_), 1, 1.0,
+               0.005, 1e12, 0.005, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
                np.ones(1), z(1))
-    got_scalar = np.array(rk4_scalar(x_ref, u_sq, constants(c), h, 1, 0.0, 0.0, 0.0))
-    return x[:, 0], got_scalar, want
+    return x[:, 0], want
 
 
-def _matches_interpreted_physics() -> bool:
+def _matches_interpreted_physics(kernel: str) -> bool:
     """The compiled kernel flies :func:`~spider_hil.model.dynamics_scalar` as it is now
     (numba's cache tracks this file only: a kernel compiled before an edit of the model
     would otherwise be loaded with the old physics inlined)."""
-    got, got_scalar, want = _probe((3.3e6, 3.7e6, 3.4e6, 3.6e6))
-    return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12)
-                and np.allclose(got_scalar, want, rtol=1e-12, atol=1e-12))
+    got, want = _probe(kernel)
+    return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12))
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) :func:`batch_step` and check it against the
-    interpreted physics, recompiling a stale cache entry, so that the first real call
-    neither pays for compiling nor flies an old model."""
+def warm_up(kernel: str = "batch") -> None:
+    """Compile (or load from the cache) one kernel (``"batch"``: :func:`batch_step`,
+    ``"scalar"``: :func:`rk4_scalar`) and check it against the interpreted physics,
+    recompiling a stale cache entry, so that the first real call neither pays for
+    compiling nor flies an old model. A kernel that still disagrees is a RuntimeError."""
     if numba is None:
         raise RuntimeError("numba is not installed: pip install 'spider-hil[fast]'")
-    global _checked
-    if _checked:
+    if kernel in _checked:
         return
-    if not _matches_interpreted_physics():
-        batch_step.recompile()
-        rk4_scalar.recompile()
-        if not _matches_interpreted_physics():
-            raise RuntimeError("the compiled batch kernel disagrees with "
+    if not _matches_interpreted_physics(kernel):
+        (batch_step if kernel == "batch" else rk4_scalar).recompile()
+        if not _matches_interpreted_physics(kernel):
+            raise RuntimeError(f"the compiled {kernel} kernel disagrees with "
                                "spider_hil.model.dynamics_scalar")
-    _checked = True
+    _checked.add(kernel)
 
 
-_checked = False
+_checked: set[str] = set()

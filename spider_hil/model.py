@@ -235,8 +235,12 @@ def dynamics_rows(x: np.ndarray, f: np.ndarray, c: PlantConstants,
 
 
 def _stacked(a: np.ndarray, ndim: int) -> np.ndarray:
-    """Stacked constants ``(k,)`` or ``(k, N)`` shaped to broadcast over ``(k, ...)`` rows."""
-    return a if a.ndim == ndim else a.reshape(a.shape + (1,) * (ndim - a.ndim))
+    """Stacked constants ``(k,)`` or ``(k, N)`` shaped to broadcast over ``(k, ...)`` rows:
+    singleton axes go after the stacking axis, so a per-vehicle ``(k, N)`` lines up with
+    the *last* axis, as the ``(N,)`` constants do."""
+    if a.ndim == ndim:
+        return a
+    return a.reshape(a.shape[:1] + (1,) * (ndim - a.ndim) + a.shape[1:])
 
 
 def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,

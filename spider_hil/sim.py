@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -199,7 +200,7 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     -------
     SimResult
     """
-    compiled = resolve_engine(engine) == "numba"
+    compiled = _use_kernel(engine, "scalar")
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     ctrl = controller or TrackingController(schedule, form, scheduling)
@@ -231,7 +232,6 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     if compiled:
         from . import kernels
 
-        kernels.warm_up()
         rk4, consts = kernels.rk4_scalar, kernels.constants(pc)
         xs = tuple(xs)
 
@@ -541,6 +541,25 @@ def resolve_engine(engine: str = "auto") -> str:
     return engine
 
 
+def _use_kernel(engine: str, kernel: str) -> bool:
+    """Resolve ``engine``; for numba, compile/load and check the kernel (``"batch"`` or
+    ``"scalar"``) before any clock starts. Under ``"auto"`` a kernel that fails to build
+    or check falls back to numpy with a RuntimeWarning; asked for by name, it raises."""
+    if resolve_engine(engine) != "numba":
+        return False
+    from . import kernels
+
+    try:
+        kernels.warm_up(kernel)
+    except Exception as exc:  # numba's typing/lowering errors have many types
+        if engine != "auto":
+            raise
+        warnings.warn(f"the compiled {kernel} kernel is unavailable ({exc}); using the "
+                      "numpy engine", RuntimeWarning, stacklevel=3)
+        return False
+    return True
+
+
 def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                    n_vehicles: int | None = None, x0=None, airframes=None, force_ned_n=None,
                    form: str = "feedforward", scheduling: str | None = None,
@@ -583,7 +602,7 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     -------
     BatchResult
     """
-    engine = resolve_engine(engine)
+    compiled = _use_kernel(engine, "batch")
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     sizes = [len(np.atleast_2d(a)) for a in (x0, force_ned_n) if a is not None]
@@ -660,21 +679,19 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
             out[6:9] += acc_f
         return out
 
-    if engine == "numba":
+    if compiled:
         from . import kernels as bk
 
-        bk.warm_up()  # compile or load the cached kernel before the clock starts
-        # the arguments that stay the same every step, in batch_step's order
-        fixed = (bk.constants_rows(pc, np.asarray(baf.ka, dtype=float), nv),
-                 np.zeros((3, nv)) if force_ned_n is None else np.ascontiguousarray(force),
-                 np.ascontiguousarray(omega_sq_max, dtype=float),
-                 np.ascontiguousarray(sat_level, dtype=float),
-                 np.ascontiguousarray(np.broadcast_to(alpha[0], (nv,))) if lag
-                 else np.zeros(nv),
-                 np.ascontiguousarray(lagged),
-                 np.zeros((1, 8, 16)) if ctrl.equivariant else ctrl.ext,
-                 ctrl.g0 if ctrl.equivariant else np.zeros((4, 16)),
-                 np.ascontiguousarray(ctrl.xbar), np.ascontiguousarray(ctrl.dxbar))
+        # the arguments that stay the same every step, in batch_step's order — fresh
+        # C-ordered writable copies: numba types a read-only (broadcast) array apart, and
+        # each new type would compile inside the timed loop
+        fixed = tuple(np.array(a, order="C") for a in (
+            bk.constants_rows(pc, np.asarray(baf.ka, dtype=float), nv),
+            np.zeros((3, nv)) if force_ned_n is None else force,
+            np.asarray(omega_sq_max, dtype=float), np.asarray(sat_level, dtype=float),
+            np.broadcast_to(alpha[0], (nv,)) if lag else np.zeros(nv), lagged,
+            np.zeros((1, 8, 16)) if ctrl.equivariant else ctrl.ext,
+            ctrl.g0 if ctrl.equivariant else np.zeros((4, 16)), ctrl.xbar, ctrl.dxbar))
         flags = np.array([ctrl.equivariant, ctrl.form == "thesis",
                           ctrl.scheduling == "measured_yaw", lag])
         inv_spacing = 1.0 if ctrl.equivariant else ctrl.inv_spacing

@@ -122,6 +122,17 @@ def test_row_kernels_with_per_vehicle_airframes_match_the_scalar_path():
         for j in range(n):
             want = dynamics_scalar(x[:, j], u[:, j], PlantConstants(afs[j]))
             np.testing.assert_allclose(out[:, j], want, rtol=1e-12, atol=1e-9)
+    # model.dynamics on (T, N, 12) with per-vehicle airframe arrays: vehicles on the last
+    # batch axis, as the (N,) constants broadcast
+    xt = rng.normal(size=(n, n, 12)) * 0.3  # T == N: a misaligned axis would not raise
+    ut = ROLLING_SPIDER.hover_omega_sq * (1 + 0.2 * rng.normal(size=(n, n, 4)))
+    from spider_hil.model import dynamics
+
+    got = dynamics(xt, ut, _BatchAirframe(afs))
+    for t in range(n):
+        for j in range(n):
+            want = dynamics_scalar(xt[t, j], ut[t, j], PlantConstants(afs[j]))
+            np.testing.assert_allclose(got[t, j], want, rtol=1e-12, atol=1e-9)
     shared = PlantConstants(afs[0])
     for c in (shared, shared.tiled(n)):
         out = dynamics_rows(x, forcing_rows(u, c), c, np.empty((12, n)))

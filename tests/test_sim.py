@@ -226,21 +226,53 @@ def test_numba_engine_equals_numpy_engine(table, form):
 
 
 @NEEDS_NUMBA
-def test_numba_kernel_is_checked_against_the_interpreted_physics(monkeypatch):
-    # numba's cache tracks kernels.py only: warm_up flies one period against the
-    # interpreted dynamics_scalar and recompiles on a mismatch; physics the kernel cannot
-    # reproduce even after recompiling is refused
-    assert kernels._matches_interpreted_physics()
+@pytest.mark.parametrize("kernel", ["batch", "scalar"])
+def test_numba_kernel_is_checked_against_the_interpreted_physics(monkeypatch, kernel):
+    # numba's cache tracks kernels.py only: warm_up flies one period (with an external
+    # force) against the interpreted dynamics_scalar and recompiles on a mismatch; physics
+    # the kernel cannot reproduce even after recompiling is refused
+    assert kernels._matches_interpreted_physics(kernel)
     real = kernels.dynamics_scalar
 
-    def edited(x, u, c, fx=0.0, fy=0.0, fz=0.0):
-        return tuple(1.001 * v for v in real(x, u, c, fx, fy, fz))
+    def edited(x, u, c, fx=0.0, fy=0.0, fz=0.0):  # only the force law changed
+        d = list(real(x, u, c, fx, fy, fz))
+        d[6] += fx / c.m
+        return tuple(d)
 
     monkeypatch.setattr(kernels, "dynamics_scalar", edited)
-    monkeypatch.setattr(kernels, "_checked", False)
-    assert not kernels._matches_interpreted_physics()
+    monkeypatch.setattr(kernels, "_checked", set())
+    assert not kernels._matches_interpreted_physics(kernel)
     with pytest.raises(RuntimeError, match="disagrees with spider_hil.model.dynamics_scalar"):
-        kernels.warm_up()
+        kernels.warm_up(kernel)
+
+
+@NEEDS_NUMBA
+def test_auto_falls_back_to_numpy_when_a_kernel_fails(sched, monkeypatch):
+    def broken(kernel="batch"):
+        raise RuntimeError("no LLVM today")
+
+    monkeypatch.setattr(kernels, "warm_up", broken)
+    with pytest.warns(RuntimeWarning, match="no LLVM today"):
+        b = simulate_batch(sched, Figure8(), 0.1, n_vehicles=2)
+    with pytest.warns(RuntimeWarning, match="using the numpy engine"):
+        s = simulate(sched, Figure8(), 0.1)
+    assert b.finite.all() and np.isfinite(s.x_final).all()
+    with pytest.raises(RuntimeError, match="no LLVM today"):
+        simulate_batch(sched, Figure8(), 0.1, n_vehicles=2, engine="numba")
+
+
+@NEEDS_NUMBA
+def test_batch_kernel_compiles_once_for_every_kind_of_run(sched):
+    # read-only (broadcast) arguments would be typed apart by numba and compile a second
+    # kernel inside the timed loop: every kind of run shares the warm-up's signature
+    kernels.warm_up("batch")
+    lag = ROLLING_SPIDER.model_copy(update={"motor_tau_s": 0.02})
+    simulate_batch(sched, Figure8(), 0.05, n_vehicles=1, airframes=[lag],
+                   force_ned_n=[0.0, 0.01, 0.0], engine="numba")
+    monte_carlo(sched, Figure8(), 0.05, 3, engine="numba")
+    simulate_batch(load_schedule("exact-vel"), Figure8(), 0.05, n_vehicles=2, form="thesis",
+                   engine="numba")
+    assert len(kernels.batch_step.signatures) == 1
 
 def test_engine_choice_is_validated(sched, monkeypatch):
     with pytest.raises(ValueError, match="engine must be one of auto, numba, numpy"):
@@ -264,6 +296,9 @@ def test_a_lost_vehicle_does_not_stop_the_batch(sched, engine):
     with np.errstate(over="ignore", invalid="ignore"):  # numpy says what went NaN
         b = simulate_batch(sched, traj, 2.0, x0=x0, engine=engine)
     assert b.finite.tolist() == [True, False]
+    # its metrics say so (NaN) on both engines, its neighbour's do not
+    for m in (b.tilt_max_rad, b.omega_min_radps, b.omega_max_radps):
+        assert np.isfinite(m[0]) and np.isnan(m[1])
     s = simulate(sched, traj, 2.0, x0=x0[0])
     np.testing.assert_allclose(b.x_final[0], s.x_final, rtol=0, atol=1e-8)
 
