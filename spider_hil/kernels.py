@@ -48,7 +48,7 @@ _INV_TWO_PI = 1.0 / _TWO_PI
 #: the PlantConstants float fields dynamics_scalar reads, as a numba-friendly named tuple
 _Consts = namedtuple("_Consts", "ka_m kad_ixx kad_iyy km_izz g a_p a_q a_r m")
 #: rows of the per-vehicle constants array: the 9 fields above, then ka (N per rad²/s²)
-N_CONST_ROWS = 10
+N_CONST_ROWS = len(_Consts._fields) + 1
 
 
 def available() -> bool:
@@ -67,7 +67,7 @@ def constants_rows(pc, ka, n: int) -> np.ndarray:
         Thrust coefficient (N per rad²/s²), for the floor's thrust-versus-weight rule.
     n : int
     """
-    rows = [pc.ka_m, pc.kad_ixx, pc.kad_iyy, pc.km_izz, pc.g, pc.a_p, pc.a_q, pc.a_r, pc.m, ka]
+    rows = [getattr(pc, f) for f in _Consts._fields] + [ka]
     return np.ascontiguousarray(np.array([np.broadcast_to(np.asarray(r, float), (n,))
                                           for r in rows]))
 
@@ -145,7 +145,7 @@ if numba is not None:
         xa : ndarray, shape (4, N)
             Controller integrators; updated (anti-windup as the scalar controller).
         w : ndarray, shape (4, N)
-            Rotor speeds of the motor lag (rad/s); used and updated when ``flags[3]``.
+            Rotor speeds of the motor lag (rad/s); used and updated where ``lagged``.
         u_out : ndarray, shape (4, N)
             Written with the ω² command after the plant's limits (rad²/s²).
         cs : ndarray, shape (10, N)
@@ -170,8 +170,8 @@ if numba is not None:
             This step's reference (Ref order).
         s_ref : float
             Reference yaw mod 2π (the scheduling variable when not measured).
-        flags : ndarray of bool, shape (4,)
-            ``[equivariant, thesis form, measured-yaw scheduling, motor lag]``.
+        flags : ndarray of bool, shape (3,)
+            ``[equivariant, thesis form, measured-yaw scheduling]``.
         n_pts : int
         inv_spacing, period, u_max, h : float
             1/grid spacing (1/rad), T (s), the controller's ω² limit, RK4 step (s).
@@ -183,7 +183,7 @@ if numba is not None:
         cos_tilt_min, wmin, wmax, sat_steps : ndarray, shape (N,)
             Running metrics, updated.
         """
-        equivariant, thesis, measured, lag = flags[0], flags[1], flags[2], flags[3]
+        equivariant, thesis, measured = flags[0], flags[1], flags[2]
         n = x.shape[1]
         # numba checks no bounds: every shape the loop relies on, once
         if (x.shape[0] != 12 or xa.shape != (4, n) or w.shape != (4, n)
@@ -194,7 +194,7 @@ if numba is not None:
                 or sat_steps.shape[0] != n or err_xy.shape[1] != n or err_z.shape[1] != n
                 or not 0 <= k < min(err_xy.shape[0], err_z.shape[0])
                 or xbar_sh.shape[0] != 12 or ubv.shape[0] != 4 or ref.shape[0] < 4
-                or flags.shape[0] != 4 or substeps < 1 or n_pts < 1
+                or flags.shape[0] != 3 or substeps < 1 or n_pts < 1
                 or g0.shape != (4, 16) or gext.shape[1:] != (8, 16)
                 or (not equivariant and gext.shape[0] < n_pts)
                 or xbar_pos.shape[0] < (1 if equivariant else n_pts)
@@ -282,7 +282,7 @@ if numba is not None:
             if ulo <= 0.0 or uhi >= sat_level[j]:
                 sat_steps[j] += 1.0
             # ---- plant: motor lag, RK4, floor
-            if lag and lagged[j]:
+            if lagged[j]:
                 aj = alpha[j]
                 for r in range(4):
                     wc = math.sqrt(u[r])
@@ -318,33 +318,17 @@ def constants(pc) -> tuple:
 _FORCE_PROBE_N = (0.01, -0.02, 0.03)
 
 
-def _probe_reference(x0: tuple, u_sq: tuple, c) -> np.ndarray:
-    """One 5 ms RK4 period over the interpreted :func:`~spider_hil.model.dynamics_scalar`
-    with the probe force."""
-    fx, fy, fz = _FORCE_PROBE_N
-    hh, h = 0.0025, 0.005
-
-    def f(xx):
-        return dynamics_scalar(xx, u_sq, c, fx, fy, fz)
-
-    k1 = f(x0)
-    k2 = f(tuple(a + hh * b for a, b in zip(x0, k1, strict=True)))
-    k3 = f(tuple(a + hh * b for a, b in zip(x0, k2, strict=True)))
-    k4 = f(tuple(a + h * b for a, b in zip(x0, k3, strict=True)))
-    return np.array([a + h / 6.0 * (p + 2.0 * (q + r) + s)
-                     for a, p, q, r, s in zip(x0, k1, k2, k3, k4, strict=True)])
-
-
 def _probe(kernel: str) -> tuple[np.ndarray, np.ndarray]:
     """One period of a tumbling vehicle under a force by a compiled kernel — ``"batch"``:
     :func:`batch_step` with zero gains (``u = ū`` open loop); ``"scalar"``:
-    :func:`rk4_scalar` — and by the interpreted physics: ``(kernel, reference)``."""
-    from .model import PlantConstants
+    :func:`rk4_scalar` — and by its interpreted twin :func:`spider_hil.model.rk4_scalar`:
+    ``(kernel, reference)``."""
+    from . import model
 
-    c = PlantConstants()
+    c = model.PlantConstants()
     u_sq = (3.3e6, 3.7e6, 3.4e6, 3.6e6)
     x0 = (0.1, -0.2, -1.5, 0.3, -0.2, 1.0, 0.5, -0.4, 0.2, 2.0, -1.5, 0.7)
-    want = _probe_reference(x0, u_sq, c)
+    want = np.array(model.rk4_scalar(x0, u_sq, c, 0.005, 1, *_FORCE_PROBE_N))
     if kernel == "scalar":
         return np.array(rk4_scalar(x0, u_sq, constants(c), 0.005, 1, *_FORCE_PROBE_N)), want
     z = np.zeros
@@ -353,7 +337,7 @@ def _probe(kernel: str) -> tuple[np.ndarray, np.ndarray]:
     batch_step(x, z((4, 1)), z((4, 1)), z((4, 1)), constants_rows(c, 1.0, 1),
                np.array(_FORCE_PROBE_N).reshape(3, 1), big, big.copy(), z(1),
                np.zeros(1, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)), z((1, 3)),
-               z(12), np.array(u_sq), z(11), 0.0, np.zeros(4, dtype=np.bool_), 1, 1.0,
+               z(12), np.array(u_sq), z(11), 0.0, np.zeros(3, dtype=np.bool_), 1, 1.0,
                0.005, 1e12, 0.005, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
                np.ones(1), z(1))
     return x[:, 0], want

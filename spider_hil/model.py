@@ -18,6 +18,7 @@ from .conventions import N_INPUTS, N_STATES, State
 __all__ = [
     "dynamics",
     "dynamics_scalar",
+    "rk4_scalar",
     "hover_equilibrium",
     "jacobians",
     "rk4_step",
@@ -293,6 +294,70 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
         c.kad_iyy * (u1 - u3) + c.a_q * p * r,
         c.km_izz * (u1 - u2 + u3 - u4) + c.a_r * p * q,
     )
+
+
+def rk4_scalar(x, u, c: PlantConstants, h: float, substeps: int, fx: float = 0.0,
+               fy: float = 0.0, fz: float = 0.0) -> tuple:
+    """``substeps`` classical RK4 steps of :func:`dynamics_scalar` on plain floats, the
+    input held (the single-vehicle simulator's plant step, unrolled: its hot path).
+
+    :func:`spider_hil.kernels.rk4_scalar` is its compiled twin (same signature, same
+    operations in the same order).
+
+    Parameters
+    ----------
+    x : sequence of 12 float
+        State (SPEC §1 order).
+    u : sequence of 4 float
+        ω² applied (rad²/s²).
+    c : PlantConstants
+        Or any object with its float fields.
+    h : float
+        RK4 step (s).
+    substeps : int
+    fx, fy, fz : float
+        External force (N, NED).
+
+    Returns
+    -------
+    tuple of 12 float
+    """
+    dyn = dynamics_scalar
+    hh, h6 = 0.5 * h, h / 6.0
+    for _ in range(substeps):
+        # classical RK4, unrolled on local floats (no per-stage list building)
+        x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dyn(x, u, c, fx, fy, fz)
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dyn(
+            (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5,
+             x6 + hh * a6, x7 + hh * a7, x8 + hh * a8,
+             x9 + hh * a9, x10 + hh * a10, x11 + hh * a11),
+            u, c, fx, fy, fz)
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dyn(
+            (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5,
+             x6 + hh * b6, x7 + hh * b7, x8 + hh * b8,
+             x9 + hh * b9, x10 + hh * b10, x11 + hh * b11),
+            u, c, fx, fy, fz)
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dyn(
+            (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5,
+             x6 + h * c6, x7 + h * c7, x8 + h * c8,
+             x9 + h * c9, x10 + h * c10, x11 + h * c11),
+            u, c, fx, fy, fz)
+        x = (
+            x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0),
+            x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
+            x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+            x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
+            x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
+            x6 + h6 * (a6 + 2.0 * (b6 + c6) + d6),
+            x7 + h6 * (a7 + 2.0 * (b7 + c7) + d7),
+            x8 + h6 * (a8 + 2.0 * (b8 + c8) + d8),
+            x9 + h6 * (a9 + 2.0 * (b9 + c9) + d9),
+            x10 + h6 * (a10 + 2.0 * (b10 + c10) + d10),
+            x11 + h6 * (a11 + 2.0 * (b11 + c11) + d11),
+        )
+    return x
 
 
 def hover_equilibrium(yaw_rad: float = 0.0, position_ned_m=(0.0, 0.0, 0.0),

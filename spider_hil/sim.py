@@ -34,11 +34,11 @@ from .design import design_tracking
 from .model import (
     PlantConstants,
     dynamics_rows,
-    dynamics_scalar,
     forcing_rows,
     ground_contact,
     ground_contact_rows,
     plant_constants,
+    rk4_scalar,
 )
 from .presets import get_preset
 from .schedule import GainSchedule
@@ -79,6 +79,8 @@ class SimResult:
         The plant's airframe.
     form, scheduling : str
     wall_s : float
+    engine : {"numba", "numpy"}
+        The engine the plant step ran on.
         Wall-clock seconds spent in the simulation loop (set-up excluded).
     x_final : ndarray, shape (12,)
         State after the last step.
@@ -94,6 +96,7 @@ class SimResult:
     scheduling: str = "measured_yaw"
     wall_s: float = 0.0
     x_final: np.ndarray = field(default_factory=lambda: np.zeros(N_STATES))
+    engine: str = "numpy"
 
     @property
     def omega_radps(self) -> np.ndarray:
@@ -200,7 +203,6 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     -------
     SimResult
     """
-    compiled = _use_kernel(engine, "scalar")
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     ctrl = controller or TrackingController(schedule, form, scheduling)
@@ -229,11 +231,15 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     step = ctrl.step_list
     sqrt = math.sqrt
     log_x, log_u, log_r = [None] * n, [None] * n, [None] * n
+    # the plant step: compiled or interpreted, the same signature and arithmetic
+    compiled = _use_kernel(engine, "scalar")
     if compiled:
         from . import kernels
 
         rk4, consts = kernels.rk4_scalar, kernels.constants(pc)
-        xs = tuple(xs)
+    else:
+        rk4, consts = rk4_scalar, pc
+    xs = tuple(xs)
 
     t_start = time.perf_counter()
     for k in range(n):
@@ -249,73 +255,28 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
         u1 = 0.0 if u1 < 0.0 else (umax if u1 > umax else u1)
         u2 = 0.0 if u2 < 0.0 else (umax if u2 > umax else u2)
         u3 = 0.0 if u3 < 0.0 else (umax if u3 > umax else u3)
-        ucmd = [u0, u1, u2, u3]
+        ucmd = (u0, u1, u2, u3)  # a tuple: what both plant steps take
         log_x[k], log_u[k], log_r[k] = xs, ucmd, rs
         if lag:
             wc = [sqrt(u0), sqrt(u1), sqrt(u2), sqrt(u3)]
             if w is None:
                 w = wc
             wn = [a + alpha * (b - a) for a, b in zip(w, wc, strict=False)]
-            u = [(0.5 * (a + b)) ** 2 for a, b in zip(w, wn, strict=False)]
+            u = tuple((0.5 * (a + b)) ** 2 for a, b in zip(w, wn, strict=False))
             w = wn
         else:
             u = ucmd
-        if compiled:
-            x = rk4(xs, tuple(u), consts, h, substeps, fx, fy, fz)
-        else:
-            x = _rk4_interpreted(xs, u, pc, h, substeps, fx, fy, fz)
+        x = rk4(xs, u, consts, h, substeps, fx, fy, fz)
         if xs[2] >= -1e-9 or x[2] > 0.0:
-            x = ground_contact(np.array(xs), np.array(x), np.array(u), af, force_arr).tolist()
-            if compiled:
-                x = tuple(x)
+            x = tuple(ground_contact(np.array(xs), np.array(x), np.array(u), af,
+                                     force_arr).tolist())
         xs = x
     wall = time.perf_counter() - t_start
 
     return SimResult(t=np.arange(n) * period, x=np.array(log_x), u=np.array(log_u),
                      ref=np.array(log_r), trajectory=trajectory, airframe=af, form=ctrl.form,
-                     scheduling=ctrl.scheduling, wall_s=wall, x_final=np.array(xs))
-
-
-def _rk4_interpreted(x, u, pc: PlantConstants, h: float, substeps: int, fx: float, fy: float,
-                     fz: float) -> list:
-    """:func:`simulate`'s plant step without numba: classical RK4 over
-    :func:`~spider_hil.model.dynamics_scalar`, unrolled on local floats."""
-    dyn = dynamics_scalar
-    hh, h6 = 0.5 * h, h / 6.0
-    for _ in range(substeps):
-        # classical RK4, unrolled on local floats (no per-stage list building)
-        x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
-        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dyn(x, u, pc, fx, fy, fz)
-        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dyn(
-            (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5,
-             x6 + hh * a6, x7 + hh * a7, x8 + hh * a8,
-             x9 + hh * a9, x10 + hh * a10, x11 + hh * a11),
-            u, pc, fx, fy, fz)
-        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dyn(
-            (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5,
-             x6 + hh * b6, x7 + hh * b7, x8 + hh * b8,
-             x9 + hh * b9, x10 + hh * b10, x11 + hh * b11),
-            u, pc, fx, fy, fz)
-        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dyn(
-            (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5,
-             x6 + h * c6, x7 + h * c7, x8 + h * c8,
-             x9 + h * c9, x10 + h * c10, x11 + h * c11),
-            u, pc, fx, fy, fz)
-        x = [
-            x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0),
-            x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
-            x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2),
-            x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
-            x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4),
-            x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5),
-            x6 + h6 * (a6 + 2.0 * (b6 + c6) + d6),
-            x7 + h6 * (a7 + 2.0 * (b7 + c7) + d7),
-            x8 + h6 * (a8 + 2.0 * (b8 + c8) + d8),
-            x9 + h6 * (a9 + 2.0 * (b9 + c9) + d9),
-            x10 + h6 * (a10 + 2.0 * (b10 + c10) + d10),
-            x11 + h6 * (a11 + 2.0 * (b11 + c11) + d11),
-        ]
-    return x
+                     scheduling=ctrl.scheduling, wall_s=wall, x_final=np.array(xs),
+                     engine="numba" if compiled else "numpy")
 
 
 # --------------------------------------------------------------------------------------
@@ -358,6 +319,8 @@ class BatchResult:
         The run stayed finite.
     wall_s : float
     trajectory : object
+    engine : {"numba", "numpy"}
+        The engine the batch ran on.
     """
 
     t: np.ndarray
@@ -374,6 +337,7 @@ class BatchResult:
     finite: np.ndarray
     wall_s: float
     trajectory: object = None
+    engine: str = "numpy"
 
     @property
     def n_vehicles(self) -> int:
@@ -528,7 +492,7 @@ ENGINES = ("auto", "numba", "numpy")
 
 
 def resolve_engine(engine: str = "auto") -> str:
-    """The batched simulator's engine: ``"numba"`` or ``"numpy"`` (``"auto"``: numba when
+    """The simulators' engine: ``"numba"`` or ``"numpy"`` (``"auto"``: numba when
     installed). An unknown name, or ``"numba"`` without numba, is a ValueError saying so."""
     from . import kernels
 
@@ -602,7 +566,6 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     -------
     BatchResult
     """
-    compiled = _use_kernel(engine, "batch")
     if substeps < 1:
         raise ValueError("substeps must be >= 1")
     sizes = [len(np.atleast_2d(a)) for a in (x0, force_ned_n) if a is not None]
@@ -634,24 +597,19 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     if not np.all(np.isfinite(x_rows)):
         raise ValueError("x0 has NaN or infinite entries")
     x = np.ascontiguousarray(x_rows.T)  # (12, N)
-    if force_ned_n is None:
-        force_z, acc_f = None, None
-    else:
-        force = np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)).T
-        force_z = np.ascontiguousarray(force[2])
-        acc_f = force / mass  # (3, N), the term F/m of model.dynamics, per vehicle
+    force = (None if force_ned_n is None
+             else np.broadcast_to(np.asarray(force_ned_n, dtype=float), (nv, 3)).T)  # (3, N)
     ctrl = _BatchController(schedule, form, scheduling, nv)
+    compiled = _use_kernel(engine, "batch")  # after the arguments are known to be good
     ref_fn = trajectory.fast_ref
-    umax = omega_sq_max[None, :] if np.ndim(baf.omega_sq_max) else float(baf.omega_sq_max)
     sat_level = omega_sq_max * (1 - 1e-12)
     lagged = taus > 0.0
     lag, all_lagged = bool(np.any(lagged)), bool(np.all(lagged))
     if lag:
         with np.errstate(divide="ignore"):
-            alpha = np.where(taus > 0.0,
+            alpha = np.where(lagged,
                              1.0 - np.exp(-period / np.maximum(taus, 1e-300)),
                              1.0)[None, :]
-    w = None
     h = period / substeps
     refs = np.empty((n, N_REF))
     err_xy = np.empty((n, nv))
@@ -662,23 +620,6 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
     sat_steps = np.zeros(nv)
     xs_log = np.empty((n, nv, N_STATES)) if store else None
     us_log = np.empty((n, nv, N_INPUTS)) if store else None
-    k1, k2, k3, k4 = (np.empty_like(x) for _ in range(4))
-    tmp = np.zeros_like(x)  # RK4 stage state; rows 0..2 stay unused
-    frc = np.empty((4, nv))
-    ctilt = np.empty(nv)
-    trig = np.empty((6, nv))
-    work = np.empty((6, nv))
-    dxy = np.empty((2, nv))
-    r_xy = np.empty((2, 1))
-    per_vehicle_umax = np.ndim(baf.omega_sq_max) > 0 or (
-        float(baf.omega_sq_max) != ctrl.u_max)
-
-    def dyn(xx, out):
-        dynamics_rows(xx, frc, pc, out, trig, work)
-        if acc_f is not None:
-            out[6:9] += acc_f
-        return out
-
     if compiled:
         from . import kernels as bk
 
@@ -687,13 +628,13 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         # each new type would compile inside the timed loop
         fixed = tuple(np.array(a, order="C") for a in (
             bk.constants_rows(pc, np.asarray(baf.ka, dtype=float), nv),
-            np.zeros((3, nv)) if force_ned_n is None else force,
+            np.zeros((3, nv)) if force is None else force,
             np.asarray(omega_sq_max, dtype=float), np.asarray(sat_level, dtype=float),
             np.broadcast_to(alpha[0], (nv,)) if lag else np.zeros(nv), lagged,
             np.zeros((1, 8, 16)) if ctrl.equivariant else ctrl.ext,
             ctrl.g0 if ctrl.equivariant else np.zeros((4, 16)), ctrl.xbar, ctrl.dxbar))
         flags = np.array([ctrl.equivariant, ctrl.form == "thesis",
-                          ctrl.scheduling == "measured_yaw", lag])
+                          ctrl.scheduling == "measured_yaw"])
         inv_spacing = 1.0 if ctrl.equivariant else ctrl.inv_spacing
         x = np.array(x, order="C")  # advanced in place
         w_lag = np.zeros((4, nv))
@@ -715,6 +656,27 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                 progress(k, n)
         wall = time.perf_counter() - t_start
     else:
+        force_z = None if force is None else np.ascontiguousarray(force[2])
+        acc_f = None if force is None else force / mass  # (3, N): F/m of model.dynamics
+        umax = omega_sq_max[None, :] if np.ndim(baf.omega_sq_max) else float(baf.omega_sq_max)
+        per_vehicle_umax = np.ndim(baf.omega_sq_max) > 0 or (
+            float(baf.omega_sq_max) != ctrl.u_max)
+        k1, k2, k3, k4 = (np.empty_like(x) for _ in range(4))
+        tmp = np.zeros_like(x)  # RK4 stage state; rows 0..2 stay unused
+        frc = np.empty((4, nv))
+        ctilt = np.empty(nv)
+        trig = np.empty((6, nv))
+        work = np.empty((6, nv))
+        dxy = np.empty((2, nv))
+        r_xy = np.empty((2, 1))
+        w = None  # rotor speeds of the motor lag
+
+        def dyn(xx, out):
+            dynamics_rows(xx, frc, pc, out, trig, work)
+            if acc_f is not None:
+                out[6:9] += acc_f
+            return out
+
         t_start = time.perf_counter()
         for k in range(n):
             rs = ref_fn(k * period)
@@ -786,7 +748,8 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         tilt_max_rad=np.arccos(np.clip(cos_tilt_min, -1.0, 1.0)),
         omega_min_radps=np.sqrt(np.maximum(wmin, 0.0)),
         omega_max_radps=np.sqrt(wmax), saturation_s=sat_steps * period, x_final=x_final,
-        finite=finite, wall_s=wall, trajectory=trajectory)
+        finite=finite, wall_s=wall, trajectory=trajectory,
+        engine="numba" if compiled else "numpy")
 
 
 def monte_carlo(schedule: GainSchedule, trajectory, duration_s: float, n_vehicles: int, *,

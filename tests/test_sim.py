@@ -108,7 +108,7 @@ def test_batch_equals_single_runs(sched, engine):
             m = tracking_metrics(s)
             assert b.tilt_max_rad[j] == pytest.approx(m["max_tilt_rad"], abs=1e-9)
             assert b.omega_max_radps[j] == pytest.approx(m["omega_max_radps"], rel=1e-9)
-    assert b.n_vehicles == 3 and b.finite.all()
+    assert b.n_vehicles == 3 and b.finite.all() and b.engine == engine
 
 
 def test_batch_metrics_equal_single_run_metrics_on_one_airframe(sched, engine):
@@ -232,14 +232,16 @@ def test_numba_kernel_is_checked_against_the_interpreted_physics(monkeypatch, ke
     # force) against the interpreted dynamics_scalar and recompiles on a mismatch; physics
     # the kernel cannot reproduce even after recompiling is refused
     assert kernels._matches_interpreted_physics(kernel)
-    real = kernels.dynamics_scalar
+    from spider_hil import model
+
+    real = model.dynamics_scalar
 
     def edited(x, u, c, fx=0.0, fy=0.0, fz=0.0):  # only the force law changed
         d = list(real(x, u, c, fx, fy, fz))
         d[6] += fx / c.m
         return tuple(d)
 
-    monkeypatch.setattr(kernels, "dynamics_scalar", edited)
+    monkeypatch.setattr(model, "dynamics_scalar", edited)  # what the interpreted RK4 flies
     monkeypatch.setattr(kernels, "_checked", set())
     assert not kernels._matches_interpreted_physics(kernel)
     with pytest.raises(RuntimeError, match="disagrees with spider_hil.model.dynamics_scalar"):
@@ -257,6 +259,7 @@ def test_auto_falls_back_to_numpy_when_a_kernel_fails(sched, monkeypatch):
     with pytest.warns(RuntimeWarning, match="using the numpy engine"):
         s = simulate(sched, Figure8(), 0.1)
     assert b.finite.all() and np.isfinite(s.x_final).all()
+    assert b.engine == "numpy" and s.engine == "numpy"
     with pytest.raises(RuntimeError, match="no LLVM today"):
         simulate_batch(sched, Figure8(), 0.1, n_vehicles=2, engine="numba")
 
@@ -274,6 +277,7 @@ def test_batch_kernel_compiles_once_for_every_kind_of_run(sched):
                    engine="numba")
     assert len(kernels.batch_step.signatures) == 1
 
+
 def test_engine_choice_is_validated(sched, monkeypatch):
     with pytest.raises(ValueError, match="engine must be one of auto, numba, numpy"):
         simulate_batch(sched, Figure8(), 0.1, n_vehicles=2, engine="cuda")
@@ -283,7 +287,7 @@ def test_engine_choice_is_validated(sched, monkeypatch):
     with pytest.raises(ValueError, match=r"pip install 'spider-hil\[fast\]'"):
         resolve_engine("numba")
     b = simulate_batch(sched, Figure8(), 0.1, n_vehicles=2)  # auto falls back and flies
-    assert b.finite.all()
+    assert b.finite.all() and b.engine == "numpy"
 
 
 def test_a_lost_vehicle_does_not_stop_the_batch(sched, engine):

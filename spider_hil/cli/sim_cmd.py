@@ -151,12 +151,11 @@ def run(args) -> int:
     if args.monte_carlo:
         return _run_mc(args, traj, sched, form, duration, x0, label)
     from ..metrics import tracking_metrics
-    from ..sim import resolve_engine, simulate
+    from ..sim import simulate
 
     try:
-        engine = resolve_engine(args.engine)
         res = simulate(sched, traj, duration, x0=x0, form=form, scheduling=args.scheduling,
-                       substeps=args.substeps, engine=engine)
+                       substeps=args.substeps, engine=args.engine)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     m = tracking_metrics(res)
@@ -166,7 +165,7 @@ def run(args) -> int:
     m["trajectory"] = traj.kind
     m["form"] = res.form
     m["scheduling"] = res.scheduling
-    m["engine"] = engine
+    m["engine"] = res.engine
     if args.plot:
         from ..plotting import plot_result
 
@@ -196,7 +195,7 @@ def run(args) -> int:
     print(f"  rotor speed {m['omega_min_radps']:.1f} … {m['omega_max_radps']:.1f} rad/s, "
           f"saturated {m['saturation_s']:.3f} s")
     print(f"  simulated in {res.wall_s:.3f} s ({m['realtime_factor']:.0f}× real time, "
-          f"{engine} engine)")
+          f"{res.engine} engine)")
     for f in m.get("plots", []):
         print(f"  wrote {f}")
     return 0
@@ -204,15 +203,11 @@ def run(args) -> int:
 
 def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
     from ..metrics import first_loop_s
-    from ..sim import monte_carlo, resolve_engine
+    from ..sim import monte_carlo
 
     n = args.monte_carlo
     if n < 1 or n > 100_000:
         raise UserError("--monte-carlo N must be in 1..100000")
-    try:
-        engine = resolve_engine(args.engine)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -226,8 +221,11 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
             bar.update(k - last[0])
             last[0] = k
 
-    res = monte_carlo(sched, traj, duration, n, seed=args.seed, form=form, x0=x0,
-                      scheduling=args.scheduling, progress=progress, engine=engine)
+    try:
+        res = monte_carlo(sched, traj, duration, n, seed=args.seed, form=form, x0=x0,
+                          scheduling=args.scheduling, progress=progress, engine=args.engine)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     if bar is not None:
         bar.close()
     skip = min(first_loop_s(traj), 0.75 * duration)
@@ -246,7 +244,7 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
         "max_tilt_rad_percentiles": {f"p{p}": float(np.percentile(res.tilt_max_rad, p))
                                      for p in pct},
         "wall_s": res.wall_s, "vehicle_s_per_wall_s": n * duration / res.wall_s,
-        "gains": sched.table_id, "trajectory": traj.kind, "form": form, "engine": engine,
+        "gains": sched.table_id, "trajectory": traj.kind, "form": form, "engine": res.engine,
         "window_s": [float(skip), float(res.t[-1])],
     }
     if args.json:
@@ -263,5 +261,5 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
     print(f"  max tilt p50 {math.degrees(v['p50']):.1f}°  p90 {math.degrees(v['p90']):.1f}°  "
           f"p99 {math.degrees(v['p99']):.1f}°")
     print(f"  simulated in {res.wall_s:.2f} s ({out['vehicle_s_per_wall_s']:.0f} vehicle-s/s, "
-          f"{engine} engine)")
+          f"{res.engine} engine)")
     return 0
