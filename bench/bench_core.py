@@ -138,6 +138,17 @@ def bench_single(quick: bool) -> dict:
     return out
 
 
+def batch_case(trajectory, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The "offsets + forces" batch of the benches: ``n`` vehicles at rest at the
+    trajectory's start, offset by U(±0.3 m) per axis, each under a constant U(±0.02 N)
+    force per axis (seed 0). Returns ``x0 (n, 12)`` and ``force (n, 3)``."""
+    rng = np.random.default_rng(0)
+    pose = trajectory.start_pose()
+    x0 = np.tile(np.r_[pose[:3], 0, 0, pose[3], np.zeros(6)], (n, 1))
+    x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
+    return x0, rng.uniform(-0.02, 0.02, (n, 3))
+
+
 def bench_batch(quick: bool) -> dict:
     from spider_hil.kernels import available
     from spider_hil.scenarios import load_schedule
@@ -149,12 +160,9 @@ def bench_batch(quick: bool) -> dict:
     f8 = Figure8()
     engines = ["numba", "numpy"] if available() else ["numpy"]
     out = {"n_vehicles": n, "sim_s": dur, "engines": engines, "default_engine": engines[0]}
+    x0, force = batch_case(f8, n)
     for table in ("sched-1deg-vel", "exact-vel"):
         sched = load_schedule(table)
-        rng = np.random.default_rng(0)
-        x0 = np.tile(np.r_[f8.start_pose()[:3], 0, 0, f8.start_pose()[3], np.zeros(6)], (n, 1))
-        x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
-        force = rng.uniform(-0.02, 0.02, (n, 3))
         for engine in engines:
             for label, run in (
                     ("offsets+forces", lambda sc=sched, x0=x0, fo=force, e=engine: simulate_batch(

@@ -44,8 +44,7 @@ PERIOD_S = 0.005
 
 def _run_workload(kind: str, table: str, duration_s: float) -> None:
     """The child: one simulation (the part callgrind counts twice)."""
-    import numpy as np
-
+    from bench.bench_core import batch_case
     from spider_hil.scenarios import load_schedule
     from spider_hil.sim import simulate, simulate_batch
     from spider_hil.trajectories import Figure8
@@ -56,11 +55,7 @@ def _run_workload(kind: str, table: str, duration_s: float) -> None:
     if kind.startswith("single"):
         simulate(sched, f8, duration_s, engine=engine)
         return
-    n = 1000
-    rng = np.random.default_rng(0)
-    x0 = np.tile(np.r_[f8.start_pose()[:3], 0, 0, f8.start_pose()[3], np.zeros(6)], (n, 1))
-    x0[:, :3] += rng.uniform(-0.3, 0.3, (n, 3))
-    force = rng.uniform(-0.02, 0.02, (n, 3))
+    x0, force = batch_case(f8, 1000)
     simulate_batch(sched, f8, duration_s, x0=x0, force_ned_n=force, engine=engine)
 
 
