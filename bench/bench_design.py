@@ -79,21 +79,42 @@ def main(argv: list[str]) -> dict:
                                 k_init=None if k is None else k @ rot).K
     res["gains_only_1deg_s"], res["gains_only_1deg_cpu_s"] = _timed(gains_only, repeat)
 
+    # The baselines can fail on some BLAS kernels (QZ reordering, FIELD-NOTES): such a
+    # point is counted, not fatal, so the timing still compares like with like.
+    fails = {"control": 0, "scipy": 0}
+
     def control_loop():
+        fails["control"] = 0
         for p in grid:
             a, b = augmented_model(float(p))
             sysd = control.c2d(control.ss(a, b, np.eye(16), 0), spec.period_s, "zoh")
-            control.dlqr(sysd.A, sysd.B, q, r, method="scipy")
+            try:
+                control.dlqr(sysd.A, sysd.B, q, r, method="scipy")
+            except (ValueError, np.linalg.LinAlgError):
+                fails["control"] += 1
     res["control_dlqr_loop_s"], res["control_dlqr_loop_cpu_s"] = _timed(control_loop, repeat)
 
     def scipy_loop():
+        fails["scipy"] = 0
         for p in grid:
             phi, gamma = discretized_at_yaw(float(p))
             s = 3.5e6
             gv = gamma * s
-            pm = scipy.linalg.solve_discrete_are(phi, gv, q, r * s * s)
+            try:
+                pm = scipy.linalg.solve_discrete_are(phi, gv, q, r * s * s)
+            except (ValueError, np.linalg.LinAlgError):
+                fails["scipy"] += 1
+                continue
             np.linalg.solve(r * s * s + gv.T @ pm @ gv, gv.T @ pm @ phi)
     res["scipy_dare_loop_s"], res["scipy_dare_loop_cpu_s"] = _timed(scipy_loop, repeat)
+    res["control_dlqr_failures"] = fails["control"]
+    res["scipy_dare_failures"] = fails["scipy"]
+
+    def cold_presets():  # every thesis design from scratch: the doubling start + Newton
+        for pr in PRESETS.values():
+            design_tracking(pr.yaw_rad, pr.Q, pr.R, position_ned_m=pr.position_ned_m)
+    res["cold_presets_s"], res["cold_presets_cpu_s"] = _timed(cold_presets, repeat)
+    res["OPENBLAS_CORETYPE"] = os.environ.get("OPENBLAS_CORETYPE", "unset")
 
     res["ratio_build_vs_control_dlqr"] = res["table_build_1deg_s"] / res["control_dlqr_loop_s"]
     res["ratio_gains_only_vs_control_dlqr"] = (res["gains_only_1deg_s"]
@@ -145,6 +166,10 @@ def main(argv: list[str]) -> dict:
           f"(goal ≤ 2 s)")
     print(f"gains only: {res['gains_only_1deg_s']:.3f} s; control.c2d+dlqr(scipy) loop "
           f"{res['control_dlqr_loop_s']:.3f} s; scipy DARE loop {res['scipy_dare_loop_s']:.3f} s")
+    print(f"baseline failures on this BLAS kernel ({res['OPENBLAS_CORETYPE']}): "
+          f"control.dlqr {res['control_dlqr_failures']}/{grid.size}, scipy DARE "
+          f"{res['scipy_dare_failures']}/{grid.size}; {len(PRESETS)} presets cold: "
+          f"{res['cold_presets_s']:.3f} s")
     print(f"ratios: build/control {res['ratio_build_vs_control_dlqr']:.2f}, "
           f"gains-only/control {res['ratio_gains_only_vs_control_dlqr']:.2f}, "
           f"gains-only/scipy {res['ratio_gains_only_vs_scipy_dare']:.2f} (wall); CPU: "

@@ -28,7 +28,6 @@ from __future__ import annotations
 import array
 import gc
 import math
-import os
 import queue
 import threading
 import time
@@ -39,7 +38,7 @@ import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
-from spider_link.scheduling import pin_cpus
+from spider_link.scheduling import pin_cpus, request_fifo
 
 from .supervisor import Mode, MotorState, Supervisor
 
@@ -260,11 +259,7 @@ class ControlLoop:
             except ValueError as exc:
                 self.cpu_status = f"refused: {exc}"
         if self.realtime_priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-                self.priority_status = f"SCHED_FIFO {self.realtime_priority}"
-            except (AttributeError, OSError) as exc:
-                self.priority_status = f"refused: {exc}"
+            _ok, self.priority_status = request_fifo(self.realtime_priority)
         gc_was = gc.isenabled()
         if self.gc_mode != "normal":
             gc.collect()

@@ -12,6 +12,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /opt/spider-hil
 
+# Dependencies first, exactly as locked: pinned versions with their hashes (`make lock`
+# regenerates docker/requirements.lock from pyproject.toml's ranges). pip refuses any file
+# whose hash is not in the lock, and --no-deps means nothing unlocked comes along.
+COPY docker/requirements.lock /tmp/requirements.lock
+RUN pip install --require-hashes --no-deps -r /tmp/requirements.lock && rm /tmp/requirements.lock
+
 # Package sources and the shipped gain tables (the service loads them from here).
 COPY pyproject.toml README.md ./
 COPY spider_hil ./spider_hil
@@ -21,8 +27,9 @@ COPY bridge ./bridge
 COPY gains ./gains
 COPY docker/config /etc/spider-hil
 
-# Install step (tests/test_docker.py runs the same `pip install .` in a fresh venv).
-RUN pip install . \
+# Install step (tests/test_docker.py runs the same `pip install .` in a fresh venv): the
+# package alone, built with the locked setuptools (no build isolation: nothing fetched).
+RUN pip install --no-deps --no-build-isolation . \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin spider \
     && mkdir -p /var/log/spider-hil \
     && chown spider /var/log/spider-hil

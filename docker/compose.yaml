@@ -11,8 +11,13 @@ services:
     image: spider-hil:latest
     # Software plant in real time (200 Hz wall clock), truth profile.
     command: ["plant", "--bind", "0.0.0.0:14560", "--profile", "truth"]
-    # Real-time 200 Hz stepping asks for SCHED_FIFO (falls back, and says so, without it).
+    # Real-time 200 Hz stepping asks for SCHED_FIFO (falls back, and says which scheduling
+    # it got, without it). The image runs as a non-root user, for whom cap_add does not
+    # apply: RLIMIT_RTPRIO is what allows SCHED_FIFO. On a cgroup-v1 host the container
+    # also needs a real-time budget: add docker/compose.rt-cgroupv1.yaml (lab guide).
     cap_add: ["SYS_NICE"]
+    ulimits:
+      rtprio: 99
     healthcheck:
       disable: true
     restart: unless-stopped
@@ -23,6 +28,8 @@ services:
       - plant
     command: ["serve", "--config", "/etc/spider-hil/bridge.toml"]
     cap_add: ["SYS_NICE"]
+    ulimits:
+      rtprio: 99
     ports:
       # Zenoh endpoint for clients on this host only: tcp/127.0.0.1:7447. bridge.toml has
       # no users (every client is an operator), so do not publish it on other interfaces
@@ -41,6 +48,8 @@ services:
     network_mode: host
     command: ["serve", "--config", "/etc/spider-hil/bridge-lab.toml"]
     cap_add: ["SYS_NICE"]
+    ulimits:
+      rtprio: 99
     volumes:
       - ./config:/etc/spider-hil:ro
       - flights:/var/log/spider-hil

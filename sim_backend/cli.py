@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from spider_link.scheduling import pin_cpus, placement
+from spider_link.scheduling import pin_cpus, placement, request_fifo
 
 __all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
 
@@ -196,14 +196,10 @@ def cmd_plant(args: argparse.Namespace) -> int:
             raise UserError(f"--rt-priority must be auto or 0..99, got {args.rt_priority!r}"
                             ) from None
     if prio:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            sched = f"SCHED_FIFO {prio}"
-        except (OSError, ValueError, AttributeError) as exc:
-            if required:
-                plant.close()
-                raise UserError(f"--rt-priority {prio}: {exc}") from None
-            sched = "normal (SCHED_FIFO not permitted)"
+        granted, sched = request_fifo(prio)
+        if not granted and required:
+            plant.close()
+            raise UserError(f"--rt-priority {prio}: {sched}") from None
     stop = threading.Event()
     _stop_on_signals(stop)
     gc.collect()

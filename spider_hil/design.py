@@ -39,7 +39,8 @@ from .conventions import (
 from .model import hover_equilibrium, jacobians
 
 __all__ = ["augmented_model", "discretize_zoh", "discretized_at_yaw", "TrackingDesign",
-           "design_tracking", "dare_residual", "solve_dlqr_refined", "yaw_rotation",
+           "design_tracking", "dare_residual", "solve_dlqr_refined", "solve_dare_doubling",
+           "RiccatiError", "DesignError", "yaw_rotation",
            "yaw_rotation_aug"]
 
 
@@ -279,13 +280,68 @@ def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
     x_bar, u_bar = hover_equilibrium(yaw_rad, position_ned_m, af)
     scale = float(u_bar[0])
     k0 = None if k_init is None else np.asarray(k_init, dtype=float) / scale
-    k_v, _p, res, steps = solve_dlqr_refined(phi, gamma * scale, q, r * scale**2, k0)
+    try:
+        k_v, _p, res, steps = solve_dlqr_refined(phi, gamma * scale, q, r * scale**2, k0)
+    except RiccatiError as exc:
+        raise DesignError(float(yaw_rad), q, r, exc) from exc
     k = k_v * scale
     k1 = k[:, :N_STATES].copy()
     k2 = k[:, N_STATES:].copy()
     assert k2.shape == (N_INPUTS, N_OUTPUTS)
     return TrackingDesign(float(yaw_rad), float(period_s), k1, k2, x_bar, u_bar, phi, gamma,
                           q, r, res, steps)
+
+
+class RiccatiError(np.linalg.LinAlgError):
+    """No stabilising LQR gain: every start of the chain failed.
+
+    Attributes
+    ----------
+    attempts : tuple of (str, str)
+        ``(start, why it failed)`` for every start tried, in order.
+    residual : float
+        Best relative Riccati residual reached (``nan`` when no start gave one).
+    """
+
+    def __init__(self, message: str, attempts: tuple[tuple[str, str], ...] = (),
+                 residual: float = float("nan")):
+        super().__init__(message)
+        self.attempts = attempts
+        self.residual = residual
+
+
+class DesignError(ValueError):
+    """A tracking design that has no stabilising LQR solution, named by its weights.
+
+    Attributes
+    ----------
+    yaw_rad : float
+    q_diag, r_diag : tuple of float
+        Diagonals of Q and R (full matrices: their diagonals; ``full`` says so).
+    residual : float
+        Best Riccati residual reached (``nan`` when none).
+    attempts : tuple of (str, str)
+        The solver chain's starts and why each failed.
+    """
+
+    def __init__(self, yaw_rad: float, q: np.ndarray, r: np.ndarray, cause: RiccatiError):
+        self.yaw_rad = yaw_rad
+        self.q_diag = tuple(float(v) for v in np.diag(q))
+        self.r_diag = tuple(float(v) for v in np.diag(r))
+        self.full = bool(np.count_nonzero(q - np.diag(np.diag(q)))
+                         or np.count_nonzero(r - np.diag(np.diag(r))))
+        self.residual = cause.residual
+        self.attempts = cause.attempts
+        fmt = ", ".join
+        res = ("no Riccati residual reached" if not math.isfinite(self.residual)
+               else f"best Riccati residual {self.residual:.1e}")
+        super().__init__(
+            f"no stabilising LQR gain at ψ = {yaw_rad:.6g} rad for Q diag "
+            f"[{fmt(f'{v:g}' for v in self.q_diag)}], R diag "
+            f"[{fmt(f'{v:g}' for v in self.r_diag)}]{' (full matrices)' if self.full else ''}"
+            f" — {res}. Every tracked output needs a positive integrator weight (Q[12:16]) "
+            f"and R must be positive definite; tried: "
+            + "; ".join(f"{n}: {w}" for n, w in self.attempts))
 
 
 def _gain_from_p(phi, gamma, r, p):
@@ -315,16 +371,114 @@ def dare_residual(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.ndarr
     return float(np.linalg.norm(res) / max(np.linalg.norm(p), np.linalg.norm(q), 1e-300))
 
 
+def solve_dare_doubling(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.ndarray,
+                        rtol: float = 1e-14, max_iter: int = 64) -> tuple[np.ndarray, int]:
+    """Stabilising DARE solution by the structure-preserving doubling algorithm (SDA).
+
+    Solves ``P = Φᵀ P Φ − Φᵀ P Γ (R + Γᵀ P Γ)⁻¹ Γᵀ P Φ + Q`` with ``A₀ = Φ``,
+    ``G₀ = Γ R⁻¹ Γᵀ``, ``H₀ = Q`` and, with ``W = I + Gₖ Hₖ``,
+    ``Aₖ₊₁ = Aₖ W⁻¹ Aₖ``, ``Gₖ₊₁ = Gₖ + Aₖ W⁻¹ Gₖ Aₖᵀ``, ``Hₖ₊₁ = Hₖ + Aₖᵀ Hₖ W⁻¹ Aₖ``
+    (Chu, Fan & Lin 2005); ``Hₖ → P`` quadratically, the error falling like ``ρ^(2^k)``
+    with ρ the closed-loop spectral radius (18 steps for ρ = 1 − 1.3e-4, preset step-1).
+    Only linear solves and products: no QZ reordering, whose success depends on the BLAS
+    kernel (FIELD-NOTES), so every CPU takes the same path.
+
+    Parameters
+    ----------
+    phi : ndarray, shape (n, n)
+    gamma : ndarray, shape (n, m)
+    q : ndarray, shape (n, n)
+        Symmetric positive semidefinite.
+    r : ndarray, shape (m, m)
+        Symmetric positive definite.
+    rtol : float
+        Stop when ``H`` changes by less than this (relative, Frobenius).
+    max_iter : int
+
+    Returns
+    -------
+    P : ndarray, shape (n, n)
+    iterations : int
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When ``I + G H`` is singular, the iterates stop being finite, or the doubling does
+        not converge in ``max_iter`` steps (closed-loop poles on the unit circle).
+    """
+    n = phi.shape[0]
+    a = np.array(phi, dtype=float)
+    g = gamma @ np.linalg.solve(r, gamma.T)
+    g = 0.5 * (g + g.T)
+    h = np.array(q, dtype=float)
+    eye = np.eye(n)
+    for it in range(1, max_iter + 1):
+        w = eye + g @ h
+        wa = np.linalg.solve(w, a)
+        wg = np.linalg.solve(w, g)
+        h_new = h + a.T @ h @ wa
+        g = g + a @ wg @ a.T
+        a = a @ wa
+        h_new = 0.5 * (h_new + h_new.T)
+        g = 0.5 * (g + g.T)
+        if not (np.all(np.isfinite(h_new)) and np.all(np.isfinite(a))):
+            raise np.linalg.LinAlgError("doubling iterates are not finite")
+        change = np.linalg.norm(h_new - h) / max(np.linalg.norm(h_new), 1e-300)
+        h = h_new
+        if change < rtol:
+            return h, it
+    raise np.linalg.LinAlgError(f"doubling did not converge in {max_iter} steps "
+                                f"(last relative change {change:.1e})")
+
+
+def _spectral_radius(m: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(m))))
+
+
+def _start_gains(phi, gamma, q, r, k_init):
+    """Candidate starting gains for Newton, most trusted first: (name, thunk)."""
+    if k_init is not None:
+        yield "k_init", lambda: np.asarray(k_init, dtype=float)
+    yield "doubling", lambda: _gain_from_p(phi, gamma, r,
+                                           solve_dare_doubling(phi, gamma, q, r)[0])
+    yield "scipy-dare", lambda: _gain_from_p(phi, gamma, r,
+                                             scipy.linalg.solve_discrete_are(phi, gamma, q, r))
+    yield "scipy-dare-unbalanced", lambda: _gain_from_p(
+        phi, gamma, r, scipy.linalg.solve_discrete_are(phi, gamma, q, r, balanced=False))
+
+
+def _newton_hewer(phi, gamma, q, r, k, rtol, max_newton):
+    """Newton–Hewer from a stabilising ``k``: returns (K, P, steps)."""
+    p = None
+    prev = math.inf
+    steps = 0
+    for steps in range(1, max_newton + 1):  # noqa: B007 (steps is returned)
+        acl = phi - gamma @ k
+        p = scipy.linalg.solve_discrete_lyapunov(acl.T, q + k.T @ r @ k)
+        p = 0.5 * (p + p.T)
+        k_new = _gain_from_p(phi, gamma, r, p)
+        change = np.linalg.norm(k_new - k) / max(np.linalg.norm(k_new), 1e-300)
+        k = k_new
+        # Converged, or at the roundoff floor: quadratic convergence has stopped
+        # (the change no longer halves) below 1e-10, where K is as good as it gets.
+        if change < rtol or (change < 1e-10 and change > 0.5 * prev):
+            break
+        prev = change
+    return k, p, steps
+
+
 def solve_dlqr_refined(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.ndarray,
                        k_init: np.ndarray | None = None, rtol: float = 1e-13,
                        max_newton: int = 12) -> tuple[np.ndarray, np.ndarray, float, int]:
     """Discrete LQR gain, polished by Newton–Hewer iterations to roundoff.
 
-    Starts from ``k_init`` when it is given and stabilising, else from
-    ``scipy.linalg.solve_discrete_are``. Each Newton step solves
-    ``P = Φ_clᵀ P Φ_cl + Q + Kᵀ R K`` for the current ``K`` and sets
-    ``K = (R + Γᵀ P Γ)⁻¹ Γᵀ P Φ``; it stops when ``K`` changes by less than ``rtol``
-    (relative, Frobenius).
+    A chain of starts, each tried until one gives a stabilising gain whose Newton polish
+    reaches a Riccati residual below 1e-10: ``k_init`` (when given), the structure-
+    preserving doubling algorithm (:func:`solve_dare_doubling`, no QZ reordering: the same
+    path on every BLAS kernel), then ``scipy.linalg.solve_discrete_are`` balanced and
+    unbalanced. Each Newton step solves ``P = Φ_clᵀ P Φ_cl + Q + Kᵀ R K`` for the current
+    ``K`` and sets ``K = (R + Γᵀ P Γ)⁻¹ Γᵀ P Φ``; it stops when ``K`` changes by less than
+    ``rtol`` (relative, Frobenius) or stagnates at the roundoff floor.
 
     Parameters
     ----------
@@ -347,27 +501,40 @@ def solve_dlqr_refined(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np.
 
     Raises
     ------
-    numpy.linalg.LinAlgError
-        When no stabilising solution is found.
+    RiccatiError
+        When no start gives a stabilising solution; it lists every start and why it
+        failed, and the best residual reached.
     """
-    k = None
-    if k_init is not None and np.all(np.isfinite(k_init)):
-        if np.max(np.abs(np.linalg.eigvals(phi - gamma @ k_init))) < 1.0:
-            k = k_init
-    if k is None:
-        p = scipy.linalg.solve_discrete_are(phi, gamma, q, r)
-        k = _gain_from_p(phi, gamma, r, p)
-    steps = 0
-    p = None
-    for steps in range(1, max_newton + 1):  # noqa: B007 (steps is returned)
-        acl = phi - gamma @ k
-        p = scipy.linalg.solve_discrete_lyapunov(acl.T, q + k.T @ r @ k)
-        p = 0.5 * (p + p.T)
-        k_new = _gain_from_p(phi, gamma, r, p)
-        change = np.linalg.norm(k_new - k) / max(np.linalg.norm(k_new), 1e-300)
-        k = k_new
-        if change < rtol:
-            break
-    if not np.all(np.isfinite(k)) or np.max(np.abs(np.linalg.eigvals(phi - gamma @ k))) >= 1:
-        raise np.linalg.LinAlgError("LQR design did not give a stabilising gain")
-    return k, p, dare_residual(phi, gamma, q, r, p), steps
+    attempts: list[tuple[str, str]] = []
+    best_res = math.inf
+    for name, start in _start_gains(phi, gamma, q, r, k_init):
+        try:
+            with np.errstate(all="ignore"):
+                k0 = start()
+            if not np.all(np.isfinite(k0)):
+                attempts.append((name, "gain not finite"))
+                continue
+            rho0 = _spectral_radius(phi - gamma @ k0)
+            if not rho0 < 1.0:
+                attempts.append((name, f"not stabilising (spectral radius {rho0:.6g})"))
+                continue
+            k, p, steps = _newton_hewer(phi, gamma, q, r, k0, rtol, max_newton)
+            if not (np.all(np.isfinite(k)) and np.all(np.isfinite(p))):
+                attempts.append((name, "Newton refinement not finite"))
+                continue
+            rho = _spectral_radius(phi - gamma @ k)
+            res = dare_residual(phi, gamma, q, r, p)
+            best_res = min(best_res, res)
+            if not rho < 1.0:
+                attempts.append((name, f"refined gain not stabilising (ρ = {rho:.6g})"))
+                continue
+            if not res < 1e-10:
+                attempts.append((name, f"residual {res:.1e} after {steps} Newton steps"))
+                continue
+            return k, p, res, steps
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            attempts.append((name, f"{type(exc).__name__}: {exc}"))
+    why = "; ".join(f"{n}: {w}" for n, w in attempts)
+    res_txt = "no residual" if not math.isfinite(best_res) else f"best residual {best_res:.1e}"
+    raise RiccatiError(f"no stabilising LQR gain ({res_txt}; tried {why})",
+                       tuple(attempts), best_res if math.isfinite(best_res) else math.nan)

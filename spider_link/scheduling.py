@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["parse_cpus", "pin_cpus", "placement"]
+__all__ = ["parse_cpus", "pin_cpus", "placement", "request_fifo", "why_fifo_refused"]
 
 
 def placement(spec: str | int, lockstep: bool) -> set[int] | None:
@@ -101,3 +101,73 @@ def pin_cpus(spec: str | int | list[int]) -> set[int]:
     except OSError as exc:
         raise ValueError(f"sched_setaffinity({sorted(cpus)}): {exc.strerror or exc}") from None
     return set(os.sched_getaffinity(0))
+
+
+def _rt_runtime_us() -> tuple[str, int] | None:
+    """This process's cgroup-v1 ``cpu.rt_runtime_us`` (path, value), or None (v2/none)."""
+    try:
+        lines = open("/proc/self/cgroup").read().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        if "cpu" in controllers.split(","):
+            for base in ("/sys/fs/cgroup/cpu,cpuacct", "/sys/fs/cgroup/cpu"):
+                for p in (f"{base}{path}/cpu.rt_runtime_us", f"{base}/cpu.rt_runtime_us"):
+                    try:
+                        return p, int(open(p).read().strip())
+                    except (OSError, ValueError):
+                        continue
+    return None
+
+
+def why_fifo_refused(exc: BaseException) -> str:
+    """A sentence on why ``SCHED_FIFO`` was refused and what gives it.
+
+    Reads the two usual causes: a cgroup-v1 real-time budget of 0 (a container on a
+    cgroup-v1 host: ``cpu.rt_runtime_us``) and, for a process without CAP_SYS_NICE, an
+    ``RLIMIT_RTPRIO`` of 0.
+    """
+    parts = [f"{type(exc).__name__}: {exc}"]
+    rt = _rt_runtime_us()
+    if rt is not None and rt[1] == 0:
+        parts.append(f"{rt[0]} is 0 (cgroup v1 gives this cgroup no real-time budget: "
+                     "docker/compose.rt-cgroupv1.yaml, docs/lab-guide.md)")
+    try:
+        import resource
+
+        soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+        if soft == 0 and os.geteuid() != 0:
+            parts.append("RLIMIT_RTPRIO is 0 for this non-root user (compose: ulimits "
+                         "rtprio; or CAP_SYS_NICE)")
+    except (ImportError, AttributeError, OSError, ValueError):
+        pass
+    return "; ".join(parts)
+
+
+def request_fifo(priority: int) -> tuple[bool, str]:
+    """Ask for ``SCHED_FIFO`` at ``priority`` for the calling thread; say what it got.
+
+    The policy is read back from the kernel (``sched_getscheduler``), so the answer is
+    what the thread really runs with, not what was asked for.
+
+    Parameters
+    ----------
+    priority : int
+        1…99.
+
+    Returns
+    -------
+    granted : bool
+    status : str
+        ``"SCHED_FIFO 50"`` when granted, else ``"normal (SCHED_FIFO 50 refused: …why…)"``.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError, ValueError) as exc:
+        return False, f"normal (SCHED_FIFO {priority} refused: {why_fifo_refused(exc)})"
+    policy = os.sched_getscheduler(0)
+    got = os.sched_getparam(0).sched_priority
+    if policy != os.SCHED_FIFO:
+        return False, f"normal (asked SCHED_FIFO {priority}, kernel reports policy {policy})"
+    return True, f"SCHED_FIFO {got}"

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from spider_hil.design import dare_residual, design_tracking, solve_dlqr_refined
+from spider_hil.design import (
+    DesignError,
+    RiccatiError,
+    dare_residual,
+    design_tracking,
+    solve_dare_doubling,
+    solve_dlqr_refined,
+)
 from spider_hil.presets import PRESETS
 
 
@@ -50,19 +57,67 @@ def test_design_is_the_accurate_riccati_solution(name):
         assert pp is None or np.trace(pp) >= t0 * (1 - 1e-10)
 
 
-def test_plain_scaled_dare_is_less_accurate_on_step1():
-    """The discrepancy that motivated Newton refinement: the plain scaled DARE is off."""
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_doubling_start_solves_every_preset_without_reordering(name):
+    """The chain's first cold start (SDA) alone is at roundoff; Newton keeps it there."""
+    pr = PRESETS[name]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    gv, rv, s = _scaled(d)
+    p_sda, iters = solve_dare_doubling(d.phi, gv, d.Q, rv)
+    # ρ^(2^k) convergence: ≤ 24 doublings even for step-1's ρ = 1 − 1.3e-4 (measured 15–18)
+    assert iters <= 24
+    assert dare_residual(d.phi, gv, d.Q, rv, p_sda) < 1e-14
+    k_sda = np.linalg.solve(rv + gv.T @ p_sda @ gv, gv.T @ p_sda @ d.phi) * s
+    assert np.linalg.norm(k_sda - d.K) / np.linalg.norm(d.K) < 1e-9
+
+
+def test_every_start_of_the_chain_lands_on_one_fixed_point(monkeypatch):
+    """Doubling, scipy's DARE (where this BLAS kernel lets it solve) and python-control's
+    unscaled balanced solve, each refined, give the same gain."""
+    import spider_hil.design as design_mod
+
     pr = PRESETS["step-1"]
     d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
     gv, rv, s = _scaled(d)
-    p_raw = scipy.linalg.solve_discrete_are(d.phi, gv, d.Q, rv)
-    res_raw = dare_residual(d.phi, gv, d.Q, rv, p_raw)
-    # Ours is at least 100x closer to satisfying the Riccati equation than the raw solve.
-    assert d.dare_residual < res_raw / 100 or res_raw < 1e-14
-    # Refining the raw solution and refining python-control's agree (same fixed point).
-    k_raw = np.linalg.solve(rv + gv.T @ p_raw @ gv, gv.T @ p_raw @ d.phi)
-    k_ref, _, _, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv, k_raw)
+    kc, _, _ = control.dlqr(d.phi, d.gamma, d.Q, d.R, method="scipy")
+    k_ref, _, _, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv, kc / s)
     assert np.linalg.norm(k_ref * s - d.K) / np.linalg.norm(d.K) < 1e-9
+    # Without the doubling start the chain goes on to scipy's DARE (balanced, then not).
+    monkeypatch.setattr(design_mod, "solve_dare_doubling",
+                        lambda *a, **k: (_ for _ in ()).throw(np.linalg.LinAlgError("off")))
+    try:
+        k_sc, _, res, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv)
+    except design_mod.RiccatiError as exc:  # this kernel's QZ reordering failed both
+        assert exc.attempts[0] == ("doubling", "LinAlgError: off")
+        assert [a[0] for a in exc.attempts] == ["doubling", "scipy-dare",
+                                                "scipy-dare-unbalanced"]
+    else:
+        assert res < 1e-12
+        assert np.linalg.norm(k_sc * s - d.K) / np.linalg.norm(d.K) < 1e-9
+
+
+def test_ill_posed_weights_name_the_weights_and_the_residual():
+    """No integrator weight on ψ: the ψ integrator is undetectable, no stabilising LQR."""
+    q = [0.0] * 12 + [1.0, 1.0, 1.0, 0.0]
+    with pytest.raises(DesignError) as ei:
+        design_tracking(0.3, q, [1.0] * 4)
+    err = ei.value
+    msg = str(err)
+    assert err.q_diag == tuple(q) and err.r_diag == (1.0,) * 4 and err.yaw_rad == 0.3
+    assert "Q diag [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0]" in msg
+    assert "R diag [1, 1, 1, 1]" in msg and "ψ = 0.3 rad" in msg
+    assert "residual" in msg and "integrator weight" in msg
+    # every start is listed with its reason; no bare LAPACK message alone
+    assert [a[0] for a in err.attempts][:1] == ["doubling"]
+    assert isinstance(err, ValueError) and isinstance(err.__cause__, RiccatiError)
+
+
+def test_doubling_refuses_a_problem_it_cannot_converge_on():
+    pr = PRESETS["step-4"]
+    d = design_tracking(pr.yaw_rad, pr.Q, pr.R)
+    gv, rv, _ = _scaled(d)
+    with pytest.raises(np.linalg.LinAlgError, match="did not converge in 3 steps"):
+        solve_dare_doubling(d.phi, gv, d.Q, rv, max_iter=3)
 
 
 def test_warm_start_gives_the_same_design():

@@ -72,7 +72,7 @@ def test_dockerfile_is_slim_nonroot_with_tables_and_healthcheck():
     assert re.search(r"^USER (?!root)\S+", d, re.M)
     assert re.search(r"^COPY gains ", d, re.M)
     assert "HEALTHCHECK" in d and '"status"' in d
-    assert re.search(r"^RUN pip install \.", d, re.M)
+    assert re.search(r"^RUN pip install --no-deps --no-build-isolation \.", d, re.M)
     # The gain table the shipped config names is copied into the image.
     cfg = load_config(DOCKER / "config" / "bridge.toml", env={})
     assert str(cfg.gains).startswith("/opt/spider-hil/gains/")
@@ -166,3 +166,71 @@ def test_image_install_and_run_steps_work_in_a_fresh_venv(fresh_venv, tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+def _lock() -> dict[str, list[tuple[str, str, list[str]]]]:
+    """docker/requirements.lock as {name: [(version, marker, hashes)]}."""
+    text = (DOCKER / "requirements.lock").read_text()
+    out: dict[str, list] = {}
+    for block in re.split(r"\n(?=[A-Za-z0-9])", text):
+        m = re.match(r"([A-Za-z0-9_.-]+)==([^ ;\\\n]+)\s*(?:;\s*([^\\\n]+))?", block)
+        if not m:
+            continue
+        hashes = re.findall(r"--hash=sha256:([0-9a-f]{64})", block)
+        out.setdefault(m.group(1).lower().replace("_", "-"), []).append(
+            (m.group(2), (m.group(3) or "").strip(), hashes))
+    return out
+
+
+def test_image_installs_a_hashed_lock_that_satisfies_pyproject():
+    """The image pins every dependency with hashes, and the pins are inside our ranges."""
+    import tomllib
+
+    from packaging.markers import Marker
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    d = _dockerfile()
+    # The lock goes in first, hash-checked, with no resolution of anything else; then the
+    # package alone, built by the locked setuptools.
+    lock_step = re.search(r"^RUN pip install --require-hashes --no-deps -r (\S+)", d, re.M)
+    pkg_step = re.search(r"^RUN pip install --no-deps --no-build-isolation \.", d, re.M)
+    assert lock_step and pkg_step and lock_step.start() < pkg_step.start()
+    assert "COPY docker/requirements.lock " + lock_step.group(1) in d
+    lock = _lock()
+    assert lock, "empty lock"
+    for name, pins in lock.items():
+        for version, _marker, hashes in pins:
+            assert hashes, f"{name}=={version} has no hash"
+    py311 = {"python_version": "3.11", "python_full_version": "3.11.9",
+             "sys_platform": "linux", "platform_system": "Linux",
+             "platform_machine": "x86_64", "implementation_name": "cpython",
+             "platform_python_implementation": "CPython", "os_name": "posix"}
+
+    def pinned(req: Requirement) -> Version:
+        pins = [v for v, mk, _ in lock.get(req.name.lower().replace("_", "-"), [])
+                if not mk or Marker(mk).evaluate(py311)]
+        assert len(pins) == 1, f"{req.name}: {len(pins)} pins for CPython 3.11 on Linux"
+        return Version(pins[0])
+
+    proj = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    reqs = [Requirement(r) for r in proj["project"]["dependencies"]]
+    reqs += [Requirement(r) for r in proj["build-system"]["requires"]]
+    for req in reqs:
+        v = pinned(req)
+        assert req.specifier.contains(v, prereleases=True), f"lock has {req.name} {v}, " \
+            f"outside pyproject's {req.specifier}: run `make lock`"
+
+
+def test_compose_gives_the_nonroot_user_real_time_and_a_cgroup_v1_override():
+    c = _compose()
+    for name in ("plant", "bridge", "bridge-lab"):
+        svc = c["services"][name]
+        # the image's user is not root: RLIMIT_RTPRIO, not cap_add, allows SCHED_FIFO
+        assert svc["ulimits"]["rtprio"] == 99, name
+    over = yaml.safe_load((DOCKER / "compose.rt-cgroupv1.yaml").read_text())
+    assert set(over["services"]) == {"plant", "bridge", "bridge-lab"}
+    for svc in over["services"].values():
+        assert 0 < svc["cpu_rt_runtime"] < 1_000_000
+    # the default compose file must still start on cgroup v2 (no rt budget there)
+    assert all("cpu_rt_runtime" not in s for s in c["services"].values())

@@ -107,3 +107,34 @@ def test_placement_resolves_off_auto_and_lists():
     assert placement(FIRST, False) == {FIRST} and placement(str(FIRST), True) == {FIRST}
     with pytest.raises(ValueError, match="not available"):
         placement("4095", True)
+
+
+_FIFO_PROBE = """
+import json, os, resource, sys
+from spider_link.scheduling import request_fifo
+if sys.argv[1] == "unprivileged":
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    if os.geteuid() == 0:
+        os.setgid(65534)
+        os.setuid(65534)   # nobody: no CAP_SYS_NICE
+print(json.dumps(request_fifo(7)))
+"""
+
+
+def _fifo(mode: str) -> tuple[bool, str]:
+    import json
+
+    out = subprocess.run([sys.executable, "-c", _FIFO_PROBE, mode], capture_output=True,
+                         text=True, timeout=60, check=True).stdout
+    return tuple(json.loads(out))
+
+
+def test_scheduling_status_says_what_the_kernel_granted():
+    """Refused: 'normal (…refused…)' naming RLIMIT_RTPRIO; granted: the policy read back."""
+    granted, status = _fifo("unprivileged")
+    assert not granted
+    assert status.startswith("normal (SCHED_FIFO 7 refused: PermissionError")
+    assert "RLIMIT_RTPRIO is 0" in status
+    if os.geteuid() == 0:  # root (CI here) may have SCHED_FIFO: read back from the kernel
+        granted, status = _fifo("as-is")
+        assert (granted, status) == (True, "SCHED_FIFO 7") or "refused" in status

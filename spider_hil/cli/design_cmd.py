@@ -75,7 +75,10 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)  # scipy's DARE chatter
             d = design_tracking(psi, q, r, position_ned_m=preset.position_ned_m)
     except (ValueError, np.linalg.LinAlgError) as exc:
-        raise UserError(f"design failed for these weights: {exc}") from None
+        given = [flag for flag, v in (("--q", args.q), ("--r", args.r), ("--psi", args.psi))
+                 if v is not None]
+        what = f"preset {preset.name}" + (f" with {', '.join(given)}" if given else "")
+        raise UserError(f"design failed ({what}): {exc}") from None
     rb = robustness(d)
     out = {
         "preset": preset.name, "psi_rad": psi, "period_s": d.period_s,

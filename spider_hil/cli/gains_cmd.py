@@ -37,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
+    from spider_hil.design import DesignError
     from spider_hil.gaintable import GainTableError, build_schedule, load_spec, save_table
 
     try:
@@ -47,7 +48,10 @@ def _build(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         raise UserError(f"output directory {out.parent} does not exist")
     t0 = time.perf_counter()
-    sched = build_schedule(spec, progress=not args.no_progress)
+    try:
+        sched = build_schedule(spec, progress=not args.no_progress)
+    except DesignError as exc:
+        raise UserError(f"{args.spec}: not written: table {spec.name!r}: {exc}") from None
     wall = time.perf_counter() - t0
     worst = max(float(np.max(sched.spectral_radius)), float(np.max(sched.spectral_radius_mid)))
     if worst >= 1.0:
