@@ -77,6 +77,13 @@ LOCKSTEP_FLAG = 1
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 _SIG_LEN = 13  # link id (1) + timestamp (6) + signature (6)
+#: A MAVLink 2 packet is at most 280 bytes (10 header + 255 payload + 2 CRC + 13 signature).
+MAX_PACKET_BYTES = 280
+#: Packets one datagram may carry (our peers send ≤ 6: IMU, sonar, flow, truth, heartbeat,
+#: status); more is hostile and ends the datagram.
+MAX_PACKETS_PER_DATAGRAM = 8
+#: The largest datagram a legal peer sends; larger ones are dropped before decoding.
+MAX_DATAGRAM_BYTES = MAX_PACKETS_PER_DATAGRAM * MAX_PACKET_BYTES
 
 
 _CRC = mavlink.mcrf4xx
@@ -178,15 +185,6 @@ def _fast_decode(pkt: bytearray):
     m._crc = crc
     m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, src_sys, src_comp)
     return m
-
-
-def _next_marker(data: bytes, start: int) -> int:
-    """Index of the next MAVLink start byte (0xFD or 0xFE) at or after ``start``, or len."""
-    a = data.find(b"\xfd", start)
-    b = data.find(b"\xfe", start)
-    if a < 0:
-        return len(data) if b < 0 else b
-    return a if b < 0 else min(a, b)
 
 
 def signing_timestamp_now() -> int:
@@ -392,9 +390,17 @@ class MavCodec:
         rx = self._rx
         out: list[mavlink.MAVLink_message] = []
         i = 0
-        # Frame it ourselves (a datagram is self-contained), then let pymavlink's generated
-        # decoder check the CRC and unpack each packet.
+        frames = 0
+        # Frame it ourselves, then let pymavlink's generated decoder check the CRC and unpack
+        # each packet. A datagram is self-contained: our peers send whole packets back to
+        # back, so the first framing or CRC error ends the datagram (the rest is dropped,
+        # counted once). No resynchronisation scan: hostile bytes cost O(1) a datagram, not
+        # a Python loop over every 0xFD in it.
         while i < n:
+            if frames >= MAX_PACKETS_PER_DATAGRAM:
+                st.parse_errors += 1
+                break
+            frames += 1
             b0 = data[i]
             if b0 == 0xFD:
                 if n - i < 12:
@@ -403,8 +409,7 @@ class MavCodec:
                 flags = data[i + 2]
                 if flags & ~mavlink.MAVLINK_IFLAG_SIGNED:
                     st.parse_errors += 1
-                    i = _next_marker(data, i + 1)
-                    continue
+                    break
                 total = 12 + data[i + 1] + (_SIG_LEN if flags & 1 else 0)
             elif b0 == 0xFE:
                 if n - i < 8:
@@ -413,8 +418,7 @@ class MavCodec:
                 total = 8 + data[i + 1]
             else:
                 st.parse_errors += 1
-                i = _next_marker(data, i + 1)
-                continue
+                break
             if i + total > n:
                 st.parse_errors += 1  # truncated packet
                 break
@@ -429,10 +433,10 @@ class MavCodec:
                     st.crc_errors += 1
                 else:
                     st.parse_errors += 1
-                continue
+                break
             except Exception:  # noqa: BLE001 - hostile input must never kill the caller
                 st.parse_errors += 1
-                continue
+                break
             if isinstance(m, mavlink.MAVLink_unknown):
                 st.parse_errors += 1
                 continue

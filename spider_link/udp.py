@@ -5,6 +5,17 @@ The constructor only validates; :meth:`UdpLink.open` binds. Datagrams are return
 the link sends goes through its ``tx`` direction and what it receives through ``rx``; held
 (delayed) datagrams are released by later calls of :meth:`send`, :meth:`flush`,
 :meth:`recv_all` and :meth:`recv`, and :meth:`recv` never waits past the next release.
+
+Hostile input (a link to one vehicle, ``peer_only=True``): the socket is ``connect``-ed to
+the remote, so the kernel delivers only datagrams from that exact host and port (anything
+else never reaches the socket's queue, costs us nothing, and cannot crowd it); what still
+arrives from another source is dropped and counted (``rx_foreign``). A datagram larger than
+``max_datagram_bytes`` is read truncated (``MSG_TRUNC`` gives its real length), dropped and
+counted (``rx_oversize``) before anyone decodes it; :meth:`recv_all` reads at most
+``max_datagrams`` a call, so one call's work is bounded whatever is queued. Send errors of
+any kind (``ENETDOWN`` when the Bluetooth interface drops, …) are counted
+(``tx_errors``, ``last_tx_error``), never raised: a dead link is a link fault for the
+caller's timeouts, not a crash.
 """
 
 from __future__ import annotations
@@ -69,6 +80,9 @@ class UdpStats:
     tx_errors: int = 0
     rx_datagrams: int = 0
     rx_bytes: int = 0
+    rx_foreign: int = 0
+    rx_oversize: int = 0
+    last_tx_error: str = ""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -87,16 +101,36 @@ class UdpLink:
         Seeded network impairment of both directions.
     rcvbuf_bytes : int
         Socket receive buffer size asked for.
+    peer_only : bool
+        Accept datagrams only from ``remote`` (host and port): the socket is connected to
+        it at :meth:`open` (needs ``remote``).
+    max_datagram_bytes : int
+        Larger datagrams are dropped unread (counted in ``stats.rx_oversize``).
+    recv_batch : int
+        Most datagrams one :meth:`recv_all` / :meth:`recv` call reads (the rest stay
+        queued for the next call).
     """
 
     def __init__(self, bind: Addr = ("127.0.0.1", 0), remote: Addr | None = None,
-                 impairment: LinkImpairment | None = None, rcvbuf_bytes: int = 1 << 20):
+                 impairment: LinkImpairment | None = None, rcvbuf_bytes: int = 1 << 20,
+                 peer_only: bool = False, max_datagram_bytes: int = 65535,
+                 recv_batch: int = 4096):
         self.bind = (str(bind[0]), int(bind[1]))
         if not 0 <= self.bind[1] <= 65535:
             raise ValueError(f"bind port {self.bind[1]} out of range")
         self.remote: Addr | None = None if remote is None else (str(remote[0]), int(remote[1]))
         self.impairment = impairment
         self.rcvbuf_bytes = int(rcvbuf_bytes)
+        if peer_only and self.remote is None:
+            raise ValueError("peer_only needs a remote address")
+        if not 1 <= int(max_datagram_bytes) <= 65535:
+            raise ValueError(f"max_datagram_bytes {max_datagram_bytes} out of 1…65535")
+        self.peer_only = bool(peer_only)
+        self.recv_batch = max(1, int(recv_batch))
+        self.max_datagram_bytes = int(max_datagram_bytes)
+        self._buf = bytearray(self.max_datagram_bytes + 1)
+        self._view = memoryview(self._buf)
+        self._peer: Addr | None = None
         self.stats = UdpStats()
         self._sock: socket.socket | None = None
 
@@ -119,6 +153,17 @@ class UdpLink:
             s.close()
             raise OSError(exc.errno, f"cannot bind UDP {self.bind[0]}:{self.bind[1]}: "
                                      f"{exc.strerror}") from None
+        if self.peer_only:
+            assert self.remote is not None
+            try:
+                ip = socket.getaddrinfo(self.remote[0], self.remote[1], socket.AF_INET,
+                                        socket.SOCK_DGRAM)[0][4][0]
+                s.connect((ip, self.remote[1]))
+            except OSError as exc:
+                s.close()
+                raise OSError(exc.errno, f"cannot reach UDP peer {self.remote[0]}:"
+                                         f"{self.remote[1]}: {exc.strerror}") from None
+            self._peer = (ip, self.remote[1])
         s.setblocking(False)
         self._sock = s
         return self
@@ -157,12 +202,16 @@ class UdpLink:
     # ------------------------------------------------------------------ send
     def _sendto(self, data: bytes, addr: Addr) -> bool:
         try:
-            self._sock.sendto(data, addr)  # type: ignore[union-attr]
+            if self._peer is not None and (addr == self.remote or addr == self._peer):
+                self._sock.send(data)  # type: ignore[union-attr]
+            else:
+                self._sock.sendto(data, addr)  # type: ignore[union-attr]
         except OSError as exc:
-            if exc.errno not in (errno.EAGAIN, errno.ECONNREFUSED, errno.ENOBUFS,
-                                 errno.EHOSTUNREACH, errno.ENETUNREACH, errno.EPERM):
-                raise
-            self.stats.tx_errors += 1
+            # EAGAIN, ECONNREFUSED, ENOBUFS, EHOSTUNREACH, ENETUNREACH, EPERM, ENETDOWN,
+            # EMSGSIZE, …: the datagram is lost, as on the wire; the link's timeouts decide
+            st = self.stats
+            st.tx_errors += 1
+            st.last_tx_error = errno.errorcode.get(exc.errno or 0, str(exc))
             return False
         self.stats.tx_datagrams += 1
         self.stats.tx_bytes += len(data)
@@ -202,8 +251,9 @@ class UdpLink:
                 self._sendto(d, a)
 
     # ------------------------------------------------------------------ receive
-    def recv_all(self, max_datagrams: int = 4096) -> list[tuple[bytes, Addr]]:
-        """Every datagram waiting now (never blocks).
+    def recv_all(self, max_datagrams: int | None = None) -> list[tuple[bytes, Addr]]:
+        """Every datagram waiting now, up to ``max_datagrams`` (default ``recv_batch``;
+        never blocks).
 
         Returns
         -------
@@ -214,16 +264,24 @@ class UdpLink:
         self.flush()
         out: list[tuple[bytes, Addr]] = []
         st = self.stats
-        for _ in range(max_datagrams):
+        buf, view, cap, peer = self._buf, self._view, self.max_datagram_bytes, self._peer
+        for _ in range(self.recv_batch if max_datagrams is None else max_datagrams):
             try:
-                data, addr = s.recvfrom(65535)
+                # MSG_TRUNC: n is the datagram's real length, whatever fits in buf
+                n, addr = s.recvfrom_into(buf, cap + 1, socket.MSG_TRUNC)
             except (BlockingIOError, InterruptedError):
                 break
-            except ConnectionRefusedError:
-                continue  # an ICMP error for an earlier send; not a datagram
+            except OSError:
+                continue  # an ICMP error for an earlier send (ECONNREFUSED…): no datagram
             st.rx_datagrams += 1
-            st.rx_bytes += len(data)
-            out.append((data, addr))
+            st.rx_bytes += n
+            if n > cap:
+                st.rx_oversize += 1
+                continue
+            if peer is not None and (addr[0] != peer[0] or addr[1] != peer[1]):
+                st.rx_foreign += 1
+                continue
+            out.append((bytes(view[:n]), addr))
         imp = self.impairment
         if imp is None:
             return out

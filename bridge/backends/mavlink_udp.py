@@ -9,7 +9,11 @@ import numpy as np
 
 from .base import BackendError
 
-__all__ = ["MavlinkUdpBackend"]
+__all__ = ["MavlinkUdpBackend", "RECV_BATCH"]
+
+#: Datagrams one drain (one tick) reads at most. The vehicle sends 1–3 a tick; a backlog
+#: beyond this waits for the next tick instead of making this one late.
+RECV_BATCH = 32
 
 
 class MavlinkUdpBackend:
@@ -50,8 +54,13 @@ class MavlinkUdpBackend:
         self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
         loopback = self.host.startswith("127.") or self.host == "localhost"
         try:
+            # Hostile input is bounded at the socket: only the vehicle's host:port reaches
+            # us (connected socket), nothing longer than a legal datagram is decoded, and
+            # one drain reads at most RECV_BATCH datagrams (docs/protocol.md, "Hostile input")
             self._link = UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0),
-                                 remote=(self.host, self.port)).open()
+                                 remote=(self.host, self.port), peer_only=True,
+                                 max_datagram_bytes=mc.MAX_DATAGRAM_BYTES,
+                                 recv_batch=RECV_BATCH).open()
         except OSError as exc:
             raise BackendError(f"backend {self.uri}: {exc}") from None
 

@@ -6,6 +6,10 @@
  * parses what we receive with the library's own signing check OFF: we verify signatures
  * ourselves, first and in constant time, and only an authentic packet may advance its
  * stream's timestamp (so a forged far-future timestamp cannot lock the service out).
+ *
+ * Session (signed mode): see relay.h and docs/relay-session.md. Locked from init until an
+ * authentic TIMESYNC response echoes this boot's nonce; commands only from that stream,
+ * with signature timestamps above the response's.
  */
 #include <math.h>
 #include <string.h>
@@ -55,6 +59,14 @@ void relay_init(relay_t *r, const relay_config_t *cfg)
     mavlink_status_t *rx = mavlink_get_channel_status(CH_RX);
     memset(rx, 0, sizeof(*rx));
     rx->signing = NULL;
+    r->nonce = cfg->boot_nonce & RELAY_NONCE_MASK;
+    r->locked = cfg->signing; /* no key, nothing to prove: unsigned has no session */
+}
+
+uint8_t relay_status_port(const relay_t *r)
+{
+    return (uint8_t)((uint32_t)r->mode | ((uint32_t)(r->cut_reason & 0x0Fu) << 2) |
+                     (r->locked ? RELAY_STATUS_LOCKED : 0u));
 }
 
 int16_t relay_motor_cmd(const relay_config_t *cfg, float control)
@@ -81,6 +93,18 @@ int relay_signature_ok(const uint8_t key[32], const uint8_t *frame, size_t len)
     return diff == 0;
 }
 
+static uint64_t sig_timestamp(const mavlink_message_t *msg)
+{
+    uint64_t ts = 0;
+    for (int i = 5; i >= 0; i--) ts = (ts << 8) | msg->signature[1 + i];
+    return ts;
+}
+
+static bool same_stream(const uint8_t key[3], const mavlink_message_t *msg)
+{
+    return key[0] == msg->sysid && key[1] == msg->compid && key[2] == msg->signature[0];
+}
+
 /* 1: authentic and fresh; 0: dropped (counted). */
 static int accept_signed(relay_t *r, const mavlink_message_t *msg)
 {
@@ -96,13 +120,11 @@ static int accept_signed(relay_t *r, const mavlink_message_t *msg)
         r->stats.bad_signature++;
         return 0;
     }
-    uint64_t ts = 0;
-    for (int i = 5; i >= 0; i--) ts = (ts << 8) | msg->signature[1 + i];
+    const uint64_t ts = sig_timestamp(msg);
     const uint8_t link = msg->signature[0];
     int k;
     for (k = 0; k < r->n_streams; k++)
-        if (r->rx_sign_key[k][0] == msg->sysid && r->rx_sign_key[k][1] == msg->compid &&
-            r->rx_sign_key[k][2] == link) break;
+        if (same_stream(r->rx_sign_key[k], msg)) break;
     if (k < r->n_streams) {
         if (ts <= r->rx_sign_ts[k]) {
             r->stats.replayed++;
@@ -134,9 +156,42 @@ static uint16_t pack_finish(relay_t *r, mavlink_message_t *msg, uint8_t *out)
     return mavlink_msg_to_send_buffer(out, msg);
 }
 
+/* An authentic TIMESYNC response (tc1 != 0): does it answer this boot's challenge? */
+static void on_challenge_response(relay_t *r, const mavlink_message_t *msg, int64_t ts1)
+{
+    if (!r->cfg.signing) return; /* no session without a key */
+    if (r->nonce == 0 || (uint64_t)ts1 != r->nonce) {
+        r->stats.challenge_bad++; /* an earlier boot's nonce (a replay), or garbage */
+        return;
+    }
+    if (!r->locked) return;      /* a late answer to a second challenge: already up */
+    r->locked = false;
+    r->session_ts = sig_timestamp(msg);
+    r->session_key[0] = msg->sysid;
+    r->session_key[1] = msg->compid;
+    r->session_key[2] = msg->signature[0];
+    r->session_tick = r->tick;
+}
+
+/* Signed mode: may this authentic command move the motors? (unsigned: always) */
+static bool command_in_session(relay_t *r, const mavlink_message_t *msg)
+{
+    if (!r->cfg.signing) return true;
+    if (r->locked) {
+        r->stats.cmd_locked++;
+        return false;
+    }
+    if (!same_stream(r->session_key, msg) || sig_timestamp(msg) <= r->session_ts) {
+        r->stats.cmd_outside_session++;
+        return false;
+    }
+    return true;
+}
+
 static void on_message(relay_t *r, const mavlink_message_t *msg)
 {
     if (msg->msgid == MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS) {
+        if (!command_in_session(r, msg)) return;
         mavlink_hil_actuator_controls_t c;
         mavlink_msg_hil_actuator_controls_decode(msg, &c);
         for (int i = 0; i < 4; i++) {
@@ -161,12 +216,16 @@ static void on_message(relay_t *r, const mavlink_message_t *msg)
         if (ts.tc1 == 0) { /* a request: answer with our clock (ns), echo theirs */
             mavlink_message_t out;
             uint8_t buf[MAVLINK_MAX_PACKET_LEN];
+            /* tc1 != 0: a reply must never look like a request (tick 0 would give 0) */
+            int64_t now_ns = (int64_t)r->tick * RELAY_TICK_US * 1000;
             s_tx_signing.timestamp = ++r->tx_sign_ts;
             mavlink_msg_timesync_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, &out,
-                                           (int64_t)r->tick * RELAY_TICK_US * 1000, ts.ts1);
+                                           now_ns > 0 ? now_ns : 1, ts.ts1);
             r->tx_sign_ts = s_tx_signing.timestamp;
             send_datagram(r, buf, pack_finish(r, &out, buf));
             r->stats.timesync_replies++;
+        } else { /* a response: to our challenge? */
+            on_challenge_response(r, msg, ts.ts1);
         }
     }
 }
@@ -185,6 +244,12 @@ static void receive_all(relay_t *r)
         for (int i = 0; i < n; i++) {
             if (mavlink_parse_char(CH_RX, dg[i], &msg, &st) == MAVLINK_FRAMING_OK) {
                 if (accept_signed(r, &msg)) {
+                    if (msg.sysid == r->cfg.system_id && msg.compid == r->cfg.component_id) {
+                        /* our own packet sent back (same key both ways): answering it or
+                         * taking our reply to our own challenge would unlock us */
+                        r->stats.own_dropped++;
+                        continue;
+                    }
                     r->stats.rx_packets++;
                     if (r->cfg.on_authentic) r->cfg.on_authentic(r->cfg.io_ctx);
                     on_message(r, &msg);
@@ -218,7 +283,8 @@ static void cut(relay_t *r, uint8_t reason)
 
 static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
 {
-    const bool fresh = r->have_cmd && (r->tick - r->last_cmd_tick) <= r->cfg.cmd_timeout_ticks;
+    const bool fresh = !r->locked && r->have_cmd &&
+                       (r->tick - r->last_cmd_tick) <= r->cfg.cmd_timeout_ticks;
     switch (r->mode) {
     case RELAY_DISARMED:
         if (fresh && r->cmd_armed) {
@@ -291,7 +357,8 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
     r->flow_ticks++;
 
     if (r->tick % TICKS_PER_S == 0) {
-        uint32_t custom = (uint32_t)r->mode | ((uint32_t)r->cut_reason << 8);
+        uint32_t custom = (uint32_t)r->mode | (r->locked ? RELAY_STATUS_LOCKED : 0u) |
+                          ((uint32_t)r->cut_reason << 8);
         uint8_t base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED |
                        (r->mode == RELAY_ARMED ? MAV_MODE_FLAG_SAFETY_ARMED : 0);
         mavlink_msg_heartbeat_pack_chan(sys, comp, CH_TX, &m, MAV_TYPE_QUADROTOR,
@@ -305,15 +372,21 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
                                          0, 0, 0, 0, 0, 0, 0);
         used = put(r, &m, dg, used);
     }
-    if (r->tick % 10u == 0 || r->mode != r->reported_mode) {
-        /* the motor command as applied (0..500), the relay mode in `port` */
-        mavlink_msg_servo_output_raw_pack_chan(sys, comp, CH_TX, &m, (uint32_t)t_us,
-                                               (uint8_t)(r->mode | (r->cut_reason << 2)),
+    const uint8_t status = relay_status_port(r);
+    if (r->tick % 10u == 0 || status != r->reported_status) {
+        /* the motor command as applied (0..500); mode, cut reasons and locked in `port` */
+        mavlink_msg_servo_output_raw_pack_chan(sys, comp, CH_TX, &m, (uint32_t)t_us, status,
                                                (uint16_t)r->motors[0], (uint16_t)r->motors[1],
                                                (uint16_t)r->motors[2], (uint16_t)r->motors[3],
                                                0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
         used = put(r, &m, dg, used);
-        r->reported_mode = r->mode;
+        r->reported_status = status;
+    }
+    if (r->locked && r->nonce != 0 && r->tick % RELAY_CHALLENGE_TICKS == 0) {
+        /* the session challenge: a TIMESYNC request carrying this boot's nonce */
+        mavlink_msg_timesync_pack_chan(sys, comp, CH_TX, &m, 0, (int64_t)r->nonce);
+        used = put(r, &m, dg, used);
+        r->stats.challenge_sent++;
     }
     if (a->imu_samples > 0) {
         mavlink_msg_highres_imu_pack_chan(sys, comp, CH_TX, &m, t_us, a->accel_mps2[0],
