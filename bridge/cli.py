@@ -208,11 +208,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
         eps = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect)
         print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
               f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
+        reported = False
         while not stop.wait(0.5):
-            if not service.running:
-                print("spider-hil serve: control loop stopped", file=sys.stderr, flush=True)
-                return 1
-        return 0
+            if not service.running and not reported:
+                # The loop sent motors off as its last act; the service stays up so that
+                # status says what happened and kill is still obeyed (Ctrl-C/SIGTERM ends).
+                err = service.status().get("loop_error")
+                print(f"spider-hil serve: control loop stopped ({err or 'no error'}); motors "
+                      "off sent; still answering status and kill", file=sys.stderr,
+                      flush=True)
+                reported = True
+        return 1 if reported else 0
     finally:
         service.stop()
         server.stop()

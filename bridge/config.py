@@ -188,6 +188,14 @@ class TelemetryConfig(_Model):
     loop_hz: float = Field(1.0, gt=0, le=50)
 
 
+#: The landing segment aims this far below the floor (m) to settle on it.
+LAND_BELOW_M = 0.15
+#: On the ground this long (vehicle time, s) → landed.
+LANDED_SETTLE_S = 0.3
+#: The onboard relay's own flight-time cap (firmware/src/relay.h): it cuts the motors.
+RELAY_MAX_FLIGHT_S = 20.0
+
+
 class SafetyConfig(_Model):
     """Limits the supervisor enforces (SI units, NED).
 
@@ -206,7 +214,9 @@ class SafetyConfig(_Model):
     on_link_loss : {"hold", "land"}
         FAILSAFE action: hold the last pose or descend.
     failsafe_disarm_s : float
-        Link still lost this long after entering FAILSAFE → disarm (motors off).
+        FAILSAFE's backstop: still no estimate this long after entering FAILSAFE → disarm
+        (motors off). Raised to a landing from the ceiling + 1 s when shorter
+        (:attr:`failsafe_backstop_s`); with an estimate, FAILSAFE disarms on touchdown.
     on_breach : {"land", "kill"}
         Geofence / tilt / speed breach action.
     max_join_distance_m : float
@@ -245,6 +255,27 @@ class SafetyConfig(_Model):
     landing_speed_mps: float = Field(0.4, gt=0, le=3)
     max_altitude_m: float = Field(3.5, gt=0)
     landed_z_m: float = Field(0.02, gt=0)
+
+    @property
+    def ceiling_altitude_m(self) -> float:
+        """The highest altitude the vehicle may reach (m above ground): the geofence top."""
+        return -float(self.geofence_min_ned_m[2])
+
+    def landing_time_s(self, altitude_m: float | None = None) -> float:
+        """Worst landing time from ``altitude_m`` (default: the ceiling), vehicle time (s).
+
+        The landing segment descends to ``LAND_BELOW_M`` under the floor at a mean speed of
+        ``landing_speed_mps``, then the vehicle must rest ``LANDED_SETTLE_S`` on the ground.
+        """
+        h = self.ceiling_altitude_m if altitude_m is None else float(altitude_m)
+        return (max(h, 0.0) + LAND_BELOW_M) / self.landing_speed_mps + LANDED_SETTLE_S
+
+    @property
+    def failsafe_backstop_s(self) -> float:
+        """FAILSAFE's disarm timer (wall s): ``failsafe_disarm_s``, but never shorter than
+        a landing from the ceiling plus 1 s — the timer is a backstop for when no estimate
+        is left to see the touchdown, not the way a failsafe ends."""
+        return max(self.failsafe_disarm_s, self.landing_time_s() + 1.0)
 
     @model_validator(mode="after")
     def _box(self) -> SafetyConfig:
@@ -339,6 +370,29 @@ class ServiceConfig(_Model):
         if not re.match(r"^[a-z][a-z0-9+.-]*://[^/?#]+", v):
             raise ValueError(f"backend URI {v!r} must look like sim+udp://HOST:PORT")
         return v
+
+    @model_validator(mode="after")
+    def _lands_inside_the_relay_cap(self) -> ServiceConfig:
+        # The real drone's relay cuts the motors RELAY_MAX_FLIGHT_S after arming, whatever
+        # we do: the service's max flight time must leave room for the worst landing.
+        if self.backend.startswith("spider+udp://"):
+            s = self.safety
+            land = s.landing_time_s()
+            limit = RELAY_MAX_FLIGHT_S - land
+            if "max_flight_time_s" not in s.model_fields_set and limit > 0:
+                # not configured: derived, the longest flight that still lands in time
+                derived = s.model_copy(update={"max_flight_time_s": math.floor(limit * 10) / 10})
+                object.__setattr__(self, "safety", derived)
+                return self
+            if s.max_flight_time_s > limit:
+                raise ValueError(
+                    f"safety.max_flight_time_s {s.max_flight_time_s:g} s cannot land in time: "
+                    f"the onboard relay cuts the motors {RELAY_MAX_FLIGHT_S:g} s after "
+                    f"arming and the worst landing takes {land:.1f} s (from the geofence "
+                    f"ceiling {s.ceiling_altitude_m:g} m at landing_speed_mps "
+                    f"{s.landing_speed_mps:g}); use at most {max(limit, 0.0):.1f} s, or a "
+                    "lower ceiling / faster landing")
+        return self
 
 
 _SECTIONS = {name for name, f in ServiceConfig.model_fields.items()

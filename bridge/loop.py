@@ -42,7 +42,13 @@ from spider_link.scheduling import pin_cpus, request_fifo
 
 from .supervisor import Mode, MotorState, Supervisor
 
-__all__ = ["ControlLoop", "TimingStats", "Pending"]
+__all__ = ["ControlLoop", "TimingStats", "Pending", "FAULT_FAILSAFE_TICKS",
+           "FAULT_KILL_TICKS"]
+
+#: Consecutive ticks that raise before a flying vehicle goes to FAILSAFE (land): 0.1 s.
+FAULT_FAILSAFE_TICKS = 20
+#: … and before the motors are cut (KILLED): 1 s with no tick that completes.
+FAULT_KILL_TICKS = 200
 
 _MODE_CODE = {m: i for i, m in enumerate(Mode)}
 _MODES = list(Mode)
@@ -233,6 +239,7 @@ class ControlLoop:
         self.t_s = 0.0  # loop (reference) time
         self.t_cmd_s = 0.0  # vehicle time of the newest observation
         self.last_obs_wall_ns = 0
+        self.last_est_wall_ns = 0
         self.seq = 0
         self.running = False
         self.error: BaseException | None = None
@@ -243,6 +250,17 @@ class ControlLoop:
         self.setpoints_rejected = 0
         self.setpoints_applied = 0
         self.ticks_done = threading.Event()
+        #: ticks that raised (caught: the loop goes on), the current streak, the last reason
+        self.faults = 0
+        self.fault_streak = 0
+        self.last_fault = ""
+        self.estimator_faults = 0
+        #: the backend's run counter seen last (a vehicle restart increments it)
+        self.run_id = int(getattr(backend, "run_id", 0))
+        self.vehicle_restarts = 0
+        self._pop_notices = getattr(backend, "pop_notices", None)
+        self._has_run_id = hasattr(backend, "run_id")
+        self._est_fault_tick = -10**9
 
     # -- inputs from other threads ---------------------------------------------------------
     def put_setpoint(self, sp) -> None:
@@ -266,6 +284,9 @@ class ControlLoop:
             if self.gc_mode == "freeze":
                 gc.freeze()
             gc.disable()
+        started = getattr(self.backend, "loop_started", None)
+        if started is not None:
+            started()  # the link's quality is measured from now (not the start-up)
         self.running = True
         try:
             if self.lockstep:
@@ -276,9 +297,14 @@ class ControlLoop:
             self.error = exc
             raise
         finally:
+            # Whatever ended the loop, its last act is motors off.
             self.running = False
+            self.motors_off()
             if self.recorder is not None:
-                self.recorder.end("loop stopped")
+                try:
+                    self.recorder.end("loop stopped")
+                except Exception:  # noqa: BLE001 - a full disk must not mask the stop
+                    pass
             if self.gc_mode != "normal":
                 if self.gc_mode == "freeze":
                     gc.unfreeze()
@@ -293,9 +319,14 @@ class ControlLoop:
         while not stop.is_set():
             deadline = t0 + k * period
             now = clock.sleep_until(deadline)
-            obs = self.backend.poll()
             self.t_s = (deadline - t0) * 1e-9
-            self._tick(obs, now, now - deadline, self.t_s)
+            try:
+                obs = self.backend.poll()
+                self._tick(obs, now, now - deadline, self.t_s)
+            except Exception as exc:  # noqa: BLE001 - no input may end the loop
+                self._fault(exc)
+            else:
+                self.fault_streak = 0
             k += 1
             end = clock.now_ns()
             nxt = t0 + k * period
@@ -312,11 +343,17 @@ class ControlLoop:
         k = 0
         paced = False
         while not stop.is_set():
-            obs = self.backend.wait(self.wait_timeout_s)
-            now = wall.now_ns()
-            t = obs.t_s if obs is not None else self.t_s
-            self.t_s = t
-            self._tick(obs, now, 0, t)
+            try:
+                obs = self.backend.wait(self.wait_timeout_s)
+                now = wall.now_ns()
+                t = obs.t_s if obs is not None else self.t_s
+                self.t_s = t
+                self._tick(obs, now, 0, t)
+            except Exception as exc:  # noqa: BLE001 - no input may end the loop
+                self._fault(exc)
+                now = wall.now_ns()
+            else:
+                self.fault_streak = 0
             if self.sup.mode in (Mode.DISARMED, Mode.KILLED):
                 # idle: pace at the wall clock (the plant waits for us; no busy stepping)
                 if not paced:
@@ -335,6 +372,63 @@ class ControlLoop:
                 if self.stats.ticks % 20 == 0:
                     self._collect(self.stats.ticks)
 
+    def motors_off(self) -> bool:
+        """Send motors off to the backend now (any thread); False if that failed too."""
+        try:
+            self.u[:] = 0.0
+            self.backend.send(self.t_cmd_s, self.u, False)
+            return True
+        except Exception:  # noqa: BLE001 - best effort: the relay's 50 ms cut is next
+            return False
+
+    def _fault(self, exc: Exception) -> None:
+        """A tick raised: count it, report the first of a streak, keep the vehicle safe.
+
+        The tick's command is replaced by the last one (motors keep their state for one
+        period); a streak of ``FAULT_FAILSAFE_TICKS`` puts a flying vehicle into FAILSAFE
+        (land); ``FAULT_KILL_TICKS`` — nothing can fly it — cuts the motors (KILLED).
+        """
+        self.faults += 1
+        self.fault_streak += 1
+        self.last_fault = f"{type(exc).__name__}: {exc}"
+        sup = self.sup
+        try:
+            if self.fault_streak == 1:
+                sup.on_event({"t": self.t_s, "from": sup.mode.value, "to": sup.mode.value,
+                              "reason": f"loop fault (tick raised, caught): {self.last_fault}",
+                              "fault": True})
+            if self.fault_streak == FAULT_FAILSAFE_TICKS:
+                sup.fault_failsafe(self.t_s, f"{self.fault_streak} ticks in a row raised: "
+                                   f"{self.last_fault}")
+            elif self.fault_streak == FAULT_KILL_TICKS:
+                sup.fault_kill(f"{self.fault_streak} ticks in a row raised: "
+                               f"{self.last_fault}")
+        except Exception:  # noqa: BLE001 - the supervisor itself may be what fails
+            pass
+        try:
+            if sup.motors == MotorState.OFF:
+                self.motors_off()
+            else:
+                self.backend.send(self.t_cmd_s, self.u_prev, True)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _vehicle_restarted(self, t_s: float) -> None:
+        """The backend saw a new run (battery swap): nothing of the old run is kept."""
+        self.vehicle_restarts += 1
+        self.estimator.reset(None)
+        self.controller.reset()
+        self.x_obs[:] = np.nan
+        self.last_obs_wall_ns = 0
+        self.last_est_wall_ns = 0
+        self.sup.vehicle_restarted(t_s, f"vehicle restarted (run {self.run_id})")
+
+    def _notices(self) -> None:
+        sup = self.sup
+        for text in self._pop_notices():
+            sup.on_event({"t": self.t_s, "from": sup.mode.value, "to": sup.mode.value,
+                          "reason": text, "link": True})
+
     def _collect(self, k: int) -> None:
         if self.gc_mode == "normal":
             return
@@ -343,8 +437,25 @@ class ControlLoop:
 
     def _tick(self, obs, now_ns: int, period_err_ns: int, t_s: float) -> None:
         sup = self.sup
+        rid = self.backend.run_id if self._has_run_id else 0
+        if rid != self.run_id:
+            self.run_id = rid
+            self._vehicle_restarted(t_s)
+        if self._pop_notices is not None and self.stats.ticks % 20 == 0:
+            self._notices()
         if obs is not None:
-            x = self.estimator.update(obs, self.u_prev)
+            try:
+                x = self.estimator.update(obs, self.u_prev)
+            except Exception as exc:  # noqa: BLE001 - a bad sample is a missing sample
+                self.estimator_faults += 1
+                self.last_fault = f"estimator: {type(exc).__name__}: {exc}"
+                if self.stats.ticks - self._est_fault_tick > 200:  # first of a run of them
+                    sup.on_event({"t": t_s, "from": sup.mode.value, "to": sup.mode.value,
+                                  "reason": f"estimator fault (sample ignored): "
+                                            f"{type(exc).__name__}: {exc}", "fault": True})
+                self._est_fault_tick = self.stats.ticks
+                x = self.x
+                obs = None
         if obs is not None and not math.isfinite(x.sum()):
             # A non-finite estimate is never fed to the controller (its integrators would
             # stay NaN for good): the tick counts as a stale observation, so a persisting
@@ -353,6 +464,7 @@ class ControlLoop:
             obs = None
         if obs is not None:
             self.x[:] = x
+            self.last_est_wall_ns = now_ns
             if obs.x is not None:
                 self.x_obs[:] = obs.x
             self.last_obs_wall_ns = obs.recv_ns
@@ -393,7 +505,8 @@ class ControlLoop:
                                   "rejected": "setpoint"})
         sp_age = (now_ns - self._sp_wall_ns) * 1e-9 if self._sp_wall_ns else math.inf
         prev_mode = sup.mode
-        sup.tick(t_s, wall_s, x, obs_age_s, sp_age)
+        est_age = (now_ns - self.last_est_wall_ns) * 1e-9 if self.last_est_wall_ns else math.inf
+        sup.tick(t_s, wall_s, x, obs_age_s, sp_age, est_age)
         if sup.pop_controller_reset():
             self.controller.reset()
         sup.fill_ref(t_s, self.ref)

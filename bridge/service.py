@@ -248,6 +248,12 @@ class FlightService:
             err = self._put_model_setpoint(model)
             return err if err is not None else {"ok": True, "queued": True}
         if not self.running:
+            if verb == "kill" and self._loop is not None:
+                # the loop is gone (it sent motors off as its last act); obey anyway
+                sent = self._loop.motors_off()
+                return {"ok": sent, "mode": "KILLED", "note": "control loop not running: "
+                        "motors off sent to the vehicle directly",
+                        **({} if sent else {"error": "sending motors off failed"})}
             return self._reject({"ok": False, "error": "service not running", "field": None})
         arg = model
         try:
@@ -382,6 +388,12 @@ class FlightService:
         d["cpu"] = self._loop.cpu_status
         d["period_ms"] = self._loop.period_s * 1e3
         d["t_s"] = round(self._loop.t_s, 6)
+        lp = self._loop
+        d["faults"] = lp.faults
+        d["fault_streak"] = lp.fault_streak
+        d["estimator_faults"] = lp.estimator_faults
+        d["last_fault"] = lp.last_fault or None
+        d["vehicle_restarts"] = lp.vehicle_restarts
         return d
 
     def status(self) -> dict:
@@ -396,6 +408,12 @@ class FlightService:
             h = self.backend.health().as_dict()
         except Exception:  # noqa: BLE001 - status must always answer
             h = {"connected": False}
+        counters = getattr(self.backend, "link_counters", None)
+        if counters is not None:
+            try:
+                h.update(counters())
+            except Exception:  # noqa: BLE001
+                pass
         if loop is not None and loop.last_obs_wall_ns:
             age = (time.monotonic_ns() - loop.last_obs_wall_ns) * 1e-9
             h["observation_age_s"] = round(age, 4)

@@ -20,8 +20,9 @@ Rules
   by a smooth joining segment, or refused (with the distance) beyond
   ``max_join_distance_m``;
 - no fresh observation for ``link_timeout_s`` → FAILSAFE: the reference stops (hold the
-  last pose, or descend, by ``on_link_loss``); still no link ``failsafe_disarm_s`` later →
-  DISARMED;
+  last pose, or descend, by ``on_link_loss``); it ends DISARMED on touchdown while an
+  estimate is still available (a distrusted link), or — no estimate at all — after the
+  backstop ``SafetyConfig.failsafe_backstop_s`` (a landing from the ceiling + 1 s);
 - geofence, tilt or speed breach → LANDING or KILLED by ``on_breach``;
 - ``kill`` → KILLED from any state, at once;
 - landing ends in DISARMED on the ground; a trajectory's end → HOLD at its end pose; a
@@ -40,7 +41,7 @@ from spider_hil import trajectories as tr
 from spider_hil.conventions import State
 
 from .commands import CommandError, Figure8Traj, Goto, Setpoint, TrajectoryCmd
-from .config import SafetyConfig
+from .config import LAND_BELOW_M, LANDED_SETTLE_S, SafetyConfig
 
 __all__ = ["Mode", "Supervisor", "build_trajectory", "check_reference", "MotorState"]
 
@@ -67,8 +68,8 @@ class MotorState(enum.IntEnum):
 
 
 _FLYING = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.LANDING})
-_LAND_BELOW_M = 0.15  # the landing segment aims this far below the floor (m) to settle on it
-_LANDED_SETTLE_S = 0.3  # on the ground this long (vehicle time) → landed
+_LAND_BELOW_M = LAND_BELOW_M  # the landing segment aims this far below the floor (m)
+_LANDED_SETTLE_S = LANDED_SETTLE_S  # on the ground this long (vehicle time) → landed
 _CHECK_DT_S = 0.05  # reference sampling step for geofence / speed checks (s)
 
 
@@ -481,7 +482,7 @@ class Supervisor:
         return dur
 
     def tick(self, t_s: float, wall_s: float, x: np.ndarray, obs_age_s: float,
-             setpoint_age_s: float = math.inf) -> None:
+             setpoint_age_s: float = math.inf, estimate_age_s: float = math.inf) -> None:
         """Run the safety rules and mode progression for one period.
 
         Parameters
@@ -496,6 +497,10 @@ class Supervisor:
             Wall time since the newest observation arrived (s).
         setpoint_age_s : float
             Wall time since the newest streamed setpoint (s).
+        estimate_age_s : float
+            Wall time since a sample last updated the estimate ``x`` (s) — trusted or
+            not: while the link is distrusted the estimate still moves, so FAILSAFE can
+            see the touchdown.
         """
         self._t_s, self._wall_s = t_s, wall_s
         self._set_x(x)
@@ -521,9 +526,14 @@ class Supervisor:
                 self._go(Mode.FAILSAFE, f"no observation for {obs_age_s:.2f} s "
                                         f"(link_timeout_s {s.link_timeout_s:g}); "
                                         f"{s.on_link_loss}")
-            elif wall_s - self._failsafe_wall > s.failsafe_disarm_s:
-                self._go(Mode.DISARMED, f"link still lost {s.failsafe_disarm_s:g} s after "
-                                        "FAILSAFE: motors off")
+            elif estimate_age_s <= s.link_timeout_s and s.on_link_loss == "land":
+                # an estimate is still there (distrusted link): disarm on touchdown
+                if self._landed_now(t_s):
+                    self._go(Mode.DISARMED, "landed (FAILSAFE)")
+            elif wall_s - self._failsafe_wall > s.failsafe_backstop_s:
+                self._go(Mode.DISARMED, f"no estimate {s.failsafe_backstop_s:.1f} s after "
+                                        "FAILSAFE (the landing from the ceiling takes "
+                                        f"{s.landing_time_s():.1f} s): motors off")
             return
         if m == Mode.ARMED:
             self._hold[:] = self._pose()
@@ -563,14 +573,47 @@ class Supervisor:
                 self._go(Mode.HOLD, f"setpoint stream timed out ({setpoint_age_s:.2f} s > "
                                     f"{s.setpoint_timeout_s:g} s)")
         elif m == Mode.LANDING or (m == Mode.FAILSAFE and s.on_link_loss == "land"):
-            if landed:
-                if self._landed_since is None:
-                    self._landed_since = t_s
-                elif _elapsed_us(t_s, self._landed_since) >= _LANDED_SETTLE_S * 1e6 or \
-                        traj_done:
-                    self._go(Mode.DISARMED, "landed")
-            else:
-                self._landed_since = None
+            if self._landed_now(t_s, traj_done):
+                self._go(Mode.DISARMED, "landed")
+
+    def _landed_now(self, t_s: float, traj_done: bool = False) -> bool:
+        """On the ground for ``LANDED_SETTLE_S`` (vehicle time), or at the landing's end."""
+        if self._landed():
+            if self._landed_since is None:
+                self._landed_since = t_s
+            elif _elapsed_us(t_s, self._landed_since) >= _LANDED_SETTLE_S * 1e6 or traj_done:
+                return True
+        else:
+            self._landed_since = None
+        return False
+
+    # -- faults from outside the rules ----------------------------------------------------
+    def fault_failsafe(self, t_s: float, reason: str) -> None:
+        """The loop's ticks keep failing: a flying vehicle lands (FAILSAFE), one on the
+        ground disarms."""
+        m = self.mode
+        if m == Mode.ARMED:
+            self._go(Mode.DISARMED, f"loop fault on the ground: {reason}")
+        elif m in _FLYING:
+            self._failsafe_wall = self._wall_s
+            self._begin_landing(t_s)
+            self._go(Mode.FAILSAFE, f"loop fault: {reason}; land")
+
+    def fault_kill(self, reason: str) -> None:
+        """Nothing can fly the vehicle any more: motors off."""
+        if self.mode not in (Mode.DISARMED, Mode.KILLED):
+            self._go(Mode.KILLED, f"loop fault persisted: {reason}; motors off")
+
+    def vehicle_restarted(self, t_s: float, reason: str) -> None:
+        """The vehicle rebooted (battery swap): its motors are off, whatever we thought.
+
+        Any mode but DISARMED ends in DISARMED (a flying vehicle that restarted has fallen;
+        nothing is left to control); the reference holds the new pose.
+        """
+        self._t_s = t_s
+        if self.mode != Mode.DISARMED:
+            self._go(Mode.DISARMED, f"{reason}: its motors are off")
+        self._armed_t = t_s
 
     def _breach(self, x: list) -> str | None:
         s = self.safety

@@ -18,6 +18,9 @@ from spider_link.codec import mavlink
 
 __all__ = ["SensorParams", "SensorModel", "IMU_FIELDS_UPDATED"]
 
+#: The IMU's full scale (MPU-6050 at ±16 g, ±2000 °/s): readings saturate there.
+IMU_ACC_FULL_SCALE_MPS2 = 16 * 9.80665
+IMU_GYRO_FULL_SCALE_RADPS = math.radians(2000.0)
 #: ``HIGHRES_IMU.fields_updated``: accelerometer, gyro and pressure altitude.
 IMU_FIELDS_UPDATED = (mavlink.HIGHRES_IMU_UPDATED_XACC | mavlink.HIGHRES_IMU_UPDATED_YACC
                       | mavlink.HIGHRES_IMU_UPDATED_ZACC | mavlink.HIGHRES_IMU_UPDATED_XGYRO
@@ -140,6 +143,11 @@ class SensorModel:
             del q[0]
         d = q[0]  # the measurement delay_steps old (or the oldest there is)
         (_, ax, ay, az, gx, gy, gz, alt, range_cm, fx, fy, flow_ok, tp, tq, tr) = d
+        # the MPU-6050 saturates at its full scale (±16 g, ±2000 °/s): a touchdown's spike
+        # reads as full scale, as on the drone
+        a_fs, g_fs = IMU_ACC_FULL_SCALE_MPS2, IMU_GYRO_FULL_SCALE_RADPS
+        ax, ay, az = (min(max(v, -a_fs), a_fs) for v in (ax, ay, az))
+        gx, gy, gz = (min(max(v, -g_fs), g_fs) for v in (gx, gy, gz))
         out = [mavlink.MAVLink_highres_imu_message(
             int(t_usec), ax, ay, az, gx, gy, gz, 0.0, 0.0, 0.0, 0.0, 0.0, alt, 0.0,
             IMU_FIELDS_UPDATED, 0)]

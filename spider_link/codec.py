@@ -28,6 +28,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from spider_hil.conventions import euler_to_q_wxyz, q_wxyz_to_euler
+from spider_link.validate import GYRO_MAX_RADPS, POS_MAX_M, VEL_MAX_MPS
 
 __all__ = [
     "mavlink",
@@ -644,12 +645,22 @@ def _odometry_state(frame_id, child_frame_id, q, x, y, z, vx, vy, vz, p, q_, r) 
     if frame_id != mavlink.MAV_FRAME_LOCAL_NED or child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
         raise ValueError(f"ODOMETRY frames {frame_id}/{child_frame_id}, expected "
                          "LOCAL_NED/BODY_FRD")
+    w, qx, qy, qz = q
+    n2 = w * w + qx * qx + qy * qy + qz * qz
+    if not abs(n2 - 1.0) <= 2e-2:  # |‖q‖ − 1| ≤ 1e-2 (validate.unit_quaternion); NaN fails
+        raise ValueError(f"ODOMETRY quaternion norm {math.sqrt(n2) if n2 >= 0 else n2:.4g} "
+                         "is not 1")
     roll, pitch, yaw = q_wxyz_to_euler(q)
     s = [float(x), float(y), float(z), roll, pitch, yaw, float(vx), float(vy), float(vz),
          float(p), float(q_), float(r)]
     # float32 values cannot overflow a sum of 12: any NaN/inf shows in it
     if not math.isfinite(sum(s)):
         raise ValueError("ODOMETRY holds non-finite values")
+    if max(abs(s[0]), abs(s[1]), abs(s[2])) > POS_MAX_M or \
+            max(abs(s[6]), abs(s[7]), abs(s[8])) > VEL_MAX_MPS or \
+            max(abs(s[9]), abs(s[10]), abs(s[11])) > GYRO_MAX_RADPS:
+        raise ValueError("ODOMETRY values out of range (position ±1000 m, velocity ±100 m/s, "
+                         "rates ±43.6 rad/s)")
     return np.array(s)
 
 

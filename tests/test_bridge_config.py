@@ -136,3 +136,35 @@ def test_schemas_cover_every_command_and_are_json():
     assert kinds == {"step", "figure8", "helix", "lemniscate"}
     assert "altitude_m" in s["takeoff"]["properties"]
     json.dumps(s)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+SPIDER = "spider+udp://192.168.1.1:14560?sign=/etc/spider-hil/drone.key"
+
+
+def test_real_drone_flight_time_must_land_inside_the_relays_cap():
+    """The relay cuts the motors 20 s after arming: the service's max flight time plus the
+    worst landing (from the geofence ceiling) must fit, or the config is refused."""
+    with pytest.raises(ConfigError) as ei:
+        load_config(None, {"backend": SPIDER, "safety.max_flight_time_s": 20.0}, env={})
+    msg = str(ei.value)
+    assert "max_flight_time_s 20 s cannot land in time" in msg
+    assert "10.7 s" in msg and "at most 9.3 s" in msg  # (4 + 0.15) / 0.4 + 0.3 = 10.675
+    # unset: derived, the longest flight that still lands (floored to 0.1 s)
+    cfg = load_config(None, {"backend": SPIDER}, env={})
+    s = cfg.safety
+    assert s.max_flight_time_s == pytest.approx(9.3)
+    assert s.max_flight_time_s + s.landing_time_s() <= 20.0
+    # the software plant has no such cap: the default stays
+    assert load_config(None, {}, env={}).safety.max_flight_time_s == 600.0
+    # a lower ceiling leaves more flight time
+    cfg = load_config(None, {"backend": SPIDER, "safety.geofence_min_ned_m": [-2, -2, -2.5],
+                             "safety.max_flight_time_s": 13.0}, env={})
+    assert cfg.safety.max_flight_time_s == 13.0
+
+
+def test_lab_config_lands_inside_the_relays_cap():
+    cfg = load_config(ROOT / "docker" / "config" / "bridge-lab.toml", env={})
+    s = cfg.safety
+    assert cfg.backend.startswith("spider+udp://")
+    assert s.max_flight_time_s + s.landing_time_s() <= 20.0

@@ -2,11 +2,14 @@
 
 The Makefile generates the MAVLink C headers with pymavlink's mavgen into a temporary
 build directory, builds with gcc and runs the C unit tests; the host build then talks to
-pymavlink through spider_link's codec (signing both ways) on loopback.
+pymavlink through spider_link's codec (signing both ways) on loopback. Signed, the relay
+starts locked until its per-boot session challenge is answered (docs/relay-session.md):
+:class:`RelayHost` answers it like the service does, unless told not to.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import pathlib
 import shutil
@@ -45,10 +48,33 @@ def test_relay_unit_tests_pass(build):
     assert (out / "mavlink" / "common" / "mavlink_msg_hil_actuator_controls.h").is_file()
 
 
-class RelayHost:
-    """``relay_host`` subprocess on a loopback port, and a service-side codec + socket."""
+#: SERVO_OUTPUT_RAW.port / HEARTBEAT.custom_mode bit 6: no session yet (relay.h).
+LOCKED = 0x40
 
-    def __init__(self, build_dir, *args, key=KEY):
+
+def _challenge(m) -> bool:
+    """The relay's session challenge: a TIMESYNC *request* (tc1 = 0, ts1 = its nonce)."""
+    return m.get_type() == "TIMESYNC" and m.tc1 == 0
+
+
+class RelayHost:
+    """``relay_host`` subprocess on a loopback port, and a service-side codec + socket.
+
+    Parameters
+    ----------
+    build_dir : pathlib.Path
+        Where ``relay_host`` was built.
+    *args : str
+        Extra ``relay_host`` arguments.
+    key : bytes or None
+        The relay's signing key (None: ``--unsigned``, and an unsigned codec); the codec
+        signs with KEY otherwise.
+    answer_challenges : bool
+        Answer the relay's session challenges in :meth:`pump`, as the service does.
+    """
+
+    def __init__(self, build_dir: pathlib.Path, *args: str, key: bytes | None = KEY,
+                 answer_challenges: bool = True):
         self.link = UdpLink(("127.0.0.1", 0)).open()
         port = free_port()
         cmd = [str(build_dir / "relay_host"), "--listen", f"127.0.0.1:{port}", *args]
@@ -56,16 +82,35 @@ class RelayHost:
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
         self.link.remote = ("127.0.0.1", port)
-        self.codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, KEY)
+        self.codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID,
+                                 None if key is None else KEY)
         self.msgs: list = []
+        self.answer_challenges = answer_challenges
+        #: ts1 (the nonce) of every challenge received, in order.
+        self.challenges: list[int] = []
+        #: Every datagram sent, byte for byte: what a listener on the link records.
+        self.sent: list[bytes] = []
 
     def send(self, msg, codec=None) -> None:
-        self.link.send((codec or self.codec).encode(msg))
+        self.send_raw((codec or self.codec).encode(msg))
+
+    def send_raw(self, data: bytes) -> None:
+        self.sent.append(data)
+        self.link.send(data)
+
+    def answer(self, nonce: int) -> None:
+        """The service's TIMESYNC response: tc1 = our clock (never 0), ts1 echoed."""
+        self.send(mav.MAVLink_timesync_message(max(1, time.monotonic_ns()), nonce))
 
     def pump(self, timeout_s=0.01) -> list:
         got = []
         for data, _ in self.link.recv(timeout_s):
             got.extend(self.codec.decode(data))
+        for m in got:
+            if _challenge(m):
+                self.challenges.append(m.ts1)
+                if self.answer_challenges:
+                    self.answer(m.ts1)
         self.msgs.extend(got)
         return got
 
@@ -125,13 +170,125 @@ def test_host_relay_signed_link_arm_timeout_and_forgery(build):
                        feed=lambda: command(armed=False))
         # TIMESYNC: the relay answers with its clock, echoing ours
         r.send(mav.MAVLink_timesync_message(0, 123456789))
-        ts = r.wait_for(lambda m: m.get_type() == "TIMESYNC")
+        ts = r.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 != 0)
         assert ts.ts1 == 123456789 and ts.tc1 > 0
     finally:
         stats = r.stop()
     assert stats["bad_signature"] >= 200
     assert stats["cmd_accepted"] >= 3
     assert stats["timesync_replies"] == 1
+    # it flew only after its challenge was answered (the session); then no more challenges
+    assert stats["locked"] == 0 and stats["challenge_sent"] >= 1 and r.challenges
+    # (challenges before the relay knew our address went nowhere)
+    assert stats["challenge_sent"] >= len(r.challenges) and stats["challenge_bad"] == 0
+
+
+def _challenge_ticks(msgs: list) -> list[int]:
+    """The relay tick of each challenge: that of the HIGHRES_IMU before it (the same
+    datagram: the challenge is its last packet)."""
+    ticks, tick = [], None
+    for m in msgs:
+        if m.get_type() == "HIGHRES_IMU":
+            tick = m.time_usec // 5000
+        elif _challenge(m) and tick is not None:
+            ticks.append(tick)
+    return ticks
+
+
+def test_host_relay_session_challenge_and_replay_after_restart(build):
+    """Locked at start: signed TIMESYNC challenges (tc1 = 0, ts1 = nonce) every 20 ticks,
+    commands dropped; a wrong answer keeps it locked, the right one unlocks it. Everything
+    sent to it, replayed byte for byte to a restarted relay_host (a new boot: a new nonce),
+    never unlocks it nor moves a motor."""
+    out, res = build
+    assert res.returncode == 0, res.stderr
+    hb = mc.heartbeat(mav.MAV_TYPE_GCS, autopilot=mav.MAV_AUTOPILOT_INVALID)
+    t = [0]
+
+    def command(r, armed=True):
+        t[0] += 5000
+        r.send(mc.hil_actuator_controls(t[0], (0.5,) * 4, armed, False))
+
+    def servos(r):
+        return [m for m in r.msgs if _servo(m)]
+
+    r1 = RelayHost(out, answer_challenges=False)
+    try:
+        ch = r1.wait_for(_challenge, feed=lambda: r1.send(hb))
+        assert ch.get_signed() and ch.ts1 > 0
+        nonce1 = ch.ts1
+        # locked: armed commands at ~200 Hz for 8 challenges (~0.7 s); nothing moves
+        r1.wait_for(lambda m: len(r1.challenges) >= 8, feed=lambda: command(r1))
+        ticks = _challenge_ticks(r1.msgs)
+        assert len(ticks) >= 7 and all(k % 20 == 0 for k in ticks)
+        assert all(b - a == 20 for a, b in itertools.pairwise(ticks)), ticks  # every 100 ms
+        assert set(r1.challenges) == {nonce1}
+        assert servos(r1) and all(m.servo1_raw == 0 and m.port == LOCKED for m in servos(r1))
+        # a wrong nonce: still locked, still challenging
+        r1.answer(nonce1 ^ 1)
+        n_ch = len(r1.challenges)
+        r1.wait_for(lambda m: len(r1.challenges) >= n_ch + 2, feed=lambda: command(r1))
+        assert servos(r1)[-1].port == LOCKED
+        assert all(m.servo1_raw == 0 for m in servos(r1))
+        # the right one: unlocked (the status bit clears), then commands fly
+        r1.answer(nonce1)
+        r1.wait_for(lambda m: _servo(m) and not m.port & LOCKED)
+        s = r1.wait_for(lambda m: _servo(m) and m.servo1_raw == 250, feed=lambda: command(r1))
+        assert s.port == 1  # ARMED, no cut, not locked
+        r1.wait_for(lambda m: _servo(m) and m.port == 0, feed=lambda: command(r1, False))
+    finally:
+        stats1 = r1.stop()
+    assert stats1["locked"] == 0 and stats1["challenge_bad"] == 1
+    assert stats1["cmd_locked"] >= 100 and stats1["cmd_accepted"] >= 1
+    recording = list(r1.sent)
+    reader = mc.MavCodec(1, 1)  # no key: reads, does not verify
+    n_cmds = sum(1 for d in recording for m in reader.decode(d)
+                 if m.get_type() == "HIL_ACTUATOR_CONTROLS")
+    assert n_cmds >= 100
+
+    # a new boot of the relay; a listener replays the whole recording, paced ~1 ms a datagram
+    r2 = RelayHost(out, answer_challenges=False)
+    try:
+        for data in recording:
+            r2.send_raw(data)
+            r2.pump(0.001)
+        n_ch = len(r2.challenges)
+        r2.wait_for(lambda m: len(r2.challenges) >= n_ch + 3)  # 300 ms later: still locked
+        nonce2 = r2.challenges[-1]
+        assert nonce2 != nonce1 and set(r2.challenges) == {nonce2}
+        assert servos(r2) and all(m.servo1_raw == 0 and m.port == LOCKED for m in servos(r2))
+        # not a dead relay: the live service's answer (fresh timestamps) unlocks it
+        r2.answer(nonce2)
+        r2.wait_for(lambda m: _servo(m) and not m.port & LOCKED)
+        r2.wait_for(lambda m: _servo(m) and m.servo1_raw == 250, feed=lambda: command(r2))
+    finally:
+        stats2 = r2.stop()
+    # every replayed packet was authentic, and none of it counted: boot 1's answers are to
+    # another nonce, its commands came while locked
+    assert stats2["challenge_bad"] == 2            # the wrong nonce and boot 1's nonce
+    assert stats2["cmd_locked"] == n_cmds
+    assert stats2["locked"] == 0 and stats2["cmd_accepted"] >= 1
+
+
+def test_host_relay_unsigned_has_no_session(build):
+    """--unsigned: no key, nothing to prove: never locked, no challenge, commands at once."""
+    out, _ = build
+    r = RelayHost(out, key=None)
+    t = [0]
+
+    def command():
+        t[0] += 5000
+        r.send(mc.hil_actuator_controls(t[0], (0.5,) * 4, True, False))
+
+    try:
+        r.wait_for(lambda m: _servo(m) and m.servo1_raw == 250, feed=command)
+        r.wait_for(lambda m: m.get_type() == "HIGHRES_IMU" and m.time_usec >= 300_000,
+                   feed=command)  # > 3 challenge periods of relay time
+    finally:
+        stats = r.stop()
+    assert not r.challenges and stats["challenge_sent"] == 0
+    assert all(not m.port & LOCKED for m in r.msgs if _servo(m))
+    assert stats["locked"] == 0 and stats["cmd_locked"] == 0 and stats["cmd_accepted"] >= 1
 
 
 def test_host_relay_refuses_unsigned_and_tilted(build):
@@ -201,7 +358,11 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
                 assert not ok and "relay cut" in why
         finally:
             relay.proc.terminate()
-            relay.proc.communicate(timeout=10)
+            relay_out, _ = relay.proc.communicate(timeout=10)
+    stats = json.loads(relay_out.strip().splitlines()[-1])
+    # the backend answered the relay's session challenge: it unlocked, nothing was bad
+    assert stats["locked"] == 0 and stats["challenge_sent"] >= 1
+    assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0
 
 
 def test_service_flies_through_the_relay(build, tmp_path):
@@ -232,8 +393,13 @@ def test_service_flies_through_the_relay(build, tmp_path):
                                      "vehicle": "relay1"}, env={})
             with FlightService(cfg) as svc:
                 svc.start(timeout_s=20)
-                ok, why = svc.backend.arm_allowed()
-                assert ok, why
+                # the relay's session challenge answered, the link measured afresh once the
+                # loop runs (TIMESYNC burst): arming allowed within a second or so
+                deadline = time.monotonic() + 3.0
+                while not (allowed := svc.backend.arm_allowed())[0]:
+                    assert time.monotonic() < deadline, allowed[1]
+                    time.sleep(0.02)
+                assert svc.backend.relay_mode == "DISARMED"
                 assert svc.submit("arm")["ok"]
                 assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
                 wait_mode(svc, "HOLD", 30)
@@ -247,4 +413,8 @@ def test_service_flies_through_the_relay(build, tmp_path):
                 assert not any(e["to"] == "FAILSAFE" for e in svc.events)
         finally:
             relay.proc.terminate()
-            relay.proc.communicate(timeout=10)
+            relay_out, _ = relay.proc.communicate(timeout=10)
+    stats = json.loads(relay_out.strip().splitlines()[-1])
+    # the backend answered the relay's session challenge: it unlocked, nothing was bad
+    assert stats["locked"] == 0 and stats["challenge_sent"] >= 1
+    assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0

@@ -1,5 +1,6 @@
 """``spider-hil lab check`` on loopback: against the C relay's host build (signed, answers
-TIMESYNC) and against the software plant's sensors profile; and its refusals."""
+TIMESYNC, locked until its session challenge is answered) and against the software plant's
+sensors profile; and its refusals."""
 
 from __future__ import annotations
 
@@ -43,6 +44,13 @@ def _relay(relay_bin, key_bytes, *extra):
     return proc, port
 
 
+def _stop(proc) -> dict:
+    """Stop relay_host; its exit statistics (one JSON line)."""
+    proc.terminate()
+    out, _ = proc.communicate(timeout=10)
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "spider_hil", "lab", "check", *args],
                           capture_output=True, text=True, timeout=60)
@@ -54,9 +62,10 @@ def test_check_relay_ready_json(relay_bin, key):
     try:
         res = _cli("--drone", f"127.0.0.1:{port}", "--sign", str(path), "--duration", "1",
                    "--json")
+        # a second check against the same (now unlocked) relay: the session carries on
+        again = run_check("127.0.0.1", port, k, duration_s=0.3)
     finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
+        stats = _stop(proc)
     assert res.returncode == 0, res.stdout + res.stderr
     rep = json.loads(res.stdout)
     items = {i["name"]: i for i in rep["items"]}
@@ -65,6 +74,14 @@ def test_check_relay_ready_json(relay_bin, key):
     assert items["rtt/loss"]["values"]["rtt_p95_ms"] < 30.0
     assert items["battery"]["values"]["battery_v"] == pytest.approx(3.9)
     assert items["sensor stream"]["values"]["imu_hz"] > 150     # 200 Hz relay clock
+    # the relay started locked; the check answered its challenge and it unlocked
+    assert items["session"]["values"]["challenges_answered"] >= 1
+    assert "established" in items["session"]["detail"]
+    session = {i.name: i for i in again.items}["session"]
+    assert again.ok and session.status == "PASS" and "already established" in session.detail
+    assert stats["locked"] == 0 and stats["challenge_bad"] == 0
+    # ... and nothing was armed: no command was ever sent
+    assert stats["mode"] == 0 and stats["cmd_accepted"] == 0 and stats["cmd_locked"] == 0
 
 
 def test_check_tilted_drone_and_wrong_key_fail(relay_bin, key, tmp_path):
@@ -87,6 +104,23 @@ def test_check_tilted_drone_and_wrong_key_fail(relay_bin, key, tmp_path):
         proc.communicate(timeout=10)
 
 
+def test_check_relay_without_boot_nonce_fails(relay_bin, key):
+    """A relay whose HAL gave no entropy (nonce 0) stays locked: the check says so."""
+    path, k = key
+    proc, port = _relay(relay_bin, k, "--nonce", "0")
+    try:
+        rep = run_check("127.0.0.1", port, k, duration_s=0.5)
+    finally:
+        stats = _stop(proc)
+    items = {i.name: i for i in rep.items}
+    assert not rep.ok and items["session"].status == "FAIL"
+    assert "still locked" in items["session"].detail and "no challenge" in \
+        items["session"].detail
+    # everything else still works against a locked relay (TIMESYNC, sensors)
+    assert items["rtt/loss"].status == "PASS" and items["sensor sanity"].status == "PASS"
+    assert stats["locked"] == 1 and stats["challenge_sent"] == 0
+
+
 def test_check_plant_sensors_profile(capsys):
     with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
         h, p = plant.addresses[0]
@@ -97,6 +131,7 @@ def test_check_plant_sensors_profile(capsys):
     # The plant answers TIMESYNC (plant time), so RTT and loss are measured on loopback.
     assert "PASS  rtt/loss" in out and "TIMESYNC answered" in out
     assert "=> ready" in out
+    assert "session" not in out  # not a relay: no session to check
 
 
 def test_check_nobody_there_and_bad_arguments(capsys):

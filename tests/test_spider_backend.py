@@ -200,17 +200,20 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
             _fly(b, est, 3.0, ctrl, u)                   # take off, settle at 1 m
             assert b.arm_allowed()[0] and not b.distrust_reason
 
-            # 1. a bad-signature flood: forged packets never act, the link is distrusted
+            # 1. a bad-signature flood: forged packets never act and never distrust the
+            # link (only the loss of authentic data may start a failsafe); arming is refused
             proxy.forge_per_datagram = 1
-            _fly_until(b, est, ctrl, u, lambda: "bad-signature flood" in b.distrust_reason)
             seen = []
-            _fly(b, est, 0.2, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
-            assert len(seen) > 20 and len(set(seen)) == 1  # trusted time frozen → FAILSAFE
+            _fly(b, est, 0.5, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
+            assert len(seen) > 50 and len(set(seen)) == len(seen)  # trusted time moves on
+            assert b.distrust_reason == ""
             ok, why = b.arm_allowed()
             assert not ok and "bad-signature" in why
-            assert b.health().bad_signatures > 20
+            assert b.health().bad_signatures > 50
+            assert any("bad signature" in n for n in b.pop_notices())
             proxy.forge_per_datagram = 0
-            _fly_until(b, est, ctrl, u, lambda: not b.distrust_reason)  # trusted again
+            # the flood is over: arming allowed again within its 1 s window (wall time)
+            _fly_until(b, est, ctrl, u, lambda: b.arm_allowed()[0], timeout_s=5.0)
 
             # 2. sensor dropout: the flow disappears in flight
             proxy.drop_msgid = OPTICAL_FLOW_RAD_ID
@@ -236,7 +239,8 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
 
 
 def test_service_failsafes_on_spider_link(plant, keyfile):
-    """Through the whole service: flood, flow dropout and link loss each → FAILSAFE."""
+    """Through the whole service: a forged flood changes nothing; flow dropout and link
+    loss each → FAILSAFE."""
     from bridge.config import load_config
     from bridge.service import FlightService
 
@@ -265,7 +269,7 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             st = svc.status()
             if st["link"]["fresh"] and st["position_ned_m"][2] > -0.02:
                 return
-            assert time.monotonic() < deadline, st
+            assert time.monotonic() < deadline, (st["link"], st["position_ned_m"], [e["reason"] for e in list(svc.events)[-6:]])
             time.sleep(0.01)
 
     def fly_up():
@@ -276,6 +280,8 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             assert time.monotonic() < deadline, (b.arm_allowed(), svc.status())
             time.sleep(0.05)
         r = svc.submit("arm")
+        while not r["ok"] and "not level" in r["error"] and time.monotonic() < deadline:
+            r = svc.submit("arm")  # still rocking from the touchdown: a moment more
         assert r["ok"], (r, svc.status()["mode"], svc.status()["link"])
         assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
         wait_mode("HOLD")
@@ -293,11 +299,23 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             assert svc.reset_vehicle()["ok"]
             fly_up()
             n = len(svc.events)
+            p0 = np.array(svc.status()["position_ned_m"])
             proxy.forge_per_datagram = 1                       # 1. bad-signature flood
-            failsafe_after(n)
-            assert "bad-signature flood" in b.distrust_reason
-            assert svc.submit("arm")["ok"] is False            # still distrusted: refused
+            deadline = time.monotonic() + 3.0                  # 3 s of forged frames
+            while time.monotonic() < deadline:
+                assert svc.status()["mode"] == "HOLD", list(svc.events)[n:]
+                time.sleep(0.05)
+            st = svc.status()
             proxy.forge_per_datagram = 0
+            # still hovering where it was (10 cm: the sensor-level hover's own drift over
+            # 3 s is ~4 cm; the failsafe landing of before moved it 0.8 m), counted, reported
+            assert np.max(np.abs(np.array(st["position_ned_m"]) - p0)) < 0.1, (p0, st)
+            assert st["link"]["bad_signatures"] > 100 and st["link"]["fresh"]
+            new = list(svc.events)[n:]
+            assert any("bad signature" in e["reason"] for e in new), new
+            assert not any(e["to"] != "HOLD" for e in new), new
+            assert svc.submit("land")["ok"]
+            wait_mode("DISARMED")
             wait_ground_and_link()
             fly_up()
             n = len(svc.events)

@@ -32,6 +32,7 @@ class Rig:
         self.x = np.zeros(12)
         self.ref = np.zeros(11)
         self.obs_age = 0.0
+        self.est_age = math.inf  # wall time since a sample last moved the estimate
 
     def cmd(self, verb, payload=None, arg=None):
         model = arg if arg is not None else parse_payload(verb, payload)
@@ -42,7 +43,7 @@ class Rig:
 
     def step(self, n=1, follow=True, sp_age=math.inf):
         for _ in range(n):
-            self.sup.tick(self.t, self.wall, self.x, self.obs_age, sp_age)
+            self.sup.tick(self.t, self.wall, self.x, self.obs_age, sp_age, self.est_age)
             self.sup.fill_ref(self.t, self.ref)
             if follow and self.sup.motors == MotorState.CONTROL:
                 self.x[:3] = self.ref[:3]
@@ -194,6 +195,7 @@ def test_link_loss_failsafe_then_disarm(action):
     r.step(5)
     assert r.sup.mode == Mode.HOLD
     r.obs_age = 0.25
+    t_fs = r.wall
     r.step(follow=False)
     assert r.sup.mode == Mode.FAILSAFE
     assert "no observation" in r.events[-1]["reason"]
@@ -204,9 +206,53 @@ def test_link_loss_failsafe_then_disarm(action):
     else:
         r.step(100, follow=False)
         assert r.ref[2] > -1.0  # descending
-    r.step(int(1.2 / T), follow=False)
+    # No estimate at all: the disarm timer is only a backstop, never shorter than a landing
+    # from the geofence ceiling (4 m at 0.4 m/s: 10.675 s) + 1 s, whatever failsafe_disarm_s
+    backstop = r.safety.failsafe_backstop_s
+    assert backstop == pytest.approx((4.0 + 0.15) / 0.4 + 0.3 + 1.0)
+    r.step(int((backstop - 0.3 - (r.wall - t_fs)) / T), follow=False)
+    assert r.sup.mode == Mode.FAILSAFE
+    r.step(int(0.5 / T), follow=False)
     assert r.sup.mode == Mode.DISARMED and not r.sup.armed
-    assert "link still lost" in r.events[-1]["reason"]
+    assert "no estimate" in r.events[-1]["reason"]
+
+
+def test_failsafe_with_an_estimate_disarms_on_the_ground_from_the_ceiling():
+    """Link distrusted (no *trusted* sample) but the estimate still moves: FAILSAFE lands
+    from the highest allowed altitude and disarms on touchdown — not in the air on a
+    timer (the 2 s timer of before cut the motors 3.3 m up)."""
+    r = Rig(link_timeout_s=0.2, failsafe_disarm_s=2.0, on_link_loss="land")
+    r.fly_to_hold(1.0)
+    ceiling = r.safety.ceiling_altitude_m
+    assert r.cmd("goto", {"x_m": 0.0, "y_m": 0.0, "z_m": -ceiling, "yaw_rad": 0.0})["ok"]
+    assert r.run_until(Mode.HOLD)
+    assert r.x[2] == pytest.approx(-ceiling)
+    r.obs_age, r.est_age = 0.5, 0.0
+    r.step()
+    assert r.sup.mode == Mode.FAILSAFE
+    t_fs = r.wall
+    z_at_disarm = None
+    while r.sup.mode == Mode.FAILSAFE:
+        r.step()
+        if r.sup.mode == Mode.DISARMED:
+            z_at_disarm = r.x[2]
+        assert r.wall - t_fs < 30.0
+    assert r.sup.mode == Mode.DISARMED
+    assert r.events[-1]["reason"] == "landed (FAILSAFE)"
+    assert z_at_disarm >= -r.safety.landed_z_m  # on the ground when the motors stopped
+    assert r.wall - t_fs <= r.safety.landing_time_s() + 0.1  # as long as a landing takes
+    assert r.wall - t_fs > 2.0  # not the 2 s timer
+
+
+def test_vehicle_restart_ends_in_disarmed_and_fault_failsafe_lands():
+    r = Rig()
+    r.fly_to_hold(1.0)
+    r.sup.fault_failsafe(r.t, "test fault")
+    assert r.sup.mode == Mode.FAILSAFE and "loop fault" in r.events[-1]["reason"]
+    r.sup.fault_kill("still failing")
+    assert r.sup.mode == Mode.KILLED and not r.sup.armed
+    r.sup.vehicle_restarted(0.0, "vehicle restarted (run 1)")
+    assert r.sup.mode == Mode.DISARMED and "motors are off" in r.events[-1]["reason"]
 
 
 def test_failsafe_land_with_link_back_lands_and_disarms():

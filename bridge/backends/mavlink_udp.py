@@ -70,6 +70,37 @@ class MavlinkUdpBackend:
             self._link.close()
             self._link = None
 
+    def link_counters(self) -> dict:
+        """What the edge dropped, and send errors (for ``status.link``).
+
+        Returns
+        -------
+        dict
+            ``rx_foreign`` (datagrams from another address), ``rx_oversize`` (longer than
+            a legal datagram), ``tx_errors`` / ``last_tx_error`` (send failures, e.g.
+            ``ENETDOWN``), the codec's ``crc_errors``, ``parse_errors``, ``replayed``,
+            ``unsigned_dropped``, ``rejected`` (decoded messages that failed the value
+            checks, by type) and ``run_id`` (vehicle restarts seen).
+        """
+        link, codec = self._link, getattr(self, "_codec", None)
+        out: dict = {"run_id": int(getattr(self, "run_id", 0))}
+        if link is not None:
+            st = link.stats
+            out.update(rx_foreign=st.rx_foreign, rx_oversize=st.rx_oversize,
+                       tx_errors=st.tx_errors, last_tx_error=st.last_tx_error or None)
+        if codec is not None:
+            cs = codec.stats
+            out.update(crc_errors=cs.crc_errors, parse_errors=cs.parse_errors,
+                       replayed=cs.replayed, unsigned_dropped=cs.unsigned_dropped)
+        rej = getattr(self, "rejected", None)
+        if isinstance(rej, dict):
+            out["rejected"] = dict(rej)
+        else:
+            out["rejected"] = {"ODOMETRY": int(getattr(self, "rejected_odometry", 0))}
+        last = getattr(self, "last_reject", "")
+        out["last_rejected"] = last or None
+        return out
+
     def _require(self):
         if self._link is None:
             raise BackendError(f"backend {self.uri} is not open")

@@ -42,6 +42,13 @@ from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SimUdpBackend"]
 
+#: New-run detection (the plant restarted on the same address; docs/protocol.md).
+NEW_RUN_SILENCE_S = 0.5
+NEW_RUN_BACK_S = 0.5
+NEW_RUN_SAMPLES = 5
+#: No datagram from the plant for this long: ``health().connected`` is False.
+CONNECTED_TIMEOUT_S = 0.5
+
 _KNOWN = {"lockstep", "sign", "retransmit_ms", "spin_us"}
 _ZERO12 = (0.0,) * 12
 
@@ -103,6 +110,13 @@ class SimUdpBackend(MavlinkUdpBackend):
         self.retransmits = 0
         self.rejected_odometry = 0
         self.acks: list[tuple[int, int]] = []
+        self.run_id = 0
+        self._back_n = 0
+        self._back_t = -1
+        self._notices: list[str] = []
+        self._rejected_noted = False
+        self._last_reject_ns = 0
+        self.last_reject = ""
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self, timeout_s: float = 5.0) -> None:
@@ -171,13 +185,38 @@ class SimUdpBackend(MavlinkUdpBackend):
             self.spin_ns = 0
 
     # -- receive ---------------------------------------------------------------------------
+    def _restarted(self, t_usec: int, now_ns: int) -> bool:
+        """A state older than the newest handed out: the plant restarted (new process,
+        same address)? After a silence of 0.5 s any older time is; otherwise 5 increasing
+        states all ≥ 0.5 s older (a late duplicate is one state, not a run)."""
+        if self._last_rx_ns and now_ns - self._last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
+            return True
+        if t_usec > self._last_t_usec - NEW_RUN_BACK_S * 1e6:
+            self._back_n = 0
+            return False
+        self._back_n = self._back_n + 1 if t_usec > self._back_t else 1
+        self._back_t = t_usec
+        return self._back_n >= NEW_RUN_SAMPLES
+
     def _odometry(self, x: np.ndarray, t: int, rc: int) -> None:
         self.rx_odometry += 1
         now = time.monotonic_ns()
+        restarted = 0 <= t <= self._last_t_usec and self._restarted(t, now)
         self._last_rx_ns = now
         new_run = self._reset_counter is not None and rc != self._reset_counter
         best = self._newest
-        if new_run:
+        if restarted:
+            self.run_id += 1
+            self._back_n = 0
+            self._rtt_ema_ms = None
+            self._last_cmd = None
+            self._notices.append(
+                f"vehicle restarted (plant time went back from {self._last_t_usec * 1e-6:.3f}"
+                f" s to {t * 1e-6:.3f} s): new run {self.run_id}")
+            self._reset_counter = rc
+            self._last_t_usec = -1
+            self._newest = (t, rc, x, now)
+        elif new_run:
             self._reset_counter = rc
             self._last_t_usec = -1
             self._newest = (t, rc, x, now)
@@ -200,8 +239,8 @@ class SimUdpBackend(MavlinkUdpBackend):
             if v is not None:
                 try:
                     x, t, rc = mc.odometry_values_to_x(v)
-                except ValueError:
-                    self.rejected_odometry += 1
+                except ValueError as exc:
+                    self._reject(exc)
                     continue
                 self._odometry(x, t, rc)
                 continue
@@ -210,8 +249,8 @@ class SimUdpBackend(MavlinkUdpBackend):
                 if mid == odom_id:
                     try:
                         x = mc.odometry_to_x(m)
-                    except ValueError:
-                        self.rejected_odometry += 1
+                    except ValueError as exc:
+                        self._reject(exc)
                         continue
                     self._odometry(x, int(m.time_usec), int(m.reset_counter))
                 elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
@@ -219,6 +258,26 @@ class SimUdpBackend(MavlinkUdpBackend):
                     self._last_rx_ns = time.monotonic_ns()
                 elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
                     self.acks.append((int(m.command), int(m.result)))
+
+    def _reject(self, exc: Exception) -> None:
+        self.rejected_odometry += 1
+        self.last_reject = f"ODOMETRY: {exc}"
+        self._last_reject_ns = time.monotonic_ns()
+        if not self._rejected_noted:
+            self._rejected_noted = True
+            self._notices.append(f"link: dropped ODOMETRY: {exc} (first of a run; counted in "
+                                 "status.link.rejected)")
+
+    def loop_started(self) -> None:
+        """The control loop runs from now: the RTT estimate starts afresh."""
+        self._rtt_ema_ms = None
+
+    def pop_notices(self) -> list[str]:
+        """Link notices since the last call (first rejected state of a run, restarts)."""
+        if self._rejected_noted and time.monotonic_ns() - self._last_reject_ns > 1e9:
+            self._rejected_noted = False
+        out, self._notices = self._notices, []
+        return out
 
     def _take(self) -> Observation | None:
         n = self._newest
@@ -346,8 +405,9 @@ class SimUdpBackend(MavlinkUdpBackend):
         """Link counters, age of the newest datagram and an RTT estimate."""
         link = self._link
         st = self._codec.stats if self._codec is not None else None
+        age = (time.monotonic_ns() - self._last_rx_ns) * 1e-9 if self._last_rx_ns else None
         return LinkHealth(
-            connected=link is not None,
+            connected=link is not None and age is not None and age <= CONNECTED_TIMEOUT_S,
             rx_packets=st.rx_packets if st else 0,
             tx_packets=st.tx_packets if st else 0,
             rx_dropped=st.dropped if st else 0,

@@ -24,12 +24,28 @@ estimator is unhealthy or when the relay reports a cut.
 Defined failsafes. The service's supervisor goes to FAILSAFE when the newest observation
 is older than its link timeout; the backend uses that one path for every link failure:
 ``Observation.recv_ns`` is the arrival time of the newest *trusted* sample. While the link
-is distrusted — a bad-signature flood (more than ``max_bad_sig_per_s``), an unhealthy
-estimator for longer than ``estimator_grace_ms`` (sensor dropout), or a relay that reports
-a cut — samples still reach the estimator (the landing flies on the best estimate) but
-``recv_ns`` stays at the last trusted sample, so the supervisor's FAILSAFE (land, then
-disarm) follows within its link timeout. A silent link simply stops the observations. The
-onboard relay adds its own: no valid signed command for 50 ms → motors cut.
+is distrusted — an unhealthy estimator for longer than ``estimator_grace_ms`` (sensor
+dropout), or a relay that reports a cut — samples still reach the estimator (the landing
+flies on the best estimate) but ``recv_ns`` stays at the last trusted sample, so the
+supervisor's FAILSAFE (land, then disarm) follows within its link timeout. A silent link
+simply stops the observations. The onboard relay adds its own: no valid signed command for
+50 ms → motors cut. Packets with a bad signature never act and never distrust the link
+(only the loss of authentic data may start a failsafe): they are counted
+(``health().bad_signatures``, ``link_stats()["bad_sig_per_s"]``), the first of a run is an
+event, and more than ``max_bad_sig_per_s`` refuses *arming*.
+
+Hostile input. Only datagrams from the vehicle's host:port reach the backend (connected
+socket), none longer than a legal datagram is decoded, a drain reads at most
+:data:`~bridge.backends.mavlink_udp.RECV_BATCH`; decoded values go through
+:mod:`spider_link.validate` (finite, in the sensors' ranges, unit quaternions) and what
+fails is dropped and counted per message type (``rejected``), never handed on.
+
+Vehicle restarts (a battery swap). A new boot nonce in the relay's session challenge, or
+sensor time going backwards — after a silence of 0.5 s, or for 5 increasing samples all
+≥ 0.5 s older than the newest — starts a new run: time checks, link statistics and pending
+samples of the old run are dropped, ``run_id`` increments (the loop then resets the
+estimator and controller) and a notice becomes an event. ``health().connected`` is False
+while nothing arrived for 0.5 s.
 
 Query parameters (all optional except signing):
 
@@ -41,7 +57,7 @@ Query parameters (all optional except signing):
 ``max_rtt_ms``          arming limit on the RTT p95 (30)
 ``max_loss_pct``        arming limit on IMU loss over 1 s (5)
 ``max_age_ms``          arming limit on the age of the newest sample (100)
-``max_bad_sig_per_s``   bad signatures per second that distrust the link (20)
+``max_bad_sig_per_s``   bad signatures per second above which arming is refused (20)
 ``estimator_grace_ms``  unhealthy estimator for this long distrusts the link (200)
 ``require_rtt=0|1``     refuse to arm while no RTT has been measured (1)
 ``mocap=none|truth``    ``truth``: emulate motion capture from the plant's truth (sim only)
@@ -62,6 +78,7 @@ import numpy as np
 
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
+from spider_link import validate
 
 from .base import (
     BackendError,
@@ -95,6 +112,13 @@ _NUM = {  # name: (default, lo, hi)
     "seed": (0.0, 0.0, 2**31),
     "max_tilt_arm_deg": (10.0, 0.0, 90.0),
 }
+#: New-run detection (a vehicle restart, docs/protocol.md "Vehicle restarts").
+NEW_RUN_SILENCE_S = 0.5
+NEW_RUN_BACK_S = 0.5
+NEW_RUN_SAMPLES = 5
+#: No datagram from the vehicle for this long: ``health().connected`` is False.
+CONNECTED_TIMEOUT_S = 0.5
+
 _FLAGS = {"unsigned": False, "lockstep": False, "require_rtt": True, "truth": False}
 _KNOWN = set(_NUM) | set(_FLAGS) | {"sign", "mocap"}
 
@@ -130,6 +154,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
     def __init__(self, parts: urllib.parse.SplitResult, uri: str,
                  omega_sq_max: float = ROLLING_SPIDER.omega_sq_max):
+        self.run_id = 0
+        self.vehicle_nonce: int | None = None
         self.uri = uri
         self.host = parts.hostname or "127.0.0.1"
         self.port = int(parts.port or 0)
@@ -202,6 +228,18 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.timesync_sent = 0
         self.acks: list[tuple[int, int]] = []
         self.distrust_reason = ""
+        self.rejected: dict[str, int] = {}
+        self.last_reject = ""
+        self._reject_noted = False
+        self._bad_sig_noted = False
+        self._notices: list[str] = []
+        self._back_n = 0
+        self._back_t = -1
+        self._last_reject_ns = 0
+        self._burst_until_ns = 0
+        self.challenges_answered = 0
+        self._ts_sent: collections.deque = collections.deque(maxlen=256)
+        self.new_run_reason = ""
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self, timeout_s: float = 5.0) -> None:
@@ -235,83 +273,156 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                     + (", same signing key" if self.key_path else "") + "?)")
 
     # -- receive ---------------------------------------------------------------------------
+    def _reject(self, what: str, why: str) -> None:
+        """Count a message dropped at the edge (values out of range, non-finite, …)."""
+        self.rejected[what] = self.rejected.get(what, 0) + 1
+        self.last_reject = f"{what}: {why}"
+        self._last_reject_ns = time.monotonic_ns()
+        if not self._reject_noted:
+            self._reject_noted = True
+            self._notices.append(f"link: dropped {what}: {why} (first of a run; counted in "
+                                 "status.link.rejected)")
+
     def _drain(self, datagrams) -> None:
-        mav = self._mav
         for data, addr in datagrams:
             if addr[1] != self.port:
                 continue
             now = time.monotonic_ns()
             for m in self._codec.decode(data):
-                mid = m.get_msgId()
-                if mid == mav.MAVLINK_MSG_ID_HIGHRES_IMU:
-                    self._on_imu(m, now)
-                elif mid == mav.MAVLINK_MSG_ID_DISTANCE_SENSOR:
-                    ok = m.signal_quality != 1 and m.min_distance <= m.current_distance \
-                        <= m.max_distance
-                    self._pending["sonar"] = {
-                        "t_s": m.time_boot_ms * 1e-3 - self._delay_s,
-                        "distance_m": m.current_distance * 0.01 if ok else -1.0,
-                        "min_m": m.min_distance * 0.01, "max_m": m.max_distance * 0.01}
-                elif mid == mav.MAVLINK_MSG_ID_OPTICAL_FLOW_RAD:
-                    self._pending["flow"] = {
-                        "t_s": m.time_usec * 1e-6 - self._delay_s,
-                        "integration_s": m.integration_time_us * 1e-6,
-                        "flow_xy_rad": (m.integrated_x, m.integrated_y),
-                        "gyro_xy_rad": (m.integrated_xgyro, m.integrated_ygyro),
-                        "quality": m.quality}
-                elif mid == mav.MAVLINK_MSG_ID_ATT_POS_MOCAP:
-                    self._pending["mocap"] = {"t_s": m.time_usec * 1e-6,
-                                              "pos_ned_m": (m.x, m.y, m.z),
-                                              "q_wxyz": tuple(m.q)}
-                elif mid == mav.MAVLINK_MSG_ID_ODOMETRY and \
-                        m.get_srcComponent() == self._mc.TRUTH_COMPONENT_ID:
-                    self._on_truth(m)
-                elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
-                    if m.tc1 != 0 and m.ts1 > 0:
-                        rtt_ns = now - m.ts1
-                        if 0 <= rtt_ns < 10_000_000_000:
-                            self._rtts_ms.append(rtt_ns * 1e-6)
-                            self._clock_offset_ms = (m.tc1 - (m.ts1 + now) / 2) * 1e-6
-                elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                    self.vehicle_armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self._last_rx_ns = now
-                elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
-                    if m.voltage_battery not in (0, 0xFFFF):
-                        self.battery_v = m.voltage_battery * 1e-3
-                elif mid == mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
-                    self.relay_mode = RELAY_MODES.get(m.port & 3, "?")
-                    bits = m.port >> 2
-                    self.relay_cut = [v for b, v in RELAY_CUT_REASONS.items() if bits & b]
-                    self.relay_motors = (m.servo1_raw, m.servo2_raw, m.servo3_raw,
-                                         m.servo4_raw)
-                elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
-                    self.acks.append((int(m.command), int(m.result)))
+                try:
+                    self._on_message(m, now)
+                except (ValueError, TypeError, OverflowError) as exc:
+                    # values that fail the edge checks (validate.py): never reach the
+                    # estimator; the message is dropped and counted
+                    self._reject(m.get_type(), str(exc))
         bad = self._codec.stats.bad_signature
         if bad != self._last_bad:
             self._bad_sig_marks.append((time.monotonic_ns(), bad - self._last_bad))
+            if self._last_bad == 0 or not self._bad_sig_noted:
+                self._bad_sig_noted = True
+                self._notices.append(f"link: {bad - self._last_bad} packet(s) with a bad "
+                                     "signature dropped (counted in "
+                                     "status.link.bad_signatures; they never act)")
             self._last_bad = bad
+
+    def _on_message(self, m, now: int) -> None:
+        mav = self._mav
+        mid = m.get_msgId()
+        if mid == mav.MAVLINK_MSG_ID_HIGHRES_IMU:
+            self._on_imu(m, now)
+        elif mid == mav.MAVLINK_MSG_ID_DISTANCE_SENSOR:
+            ok = m.signal_quality != 1 and m.min_distance <= m.current_distance \
+                <= m.max_distance
+            self._pending["sonar"] = {
+                "t_s": m.time_boot_ms * 1e-3 - self._delay_s,
+                "distance_m": m.current_distance * 0.01 if ok else -1.0,
+                "min_m": m.min_distance * 0.01, "max_m": m.max_distance * 0.01}
+        elif mid == mav.MAVLINK_MSG_ID_OPTICAL_FLOW_RAD:
+            validate.check_flow(m.integration_time_us,
+                                (m.integrated_x, m.integrated_y),
+                                (m.integrated_xgyro, m.integrated_ygyro))
+            self._pending["flow"] = {
+                "t_s": m.time_usec * 1e-6 - self._delay_s,
+                "integration_s": m.integration_time_us * 1e-6,
+                "flow_xy_rad": (m.integrated_x, m.integrated_y),
+                "gyro_xy_rad": (m.integrated_xgyro, m.integrated_ygyro),
+                "quality": m.quality}
+        elif mid == mav.MAVLINK_MSG_ID_ATT_POS_MOCAP:
+            pos, q = validate.check_pose((m.x, m.y, m.z), m.q)
+            self._pending["mocap"] = {"t_s": m.time_usec * 1e-6,
+                                      "pos_ned_m": pos, "q_wxyz": q}
+        elif mid == mav.MAVLINK_MSG_ID_ODOMETRY and \
+                m.get_srcComponent() == self._mc.TRUTH_COMPONENT_ID:
+            self._on_truth(m)
+        elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+            ours = m.ts1 in self._ts_sent  # an answer to us (the plant's tc1 is 0 at t = 0)
+            if m.tc1 == 0 and m.ts1 > 0 and not ours:
+                # the vehicle's request: the relay's per-boot session challenge (ts1 = its
+                # boot nonce, docs/relay-session.md). Answer as the timesync protocol says
+                # (tc1 = our clock, ts1 echoed), signed: that unlocks the relay.
+                self._link.send(self._codec.encode(
+                    mav.MAVLink_timesync_message(max(1, now), int(m.ts1))))
+                self.challenges_answered += 1
+                nonce = int(m.ts1)
+                if self.vehicle_nonce is not None and nonce != self.vehicle_nonce:
+                    self.vehicle_nonce = nonce
+                    self._new_run("new boot nonce from the relay")
+                self.vehicle_nonce = nonce
+            elif ours:
+                rtt_ns = now - m.ts1
+                if 0 <= rtt_ns < 10_000_000_000:
+                    self._rtts_ms.append(rtt_ns * 1e-6)
+                    self._clock_offset_ms = (m.tc1 - (m.ts1 + now) / 2) * 1e-6
+        elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self.vehicle_armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            self._last_rx_ns = now
+        elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            if m.voltage_battery not in (0, 0xFFFF):
+                self.battery_v = m.voltage_battery * 1e-3
+        elif mid == mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            self.relay_mode = RELAY_MODES.get(m.port & 3, "?")
+            bits = m.port >> 2
+            self.relay_cut = [v for b, v in RELAY_CUT_REASONS.items() if bits & b]
+            self.relay_motors = (m.servo1_raw, m.servo2_raw, m.servo3_raw,
+                                 m.servo4_raw)
+        elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            self.acks.append((int(m.command), int(m.result)))
 
     def _on_imu(self, m, now: int) -> None:
         t = int(m.time_usec)
+        acc, gyro, alt = validate.check_imu(
+            (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro),
+            m.pressure_alt if m.fields_updated & 0x0800 else None)
         if t <= self._newest_imu_usec:
-            self.stale += 1  # duplicate or out of order: never used
-            return
+            if self._restarted(t, now):
+                self._new_run(f"sensor time went back from {self._newest_imu_usec * 1e-6:.3f}"
+                              f" s to {t * 1e-6:.3f} s")
+            else:
+                self.stale += 1  # duplicate or out of order: never used
+                return
         self._newest_imu_usec = t
         self.rx_imu += 1
         self._imu_times.append(t)
         self._last_rx_ns = now
-        acc = (m.xacc, m.yacc, m.zacc)
         self._last_acc = np.array(acc)
-        imu = {"t_s": t * 1e-6 - self._delay_s, "acc_mps2": acc,
-               "gyro_radps": (m.xgyro, m.ygyro, m.zgyro)}
-        if m.fields_updated & 0x0800:
-            imu["pressure_alt_m"] = m.pressure_alt
+        imu = {"t_s": t * 1e-6 - self._delay_s, "acc_mps2": acc, "gyro_radps": gyro}
+        if alt is not None:
+            imu["pressure_alt_m"] = alt
         self._pending["imu"] = imu
         self._pending_t_usec = t
         self._pending_recv_ns = now
         if self._send_ns and self.lockstep:
             self._rtts_ms.append((now - self._send_ns) * 1e-6)
             self._send_ns = 0
+
+    def _restarted(self, t_usec: int, now_ns: int) -> bool:
+        """Is a sample older than the newest one the start of a new run (vehicle restart)?
+
+        After a silence of ``NEW_RUN_SILENCE_S`` any older time is; otherwise it takes
+        ``NEW_RUN_SAMPLES`` increasing samples all ≥ ``NEW_RUN_BACK_S`` older than the
+        newest (a reordered or duplicated old datagram is a single sample, not a run).
+        """
+        if self._last_rx_ns and now_ns - self._last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
+            return True
+        if t_usec > self._newest_imu_usec - NEW_RUN_BACK_S * 1e6:
+            self._back_n = 0
+            return False
+        self._back_n = self._back_n + 1 if t_usec > self._back_t else 1
+        self._back_t = t_usec
+        return self._back_n >= NEW_RUN_SAMPLES
+
+    def _new_run(self, why: str) -> None:
+        """The vehicle restarted (battery swap): forget everything of the old run."""
+        nonce, runs, est = self.vehicle_nonce, self.run_id + 1, self._estimator_ref
+        link, codec, mc, mav = self._link, self._codec, self._mc, self._mav
+        notices, rejected, last_bad = self._notices, self.rejected, self._last_bad
+        self._clear()
+        self._link, self._codec, self._mc, self._mav = link, codec, mc, mav
+        self._estimator_ref, self.vehicle_nonce, self.run_id = est, nonce, runs
+        self._notices, self.rejected, self._last_bad = notices, rejected, last_bad
+        self.new_run_reason = why
+        self._notices.append(f"vehicle restarted ({why}): new run {runs}; time checks, link "
+                             "statistics and the estimator start afresh")
 
     def _on_truth(self, m) -> None:
         try:
@@ -336,9 +447,18 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
         Safe to call from another thread (a subscriber callback): the newest pose is kept
         in one attribute that the loop thread picks up (one assignment, atomic).
+
+        Raises
+        ------
+        ValueError
+            Non-finite values, a position beyond ±1000 m or a non-unit quaternion
+            (:mod:`spider_link.validate`); nothing is kept.
         """
-        self._ext_mocap = {"t_s": float(t_s), "pos_ned_m": tuple(pos_ned_m),
-                           "q_wxyz": tuple(q_wxyz)}
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise ValueError("mocap t_s must be finite")
+        pos, q = validate.check_pose(pos_ned_m, q_wxyz)
+        self._ext_mocap = {"t_s": t, "pos_ned_m": pos, "q_wxyz": q}
 
     def _take(self) -> Observation | None:
         t = self._pending_t_usec
@@ -359,11 +479,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
     def _distrust(self, now_ns: int) -> str:
         """Why the link is not trusted now ('' when it is)."""
-        lim = self.opts["max_bad_sig_per_s"]
-        if self._bad_sig_marks:
-            recent = sum(n for t, n in self._bad_sig_marks if now_ns - t < 1_000_000_000)
-            if recent > lim:
-                return f"bad-signature flood ({recent}/s > {lim:g}/s)"
+        # Bad signatures are not a reason: forged packets never act, and only the loss of
+        # authentic data may start a failsafe (a forger must not be able to land us).
         if self.relay_mode == "CUT":
             return "relay cut the motors: " + (", ".join(self.relay_cut) or "?")
         est = self._estimator_ref() if self._estimator_ref is not None else None
@@ -425,11 +542,14 @@ class SpiderUdpBackend(MavlinkUdpBackend):
     def _send_timesync(self) -> None:
         now = time.monotonic_ns()
         self._link.send(self._codec.encode(self._mav.MAVLink_timesync_message(0, now)))
+        self._ts_sent.append(now)
         self.timesync_sent += 1
 
     def _periodic(self) -> None:
         hz = self.opts["timesync_hz"]
         now = time.monotonic_ns()
+        if hz > 0 and now < self._burst_until_ns:
+            hz = max(hz, 20.0)
         if hz > 0 and now >= self._next_ts_ns:
             self._send_timesync()
             self._next_ts_ns = now + int(1e9 / hz)
@@ -474,6 +594,29 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._imu_times.clear()
 
     # -- estimator, link quality, arming -----------------------------------------------
+    def loop_started(self) -> None:
+        """The control loop runs from now: measure the link afresh.
+
+        What was measured before (during the service's start-up, while nobody drained the
+        socket) is not the link's quality: the RTT window is emptied and TIMESYNC goes out
+        at 20 Hz for the first second, so arming can be judged within it.
+        """
+        self._rtts_ms.clear()
+        now = time.monotonic_ns()
+        self._burst_until_ns = now + 1_000_000_000
+        self._next_ts_ns = now
+
+    def pop_notices(self) -> list[str]:
+        """Link notices since the last call (first bad signature / rejected message of a
+        run, vehicle restarts), for the service's event stream."""
+        now = time.monotonic_ns()
+        if self._bad_sig_marks and now - self._bad_sig_marks[-1][0] > 1_000_000_000:
+            self._bad_sig_noted = False  # the next one starts a new run of them
+        if self._reject_noted and now - self._last_reject_ns > 1_000_000_000:
+            self._reject_noted = False
+        out, self._notices = self._notices, []
+        return out
+
     def make_estimator(self) -> SpiderEstimator:
         """A fresh sensor-level estimator; the backend watches its health (failsafes)."""
         est = SpiderEstimator(period_s=self.period_s)
@@ -553,7 +696,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         s = self.link_stats() if self._codec is not None else {}
         age = s.get("last_rx_age_s")
         return LinkHealth(
-            connected=self._link is not None and not self.distrust_reason,
+            connected=self._link is not None and not self.distrust_reason and age is not None
+            and age <= CONNECTED_TIMEOUT_S,
             rx_packets=st.rx_packets if st else 0,
             tx_packets=st.tx_packets if st else 0,
             rx_dropped=st.dropped if st else 0,

@@ -14,6 +14,12 @@ Checks, in order, each PASS / WARN / FAIL with a one-line detail:
    tilt < 10°, |gyro| small, pressure altitude finite and steady.
 5. **battery** — ``SYS_STATUS`` voltage (WARN below 3.7 V, FAIL below 3.5 V; unknown →
    WARN).
+6. **session** (signed, the onboard relay only): a relay starts locked and sends a signed
+   TIMESYNC challenge (``tc1 = 0``, ``ts1`` = its per-boot nonce) every 100 ms; the check
+   answers each like the service does (``tc1`` = our clock, ``ts1`` echoed), so the relay
+   must report itself unlocked (``SERVO_OUTPUT_RAW.port`` bit 6 clear) by the end — FAIL
+   when it stays locked (docs/relay-session.md). Unlocking arms nothing: the motors stay
+   off until the service sends armed commands.
 
 The check never arms anything: it sends HEARTBEAT and TIMESYNC only.
 """
@@ -30,6 +36,8 @@ import numpy as np
 __all__ = ["CheckItem", "CheckReport", "run_check"]
 
 G = 9.81
+#: SERVO_OUTPUT_RAW.port bit 6 of the onboard relay: no session yet (firmware/src/relay.h).
+RELAY_LOCKED = 0x40
 
 
 @dataclasses.dataclass
@@ -66,6 +74,25 @@ def _pct(vals, q):
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
+def _session_item(port: int, locked_seen: bool, challenges: int, signed: bool) -> CheckItem:
+    """The relay's session (docs/relay-session.md) from its last ``SERVO_OUTPUT_RAW.port``."""
+    values = {"challenges_answered": challenges, "locked": bool(port & RELAY_LOCKED)}
+    if port & RELAY_LOCKED:
+        why = (f"{challenges} challenge(s) answered: is our clock/key the service's? (see "
+               "the relay's challenge_bad)" if challenges else
+               "it sent no challenge: its HAL gave no per-boot nonce (0), the relay refuses "
+               "to fly")
+        return CheckItem("session", "FAIL", f"the relay is still locked: {why}", values)
+    if not signed:
+        return CheckItem("session", "PASS", "unsigned link: no session (nothing to prove "
+                         "without a key)", values)
+    if locked_seen or challenges:
+        return CheckItem("session", "PASS", f"established: the relay unlocked after "
+                         f"{challenges} challenge(s) answered", values)
+    return CheckItem("session", "PASS", "already established (the relay was unlocked "
+                     "before the check: same service identity, so it carries on)", values)
+
+
 def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10.0,
               rate_hz: float = 200.0, reach_timeout_s: float = 3.0, max_rtt_ms: float = 30.0,
               max_loss_pct: float = 5.0) -> CheckReport:
@@ -97,7 +124,8 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     items: list[CheckItem] = []
     loopback = host.startswith("127.") or host == "localhost"
     st = {"imu": [], "flow": [], "sonar": [], "rtt": [], "offset": [], "battery": None,
-          "types": set(), "hb": None, "relay": None}
+          "types": set(), "hb": None, "relay": None, "relay_locked_seen": False,
+          "challenges": 0}
 
     def on(m, now):
         t = m.get_type()
@@ -118,6 +146,7 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
             st["hb"] = m
         elif t == "SERVO_OUTPUT_RAW":
             st["relay"] = m.port
+            st["relay_locked_seen"] |= bool(m.port & RELAY_LOCKED)
 
     with UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0), remote=(host, port)) as link:
         def pump(timeout_s):
@@ -127,6 +156,11 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
                 now = time.monotonic_ns()
                 for m in codec.decode(data):
                     on(m, now)
+                    if key is not None and m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                        # the relay's session challenge: answer as the service does
+                        link.send(codec.encode(mav.MAVLink_timesync_message(max(1, now),
+                                                                            m.ts1)))
+                        st["challenges"] += 1
 
         hb = mc.heartbeat(mav.MAV_TYPE_GCS, autopilot=mav.MAV_AUTOPILOT_INVALID)
         # 1. reachability
@@ -243,6 +277,9 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
         status = "FAIL" if v < 3.5 else "WARN" if v < 3.7 else "PASS"
         items.append(CheckItem("battery", status, f"{v:.2f} V" + (
             " (charge it)" if status != "PASS" else ""), {"battery_v": v}))
+    if st["relay"] is not None:
+        items.append(_session_item(st["relay"], st["relay_locked_seen"], st["challenges"],
+                                   key is not None))
     if st["relay"] is not None and st["relay"] & 3 == 2:
         items.append(CheckItem("relay", "WARN", "the relay reports a motor cut (latched until "
                                "a disarmed command)"))

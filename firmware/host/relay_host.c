@@ -7,16 +7,22 @@
  *
  *   relay_host --listen 127.0.0.1:PORT (--key HEX64 | --unsigned) [--duration S]
  *              [--max-flight S] [--tilt-deg D] [--battery-v V] [--plant HOST:PORT]
+ *              [--nonce N]
  *
  * With --plant the stub HAL is fed by the software plant (`spider-hil plant --profile
  * sensors`, real time, unsigned): its IMU/ultrasound/flow become HAL_acquisition_t and
  * motors_speed goes back as HIL_ACTUATOR_CONTROLS — the whole physical path but the radio.
+ *
+ * Signed, it starts locked (docs/relay-session.md): its per-boot nonce comes from
+ * /dev/urandom, so every start of the process is a new boot with a new nonce. --nonce N
+ * (decimal) fixes it instead — for tests only (0: a HAL without entropy, never unlocks).
  *
  * Replies go to the address of the last datagram that held an authentic packet. On exit
  * (SIGINT/SIGTERM or --duration) it prints one JSON line of statistics to stdout.
  */
 #include <arpa/inet.h>
 #include <errno.h>
+#include <fcntl.h>
 #include <math.h>
 #include <netinet/in.h>
 #include <signal.h>
@@ -177,17 +183,37 @@ static int parse_hex_key(const char *s, uint8_t key[32])
     return 0;
 }
 
+/* The host's per-boot entropy for the session nonce: 8 bytes of /dev/urandom (0 on
+ * failure, which leaves the relay locked: it refuses rather than use a guessable nonce). */
+static uint64_t urandom_u64(void)
+{
+    uint8_t b[8];
+    size_t got = 0;
+    int fd = open("/dev/urandom", O_RDONLY);
+    while (fd >= 0 && got < sizeof(b)) {
+        ssize_t n = read(fd, b + got, sizeof(b) - got);
+        if (n < 0 && errno == EINTR) continue;
+        if (n <= 0) break;
+        got += (size_t)n;
+    }
+    if (fd >= 0) close(fd);
+    if (got < sizeof(b)) return 0;
+    uint64_t v = 0;
+    for (int i = 0; i < 8; i++) v = (v << 8) | b[i];
+    return v;
+}
+
 static void usage(void)
 {
     fprintf(stderr, "usage: relay_host --listen HOST:PORT (--key HEX64 | --unsigned) "
                     "[--duration S] [--max-flight S] [--tilt-deg D] [--battery-v V] "
-                    "[--plant HOST:PORT]\n");
+                    "[--plant HOST:PORT] [--nonce N]\n");
     exit(2);
 }
 
 int main(int argc, char **argv)
 {
-    const char *listen = NULL, *key_hex = NULL, *plant_addr = NULL;
+    const char *listen = NULL, *key_hex = NULL, *plant_addr = NULL, *nonce_dec = NULL;
     int unsigned_ok = 0;
     double duration_s = 0, max_flight_s = 20.0, tilt_deg = 0.0, battery_v = 3.9;
     for (int i = 1; i < argc; i++) {
@@ -201,6 +227,7 @@ int main(int argc, char **argv)
         else if (!strcmp(a, "--max-flight") && v) { max_flight_s = atof(v); i++; }
         else if (!strcmp(a, "--tilt-deg") && v) { tilt_deg = atof(v); i++; }
         else if (!strcmp(a, "--battery-v") && v) { battery_v = atof(v); i++; }
+        else if (!strcmp(a, "--nonce") && v) { nonce_dec = v; i++; }
         else usage();
     }
     if (!listen || (!key_hex && !unsigned_ok)) usage();
@@ -216,6 +243,16 @@ int main(int argc, char **argv)
         cfg.signing = false;
     }
     cfg.max_flight_ticks = (uint32_t)(max_flight_s * 200.0);
+    if (nonce_dec) {
+        char *end = NULL;
+        errno = 0;
+        cfg.boot_nonce = strtoull(nonce_dec, &end, 10);
+        if (errno || !end || *end || end == nonce_dec) usage();
+    } else {
+        cfg.boot_nonce = urandom_u64();
+    }
+    if (cfg.signing && (cfg.boot_nonce & RELAY_NONCE_MASK) == 0)
+        fprintf(stderr, "relay_host: no boot nonce: the relay stays locked\n");
 
     char host[64];
     const char *colon = strrchr(listen, ':');
@@ -242,7 +279,8 @@ int main(int argc, char **argv)
 
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
-    fprintf(stderr, "relay_host: listening on %s (%s)\n", listen, cfg.signing ? "signed" : "UNSIGNED");
+    fprintf(stderr, "relay_host: listening on %s (%s)\n", listen,
+            cfg.signing ? "signed, locked until the session challenge is answered" : "UNSIGNED");
 
     HAL_acquisition_t acq;
     memset(&acq, 0, sizeof(acq));
@@ -285,10 +323,14 @@ int main(int argc, char **argv)
     printf("{\"ticks\": %u, \"mode\": %d, \"cut_reason\": %u, \"rx_datagrams\": %u, "
            "\"rx_packets\": %u, \"unsigned_dropped\": %u, \"bad_signature\": %u, "
            "\"replayed\": %u, \"parse_errors\": %u, \"cmd_accepted\": %u, \"cmd_invalid\": %u, "
-           "\"cmd_stale\": %u, \"tx_datagrams\": %u, \"timesync_replies\": %u}\n",
+           "\"cmd_stale\": %u, \"tx_datagrams\": %u, \"timesync_replies\": %u, "
+           "\"locked\": %d, \"cmd_locked\": %u, \"cmd_outside_session\": %u, "
+           "\"challenge_sent\": %u, \"challenge_bad\": %u, \"own_dropped\": %u}\n",
            g_relay.tick, (int)g_relay.mode, g_relay.cut_reason, s->rx_datagrams, s->rx_packets,
            s->unsigned_dropped, s->bad_signature, s->replayed, s->parse_errors, s->cmd_accepted,
-           s->cmd_invalid, s->cmd_stale, s->tx_datagrams, s->timesync_replies);
+           s->cmd_invalid, s->cmd_stale, s->tx_datagrams, s->timesync_replies,
+           g_relay.locked ? 1 : 0, s->cmd_locked, s->cmd_outside_session, s->challenge_sent,
+           s->challenge_bad, s->own_dropped);
     fflush(stdout);
     close(io.fd);
     return 0;

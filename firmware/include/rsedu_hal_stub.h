@@ -5,6 +5,16 @@
  * 13840.8 * cmd) back. The field names below are OURS; nothing is copied from the
  * firmware. On the drone, relay_port.h maps the firmware's real structures onto these
  * (docs/lab-guide.md, "Building and loading the relay").
+ *
+ * Per-boot entropy (signed mode, docs/relay-session.md): before relay_init, the port sets
+ * relay_config_t.boot_nonce to a value that is fresh and unpredictable on EVERY boot. The
+ * drone has no RTC, no persistent storage the relay may use, and no hardware RNG we rely
+ * on, so relay_port.c gathers it: the least significant bits of many raw IMU, pressure and
+ * ADC (battery) readings taken at start-up (sensor noise) mixed with a free-running
+ * timer/cycle counter read between them, hashed (e.g. mavlink_sha256 over the samples) into
+ * 64 bits. Never a constant, a build-time value, the MAC address or anything saved from
+ * an earlier boot: a nonce that repeats lets a recorded session fly again. A port that
+ * cannot gather entropy leaves it 0: the relay then stays locked (it refuses to fly).
  */
 #ifndef RSEDU_HAL_STUB_H
 #define RSEDU_HAL_STUB_H

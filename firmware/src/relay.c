@@ -105,11 +105,21 @@ static bool same_stream(const uint8_t key[3], const mavlink_message_t *msg)
     return key[0] == msg->sysid && key[1] == msg->compid && key[2] == msg->signature[0];
 }
 
-/* 1: authentic and fresh; 0: dropped (counted). */
+/* Our own (sysid, compid): a packet we sent, sent back. The key is the same both ways, so
+ * it verifies; answering it, or taking our reply to our own reflected challenge as the
+ * response, would let anyone on the link unlock the session. */
+static int own_packet(relay_t *r, const mavlink_message_t *msg)
+{
+    if (msg->sysid != r->cfg.system_id || msg->compid != r->cfg.component_id) return 0;
+    r->stats.own_dropped++;
+    return 1;
+}
+
+/* 1: authentic, fresh and not our own; 0: dropped (counted). */
 static int accept_signed(relay_t *r, const mavlink_message_t *msg)
 {
     const bool signed_pkt = (msg->incompat_flags & MAVLINK_IFLAG_SIGNED) != 0;
-    if (!r->cfg.signing) return 1;
+    if (!r->cfg.signing) return 1; /* unsigned: as ever, anyone may send anything */
     if (!signed_pkt) {
         r->stats.unsigned_dropped++;
         return 0;
@@ -120,6 +130,7 @@ static int accept_signed(relay_t *r, const mavlink_message_t *msg)
         r->stats.bad_signature++;
         return 0;
     }
+    if (own_packet(r, msg)) return 0; /* before the stream table: takes no stream slot */
     const uint64_t ts = sig_timestamp(msg);
     const uint8_t link = msg->signature[0];
     int k;
@@ -244,12 +255,6 @@ static void receive_all(relay_t *r)
         for (int i = 0; i < n; i++) {
             if (mavlink_parse_char(CH_RX, dg[i], &msg, &st) == MAVLINK_FRAMING_OK) {
                 if (accept_signed(r, &msg)) {
-                    if (msg.sysid == r->cfg.system_id && msg.compid == r->cfg.component_id) {
-                        /* our own packet sent back (same key both ways): answering it or
-                         * taking our reply to our own challenge would unlock us */
-                        r->stats.own_dropped++;
-                        continue;
-                    }
                     r->stats.rx_packets++;
                     if (r->cfg.on_authentic) r->cfg.on_authentic(r->cfg.io_ctx);
                     on_message(r, &msg);
@@ -382,12 +387,6 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
         used = put(r, &m, dg, used);
         r->reported_status = status;
     }
-    if (r->locked && r->nonce != 0 && r->tick % RELAY_CHALLENGE_TICKS == 0) {
-        /* the session challenge: a TIMESYNC request carrying this boot's nonce */
-        mavlink_msg_timesync_pack_chan(sys, comp, CH_TX, &m, 0, (int64_t)r->nonce);
-        used = put(r, &m, dg, used);
-        r->stats.challenge_sent++;
-    }
     if (a->imu_samples > 0) {
         mavlink_msg_highres_imu_pack_chan(sys, comp, CH_TX, &m, t_us, a->accel_mps2[0],
                                           a->accel_mps2[1], a->accel_mps2[2], a->gyro_radps[0],
@@ -415,6 +414,12 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
         r->flow_int[0] = r->flow_int[1] = 0.0f;
         r->gyro_int[0] = r->gyro_int[1] = r->gyro_int[2] = 0.0f;
         r->flow_ticks = 0;
+    }
+    if (r->locked && r->nonce != 0 && r->tick % RELAY_CHALLENGE_TICKS == 0) {
+        /* the session challenge: a TIMESYNC request carrying this boot's nonce */
+        mavlink_msg_timesync_pack_chan(sys, comp, CH_TX, &m, 0, (int64_t)r->nonce);
+        used = put(r, &m, dg, used);
+        r->stats.challenge_sent++;
     }
     r->tx_sign_ts = s_tx_signing.timestamp;
     send_datagram(r, dg, used);

@@ -31,25 +31,48 @@ static const uint8_t KEY[32] = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 1
 static mavlink_signing_t gcs_sign;
 static uint64_t gcs_ts = 700000000000ull; /* about 2017 in 10 us units */
 
-static int gcs_cmd(uint8_t *out, const float c4[4], int armed, uint64_t t_us, const uint8_t *key,
-                   int sign, uint64_t ts)
-{
+/* Sign what is packed next on CH_GCS with `key` at timestamp `ts` (sign = 0: unsigned). */
+static void gcs_signing(const uint8_t *key, int sign, uint64_t ts, uint8_t link_id) {
     mavlink_status_t *st = mavlink_get_channel_status(CH_GCS);
     memset(&gcs_sign, 0, sizeof(gcs_sign));
     memcpy(gcs_sign.secret_key, key, 32);
     gcs_sign.flags = MAVLINK_SIGNING_FLAG_SIGN_OUTGOING;
     gcs_sign.timestamp = ts;
+    gcs_sign.link_id = link_id;
     st->signing = sign ? &gcs_sign : NULL;
+}
+static int gcs_finish(uint8_t *out, mavlink_message_t *m) {
+    mavlink_get_channel_status(CH_GCS)->signing = NULL;
+    return mavlink_msg_to_send_buffer(out, m);
+}
+
+static int gcs_cmd_from(uint8_t *out, const float c4[4], int armed, uint64_t t_us,
+                        const uint8_t *key, int sign, uint64_t ts, uint8_t sysid, uint8_t link)
+{
+    gcs_signing(key, sign, ts, link);
     float controls[16] = {0};
     memcpy(controls, c4, 4 * sizeof(float));
     mavlink_message_t m;
-    mavlink_msg_hil_actuator_controls_pack_chan(255, 190, CH_GCS, &m, t_us, controls,
+    mavlink_msg_hil_actuator_controls_pack_chan(sysid, 190, CH_GCS, &m, t_us, controls,
                                                 armed ? MAV_MODE_FLAG_SAFETY_ARMED : 0, 0);
-    st->signing = NULL;
-    return mavlink_msg_to_send_buffer(out, &m);
+    return gcs_finish(out, &m);
 }
+static int gcs_cmd(uint8_t *out, const float c4[4], int armed, uint64_t t_us, const uint8_t *key,
+                   int sign, uint64_t ts) {
+    return gcs_cmd_from(out, c4, armed, t_us, key, sign, ts, 255, 0); }
 static void send_cmd(const float c4[4], int armed, uint64_t t_us) {
     uint8_t b[300]; int n = gcs_cmd(b, c4, armed, t_us, KEY, 1, ++gcs_ts); q_push(&inq, b, n); }
+
+/* A TIMESYNC (tc1, ts1) from the service: tc1 = 0 a request, tc1 != 0 a response. */
+static int gcs_timesync(uint8_t *out, int64_t tc1, int64_t ts1, const uint8_t *key, int sign,
+                        uint64_t ts) {
+    gcs_signing(key, sign, ts, 0);
+    mavlink_message_t m;
+    mavlink_msg_timesync_pack_chan(255, 190, CH_GCS, &m, tc1, ts1);
+    return gcs_finish(out, &m);
+}
+static void send_timesync(int64_t tc1, int64_t ts1) {
+    uint8_t b[300]; q_push(&inq, b, gcs_timesync(b, tc1, ts1, KEY, 1, ++gcs_ts)); }
 
 static HAL_acquisition_t level(void) {
     HAL_acquisition_t a; memset(&a, 0, sizeof(a));
@@ -57,15 +80,71 @@ static HAL_acquisition_t level(void) {
     return a; }
 
 static relay_t R;
-static void setup(uint32_t max_flight_ticks) {
+static const uint64_t NONCE_A = 0x0123456789abcdefull, NONCE_B = 0x5eedf00dcafe1234ull;
+/* A boot: nonce as the HAL gave it (signed mode: locked until the challenge is answered). */
+static void boot(uint32_t max_flight_ticks, uint64_t nonce, bool signing) {
     relay_config_t cfg; relay_default_config(&cfg);
     memcpy(cfg.key, KEY, 32); cfg.send = fake_send; cfg.recv = fake_recv;
     if (max_flight_ticks) cfg.max_flight_ticks = max_flight_ticks;
+    cfg.boot_nonce = nonce; cfg.signing = signing;
     relay_init(&R, &cfg);
     memset(&inq, 0, sizeof(inq)); memset(&outq, 0, sizeof(outq));
 }
 static HAL_command_t tick(const HAL_acquisition_t *a) {
     HAL_command_t c; memset(&c, 0x7f, sizeof(c)); relay_step(&R, a, &c); outq.head = outq.tail; return c; }
+
+/* parse every message of the newest outbound datagram */
+static int parse_out(mavlink_message_t *msgs, int cap, int *n_signed_ok) {
+    int n = 0; *n_signed_ok = 0;
+    if (outq.tail == 0) return 0;
+    const uint8_t *b = outq.buf[(outq.tail - 1) % QN]; int len = outq.len[(outq.tail - 1) % QN];
+    mavlink_status_t st; mavlink_message_t m;
+    mavlink_get_channel_status(MAVLINK_COMM_3)->signing = NULL;
+    for (int i = 0; i < len && n < cap; i++)
+        if (mavlink_parse_char(MAVLINK_COMM_3, b[i], &m, &st) == MAVLINK_FRAMING_OK) {
+            uint8_t fb[MAVLINK_MAX_PACKET_LEN]; uint16_t fl = mavlink_msg_to_send_buffer(fb, &m);
+            *n_signed_ok += relay_signature_ok(KEY, fb, fl);
+            msgs[n++] = m;
+        }
+    mavlink_reset_channel_status(MAVLINK_COMM_3);
+    return n;
+}
+
+/* The challenge (TIMESYNC request) in the newest outbound datagram: 1 and its ts1, or 0. */
+static int challenge_in_out(int64_t *ts1, int *signed_ok) {
+    mavlink_message_t ms[8]; int ok = 0;
+    int n = parse_out(ms, 8, &ok);
+    *signed_ok = ok == n && n > 0;
+    for (int i = 0; i < n; i++)
+        if (ms[i].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[i]) == 0) {
+            *ts1 = mavlink_msg_timesync_get_ts1(&ms[i]);
+            return 1;
+        }
+    return 0;
+}
+
+/* The service's half of the handshake: run to the next challenge, answer it (queued for
+ * the next tick). Returns the nonce it echoed (0: no challenge came). */
+static int64_t answer_challenge(const HAL_acquisition_t *a) {
+    HAL_command_t c;
+    while (R.tick % RELAY_CHALLENGE_TICKS != 0) tick(a);
+    relay_step(&R, a, &c);
+    int64_t n = 0; int ok = 0;
+    int got = challenge_in_out(&n, &ok);
+    outq.head = outq.tail;
+    if (!got || !ok) return 0;
+    send_timesync(424242, n);
+    return n;
+}
+static HAL_acquisition_t level(void);
+/* Boot (signed, NONCE_A) and establish the session, as the service does. */
+static void setup(uint32_t max_flight_ticks) {
+    boot(max_flight_ticks, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    answer_challenge(&a);
+    tick(&a); /* the response is read here: unlocked */
+    CHECK(!R.locked);
+}
 
 static const float HALF[4] = {0.5f, 0.25f, 1.0f, 0.0f};
 
@@ -216,24 +295,8 @@ static void test_max_flight_time_and_horizontal_acc(void) {
     CHECK(R.mode == RELAY_CUT && (R.cut_reason & RELAY_CUT_HORIZ_ACC) && c.motors_speed[0] == 0);
 }
 
-/* parse every message of the newest outbound datagram */
-static int parse_out(mavlink_message_t *msgs, int cap, int *n_signed_ok) {
-    int n = 0; *n_signed_ok = 0;
-    if (outq.tail == 0) return 0;
-    const uint8_t *b = outq.buf[(outq.tail - 1) % QN]; int len = outq.len[(outq.tail - 1) % QN];
-    mavlink_status_t st; mavlink_message_t m;
-    mavlink_get_channel_status(MAVLINK_COMM_3)->signing = NULL;
-    for (int i = 0; i < len && n < cap; i++)
-        if (mavlink_parse_char(MAVLINK_COMM_3, b[i], &m, &st) == MAVLINK_FRAMING_OK) {
-            uint8_t fb[MAVLINK_MAX_PACKET_LEN]; uint16_t fl = mavlink_msg_to_send_buffer(fb, &m);
-            *n_signed_ok += relay_signature_ok(KEY, fb, fl);
-            msgs[n++] = m;
-        }
-    return n;
-}
-
 static void test_sensor_packets(void) {
-    setup(0);
+    boot(0, NONCE_A, true);                                  /* locked: no session yet */
     HAL_acquisition_t a = level();
     a.gyro_radps[0] = 0.1f; a.pressure_alt_m = 1.25f;
     a.flow_radps[0] = 0.2f; a.flow_radps[1] = -0.4f; a.flow_quality = 200;
@@ -241,11 +304,16 @@ static void test_sensor_packets(void) {
     HAL_command_t c; mavlink_message_t ms[8]; int ok = 0;
     relay_step(&R, &a, &c);                                  /* tick 0: heartbeat too */
     int n = parse_out(ms, 8, &ok);
-    CHECK(n == 5 && ok == 5);                     /* HB, SYS_STATUS, SERVO_OUTPUT, IMU, sonar */
+    CHECK(n == 6 && ok == 6);        /* HB, SYS_STATUS, SERVO_OUTPUT, IMU, sonar, challenge */
+    CHECK(ms[0].msgid == MAVLINK_MSG_ID_HEARTBEAT);
+    CHECK(mavlink_msg_heartbeat_get_custom_mode(&ms[0]) == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
     CHECK(ms[2].msgid == MAVLINK_MSG_ID_SERVO_OUTPUT_RAW);
     CHECK(mavlink_msg_servo_output_raw_get_servo1_raw(&ms[2]) == 0);
+    CHECK(mavlink_msg_servo_output_raw_get_port(&ms[2]) == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
+    CHECK(ms[5].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[5]) == 0 &&
+          mavlink_msg_timesync_get_ts1(&ms[5]) == (int64_t)NONCE_A);
     for (int i = 2; i < 4; i++) ms[i] = ms[i + 1];
-    CHECK(ms[0].msgid == MAVLINK_MSG_ID_HEARTBEAT && ms[1].msgid == MAVLINK_MSG_ID_SYS_STATUS);
+    CHECK(ms[1].msgid == MAVLINK_MSG_ID_SYS_STATUS);
     CHECK(mavlink_msg_sys_status_get_voltage_battery(&ms[1]) == 3900);
     CHECK(ms[2].msgid == MAVLINK_MSG_ID_HIGHRES_IMU);
     CHECK(fabsf(mavlink_msg_highres_imu_get_zacc(&ms[2]) + 9.81f) < 1e-6f);
@@ -269,22 +337,286 @@ static void test_sensor_packets(void) {
     CHECK(mavlink_msg_optical_flow_rad_get_quality(&ms[1]) == 200);
 }
 
+/* The TIMESYNC reply to the service's request (tc1 = 0) in the newest outbound datagram. */
+static int reply_in_out(int64_t *tc1, int64_t *ts1) {
+    mavlink_message_t ms[8]; int ok = 0;
+    int n = parse_out(ms, 8, &ok);
+    for (int i = 0; i < n; i++)
+        if (ms[i].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[i]) != 0) {
+            *tc1 = mavlink_msg_timesync_get_tc1(&ms[i]); *ts1 = mavlink_msg_timesync_get_ts1(&ms[i]);
+            return ok == n;
+        }
+    return 0;
+}
+
 static void test_timesync_answered(void) {
-    setup(0);
+    boot(0, NONCE_A, true);          /* answered while locked too (lab check, RTT) */
     HAL_acquisition_t a = level();
-    mavlink_status_t *st = mavlink_get_channel_status(CH_GCS);
-    memset(&gcs_sign, 0, sizeof(gcs_sign)); memcpy(gcs_sign.secret_key, KEY, 32);
-    gcs_sign.flags = MAVLINK_SIGNING_FLAG_SIGN_OUTGOING; gcs_sign.timestamp = ++gcs_ts;
-    st->signing = &gcs_sign;
-    mavlink_message_t m; uint8_t b[300];
-    mavlink_msg_timesync_pack_chan(255, 190, CH_GCS, &m, 0, 123456789);
-    st->signing = NULL;
-    q_push(&inq, b, mavlink_msg_to_send_buffer(b, &m));
-    tick(&a);
+    uint8_t b[300]; int n = gcs_timesync(b, 0, 123456789, KEY, 1, ++gcs_ts);
+    q_push(&inq, b, n);
+    /* tick 0: the reply goes out first (its own datagram), then the sensors */
+    HAL_command_t c; relay_step(&R, &a, &c);
     CHECK(R.stats.timesync_replies == 1);
-    q_push(&inq, b, mavlink_msg_to_send_buffer(b, &m));          /* a replay: dropped */
+    int64_t tc1 = 0, ts1 = 0;
+    outq.tail--;                     /* the datagram before the sensors' */
+    CHECK(reply_in_out(&tc1, &ts1) && ts1 == 123456789);
+    CHECK(tc1 > 0);                  /* at tick 0 too: a reply never looks like a request */
+    outq.tail++; outq.head = outq.tail;
+    CHECK(R.locked);                 /* a request is not an answer to the challenge */
+    q_push(&inq, b, n);              /* a replay: dropped */
     tick(&a);
     CHECK(R.stats.replayed == 1 && R.stats.timesync_replies == 1);
+}
+
+static void test_locked_at_boot_challenges(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    int challenges = 0, at_right_ticks = 1, signed_ok = 1, port_locked = 1;
+    int16_t max_motor = 0;
+    for (int k = 0; k < 100; k++) {
+        send_cmd(HALF, 1, (uint64_t)k * 5000);              /* armed, authentic: dropped */
+        HAL_command_t c; memset(&c, 0x7f, sizeof(c));
+        uint32_t t = R.tick;
+        relay_step(&R, &a, &c);
+        for (int i = 0; i < 4; i++) if (c.motors_speed[i] > max_motor) max_motor = c.motors_speed[i];
+        int64_t n = 0; int ok = 0;
+        if (challenge_in_out(&n, &ok)) {
+            challenges++;
+            at_right_ticks &= (t % RELAY_CHALLENGE_TICKS == 0) && n == (int64_t)NONCE_A;
+            signed_ok &= ok;
+        } else {
+            at_right_ticks &= t % RELAY_CHALLENGE_TICKS != 0;
+        }
+        port_locked &= (relay_status_port(&R) & RELAY_STATUS_LOCKED) != 0;
+        outq.head = outq.tail;
+    }
+    CHECK(challenges == 5 && at_right_ticks && signed_ok && R.stats.challenge_sent == 5);
+    CHECK(max_motor == 0 && R.mode == RELAY_DISARMED && port_locked && R.locked);
+    CHECK(R.stats.cmd_locked == 100 && R.stats.cmd_accepted == 0);
+    CHECK(R.stats.rx_packets == 100);                        /* authentic, just not obeyed */
+}
+
+static void test_challenge_response_unlocks(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    for (int k = 0; k < 7; k++) tick(&a);
+    CHECK(answer_challenge(&a) == (int64_t)NONCE_A);         /* tick 20 */
+    const uint64_t t0 = gcs_ts;                              /* the response's signature ts */
+    HAL_command_t c; relay_step(&R, &a, &c);
+    CHECK(!R.locked && R.session_ts == t0 && R.session_tick == 21);
+    CHECK(R.session_key[0] == 255 && R.session_key[1] == 190 && R.session_key[2] == 0);
+    /* the status change is reported at once: SERVO_OUTPUT_RAW.port without the locked bit */
+    mavlink_message_t ms[8]; int ok = 0, n = parse_out(ms, 8, &ok), servo = 0;
+    for (int i = 0; i < n; i++)
+        if (ms[i].msgid == MAVLINK_MSG_ID_SERVO_OUTPUT_RAW)
+            servo = 1 + mavlink_msg_servo_output_raw_get_port(&ms[i]);
+    CHECK(servo == 1 + RELAY_DISARMED);
+    outq.head = outq.tail;
+    send_cmd(HALF, 1, 0);
+    c = tick(&a);
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250 && R.stats.cmd_accepted == 1);
+    /* no more challenges once the session is up; a late answer to one changes nothing */
+    uint32_t sent = R.stats.challenge_sent;
+    for (int k = 0; k < 60; k++) {
+        send_cmd(HALF, 1, 5000 + (uint64_t)k * 5000);
+        relay_step(&R, &a, &c);
+        int64_t nn; int sok;
+        CHECK(!challenge_in_out(&nn, &sok));
+        outq.head = outq.tail;
+    }
+    CHECK(R.stats.challenge_sent == sent && c.motors_speed[0] == 250);
+    send_timesync(999, (int64_t)NONCE_A);
+    tick(&a);
+    CHECK(!R.locked && R.session_ts == t0 && R.stats.challenge_bad == 0);
+}
+
+static void test_bad_responses_do_not_unlock(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    HAL_command_t c; relay_step(&R, &a, &c);                 /* tick 0: a challenge */
+    const uint8_t *own_challenge = outq.buf[(outq.tail - 1) % QN];
+    int own_len = outq.len[(outq.tail - 1) % QN];
+    uint8_t reflected[RELAY_MAX_DATAGRAM]; memcpy(reflected, own_challenge, (size_t)own_len);
+    outq.head = outq.tail;
+    uint8_t b[300]; int n;
+    send_timesync(424242, (int64_t)NONCE_A + 1);             /* wrong nonce */
+    send_timesync(424242, (int64_t)NONCE_B);                 /* an earlier boot's nonce */
+    n = gcs_timesync(b, 424242, (int64_t)NONCE_A, KEY, 0, 0); /* unsigned */
+    q_push(&inq, b, n);
+    uint8_t wrong[32]; memcpy(wrong, KEY, 32); wrong[31] ^= 0x55;
+    n = gcs_timesync(b, 424242, (int64_t)NONCE_A, wrong, 1, ++gcs_ts); /* forged */
+    q_push(&inq, b, n);
+    n = gcs_timesync(b, 424242, (int64_t)NONCE_A, KEY, 1, ++gcs_ts); /* flipped byte */
+    b[14] ^= 0x01;
+    q_push(&inq, b, n);
+    /* our own challenge sent back (it verifies: one key both ways) */
+    q_push(&inq, reflected, own_len);
+    /* what our reply to it would be (tc1 != 0, ts1 = N, signed as us) */
+    gcs_signing(KEY, 1, ++gcs_ts, 1);
+    mavlink_message_t m;
+    mavlink_msg_timesync_pack_chan(1, MAV_COMP_ID_AUTOPILOT1, CH_GCS, &m, 5000000, (int64_t)NONCE_A);
+    q_push(&inq, b, gcs_finish(b, &m));
+    uint32_t replies = R.stats.timesync_replies;
+    for (int k = 0; k < 40; k++) {
+        send_cmd(HALF, 1, (uint64_t)k * 5000);
+        c = tick(&a);
+        CHECK(c.motors_speed[0] == 0);
+    }
+    CHECK(R.locked && R.mode == RELAY_DISARMED && R.stats.cmd_accepted == 0);
+    CHECK(R.stats.challenge_bad == 2 && R.stats.unsigned_dropped == 1);
+    CHECK(R.stats.bad_signature == 1);          /* the flipped byte fails the CRC already */
+    CHECK(R.stats.rx_packets == 2 + 40);        /* the two wrong nonces and the commands */
+    CHECK(R.stats.own_dropped == 5 + 1);        /* the reflected datagram (HB, SYS_STATUS,
+                                                   SERVO, IMU, challenge) and the reply */       /* the reflected datagram's 6 + challenge, ours */
+    CHECK(R.stats.timesync_replies == replies); /* the reflected challenge was not answered */
+    CHECK(R.stats.cmd_locked == 40);
+    /* the real answer still works */
+    answer_challenge(&a); tick(&a);
+    CHECK(!R.locked);
+    send_cmd(HALF, 1, 500000); c = tick(&a);
+    CHECK(c.motors_speed[0] == 250);
+
+    /* a HAL without entropy (nonce 0, or only the top bit): no challenge, locked for good */
+    const uint64_t no_entropy[2] = {0, 0x8000000000000000ull};
+    for (int j = 0; j < 2; j++) {
+        boot(0, no_entropy[j], true);
+        CHECK(R.nonce == 0);
+        int any = 0;
+        for (int k = 0; k < 60; k++) {
+            relay_step(&R, &a, &c);
+            int64_t nn; int sok; any |= challenge_in_out(&nn, &sok);
+            outq.head = outq.tail;
+            if (k == 10) send_timesync(424242, 0);
+            if (k == 11) send_timesync(424242, (int64_t)(no_entropy[j] & RELAY_NONCE_MASK));
+            if (k > 20) send_cmd(HALF, 1, (uint64_t)k * 5000);
+        }
+        CHECK(!any && R.locked && R.stats.challenge_bad == 2 && c.motors_speed[0] == 0);
+        CHECK(R.stats.challenge_sent == 0 && R.stats.cmd_accepted == 0);
+    }
+    /* all 64 bits set: N = 2^63 - 1, the largest positive int64 */
+    boot(0, 0xFFFFFFFFFFFFFFFFull, true);
+    relay_step(&R, &a, &c);
+    int64_t nn = 0; int sok = 0;
+    CHECK(challenge_in_out(&nn, &sok) && nn == INT64_MAX && sok);
+}
+
+/* Everything the service sent during one boot, byte for byte (what a listener records). */
+#define CAP_N 64
+static uint8_t cap_buf[CAP_N][300];
+static int cap_len[CAP_N], cap_n;
+static void capture_last_pushed(void) {
+    int i = (inq.tail - 1) % QN;
+    memcpy(cap_buf[cap_n], inq.buf[i], (size_t)inq.len[i]);
+    cap_len[cap_n++] = inq.len[i];
+}
+
+static void test_recorded_session_replayed_after_reboot(void) {
+    HAL_acquisition_t a = level();
+    HAL_command_t c;
+    cap_n = 0;
+    /* boot 1: commands before the session (dropped), the answer, then a flight */
+    boot(0, NONCE_A, true);
+    for (int k = 0; k < 3; k++) { send_cmd(HALF, 1, (uint64_t)k * 5000); capture_last_pushed(); tick(&a); }
+    answer_challenge(&a); capture_last_pushed();
+    int16_t flew = 0;
+    for (int k = 0; k < 40; k++) {
+        send_cmd(HALF, 1, 20000 + (uint64_t)k * 5000); capture_last_pushed();
+        c = tick(&a);
+        if (c.motors_speed[0] > flew) flew = c.motors_speed[0];
+    }
+    send_cmd(HALF, 0, 300000); capture_last_pushed(); tick(&a);
+    CHECK(flew == 250 && R.stats.cmd_accepted == 41 && R.mode == RELAY_DISARMED);
+    CHECK(cap_n == 45);
+
+    /* boot 2 (a new nonce, every stream forgotten): the recording, replayed byte for byte
+     * one datagram a tick, then again all at once */
+    boot(0, NONCE_B, true);
+    int16_t max_motor = 0; int armed = 0;
+    for (int k = 0; k < cap_n; k++) {
+        q_push(&inq, cap_buf[k], cap_len[k]);
+        c = tick(&a);
+        for (int i = 0; i < 4; i++) if (c.motors_speed[i] > max_motor) max_motor = c.motors_speed[i];
+        armed |= R.mode != RELAY_DISARMED;
+    }
+    CHECK(R.stats.rx_packets == 45);            /* all authentic ... */
+    CHECK(R.stats.challenge_bad == 1);          /* ... the answer was to boot 1's nonce */
+    CHECK(R.stats.cmd_locked == 44 && R.stats.cmd_accepted == 0);
+    for (int k = 0; k < cap_n; k++) q_push(&inq, cap_buf[k], cap_len[k]);
+    for (int k = 0; k < 30; k++) {
+        c = tick(&a);
+        for (int i = 0; i < 4; i++) if (c.motors_speed[i] > max_motor) max_motor = c.motors_speed[i];
+        armed |= R.mode != RELAY_DISARMED;
+    }
+    CHECK(R.stats.replayed == 45);              /* the second pass: per-stream timestamps */
+    CHECK(max_motor == 0 && !armed && R.locked && R.stats.cmd_accepted == 0);
+
+    /* the live service still gets in; after that the recording is refused as before */
+    CHECK(answer_challenge(&a) == (int64_t)NONCE_B);
+    tick(&a);
+    CHECK(!R.locked);
+    for (int k = 0; k < cap_n; k++) q_push(&inq, cap_buf[k], cap_len[k]);
+    for (int k = 0; k < 30; k++) {
+        c = tick(&a);
+        for (int i = 0; i < 4; i++) if (c.motors_speed[i] > max_motor) max_motor = c.motors_speed[i];
+        armed |= R.mode != RELAY_DISARMED;
+    }
+    CHECK(max_motor == 0 && !armed && R.stats.cmd_accepted == 0 && R.stats.replayed == 90);
+    send_cmd(HALF, 1, 1); c = tick(&a);
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
+}
+
+static void test_commands_at_or_before_t0_dropped(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    HAL_command_t c; relay_step(&R, &a, &c);                 /* tick 0: the challenge */
+    outq.head = outq.tail;
+    /* one datagram: a command recorded earlier on another link, the answer (T0), then a
+     * command of the session's stream */
+    uint8_t dg[RELAY_MAX_DATAGRAM]; int used = 0;
+    const uint64_t t0 = gcs_ts + 100;
+    used += gcs_cmd_from(dg + used, HALF, 1, 0, KEY, 1, t0 - 50, 255, 3);
+    used += gcs_timesync(dg + used, 424242, (int64_t)NONCE_A, KEY, 1, t0);
+    used += gcs_cmd_from(dg + used, HALF, 1, 5000, KEY, 1, t0 + 1, 255, 0);
+    q_push(&inq, dg, used);
+    c = tick(&a);
+    CHECK(!R.locked && R.session_ts == t0);
+    CHECK(R.stats.cmd_locked == 1 && R.stats.cmd_accepted == 1 && c.motors_speed[0] == 250);
+    /* after the session: older or equal on the session's stream (replayed), <= T0 on
+     * another stream or system, or newer but not the session's stream (outside it) */
+    uint8_t b[300]; int n;
+    n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0, 255, 0); q_push(&inq, b, n);
+    n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 - 1, 255, 0); q_push(&inq, b, n);
+    n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0, 255, 4); q_push(&inq, b, n);
+    n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 - 1000, 254, 0); q_push(&inq, b, n);
+    n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 + 5, 255, 3); q_push(&inq, b, n);
+    c = tick(&a);
+    CHECK(R.stats.replayed == 2 && R.stats.cmd_outside_session == 3);
+    CHECK(R.stats.cmd_accepted == 1 && R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
+    gcs_ts = t0 + 10;
+    send_cmd(HALF, 0, 15000); c = tick(&a);                  /* the session's: obeyed */
+    CHECK(R.mode == RELAY_DISARMED && c.motors_speed[0] == 0 && R.stats.cmd_accepted == 2);
+}
+
+static void test_unsigned_mode_has_no_session(void) {
+    boot(0, 0, false);                                       /* no key, no nonce */
+    HAL_acquisition_t a = level();
+    CHECK(!R.locked && relay_status_port(&R) == RELAY_DISARMED);
+    uint8_t b[300]; int n = gcs_cmd(b, HALF, 1, 0, KEY, 0, 0);
+    q_push(&inq, b, n);
+    HAL_command_t c; memset(&c, 0, sizeof(c));
+    int any = 0;
+    relay_step(&R, &a, &c);
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250);   /* the first tick, as ever */
+    for (int k = 0; k < 60; k++) {
+        n = gcs_cmd(b, HALF, 1, 5000 + (uint64_t)k * 5000, KEY, 0, 0); q_push(&inq, b, n);
+        if (k == 5) { n = gcs_timesync(b, 99, 12345, KEY, 0, 0); q_push(&inq, b, n); }
+        relay_step(&R, &a, &c);
+        int64_t nn; int sok; any |= challenge_in_out(&nn, &sok);
+        outq.head = outq.tail;
+    }
+    CHECK(!any && R.stats.challenge_sent == 0 && R.stats.challenge_bad == 0);
+    CHECK(R.stats.cmd_locked == 0 && R.stats.cmd_accepted == 61 && c.motors_speed[0] == 250);
+    CHECK(!R.locked && (relay_status_port(&R) & RELAY_STATUS_LOCKED) == 0);
 }
 
 int main(void) {
@@ -298,6 +630,12 @@ int main(void) {
     test_max_flight_time_and_horizontal_acc();
     test_sensor_packets();
     test_timesync_answered();
+    test_locked_at_boot_challenges();
+    test_challenge_response_unlocks();
+    test_bad_responses_do_not_unlock();
+    test_recorded_session_replayed_after_reboot();
+    test_commands_at_or_before_t0_dropped();
+    test_unsigned_mode_has_no_session();
     printf("relay unit tests: %d checks, %d failed\n", g_checks, g_fail);
     return g_fail ? 1 : 0;
 }
