@@ -269,7 +269,8 @@ def test_service_failsafes_on_spider_link(plant, keyfile):
             st = svc.status()
             if st["link"]["fresh"] and st["position_ned_m"][2] > -0.02:
                 return
-            assert time.monotonic() < deadline, (st["link"], st["position_ned_m"], [e["reason"] for e in list(svc.events)[-6:]])
+            assert time.monotonic() < deadline, (st["link"], st["position_ned_m"],
+                                                 [e["reason"] for e in list(svc.events)[-6:]])
             time.sleep(0.01)
 
     def fly_up():
