@@ -171,7 +171,9 @@ def test_kill_mid_air_cuts_motors_at_once(lockstep_plant):
 
 def test_plant_killed_mid_flight_failsafe_within_link_timeout():
     with PlantProcess(["--lockstep", "--quiet"]) as plant:
-        svc = make_service(plant.addresses[0], link_timeout_s=0.5, failsafe_disarm_s=1.0)
+        # a 1.5 m ceiling keeps the backstop short: (1.5 + 0.15) / 0.4 + 0.3 + 1 = 5.4 s
+        svc = make_service(plant.addresses[0], link_timeout_s=0.5, failsafe_disarm_s=1.0,
+                           geofence_min_ned_m=(-5.0, -5.0, -1.5))
         with svc:
             svc.start(timeout_s=20)
             svc.submit("arm")
@@ -187,8 +189,12 @@ def test_plant_killed_mid_flight_failsafe_within_link_timeout():
             ev = [e for e in svc.events if e["to"] == "FAILSAFE"][0]
             assert "no observation" in ev["reason"] and ev["from"] == "HOLD"
             assert svc.status()["link"]["fresh"] is False
-            wait_for(mode_is(svc, "DISARMED"), 10, "DISARMED after failsafe_disarm_s")
-            assert "link still lost" in svc.events[-1]["reason"]
+            # no estimate at all (the plant is gone): the backstop timer, a landing from
+            # the ceiling + 1 s, not failsafe_disarm_s
+            backstop = svc.config.safety.failsafe_backstop_s
+            wait_for(mode_is(svc, "DISARMED"), backstop + 5, "DISARMED by the backstop")
+            assert time.monotonic() - t_kill > backstop - 0.5
+            assert "no estimate" in svc.events[-1]["reason"]
             assert svc.loop_stats()["stale_observations"] > 0
             # the service is still answering
             assert svc.submit("arm")["ok"] is False

@@ -237,6 +237,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._back_t = -1
         self._last_reject_ns = 0
         self._burst_until_ns = 0
+        self._rtt_floor_ns = 0
         self.challenges_answered = 0
         self._ts_sent: collections.deque = collections.deque(maxlen=256)
         self.new_run_reason = ""
@@ -348,7 +349,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                     self.vehicle_nonce = nonce
                     self._new_run("new boot nonce from the relay")
                 self.vehicle_nonce = nonce
-            elif ours:
+            elif ours and m.ts1 >= self._rtt_floor_ns:
                 rtt_ns = now - m.ts1
                 if 0 <= rtt_ns < 10_000_000_000:
                     self._rtts_ms.append(rtt_ns * 1e-6)
@@ -603,8 +604,11 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         """
         self._rtts_ms.clear()
         now = time.monotonic_ns()
+        # answers to requests sent before (start-up) or in the loop's first 100 ms (its
+        # warm-up ticks) are not the link's round trip
+        self._rtt_floor_ns = now + 100_000_000
         self._burst_until_ns = now + 1_000_000_000
-        self._next_ts_ns = now
+        self._next_ts_ns = now + 100_000_000
 
     def pop_notices(self) -> list[str]:
         """Link notices since the last call (first bad signature / rejected message of a

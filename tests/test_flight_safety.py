@@ -1,0 +1,438 @@
+"""Flight safety on a bad day (issue 11): hostile link input, tick faults, a dying loop,
+vehicle restarts (battery swaps), readiness and failsafes that end on the ground.
+
+Everything real: the software plant as a subprocess (``sensors`` profile = the drone's own
+messages, or ``truth``), MAVLink 2 over UDP on 127.0.0.1 with signing, the service as a
+``spider-hil serve`` subprocess behind Zenoh on a free port (scouting off) or in-process
+where the test must reach into the loop. The only thing in the middle is a small UDP proxy
+that plays the hostile part of the network: it injects datagrams *as if from the vehicle*
+(the address the service is talking to), which is what a buggy relay or an attacker on the
+Bluetooth PAN can do.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_zenoh_server import free_port, wait_until
+
+from bridge.client import CommandRejected, Vehicle
+from bridge.config import load_config
+from bridge.service import FlightService
+from sim_backend.testing import PlantProcess
+from spider_link import codec as mc
+from spider_link.keys import write_key
+from spider_link.udp import UdpLink
+from spider_link.udp import free_port as free_udp_port
+
+pytestmark = pytest.mark.timeout(180)
+
+REPO = Path(__file__).resolve().parent.parent
+EXE = [sys.executable, "-m", "spider_hil"]
+mav = mc.mavlink
+
+
+@pytest.fixture(scope="module")
+def keyfile(tmp_path_factory):
+    p = tmp_path_factory.mktemp("key") / "link.key"
+    write_key(p)
+    return p
+
+
+class HostileProxy:
+    """service ⇄ proxy ⇄ plant: forwards both ways and injects datagrams toward the service
+    from the proxy's own address — the vehicle's address as the service sees it."""
+
+    def __init__(self, target):
+        self.front = UdpLink(("127.0.0.1", 0)).open()
+        self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
+        self.client = None
+        self.silent = False
+        self._inject: list[bytes] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    @property
+    def addr(self):
+        return self.front.local_addr
+
+    def inject(self, datagrams: list[bytes]) -> None:
+        with self._lock:
+            self._inject.extend(datagrams)
+
+    def _run(self):
+        while not self._stop.is_set():
+            for data, addr in self.front.recv(0.002):
+                self.client = addr
+                if not self.silent:
+                    self.back.send(data)
+            for data, _ in self.back.recv_all():
+                if not self.silent and self.client is not None:
+                    self.front.send(data, self.client)
+            with self._lock:
+                todo, self._inject = self._inject, []
+            for d in todo:
+                if self.client is not None:
+                    self.front.send(d, self.client)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2)
+        self.front.close()
+        self.back.close()
+
+
+def _mocap(codec, q, pos=(0.0, 0.0, -1.0)) -> bytes:
+    return codec.encode(mav.MAVLink_att_pos_mocap_message(int(time.time() * 1e6) & (2**63 - 1),
+                                                          list(q), *pos))
+
+
+def _imu(codec, acc) -> bytes:
+    return codec.encode(mav.MAVLink_highres_imu_message(
+        10**12, *acc, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0))
+
+
+def _serve(tmp: Path, backend: str, zport: int, extra: str = ""):
+    cfg = tmp / "service.toml"
+    cfg.write_text(f"""
+vehicle = "spider1"
+backend = "{backend}"
+gains = "{REPO / 'gains' / 'sched-1deg-vel.npz'}"
+
+[zenoh]
+listen = ["tcp/127.0.0.1:{zport}"]
+
+[safety]
+link_timeout_s = 0.5
+{extra}
+""")
+    log = open(tmp / "serve.log", "w")
+    proc = subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp, stderr=log,
+                            stdout=subprocess.DEVNULL)
+    return proc
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError("process did not exit on SIGTERM") from None
+
+
+def _arm_when_settled(v: Vehicle, timeout_s: float) -> dict:
+    def attempt():
+        try:
+            return v.arm()
+        except CommandRejected as exc:
+            if "not on the ground" in exc.error or "not level" in exc.error:
+                return None
+            raise
+    return wait_until(attempt, timeout_s=timeout_s, what="arm accepted")
+
+
+def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path, keyfile):
+    """spider+udp (the drone's messages, signed, real time) through ``spider-hil serve``:
+
+    - arm is accepted within 1 s of ``running: true`` (the RTT window starts with the loop);
+    - ATT_POS_MOCAP with a NaN or an all-zero quaternion or a NaN position, and an IMU
+      sample of 1e30 m/s², all authentic, from the vehicle's address: dropped at the edge,
+      counted per type, reported as an event; the loop never faults and the vehicle holds;
+    - forty 64 KB datagrams of 0xFD from the vehicle's address (dropped unread, counted)
+      and forty from another loopback address with the vehicle's port (never reach us).
+    """
+    with PlantProcess(["--profile", "sensors", "--sign", str(keyfile), "--quiet"]) as plant:
+        proxy = HostileProxy(plant.addresses[0])
+        zport = free_port()
+        ph, pp = proxy.addr
+        serve = _serve(tmp_path, f"spider+udp://{ph}:{pp}?sign={keyfile}", zport)
+        ep = f"tcp/127.0.0.1:{zport}"
+        try:
+            with Vehicle("spider1", connect=ep, timeout_s=3.0) as v:
+                def running():
+                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
+                    try:
+                        return v.status(timeout_s=1.0)["running"]
+                    except Exception:  # noqa: BLE001 - not up yet
+                        return False
+                wait_until(running, timeout_s=60, what="service running")
+                t_running = time.monotonic()
+                # ready means ready: armed within 1 s of reporting running
+                wait_until(lambda: _try_arm(v), timeout_s=1.0, what="arm within 1 s")
+                assert time.monotonic() - t_running < 1.0
+                assert v.takeoff(1.0)["ok"]
+                v.wait_for_mode("HOLD", timeout_s=30)
+                st0 = v.status()
+                assert st0["loop"]["faults"] == 0
+
+                forger = mc.MavCodec(1, 197, keyfile.read_text().strip() and
+                                     bytes.fromhex(keyfile.read_text().strip()))
+                proxy.inject([_mocap(forger, (math.nan, 0.0, 0.0, 0.0)),
+                              _mocap(forger, (0.0, 0.0, 0.0, 0.0)),
+                              _mocap(forger, (1.0, 0.0, 0.0, 0.0), (math.nan, 0.0, -1.0)),
+                              _imu(forger, (1e30, 0.0, -9.8))])
+                proxy.inject([b"\xfd" * 65000] * 40)
+                evil = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                evil.bind(("127.0.0.2", pp))  # another host, the vehicle's port number
+                client = proxy.client
+                for _ in range(40):
+                    evil.sendto(b"\xfd" * 65000, client)
+                evil.close()
+
+                def counted():
+                    link = v.status()["link"]
+                    return (link["rejected"].get("ATT_POS_MOCAP", 0) >= 3
+                            and link["rejected"].get("HIGHRES_IMU", 0) >= 1
+                            # 40 sent back to back: what fits in the socket's receive
+                            # buffer is read truncated and counted, the kernel drops the
+                            # rest (~30 of 40 reach us here)
+                            and link["rx_oversize"] >= 20) and link
+                try:
+                    link = wait_until(counted, timeout_s=5, what="hostile input counted")
+                except AssertionError:
+                    raise AssertionError(v.status()["link"]) from None
+                assert link["rx_foreign"] == 0  # the kernel kept those from our socket
+                st = v.status()
+                assert st["running"] and st["mode"] == "HOLD", st
+                assert st["loop"]["faults"] == 0 and st["loop"]["estimator_faults"] == 0
+                assert st["loop"]["ticks"] > st0["loop"]["ticks"]
+                assert abs(st["position_ned_m"][2] + 1.0) < 0.2  # still hovering at 1 m
+                assert "quaternion" in (link["last_rejected"] or "") or \
+                    "accelerometer" in (link["last_rejected"] or "")
+                assert v.land()["ok"]
+                v.wait_for_mode("DISARMED", timeout_s=30)
+        finally:
+            rc = _stop(serve)
+            proxy.close()
+        log = (tmp_path / "serve.log").read_text()
+        assert rc == 0, log
+        assert "control loop stopped" not in log
+
+
+def _try_arm(v: Vehicle):
+    try:
+        return v.arm()["ok"]
+    except CommandRejected:
+        return False
+
+
+# ------------------------------------------------------------------ tick faults, dying loop
+def _lockstep_service(addr, **safety) -> FlightService:
+    over = {"backend": f"sim+udp://{addr[0]}:{addr[1]}?lockstep=1", "vehicle": "t1",
+            "safety.link_timeout_s": 2.0,
+            **{f"safety.{k}": v for k, v in safety.items()}}
+    return FlightService(load_config(None, over, env={}))
+
+
+def _wait(pred, timeout_s, what):
+    return wait_until(pred, timeout_s=timeout_s, what=what)
+
+
+def test_a_raising_tick_is_caught_counted_and_persisting_ends_in_failsafe_then_kill():
+    from bridge.loop import FAULT_FAILSAFE_TICKS, FAULT_KILL_TICKS
+
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _lockstep_service(plant.addresses[0])
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
+            ctrl = svc._loop.controller
+            real_step = ctrl.step
+            fail = {"n": 0}
+
+            def flaky(x, ref):
+                if fail["n"] > 0:
+                    fail["n"] -= 1
+                    raise FloatingPointError("injected controller fault")
+                return real_step(x, ref)
+            ctrl.step = flaky
+            # one raising tick: caught, counted, reported; the vehicle flies on
+            fail["n"] = 1
+            _wait(lambda: svc.status()["loop"]["faults"] == 1, 10, "fault counted")
+            st = svc.status()
+            assert st["running"] and st["mode"] == "HOLD"
+            assert "injected controller fault" in st["loop"]["last_fault"]
+            assert any("loop fault" in e["reason"] for e in svc.events)
+            # a persisting fault: FAILSAFE after FAULT_FAILSAFE_TICKS, motors off (KILLED)
+            # after FAULT_KILL_TICKS: nothing can fly it
+            fail["n"] = 10**9
+            _wait(lambda: svc.status()["mode"] == "KILLED", 30, "KILLED")
+            reasons = [e["reason"] for e in svc.events]
+            assert any(f"{FAULT_FAILSAFE_TICKS} ticks in a row raised" in r for r in reasons)
+            assert any(f"{FAULT_KILL_TICKS} ticks in a row raised" in r for r in reasons)
+            modes = [e["to"] for e in svc.events]
+            assert modes.index("FAILSAFE") < modes.index("KILLED")
+            assert svc.status()["running"]  # still ticking, still answering
+            fail["n"] = 0
+
+
+def test_when_the_loop_thread_ends_its_last_act_is_motors_off_and_kill_is_obeyed():
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _lockstep_service(plant.addresses[0])
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
+            b = svc.backend
+            sent = []
+            real_send, real_wait = b.send, b.wait
+            b.send = lambda t, u, armed: (sent.append((u.copy(), armed)),
+                                          real_send(t, u, armed))[1]
+
+            def dying_wait(timeout_s):
+                raise SystemExit("injected: the loop thread must end")  # not an Exception
+            b.wait = dying_wait
+            _wait(lambda: not svc.running, 10, "loop ended")
+            assert sent and sent[-1][1] is False and not np.any(sent[-1][0])  # motors off
+            st = svc.status()
+            assert st["running"] is False and "injected" in st["loop_error"]
+            b.wait = real_wait
+            n = len(sent)
+            r = svc.submit("kill")
+            assert r["ok"] and "motors off sent" in r["note"]
+            assert len(sent) == n + 1 and sent[-1][1] is False
+
+
+def test_send_errors_are_link_faults_not_loop_crashes(monkeypatch):
+    """ENETDOWN (the Bluetooth interface dropped) on every send: counted in the link's
+    stats, the loop keeps running, the link timeout's FAILSAFE follows. (The interface is
+    the one absent piece of hardware: the socket's send raises as the kernel would.)"""
+    import errno
+
+    with PlantProcess(["--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        over = {"backend": f"sim+udp://{h}:{p}", "vehicle": "t1",
+                "safety.link_timeout_s": 0.3,
+                "safety.geofence_min_ned_m": (-5.0, -5.0, -1.5)}
+        svc = FlightService(load_config(None, over, env={}))
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD")
+            link = svc.backend._link
+            real = link._sock
+
+            class Down:
+                def __getattr__(self, name):
+                    return getattr(real, name)
+
+                def send(self, data):
+                    raise OSError(errno.ENETDOWN, "Network is down")
+
+                sendto = send
+            link._sock = Down()
+            _wait(lambda: svc.status()["mode"] in ("FAILSAFE", "DISARMED"), 10, "FAILSAFE")
+            st = svc.status()
+            assert st["running"] and st["loop"]["faults"] == 0
+            assert st["link"]["tx_errors"] > 0 and st["link"]["last_tx_error"] == "ENETDOWN"
+            link._sock = real
+
+
+# ------------------------------------------------------------------ vehicle restarts
+def _restartable_plant(args: list[str], port: int) -> PlantProcess:
+    return PlantProcess(["--bind", f"127.0.0.1:{port}", "--quiet", *args]).start()
+
+
+@pytest.mark.parametrize("backend", ["sim+udp", "spider+udp"])
+def test_battery_swap_needs_no_service_restart(backend, keyfile):
+    """Kill the vehicle mid-flight (the battery comes out), start a new one on the same
+    address: connected turns false while it is gone, the service notices the new run
+    (event), ends DISARMED, and accepts arm within 5 s of the vehicle's return."""
+    port = free_udp_port()
+    args = ["--sign", str(keyfile)] + (["--profile", "sensors"] if backend == "spider+udp"
+                                       else [])
+    uri = f"{backend}://127.0.0.1:{port}?sign={keyfile}"
+    plant = _restartable_plant(args, port)
+    over = {"backend": uri, "vehicle": "bs1", "safety.link_timeout_s": 0.5,
+            "safety.geofence_min_ned_m": (-5.0, -5.0, -1.5)}
+    svc = FlightService(load_config(None, over, env={}))
+    try:
+        with svc:
+            svc.start(timeout_s=20)
+            _wait(lambda: svc.submit("arm")["ok"], 10, "first arm")
+            assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD")
+            n_events = len(svc.events)
+            plant.kill()                                       # battery out, mid-air
+            _wait(lambda: svc.status()["link"]["connected"] is False, 3, "connected false")
+            _wait(lambda: svc.status()["mode"] in ("FAILSAFE", "DISARMED"), 3, "FAILSAFE")
+            plant = _restartable_plant(args, port)             # new battery, same address
+            t_back = time.monotonic()
+            _wait(lambda: svc.submit("arm")["ok"], 5.0, "arm within 5 s of the return")
+            assert time.monotonic() - t_back < 5.0
+            st = svc.status()
+            assert st["link"]["connected"] and st["loop"]["vehicle_restarts"] == 1
+            assert st["link"]["run_id"] == 1
+            new = list(svc.events)[n_events:]
+            assert any("vehicle restarted" in e["reason"] for e in new), new
+            assert svc.submit("takeoff", {"altitude_m": 0.5})["ok"]  # and it flies again
+            _wait(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD after the swap")
+            assert abs(svc.status()["position_ned_m"][2] + 0.5) < 0.15
+    finally:
+        plant.kill()
+
+
+def test_failsafe_lands_from_the_top_and_disarms_on_the_ground(keyfile):
+    """A distrusted link (the optical flow drops out: no trusted sample) while hovering at
+    the highest allowed altitude: the estimate still moves, so FAILSAFE lands and disarms on
+    touchdown — not in the air on a timer."""
+    from test_spider_backend import OPTICAL_FLOW_RAD_ID, Proxy
+
+    with PlantProcess(["--lockstep", "--profile", "sensors", "--emit-truth", "--seed", "3",
+                       "--sign", str(keyfile), "--quiet"]) as plant:
+        proxy = Proxy(plant.addresses[0])
+        h, p = proxy.addr
+        uri = f"spider+udp://{h}:{p}?sign={keyfile}&lockstep=1&require_rtt=0&retransmit_ms=5"
+        over = {"backend": uri, "vehicle": "fs2", "safety.link_timeout_s": 0.4,
+                "safety.failsafe_disarm_s": 0.5, "safety.max_altitude_m": 1.8,
+                "safety.geofence_min_ned_m": (-5.0, -5.0, -2.0)}
+        svc = FlightService(load_config(None, over, env={}))
+        try:
+            with svc:
+                svc.start(timeout_s=20)
+                assert svc.reset_vehicle()["ok"]
+                _wait(lambda: svc.submit("arm")["ok"], 20, "arm")
+                top = svc.config.safety.max_altitude_m  # the highest takeoff allowed
+                assert svc.submit("takeoff", {"altitude_m": top})["ok"]
+                _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD at the top")
+                assert svc.status()["position_ned_m"][2] < -top + 0.15
+                n = len(svc.events)
+                proxy.drop_msgid = OPTICAL_FLOW_RAD_ID
+                _wait(lambda: svc.status()["mode"] == "DISARMED", 60, "DISARMED")
+                new = list(svc.events)[n:]
+                assert [e["to"] for e in new if e["to"] != e["from"]] == \
+                    ["FAILSAFE", "DISARMED"], new
+                assert new[-1]["reason"] == "landed (FAILSAFE)"
+                # the plant's truth: on the ground when the motors stopped
+                truth = svc.backend.truth
+                assert truth is not None and truth[2] > -0.05, truth
+        finally:
+            proxy.close()
+
+
+def test_config_backstop_and_relay_cap_are_documented_numbers():
+    s = load_config(None, {}, env={}).safety
+    assert s.failsafe_backstop_s == pytest.approx(s.landing_time_s() + 1.0)
+    assert s.landing_time_s() == pytest.approx((4.0 + 0.15) / 0.4 + 0.3)
+    text = (REPO / "docs" / "protocol.md").read_text() + \
+        (REPO / "docs" / "lab-guide.md").read_text()
+    for needle in ("landing from the ceiling", "RECV_BATCH", "vehicle restart"):
+        assert re.search(needle, text, re.I), needle
+    assert os.path.exists(REPO / "docs" / "relay-session.md")
