@@ -31,6 +31,7 @@ import math
 import os
 import re
 import tomllib
+import urllib.parse
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -375,7 +376,10 @@ class ServiceConfig(_Model):
     def _lands_inside_the_relay_cap(self) -> ServiceConfig:
         # The real drone's relay cuts the motors RELAY_MAX_FLIGHT_S after arming, whatever
         # we do: the service's max flight time must leave room for the worst landing.
-        if self.backend.startswith("spider+udp://"):
+        # (the software plant's sensors profile, on loopback, has no such cap)
+        host = urllib.parse.urlsplit(self.backend).hostname or ""
+        if self.backend.startswith("spider+udp://") and not (
+                host.startswith("127.") or host == "localhost"):
             s = self.safety
             land = s.landing_time_s()
             limit = RELAY_MAX_FLIGHT_S - land

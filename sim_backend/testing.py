@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 
-__all__ = ["PlantProcess", "parse_stats_line"]
+__all__ = ["PlantProcess", "parse_stats_line", "HostileProxy", "hostile_burst"]
 
 _LISTEN = re.compile(r"plant listening ((?:\S+:\d+ ?)+) \(")
 
@@ -107,3 +107,76 @@ class PlantProcess:
 
     def __exit__(self, *exc) -> None:
         self.kill()
+
+
+class HostileProxy:
+    """client ⇄ proxy ⇄ plant on loopback, with the hostile part of a network in between.
+
+    Forwards both ways (a thread) and injects datagrams toward the client from the proxy's
+    own address — the vehicle's address as the client sees it: what a buggy relay or an
+    attacker on the Bluetooth PAN can send. ``silent`` drops everything both ways.
+
+    Parameters
+    ----------
+    target : (host, port)
+        The plant's address.
+    """
+
+    def __init__(self, target):
+        from spider_link.udp import UdpLink
+
+        self.front = UdpLink(("127.0.0.1", 0)).open()
+        self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
+        self.client = None
+        self.silent = False
+        self._inject: list[bytes] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    @property
+    def addr(self):
+        """The proxy's address (give it to the client as the vehicle's)."""
+        return self.front.local_addr
+
+    def inject(self, datagrams: list[bytes]) -> None:
+        """Send these to the client from the vehicle's address (next pass of the thread)."""
+        with self._lock:
+            self._inject.extend(datagrams)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for data, addr in self.front.recv(0.002):
+                self.client = addr
+                if not self.silent:
+                    self.back.send(data)
+            for data, _ in self.back.recv_all():
+                if not self.silent and self.client is not None:
+                    self.front.send(data, self.client)
+            with self._lock:
+                todo, self._inject = self._inject, []
+            for d in todo:
+                if self.client is not None:
+                    self.front.send(d, self.client)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.front.close()
+        self.back.close()
+
+
+def hostile_burst(rng, forger, n_oversize: int = 4, n_random: int = 8,
+                  n_forged: int = 8) -> list[bytes]:
+    """One burst of hostile datagrams: 64 KB of 0xFD (oversized), random bytes (≤ 2 KB:
+    pass the size check, fail the decoder), frames signed with the wrong key (``forger``,
+    a :class:`spider_link.codec.MavCodec` with another key)."""
+    from spider_link import codec as mc
+
+    out = [b"\xfd" * 65000] * n_oversize
+    out += [rng.integers(0, 256, int(rng.integers(1, 2048)), dtype="uint8").tobytes()
+            for _ in range(n_random)]
+    out += [forger.encode(mc.hil_actuator_controls(0, (1, 1, 1, 1), True, False))
+            for _ in range(n_forged)]
+    return out

@@ -19,7 +19,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -30,10 +29,9 @@ from test_zenoh_server import free_port, wait_until
 from bridge.client import CommandRejected, Vehicle
 from bridge.config import load_config
 from bridge.service import FlightService
-from sim_backend.testing import PlantProcess
+from sim_backend.testing import HostileProxy, PlantProcess
 from spider_link import codec as mc
 from spider_link.keys import write_key
-from spider_link.udp import UdpLink
 from spider_link.udp import free_port as free_udp_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -48,51 +46,6 @@ def keyfile(tmp_path_factory):
     p = tmp_path_factory.mktemp("key") / "link.key"
     write_key(p)
     return p
-
-
-class HostileProxy:
-    """service ⇄ proxy ⇄ plant: forwards both ways and injects datagrams toward the service
-    from the proxy's own address — the vehicle's address as the service sees it."""
-
-    def __init__(self, target):
-        self.front = UdpLink(("127.0.0.1", 0)).open()
-        self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
-        self.client = None
-        self.silent = False
-        self._inject: list[bytes] = []
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    @property
-    def addr(self):
-        return self.front.local_addr
-
-    def inject(self, datagrams: list[bytes]) -> None:
-        with self._lock:
-            self._inject.extend(datagrams)
-
-    def _run(self):
-        while not self._stop.is_set():
-            for data, addr in self.front.recv(0.002):
-                self.client = addr
-                if not self.silent:
-                    self.back.send(data)
-            for data, _ in self.back.recv_all():
-                if not self.silent and self.client is not None:
-                    self.front.send(data, self.client)
-            with self._lock:
-                todo, self._inject = self._inject, []
-            for d in todo:
-                if self.client is not None:
-                    self.front.send(d, self.client)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(2)
-        self.front.close()
-        self.back.close()
 
 
 def _mocap(codec, q, pos=(0.0, 0.0, -1.0)) -> bytes:
