@@ -292,6 +292,9 @@ def _nan_constant(name: str) -> float:
     return math.nan
 
 
+_JSON_WS = " \t\n\r"
+
+
 def _decode(raw: bytes | str | dict | None, max_bytes: int) -> dict:
     if raw is None:
         return {}
@@ -311,7 +314,11 @@ def _decode(raw: bytes | str | dict | None, max_bytes: int) -> dict:
             raise CommandError(f"payload too large: > {max_bytes} bytes")
     else:
         raise CommandError(f"payload must be JSON text, not {type(raw).__name__}")
-    if not text.strip():
+    # Only JSON's own whitespace (RFC 8259: space, tab, LF, CR) may surround a payload or
+    # make it empty: str.strip() would also take \x0b, \x1c, U+2003, … and accept them
+    # as an empty command.
+    # (json.loads is as strict about what surrounds the object)
+    if not text.strip(_JSON_WS):
         return {}
     try:
         obj = json.loads(text, parse_constant=_nan_constant)

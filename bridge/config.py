@@ -220,6 +220,10 @@ class SafetyConfig(_Model):
         (:attr:`failsafe_backstop_s`); with an estimate, FAILSAFE disarms on touchdown.
     on_breach : {"land", "kill"}
         Geofence / tilt / speed breach action.
+    max_setpoint_jump_m : float
+        A streamed setpoint farther than this from the current reference (the previous
+        setpoint, or the hold pose) is refused: a stream must move continuously (at
+        ``max_speed_mps`` and 50 Hz a step is 8 cm); for a large move use ``goto``.
     max_join_distance_m : float
         A trajectory or goto starting farther than this from the vehicle is refused.
     join_speed_mps : float
@@ -248,6 +252,7 @@ class SafetyConfig(_Model):
     failsafe_disarm_s: float = Field(2.0, gt=0)
     on_breach: Literal["land", "kill"] = "land"
     max_join_distance_m: float = Field(3.0, gt=0)
+    max_setpoint_jump_m: float = Field(0.5, gt=0)
     join_speed_mps: float = Field(0.5, gt=0)
     join_tolerance_m: float = Field(0.05, ge=0)
     setpoint_timeout_s: float = Field(0.5, gt=0)

@@ -82,6 +82,10 @@ class FlightService:
         self._lock = threading.Lock()
         self.rejected_commands = 0
         self.accepted_commands = 0
+        #: refused streamed inputs by stream (malformed setpoint, malformed mocap pose)
+        self.stream_rejected: dict[str, int] = {}
+        self._stream_last: dict[str, float] = {}
+        self._stream_lock = threading.Lock()
 
     # -- events ----------------------------------------------------------------------------
     def _on_event(self, ev: dict) -> None:
@@ -373,8 +377,26 @@ class FlightService:
         try:
             model = parse_payload("setpoint", payload)
         except CommandError as exc:
+            self.note_rejected_stream("setpoint", exc.as_reply()["error"])
             return self._reject(exc)
         return self._put_model_setpoint(model)
+
+    def note_rejected_stream(self, stream: str, why: str) -> None:
+        """Count a refused streamed input (``setpoint``, ``mocap``); the first of a run (none
+        in the second before) is an event. Safe from any thread."""
+        now = time.monotonic()
+        with self._stream_lock:
+            n = self.stream_rejected.get(stream, 0) + 1
+            self.stream_rejected[stream] = n
+            first = now - self._stream_last.get(stream, -math.inf) > 1.0
+            self._stream_last[stream] = now
+        if first:
+            sup = self._supervisor
+            mode = sup.mode.value if sup is not None else "DISARMED"
+            t = self._loop.t_s if self._loop is not None else 0.0
+            self._on_event({"t": t, "from": mode, "to": mode, "rejected": stream,
+                            "reason": f"rejected {stream}: {why} (first of a run; counted in "
+                                      f"status.setpoints / status.zenoh)"})
 
     # -- status ----------------------------------------------------------------------------
     def loop_stats(self) -> dict:
@@ -432,8 +454,10 @@ class FlightService:
             x = loop.x
             out["position_ned_m"] = [round(float(v), 4) for v in x[:3]]
             out["yaw_rad"] = round(float(x[5]), 4) if math.isfinite(x[5]) else None
+            malformed = self.stream_rejected.get("setpoint", 0)
             out["setpoints"] = {"applied": loop.setpoints_applied,
-                                "rejected": loop.setpoints_rejected}
+                                "rejected": loop.setpoints_rejected + malformed,
+                                "malformed": malformed}
             if loop.error is not None:
                 out["loop_error"] = f"{type(loop.error).__name__}: {loop.error}"
             try:

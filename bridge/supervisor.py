@@ -460,6 +460,17 @@ class Supervisor:
         if why:
             return {"ok": False, "error": f"setpoint outside the geofence: {why}",
                     "field": {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]]}
+        s = self.safety
+        speed = math.sqrt(sp.vx_mps ** 2 + sp.vy_mps ** 2 + sp.vz_mps ** 2)
+        if speed > s.max_speed_mps:
+            return {"ok": False, "error": f"setpoint velocity {speed:.2f} m/s exceeds "
+                    f"safety.max_speed_mps {s.max_speed_mps:g}", "field": "vx_mps"}
+        ref = self._setpoint[:3] if self._setpoint is not None else self._hold[:3]
+        jump = math.dist(p, ref)
+        if jump > s.max_setpoint_jump_m:
+            return {"ok": False, "error": f"setpoint jumps {jump:.2f} m from the current "
+                    f"reference (limit safety.max_setpoint_jump_m {s.max_setpoint_jump_m:g}):"
+                    " stream a continuous path, or use goto for a large move", "field": None}
         dist = math.dist(p, self._pose()[:3])
         if dist > self.safety.max_join_distance_m:
             return {"ok": False, "error": f"setpoint {dist:.2f} m from the vehicle (limit "

@@ -245,7 +245,8 @@ class ZenohServer:
         #: Counters (published in :meth:`stats`).
         self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
                          "queries": 0, "rejected_oversize": 0, "rejected_wildcard": 0, "busy": 0,
-                         "setpoints": 0, "mocap": 0, "mocap_rejected": 0, "errors": 0}
+                         "setpoints": 0, "mocap": 0, "mocap_rejected": 0, "mocap_ignored": 0,
+                         "errors": 0}
 
     # ------------------------------------------------------------------ lifecycle
     def session_config(self) -> dict:
@@ -428,6 +429,9 @@ class ZenohServer:
         raw = sample.payload.to_bytes()
         if len(raw) > self.max_payload_bytes:
             self.counters["rejected_oversize"] += 1
+            note = getattr(self.service, "note_rejected_stream", None)
+            if note is not None:
+                note("setpoint", f"payload too large: {len(raw)} bytes")
             return
         self.counters["setpoints"] += 1
         try:
@@ -445,17 +449,27 @@ class ZenohServer:
         feed = getattr(getattr(self.service, "backend", None), "feed_mocap", None)
         try:
             pose = parse_mocap(sample.payload.to_bytes(), self.max_payload_bytes)
-        except CommandError:
-            pose = None
-        if pose is None or feed is None:
-            self.counters["mocap_rejected"] += 1
+        except CommandError as exc:
+            self._mocap_rejected(exc.as_reply()["error"])
+            return
+        if feed is None:
+            # a backend with no mocap input (sim+udp: its truth already is the pose)
+            self.counters["mocap_ignored"] += 1
             return
         try:
             feed(pose.t_s, tuple(pose.pos_ned_m), tuple(pose.q_wxyz))
             self.counters["mocap"] += 1
+        except ValueError as exc:  # the backend's own edge checks (spider_link.validate)
+            self._mocap_rejected(str(exc))
         except Exception:  # noqa: BLE001 - never let a callback raise into zenoh
             self.counters["errors"] += 1
             log.exception("feed_mocap raised")
+
+    def _mocap_rejected(self, why: str) -> None:
+        self.counters["mocap_rejected"] += 1
+        note = getattr(self.service, "note_rejected_stream", None)
+        if note is not None:
+            note("mocap", why)
 
     # ------------------------------------------------------------------ worker threads
     def _finish(self, query: zenoh.Query, ok: Any = None, err: Any = None,

@@ -369,6 +369,27 @@ def test_setpoint_refused_outside_geofence_or_while_on_trajectory():
     assert err and "trajectory" in err["error"]
 
 
+def test_setpoint_jumps_and_fast_feedforward_are_refused_streams_that_move_are_not():
+    """A 3 m step setpoint was flown as a step (0.45 rad of tilt): now refused, as is a
+    velocity feedforward above max_speed_mps; a stream that moves continuously flies."""
+    r = Rig()
+    r.fly_to_hold(1.0)
+    step = parse_payload("setpoint", {"x_m": 3.0, "y_m": 0.0, "z_m": -1.0})
+    err = r.sup.setpoint(step, r.t, r.wall, r.x)
+    assert err and "jumps 3.00 m" in err["error"] and "max_setpoint_jump_m" in err["error"]
+    assert r.sup.mode == Mode.HOLD
+    fast = parse_payload("setpoint", {"x_m": 0.0, "y_m": 0.0, "z_m": -1.0, "vx_mps": 5.0})
+    err = r.sup.setpoint(fast, r.t, r.wall, r.x)
+    assert err and err["field"] == "vx_mps" and "max_speed_mps" in err["error"]
+    # a ramp to 3 m in 5 cm steps: every one accepted, the reference follows
+    for i in range(1, 61):
+        sp = parse_payload("setpoint", {"x_m": 0.05 * i, "y_m": 0.0, "z_m": -1.0,
+                                        "vx_mps": 2.5})
+        assert r.sup.setpoint(sp, r.t, r.wall, r.x) is None, i
+        r.step(sp_age=0.0)
+    assert r.ref[0] == pytest.approx(3.0) and r.sup.mode == Mode.TRACKING
+
+
 def test_goto_outside_geofence_refused_naming_the_field():
     r = Rig()
     r.fly_to_hold(1.0)

@@ -392,3 +392,29 @@ def test_mocap_poses_reach_the_backend_and_bad_ones_are_dropped():
         assert svc.backend.poses == [(1.5, (0.1, -0.2, -1.0), (1.0, 0.0, 0.0, 0.0))]
     finally:
         server.stop()
+
+
+def test_valid_mocap_on_a_backend_without_mocap_is_ignored_not_rejected():
+    """sim+udp has no mocap input (its truth is the pose): a valid pose is counted as
+    ignored — the docs say so — and a malformed one is still rejected."""
+    port = free_port()
+    svc = StandInService()
+
+    class _NoMocap:  # like SimUdpBackend: no feed_mocap
+        pass
+
+    svc.backend = _NoMocap()
+    server = ZenohServer(svc, make_config(port))
+    server.start()
+    try:
+        with Vehicle("spider1", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v:
+            good = {"t_s": 1.5, "pos_ned_m": [0.1, -0.2, -1.0], "q_wxyz": [1, 0, 0, 0]}
+            v.session.put("spider/spider1/mocap", json.dumps(good))
+            v.session.put("spider/spider1/mocap", b"\x0b")
+            wait_until(lambda: server.stats()["mocap_ignored"] == 1, what="ignored")
+            wait_until(lambda: server.stats()["mocap_rejected"] == 1, what="rejected")
+        assert server.stats()["mocap"] == 0
+    finally:
+        server.stop()
+    from bridge.backends.sim_udp import SimUdpBackend
+    assert not hasattr(SimUdpBackend, "feed_mocap")

@@ -1,0 +1,134 @@
+"""A seeded fuzz of the Zenoh edge while hovering (issue 12): every ``cmd/<verb>``, the
+``setpoint`` and ``mocap`` streams, ~3,000 payloads each invalid by construction
+(:mod:`bridge.fuzzing`), through a real ``spider-hil serve`` (real-time plant, real Zenoh on
+loopback). Nothing is accepted, every query is answered, every refused stream input is
+counted, the vehicle's mode and position do not move, and the loop keeps its timing
+against a quiet window of the same run (the full 10,000+ run: ``python -m bench fuzz``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from test_flight_safety import _serve, _stop
+from test_zenoh_server import free_port, wait_until
+
+from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.commands import CommandError, parse_mocap, parse_payload
+from bridge.fuzzing import KINDS, VALID, hostile_payloads
+from sim_backend.testing import PlantProcess
+
+pytestmark = pytest.mark.timeout(300)
+
+N_PAYLOADS = 3000
+SEED = 12
+
+
+def test_generator_makes_only_invalid_payloads_of_every_kind():
+    """The oracle is the contract: each kind breaks it. (A payload surrounded by, or made
+    of, non-JSON whitespace was accepted as an empty command before.)"""
+    cases = hostile_payloads(SEED, 20000)
+    assert {k for _, k, _ in cases} == set(KINDS) and {t for t, _, _ in cases} == set(VALID)
+    for target, _kind, raw in cases:
+        with pytest.raises(CommandError):
+            parse_mocap(raw, 4096) if target == "mocap" else parse_payload(target, raw)
+    for ws in ("\x0b", "\x1c", "\u2003", "\ufeff"):  # the reported one: not JSON, not {}
+        with pytest.raises(CommandError, match="malformed JSON"):
+            parse_payload("land", ws.encode())
+    assert parse_payload("land", b" \t\r\n").model_dump() == {}  # JSON's own whitespace
+
+
+def _window(v: Vehicle, seconds: float, work=None) -> dict:
+    a = v.status()["loop"]
+    t_end = time.monotonic() + seconds
+    n = 0
+    if work is None:
+        time.sleep(seconds)
+    else:
+        while time.monotonic() < t_end:
+            if not work():
+                break
+            n += 1
+    b = v.status()["loop"]
+    return {"ticks": b["ticks"] - a["ticks"], "overruns": b["overruns"] - a["overruns"],
+            "p99_ms": b["period_error_ms"]["p99"], "n": n}
+
+
+def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
+    payloads = hostile_payloads(SEED, N_PAYLOADS)
+    with PlantProcess(["--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        zport = free_port()
+        serve = _serve(tmp_path, f"sim+udp://{h}:{p}", zport)
+        ep = f"tcp/127.0.0.1:{zport}"
+        try:
+            with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+                def running():
+                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
+                    try:
+                        return v.status(timeout_s=1.0)["running"]
+                    except VehicleUnavailable:
+                        return False
+                wait_until(running, timeout_s=60, what="service running")
+                wait_until(lambda: _arm(v), timeout_s=10, what="armed")
+                assert v.takeoff(1.0)["ok"]
+                v.wait_for_mode("HOLD", timeout_s=30)
+                time.sleep(1.0)  # settle into the hover before measuring
+                st0 = v.status()
+                n_events0 = st0["zenoh"]["events_published"]
+                quiet = _window(v, 5.0)
+
+                it = iter(payloads)
+                tally = {"accepted": 0, "refused": 0, "unanswered": 0, "streamed": 0}
+
+                def one() -> bool:
+                    try:
+                        target, _kind, raw = next(it)
+                    except StopIteration:
+                        return False
+                    if target in ("setpoint", "mocap"):
+                        v.session.put(f"spider/spider1/{target}", raw)
+                        tally["streamed"] += 1
+                        return True
+                    try:
+                        v.command_raw(target, raw, timeout_s=5.0)
+                        tally["accepted"] += 1
+                    except CommandRejected:
+                        tally["refused"] += 1
+                    except VehicleUnavailable:
+                        tally["unanswered"] += 1
+                    return True
+                fuzz = _window(v, 120.0, one)
+                assert fuzz["n"] == N_PAYLOADS
+                st = v.status()
+        finally:
+            rc = _stop(serve)
+        assert rc == 0, (tmp_path / "serve.log").read_text()
+    n_cmd = sum(1 for t, _, _ in payloads if t not in ("setpoint", "mocap"))
+    n_sp = sum(1 for t, _, _ in payloads if t == "setpoint")
+    n_mc = sum(1 for t, _, _ in payloads if t == "mocap")
+    print(json.dumps({"tally": tally, "quiet": quiet, "fuzz": fuzz}))
+    assert tally["accepted"] == 0 and tally["unanswered"] == 0, tally
+    assert tally["refused"] == n_cmd
+    # every refused stream input counted (puts are fire and forget: count, not a reply)
+    wait = st["setpoints"]
+    assert wait["malformed"] == n_sp and wait["applied"] == 0, wait
+    assert st["zenoh"]["mocap_rejected"] + st["zenoh"]["rejected_oversize"] >= n_mc
+    assert st["zenoh"]["mocap"] == 0 and st["zenoh"]["mocap_ignored"] == 0
+    # nothing moved: same mode, same place (2 cm: the hover's own noise is < 1 mm here)
+    assert st["mode"] == "HOLD" and st["loop"]["faults"] == 0
+    for a, b in zip(st["position_ned_m"], st0["position_ned_m"], strict=True):
+        assert abs(a - b) < 0.02, (st["position_ned_m"], st0["position_ned_m"])
+    # rejections were reported, not silent (the first of each run is an event)
+    assert st["zenoh"]["events_published"] > n_events0
+    # the loop's timing held: overruns no more than in the quiet window's noise
+    assert fuzz["overruns"] <= max(5, 3 * quiet["overruns"]), (quiet, fuzz)
+
+
+def _arm(v: Vehicle) -> bool:
+    try:
+        return v.arm()["ok"]
+    except CommandRejected:
+        return False
