@@ -303,10 +303,20 @@ class RecorderConfig(_Model):
         Where flight files go (one per flight, ``<vehicle>-<UTC time>.flight``); None = off.
     flush_interval_s : float
         Buffered records are written and flushed at least this often (wall time, ≤ 1 s).
+    min_free_mb : float
+        ``arm`` is refused unless the recorder's file system has this much free space
+        (MB; a 10-minute flight at 200 Hz is 23 MB).
+    on_failure : {"continue", "land", "kill"}
+        What a flight does when the recorder fails mid-flight (disk full, folder gone, a
+        write error): ``continue`` (default, as PX4 and ArduPilot treat their logger: the
+        log is not flight-critical, the failure is reported in ``status.recorder`` and an
+        event), ``land``, or ``kill`` (motors off at once: only for a vehicle on a stand).
     """
 
     directory: Path | None = None
     flush_interval_s: float = Field(0.25, gt=0, le=1.0)
+    min_free_mb: float = Field(64.0, ge=0)
+    on_failure: Literal["continue", "land", "kill"] = "continue"
 
 
 class LoopConfig(_Model):

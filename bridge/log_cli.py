@@ -119,7 +119,7 @@ def export_csv(flight: Flight, fh) -> int:
     names = flight.header.get("modes", [])
     cols = (["t_s", "wall_s", "obs_t_s"] + [f"obs_{n}" for n in _STATE_NAMES]
             + [f"est_{n}" for n in _STATE_NAMES] + [f"ref_{n}" for n in _REF_NAMES]
-            + [f"u{i}_radps2" for i in range(1, 5)]
+            + [f"u{i}_omega_sq_rad2ps2" for i in range(1, 5)]
             + ["period_err_us", "compute_us", "mode", "fresh", "saturated"])
     w = csv.writer(fh)
     w.writerow(cols)

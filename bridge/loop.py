@@ -207,7 +207,8 @@ class ControlLoop:
                  telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
                  wait_timeout_s: float = 0.05, realtime_priority: int = 0,
-                 cpu: set[int] | None = None):
+                 cpu: set[int] | None = None, recorder_min_free_bytes: int = 0,
+                 recorder_on_failure: str = "continue"):
         self.backend = backend
         self.estimator = estimator
         self.controller = controller
@@ -220,6 +221,9 @@ class ControlLoop:
         self.telemetry_every = max(1, int(telemetry_every))
         self.recorder = recorder
         self.recorder_error: str | None = None
+        self.recorder_min_free_bytes = int(recorder_min_free_bytes)
+        self.recorder_on_failure = recorder_on_failure
+        self._rec_error_seen: str | None = None
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
@@ -504,7 +508,6 @@ class ControlLoop:
                                   "reason": f"rejected setpoint: {err['error']}",
                                   "rejected": "setpoint"})
         sp_age = (now_ns - self._sp_wall_ns) * 1e-9 if self._sp_wall_ns else math.inf
-        prev_mode = sup.mode
         est_age = (now_ns - self.last_est_wall_ns) * 1e-9 if self.last_est_wall_ns else math.inf
         sup.tick(t_s, wall_s, x, obs_age_s, sp_age, est_age)
         if sup.pop_controller_reset():
@@ -532,7 +535,9 @@ class ControlLoop:
         compute_ns = self.clock.now_ns() - now_ns
         if rec is not None:
             try:
-                if mode != Mode.DISARMED or prev_mode != Mode.DISARMED:
+                # only flights make flight files: from arming to DISARMED (a kill while
+                # DISARMED is not a flight)
+                if rec.active or sup.armed:
                     if not rec.active:
                         rec.begin()
                     rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
@@ -541,6 +546,10 @@ class ControlLoop:
                     if mode == Mode.DISARMED:
                         rec.end("disarmed")
                 rec.service()
+                if rec.error is not None and rec.error != self._rec_error_seen:
+                    self._rec_error_seen = rec.error
+                    self.recorder_error = rec.error
+                    sup.recorder_failed(t_s, rec.error, self.recorder_on_failure)
             except OSError as exc:
                 # A full disk or a vanished folder must never stop the vehicle: stop
                 # recording, say so in status.
@@ -590,6 +599,10 @@ class ControlLoop:
                             {"ok": False, "error": "gain swap not supported", "field": None}
                 elif p.verb == "arm" and (ready := self._arm_allowed()) is not None:
                     res = self.sup._refuse("arm", ready)
+                elif p.verb == "arm" and self.recorder is not None and self.sup.mode == \
+                        Mode.DISARMED and (why := self.recorder.check(
+                            self.recorder_min_free_bytes)) is not None:
+                    res = self.sup._refuse("arm", f"recorder not ready: {why}")
                 else:
                     res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop

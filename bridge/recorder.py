@@ -97,6 +97,8 @@ class FlightRecorder:
         self.rows = 0
         self.dropped_rows = 0
         self.write_errors = 0
+        #: the first failure since the last flight began (None: recording fine)
+        self.error: str | None = None
         self._seq = 0
         self._writer = threading.Thread(target=self._write_loop, name="flight-recorder",
                                         daemon=True)
@@ -104,10 +106,50 @@ class FlightRecorder:
         self._closed = False
 
     # -- loop-thread API -------------------------------------------------------------------
-    def begin(self) -> Path:
-        """Open a new flight file (header written at once)."""
+    def check(self, min_free_bytes: int = 0) -> str | None:
+        """Why a flight could not be recorded now (folder, permissions, free space), or None.
+
+        Called before ``arm`` (the flight must not start unrecorded by surprise).
+        """
+        if self._closed:
+            return "recorder closed"
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            probe = self.directory / f".arm-check-{os.getpid()}"
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                if os.write(fd, b"x" * 512) != 512:
+                    return f"short write to {self.directory}"
+            finally:
+                os.close(fd)
+                os.unlink(probe)
+            st = os.statvfs(self.directory)
+        except OSError as exc:
+            return f"cannot write flight files to {self.directory}: {exc.strerror or exc}"
+        free = st.f_bavail * st.f_frsize
+        if free < min_free_bytes:
+            return (f"only {free / 1e6:.1f} MB free in {self.directory} (recorder.min_free_mb "
+                    f"{min_free_bytes / 1e6:g})")
+        return None
+
+    def begin(self) -> Path | None:
+        """Open a new flight file (header written at once); None when that fails (the
+        reason is in :attr:`error`, never raised: the loop thread calls this)."""
         if self.active:
             self.end("new flight")
+        try:
+            return self._begin()
+        except OSError as exc:
+            self._fail(f"cannot open a flight file in {self.directory}: "
+                       f"{exc.strerror or exc}")
+            return None
+
+    def _fail(self, reason: str) -> None:
+        self.write_errors += 1
+        if self.error is None:
+            self.error = reason
+
+    def _begin(self) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
         self._seq += 1
@@ -119,7 +161,12 @@ class FlightRecorder:
                   "modes": MODE_NAMES, **self.meta}
         hb = json.dumps(header, default=str).encode()
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_TRUNC, 0o644)
-        os.write(fd, MAGIC + len(hb).to_bytes(4, "little") + hb)
+        try:
+            _write_all(fd, MAGIC + len(hb).to_bytes(4, "little") + hb)
+        except OSError:
+            os.close(fd)
+            raise
+        self.error = None
         self._fd = fd
         self.path = path
         self.flights.append(path)
@@ -206,6 +253,7 @@ class FlightRecorder:
     def _write_loop(self) -> None:
         last_sync = time.monotonic()
         dirty: set[int] = set()
+        failed: set[int] = set()  # files whose writes failed: nothing more goes into them
         while True:
             try:
                 item = self._todo.get(timeout=0.5)
@@ -217,8 +265,8 @@ class FlightRecorder:
                 try:
                     with open(item[1], "a", encoding="utf-8") as fh:
                         fh.write(item[2] + "\n")
-                except OSError:
-                    self.write_errors += 1
+                except OSError as exc:
+                    self._fail(f"event sidecar: {exc.strerror or exc}")
             elif item:
                 fd, block, n = item
                 if block is None:
@@ -228,12 +276,26 @@ class FlightRecorder:
                         pass
                     os.close(fd)
                     dirty.discard(fd)
+                    failed.discard(fd)
                 else:
-                    try:
-                        os.write(fd, block[:n].tobytes())
-                        dirty.add(fd)
-                    except OSError:
-                        self.write_errors += 1
+                    if fd not in failed:
+                        try:
+                            end = os.lseek(fd, 0, os.SEEK_END)
+                            _write_all(fd, block[:n].tobytes())
+                            dirty.add(fd)
+                        except OSError as exc:
+                            # the file stops at the last whole row: cut what a short write
+                            # left of this block, and write nothing more into it
+                            try:
+                                os.ftruncate(fd, end)
+                            except OSError:
+                                pass
+                            failed.add(fd)
+                            self.dropped_rows += n
+                            self._fail(f"write failed: {exc.strerror or exc} "
+                                       f"({self.path})")
+                    else:
+                        self.dropped_rows += n
                     self._blocks.put(block)
             now = time.monotonic()
             if dirty and now - last_sync >= 1.0:
@@ -252,6 +314,17 @@ class FlightRecorder:
         self.end("recorder closed")
         self._todo.put(None)
         self._writer.join(timeout_s)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """``os.write`` until everything is written (a short write is not an error: retry the
+    rest); raises OSError when the kernel refuses (ENOSPC, EIO, …) or writes nothing."""
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        if n <= 0:
+            raise OSError(28, "no progress writing (disk full?)")
+        view = view[n:]
 
 
 @dataclass

@@ -159,7 +159,9 @@ class FlightService:
                 commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
                 recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
                 wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2),
-                realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpus)
+                realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpus,
+                recorder_min_free_bytes=int(cfg.recorder.min_free_mb * 1e6),
+                recorder_on_failure=cfg.recorder.on_failure)
             if loop_cpus and hasattr(self.backend, "share_cpu_with_plant"):
                 self.backend.share_cpu_with_plant()
             if hasattr(self.backend, "retransmit_s"):
@@ -472,8 +474,9 @@ class FlightService:
         out["recorder"] = None if rec is None else {
             "directory": str(rec.directory), "active": rec.active,
             "file": str(rec.path) if rec.path else None, "rows": rec.rows,
-            "dropped_rows": rec.dropped_rows,
-            "error": getattr(self._loop, "recorder_error", None)}
+            "dropped_rows": rec.dropped_rows, "write_errors": rec.write_errors,
+            "on_failure": self.config.recorder.on_failure,
+            "error": getattr(self._loop, "recorder_error", None) or rec.error}
         return out
 
 

@@ -615,6 +615,23 @@ class Supervisor:
         if self.mode not in (Mode.DISARMED, Mode.KILLED):
             self._go(Mode.KILLED, f"loop fault persisted: {reason}; motors off")
 
+    def recorder_failed(self, t_s: float, reason: str, policy: str) -> None:
+        """The flight recorder failed mid-flight: ``policy`` (``recorder.on_failure``)
+        ``continue`` (an event), ``land`` or ``kill``."""
+        m = self.mode
+        msg = f"flight recorder failed: {reason}"
+        if policy == "kill" and m not in (Mode.DISARMED, Mode.KILLED):
+            self._go(Mode.KILLED, f"{msg}; recorder.on_failure = kill")
+        elif policy == "land" and m in _FLYING and m != Mode.LANDING:
+            self._begin_landing(t_s)
+            self._go(Mode.LANDING, f"{msg}; recorder.on_failure = land")
+        elif policy == "land" and m == Mode.ARMED:
+            self._go(Mode.DISARMED, f"{msg}; recorder.on_failure = land")
+        else:
+            self.on_event({"t": t_s, "from": m.value, "to": m.value,
+                           "reason": f"{msg}; the flight goes on unrecorded "
+                                     f"(recorder.on_failure = {policy})"})
+
     def vehicle_restarted(self, t_s: float, reason: str) -> None:
         """The vehicle rebooted (battery swap): its motors are off, whatever we thought.
 

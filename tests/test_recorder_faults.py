@@ -1,0 +1,179 @@
+"""Flight recorder faults (issue 12): checked before arming, short and failing writes
+handled, a defined state when it fails mid-flight, and only flights make flight files.
+
+Real parts: the software plant (subprocess), the service (in-process, or ``spider-hil
+serve`` as a subprocess whose file-size limit makes the kernel refuse writes — a full disk
+without filling the machine's disk: the writes that cross the limit come back short, then
+fail with EFBIG, exactly the paths a full disk takes).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_zenoh_server import free_port, wait_until
+
+from bridge.client import Vehicle, VehicleUnavailable
+from bridge.config import load_config
+from bridge.recorder import FlightRecorder, read_flight
+from bridge.service import FlightService
+from sim_backend.testing import PlantProcess
+
+pytestmark = pytest.mark.timeout(180)
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _service(addr, flights: Path, **over) -> FlightService:
+    o = {"backend": f"sim+udp://{addr[0]}:{addr[1]}?lockstep=1", "vehicle": "rec1",
+         "recorder.directory": str(flights), "safety.link_timeout_s": 2.0, **over}
+    return FlightService(load_config(None, o, env={}))
+
+
+def test_arm_is_refused_when_the_recorder_cannot_record(tmp_path):
+    flights = tmp_path / "flights"
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _service(plant.addresses[0], flights)
+        with svc:
+            svc.start(timeout_s=20)
+            # the folder vanishes after start-up and a file takes its place
+            shutil.rmtree(flights)
+            flights.write_text("not a folder")
+            r = svc.submit("arm")
+            assert not r["ok"] and r["error"].startswith("recorder not ready: cannot write")
+            assert svc.status()["mode"] == "DISARMED" and not svc.status()["armed"]
+            # every arm says so, and nothing was ever armed
+            assert not svc.submit("arm")["ok"]
+            assert not any(e["to"] == "ARMED" for e in svc.events)
+            flights.unlink()
+            assert svc.submit("arm")["ok"]  # fixed: arms
+            assert svc.submit("disarm")["ok"]
+        # not enough free space for a flight
+        svc = _service(plant.addresses[0], flights, **{"recorder.min_free_mb": 1e12})
+        with svc:
+            svc.start(timeout_s=20)
+            r = svc.submit("arm")
+            assert not r["ok"] and "MB free" in r["error"] and "min_free_mb" in r["error"]
+
+
+def test_kill_while_disarmed_makes_no_flight_file(tmp_path):
+    flights = tmp_path / "flights"
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _service(plant.addresses[0], flights)
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            wait_until(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
+            assert svc.submit("land")["ok"]
+            wait_until(lambda: svc.status()["mode"] == "DISARMED", 60, "DISARMED")
+            wait_until(lambda: not svc.status()["recorder"]["active"], 5, "flight closed")
+            assert svc.submit("kill")["ok"]  # the operator's reflex, on the ground
+            ticks = svc.status()["loop"]["ticks"]
+            wait_until(lambda: svc.status()["loop"]["ticks"] > ticks + 100, 10, "ticks")
+            assert svc.submit("disarm")["ok"]
+    files = sorted(flights.glob("*.flight"))
+    assert len(files) == 1, files  # only the flight
+    f = read_flight(files[0])
+    assert "HOLD" in f.modes and f.rows.size > 100
+
+
+def test_short_writes_are_completed_not_misaligned(tmp_path):
+    """A write the kernel takes only partly is finished, so every later record stays
+    aligned (before, the rest of a short write was lost and every later row shifted)."""
+    rec = FlightRecorder(tmp_path, "sw", block_rows=8, flush_interval_s=0.01)
+    real_write = os.write
+    calls = {"n": 0}
+
+    def short_write(fd, data):
+        calls["n"] += 1
+        return real_write(fd, bytes(data)[:max(1, len(data) // 3)])  # what a pipe/disk may do
+    import numpy as np
+
+    os.write = short_write
+    try:
+        rec.begin()
+        for i in range(40):
+            rec.record(i * 0.005, 0.0, 0.0, True, np.zeros(12), np.full(12, i), np.zeros(11),
+                       np.zeros(4), 2, 0, 0, False)
+            rec.service()
+        rec.close()
+    finally:
+        os.write = real_write
+    f = read_flight(rec.flights[0])
+    assert calls["n"] > 5 and f.torn_bytes == 0
+    assert f.rows.size == 40 and list(f.rows["x_est"][:, 0]) == list(range(40))
+    assert rec.write_errors == 0 and rec.error is None
+
+
+def _serve_with_file_limit(tmp: Path, plant_port: int, zport: int, on_failure: str,
+                           limit_bytes: int):
+    cfg = tmp / "service.toml"
+    cfg.write_text(f"""
+vehicle = "spider1"
+backend = "sim+udp://127.0.0.1:{plant_port}?lockstep=1"
+gains = "{REPO / 'gains' / 'sched-1deg-vel.npz'}"
+[zenoh]
+listen = ["tcp/127.0.0.1:{zport}"]
+[recorder]
+directory = "flights"
+flush_interval_s = 0.05
+min_free_mb = 0
+on_failure = "{on_failure}"
+""")
+
+    def limit():  # the kernel refuses writes past this size: EFBIG (SIGXFSZ ignored)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+    log = open(tmp / "serve.log", "w")
+    return subprocess.Popen([sys.executable, "-m", "spider_hil", "serve", "--config", str(cfg)],
+                            cwd=tmp, stderr=log, stdout=subprocess.DEVNULL, preexec_fn=limit)
+
+
+@pytest.mark.parametrize("policy,end_mode", [("continue", "HOLD"), ("land", "DISARMED")])
+def test_recorder_failing_mid_flight_goes_to_the_configured_state(tmp_path, policy, end_mode):
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        zport = free_port()
+        # room for the header and ~1 s of rows: the disk "fills" in the hover
+        serve = _serve_with_file_limit(tmp_path, plant.addresses[0][1], zport, policy, 60_000)
+        try:
+            with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0) as v:
+                def running():
+                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
+                    try:
+                        return v.status(timeout_s=1.0)["running"]
+                    except VehicleUnavailable:
+                        return False
+                wait_until(running, 60, "service running")
+                watcher = Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0)
+                watcher.open()  # its own event queue (wait_for_mode consumes v's)
+                assert v.arm()["ok"] and v.takeoff(1.0)["ok"]
+
+                def failed():
+                    return v.status()["recorder"]["error"]
+                err = wait_until(failed, 60, "the recorder's failure reported")
+                assert "File too large" in err or "no progress" in err, err
+                st = v.status()
+                assert st["recorder"]["write_errors"] >= 1 and st["recorder"]["dropped_rows"] > 0
+                assert st["running"] and st["loop"]["faults"] == 0
+                v.wait_for_mode(end_mode, timeout_s=60)
+                reasons = [e["reason"] for e in watcher.events(timeout_s=0.5)]
+                watcher.close()
+                assert any("flight recorder failed" in r and policy in r for r in reasons), \
+                    reasons
+                if policy == "continue":
+                    v.land()
+                    v.wait_for_mode("DISARMED", timeout_s=60)
+        finally:
+            serve.send_signal(signal.SIGTERM)
+            rc = serve.wait(20)
+        assert rc == 0, (tmp_path / "serve.log").read_text()
+    (f,) = sorted((tmp_path / "flights").glob("*.flight"))
+    fl = read_flight(f)  # what was written is whole, aligned rows
+    assert fl.rows.size > 0 and fl.torn_bytes == 0
+    assert os.path.getsize(f) <= 60_000
