@@ -48,8 +48,10 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=3.0, metavar="S",
                    help="per-call timeout (s)")
     p.add_argument("--user", default=None, help="zenoh user (default $SPIDER_HIL_ZENOH_USER)")
-    p.add_argument("--password", default=None,
-                   help="zenoh password (default $SPIDER_HIL_ZENOH_PASSWORD)")
+    p.add_argument("--password-file", default=None, metavar="FILE",
+                   help="file holding the zenoh password (default $SPIDER_HIL_ZENOH_PASSWORD;"
+                        " never on the command line, where every user's ps can read it)")
+    p.add_argument("--password", default=None, help=argparse.SUPPRESS)
     p.add_argument("--tls-ca", default=None, metavar="PEM",
                    help="CA certificate for tls/ endpoints (default $SPIDER_HIL_ZENOH_TLS_ROOT_CA)")
     p.add_argument("--mode", choices=("client", "peer"), default="client",
@@ -182,6 +184,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         cfg = load_config(args.config, overrides=over)
     except ConfigError as exc:
         raise _user_error(str(exc)) from None
+    if cfg.zenoh.insecure and cfg.zenoh.users_file is None and not cfg.zenoh.users:
+        print("spider-hil serve: WARNING: zenoh.insecure = true: NO AUTHENTICATION — every "
+              f"client that reaches {', '.join(cfg.zenoh.listen + cfg.zenoh.connect)} can "
+              f"command {cfg.vehicle} ({cfg.backend.split('?')[0]})", file=sys.stderr,
+              flush=True)
     from .service import FlightService
 
     try:
@@ -225,11 +232,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- clients
+def _password(args: argparse.Namespace) -> str | None:
+    """The client's password: ``--password-file`` or $SPIDER_HIL_ZENOH_PASSWORD."""
+    if args.password is not None:
+        raise _user_error("--password is not accepted (a password on the command line is "
+                          "visible to every user in ps and in the shell history): use "
+                          "--password-file FILE or $SPIDER_HIL_ZENOH_PASSWORD")
+    if args.password_file is None:
+        return None
+    try:
+        text = Path(args.password_file).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise _user_error(f"--password-file: cannot read {args.password_file}: "
+                          f"{exc.strerror or exc}") from None
+    pw = text.strip("\r\n")
+    if not pw or "\n" in pw:
+        raise _user_error(f"--password-file {args.password_file}: expected the password on "
+                          "one line")
+    return pw
+
+
 def _vehicle(args: argparse.Namespace, name: str | None = None):
     from .client import Vehicle
 
     return Vehicle(name or args.vehicle, connect=args.connect or [DEFAULT_CONNECT],
-                   timeout_s=args.timeout, user=args.user, password=args.password,
+                   timeout_s=args.timeout, user=args.user, password=_password(args),
                    namespace=args.namespace, tls_root_ca=args.tls_ca, mode=args.mode)
 
 

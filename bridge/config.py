@@ -92,13 +92,26 @@ class ZenohUser(_Model):
         User name.
     password : str or None
         Password (inline); None when it comes from ``zenoh.users_file``.
-    role : {"operator", "observer"}
-        Operators may send ``cmd/**`` and ``setpoint``; observers only read.
+    role : {"operator", "observer", "service"}
+        Operators may send ``cmd/**`` and ``setpoint``; observers only read; a service
+        identity (in a router's config) acts for its ``vehicle`` only.
+    vehicle : str or None
+        The vehicle a ``service`` identity is scoped to (required for that role).
     """
 
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.@-]+$")
     password: str | None = Field(None, min_length=1)
-    role: Literal["operator", "observer"] = "observer"
+    role: Literal["operator", "observer", "service"] = "observer"
+    vehicle: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}$")
+
+    @model_validator(mode="after")
+    def _scoped(self) -> ZenohUser:
+        if self.role == "service" and self.vehicle is None:
+            raise ValueError(f"user {self.name!r}: a service identity needs vehicle = "
+                             "\"<its vehicle>\" (it may act in that namespace only)")
+        if self.role != "service" and self.vehicle is not None:
+            raise ValueError(f"user {self.name!r}: vehicle applies to role = \"service\" only")
+        return self
 
 
 class TlsConfig(_Model):
@@ -149,6 +162,10 @@ class ZenohConfig(_Model):
         Connect timeout (ms) used with ``connect.exit_on_failure``.
     extra : dict
         Raw Zenoh config entries merged last (escape hatch; JSON5 keys as in Zenoh's docs).
+    insecure : bool
+        Allow a real-drone backend (``spider+udp`` off loopback) without ``users`` /
+        ``users_file``: every client reaching the endpoint is then an operator. Refused
+        unless set explicitly; the service logs it loudly at start.
     """
 
     namespace: str = Field("spider", pattern=r"^[A-Za-z0-9_-]+$")
@@ -164,6 +181,7 @@ class ZenohConfig(_Model):
     tls: TlsConfig | None = None
     timeout_ms: int = Field(5000, gt=0)
     extra: dict[str, Any] = Field(default_factory=dict)
+    insecure: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
@@ -393,8 +411,15 @@ class ServiceConfig(_Model):
         # we do: the service's max flight time must leave room for the worst landing.
         # (the software plant's sensors profile, on loopback, has no such cap)
         host = urllib.parse.urlsplit(self.backend).hostname or ""
-        if self.backend.startswith("spider+udp://") and not (
-                host.startswith("127.") or host == "localhost"):
+        drone = self.backend.startswith("spider+udp://") and not (
+            host.startswith("127.") or host == "localhost")
+        z = self.zenoh
+        if drone and z.users_file is None and not z.users and not z.insecure:
+            raise ValueError(
+                "a real-drone backend (spider+udp off loopback) needs Zenoh authentication: "
+                "set [zenoh] users_file and users (docs/zenoh-api.md, \"Roles\"), or "
+                "insecure = true to let every client that reaches the endpoint steer it")
+        if drone:
             s = self.safety
             land = s.landing_time_s()
             limit = RELAY_MAX_FLIGHT_S - land

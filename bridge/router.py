@@ -74,6 +74,11 @@ class Router:
     def config(self) -> dict:
         """The zenoh configuration the router opens with."""
         if self.zenoh_config is not None and self._auth is None:
+            if getattr(self.zenoh_config, "service_user", None):
+                raise RouterError(
+                    "zenoh.service_user in a router's config would let that identity act "
+                    "for every vehicle: list each service in [zenoh] users with role = "
+                    "\"service\" and vehicle = \"<its vehicle>\"")
             self._auth = server_auth(self.zenoh_config)
         zc = self.zenoh_config
         return session_config(

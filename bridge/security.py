@@ -21,7 +21,10 @@ observer
     May read ``telemetry/**``, ``events``, ``status``, ``schema`` and the ``alive`` token; its
     commands and setpoints are dropped by the policy before they reach the service.
 service
-    The vehicle's own service identity (needed when the policy lives in a router).
+    A service identity, scoped to its own vehicle's namespace (``[zenoh] users`` entry with
+    ``role = "service"`` and ``vehicle``; needed when the policy lives in a router). Only a
+    service declares queryables and publishes in a vehicle's namespace: operators query,
+    put setpoints and read; observers read.
 """
 
 from __future__ import annotations
@@ -111,7 +114,12 @@ class Roles:
 
     operators: tuple[str, ...] = ()
     observers: tuple[str, ...] = ()
+    #: identities that may do everything in the guarded namespace (a service's own
+    #: session guards only its vehicle's, ``spider/<vehicle>``)
     services: tuple[str, ...] = ()
+    #: ``(user, vehicle)``: a service identity scoped to ``<namespace>/<vehicle>/**`` (in a
+    #: router shared by several vehicles, each service may act for its own vehicle only)
+    scoped_services: tuple[tuple[str, str], ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,10 +142,18 @@ class ServerAuth:
     user: str | None = None
     password: str | None = None
     temporary: bool = False
+    memfd: int | None = None
+    scopes: tuple[tuple[str, str], ...] = ()
 
     def cleanup(self) -> None:
-        """Remove the temporary merged dictionary file, if one was written."""
-        if self.temporary:
+        """Close the in-memory dictionary, or remove the temporary file (idempotent)."""
+        if self.memfd is not None:
+            try:
+                os.close(self.memfd)
+            except OSError:
+                pass
+            object.__setattr__(self, "memfd", None)
+        elif self.temporary:
             try:
                 self.dictionary_file.unlink()
             except OSError:
@@ -183,6 +199,8 @@ def server_auth(zcfg: Any) -> ServerAuth | None:
                 f"zenoh.users: user {u.name!r} has no password (set password{where})"
             )
         role[u.name] = u.role
+    scopes = tuple(sorted((u.name, u.vehicle) for u in users
+                          if u.role == "service" and u.vehicle is not None))
     svc_user = getattr(zcfg, "service_user", None)
     svc_pw = getattr(zcfg, "service_password", None)
     if svc_user is not None and svc_pw is None:
@@ -193,14 +211,25 @@ def server_auth(zcfg: Any) -> ServerAuth | None:
         operators=tuple(sorted(u for u, r in role.items() if r == "operator")),
         observers=tuple(sorted(u for u, r in role.items() if r == "observer")),
         services=(svc_user,) if svc_user else (),
+        scoped_services=scopes,
     )
     # zenoh's own parser accepts neither comments nor blank lines: always hand it a clean,
-    # private merge of the file and the inline passwords.
+    # private merge of the file and the inline passwords — in memory where the OS allows
+    # (a memfd: never on disk, gone with the process even after a SIGKILL; its
+    # /proc/<pid>/fd path is readable by this user only), else a 0600 temporary file.
+    text = "".join(f"{u}:{p}\n" for u, p in passwords.items()).encode()
+    if hasattr(os, "memfd_create") and os.path.isdir(f"/proc/{os.getpid()}/fd"):
+        fd = os.memfd_create("spider-hil-users", os.MFD_CLOEXEC)
+        os.fchmod(fd, 0o600)
+        os.write(fd, text)
+        return ServerAuth(pathlib.Path(f"/proc/{os.getpid()}/fd/{fd}"), roles, svc_user,
+                          svc_pw, temporary=True, memfd=fd, scopes=scopes)
     fd, name = tempfile.mkstemp(prefix="spider-hil-users-", suffix=".txt")
-    with os.fdopen(fd, "w") as fh:
-        fh.writelines(f"{u}:{p}\n" for u, p in passwords.items())
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(text)
     os.chmod(name, 0o600)
-    return ServerAuth(pathlib.Path(name), roles, svc_user, svc_pw, temporary=True)
+    return ServerAuth(pathlib.Path(name), roles, svc_user, svc_pw, temporary=True,
+                      scopes=scopes)
 
 
 _ALL_MESSAGES = [
@@ -238,24 +267,41 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
          "messages": ["declare_subscriber", "query", "liveliness_query",
                       "declare_liveliness_subscriber"],
          "key_exprs": read},
-        # Commands (queries on cmd/**) and their replies.
-        {"id": "command", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["query", "reply", "declare_queryable"], "key_exprs": [f"{ns}/cmd/**"]},
+        # Commands: an operator's queries on cmd/** in, the service's replies and queryable
+        # declarations out. Never a queryable *in*: an operator who could declare one on
+        # cmd/** could answer — or swallow — another operator's kill.
+        {"id": "command", "permission": "allow", "flows": ["ingress"],
+         "messages": ["query"], "key_exprs": [f"{ns}/cmd/**"]},
+        {"id": "command_reply", "permission": "allow", "flows": ["egress"],
+         "messages": ["reply", "declare_queryable"], "key_exprs": [f"{ns}/cmd/**"]},
         # Streamed setpoints and motion-capture poses: the operator's puts in, the service's
         # subscribers out.
-        {"id": "setpoint", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["put", "declare_subscriber"],
-         "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
+        {"id": "setpoint", "permission": "allow", "flows": ["ingress"],
+         "messages": ["put"], "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
+        {"id": "setpoint_sub", "permission": "allow", "flows": ["egress"],
+         "messages": ["declare_subscriber"], "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
         {"id": "service_all", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": list(_ALL_MESSAGES), "key_exprs": [f"{ns}/**"]},
     ]
+    root = ns[:-2] if ns.endswith("/*") else ns.rsplit("/", 1)[0]
+    scoped = {}
+    for user, vehicle in roles.scoped_services:
+        key = f"{root}/{vehicle}/**"
+        if ns.endswith("/*") or ns == f"{root}/{vehicle}":
+            scoped.setdefault(vehicle, []).append(user)
+            rules.append({"id": f"service_{vehicle}", "permission": "allow",
+                          "flows": ["ingress", "egress"], "messages": list(_ALL_MESSAGES),
+                          "key_exprs": [key]})
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    groups = (
+    groups = [
         ("services", roles.services, ["service_all"]),
-        ("operators", roles.operators, ["read_egress", "read_ingress", "command", "setpoint"]),
+        ("operators", roles.operators, ["read_egress", "read_ingress", "command",
+                                        "command_reply", "setpoint", "setpoint_sub"]),
         ("observers", roles.observers, ["read_egress", "read_ingress"]),
-    )
+    ]
+    groups += [(f"service_{v}", tuple(users), [f"service_{v}"])
+               for v, users in sorted(scoped.items())]
     for name, members, rule_ids in groups:
         if members:
             subjects.append({"id": name, "usernames": list(members)})

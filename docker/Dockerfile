@@ -25,7 +25,9 @@ COPY spider_link ./spider_link
 COPY sim_backend ./sim_backend
 COPY bridge ./bridge
 COPY gains ./gains
-COPY docker/config /etc/spider-hil
+# Only the service configs: never a key or a users file (.dockerignore also keeps them
+# out of the build context); those are mounted at run time with the config folder.
+COPY docker/config/bridge.toml docker/config/bridge-lab.toml /etc/spider-hil/
 
 # Install step (tests/test_docker.py runs the same `pip install .` in a fresh venv): the
 # package alone, built with the locked setuptools (no build isolation: nothing fetched).

@@ -140,18 +140,20 @@ def test_schemas_cover_every_command_and_are_json():
 
 ROOT = Path(__file__).resolve().parents[1]
 SPIDER = "spider+udp://192.168.1.1:14560?sign=/etc/spider-hil/drone.key"
+_USERS = {"zenoh.users": [{"name": "pilot", "password": "pw", "role": "operator"}]}
 
 
 def test_real_drone_flight_time_must_land_inside_the_relays_cap():
     """The relay cuts the motors 20 s after arming: the service's max flight time plus the
     worst landing (from the geofence ceiling) must fit, or the config is refused."""
     with pytest.raises(ConfigError) as ei:
-        load_config(None, {"backend": SPIDER, "safety.max_flight_time_s": 20.0}, env={})
+        load_config(None, {"backend": SPIDER, "safety.max_flight_time_s": 20.0, **_USERS},
+                    env={})
     msg = str(ei.value)
     assert "max_flight_time_s 20 s cannot land in time" in msg
     assert "10.7 s" in msg and "at most 9.3 s" in msg  # (4 + 0.15) / 0.4 + 0.3 = 10.675
     # unset: derived, the longest flight that still lands (floored to 0.1 s)
-    cfg = load_config(None, {"backend": SPIDER}, env={})
+    cfg = load_config(None, {"backend": SPIDER, **_USERS}, env={})
     s = cfg.safety
     assert s.max_flight_time_s == pytest.approx(9.3)
     assert s.max_flight_time_s + s.landing_time_s() <= 20.0
@@ -159,7 +161,7 @@ def test_real_drone_flight_time_must_land_inside_the_relays_cap():
     assert load_config(None, {}, env={}).safety.max_flight_time_s == 600.0
     # a lower ceiling leaves more flight time
     cfg = load_config(None, {"backend": SPIDER, "safety.geofence_min_ned_m": [-2, -2, -2.5],
-                             "safety.max_flight_time_s": 13.0}, env={})
+                             "safety.max_flight_time_s": 13.0, **_USERS}, env={})
     assert cfg.safety.max_flight_time_s == 13.0
 
 
@@ -168,3 +170,25 @@ def test_lab_config_lands_inside_the_relays_cap():
     s = cfg.safety
     assert cfg.backend.startswith("spider+udp://")
     assert s.max_flight_time_s + s.landing_time_s() <= 20.0
+
+
+def test_real_drone_backend_refuses_to_start_without_authentication():
+    with pytest.raises(ConfigError) as ei:
+        load_config(None, {"backend": SPIDER}, env={})
+    assert "needs Zenoh authentication" in str(ei.value) and "insecure = true" in str(ei.value)
+    # explicit opt-out accepted (serve then warns loudly); the software plant needs none
+    assert load_config(None, {"backend": SPIDER, "zenoh.insecure": True}, env={}).zenoh.insecure
+    load_config(None, {"backend": "spider+udp://127.0.0.1:14560?unsigned=1"}, env={})
+    # the lab config ships with users (the file itself is mounted, never in git)
+    lab = load_config(ROOT / "docker" / "config" / "bridge-lab.toml", env={})
+    assert lab.zenoh.users and lab.zenoh.users_file is not None and not lab.zenoh.insecure
+    assert any(u.role == "operator" for u in lab.zenoh.users)
+
+
+def test_a_service_identity_must_be_scoped_to_a_vehicle():
+    with pytest.raises(ConfigError, match="needs vehicle"):
+        load_config(None, {"zenoh.users": [{"name": "s", "password": "p",
+                                            "role": "service"}]}, env={})
+    with pytest.raises(ConfigError, match="applies to role"):
+        load_config(None, {"zenoh.users": [{"name": "o", "password": "p", "role": "operator",
+                                            "vehicle": "spider1"}]}, env={})

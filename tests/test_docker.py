@@ -234,3 +234,21 @@ def test_compose_gives_the_nonroot_user_real_time_and_a_cgroup_v1_override():
         assert 0 < svc["cpu_rt_runtime"] < 1_000_000
     # the default compose file must still start on cgroup v2 (no rt budget there)
     assert all("cpu_rt_runtime" not in s for s in c["services"].values())
+
+
+def test_secrets_never_reach_git_or_the_image():
+    """Keys and users files are ignored by git and docker, and the image copies only the
+    two service configs (a key dropped into docker/config stays out)."""
+    for path in ("docker/config/drone.key", "docker/config/users.txt", "link.key",
+                 "gains/users-lab.txt"):
+        r = subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT)
+        assert r.returncode == 0, f"{path} is not git-ignored"
+    r = subprocess.run(["git", "check-ignore", "-q", "docker/config/users.txt.example"],
+                       cwd=ROOT)
+    assert r.returncode == 1  # the template is tracked
+    ignore = (ROOT / ".dockerignore").read_text().split()
+    assert "**/*.key" in ignore and "**/users*.txt" in ignore
+    d = _dockerfile()
+    copies = re.findall(r"^COPY (.+)$", d, re.M)
+    assert not any(re.search(r"docker/config\s|docker/config$|\.key|users", c) for c in copies)
+    assert any("docker/config/bridge.toml" in c for c in copies)

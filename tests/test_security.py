@@ -106,7 +106,8 @@ def test_inline_passwords_and_default_role(tmp_path):
     try:
         assert auth.roles == Roles(operators=("dave",), observers=("carol",))
         assert read_dictionary(auth.dictionary_file) == {"carol": "c-pw", "dave": "d-pw"}
-        assert (auth.dictionary_file.stat().st_mode & 0o077) == 0  # private temp file
+        assert (auth.dictionary_file.stat().st_mode & 0o077) == 0  # private
+        assert str(auth.dictionary_file).startswith("/proc/")  # in memory, not on disk
     finally:
         auth.cleanup()
     assert not auth.dictionary_file.exists()
@@ -178,3 +179,105 @@ def test_tls_with_usrpwd(tmp_path):
         assert [v for v, _ in svc.submitted] == ["arm"]
     finally:
         server.stop()
+
+
+def test_an_operator_cannot_answer_or_swallow_another_operators_kill(secured):
+    """A rogue operator declares queryables on cmd/** on the service's session: the policy
+    drops the declaration, so every kill reaches the service and is answered by it."""
+    svc, ep = secured
+    with Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
+                 password="op-secret") as rogue, \
+            Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
+                    password="op-secret") as op:
+        answered = []
+
+        def fake(query):
+            answered.append(str(query.key_expr))
+            query.reply(str(query.key_expr), b'{"ok": true, "mode": "FAKE"}')
+        decls = [rogue.session.declare_queryable("spider/spider1/cmd/kill", fake),
+                 rogue.session.declare_queryable("spider/spider1/cmd/**", fake),
+                 rogue.session.declare_queryable("spider/spider1/status", fake)]
+        try:
+            for _ in range(5):
+                r = op.kill()
+                assert r["ok"] and r.get("mode") != "FAKE", r
+            assert op.status()["mode"] == "KILLED"
+            assert answered == []
+            assert [v for v, _ in svc.submitted].count("kill") == 5
+        finally:
+            for d in decls:
+                d.undeclare()
+
+
+def test_cli_takes_no_password_on_the_command_line_but_from_a_file(secured, tmp_path):
+    import subprocess
+    import sys
+
+    svc, ep = secured
+    exe = [sys.executable, "-m", "spider_hil", "cmd", "--connect", ep, "--user", "alice"]
+    r = subprocess.run([*exe, "--password", "op-secret", "status"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "--password is not accepted" in r.stderr
+    assert "--password-file" in r.stderr
+    pw = tmp_path / "alice.pw"
+    pw.write_text("op-secret\n")
+    pw.chmod(0o600)
+    r = subprocess.run([*exe, "--password-file", str(pw), "status"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["mode"] == "DISARMED"
+
+
+def test_the_merged_users_file_never_touches_the_disk_even_after_sigkill(tmp_path):
+    """The service hands zenoh a merged ``user:password`` dictionary: in memory (memfd),
+    so a SIGKILL leaves no plaintext behind (it left a temp file before)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sim_backend.testing import PlantProcess
+
+    repo = Path(__file__).resolve().parent.parent
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    (tmp_path / "users.txt").write_text("alice:op-secret\n")
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        zport = free_port()
+        cfg = tmp_path / "svc.toml"
+        cfg.write_text(f"""
+backend = "sim+udp://{h}:{p}?lockstep=1"
+gains = "{repo / 'gains' / 'sched-1deg-vel.npz'}"
+[zenoh]
+listen = ["tcp/127.0.0.1:{zport}"]
+users_file = "users.txt"
+users = [{{name = "alice", role = "operator"}}]
+""")
+        env = dict(os.environ, TMPDIR=str(tmpdir))
+        serve = subprocess.Popen([sys.executable, "-m", "spider_hil", "serve", "--config",
+                                  str(cfg)], cwd=tmp_path, env=env, stderr=subprocess.PIPE,
+                                 stdout=subprocess.DEVNULL)
+        try:
+            def ready():
+                assert serve.poll() is None, serve.stderr.read().decode()
+                try:
+                    with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=1.0,
+                                 user="alice", password="op-secret") as v:
+                        return v.status()["running"]
+                except Exception:  # noqa: BLE001 - not up yet
+                    return False
+            wait_until(ready, timeout_s=60, what="authenticated service")
+            leaks = [f for f in tmpdir.iterdir()] + list(Path("/tmp").glob(
+                f"spider-hil-users-*{serve.pid}*"))
+            assert leaks == []
+            serve.send_signal(signal.SIGKILL)
+            serve.wait(10)
+        finally:
+            if serve.poll() is None:
+                serve.kill()
+                serve.wait()
+    assert list(tmpdir.iterdir()) == []
+    assert not any("op-secret" in f.read_text(errors="ignore")
+                   for f in tmp_path.rglob("*") if f.is_file() and f.name != "users.txt")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from test_zenoh_server import StandInService, free_port, make_config, wait_until
 
-from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
+from bridge.client import AccessDenied, AuthenticationFailed, Vehicle, VehicleUnavailable
 from bridge.config import load_config
 from bridge.router import Router, RouterError
 from bridge.zenoh_server import ZenohServer
@@ -45,8 +45,9 @@ def test_router_enforces_roles(tmp_path):
     users.write_text("svc1:s-pw\nalice:a-pw\nbob:b-pw\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     rcfg = load_config(None, env={}, overrides={"zenoh": {
-        "users_file": str(users), "service_user": "svc1",
-        "users": [{"name": "alice", "role": "operator"}, {"name": "bob", "role": "observer"}]}})
+        "users_file": str(users),
+        "users": [{"name": "svc1", "role": "service", "vehicle": "spider1"},
+                  {"name": "alice", "role": "operator"}, {"name": "bob", "role": "observer"}]}})
     with Router([ep], zenoh_config=rcfg.zenoh):
         svc, srv = _service_behind(ep, "spider1", service_user="svc1", service_password="s-pw")
         try:
@@ -89,3 +90,44 @@ def test_two_vehicles_without_router_peer_client():
     finally:
         s1.stop()
         s2.stop()
+
+
+def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path):
+    """svc1 may act for spider1 only: its queryables/telemetry under spider2 are dropped by
+    the router, so a client of spider2 never reaches it; svc2 serves spider2."""
+    users = tmp_path / "users.txt"
+    users.write_text("svc1:s1\nsvc2:s2\nalice:a-pw\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rcfg = load_config(None, env={}, overrides={"zenoh": {
+        "users_file": str(users),
+        "users": [{"name": "svc1", "role": "service", "vehicle": "spider1"},
+                  {"name": "svc2", "role": "service", "vehicle": "spider2"},
+                  {"name": "alice", "role": "operator"}]}})
+    with Router([ep], zenoh_config=rcfg.zenoh):
+        # svc1 poses as spider2's service: everything it declares there is dropped
+        rogue, srogue = _service_behind(ep, "spider2", service_user="svc1",
+                                        service_password="s1")
+        try:
+            with Vehicle("spider2", connect=ep, timeout_s=1.5, user="alice",
+                         password="a-pw") as op:
+                assert not op.alive(0.5)
+                with pytest.raises((AccessDenied, VehicleUnavailable)):
+                    op.kill()
+            assert rogue.submitted == []
+        finally:
+            srogue.stop()
+        real, sreal = _service_behind(ep, "spider2", service_user="svc2",
+                                      service_password="s2")
+        try:
+            with Vehicle("spider2", connect=ep, timeout_s=5.0, user="alice",
+                         password="a-pw") as op:
+                wait_until(lambda: op.alive(0.5), what="spider2 alive via its own service")
+                assert op.kill()["ok"]
+            assert [v for v, _ in real.submitted] == ["kill"]
+        finally:
+            sreal.stop()
+    bad = load_config(None, env={}, overrides={"zenoh": {
+        "users_file": str(users), "service_user": "svc1",
+        "users": [{"name": "alice", "role": "operator"}]}})
+    with pytest.raises(RouterError, match="role = \"service\" and vehicle"):
+        Router([f"tcp/127.0.0.1:{free_port()}"], zenoh_config=bad.zenoh).start()
