@@ -76,7 +76,7 @@ def test_every_design_solves_and_agrees_across_kernels(per_kernel):
             # Residual at roundoff and a stable loop on every kernel.
             assert d["residual"] < 1e-12, (k, label, d["residual"])
             assert d["spectral_radius"] < 1.0, (k, label)
-            # Gains to 1e-8 of the gain's scale (measured ≤ 2e-13), δ to 1e-6.
+            # Gains to 1e-8 of the gain's scale (measured ≤ 2e-12), δ to 1e-6 (≤ 3e-14).
             assert _rel(r["K"], d["K"]) < 1e-8, (k, label, _rel(r["K"], d["K"]))
             assert abs(d["delta1"] - r["delta1"]) < 1e-6, (k, label)
             assert abs(d["delta2"] - r["delta2"]) < 1e-6, (k, label)

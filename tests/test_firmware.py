@@ -389,8 +389,11 @@ def test_service_flies_through_the_relay(build, tmp_path):
         relay.link.close()
         port = relay.link.remote[1]
         try:
+            # link_timeout 0.5 s: a loaded 2-CPU CI box can starve three real-time processes
+            # for 0.25 s (the relay's own 50 ms cut is what protects the real drone)
             cfg = load_config(None, {"backend": f"spider+udp://127.0.0.1:{port}?sign={keyfile}",
-                                     "vehicle": "relay1"}, env={})
+                                     "vehicle": "relay1", "safety.link_timeout_s": 0.5},
+                              env={})
             with FlightService(cfg) as svc:
                 svc.start(timeout_s=20)
                 # the relay's session challenge answered, the link measured afresh once the

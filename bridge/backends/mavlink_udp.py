@@ -52,6 +52,7 @@ class MavlinkUdpBackend:
         self._mc = mc
         self._mav = mc.mavlink
         self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
+        self._own_sys, self._own_comp = mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID
         loopback = self.host.startswith("127.") or self.host == "localhost"
         try:
             # Hostile input is bounded at the socket: only the vehicle's host:port reaches

@@ -93,7 +93,9 @@ from .mavlink_udp import MavlinkUdpBackend
 
 __all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
 
-#: SERVO_OUTPUT_RAW.port & 3 / HEARTBEAT custom_mode & 0xff of the onboard relay.
+#: SERVO_OUTPUT_RAW.port & 3 / HEARTBEAT custom_mode & 3 of the onboard relay; bit 6 of
+#: either: the relay is locked (no session yet, docs/relay-session.md).
+RELAY_STATUS_LOCKED = 0x40
 RELAY_MODES = {0: "DISARMED", 1: "ARMED", 2: "CUT"}
 #: Relay cut-reason bits (``port >> 2``, ``custom_mode >> 8``), firmware/src/relay.h.
 RELAY_CUT_REASONS = {1: "link timeout", 2: "not level at arming", 4: "max flight time",
@@ -219,6 +221,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.truth_t_s: float | None = None
         self.battery_v: float | None = None
         self.relay_mode: str | None = None
+        self.relay_locked = False
         self.relay_cut: list[str] = []
         self.relay_motors: tuple | None = None
         self.vehicle_armed: bool | None = None
@@ -308,6 +311,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
     def _on_message(self, m, now: int) -> None:
         mav = self._mav
+        if m.get_srcSystem() == self._own_sys and m.get_srcComponent() == self._own_comp:
+            # our own identity reflected back (the key is the same both ways): never act
+            raise ValueError("packet carries the service's own identity (reflected)")
         mid = m.get_msgId()
         if mid == mav.MAVLINK_MSG_ID_HIGHRES_IMU:
             self._on_imu(m, now)
@@ -362,8 +368,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                 self.battery_v = m.voltage_battery * 1e-3
         elif mid == mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             self.relay_mode = RELAY_MODES.get(m.port & 3, "?")
-            bits = m.port >> 2
+            bits = (m.port >> 2) & 0x0F
             self.relay_cut = [v for b, v in RELAY_CUT_REASONS.items() if bits & b]
+            self.relay_locked = bool(m.port & RELAY_STATUS_LOCKED)
             self.relay_motors = (m.servo1_raw, m.servo2_raw, m.servo3_raw,
                                  m.servo4_raw)
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
@@ -655,6 +662,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             "last_rx_age_s": (now - self._last_rx_ns) * 1e-9 if self._last_rx_ns else None,
             "stale": self.stale, "bad_sig_per_s": bad, "rx_imu": self.rx_imu,
             "battery_v": self.battery_v, "relay_mode": self.relay_mode,
+            "relay_locked": self.relay_locked,
             "relay_cut": list(self.relay_cut), "distrust": self.distrust_reason,
         }
 
@@ -681,6 +689,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         if self.relay_mode == "CUT":
             return False, ("relay cut the motors (" + ", ".join(self.relay_cut)
                            + "): send a disarmed command to clear")
+        if self.relay_locked:
+            return False, ("relay locked: no session yet (its signed TIMESYNC challenge not "
+                           "answered; docs/relay-session.md)")
         if self._last_acc is not None:
             a = self._last_acc
             n = float(np.linalg.norm(a))
