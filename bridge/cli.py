@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 __all__ = ["register", "cmd_serve", "cmd_cmd", "cmd_fly", "cmd_watch", "cmd_router",
+           "cmd_foxglove",
            "tracking_summary"]
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -141,6 +142,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="exit after S seconds")
     w.add_argument("--plain", action="store_true", help="one line per refresh, no ANSI")
     w.set_defaults(func=cmd_watch)
+
+    fx = sub.add_parser("foxglove", help="serve live telemetry to Foxglove (WebSocket)",
+                        description="Bridge the vehicles' Zenoh telemetry, events and loop "
+                                    "timing to Foxglove's WebSocket protocol (a process of "
+                                    "its own: the service's loop does none of this work). "
+                                    "In Foxglove: Open connection → Foxglove WebSocket → "
+                                    "ws://HOST:PORT; layout docs/foxglove-layout.json.")
+    _client_args(fx)
+    fx.add_argument("--also", action="append", default=[], metavar="VEHICLE",
+                    help="bridge more vehicles (through a router: the whole fleet)")
+    fx.add_argument("--listen", default="127.0.0.1:8765", metavar="HOST:PORT",
+                    help="Foxglove WebSocket server address (default 127.0.0.1:8765)")
+    fx.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="exit after S seconds")
+    fx.set_defaults(func=cmd_foxglove)
 
     r = sub.add_parser("router", help="run a zenoh router (several machines / vehicles)",
                        description="A Python zenoh session in router mode; with --config, "
@@ -472,6 +488,39 @@ def cmd_watch(args: argparse.Namespace) -> int:
             finally:
                 for o in others:
                     o.close()
+
+    return _client_call(run)
+
+
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    """Serve live telemetry over Foxglove's WebSocket protocol until Ctrl-C/SIGTERM."""
+    from spider_link.udp import parse_hostport
+
+    try:
+        from .foxglove_bridge import run_live
+    except ModuleNotFoundError as exc:
+        raise _user_error(f"{exc.name} is not installed: pip install "
+                          "'spider-hil[foxglove]'") from None
+    try:
+        host, port = parse_hostport(args.listen)
+    except ValueError as exc:
+        raise _user_error(f"--listen: {exc}") from None
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    if args.duration is not None:
+        threading.Timer(args.duration, stop.set).start()
+    vehicles = [args.vehicle, *args.also]
+
+    def ready(p: int) -> None:
+        print(f"spider-hil foxglove: ws://{host}:{p} serving {', '.join(vehicles)} "
+              "(Foxglove: Open connection → Foxglove WebSocket)", file=sys.stderr, flush=True)
+
+    def run() -> int:
+        with _vehicle(args) as v:
+            stats = run_live(v.session, vehicles, host, port, namespace=args.namespace,
+                             stop=stop, on_ready=ready)
+        print(json.dumps({"bridged": stats}), flush=True)
+        return 0
 
     return _client_call(run)
 

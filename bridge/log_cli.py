@@ -229,6 +229,18 @@ def _cmd_summary(args) -> int:
 
 def _cmd_export(args) -> int:
     fl = _load(args.flight)
+    if getattr(args, "format", "csv") == "mcap":
+        if args.out in (None, "-"):
+            raise SystemExit("spider-hil log export: --format mcap needs -o FILE.mcap")
+        try:
+            from .foxglove_bridge import export_mcap
+        except ModuleNotFoundError as exc:
+            raise SystemExit(f"spider-hil log export: {exc.name} is not installed: pip "
+                             "install 'spider-hil[foxglove]'") from None
+        stats = export_mcap(fl, args.out)
+        print(f"wrote {stats['published']} states and {stats['events']} events to "
+              f"{args.out} (MCAP, log time = vehicle time)", file=sys.stderr)
+        return 0
     if args.out in (None, "-"):
         try:
             export_csv(fl, sys.stdout)
@@ -261,9 +273,12 @@ def register(sub) -> None:
     s.add_argument("flight", help=".flight file or a directory (newest file)")
     s.add_argument("--json", action="store_true", help="one JSON object")
     s.set_defaults(func=_cmd_summary)
-    e = lsub.add_parser("export", help="every tick as CSV")
+    e = lsub.add_parser("export", help="every tick as CSV, or MCAP for Foxglove")
     e.add_argument("flight")
-    e.add_argument("--out", "-o", default=None, help="CSV file (default: stdout)")
+    e.add_argument("--format", choices=("csv", "mcap"), default="csv",
+                   help="csv (default; columns in docs/flight-files.md) or mcap (the live "
+                        "Foxglove channels, log time = vehicle time)")
+    e.add_argument("--out", "-o", default=None, help="output file (CSV default: stdout)")
     e.set_defaults(func=_cmd_export)
     g = lsub.add_parser("plot", help="xy path, per-axis responses, rotor speeds (PNG)")
     g.add_argument("flight")
