@@ -124,8 +124,9 @@ def export_csv(flight: Flight, fh) -> int:
     w = csv.writer(fh)
     w.writerow(cols)
     for row in r:
-        w.writerow([repr(float(row["t_s"])), repr(float(row["wall_s"])),
-                    repr(float(row["obs_t_s"]))]
+        # vehicle times are whole microseconds: written as such (no float noise)
+        w.writerow([f"{float(row['t_s']):.6f}", f"{float(row['wall_s']):.6f}",
+                    f"{float(row['obs_t_s']):.6f}"]
                    + [f"{v:.7g}" for v in row["x_obs"]] + [f"{v:.7g}" for v in row["x_est"]]
                    + [f"{v:.7g}" for v in row["ref"]] + [f"{v:.7g}" for v in row["u"]]
                    + [f"{row['period_err_us']:.6g}", f"{row['compute_us']:.6g}",
@@ -133,11 +134,68 @@ def export_csv(flight: Flight, fh) -> int:
     return int(r.size)
 
 
+#: Modes in which the reference is flown (elsewhere it means nothing and is not drawn).
+_CONTROLLED = ("TAKEOFF", "HOLD", "TRACKING", "LANDING", "FAILSAFE")
+_MODE_COLORS = {"ARMED": "#dddddd", "TAKEOFF": "#cfe8ff", "HOLD": "#e6f5d0",
+                "TRACKING": "#fff2cc", "LANDING": "#ffd9b3", "FAILSAFE": "#f4cccc",
+                "KILLED": "#e06666", "DISARMED": "#ffffff"}
+
+
+def plot_data(flight: Flight) -> dict:
+    """What :func:`plot_flight` draws, as arrays (for tests and other plotters).
+
+    Returns
+    -------
+    dict
+        ``t_s`` (vehicle time, the CSV's and the summary's clock), ``x`` (N, 12) with yaw
+        unwrapped onto the reference's branch, ``ref`` (N, 11) with NaN where the mode does
+        not fly a reference (ARMED, DISARMED, KILLED: no spike at the ends), ``modes`` (N,),
+        ``omega_radps`` (N, 4), ``error_m`` (N,) position tracking error (m); the
+        reference's z is clipped at the floor.
+    """
+    r = flight.rows
+    t = r["t_s"].astype(float)
+    x, u = r["x_est"].astype(float), r["u"].astype(float)
+    ref = r["ref"].astype(float).copy()
+    modes = np.asarray(flight.modes)
+    ref[~np.isin(modes, _CONTROLLED)] = np.nan
+    # the landing segment aims 0.15 m below the floor to settle on it: the floor is the
+    # reference the vehicle can reach (no dip, no error spike at touchdown)
+    np.minimum(ref[:, 2], 0.0, out=ref[:, 2], where=np.isfinite(ref[:, 2]))
+    # The vehicle reports yaw in [-π, π); references are continuous. Unwrap the flown yaw
+    # and put it on the reference's branch so the two curves are comparable.
+    yaw = np.unwrap(x[:, 5])
+    ok = np.flatnonzero(np.isfinite(ref[:, 3]))
+    if len(yaw) and ok.size:
+        k = ok[0]
+        yaw += 2 * np.pi * np.round((ref[k, 3] - yaw[k]) / (2 * np.pi))
+    x[:, 5] = yaw
+    err = np.linalg.norm(x[:, 0:3] - ref[:, 0:3], axis=1)
+    return {"t_s": t, "x": x, "ref": ref, "modes": modes,
+            "omega_radps": np.sqrt(np.maximum(u, 0.0)), "error_m": err}
+
+
+def _shade_modes(ax, t, modes) -> None:
+    if not len(t):
+        return
+    start = 0
+    for i in range(1, len(t) + 1):
+        if i == len(t) or modes[i] != modes[start]:
+            m = str(modes[start])
+            if m != "DISARMED":
+                ax.axvspan(t[start], t[min(i, len(t) - 1)], color=_MODE_COLORS.get(m, "#eeeeee"),
+                           alpha=0.6, lw=0, zorder=0)
+            start = i
+
+
 def plot_flight(flight: Flight, out_dir: Path, prefix: str | None = None) -> list[Path]:
     """Thesis-style figures as PNGs in ``out_dir``; returns the files written.
 
-    Files are ``<prefix>xy.png``, ``<prefix>axes.png``, ``<prefix>rotors.png``; the prefix
-    defaults to the flight file's stem and a dash.
+    Files are ``<prefix>xy.png`` (path), ``<prefix>axes.png`` (x, y, altitude, yaw and the
+    tracking error against vehicle time, mode shading), ``<prefix>rotors.png`` (the four
+    rotor speeds, each with ω_hover and ω_max); the prefix defaults to the flight file's
+    stem and a dash. The time axis is vehicle time — the same clock as the CSV, the summary
+    and the events.
     """
     try:
         import matplotlib
@@ -148,18 +206,15 @@ def plot_flight(flight: Flight, out_dir: Path, prefix: str | None = None) -> lis
                         "(summary and export work without it)") from None
 
     matplotlib.use("Agg")
+    import matplotlib.patches as mpatches
     import matplotlib.pyplot as plt
 
+    from spider_hil.airframe import ROLLING_SPIDER
+    from spider_hil.model import hover_equilibrium
+
     out_dir.mkdir(parents=True, exist_ok=True)
-    r = flight.rows
-    t = r["t_s"] - r["t_s"][0]
-    x, ref, u = r["x_est"].astype(float), r["ref"], r["u"]
-    # The vehicle reports yaw in [-π, π); references are continuous. Unwrap the flown yaw and
-    # put it on the reference's branch so the two curves are comparable.
-    yaw = np.unwrap(x[:, 5])
-    if len(yaw):
-        yaw += 2 * np.pi * np.round((ref[0, 3] - yaw[0]) / (2 * np.pi))
-    x[:, 5] = yaw
+    d = plot_data(flight)
+    t, x, ref, modes = d["t_s"], d["x"], d["ref"], d["modes"]
     stem = flight.path.stem
     prefix = f"{stem}-" if prefix is None else prefix
     files = []
@@ -174,27 +229,46 @@ def plot_flight(flight: Flight, out_dir: Path, prefix: str | None = None) -> lis
     files.append(out_dir / f"{prefix}xy.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
-    fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
-    for i, (ax, name, unit) in enumerate(zip(axs, ["x", "y", "z", "yaw"],
-                                             ["m", "m", "m", "rad"], strict=True)):
-        xi = x[:, 5] if i == 3 else x[:, i]
-        ax.plot(t, ref[:, i], "k--", lw=1, label="reference")
-        ax.plot(t, xi, "b", lw=1, label="flown")
-        ax.set_ylabel(f"{name} ({unit})")
+
+    fig, axs = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    panels = [("x north (m)", x[:, 0], ref[:, 0]), ("y east (m)", x[:, 1], ref[:, 1]),
+              ("altitude (m) = −z", -x[:, 2], -ref[:, 2]), ("yaw (rad)", x[:, 5], ref[:, 3]),
+              ("tracking error (m)", d["error_m"], None)]
+    for ax, (label, flown, want) in zip(axs, panels, strict=True):
+        _shade_modes(ax, t, modes)
+        if want is not None:
+            ax.plot(t, want, "k--", lw=1, label="reference")
+        ax.plot(t, flown, "b", lw=1, label="flown" if want is not None else "|x − r|")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right")
-    axs[-1].set_xlabel("t (s)")
+    present = [m for m in _MODE_COLORS if m in set(modes.tolist()) and m != "DISARMED"]
+    axs[-1].legend(handles=[mpatches.Patch(color=_MODE_COLORS[m], label=m) for m in present],
+                   loc="upper right", ncol=min(4, max(1, len(present))), fontsize=8,
+                   title="mode")
+    axs[-1].set_xlabel("vehicle time t (s)")
+    axs[0].set_title(f"{stem}: responses")
     fig.tight_layout()
     files.append(out_dir / f"{prefix}axes.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(8, 4))
-    omega = np.sqrt(np.maximum(u, 0.0))
-    sign = np.array([1, -1, 1, -1])  # rotors 1, 3 one way; 2, 4 the other (SPEC §1)
-    for i in range(4):
-        ax.plot(t, sign[i] * omega[:, i], lw=1, label=f"ω{i + 1}")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("rotor speed (rad/s)")
-    ax.legend(loc="upper right")
+
+    af = ROLLING_SPIDER
+    w_hover = float(np.sqrt(hover_equilibrium(0.0, (0.0, 0.0, -1.0), af)[1][0]))
+    w_max = float(np.sqrt(af.omega_sq_max))
+    fig, axs = plt.subplots(2, 2, figsize=(10, 6), sharex=True, sharey=True)
+    for i, ax in enumerate(axs.flat):
+        _shade_modes(ax, t, modes)
+        ax.plot(t, d["omega_radps"][:, i], lw=1, color=f"C{i}", label=f"ω{i + 1}")
+        ax.axhline(w_hover, color="k", ls=":", lw=1, label=f"ω_hover {w_hover:.0f}")
+        ax.axhline(w_max, color="r", ls="--", lw=1, label=f"ω_max {w_max:.0f}")
+        ax.set_title(f"rotor {i + 1}")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    for ax in axs[-1]:
+        ax.set_xlabel("vehicle time t (s)")
+    for ax in axs[:, 0]:
+        ax.set_ylabel("ω (rad/s)")
     fig.tight_layout()
     files.append(out_dir / f"{prefix}rotors.png")
     fig.savefig(files[-1], dpi=110)

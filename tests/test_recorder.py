@@ -107,6 +107,32 @@ def test_log_summary_export_plot(tmp_path, capsys):
 
     with pytest.raises(UserError, match="no .flight files"):
         log_cli.resolve_flight(tmp_path / "plots")
+    # t_s without float noise: whole microseconds, as the vehicle's clock counts them
+    assert rows[3]["t_s"] == "0.015000" and rows[799]["t_s"] == "3.995000"
+    assert "u1_omega_sq_rad2ps2" in rows[0] and "u1_radps2" not in rows[0]
+
+
+def test_plot_data_uses_vehicle_time_and_draws_no_reference_where_none_is_flown(tmp_path):
+    """The plots' clock is the CSV's, the summary's and the events' (vehicle time, not the
+    file's start); the reference is not drawn on the ground (ARMED) and never below the
+    floor (the landing segment aims 0.15 m under it)."""
+    rec = FlightRecorder(tmp_path, "v2", flush_interval_s=0.05, block_rows=16)
+    rec.begin()
+    x, u = np.zeros(12), np.full(4, 3.5e6)
+    for i in range(300):
+        t = 42.0 + i * 0.005  # a flight that starts 42 s into the plant's run
+        mode = Mode.ARMED if i < 100 else Mode.LANDING
+        ref = np.zeros(11)
+        ref[2] = -0.5 + i * 0.002 if mode == Mode.LANDING else 0.0  # ends 0.1 m below
+        rec.record(t, t, t, True, x, x, ref, u, list(Mode).index(mode), 0, 0, False)
+        rec.service()
+    rec.close()
+    fl = read_flight(rec.flights[0])
+    d = log_cli.plot_data(fl)
+    assert d["t_s"][0] == pytest.approx(42.0) and np.array_equal(d["t_s"], fl.rows["t_s"])
+    assert np.all(np.isnan(d["ref"][:100])) and np.all(np.isfinite(d["ref"][100:, 2]))
+    assert np.nanmax(d["ref"][:, 2]) <= 0.0  # never under the floor
+    assert d["omega_radps"][0, 0] == pytest.approx(np.sqrt(3.5e6), rel=1e-6)
 
 
 _CHILD = textwrap.dedent("""
