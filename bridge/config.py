@@ -147,7 +147,9 @@ class ZenohConfig(_Model):
     mode : {"peer", "client"}
         Session mode.
     listen, connect : list of str
-        Explicit endpoints, e.g. ``tcp/127.0.0.1:7447``.
+        Explicit endpoints, e.g. ``tcp/127.0.0.1:7447``. ``listen`` defaults to
+        ``tcp/127.0.0.1:7447`` — or to nothing when ``connect`` is given (behind a router,
+        clients come through the router; several services can share a machine).
     multicast_scouting, gossip_scouting : bool
         Off by default (explicit endpoints only).
     users_file : Path or None
@@ -182,6 +184,15 @@ class ZenohConfig(_Model):
     timeout_ms: int = Field(5000, gt=0)
     extra: dict[str, Any] = Field(default_factory=dict)
     insecure: bool = False
+
+    @model_validator(mode="after")
+    def _no_default_listener_behind_a_router(self) -> ZenohConfig:
+        # Connecting to a router: clients reach the service through it, so it listens on
+        # nothing unless told to (a second service on the machine would otherwise fail on
+        # the default port 7447).
+        if self.connect and "listen" not in self.model_fields_set:
+            object.__setattr__(self, "listen", [])
+        return self
 
     @field_validator("listen", "connect")
     @classmethod

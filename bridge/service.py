@@ -334,6 +334,12 @@ class FlightService:
         from spider_hil.gaintable import GainTableError, load_table
 
         path = Path(path_text).expanduser()
+        if not path.is_absolute() and self._gains_path is not None:
+            # a client does not know the service's working directory: a relative path is
+            # first looked up next to the table flown now (the shipped tables' folder)
+            beside = self._gains_path.parent / path
+            if beside.exists():
+                path = beside
         try:
             schedule = load_table(path)
         except GainTableError as exc:

@@ -564,9 +564,12 @@ def heartbeat(mav_type: int = mavlink.MAV_TYPE_QUADROTOR, armed: bool = False,
     autopilot : int
         ``MAV_AUTOPILOT`` (``MAV_AUTOPILOT_INVALID`` for a ground station).
     custom_mode : int
-        Free for the sender.
+        Free for the sender; ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` is set only when it is
+        not 0 (with the flag and mode 0, MAVProxy/QGroundControl show ArduPilot's
+        "STABILIZE": we have no such mode).
     """
-    base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED_FLAG if armed else 0)
+    base_mode = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED if custom_mode else 0) | \
+        (ARMED_FLAG if armed else 0)
     return mavlink.MAVLink_heartbeat_message(int(mav_type), int(autopilot), base_mode,
                                              int(custom_mode), int(system_status), 3)
 

@@ -192,3 +192,16 @@ def test_a_service_identity_must_be_scoped_to_a_vehicle():
     with pytest.raises(ConfigError, match="applies to role"):
         load_config(None, {"zenoh.users": [{"name": "o", "password": "p", "role": "operator",
                                             "vehicle": "spider1"}]}, env={})
+
+
+def test_connecting_to_a_router_listens_on_nothing_unless_told():
+    """Several services on one machine behind a router: no default 7447 listener each."""
+    alone = load_config(None, {}, env={}).zenoh
+    assert alone.listen == ["tcp/127.0.0.1:7447"]
+    behind = load_config(None, {"zenoh.connect": ["tcp/127.0.0.1:7448"]}, env={}).zenoh
+    assert behind.listen == [] and behind.connect == ["tcp/127.0.0.1:7448"]
+    both = load_config(None, {"zenoh.connect": ["tcp/127.0.0.1:7448"],
+                              "zenoh.listen": ["tcp/127.0.0.1:7449"]}, env={}).zenoh
+    assert both.listen == ["tcp/127.0.0.1:7449"]
+    env = load_config(None, {}, env={"SPIDER_HIL_ZENOH__CONNECT": '["tcp/127.0.0.1:7448"]'})
+    assert env.zenoh.listen == []
