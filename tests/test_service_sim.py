@@ -335,3 +335,17 @@ def test_lockstep_flights_are_deterministic(tmp_path):
         np.testing.assert_allclose(a["x_obs"], b["x_obs"], rtol=0, atol=1e-6)
         np.testing.assert_allclose(a["u"], b["u"], rtol=1e-9, atol=1e-3)
     assert np.ptp(a["x_obs"][:, 2]) > 0.5  # it did climb
+
+
+def test_gains_path_is_looked_up_next_to_the_table_flown_now(lockstep_plant, tmp_path,
+                                                             monkeypatch):
+    """A client does not know the service's working directory: a bare table name is found
+    beside the table in use (the shipped tables' folder)."""
+    monkeypatch.chdir(tmp_path)  # the service runs somewhere else than the repository
+    svc = make_service(lockstep_plant.addresses[0])
+    with svc:
+        svc.start(timeout_s=20)
+        r = svc.submit("gains", {"path": "sched-pi12-vel.npz"})
+        assert r["ok"] and r["gains"]["id"] == "sched-pi12-vel", r
+        r = svc.submit("gains", {"path": "no-such-table.npz"})
+        assert not r["ok"] and r["field"] == "path"
