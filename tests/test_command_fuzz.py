@@ -12,7 +12,7 @@ import json
 import time
 
 import pytest
-from test_flight_safety import _serve, _stop
+import stack
 from test_zenoh_server import free_port, wait_until
 
 from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
@@ -61,17 +61,11 @@ def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
     with PlantProcess(["--quiet"]) as plant:
         h, p = plant.addresses[0]
         zport = free_port()
-        serve = _serve(tmp_path, f"sim+udp://{h}:{p}", zport)
+        serve = stack.serve(tmp_path, stack.service_config(f"sim+udp://{h}:{p}", zport))
         ep = f"tcp/127.0.0.1:{zport}"
         try:
             with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-                def running():
-                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-                    try:
-                        return v.status(timeout_s=1.0)["running"]
-                    except VehicleUnavailable:
-                        return False
-                wait_until(running, timeout_s=60, what="service running")
+                stack.wait_running(v, serve, tmp_path / "serve.log")
                 wait_until(lambda: _arm(v), timeout_s=10, what="armed")
                 assert v.takeoff(1.0)["ok"]
                 v.wait_for_mode("HOLD", timeout_s=30)
@@ -104,7 +98,7 @@ def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
                 assert fuzz["n"] == N_PAYLOADS
                 st = v.status()
         finally:
-            rc = _stop(serve)
+            rc = stack.stop(serve)
         assert rc == 0, (tmp_path / "serve.log").read_text()
     n_cmd = sum(1 for t, _, _ in payloads if t not in ("setpoint", "mocap"))
     n_sp = sum(1 for t, _, _ in payloads if t == "setpoint")

@@ -15,15 +15,14 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import stack
 from test_zenoh_server import free_port, wait_until
 
 from bridge.client import CommandRejected, Vehicle
@@ -59,34 +58,11 @@ def _imu(codec, acc) -> bytes:
 
 
 def _serve(tmp: Path, backend: str, zport: int, extra: str = ""):
-    cfg = tmp / "service.toml"
-    cfg.write_text(f"""
-vehicle = "spider1"
-backend = "{backend}"
-gains = "{REPO / 'gains' / 'sched-1deg-vel.npz'}"
-
-[zenoh]
-listen = ["tcp/127.0.0.1:{zport}"]
-
-[safety]
-link_timeout_s = 0.5
-{extra}
-""")
-    log = open(tmp / "serve.log", "w")
-    proc = subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp, stderr=log,
-                            stdout=subprocess.DEVNULL)
-    return proc
+    return stack.serve(tmp, stack.service_config(backend, zport,
+                                                 "[safety]\nlink_timeout_s = 0.5\n" + extra))
 
 
-def _stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        raise AssertionError("process did not exit on SIGTERM") from None
+_stop = stack.stop
 
 
 def _arm_when_settled(v: Vehicle, timeout_s: float) -> dict:
@@ -118,13 +94,7 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
         ep = f"tcp/127.0.0.1:{zport}"
         try:
             with Vehicle("spider1", connect=ep, timeout_s=3.0) as v:
-                def running():
-                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-                    try:
-                        return v.status(timeout_s=1.0)["running"]
-                    except Exception:  # noqa: BLE001 - not up yet
-                        return False
-                wait_until(running, timeout_s=60, what="service running")
+                stack.wait_running(v, serve, tmp_path / "serve.log")
                 t_running = time.monotonic()
                 # ready means ready: armed within 1 s of reporting running
                 wait_until(lambda: _try_arm(v), timeout_s=1.0, what="arm within 1 s")

@@ -18,9 +18,10 @@ import time
 from pathlib import Path
 
 import pytest
+import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle, VehicleUnavailable
+from bridge.client import Vehicle
 from sim_backend.testing import PlantProcess
 
 pytest.importorskip("foxglove", reason="the foxglove extra (dev installs it)")
@@ -45,23 +46,13 @@ CHANNELS = {  # topic → schema name (what a layout binds to)
 
 
 def _serve(tmp: Path, plant_port: int, zport: int, recorder: bool = False):
-    cfg = tmp / "svc.toml"
-    cfg.write_text(f"""
-backend = "sim+udp://127.0.0.1:{plant_port}?lockstep=1"
-gains = "{REPO / 'gains' / 'sched-1deg-vel.npz'}"
-[zenoh]
-listen = ["tcp/127.0.0.1:{zport}"]
-[telemetry]
-state_hz = {STATE_HZ}
-""" + ('[recorder]\ndirectory = "flights"\n' if recorder else ""))
-    return subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp,
-                            stderr=open(tmp / "serve.log", "w"), stdout=subprocess.DEVNULL)
+    extra = f"[telemetry]\nstate_hz = {STATE_HZ}\n" + \
+        ('[recorder]\ndirectory = "flights"\n' if recorder else "")
+    return stack.serve(tmp, stack.service_config(
+        f"sim+udp://127.0.0.1:{plant_port}?lockstep=1", zport, extra))
 
 
-def _stop(p: subprocess.Popen) -> int:
-    if p.poll() is None:
-        p.terminate()
-    return p.wait(20)
+_stop = stack.stop
 
 
 class FoxgloveClient:
@@ -119,13 +110,7 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
         client = None
         try:
             with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-                def running():
-                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-                    try:
-                        return v.status(timeout_s=1.0)["running"]
-                    except VehicleUnavailable:
-                        return False
-                wait_until(running, 60, "service running")
+                stack.wait_running(v, serve, tmp_path / "serve.log")
                 fox = subprocess.Popen([*EXE, "foxglove", "--connect", ep, "--vehicle",
                                         "spider1", "--listen", f"127.0.0.1:{fport}"],
                                        cwd=tmp_path, stderr=subprocess.PIPE,
@@ -203,13 +188,7 @@ def test_mcap_export_has_the_live_channels_in_vehicle_time(tmp_path):
         serve = _serve(tmp_path, plant.addresses[0][1], zport, recorder=True)
         try:
             with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0) as v:
-                def running():
-                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-                    try:
-                        return v.status(timeout_s=1.0)["running"]
-                    except VehicleUnavailable:
-                        return False
-                wait_until(running, 60, "service running")
+                stack.wait_running(v, serve, tmp_path / "serve.log")
                 assert v.arm()["ok"] and v.takeoff(0.8)["ok"]
                 v.wait_for_mode("HOLD", timeout_s=60)
                 assert v.land()["ok"]

@@ -13,14 +13,13 @@ import os
 import resource
 import shutil
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle, VehicleUnavailable
+from bridge.client import Vehicle
 from bridge.config import load_config
 from bridge.recorder import FlightRecorder, read_flight
 from bridge.service import FlightService
@@ -113,26 +112,14 @@ def test_short_writes_are_completed_not_misaligned(tmp_path):
 
 def _serve_with_file_limit(tmp: Path, plant_port: int, zport: int, on_failure: str,
                            limit_bytes: int):
-    cfg = tmp / "service.toml"
-    cfg.write_text(f"""
-vehicle = "spider1"
-backend = "sim+udp://127.0.0.1:{plant_port}?lockstep=1"
-gains = "{REPO / 'gains' / 'sched-1deg-vel.npz'}"
-[zenoh]
-listen = ["tcp/127.0.0.1:{zport}"]
-[recorder]
-directory = "flights"
-flush_interval_s = 0.05
-min_free_mb = 0
-on_failure = "{on_failure}"
-""")
+    extra = ('[recorder]\ndirectory = "flights"\nflush_interval_s = 0.05\nmin_free_mb = 0\n'
+             f'on_failure = "{on_failure}"\n')
 
     def limit():  # the kernel refuses writes past this size: EFBIG (SIGXFSZ ignored)
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
-    log = open(tmp / "serve.log", "w")
-    return subprocess.Popen([sys.executable, "-m", "spider_hil", "serve", "--config", str(cfg)],
-                            cwd=tmp, stderr=log, stdout=subprocess.DEVNULL, preexec_fn=limit)
+    return stack.serve(tmp, stack.service_config(
+        f"sim+udp://127.0.0.1:{plant_port}?lockstep=1", zport, extra), preexec_fn=limit)
 
 
 @pytest.mark.parametrize("policy,end_mode", [("continue", "HOLD"), ("land", "DISARMED")])
@@ -143,13 +130,7 @@ def test_recorder_failing_mid_flight_goes_to_the_configured_state(tmp_path, poli
         serve = _serve_with_file_limit(tmp_path, plant.addresses[0][1], zport, policy, 60_000)
         try:
             with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0) as v:
-                def running():
-                    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-                    try:
-                        return v.status(timeout_s=1.0)["running"]
-                    except VehicleUnavailable:
-                        return False
-                wait_until(running, 60, "service running")
+                stack.wait_running(v, serve, tmp_path / "serve.log")
                 watcher = Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0)
                 watcher.open()  # its own event queue (wait_for_mode consumes v's)
                 assert v.arm()["ok"] and v.takeoff(1.0)["ok"]

@@ -9,11 +9,46 @@ import numpy as np
 
 from .base import BackendError
 
-__all__ = ["MavlinkUdpBackend", "RECV_BATCH"]
+__all__ = ["MavlinkUdpBackend", "RECV_BATCH", "RestartDetector", "NEW_RUN_SILENCE_S",
+           "NEW_RUN_BACK_S", "NEW_RUN_SAMPLES", "CONNECTED_TIMEOUT_S"]
+
+#: New-run detection (a vehicle restarted on the same address; docs/protocol.md).
+NEW_RUN_SILENCE_S = 0.5
+NEW_RUN_BACK_S = 0.5
+NEW_RUN_SAMPLES = 5
+#: No datagram from the vehicle for this long: ``health().connected`` is False.
+CONNECTED_TIMEOUT_S = 0.5
 
 #: Datagrams one drain (one tick) reads at most. The vehicle sends 1–3 a tick; a backlog
 #: beyond this waits for the next tick instead of making this one late.
 RECV_BATCH = 32
+
+
+class RestartDetector:
+    """Is a sample older than the newest one the start of a new run (a vehicle restart)?
+
+    After a silence of ``NEW_RUN_SILENCE_S`` any older time is; otherwise it takes
+    ``NEW_RUN_SAMPLES`` increasing samples all ≥ ``NEW_RUN_BACK_S`` older than the newest
+    (a reordered or duplicated old datagram is a single sample, not a run).
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._n = 0
+        self._t = -1
+
+    def restarted(self, t_usec: int, newest_usec: int, last_rx_ns: int, now_ns: int) -> bool:
+        """For a sample stamped ``t_usec`` ≤ the newest one seen (``newest_usec``)."""
+        if last_rx_ns and now_ns - last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
+            return True
+        if t_usec > newest_usec - NEW_RUN_BACK_S * 1e6:
+            self._n = 0
+            return False
+        self._n = self._n + 1 if t_usec > self._t else 1
+        self._t = t_usec
+        return self._n >= NEW_RUN_SAMPLES
 
 
 class MavlinkUdpBackend:

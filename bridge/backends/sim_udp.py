@@ -38,16 +38,10 @@ from .base import (
     query_number,
     register_backend,
 )
-from .mavlink_udp import MavlinkUdpBackend
+from .mavlink_udp import CONNECTED_TIMEOUT_S, MavlinkUdpBackend, RestartDetector
 
 __all__ = ["SimUdpBackend"]
 
-#: New-run detection (the plant restarted on the same address; docs/protocol.md).
-NEW_RUN_SILENCE_S = 0.5
-NEW_RUN_BACK_S = 0.5
-NEW_RUN_SAMPLES = 5
-#: No datagram from the plant for this long: ``health().connected`` is False.
-CONNECTED_TIMEOUT_S = 0.5
 
 _KNOWN = {"lockstep", "sign", "retransmit_ms", "spin_us"}
 _ZERO12 = (0.0,) * 12
@@ -111,8 +105,7 @@ class SimUdpBackend(MavlinkUdpBackend):
         self.rejected_odometry = 0
         self.acks: list[tuple[int, int]] = []
         self.run_id = 0
-        self._back_n = 0
-        self._back_t = -1
+        self._restart = RestartDetector()
         self._notices: list[str] = []
         self._rejected_noted = False
         self._last_reject_ns = 0
@@ -186,17 +179,7 @@ class SimUdpBackend(MavlinkUdpBackend):
 
     # -- receive ---------------------------------------------------------------------------
     def _restarted(self, t_usec: int, now_ns: int) -> bool:
-        """A state older than the newest handed out: the plant restarted (new process,
-        same address)? After a silence of 0.5 s any older time is; otherwise 5 increasing
-        states all ≥ 0.5 s older (a late duplicate is one state, not a run)."""
-        if self._last_rx_ns and now_ns - self._last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
-            return True
-        if t_usec > self._last_t_usec - NEW_RUN_BACK_S * 1e6:
-            self._back_n = 0
-            return False
-        self._back_n = self._back_n + 1 if t_usec > self._back_t else 1
-        self._back_t = t_usec
-        return self._back_n >= NEW_RUN_SAMPLES
+        return self._restart.restarted(t_usec, self._last_t_usec, self._last_rx_ns, now_ns)
 
     def _odometry(self, x: np.ndarray, t: int, rc: int) -> None:
         self.rx_odometry += 1
@@ -207,7 +190,7 @@ class SimUdpBackend(MavlinkUdpBackend):
         best = self._newest
         if restarted:
             self.run_id += 1
-            self._back_n = 0
+            self._restart.reset()
             self._rtt_ema_ms = None
             self._last_cmd = None
             self._notices.append(

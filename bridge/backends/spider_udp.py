@@ -89,7 +89,7 @@ from .base import (
     query_number,
     register_backend,
 )
-from .mavlink_udp import MavlinkUdpBackend
+from .mavlink_udp import CONNECTED_TIMEOUT_S, MavlinkUdpBackend, RestartDetector
 
 __all__ = ["SpiderUdpBackend", "SpiderEstimator", "RELAY_MODES", "RELAY_CUT_REASONS"]
 
@@ -114,12 +114,6 @@ _NUM = {  # name: (default, lo, hi)
     "seed": (0.0, 0.0, 2**31),
     "max_tilt_arm_deg": (10.0, 0.0, 90.0),
 }
-#: New-run detection (a vehicle restart, docs/protocol.md "Vehicle restarts").
-NEW_RUN_SILENCE_S = 0.5
-NEW_RUN_BACK_S = 0.5
-NEW_RUN_SAMPLES = 5
-#: No datagram from the vehicle for this long: ``health().connected`` is False.
-CONNECTED_TIMEOUT_S = 0.5
 
 _FLAGS = {"unsigned": False, "lockstep": False, "require_rtt": True, "truth": False}
 _KNOWN = set(_NUM) | set(_FLAGS) | {"sign", "mocap"}
@@ -236,8 +230,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._reject_noted = False
         self._bad_sig_noted = False
         self._notices: list[str] = []
-        self._back_n = 0
-        self._back_t = -1
+        self._restart = RestartDetector()
         self._last_reject_ns = 0
         self._burst_until_ns = 0
         self._rtt_floor_ns = 0
@@ -404,20 +397,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             self._send_ns = 0
 
     def _restarted(self, t_usec: int, now_ns: int) -> bool:
-        """Is a sample older than the newest one the start of a new run (vehicle restart)?
-
-        After a silence of ``NEW_RUN_SILENCE_S`` any older time is; otherwise it takes
-        ``NEW_RUN_SAMPLES`` increasing samples all ≥ ``NEW_RUN_BACK_S`` older than the
-        newest (a reordered or duplicated old datagram is a single sample, not a run).
-        """
-        if self._last_rx_ns and now_ns - self._last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
-            return True
-        if t_usec > self._newest_imu_usec - NEW_RUN_BACK_S * 1e6:
-            self._back_n = 0
-            return False
-        self._back_n = self._back_n + 1 if t_usec > self._back_t else 1
-        self._back_t = t_usec
-        return self._back_n >= NEW_RUN_SAMPLES
+        return self._restart.restarted(t_usec, self._newest_imu_usec, self._last_rx_ns, now_ns)
 
     def _new_run(self, why: str) -> None:
         """The vehicle restarted (battery swap): forget everything of the old run."""

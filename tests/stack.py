@@ -1,0 +1,57 @@
+"""Shared helpers of the end-to-end tests: a ``spider-hil serve`` subprocess from a config
+text, stopping a process, waiting until a service reports ``running``."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bridge.client import Vehicle, VehicleUnavailable
+
+REPO = Path(__file__).resolve().parent.parent
+EXE = [sys.executable, "-m", "spider_hil"]
+GAINS = REPO / "gains" / "sched-1deg-vel.npz"
+
+
+def serve(tmp: Path, config_text: str, preexec_fn=None) -> subprocess.Popen:
+    """``spider-hil serve --config tmp/service.toml`` (stderr to ``tmp/serve.log``)."""
+    cfg = tmp / "service.toml"
+    cfg.write_text(config_text)
+    log = open(tmp / "serve.log", "w")
+    return subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp, stderr=log,
+                            stdout=subprocess.DEVNULL, preexec_fn=preexec_fn)
+
+
+def service_config(backend: str, zport: int, extra: str = "") -> str:
+    """A service config on loopback: the backend, Zenoh on ``zport``, ``extra`` TOML."""
+    return (f'vehicle = "spider1"\nbackend = "{backend}"\ngains = "{GAINS}"\n'
+            f'[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n{extra}\n')
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> int:
+    """SIGTERM, wait, return the exit code (SIGKILL and fail if it does not exit)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError("process did not exit on SIGTERM") from None
+
+
+def wait_running(v: Vehicle, proc: subprocess.Popen, log: Path, timeout_s: float = 60.0):
+    """Poll ``status`` until the service runs; fail with its log if the process exits."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, log.read_text() if log.exists() else "exited"
+        try:
+            if v.status(timeout_s=1.0)["running"]:
+                return
+        except VehicleUnavailable:
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"service not running after {timeout_s} s")
