@@ -59,8 +59,9 @@ class FoxgloveClient:
     """A minimal Foxglove WebSocket client: channels, subscribe, collect messages."""
 
     def __init__(self, url: str):
-        self.ws = websockets_sync.connect(url, subprotocols=["foxglove.sdk.v1"],
-                                          open_timeout=10, max_size=None)
+        self._cm = websockets_sync.connect(url, subprotocols=["foxglove.sdk.v1"],
+                                           open_timeout=10, max_size=None)
+        self.ws = self._cm.__enter__()
         self.server_info = None
         self.channels: dict[int, dict] = {}
         self.by_sub: dict[int, str] = {}
@@ -97,7 +98,7 @@ class FoxgloveClient:
 
     def close(self):
         self._stop.set()
-        self.ws.close()
+        self._cm.__exit__(None, None, None)
         self._t.join(5)
 
 
