@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import os
 import select
 import socket
 import time
@@ -186,6 +187,24 @@ class UdpLink:
 
     def fileno(self) -> int:
         return self._require().fileno()
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped for this socket (receive buffer full), or None where
+        the OS does not say (Linux: the ``drops`` column of ``/proc/net/udp``). Reads a
+        file: call at status rate, not per tick."""
+        if self._sock is None:
+            return None
+        try:
+            inode = os.fstat(self._sock.fileno()).st_ino
+            with open("/proc/net/udp") as fh:
+                next(fh)
+                for line in fh:
+                    f = line.split()
+                    if len(f) >= 13 and f[9] == str(inode):
+                        return int(f[-1])
+        except (OSError, ValueError, StopIteration):
+            return None
+        return None
 
     @property
     def local_addr(self) -> Addr:

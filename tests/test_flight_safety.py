@@ -124,8 +124,8 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
                             and link["rejected"].get("HIGHRES_IMU", 0) >= 1
                             # 40 sent back to back: what fits in the socket's receive
                             # buffer is read truncated and counted, the kernel drops the
-                            # rest (~30 of 40 reach us here)
-                            and link["rx_oversize"] >= 20) and link
+                            # rest (~30 of 40 reach us here), and those are counted too
+                            and link["rx_oversize"] + link["rx_kernel_drops"] >= 40) and link
                 try:
                     link = wait_until(counted, timeout_s=5, what="hostile input counted")
                 except AssertionError:

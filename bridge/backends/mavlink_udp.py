@@ -113,9 +113,10 @@ class MavlinkUdpBackend:
         -------
         dict
             ``rx_foreign`` (datagrams from another address), ``rx_oversize`` (longer than
-            a legal datagram), ``tx_errors`` / ``last_tx_error`` (send failures, e.g.
-            ``ENETDOWN``), the codec's ``crc_errors``, ``parse_errors``, ``replayed``,
-            ``unsigned_dropped``, ``rejected`` (decoded messages that failed the value
+            a legal datagram), ``rx_kernel_drops`` (dropped by the kernel, the socket's
+            receive buffer full; None where the OS does not say), ``tx_errors`` /
+            ``last_tx_error`` (send failures, e.g. ``ENETDOWN``), the codec's
+            ``crc_errors``, ``parse_errors``, ``replayed``, ``unsigned_dropped``, ``rejected`` (decoded messages that failed the value
             checks, by type) and ``run_id`` (vehicle restarts seen).
         """
         link, codec = self._link, getattr(self, "_codec", None)
@@ -123,6 +124,7 @@ class MavlinkUdpBackend:
         if link is not None:
             st = link.stats
             out.update(rx_foreign=st.rx_foreign, rx_oversize=st.rx_oversize,
+                       rx_kernel_drops=link.kernel_drops(),
                        tx_errors=st.tx_errors, last_tx_error=st.last_tx_error or None)
         if codec is not None:
             cs = codec.stats
