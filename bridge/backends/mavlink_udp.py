@@ -116,8 +116,9 @@ class MavlinkUdpBackend:
             a legal datagram), ``rx_kernel_drops`` (dropped by the kernel, the socket's
             receive buffer full; None where the OS does not say), ``tx_errors`` /
             ``last_tx_error`` (send failures, e.g. ``ENETDOWN``), the codec's
-            ``crc_errors``, ``parse_errors``, ``replayed``, ``unsigned_dropped``, ``rejected`` (decoded messages that failed the value
-            checks, by type) and ``run_id`` (vehicle restarts seen).
+            ``crc_errors``, ``parse_errors``, ``replayed``, ``unsigned_dropped``,
+            ``rejected`` (decoded messages that failed the value checks, by type) and
+            ``run_id`` (vehicle restarts seen).
         """
         link, codec = self._link, getattr(self, "_codec", None)
         out: dict = {"run_id": int(getattr(self, "run_id", 0))}
