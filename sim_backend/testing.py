@@ -120,11 +120,15 @@ class HostileProxy:
     ----------
     target : (host, port)
         The plant's address.
+    transform : callable or None
+        ``transform(datagram) -> list of datagrams`` applied to what the plant sends before
+        it goes on to the client (drop packets, add forged ones, …).
     """
 
-    def __init__(self, target):
+    def __init__(self, target, transform=None):
         from spider_link.udp import UdpLink
 
+        self.transform = transform
         self.front = UdpLink(("127.0.0.1", 0)).open()
         self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
         self.client = None
@@ -153,7 +157,9 @@ class HostileProxy:
                     self.back.send(data)
             for data, _ in self.back.recv_all():
                 if not self.silent and self.client is not None:
-                    self.front.send(data, self.client)
+                    for d in (self.transform(data) if self.transform else (data,)):
+                        if d:
+                            self.front.send(d, self.client)
             with self._lock:
                 todo, self._inject = self._inject, []
             for d in todo:

@@ -8,20 +8,18 @@ flood). Everything else is the real thing: plant subprocess, pymavlink encoding,
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
 
 from bridge.backends.base import BackendError, create_backend
-from sim_backend.testing import PlantProcess
+from sim_backend.testing import HostileProxy, PlantProcess
 from spider_hil.airframe import ROLLING_SPIDER as AF
 from spider_hil.design import design_tracking
 from spider_hil.presets import get_preset
 from spider_link import codec as mc
 from spider_link.keys import write_key
-from spider_link.udp import UdpLink
 
 DES = design_tracking(0.0, get_preset("step-4").Q, get_preset("step-4").R,
                       position_ned_m=(0.0, 0.0, -1.0))
@@ -52,48 +50,22 @@ def _split_packets(data: bytes) -> list[bytes]:
     return out
 
 
-class Proxy:
-    """backend ⇄ proxy ⇄ plant, with switchable misbehaviour on the plant → backend side."""
+class Proxy(HostileProxy):
+    """backend ⇄ proxy ⇄ plant, with switchable misbehaviour on the plant → backend side:
+    drop one message type, go silent, or add frames signed with a wrong key."""
 
     def __init__(self, target):
-        self.front = UdpLink(("127.0.0.1", 0)).open()
-        self.back = UdpLink(("127.0.0.1", 0), remote=target).open()
-        self.client = None
         self.drop_msgid: int | None = None
-        self.silent = False
         self.forge_per_datagram = 0
         self._forger = mc.MavCodec(1, 1, bytes(32 * [9]))
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
+        super().__init__(target, transform=self._misbehave)
 
-    @property
-    def addr(self):
-        return self.front.local_addr
-
-    def _run(self):
-        while not self._stop.is_set():
-            for data, addr in self.front.recv(0.002):
-                self.client = addr
-                if not self.silent:
-                    self.back.send(data)
-            for data, _ in self.back.recv_all():
-                if self.silent or self.client is None:
-                    continue
-                if self.drop_msgid is not None:
-                    data = b"".join(p for p in _split_packets(data)
-                                    if int.from_bytes(p[7:10], "little") != self.drop_msgid)
-                if data:
-                    self.front.send(data, self.client)
-                for _ in range(self.forge_per_datagram):
-                    forged = mc.hil_actuator_controls(0, (1, 1, 1, 1), True, True)
-                    self.front.send(self._forger.encode(forged), self.client)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(2)
-        self.front.close()
-        self.back.close()
+    def _misbehave(self, data: bytes) -> list[bytes]:
+        if self.drop_msgid is not None:
+            data = b"".join(p for p in _split_packets(data)
+                            if int.from_bytes(p[7:10], "little") != self.drop_msgid)
+        forged = mc.hil_actuator_controls(0, (1, 1, 1, 1), True, True)
+        return [data] + [self._forger.encode(forged) for _ in range(self.forge_per_datagram)]
 
 
 def _hover_controller():
