@@ -10,12 +10,12 @@ import json
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import stack
 from test_zenoh_server import free_port, wait_until
 
 from bridge.client import AccessDenied, CommandRejected, Vehicle
@@ -64,15 +64,7 @@ directory = "flights"
     return cfg
 
 
-def stop_proc(proc: subprocess.Popen, timeout_s: float = 15.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        raise AssertionError("process did not exit on SIGTERM") from None
+stop_proc = stack.stop
 
 
 @pytest.fixture(scope="module")

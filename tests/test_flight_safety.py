@@ -65,17 +65,6 @@ def _serve(tmp: Path, backend: str, zport: int, extra: str = ""):
 _stop = stack.stop
 
 
-def _arm_when_settled(v: Vehicle, timeout_s: float) -> dict:
-    def attempt():
-        try:
-            return v.arm()
-        except CommandRejected as exc:
-            if "not on the ground" in exc.error or "not level" in exc.error:
-                return None
-            raise
-    return wait_until(attempt, timeout_s=timeout_s, what="arm accepted")
-
-
 def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path, keyfile):
     """spider+udp (the drone's messages, signed, real time) through ``spider-hil serve``:
 
