@@ -223,7 +223,8 @@ class ControlLoop:
         self.recorder_error: str | None = None
         self.recorder_min_free_bytes = int(recorder_min_free_bytes)
         self.recorder_on_failure = recorder_on_failure
-        self._rec_error_seen: str | None = None
+        self._rec_failures_seen = 0
+        self._rec_begun = False
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
@@ -425,6 +426,10 @@ class ControlLoop:
         self.x_obs[:] = np.nan
         self.last_obs_wall_ns = 0
         self.last_est_wall_ns = 0
+        # commands carry the new run's time from its first sample on; until then 0 (the
+        # old run's time would be in the new run's future: refused, or stored as the
+        # relay's newest command time and every later one taken as stale)
+        self.t_cmd_s = 0.0
         self.sup.vehicle_restarted(t_s, f"vehicle restarted (run {self.run_id})")
 
     def _notices(self) -> None:
@@ -537,8 +542,9 @@ class ControlLoop:
             try:
                 # only flights make flight files: from arming to DISARMED (a kill while
                 # DISARMED is not a flight)
-                if rec.active or sup.armed:
+                if rec.active or (sup.armed and not self._rec_begun):
                     if not rec.active:
+                        self._rec_begun = True  # once per arming, even if it fails
                         rec.begin()
                     rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
                                u, _MODE_CODE[mode], period_err_ns, compute_ns,
@@ -546,10 +552,12 @@ class ControlLoop:
                     if mode == Mode.DISARMED:
                         rec.end("disarmed")
                 rec.service()
-                if rec.error is not None and rec.error != self._rec_error_seen:
-                    self._rec_error_seen = rec.error
+                if not sup.armed and not rec.active:
+                    self._rec_begun = False
+                if rec.flight_failures != self._rec_failures_seen:
+                    self._rec_failures_seen = rec.flight_failures
                     self.recorder_error = rec.error
-                    sup.recorder_failed(t_s, rec.error, self.recorder_on_failure)
+                    sup.recorder_failed(t_s, rec.error or "?", self.recorder_on_failure)
             except OSError as exc:
                 # A full disk or a vanished folder must never stop the vehicle: stop
                 # recording, say so in status.

@@ -97,8 +97,12 @@ class FlightRecorder:
         self.rows = 0
         self.dropped_rows = 0
         self.write_errors = 0
-        #: the first failure since the last flight began (None: recording fine)
+        #: the first failure of the current flight (None: recording fine)
         self.error: str | None = None
+        #: failures charged to the flight being recorded (monotonic: the loop acts on each
+        #: new one); a previous flight's late write errors only count in write_errors
+        self.flight_failures = 0
+        self.last_error: str | None = None
         self._seq = 0
         self._writer = threading.Thread(target=self._write_loop, name="flight-recorder",
                                         daemon=True)
@@ -140,14 +144,20 @@ class FlightRecorder:
         try:
             return self._begin()
         except OSError as exc:
+            self.error = None
             self._fail(f"cannot open a flight file in {self.directory}: "
                        f"{exc.strerror or exc}")
             return None
 
-    def _fail(self, reason: str) -> None:
+    def _fail(self, reason: str, fd: int | None = None) -> None:
+        """Count a failure; it is the current flight's (``error``, ``flight_failures``)
+        unless it belongs to another file (``fd``: a previous flight still being written)."""
         self.write_errors += 1
-        if self.error is None:
-            self.error = reason
+        self.last_error = reason
+        if fd is None or fd == self._fd:
+            if self.error is None:
+                self.error = reason
+            self.flight_failures += 1
 
     def _begin(self) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -165,6 +175,10 @@ class FlightRecorder:
             _write_all(fd, MAGIC + len(hb).to_bytes(4, "little") + hb)
         except OSError:
             os.close(fd)
+            try:
+                path.unlink()  # no flight file without its header
+            except OSError:
+                pass
             raise
         self.error = None
         self._fd = fd
@@ -231,6 +245,9 @@ class FlightRecorder:
             self._blocks.put(self._block)
         self._new_block()
 
+    def _events_path(self) -> Path | None:
+        return None if self.path is None else self.path.with_suffix(".events.jsonl")
+
     def note_event(self, ev: dict) -> None:
         """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread)."""
         if self.active and self.path is not None:
@@ -266,7 +283,8 @@ class FlightRecorder:
                     with open(item[1], "a", encoding="utf-8") as fh:
                         fh.write(item[2] + "\n")
                 except OSError as exc:
-                    self._fail(f"event sidecar: {exc.strerror or exc}")
+                    self._fail(f"event sidecar: {exc.strerror or exc}",
+                               self._fd if item[1] == self._events_path() else -1)
             elif item:
                 fd, block, n = item
                 if block is None:
@@ -292,8 +310,7 @@ class FlightRecorder:
                                 pass
                             failed.add(fd)
                             self.dropped_rows += n
-                            self._fail(f"write failed: {exc.strerror or exc} "
-                                       f"({self.path})")
+                            self._fail(f"write failed: {exc.strerror or exc}", fd)
                     else:
                         self.dropped_rows += n
                     self._blocks.put(block)

@@ -284,14 +284,14 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
          "messages": list(_ALL_MESSAGES), "key_exprs": [f"{ns}/**"]},
     ]
     root = ns[:-2] if ns.endswith("/*") else ns.rsplit("/", 1)[0]
-    scoped = {}
+    scoped: dict[str, list[str]] = {}
     for user, vehicle in roles.scoped_services:
-        key = f"{root}/{vehicle}/**"
         if ns.endswith("/*") or ns == f"{root}/{vehicle}":
             scoped.setdefault(vehicle, []).append(user)
-            rules.append({"id": f"service_{vehicle}", "permission": "allow",
-                          "flows": ["ingress", "egress"], "messages": list(_ALL_MESSAGES),
-                          "key_exprs": [key]})
+    for vehicle in sorted(scoped):  # one rule per vehicle; ids cannot collide with ours
+        rules.append({"id": f"vehicle:{vehicle}", "permission": "allow",
+                      "flows": ["ingress", "egress"], "messages": list(_ALL_MESSAGES),
+                      "key_exprs": [f"{root}/{vehicle}/**"]})
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     groups = [
@@ -300,7 +300,7 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
                                         "command_reply", "setpoint", "setpoint_sub"]),
         ("observers", roles.observers, ["read_egress", "read_ingress"]),
     ]
-    groups += [(f"service_{v}", tuple(users), [f"service_{v}"])
+    groups += [(f"vehicle:{v}", tuple(users), [f"vehicle:{v}"])
                for v, users in sorted(scoped.items())]
     for name, members, rule_ids in groups:
         if members:

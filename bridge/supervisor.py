@@ -196,6 +196,7 @@ class Supervisor:
         self._wall_s = 0.0
         self._armed_t = 0.0
         self._failsafe_wall = 0.0
+        self._failsafe_lands = safety.on_link_loss == "land"  # this FAILSAFE's reference
         self._landed_since: float | None = None
         self._reset_controller = False
         self._x = np.zeros(12)
@@ -530,19 +531,24 @@ class Supervisor:
                                         f"{obs_age_s:.2f} s")
             elif m != Mode.FAILSAFE:
                 self._failsafe_wall = wall_s
-                if s.on_link_loss == "land":
+                self._failsafe_lands = s.on_link_loss == "land"
+                if self._failsafe_lands:
                     self._begin_landing(t_s)
                 else:
                     self._set_hold(self.reference_pose())
                 self._go(Mode.FAILSAFE, f"no observation for {obs_age_s:.2f} s "
                                         f"(link_timeout_s {s.link_timeout_s:g}); "
                                         f"{s.on_link_loss}")
-            elif estimate_age_s <= s.link_timeout_s and s.on_link_loss == "land":
+            elif self._failsafe_lands and estimate_age_s <= s.link_timeout_s and \
+                    self._landed_now(t_s):
                 # an estimate is still there (distrusted link): disarm on touchdown
-                if self._landed_now(t_s):
-                    self._go(Mode.DISARMED, "landed (FAILSAFE)")
+                self._go(Mode.DISARMED, "landed (FAILSAFE)")
             elif wall_s - self._failsafe_wall > s.failsafe_backstop_s:
-                self._go(Mode.DISARMED, f"no estimate {s.failsafe_backstop_s:.1f} s after "
+                # the backstop holds whatever the estimate does (it may drift, or the
+                # vehicle may rest on something above the floor)
+                what = "no touchdown seen" if estimate_age_s <= s.link_timeout_s else \
+                    "no estimate"
+                self._go(Mode.DISARMED, f"{what} {s.failsafe_backstop_s:.1f} s after "
                                         "FAILSAFE (the landing from the ceiling takes "
                                         f"{s.landing_time_s():.1f} s): motors off")
             return
@@ -557,7 +563,7 @@ class Supervisor:
             if s.on_breach == "kill":
                 self._go(Mode.KILLED, f"{breach}; kill")
                 return
-            descending = m == Mode.LANDING or (m == Mode.FAILSAFE and s.on_link_loss == "land")
+            descending = m == Mode.LANDING or (m == Mode.FAILSAFE and self._failsafe_lands)
             if not descending:
                 self._begin_landing(t_s)
                 self._go(Mode.LANDING, f"{breach}; land")
@@ -583,7 +589,7 @@ class Supervisor:
                 self._set_hold(self._setpoint[:4])
                 self._go(Mode.HOLD, f"setpoint stream timed out ({setpoint_age_s:.2f} s > "
                                     f"{s.setpoint_timeout_s:g} s)")
-        elif m == Mode.LANDING or (m == Mode.FAILSAFE and s.on_link_loss == "land"):
+        elif m == Mode.LANDING or (m == Mode.FAILSAFE and self._failsafe_lands):
             if self._landed_now(t_s, traj_done):
                 self._go(Mode.DISARMED, "landed")
 
@@ -607,6 +613,7 @@ class Supervisor:
             self._go(Mode.DISARMED, f"loop fault on the ground: {reason}")
         elif m in _FLYING:
             self._failsafe_wall = self._wall_s
+            self._failsafe_lands = True  # whatever on_link_loss says: this FAILSAFE lands
             self._begin_landing(t_s)
             self._go(Mode.FAILSAFE, f"loop fault: {reason}; land")
 

@@ -421,3 +421,69 @@ def test_service_flies_through_the_relay(build, tmp_path):
     # the backend answered the relay's session challenge: it unlocked, nothing was bad
     assert stats["locked"] == 0 and stats["challenge_sent"] >= 1
     assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0
+
+
+def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path):
+    """(review) A relay reboot (battery swap) on the same address: exactly one new run (the
+    time going back and the new nonce are the same restart), commands stamped with the new
+    run's time (the old run's would be stored as the relay's newest and every later one
+    dropped as stale: armed, nothing spins), and the vehicle climbs again."""
+    import signal
+
+    from bridge.config import load_config
+    from bridge.service import FlightService
+    from sim_backend.testing import PlantProcess
+    from spider_link.keys import write_key
+
+    out, _ = build
+    keyfile = tmp_path / "drone.key"
+    key = write_key(keyfile)
+    port = free_port()
+
+    def relay(h, p):
+        return subprocess.Popen([str(out / "relay_host"), "--listen", f"127.0.0.1:{port}",
+                                 "--plant", f"{h}:{p}", "--key", key.hex()],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def until(pred, timeout_s, what):
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            assert time.monotonic() < deadline, (what, [e["reason"] for e in svc.events][-6:])
+            time.sleep(0.02)
+
+    with PlantProcess(["--profile", "sensors", "--quiet", "--seed", "4"]) as plant:
+        h, p = plant.addresses[0]
+        r1 = relay(h, p)
+        r2 = None
+        cfg = load_config(None, {"backend": f"spider+udp://127.0.0.1:{port}?sign={keyfile}",
+                                 "vehicle": "relay2", "safety.link_timeout_s": 0.5}, env={})
+        svc = FlightService(cfg)
+        try:
+            with svc:
+                svc.start(timeout_s=20)
+                until(lambda: svc.submit("arm")["ok"], 5, "first arm")
+                assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
+                until(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD")
+                r1.send_signal(signal.SIGKILL)                 # battery out
+                r1.wait(10)
+                until(lambda: svc.status()["mode"] in ("FAILSAFE", "DISARMED"), 5, "FAILSAFE")
+                until(lambda: not svc.status()["link"]["connected"], 5, "connected false")
+                r2 = relay(h, p)                               # new battery, new nonce
+                t_back = time.monotonic()
+                until(lambda: svc.submit("arm")["ok"], 8, "arm after the reboot")
+                assert time.monotonic() - t_back < 8
+                assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
+                until(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD after the reboot")
+                time.sleep(0.5)
+                st = svc.status()
+                assert st["position_ned_m"][2] < -0.5, st["position_ned_m"]  # it climbed
+                assert st["loop"]["vehicle_restarts"] == 1 and st["link"]["run_id"] == 1
+                runs = [e["reason"] for e in svc.events if "new run" in e["reason"]]
+                assert len(runs) == 1 and "new run 1" in runs[0], runs  # not "new run 2"
+                assert svc.submit("land")["ok"]
+                until(lambda: svc.status()["mode"] == "DISARMED", 30, "DISARMED")
+        finally:
+            for r in (r1, r2):
+                if r is not None and r.poll() is None:
+                    r.terminate()
+                    r.communicate(timeout=10)

@@ -348,3 +348,44 @@ def test_config_backstop_and_relay_cap_are_documented_numbers():
     for needle in ("landing from the ceiling", "RECV_BATCH", "vehicle restart"):
         assert re.search(needle, text, re.I), needle
     assert os.path.exists(REPO / "docs" / "relay-session.md")
+
+
+def test_restart_detector_never_takes_a_duplicate_for_a_new_run():
+    from bridge.backends.mavlink_udp import RestartDetector
+
+    d = RestartDetector()
+    newest, last_rx, now = 2_880_000, 1_000, 1_000 + 2_000_000_000  # 2 s of silence
+    assert not d.restarted(newest, newest, last_rx, now)  # the plant's re-sent state
+    assert not d.restarted(newest - 400_000, newest, last_rx, now)  # < 0.5 s back
+    assert d.restarted(0, newest, last_rx, now)  # a new run starts near 0
+    d.reset()
+    assert [d.restarted(t, 60_000_000, now, now) for t in range(0, 25_000, 5_000)] == \
+        [False, False, False, False, True]  # no silence: 5 increasing samples
+
+
+def test_a_stalled_loop_in_lockstep_is_not_a_vehicle_restart():
+    """(review) The service stalls 0.6 s mid-hover (a GC pause, a slow disk); meanwhile
+    the lockstep plant re-sends its newest state. That is not a restart: the vehicle keeps
+    flying (it was cut and fell before)."""
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _lockstep_service(plant.addresses[0])
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
+            ctrl = svc._loop.controller
+            real = ctrl.step
+            once = {"n": 1}
+
+            def stall(x, ref):
+                if once["n"]:
+                    once["n"] = 0
+                    time.sleep(0.6)
+                return real(x, ref)
+            ctrl.step = stall
+            t0 = svc.status()["t_s"]
+            _wait(lambda: svc.status()["t_s"] > t0 + 2.0, 30, "2 s more of flight")
+            st = svc.status()
+            assert st["mode"] == "HOLD" and st["loop"]["vehicle_restarts"] == 0, \
+                [e["reason"] for e in svc.events][-5:]
+            assert abs(st["position_ned_m"][2] + 1.0) < 0.05

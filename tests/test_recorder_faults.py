@@ -158,3 +158,29 @@ def test_recorder_failing_mid_flight_goes_to_the_configured_state(tmp_path, poli
     fl = read_flight(f)  # what was written is whole, aligned rows
     assert fl.rows.size > 0 and fl.torn_bytes == 0
     assert os.path.getsize(f) <= 60_000
+
+
+def test_failures_are_charged_to_their_own_flight_and_a_failed_begin_leaves_no_file(
+        tmp_path, monkeypatch):
+    """(review) Every failure of the flight being recorded counts (the same message twice
+    is two failures, so the policy acts twice); a late write error of a previous flight
+    does not count against the new one; a header that cannot be written leaves no file."""
+    import bridge.recorder as recmod
+
+    rec = FlightRecorder(tmp_path, "ff", flush_interval_s=0.01)
+    real = recmod._write_all
+
+    def refuse(fd, data):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(recmod, "_write_all", refuse)
+    assert rec.begin() is None and rec.begin() is None
+    assert rec.flight_failures == 2 and "No space left" in rec.error
+    assert list(tmp_path.glob("*.flight")) == []  # no headerless files
+    monkeypatch.setattr(recmod, "_write_all", real)
+    assert rec.begin() is not None and rec.error is None
+    before = rec.flight_failures
+    rec._fail("write failed: EIO", fd=-1)  # another file's (a previous flight's) error
+    assert rec.flight_failures == before and rec.write_errors == 3
+    rec._fail("write failed: EIO", fd=rec._fd)
+    assert rec.flight_failures == before + 1
+    rec.close()

@@ -437,3 +437,31 @@ def test_breach_during_failsafe_hold_lands():
     r.x[3] = 0.6
     r.step(follow=False)
     assert r.sup.mode == Mode.LANDING and "tilt breach" in r.events[-1]["reason"]
+
+
+def test_a_loop_fault_failsafe_lands_and_disarms_even_with_hold_on_link_loss():
+    """(review) fault_failsafe always lands; its touchdown must end it, whatever
+    on_link_loss says — it sat in FAILSAFE with motors under control after touchdown."""
+    r = Rig(on_link_loss="hold")
+    r.fly_to_hold(1.0)
+    r.sup.fault_failsafe(r.t, "20 ticks in a row raised")
+    assert r.sup.mode == Mode.FAILSAFE
+    assert r.run_until(Mode.DISARMED, max_s=20)
+    assert r.x[2] == 0.0 and r.events[-1]["reason"] == "landed"
+
+
+def test_failsafe_backstop_holds_even_when_the_estimate_never_shows_a_touchdown():
+    """(review) A distrusted link with a drifting estimate (or a vehicle resting on a box)
+    never reads as landed: the backstop timer still ends FAILSAFE."""
+    r = Rig(link_timeout_s=0.2)
+    r.fly_to_hold(1.0)
+    r.obs_age, r.est_age = 0.5, 0.0
+    r.step()
+    assert r.sup.mode == Mode.FAILSAFE
+    t_fs = r.wall
+    r.x[2] = -0.3  # the estimate stays 30 cm up
+    while r.sup.mode == Mode.FAILSAFE and r.wall - t_fs < 60:
+        r.step(follow=False)
+    assert r.sup.mode == Mode.DISARMED
+    assert r.wall - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
+    assert r.events[-1]["reason"].startswith("no touchdown seen")

@@ -131,3 +131,25 @@ def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path
         "users": [{"name": "alice", "role": "operator"}]}})
     with pytest.raises(RouterError, match="role = \"service\" and vehicle"):
         Router([f"tcp/127.0.0.1:{free_port()}"], zenoh_config=bad.zenoh).start()
+
+
+def test_router_policy_takes_two_identities_for_one_vehicle_and_a_vehicle_named_all(tmp_path):
+    """(review) One rule per vehicle, ids that cannot collide: zenoh refused the policy
+    ('Rule id must be unique') with two service users for one vehicle, or a vehicle 'all'."""
+    users = tmp_path / "users.txt"
+    users.write_text("a:1\nb:2\nc:3\nop:4\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rcfg = load_config(None, env={}, overrides={"zenoh": {
+        "users_file": str(users),
+        "users": [{"name": "a", "role": "service", "vehicle": "spider1"},
+                  {"name": "b", "role": "service", "vehicle": "spider1"},
+                  {"name": "c", "role": "service", "vehicle": "all"},
+                  {"name": "op", "role": "operator"}]}})
+    with Router([ep], zenoh_config=rcfg.zenoh):
+        svc, srv = _service_behind(ep, "spider1", service_user="b", service_password="2")
+        try:
+            with Vehicle("spider1", connect=ep, timeout_s=5.0, user="op", password="4") as v:
+                wait_until(lambda: v.alive(0.5), what="spider1 via its second identity")
+                assert v.arm()["ok"]
+        finally:
+            srv.stop()

@@ -27,9 +27,9 @@ RECV_BATCH = 32
 class RestartDetector:
     """Is a sample older than the newest one the start of a new run (a vehicle restart)?
 
-    After a silence of ``NEW_RUN_SILENCE_S`` any older time is; otherwise it takes
-    ``NEW_RUN_SAMPLES`` increasing samples all ≥ ``NEW_RUN_BACK_S`` older than the newest
-    (a reordered or duplicated old datagram is a single sample, not a run).
+    Only a time ≥ ``NEW_RUN_BACK_S`` older than the newest can be: after a silence of
+    ``NEW_RUN_SILENCE_S`` one such sample is enough, otherwise it takes ``NEW_RUN_SAMPLES``
+    increasing ones (a reordered or duplicated old datagram is a single sample, not a run).
     """
 
     def __init__(self) -> None:
@@ -40,12 +40,17 @@ class RestartDetector:
         self._t = -1
 
     def restarted(self, t_usec: int, newest_usec: int, last_rx_ns: int, now_ns: int) -> bool:
-        """For a sample stamped ``t_usec`` ≤ the newest one seen (``newest_usec``)."""
-        if last_rx_ns and now_ns - last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
-            return True
+        """For a sample stamped ``t_usec`` ≤ the newest one seen (``newest_usec``).
+
+        Time must go back by ``NEW_RUN_BACK_S`` at least, silence or not: a duplicate of the
+        newest state (the lockstep plant re-sends it while it hears nothing, e.g. while the
+        service stalled) is never a restart.
+        """
         if t_usec > newest_usec - NEW_RUN_BACK_S * 1e6:
             self._n = 0
             return False
+        if last_rx_ns and now_ns - last_rx_ns > NEW_RUN_SILENCE_S * 1e9:
+            return True
         self._n = self._n + 1 if t_usec > self._t else 1
         self._t = t_usec
         return self._n >= NEW_RUN_SAMPLES

@@ -236,6 +236,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._rtt_floor_ns = 0
         self.challenges_answered = 0
         self._ts_sent: collections.deque = collections.deque(maxlen=256)
+        self._nonce_of_new_run = False
         self.new_run_reason = ""
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -344,9 +345,14 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                     mav.MAVLink_timesync_message(max(1, now), int(m.ts1))))
                 self.challenges_answered += 1
                 nonce = int(m.ts1)
-                if self.vehicle_nonce is not None and nonce != self.vehicle_nonce:
+                if self._nonce_of_new_run:
+                    # the first nonce after a restart detected another way (time going
+                    # back) belongs to that same new run: not a second restart
+                    self._nonce_of_new_run = False
+                elif self.vehicle_nonce is not None and nonce != self.vehicle_nonce:
                     self.vehicle_nonce = nonce
                     self._new_run("new boot nonce from the relay")
+                    self._nonce_of_new_run = False
                 self.vehicle_nonce = nonce
             elif ours and m.ts1 >= self._rtt_floor_ns:
                 rtt_ns = now - m.ts1
@@ -404,10 +410,13 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         nonce, runs, est = self.vehicle_nonce, self.run_id + 1, self._estimator_ref
         link, codec, mc, mav = self._link, self._codec, self._mc, self._mav
         notices, rejected, last_bad = self._notices, self.rejected, self._last_bad
+        ts_sent = self._ts_sent
         self._clear()
         self._link, self._codec, self._mc, self._mav = link, codec, mc, mav
         self._estimator_ref, self.vehicle_nonce, self.run_id = est, nonce, runs
         self._notices, self.rejected, self._last_bad = notices, rejected, last_bad
+        self._ts_sent = ts_sent  # answers to our requests stay ours across runs
+        self._nonce_of_new_run = True
         self.new_run_reason = why
         self._notices.append(f"vehicle restarted ({why}): new run {runs}; time checks, link "
                              "statistics and the estimator start afresh")
