@@ -21,8 +21,8 @@ Rules
   ``max_join_distance_m``;
 - no fresh observation for ``link_timeout_s`` → FAILSAFE: the reference stops (hold the
   last pose, or descend, by ``on_link_loss``); it ends DISARMED on touchdown while an
-  estimate is still available (a distrusted link), or — no estimate at all — after the
-  backstop ``SafetyConfig.failsafe_backstop_s`` (a landing from the ceiling + 1 s);
+  estimate is still available (a distrusted link), and in any case after the backstop
+  ``SafetyConfig.failsafe_backstop_s`` (a landing from the ceiling + 1 s);
 - geofence, tilt or speed breach → LANDING or KILLED by ``on_breach``;
 - ``kill`` → KILLED from any state, at once;
 - landing ends in DISARMED on the ground; a trajectory's end → HOLD at its end pose; a
