@@ -18,9 +18,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.client import CommandRejected, Vehicle
 from bridge.config import load_config
-from bridge.fuzzing import hostile_payloads
+from bridge.fuzzing import hostile_payloads, new_tally, send_payload
 from bridge.service import FlightService
 from bridge.zenoh_server import ZenohServer
 from sim_backend.testing import PlantProcess
@@ -71,20 +71,10 @@ def main(argv: list[str]) -> dict:
                 st0 = v.status()
                 # a 200-payload probe sets the quiet window's length to the fuzz's
                 probe_t = time.monotonic()
-                tally = {"accepted": 0, "refused": 0, "unanswered": 0, "streamed": 0}
+                tally = new_tally()
 
                 def send(target, raw):
-                    if target in ("setpoint", "mocap"):
-                        v.session.put(f"spider/spider1/{target}", raw)
-                        tally["streamed"] += 1
-                        return
-                    try:
-                        v.command_raw(target, raw, timeout_s=5.0)
-                        tally["accepted"] += 1
-                    except CommandRejected:
-                        tally["refused"] += 1
-                    except VehicleUnavailable:
-                        tally["unanswered"] += 1
+                    send_payload(v, target, raw, tally)
                 for target, _k, raw in payloads[:200]:
                     send(target, raw)
                 per = (time.monotonic() - probe_t) / 200

@@ -20,7 +20,7 @@ import json
 
 import numpy as np
 
-__all__ = ["KINDS", "VALID", "hostile_payloads"]
+__all__ = ["KINDS", "VALID", "hostile_payloads", "send_payload", "new_tally"]
 
 #: One valid payload per stream/verb (what the hostile ones are made from).
 VALID: dict[str, dict] = {
@@ -100,3 +100,33 @@ def hostile_payloads(seed: int, n: int, targets: list[str] | None = None
         kind = KINDS[(i // len(targets)) % len(KINDS)]
         out.append((target, kind, _one(rng, target, kind)))
     return out
+
+
+def new_tally() -> dict[str, int]:
+    """Counts :func:`send_payload` keeps: accepted, refused, unanswered, streamed."""
+    return {"accepted": 0, "refused": 0, "unanswered": 0, "streamed": 0}
+
+
+def send_payload(vehicle, target: str, raw: bytes, tally: dict[str, int],
+                 timeout_s: float = 5.0) -> None:
+    """Send one payload: a put for ``setpoint``/``mocap`` (no reply), else a command
+    query, its outcome counted in ``tally`` (see :func:`new_tally`).
+
+    Parameters
+    ----------
+    vehicle : bridge.client.Vehicle
+        An open client.
+    """
+    from .client import CommandRejected, VehicleUnavailable
+
+    if target in ("setpoint", "mocap"):
+        vehicle.session.put(f"{vehicle.keys.root}/{target}", raw)
+        tally["streamed"] += 1
+        return
+    try:
+        vehicle.command_raw(target, raw, timeout_s=timeout_s)
+        tally["accepted"] += 1
+    except CommandRejected:
+        tally["refused"] += 1
+    except VehicleUnavailable:
+        tally["unanswered"] += 1

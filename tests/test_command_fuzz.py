@@ -15,9 +15,9 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.client import CommandRejected, Vehicle
 from bridge.commands import CommandError, parse_mocap, parse_payload
-from bridge.fuzzing import KINDS, VALID, hostile_payloads
+from bridge.fuzzing import KINDS, VALID, hostile_payloads, new_tally, send_payload
 from sim_backend.testing import PlantProcess
 
 pytestmark = pytest.mark.timeout(300)
@@ -75,24 +75,14 @@ def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
                 quiet = _window(v, 5.0)
 
                 it = iter(payloads)
-                tally = {"accepted": 0, "refused": 0, "unanswered": 0, "streamed": 0}
+                tally = new_tally()
 
                 def one() -> bool:
                     try:
                         target, _kind, raw = next(it)
                     except StopIteration:
                         return False
-                    if target in ("setpoint", "mocap"):
-                        v.session.put(f"spider/spider1/{target}", raw)
-                        tally["streamed"] += 1
-                        return True
-                    try:
-                        v.command_raw(target, raw, timeout_s=5.0)
-                        tally["accepted"] += 1
-                    except CommandRejected:
-                        tally["refused"] += 1
-                    except VehicleUnavailable:
-                        tally["unanswered"] += 1
+                    send_payload(v, target, raw, tally)
                     return True
                 fuzz = _window(v, 120.0, one)
                 assert fuzz["n"] == N_PAYLOADS

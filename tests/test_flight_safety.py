@@ -12,6 +12,7 @@ Bluetooth PAN can do.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -156,70 +157,72 @@ def _wait(pred, timeout_s, what):
     return wait_until(pred, timeout_s=timeout_s, what=what)
 
 
+@contextlib.contextmanager
+def _hovering_in_lockstep(**safety):
+    """A lockstep plant and an in-process service hovering at 1 m (HOLD)."""
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        svc = _lockstep_service(plant.addresses[0], **safety)
+        with svc:
+            svc.start(timeout_s=20)
+            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
+            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
+            yield svc
+
+
 def test_a_raising_tick_is_caught_counted_and_persisting_ends_in_failsafe_then_kill():
     from bridge.loop import FAULT_FAILSAFE_TICKS, FAULT_KILL_TICKS
 
-    with PlantProcess(["--lockstep", "--quiet"]) as plant:
-        svc = _lockstep_service(plant.addresses[0])
-        with svc:
-            svc.start(timeout_s=20)
-            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
-            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
-            ctrl = svc._loop.controller
-            real_step = ctrl.step
-            fail = {"n": 0}
+    with _hovering_in_lockstep() as svc:
+        ctrl = svc._loop.controller
+        real_step = ctrl.step
+        fail = {"n": 0}
 
-            def flaky(x, ref):
-                if fail["n"] > 0:
-                    fail["n"] -= 1
-                    raise FloatingPointError("injected controller fault")
-                return real_step(x, ref)
-            ctrl.step = flaky
-            # one raising tick: caught, counted, reported; the vehicle flies on
-            fail["n"] = 1
-            _wait(lambda: svc.status()["loop"]["faults"] == 1, 10, "fault counted")
-            st = svc.status()
-            assert st["running"] and st["mode"] == "HOLD"
-            assert "injected controller fault" in st["loop"]["last_fault"]
-            assert any("loop fault" in e["reason"] for e in svc.events)
-            # a persisting fault: FAILSAFE after FAULT_FAILSAFE_TICKS, motors off (KILLED)
-            # after FAULT_KILL_TICKS: nothing can fly it
-            fail["n"] = 10**9
-            _wait(lambda: svc.status()["mode"] == "KILLED", 30, "KILLED")
-            reasons = [e["reason"] for e in svc.events]
-            assert any(f"{FAULT_FAILSAFE_TICKS} ticks in a row raised" in r for r in reasons)
-            assert any(f"{FAULT_KILL_TICKS} ticks in a row raised" in r for r in reasons)
-            modes = [e["to"] for e in svc.events]
-            assert modes.index("FAILSAFE") < modes.index("KILLED")
-            assert svc.status()["running"]  # still ticking, still answering
-            fail["n"] = 0
+        def flaky(x, ref):
+            if fail["n"] > 0:
+                fail["n"] -= 1
+                raise FloatingPointError("injected controller fault")
+            return real_step(x, ref)
+        ctrl.step = flaky
+        # one raising tick: caught, counted, reported; the vehicle flies on
+        fail["n"] = 1
+        _wait(lambda: svc.status()["loop"]["faults"] == 1, 10, "fault counted")
+        st = svc.status()
+        assert st["running"] and st["mode"] == "HOLD"
+        assert "injected controller fault" in st["loop"]["last_fault"]
+        assert any("loop fault" in e["reason"] for e in svc.events)
+        # a persisting fault: FAILSAFE after FAULT_FAILSAFE_TICKS, motors off (KILLED)
+        # after FAULT_KILL_TICKS: nothing can fly it
+        fail["n"] = 10**9
+        _wait(lambda: svc.status()["mode"] == "KILLED", 30, "KILLED")
+        reasons = [e["reason"] for e in svc.events]
+        assert any(f"{FAULT_FAILSAFE_TICKS} ticks in a row raised" in r for r in reasons)
+        assert any(f"{FAULT_KILL_TICKS} ticks in a row raised" in r for r in reasons)
+        modes = [e["to"] for e in svc.events]
+        assert modes.index("FAILSAFE") < modes.index("KILLED")
+        assert svc.status()["running"]  # still ticking, still answering
+        fail["n"] = 0
 
 
 def test_when_the_loop_thread_ends_its_last_act_is_motors_off_and_kill_is_obeyed():
-    with PlantProcess(["--lockstep", "--quiet"]) as plant:
-        svc = _lockstep_service(plant.addresses[0])
-        with svc:
-            svc.start(timeout_s=20)
-            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
-            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
-            b = svc.backend
-            sent = []
-            real_send, real_wait = b.send, b.wait
-            b.send = lambda t, u, armed: (sent.append((u.copy(), armed)),
-                                          real_send(t, u, armed))[1]
+    with _hovering_in_lockstep() as svc:
+        b = svc.backend
+        sent = []
+        real_send, real_wait = b.send, b.wait
+        b.send = lambda t, u, armed: (sent.append((u.copy(), armed)),
+                                      real_send(t, u, armed))[1]
 
-            def dying_wait(timeout_s):
-                raise SystemExit("injected: the loop thread must end")  # not an Exception
-            b.wait = dying_wait
-            _wait(lambda: not svc.running, 10, "loop ended")
-            assert sent and sent[-1][1] is False and not np.any(sent[-1][0])  # motors off
-            st = svc.status()
-            assert st["running"] is False and "injected" in st["loop_error"]
-            b.wait = real_wait
-            n = len(sent)
-            r = svc.submit("kill")
-            assert r["ok"] and "motors off sent" in r["note"]
-            assert len(sent) == n + 1 and sent[-1][1] is False
+        def dying_wait(timeout_s):
+            raise SystemExit("injected: the loop thread must end")  # not an Exception
+        b.wait = dying_wait
+        _wait(lambda: not svc.running, 10, "loop ended")
+        assert sent and sent[-1][1] is False and not np.any(sent[-1][0])  # motors off
+        st = svc.status()
+        assert st["running"] is False and "injected" in st["loop_error"]
+        b.wait = real_wait
+        n = len(sent)
+        r = svc.submit("kill")
+        assert r["ok"] and "motors off sent" in r["note"]
+        assert len(sent) == n + 1 and sent[-1][1] is False
 
 
 def test_send_errors_are_link_faults_not_loop_crashes(monkeypatch):
@@ -367,25 +370,20 @@ def test_a_stalled_loop_in_lockstep_is_not_a_vehicle_restart():
     """(review) The service stalls 0.6 s mid-hover (a GC pause, a slow disk); meanwhile
     the lockstep plant re-sends its newest state. That is not a restart: the vehicle keeps
     flying (it was cut and fell before)."""
-    with PlantProcess(["--lockstep", "--quiet"]) as plant:
-        svc = _lockstep_service(plant.addresses[0])
-        with svc:
-            svc.start(timeout_s=20)
-            assert svc.submit("arm")["ok"] and svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
-            _wait(lambda: svc.status()["mode"] == "HOLD", 60, "HOLD")
-            ctrl = svc._loop.controller
-            real = ctrl.step
-            once = {"n": 1}
+    with _hovering_in_lockstep() as svc:
+        ctrl = svc._loop.controller
+        real = ctrl.step
+        once = {"n": 1}
 
-            def stall(x, ref):
-                if once["n"]:
-                    once["n"] = 0
-                    time.sleep(0.6)
-                return real(x, ref)
-            ctrl.step = stall
-            t0 = svc.status()["t_s"]
-            _wait(lambda: svc.status()["t_s"] > t0 + 2.0, 30, "2 s more of flight")
-            st = svc.status()
-            assert st["mode"] == "HOLD" and st["loop"]["vehicle_restarts"] == 0, \
-                [e["reason"] for e in svc.events][-5:]
-            assert abs(st["position_ned_m"][2] + 1.0) < 0.05
+        def stall(x, ref):
+            if once["n"]:
+                once["n"] = 0
+                time.sleep(0.6)
+            return real(x, ref)
+        ctrl.step = stall
+        t0 = svc.status()["t_s"]
+        _wait(lambda: svc.status()["t_s"] > t0 + 2.0, 30, "2 s more of flight")
+        st = svc.status()
+        assert st["mode"] == "HOLD" and st["loop"]["vehicle_restarts"] == 0, \
+            [e["reason"] for e in svc.events][-5:]
+        assert abs(st["position_ned_m"][2] + 1.0) < 0.05
