@@ -448,15 +448,17 @@ def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path
     def until(pred, timeout_s, what):
         deadline = time.monotonic() + timeout_s
         while not pred():
-            assert time.monotonic() < deadline, (what, [e["reason"] for e in svc.events][-6:])
+            assert time.monotonic() < deadline, what + ":\n" + "\n".join(
+                f'{e["t"]} {e["from"]}->{e["to"]}: {e["reason"]}' for e in svc.events)
             time.sleep(0.02)
 
     with PlantProcess(["--profile", "sensors", "--quiet", "--seed", "4"]) as plant:
         h, p = plant.addresses[0]
         r1 = relay(h, p)
         r2 = None
+        # link_timeout 1 s: three real-time processes share 2 CPUs with the suite
         cfg = load_config(None, {"backend": f"spider+udp://127.0.0.1:{port}?sign={keyfile}",
-                                 "vehicle": "relay2", "safety.link_timeout_s": 0.5}, env={})
+                                 "vehicle": "relay2", "safety.link_timeout_s": 1.0}, env={})
         svc = FlightService(cfg)
         try:
             with svc:
