@@ -330,7 +330,9 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
     key = write_key(keyfile)
     with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
         h, p = plant.addresses[0]
-        relay = RelayHost(out, "--plant", f"{h}:{p}", key=key)
+        # --cmd-timeout-ms 250: the relay's own 50 ms cut (tested on its own elsewhere)
+        # would fire on a CI box where three real-time processes share 2 CPUs
+        relay = RelayHost(out, "--plant", f"{h}:{p}", "--cmd-timeout-ms", "250", key=key)
         relay.link.close()  # the backend is the service here
         port = relay.link.remote[1]
         try:
@@ -385,7 +387,9 @@ def test_service_flies_through_the_relay(build, tmp_path):
 
     with PlantProcess(["--profile", "sensors", "--quiet", "--seed", "2"]) as plant:
         h, p = plant.addresses[0]
-        relay = RelayHost(out, "--plant", f"{h}:{p}", key=key)
+        # --cmd-timeout-ms 250: the relay's own 50 ms cut (tested on its own elsewhere)
+        # would fire on a CI box where three real-time processes share 2 CPUs
+        relay = RelayHost(out, "--plant", f"{h}:{p}", "--cmd-timeout-ms", "250", key=key)
         relay.link.close()
         port = relay.link.remote[1]
         try:
@@ -442,7 +446,8 @@ def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path
 
     def relay(h, p):
         return subprocess.Popen([str(out / "relay_host"), "--listen", f"127.0.0.1:{port}",
-                                 "--plant", f"{h}:{p}", "--key", key.hex()],
+                                 "--plant", f"{h}:{p}", "--key", key.hex(),
+                                 "--cmd-timeout-ms", "250"],  # a busy CI box: see above
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def until(pred, timeout_s, what):

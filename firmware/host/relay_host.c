@@ -7,7 +7,7 @@
  *
  *   relay_host --listen 127.0.0.1:PORT (--key HEX64 | --unsigned) [--duration S]
  *              [--max-flight S] [--tilt-deg D] [--battery-v V] [--plant HOST:PORT]
- *              [--nonce N]
+ *              [--nonce N] [--cmd-timeout-ms MS]
  *
  * With --plant the stub HAL is fed by the software plant (`spider-hil plant --profile
  * sensors`, real time, unsigned): its IMU/ultrasound/flow become HAL_acquisition_t and
@@ -207,7 +207,7 @@ static void usage(void)
 {
     fprintf(stderr, "usage: relay_host --listen HOST:PORT (--key HEX64 | --unsigned) "
                     "[--duration S] [--max-flight S] [--tilt-deg D] [--battery-v V] "
-                    "[--plant HOST:PORT] [--nonce N]\n");
+                    "[--plant HOST:PORT] [--nonce N] [--cmd-timeout-ms MS]\n");
     exit(2);
 }
 
@@ -216,6 +216,7 @@ int main(int argc, char **argv)
     const char *listen = NULL, *key_hex = NULL, *plant_addr = NULL, *nonce_dec = NULL;
     int unsigned_ok = 0;
     double duration_s = 0, max_flight_s = 20.0, tilt_deg = 0.0, battery_v = 3.9;
+    double cmd_timeout_ms = 0.0; /* 0: the relay's default (50 ms, as on the drone) */
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i];
         const char *v = (i + 1 < argc) ? argv[i + 1] : NULL;
@@ -225,6 +226,7 @@ int main(int argc, char **argv)
         else if (!strcmp(a, "--plant") && v) { plant_addr = v; i++; }
         else if (!strcmp(a, "--duration") && v) { duration_s = atof(v); i++; }
         else if (!strcmp(a, "--max-flight") && v) { max_flight_s = atof(v); i++; }
+        else if (!strcmp(a, "--cmd-timeout-ms") && v) { cmd_timeout_ms = atof(v); i++; }
         else if (!strcmp(a, "--tilt-deg") && v) { tilt_deg = atof(v); i++; }
         else if (!strcmp(a, "--battery-v") && v) { battery_v = atof(v); i++; }
         else if (!strcmp(a, "--nonce") && v) { nonce_dec = v; i++; }
@@ -243,6 +245,8 @@ int main(int argc, char **argv)
         cfg.signing = false;
     }
     cfg.max_flight_ticks = (uint32_t)(max_flight_s * 200.0);
+    if (cmd_timeout_ms > 0.0) /* tests on a busy host only; the drone keeps 50 ms */
+        cfg.cmd_timeout_ticks = (uint16_t)(cmd_timeout_ms / 5.0 + 0.5);
     if (nonce_dec) {
         char *end = NULL;
         errno = 0;
