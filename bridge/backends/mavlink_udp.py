@@ -60,8 +60,8 @@ class MavlinkUdpBackend:
     """Base of a backend speaking MAVLink 2 over UDP to one vehicle.
 
     Subclasses set ``uri``, ``host``, ``port``, ``key_path`` and ``acks`` (list of
-    ``(command, result)``) in their constructor, and implement ``_drain(datagrams)``, which
-    appends ``COMMAND_ACK``\\ s to ``acks``.
+    ``(command, result)``) and call :meth:`_init_edge_counts` in their constructor, and
+    implement ``_drain(datagrams)``, which appends ``COMMAND_ACK``\\ s to ``acks``.
     """
 
     uri: str
@@ -111,6 +111,33 @@ class MavlinkUdpBackend:
             self._link.close()
             self._link = None
 
+    def _init_edge_counts(self) -> None:
+        """What the edge dropped, over the link's life (a vehicle restart keeps it)."""
+        self.rejected: dict[str, int] = {}
+        self.last_reject = ""
+        self._reject_noted = False
+        self._last_reject_ns = 0
+        self._notices: list[str] = []
+
+    def _reject(self, what: str, why: str) -> None:
+        """Count a message dropped at the edge (values out of range, non-finite, …); the
+        first of a run (none for 1 s before) becomes a notice."""
+        self.rejected[what] = self.rejected.get(what, 0) + 1
+        self.last_reject = f"{what}: {why}"
+        self._last_reject_ns = time.monotonic_ns()
+        if not self._reject_noted:
+            self._reject_noted = True
+            self._notices.append(f"link: dropped {what}: {why} (first of a run; counted in "
+                                 "status.link.rejected)")
+
+    def pop_notices(self) -> list[str]:
+        """Link notices since the last call (first rejected message of a run, vehicle
+        restarts, …), for the service's event stream."""
+        if self._reject_noted and time.monotonic_ns() - self._last_reject_ns > 1_000_000_000:
+            self._reject_noted = False
+        out, self._notices = self._notices, []
+        return out
+
     def link_counters(self) -> dict:
         """What the edge dropped, and send errors (for ``status.link``).
 
@@ -136,13 +163,8 @@ class MavlinkUdpBackend:
             cs = codec.stats
             out.update(crc_errors=cs.crc_errors, parse_errors=cs.parse_errors,
                        replayed=cs.replayed, unsigned_dropped=cs.unsigned_dropped)
-        rej = getattr(self, "rejected", None)
-        if isinstance(rej, dict):
-            out["rejected"] = dict(rej)
-        else:
-            out["rejected"] = {"ODOMETRY": int(getattr(self, "rejected_odometry", 0))}
-        last = getattr(self, "last_reject", "")
-        out["last_rejected"] = last or None
+        out["rejected"] = dict(self.rejected)
+        out["last_rejected"] = self.last_reject or None
         return out
 
     def _require(self):

@@ -102,14 +102,10 @@ class SimUdpBackend(MavlinkUdpBackend):
         self.rx_odometry = 0
         self.rx_heartbeats = 0
         self.retransmits = 0
-        self.rejected_odometry = 0
         self.acks: list[tuple[int, int]] = []
         self.run_id = 0
         self._restart = RestartDetector()
-        self._notices: list[str] = []
-        self._rejected_noted = False
-        self._last_reject_ns = 0
-        self.last_reject = ""
+        self._init_edge_counts()
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self, timeout_s: float = 5.0) -> None:
@@ -223,7 +219,7 @@ class SimUdpBackend(MavlinkUdpBackend):
                 try:
                     x, t, rc = mc.odometry_values_to_x(v)
                 except ValueError as exc:
-                    self._reject(exc)
+                    self._reject("ODOMETRY", str(exc))
                     continue
                 self._odometry(x, t, rc)
                 continue
@@ -233,7 +229,7 @@ class SimUdpBackend(MavlinkUdpBackend):
                     try:
                         x = mc.odometry_to_x(m)
                     except ValueError as exc:
-                        self._reject(exc)
+                        self._reject("ODOMETRY", str(exc))
                         continue
                     self._odometry(x, int(m.time_usec), int(m.reset_counter))
                 elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
@@ -242,25 +238,9 @@ class SimUdpBackend(MavlinkUdpBackend):
                 elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
                     self.acks.append((int(m.command), int(m.result)))
 
-    def _reject(self, exc: Exception) -> None:
-        self.rejected_odometry += 1
-        self.last_reject = f"ODOMETRY: {exc}"
-        self._last_reject_ns = time.monotonic_ns()
-        if not self._rejected_noted:
-            self._rejected_noted = True
-            self._notices.append(f"link: dropped ODOMETRY: {exc} (first of a run; counted in "
-                                 "status.link.rejected)")
-
     def loop_started(self) -> None:
         """The control loop runs from now: the RTT estimate starts afresh."""
         self._rtt_ema_ms = None
-
-    def pop_notices(self) -> list[str]:
-        """Link notices since the last call (first rejected state of a run, restarts)."""
-        if self._rejected_noted and time.monotonic_ns() - self._last_reject_ns > 1e9:
-            self._rejected_noted = False
-        out, self._notices = self._notices, []
-        return out
 
     def _take(self) -> Observation | None:
         n = self._newest

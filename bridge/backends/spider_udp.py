@@ -189,6 +189,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._rng = np.random.default_rng(int(self.opts["seed"]))
         self._mocap_every_us = int(round(1e6 / self.opts["mocap_hz"]))
         self._estimator_ref = None
+        self._clear_session()
         self._clear()
 
     def _clear(self) -> None:
@@ -200,7 +201,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._imu_times: collections.deque = collections.deque(maxlen=400)
         self._rtts_ms: collections.deque = collections.deque(maxlen=50)
         self._bad_sig_marks: collections.deque = collections.deque(maxlen=64)
-        self._last_bad = 0
         self._clock_offset_ms: float | None = None
         self._last_rx_ns = 0
         self._trusted_ns = 0
@@ -225,19 +225,20 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.timesync_sent = 0
         self.acks: list[tuple[int, int]] = []
         self.distrust_reason = ""
-        self.rejected: dict[str, int] = {}
-        self.last_reject = ""
-        self._reject_noted = False
-        self._bad_sig_noted = False
-        self._notices: list[str] = []
         self._restart = RestartDetector()
-        self._last_reject_ns = 0
         self._burst_until_ns = 0
         self._rtt_floor_ns = 0
-        self.challenges_answered = 0
-        self._ts_sent: collections.deque = collections.deque(maxlen=256)
         self._nonce_of_new_run = False
         self.new_run_reason = ""
+
+    def _clear_session(self) -> None:
+        """What outlives a vehicle restart: the edge's counts, the codec's bad-signature
+        count seen, and our TIMESYNC requests (their answers stay ours across runs)."""
+        self._init_edge_counts()
+        self._last_bad = 0
+        self._bad_sig_noted = False
+        self.challenges_answered = 0
+        self._ts_sent: collections.deque = collections.deque(maxlen=256)
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self, timeout_s: float = 5.0) -> None:
@@ -251,6 +252,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         if self._link is not None:
             return
         self._open_link()
+        self._clear_session()  # a new codec: its counts start at 0
         self._clear()
         deadline = time.monotonic() + max(0.0, timeout_s)
         next_hb = 0.0
@@ -271,16 +273,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                     + (", same signing key" if self.key_path else "") + "?)")
 
     # -- receive ---------------------------------------------------------------------------
-    def _reject(self, what: str, why: str) -> None:
-        """Count a message dropped at the edge (values out of range, non-finite, …)."""
-        self.rejected[what] = self.rejected.get(what, 0) + 1
-        self.last_reject = f"{what}: {why}"
-        self._last_reject_ns = time.monotonic_ns()
-        if not self._reject_noted:
-            self._reject_noted = True
-            self._notices.append(f"link: dropped {what}: {why} (first of a run; counted in "
-                                 "status.link.rejected)")
-
     def _drain(self, datagrams) -> None:
         for data, addr in datagrams:
             if addr[1] != self.port:
@@ -407,18 +399,11 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
     def _new_run(self, why: str) -> None:
         """The vehicle restarted (battery swap): forget everything of the old run."""
-        nonce, runs, est = self.vehicle_nonce, self.run_id + 1, self._estimator_ref
-        link, codec, mc, mav = self._link, self._codec, self._mc, self._mav
-        notices, rejected, last_bad = self._notices, self.rejected, self._last_bad
-        ts_sent = self._ts_sent
-        self._clear()
-        self._link, self._codec, self._mc, self._mav = link, codec, mc, mav
-        self._estimator_ref, self.vehicle_nonce, self.run_id = est, nonce, runs
-        self._notices, self.rejected, self._last_bad = notices, rejected, last_bad
-        self._ts_sent = ts_sent  # answers to our requests stay ours across runs
+        self._clear()  # per-run state only (_clear_session's outlives it)
+        self.run_id += 1
         self._nonce_of_new_run = True
         self.new_run_reason = why
-        self._notices.append(f"vehicle restarted ({why}): new run {runs}; time checks, link "
+        self._notices.append(f"vehicle restarted ({why}): new run {self.run_id}; time checks, link "
                              "statistics and the estimator start afresh")
 
     def _on_truth(self, m) -> None:
@@ -609,13 +594,10 @@ class SpiderUdpBackend(MavlinkUdpBackend):
     def pop_notices(self) -> list[str]:
         """Link notices since the last call (first bad signature / rejected message of a
         run, vehicle restarts), for the service's event stream."""
-        now = time.monotonic_ns()
-        if self._bad_sig_marks and now - self._bad_sig_marks[-1][0] > 1_000_000_000:
+        if self._bad_sig_marks and \
+                time.monotonic_ns() - self._bad_sig_marks[-1][0] > 1_000_000_000:
             self._bad_sig_noted = False  # the next one starts a new run of them
-        if self._reject_noted and now - self._last_reject_ns > 1_000_000_000:
-            self._reject_noted = False
-        out, self._notices = self._notices, []
-        return out
+        return super().pop_notices()
 
     def make_estimator(self) -> SpiderEstimator:
         """A fresh sensor-level estimator; the backend watches its health (failsafes)."""
