@@ -30,7 +30,7 @@ import numpy as np
 from .supervisor import Mode
 
 __all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_events", "MAGIC",
-           "MODE_NAMES"]
+           "MODE_NAMES", "write_problem"]
 
 MAGIC = b"SPHILFLT"
 FORMAT_VERSION = 1
@@ -102,7 +102,6 @@ class FlightRecorder:
         #: failures charged to the flight being recorded (monotonic: the loop acts on each
         #: new one); a previous flight's late write errors only count in write_errors
         self.flight_failures = 0
-        self.last_error: str | None = None
         self._seq = 0
         self._writer = threading.Thread(target=self._write_loop, name="flight-recorder",
                                         daemon=True)
@@ -117,24 +116,7 @@ class FlightRecorder:
         """
         if self._closed:
             return "recorder closed"
-        try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            probe = self.directory / f".arm-check-{os.getpid()}"
-            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            try:
-                if os.write(fd, b"x" * 512) != 512:
-                    return f"short write to {self.directory}"
-            finally:
-                os.close(fd)
-                os.unlink(probe)
-            st = os.statvfs(self.directory)
-        except OSError as exc:
-            return f"cannot write flight files to {self.directory}: {exc.strerror or exc}"
-        free = st.f_bavail * st.f_frsize
-        if free < min_free_bytes:
-            return (f"only {free / 1e6:.1f} MB free in {self.directory} (recorder.min_free_mb "
-                    f"{min_free_bytes / 1e6:g})")
-        return None
+        return write_problem(self.directory, min_free_bytes)
 
     def begin(self) -> Path | None:
         """Open a new flight file (header written at once); None when that fails (the
@@ -153,7 +135,6 @@ class FlightRecorder:
         """Count a failure; it is the current flight's (``error``, ``flight_failures``)
         unless it belongs to another file (``fd``: a previous flight still being written)."""
         self.write_errors += 1
-        self.last_error = reason
         if fd is None or fd == self._fd:
             if self.error is None:
                 self.error = reason
@@ -331,6 +312,33 @@ class FlightRecorder:
         self.end("recorder closed")
         self._todo.put(None)
         self._writer.join(timeout_s)
+
+
+def write_problem(directory: Path, min_free_bytes: int = 0) -> str | None:
+    """Why flight files cannot be written to ``directory`` now, or None.
+
+    Creates the folder if missing, writes and removes a 512-byte probe file, and checks
+    that the file system has ``min_free_bytes`` free.
+    """
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".write-check-{os.getpid()}"
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            if os.write(fd, b"x" * 512) != 512:
+                return f"short write to {directory}"
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+        st = os.statvfs(directory)
+    except OSError as exc:
+        return f"cannot write flight files to {directory}: {exc.strerror or exc}"
+    free = st.f_bavail * st.f_frsize
+    if free < min_free_bytes:
+        return (f"only {free / 1e6:.1f} MB free in {directory} (recorder.min_free_mb "
+                f"{min_free_bytes / 1e6:g})")
+    return None
 
 
 def _write_all(fd: int, data: bytes) -> None:

@@ -9,7 +9,6 @@ apply it at its next tick; nothing a caller does can block or disturb the loop.
 from __future__ import annotations
 
 import math
-import os
 import queue
 import sys
 import threading
@@ -488,17 +487,9 @@ class FlightService:
 
 def _check_writable(directory) -> None:
     """Refuse to start when the recorder cannot write its folder (say which and why)."""
-    from pathlib import Path
-
     from .config import ConfigError
+    from .recorder import write_problem
 
-    d = Path(directory)
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        probe = d / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise ConfigError(f"recorder.directory: cannot write flight files to {d}: "
-                          f"{exc.strerror or exc}") from None
-
+    why = write_problem(directory)
+    if why is not None:
+        raise ConfigError(f"recorder.directory: {why}")
