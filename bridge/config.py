@@ -38,6 +38,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from spider_link.udp import is_loopback
+
 __all__ = [
     "ConfigError",
     "ControllerConfig",
@@ -422,8 +424,7 @@ class ServiceConfig(_Model):
         # we do: the service's max flight time must leave room for the worst landing.
         # (the software plant's sensors profile, on loopback, has no such cap)
         host = urllib.parse.urlsplit(self.backend).hostname or ""
-        drone = self.backend.startswith("spider+udp://") and not (
-            host.startswith("127.") or host == "localhost")
+        drone = self.backend.startswith("spider+udp://") and not is_loopback(host)
         z = self.zenoh
         if drone and z.users_file is None and not z.users and not z.insecure:
             raise ValueError(

@@ -29,7 +29,7 @@ import time
 
 from .netem import LinkImpairment
 
-__all__ = ["UdpLink", "UdpStats", "free_port", "parse_hostport"]
+__all__ = ["UdpLink", "UdpStats", "free_port", "is_loopback", "parse_hostport"]
 
 Addr = tuple[str, int]
 
@@ -48,6 +48,11 @@ def free_port(kind: str = "udp", host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, stype) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
+
+
+def is_loopback(host: str) -> bool:
+    """Is ``host`` this machine's loopback (``127.x.x.x`` or ``localhost``)?"""
+    return host.startswith("127.") or host == "localhost"
 
 
 def parse_hostport(text: str, default_host: str = "127.0.0.1") -> Addr:

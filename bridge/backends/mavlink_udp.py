@@ -81,7 +81,7 @@ class MavlinkUdpBackend:
         """Load the signing key, make the codec, bind the socket (raises BackendError)."""
         from spider_link import codec as mc
         from spider_link.keys import load_key
-        from spider_link.udp import UdpLink
+        from spider_link.udp import UdpLink, is_loopback
 
         key = None
         if self.key_path is not None:
@@ -93,7 +93,7 @@ class MavlinkUdpBackend:
         self._mav = mc.mavlink
         self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
         self._own_sys, self._own_comp = mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID
-        loopback = self.host.startswith("127.") or self.host == "localhost"
+        loopback = is_loopback(self.host)
         try:
             # Hostile input is bounded at the socket: only the vehicle's host:port reaches
             # us (connected socket), nothing longer than a legal datagram is decoded, and

@@ -79,6 +79,7 @@ import numpy as np
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
 from spider_link import validate
+from spider_link.udp import is_loopback
 
 from .base import (
     BackendError,
@@ -176,8 +177,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.mocap_source = q.get("mocap", "none")
         if self.mocap_source not in ("none", "truth"):
             raise BackendError(f"backend URI {uri!r}: mocap must be none or truth")
-        if self.mocap_source == "truth" and not (self.host.startswith("127.")
-                                                  or self.host == "localhost"):
+        if self.mocap_source == "truth" and not is_loopback(self.host):
             raise BackendError(f"backend URI {uri!r}: mocap=truth emulates motion capture "
                                "from the software plant's truth; loopback only")
         self.retransmit_s = self.opts["retransmit_ms"] * 1e-3

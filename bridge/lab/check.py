@@ -116,13 +116,13 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     CheckReport
     """
     from spider_link import codec as mc
-    from spider_link.udp import UdpLink
+    from spider_link.udp import UdpLink, is_loopback
 
     mav = mc.mavlink
     codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
     target = f"{host}:{port}"
     items: list[CheckItem] = []
-    loopback = host.startswith("127.") or host == "localhost"
+    loopback = is_loopback(host)
     st = {"imu": [], "flow": [], "sonar": [], "rtt": [], "offset": [], "battery": None,
           "types": set(), "hb": None, "relay": None, "relay_locked_seen": False,
           "challenges": 0}
