@@ -68,8 +68,6 @@ class MotorState(enum.IntEnum):
 
 
 _FLYING = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.LANDING})
-_LAND_BELOW_M = LAND_BELOW_M  # the landing segment aims this far below the floor (m)
-_LANDED_SETTLE_S = LANDED_SETTLE_S  # on the ground this long (vehicle time) → landed
 _CHECK_DT_S = 0.05  # reference sampling step for geofence / speed checks (s)
 
 
@@ -488,7 +486,7 @@ class Supervisor:
     def _begin_landing(self, t_s: float) -> float:
         p0 = self._pose()
         start = (p0[0], p0[1], min(p0[2], 0.0), p0[3])
-        end = (p0[0], p0[1], _LAND_BELOW_M, p0[3])
+        end = (p0[0], p0[1], LAND_BELOW_M, p0[3])
         dur = tr.min_jerk_duration_s(start, end, self.safety.landing_speed_mps * 1.875)
         self._start(tr.Segment(start=start, end=end, duration_s=dur), t_s)
         return dur
@@ -598,7 +596,7 @@ class Supervisor:
         if self._landed():
             if self._landed_since is None:
                 self._landed_since = t_s
-            elif _elapsed_us(t_s, self._landed_since) >= _LANDED_SETTLE_S * 1e6 or traj_done:
+            elif _elapsed_us(t_s, self._landed_since) >= LANDED_SETTLE_S * 1e6 or traj_done:
                 return True
         else:
             self._landed_since = None
