@@ -429,9 +429,7 @@ class ZenohServer:
         raw = sample.payload.to_bytes()
         if len(raw) > self.max_payload_bytes:
             self.counters["rejected_oversize"] += 1
-            note = getattr(self.service, "note_rejected_stream", None)
-            if note is not None:
-                note("setpoint", f"payload too large: {len(raw)} bytes")
+            self._note_rejected("setpoint", f"payload too large: {len(raw)} bytes")
             return
         self.counters["setpoints"] += 1
         try:
@@ -467,9 +465,13 @@ class ZenohServer:
 
     def _mocap_rejected(self, why: str) -> None:
         self.counters["mocap_rejected"] += 1
+        self._note_rejected("mocap", why)
+
+    def _note_rejected(self, stream: str, why: str) -> None:
+        """Tell the service (the first of a run becomes an event), if it listens."""
         note = getattr(self.service, "note_rejected_stream", None)
         if note is not None:
-            note("mocap", why)
+            note(stream, why)
 
     # ------------------------------------------------------------------ worker threads
     def _finish(self, query: zenoh.Query, ok: Any = None, err: Any = None,
