@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 __all__ = ["ACC_MAX_MPS2", "GYRO_MAX_RADPS", "POS_MAX_M", "VEL_MAX_MPS", "unit_quaternion",
-           "finite_within", "check_imu", "check_flow", "check_mocap", "check_pose"]
+           "finite_within", "check_imu", "check_flow", "check_pose"]
 
 ACC_MAX_MPS2 = 16 * 9.80665 * 1.25  # ±16 g full scale, 25 % margin (m/s²)
 GYRO_MAX_RADPS = math.radians(2000.0) * 1.25  # ±2000 °/s full scale (rad/s)
@@ -84,6 +84,3 @@ def check_flow(integration_us: int, flow_xy, gyro_xy) -> None:
 def check_pose(pos_ned_m, q_wxyz) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """A motion-capture pose: position within ±1000 m, a unit quaternion (renormalised)."""
     return finite_within(pos_ned_m, POS_MAX_M, "position"), unit_quaternion(q_wxyz)
-
-
-check_mocap = check_pose

@@ -229,7 +229,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._burst_until_ns = 0
         self._rtt_floor_ns = 0
         self._nonce_of_new_run = False
-        self.new_run_reason = ""
 
     def _clear_session(self) -> None:
         """What outlives a vehicle restart: the edge's counts, the codec's bad-signature
@@ -402,7 +401,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._clear()  # per-run state only (_clear_session's outlives it)
         self.run_id += 1
         self._nonce_of_new_run = True
-        self.new_run_reason = why
         self._notices.append(f"vehicle restarted ({why}): new run {self.run_id}; time checks, link "
                              "statistics and the estimator start afresh")
 
@@ -614,7 +612,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             ``rtt_ms`` (median), ``rtt_p95_ms``, ``rtt_samples``, ``clock_offset_ms``
             (vehicle − host, TIMESYNC), ``loss_pct`` (IMU over the last second),
             ``last_rx_age_s``, ``stale`` (duplicate/out-of-order samples), ``bad_sig_per_s``,
-            ``rx_imu``, ``battery_v``, ``relay_mode``, ``relay_cut``, ``distrust``.
+            ``rx_imu``, ``battery_v``, ``relay_mode``, ``relay_locked``, ``challenges_answered``
+            (session challenges of the relay answered), ``relay_cut``, ``distrust``.
         """
         now = time.monotonic_ns()
         r = sorted(self._rtts_ms)
@@ -633,7 +632,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             "last_rx_age_s": (now - self._last_rx_ns) * 1e-9 if self._last_rx_ns else None,
             "stale": self.stale, "bad_sig_per_s": bad, "rx_imu": self.rx_imu,
             "battery_v": self.battery_v, "relay_mode": self.relay_mode,
-            "relay_locked": self.relay_locked,
+            "relay_locked": self.relay_locked, "challenges_answered": self.challenges_answered,
             "relay_cut": list(self.relay_cut), "distrust": self.distrust_reason,
         }
 
