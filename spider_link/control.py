@@ -25,7 +25,8 @@ __all__ = [
     "REPORT_MIN_INTERVAL_S", "ControllerId", "Owner", "control_report", "parse_control_report",
     "kill_command", "is_kill_command", "VEHICLE_DISARMED", "VEHICLE_ARMED", "VEHICLE_CUT",
     "VEHICLE_MODES", "STATUS_LOCKED", "CUT_LINK_TIMEOUT", "CUT_NOT_LEVEL",
-    "CUT_MAX_FLIGHT_TIME", "CUT_HORIZ_ACC", "CUT_KILL", "CUT_REASONS", "vehicle_custom_mode",
+    "CUT_MAX_FLIGHT_TIME", "CUT_HORIZ_ACC", "CUT_KILL", "CUT_BATTERY", "CUT_REASONS",
+    "vehicle_custom_mode",
     "parse_custom_mode", "cut_reasons", "sys_status", "stable_link_id",
 ]
 
@@ -54,9 +55,10 @@ CUT_NOT_LEVEL = 0x02
 CUT_MAX_FLIGHT_TIME = 0x04
 CUT_HORIZ_ACC = 0x08
 CUT_KILL = 0x10  # the kill command (KILL_COMMAND)
+CUT_BATTERY = 0x20  # the battery is empty (the software plant's model)
 CUT_REASONS = {CUT_LINK_TIMEOUT: "link timeout (watchdog)", CUT_NOT_LEVEL: "not level at arming",
                CUT_MAX_FLIGHT_TIME: "max flight time", CUT_HORIZ_ACC: "horizontal acceleration",
-               CUT_KILL: "kill command"}
+               CUT_KILL: "kill command", CUT_BATTERY: "battery empty"}
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
