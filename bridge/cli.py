@@ -40,6 +40,101 @@ def _stop_on_signals(stop: threading.Event) -> None:
         signal.signal(sig, handler)
 
 
+#: Signals this close to the first are the same stop request (a terminal or a process
+#: manager sends SIGINT and SIGTERM together); a later one cuts the motors.
+SAME_REQUEST_S = 1.0
+_AIRBORNE = ("TAKEOFF", "HOLD", "TRACKING", "LANDING", "FAILSAFE")
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM as they arrive: ``(monotonic time, name)`` each; the main thread
+    reads them (a handler does nothing else)."""
+
+    def __init__(self) -> None:
+        self.arrived = threading.Event()
+        self.seen: list[tuple[float, str]] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        self.seen.append((time.monotonic(), signal.Signals(signum).name))
+        self.arrived.set()
+
+
+def _say_serve(text: str) -> None:
+    print(f"spider-hil serve: {text}", file=sys.stderr, flush=True)
+
+
+def _serve_until_stopped(service, cfg, signals: _StopSignals) -> int:
+    """The service's main thread: run until a signal, then land before exit.
+
+    - the first SIGINT/SIGTERM while airborne lands the vehicle (the loop keeps running),
+      disarms on touchdown and exits 0; from ARMED it disarms; on the ground it exits at
+      once; FAILSAFE and LANDING go on as they are;
+    - another signal within ``SAME_REQUEST_S`` of the first is the same request; a later
+      one cuts the motors at once and exits 1;
+    - the exit comes at the latest at the first signal + the FAILSAFE backstop
+      (``safety.failsafe_backstop_s``): then the motors are cut (exit 1).
+    """
+    backstop_s = cfg.safety.failsafe_backstop_s
+    first: tuple[float, str] | None = None
+    handled = 0
+    reported = False
+    deadline = math.inf
+    while True:
+        signals.arrived.wait(0.05 if first is not None else 0.5)
+        signals.arrived.clear()
+        now = time.monotonic()
+        for t_sig, name in signals.seen[handled:]:
+            handled += 1
+            if first is None:
+                first = (t_sig, name)
+                mode = service.mode
+                if not service.running:
+                    _say_serve(f"{name}: control loop not running (motors off); exiting")
+                    return 1 if reported else 0
+                if mode not in _AIRBORNE and mode != "ARMED":
+                    _say_serve(f"{name} in {mode}: on the ground; exiting")
+                    return 0
+                res = service.shutdown(name)
+                mode = res.get("mode", service.mode)
+                if mode in ("DISARMED", "KILLED"):
+                    _say_serve(f"{name}: {'disarmed' if mode == 'DISARMED' else mode} on the "
+                               "ground; exiting")
+                    return 0
+                deadline = t_sig + backstop_s
+                _say_serve(f"{name} while {mode}: landing before exit; signal again to cut "
+                           f"the motors now (exit within {backstop_s:.1f} s at the latest)")
+            elif t_sig - first[0] <= SAME_REQUEST_S:
+                continue  # the same request (SIGINT and SIGTERM together)
+            else:
+                res = service.submit("kill")
+                _say_serve(f"{name} again: motors cut ({res.get('mode', '?')}) in "
+                           f"{service.mode}; exiting")
+                return 1
+        if first is None:
+            if not service.running and not reported:
+                # The loop sent motors off as its last act; the service stays up so that
+                # status says what happened and kill is still obeyed (Ctrl-C/SIGTERM ends).
+                err = service.status().get("loop_error")
+                _say_serve(f"control loop stopped ({err or 'no error'}); motors off sent; "
+                           "still answering status and kill")
+                reported = True
+            continue
+        mode = service.mode
+        if mode in ("DISARMED", "KILLED"):
+            _say_serve(f"{'landed and disarmed' if mode == 'DISARMED' else mode}; exiting")
+            return 0
+        if not service.running:
+            _say_serve("control loop stopped while landing (motors off sent); exiting")
+            return 1
+        if now >= deadline:
+            res = service.submit("kill")
+            _say_serve(f"still {mode} {backstop_s:.1f} s after {first[1]} (the FAILSAFE "
+                       f"backstop): motors cut; exiting")
+            return 1
+
+
 # ---------------------------------------------------------------------------- registration
 def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default=os.environ.get("SPIDER_HIL_VEHICLE", "spider1"),
@@ -212,8 +307,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except (BackendError, ValueError) as exc:
         raise _user_error(f"backend: {exc}") from None
     server = ZenohServer(service, cfg)
-    stop = threading.Event()
-    _stop_on_signals(stop)
+    signals = _StopSignals()
     try:
         server.start()
     except (ServerError, SecurityError) as exc:
@@ -231,17 +325,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         eps = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect)
         print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
               f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
-        reported = False
-        while not stop.wait(0.5):
-            if not service.running and not reported:
-                # The loop sent motors off as its last act; the service stays up so that
-                # status says what happened and kill is still obeyed (Ctrl-C/SIGTERM ends).
-                err = service.status().get("loop_error")
-                print(f"spider-hil serve: control loop stopped ({err or 'no error'}); motors "
-                      "off sent; still answering status and kill", file=sys.stderr,
-                      flush=True)
-                reported = True
-        return 1 if reported else 0
+        return _serve_until_stopped(service, cfg, signals)
     finally:
         service.stop()
         server.stop()

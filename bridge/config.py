@@ -271,6 +271,11 @@ class SafetyConfig(_Model):
         Highest takeoff altitude accepted (m above ground).
     landed_z_m : float
         ``z`` above which (NED, ≥ −landed_z_m) the vehicle counts as on the ground.
+    battery_warn_v, battery_refuse_arm_v, battery_land_v : float
+        Battery voltage (V, as the vehicle reports it: under load while flying) below which
+        an event warns, ``arm`` is refused, and a flying vehicle lands. In that order
+        (warn ≥ refuse-arm ≥ land): no flight starts that must land at once. The
+        defaults fit the Rolling Spider's 1S LiPo (docs/lab-guide.md, "Battery").
     """
 
     geofence_min_ned_m: tuple[float, float, float] = (-5.0, -5.0, -4.0)
@@ -292,6 +297,9 @@ class SafetyConfig(_Model):
     landing_speed_mps: float = Field(0.4, gt=0, le=3)
     max_altitude_m: float = Field(3.5, gt=0)
     landed_z_m: float = Field(0.02, gt=0)
+    battery_warn_v: float = Field(3.6, ge=0, le=60)
+    battery_refuse_arm_v: float = Field(3.55, ge=0, le=60)
+    battery_land_v: float = Field(3.4, ge=0, le=60)
 
     @property
     def ceiling_altitude_m(self) -> float:
@@ -322,6 +330,12 @@ class SafetyConfig(_Model):
                 raise ValueError(f"geofence {axis}: min {lo} must be < max {hi}")
         if not self.geofence_min_ned_m[2] < 0.0 <= self.geofence_max_ned_m[2]:
             raise ValueError("geofence must contain the ground (min z < 0 <= max z)")
+        if not self.battery_warn_v >= self.battery_refuse_arm_v >= self.battery_land_v:
+            raise ValueError(
+                f"battery thresholds must be in order battery_warn_v ({self.battery_warn_v:g})"
+                f" >= battery_refuse_arm_v ({self.battery_refuse_arm_v:g}) >= battery_land_v "
+                f"({self.battery_land_v:g}): otherwise a flight may start that must land at "
+                "once")
         return self
 
 

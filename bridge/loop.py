@@ -264,6 +264,15 @@ class ControlLoop:
         self.run_id = int(getattr(backend, "run_id", 0))
         self.vehicle_restarts = 0
         self._pop_notices = getattr(backend, "pop_notices", None)
+        #: what the vehicle says about itself (MAVLink backends: HEARTBEAT, SYS_STATUS)
+        self._vehicle_cut = getattr(backend, "vehicle_cut", None)
+        self._vehicle = getattr(backend, "vehicle", None)
+        self._kill_now = getattr(backend, "kill_now", None)
+        self._battery_rx_ns = 0
+        #: the vehicle's command watchdog (s): a real-time tick later than this after the
+        #: previous one means the vehicle has cut its motors (we stalled)
+        self.watchdog_s = float(getattr(backend, "watchdog_s", math.inf))
+        self.stalls = 0
         self._has_run_id = hasattr(backend, "run_id")
         self._est_fault_tick = -10**9
 
@@ -321,10 +330,15 @@ class ControlLoop:
         period = self.period_ns
         t0 = clock.now_ns()
         k = 0
+        prev = t0
+        stall_ns = self.watchdog_s * 1e9
         while not stop.is_set():
             deadline = t0 + k * period
             now = clock.sleep_until(deadline)
             self.t_s = (deadline - t0) * 1e-9
+            if now - prev > stall_ns:
+                self._stalled(now - prev)
+            prev = now
             try:
                 obs = self.backend.poll()
                 self._tick(obs, now, now - deadline, self.t_s)
@@ -418,6 +432,34 @@ class ControlLoop:
         except Exception:  # noqa: BLE001
             pass
 
+    def _stalled(self, gap_ns: int) -> None:
+        """The loop did not run for longer than the vehicle's command watchdog (SIGSTOP, a
+        swap storm, a debugger): the vehicle has cut its motors meanwhile. Treat it as what
+        happened (never fly the fallen vehicle back up by itself)."""
+        self.stalls += 1
+        sup = self.sup
+        if sup.motors == MotorState.OFF:
+            return
+        try:
+            sup.vehicle_cut(self.t_s, f"service stalled {gap_ns * 1e-9:.2f} s (longer than "
+                                      f"the vehicle's {self.watchdog_s * 1e3:.0f} ms command "
+                                      "watchdog): the vehicle has cut its motors")
+        except Exception:  # noqa: BLE001 - the next tick's fault handling reports it
+            pass
+
+    def _vehicle_says(self, t_s: float) -> None:
+        """The vehicle's own report: a cut we did not command, a new battery voltage."""
+        sup = self.sup
+        if sup.motors != MotorState.OFF:
+            cut = self._vehicle_cut()
+            if cut:
+                sup.vehicle_cut(t_s, f"the vehicle reports its motors cut ({cut})")
+        v = self._vehicle
+        if v.battery_rx_ns != self._battery_rx_ns:
+            self._battery_rx_ns = v.battery_rx_ns
+            if v.battery_v is not None:
+                sup.battery(t_s, v.battery_v)
+
     def _vehicle_restarted(self, t_s: float) -> None:
         """The backend saw a new run (battery swap): nothing of the old run is kept."""
         self.vehicle_restarts += 1
@@ -452,6 +494,8 @@ class ControlLoop:
             self._vehicle_restarted(t_s)
         if self._pop_notices is not None and self.stats.ticks % 20 == 0:
             self._notices()
+        if self._vehicle is not None:
+            self._vehicle_says(t_s)
         if obs is not None:
             try:
                 x = self.estimator.update(obs, self.u_prev)
@@ -607,12 +651,18 @@ class ControlLoop:
                             {"ok": False, "error": "gain swap not supported", "field": None}
                 elif p.verb == "arm" and (ready := self._arm_allowed()) is not None:
                     res = self.sup._refuse("arm", ready)
+                elif p.verb == "arm" and (low := self.sup.battery_refusal()) is not None:
+                    res = self.sup._refuse("arm", low)
                 elif p.verb == "arm" and self.recorder is not None and self.sup.mode == \
                         Mode.DISARMED and (why := self.recorder.check(
                             self.recorder_min_free_bytes)) is not None:
                     res = self.sup._refuse("arm", f"recorder not ready: {why}")
                 else:
                     res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
+                    if p.verb == "kill" and self._kill_now is not None:
+                        # the vehicle's own cut too: obeyed whoever owns it (a service that
+                        # only observes a vehicle another controller flies can still stop it)
+                        res["kill_command_sent"] = bool(self._kill_now())
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop
                 res = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
                        "field": None}

@@ -9,7 +9,9 @@ apply it at its next tick; nothing a caller does can block or disturb the loop.
 from __future__ import annotations
 
 import math
+import os
 import queue
+import socket
 import sys
 import threading
 import time
@@ -19,9 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
+from spider_link.control import stable_link_id
 from spider_link.scheduling import placement
 
 from .backends import create_backend
+from .backends.mavlink_udp import MavlinkUdpBackend
 from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
 from .config import ConfigError, ServiceConfig
 from .loop import ControlLoop, Pending
@@ -66,6 +70,10 @@ class FlightService:
         self.telemetry: deque = deque(maxlen=512)
         self.events: deque = deque(maxlen=512)
         self.backend = create_backend(config.backend)
+        if isinstance(self.backend, MavlinkUdpBackend):
+            # one stable MAVLink identity per host and vehicle (docs/protocol.md, "Control
+            # authority"): a restart here keeps it, another host gets another
+            self.backend.link_id = stable_link_id(config.vehicle)
         self._event_seq = 0
         self._event_lock = threading.Lock()
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
@@ -256,6 +264,8 @@ class FlightService:
             if verb == "kill" and self._loop is not None:
                 # the loop is gone (it sent motors off as its last act); obey anyway
                 sent = self._loop.motors_off()
+                if isinstance(self.backend, MavlinkUdpBackend):
+                    sent = self.backend.kill_now() or sent
                 return {"ok": sent, "mode": "KILLED", "note": "control loop not running: "
                         "motors off sent to the vehicle directly",
                         **({} if sent else {"error": "sending motors off failed"})}
@@ -292,6 +302,39 @@ class FlightService:
         else:
             self.rejected_commands += 1
         return res
+
+    def shutdown(self, why: str) -> dict:
+        """Begin a stop that lands first: a flying vehicle lands, an armed one disarms;
+        from then on only ``land``, ``disarm`` and ``kill`` are accepted.
+
+        Parameters
+        ----------
+        why : str
+            What asked for it (``"SIGTERM"``), for the event.
+
+        Returns
+        -------
+        dict
+            ``{"ok": True, "mode": …, "landing": bool}``, or an error reply when the loop is
+            not running (nothing to land: the loop's last act was motors off).
+        """
+        if not self.running:
+            return {"ok": False, "error": "service not running", "field": None}
+        p = Pending("shutdown", why)
+        self._commands.put(p)
+        if not p.done.wait(_REPLY_TIMEOUT_S):
+            with p.lock:
+                if not p.done.is_set():
+                    p.cancelled = True
+                    return {"ok": False, "error": "the control loop did not take the "
+                            "shutdown", "field": None}
+        return p.result
+
+    @property
+    def mode(self) -> str:
+        """The supervisor's mode now (``DISARMED`` before the start)."""
+        sup = self._supervisor
+        return sup.mode.value if sup is not None else "DISARMED"
 
     def reset_vehicle(self, pose_ned=(0.0, 0.0, 0.0, 0.0)) -> dict:
         """Restart the vehicle's run where the backend supports it (the software plant).
@@ -423,6 +466,7 @@ class FlightService:
         d["estimator_faults"] = lp.estimator_faults
         d["last_fault"] = lp.last_fault or None
         d["vehicle_restarts"] = lp.vehicle_restarts
+        d["stalls"] = lp.stalls
         return d
 
     def status(self) -> dict:
@@ -432,17 +476,32 @@ class FlightService:
         out: dict = {"vehicle": self.vehicle_id, "backend": self.config.backend,
                      "running": self.running,
                      "mode": sup.mode.value if sup else "DISARMED",
-                     "armed": bool(sup.armed) if sup else False}
+                     "armed": bool(sup.armed) if sup else False,
+                     "service": {"host": socket.gethostname(), "pid": os.getpid(),
+                                 "stopping": sup.stopping if sup else None}}
         try:
             h = self.backend.health().as_dict()
         except Exception:  # noqa: BLE001 - status must always answer
             h = {"connected": False}
-        counters = getattr(self.backend, "link_counters", None)
-        if counters is not None:
-            try:
-                h.update(counters())
-            except Exception:  # noqa: BLE001
-                pass
+        # everything the service uses to refuse arming or to start a failsafe
+        # (docs/zenoh-api.md, "status"): counters, the measured link quality (RTT, loss,
+        # relay cut and lock, distrust), and who controls the vehicle
+        for name in ("link_counters", "link_stats"):
+            fn = getattr(self.backend, name, None)
+            if fn is not None:
+                try:
+                    h.update(fn())
+                except Exception:  # noqa: BLE001
+                    pass
+        b = self.backend
+        if isinstance(b, MavlinkUdpBackend):
+            h["control"] = b.control_status()
+            h["vehicle_mode"] = b.vehicle.mode
+            h["vehicle_cut"] = b.vehicle_cut()
+            out["battery"] = b.battery()
+            ok, why = b.arm_allowed() if hasattr(b, "arm_allowed") else (True, "")
+            h["arm_allowed"] = ok
+            h["arm_refusal"] = why or None
         if loop is not None and loop.last_obs_wall_ns:
             age = (time.monotonic_ns() - loop.last_obs_wall_ns) * 1e-9
             h["observation_age_s"] = round(age, 4)
@@ -456,6 +515,8 @@ class FlightService:
             if s is not None else None
         out["controller"] = self.config.controller.model_dump()
         out["loop"] = self.loop_stats()
+        if sup is not None and "battery" in out:
+            out["battery"]["refuse_arm"] = sup.battery_refusal()
         if loop is not None:
             out["t_s"] = round(loop.t_s, 6)
             x = loop.x

@@ -201,6 +201,11 @@ class Supervisor:
         self._xl = [0.0] * 12  # the same state as plain floats (read by the rules)
         self._traj_dur: float | None = None
         self.fresh = False
+        self._battery_v: float | None = None
+        self._battery_warned = False
+        #: why the service is stopping (set by the ``shutdown`` request); from then on only
+        #: ``land``, ``disarm`` and ``kill`` are accepted
+        self.stopping: str | None = None
 
     # -- helpers ---------------------------------------------------------------------------
     @property
@@ -328,6 +333,11 @@ class Supervisor:
             if m != Mode.KILLED:
                 self._go(Mode.KILLED, "kill command")
             return {"ok": True, "mode": self.mode.value, "from": prev}
+        if verb == "shutdown":
+            return self._shutdown(str(cmd), t_s)
+        if self.stopping is not None and verb not in ("land", "disarm"):
+            return self._refuse(verb, f"service stopping ({self.stopping}): only land, disarm "
+                                      "and kill are accepted")
         if verb == "arm":
             if m != Mode.DISARMED:
                 return self._refuse(verb, f"only DISARMED accepts arm (mode is {m.value})")
@@ -390,7 +400,7 @@ class Supervisor:
             self._set_hold(self._pose())
             self._go(Mode.HOLD, f"{verb} command")
             return {"ok": True, "mode": self.mode.value,
-                    "hold": [round(v, 4) for v in self._hold]}
+                    "hold": [round(v, 4) for v in self._hold], "stopping": self.stopping}
         if verb in ("goto", "trajectory"):
             if m not in (Mode.HOLD, Mode.TRACKING):
                 return self._refuse(verb, f"only HOLD or TRACKING accept {verb} "
@@ -439,6 +449,25 @@ class Supervisor:
                     "ease_s": ramps, "duration_s": round(float(traj.duration_s), 3)}
         return self._refuse(verb, f"unknown command {verb!r}", "verb")
 
+    def _shutdown(self, why: str, t_s: float) -> dict:
+        """The service is asked to stop: land a flying vehicle first (docs/lab-guide.md,
+        "Stopping the service"). FAILSAFE and LANDING go on as they are (their timers are
+        not touched); ARMED disarms; on the ground nothing is left to do."""
+        first = self.stopping is None
+        self.stopping = why
+        m = self.mode
+        if m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING):
+            self._begin_landing(t_s)
+            self._go(Mode.LANDING, f"service stopping ({why}): landing before exit")
+        elif m == Mode.ARMED:
+            self._go(Mode.DISARMED, f"service stopping ({why}): disarmed on the ground")
+        elif first:
+            what = "exiting" if m in (Mode.DISARMED, Mode.KILLED) else f"{m.value} goes on"
+            self.on_event({"t": self._t_s, "from": m.value, "to": m.value,
+                           "reason": f"service stopping ({why}): {what}"})
+        return {"ok": True, "mode": self.mode.value, "landing": self.mode in
+                (Mode.LANDING, Mode.FAILSAFE)}
+
     def setpoint(self, sp: Setpoint, t_s: float, wall_s: float, x: np.ndarray) -> dict | None:
         """Accept a streamed setpoint (HOLD or setpoint-TRACKING only).
 
@@ -450,6 +479,8 @@ class Supervisor:
         self._t_s, self._wall_s = t_s, wall_s
         self._set_x(x)
         m = self.mode
+        if self.stopping is not None:
+            return {"ok": False, "error": f"service stopping ({self.stopping})", "field": None}
         if m not in (Mode.HOLD, Mode.TRACKING) or (m == Mode.TRACKING and self._traj is not None):
             what = "flying a trajectory; send stop first" if m == Mode.TRACKING else \
                 f"setpoints need HOLD or TRACKING (mode is {m.value})"
@@ -647,6 +678,46 @@ class Supervisor:
         if self.mode != Mode.DISARMED:
             self._go(Mode.DISARMED, f"{reason}: its motors are off")
         self._armed_t = t_s
+        self._battery_v = None  # a new battery, reported again within a second
+        self._battery_warned = False
+
+    def vehicle_cut(self, t_s: float, reason: str) -> None:
+        """The vehicle's motors were cut outside our command (its watchdog after a stall of
+        ours, a kill from another key holder, its battery): treat it as what happened.
+        Anything but DISARMED ends in DISARMED — never a climb by itself once commands flow
+        again; the disarmed commands that follow clear the vehicle's latch, and a fresh
+        ``arm`` flies again."""
+        self._t_s = t_s
+        if self.mode != Mode.DISARMED:
+            self._go(Mode.DISARMED, reason)
+
+    def battery(self, t_s: float, voltage_v: float) -> None:
+        """A new battery voltage (V): below ``battery_warn_v`` an event (once a flight),
+        below ``battery_land_v`` a flying vehicle lands (``battery_refuse_arm_v`` is an arm
+        check, :meth:`battery_refusal`)."""
+        s = self.safety
+        self._battery_v = float(voltage_v)
+        m = self.mode
+        if voltage_v < s.battery_land_v and m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING):
+            self._begin_landing(t_s)
+            self._go(Mode.LANDING, f"battery low: {voltage_v:.2f} V < safety.battery_land_v "
+                                   f"{s.battery_land_v:g} V; land")
+        elif voltage_v < s.battery_warn_v and not self._battery_warned:
+            self._battery_warned = True
+            self.on_event({"t": t_s, "from": m.value, "to": m.value, "battery": True,
+                           "reason": f"battery low: {voltage_v:.2f} V < safety.battery_warn_v "
+                                     f"{s.battery_warn_v:g} V"})
+        elif voltage_v >= s.battery_warn_v + 0.05:
+            self._battery_warned = False  # a fresh battery (or one recovering at rest)
+
+    def battery_refusal(self) -> str | None:
+        """Why ``arm`` is refused for the battery, or None (unknown voltage: no refusal)."""
+        v = self._battery_v
+        lim = self.safety.battery_refuse_arm_v
+        if v is not None and v < lim:
+            return (f"battery {v:.2f} V below safety.battery_refuse_arm_v {lim:g} V: "
+                    "charge or swap it")
+        return None
 
     def _breach(self, x: list) -> str | None:
         s = self.safety
@@ -666,7 +737,7 @@ class Supervisor:
         return {"mode": self.mode.value, "armed": self.armed, "motors": self.motors.name,
                 "reference": self._traj.kind if self._traj is not None else
                 ("setpoint" if self._setpoint is not None else "hold"),
-                "hold": [round(v, 4) for v in self._hold]}
+                "hold": [round(v, 4) for v in self._hold], "stopping": self.stopping}
 
 
 def _elapsed_us(t_s: float, since_s: float) -> int:

@@ -50,6 +50,26 @@ DEFAULT_MAX_PAYLOAD_BYTES = MAX_PAYLOAD_BYTES
 QUERY_QUEUE_DEPTH = 64
 
 
+#: How long the start-up looks for another service's ``alive`` token (s).
+ALIVE_PROBE_S = 1.0
+
+
+def _describe_other(session: Any, keys: Keys) -> str:
+    """`` (service pid … on host …, backend …)`` from the other service's ``status``, or ''
+    when it does not answer (e.g. access control)."""
+    try:
+        for reply in session.get(keys.status, timeout=1.0):
+            if reply.ok is None:
+                continue
+            st = json.loads(reply.ok.payload.to_bytes())
+            svc = st.get("service") or {}
+            return (f" (service pid {svc.get('pid', '?')} on host {svc.get('host', '?')}, "
+                    f"backend {st.get('backend', '?')})")
+    except Exception:  # noqa: BLE001 - only a detail of the message
+        pass
+    return ""
+
+
 #: Servers with an open session, stopped at interpreter exit (an unclosed session with
 #: declared callbacks hangs the process at exit).
 _OPEN: weakref.WeakSet = weakref.WeakSet()
@@ -289,6 +309,9 @@ class ZenohServer:
                 self._auth.cleanup()
             raise ServerError(self._explain_open_error(exc)) from None
         try:
+            clash = self._served_elsewhere()
+            if clash:
+                raise ServerError(clash)
             self._declare()
         except Exception:
             self._close_session()
@@ -305,6 +328,42 @@ class ZenohServer:
             self._threads.append(t)
         log.info("zenoh: serving %s on %s", self.keys.root, ", ".join(self.config.zenoh.listen))
         return self
+
+    def _served_elsewhere(self) -> str:
+        """Is this vehicle id served already? Look for its ``alive`` token before declaring
+        ours: through this session (peers it connects to directly), and through a short
+        client-mode session to the ``connect`` endpoints (a router forwards liveliness to
+        clients, not between peers). Returns the one-line refusal, or ''."""
+        zc = self.config.zenoh
+        probes: list[tuple[str, Any, bool]] = [
+            (", ".join(zc.listen + zc.connect) or "this session", self._session, False)]
+        if zc.connect:
+            try:
+                cfg = session_config(
+                    "client", connect=zc.connect,
+                    connect_timeout_s=getattr(zc, "timeout_ms", 5000) / 1000.0,
+                    user=getattr(zc, "service_user", None),
+                    password=getattr(zc, "service_password", None),
+                    tls=getattr(zc, "tls", None))
+                probes.append((", ".join(zc.connect),
+                               zenoh.open(zenoh.Config.from_json5(to_json5(cfg))), True))
+            except Exception:  # noqa: BLE001 - the main session connected; a probe is extra
+                pass
+        try:
+            for where, session, _own in probes:
+                replies = [r for r in session.liveliness().get(self.keys.alive,
+                                                               timeout=ALIVE_PROBE_S)
+                           if r.ok is not None]
+                if replies:
+                    return (f"vehicle id {self.keys.vehicle!r} is already served: its "
+                            f"liveliness token {self.keys.alive} was seen via {where}"
+                            f"{_describe_other(session, self.keys)}; stop that service or "
+                            "start this one with another --vehicle")
+        finally:
+            for _where, session, own in probes:
+                if own:
+                    session.close()
+        return ""
 
     def _hook_deques(self) -> None:
         """Before the service starts, swap its plain telemetry/events deques for notifying

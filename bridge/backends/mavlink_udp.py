@@ -3,14 +3,69 @@ codec and socket, their lifecycle, and the acknowledged reset of the software pl
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
+from spider_link import codec as mc
+from spider_link import control as ctl
+
 from .base import BackendError
 
 __all__ = ["MavlinkUdpBackend", "RECV_BATCH", "RestartDetector", "NEW_RUN_SILENCE_S",
-           "NEW_RUN_BACK_S", "NEW_RUN_SAMPLES", "CONNECTED_TIMEOUT_S"]
+           "NEW_RUN_BACK_S", "NEW_RUN_SAMPLES", "CONNECTED_TIMEOUT_S", "VehicleStatus",
+           "OWNED_REPORT_STALE_S"]
+
+#: A control report newer than this means another controller owns the vehicle: we send no
+#: actuator command (the vehicle answers each of our heartbeats with one while it is owned).
+OWNED_REPORT_STALE_S = 1.0
+#: While another controller owns the vehicle, our HEARTBEAT goes out this often (s): the
+#: vehicle's answer (a report, or its state once it is free) tells us when to take over.
+OBSERVE_HEARTBEAT_S = 0.2
+
+
+@dataclasses.dataclass(slots=True)
+class VehicleStatus:
+    """What the vehicle says about itself (``HEARTBEAT``, ``SYS_STATUS``, control reports;
+    docs/protocol.md, "Vehicle status" and "Control authority").
+
+    Attributes
+    ----------
+    mode : str or None
+        ``DISARMED``, ``ARMED`` or ``CUT`` from the vehicle's ``HEARTBEAT.custom_mode``
+        (None before one arrived, or from a vehicle that does not report it).
+    cut_reasons : list of str
+        Why the motors are cut (latched until a disarmed command).
+    battery_v : float or None
+        Battery voltage (V) from ``SYS_STATUS``.
+    battery_current_a : float or None
+        Battery current (A), where the vehicle reports it.
+    battery_remaining_pct : int or None
+        Remaining charge (%), where the vehicle reports it (the plant; not the relay).
+    battery_rx_ns : int
+        Local time the newest ``SYS_STATUS`` arrived (ns; 0 never).
+    owner : ControllerId or None
+        The controller that owns the vehicle, from the newest control report (None: no
+        report, i.e. we own it or it is free).
+    owner_armed : bool
+        The owner's motors were armed at the newest report.
+    owner_report_ns : int
+        Local time of the newest control report (ns; 0 never).
+    reports : int
+        Control reports received.
+    """
+
+    mode: str | None = None
+    cut_reasons: list[str] = dataclasses.field(default_factory=list)
+    battery_v: float | None = None
+    battery_current_a: float | None = None
+    battery_remaining_pct: int | None = None
+    battery_rx_ns: int = 0
+    owner: ctl.ControllerId | None = None
+    owner_armed: bool = False
+    owner_report_ns: int = 0
+    reports: int = 0
 
 #: New-run detection (a vehicle restarted on the same address; docs/protocol.md).
 NEW_RUN_SILENCE_S = 0.5
@@ -70,6 +125,11 @@ class MavlinkUdpBackend:
     key_path: str | None
     acks: list
     _link = None
+    #: our signing link id (set by the service before open: stable per host and vehicle)
+    link_id: int = 0
+    #: the vehicle's command watchdog (s): a service that stalls longer has had its motors
+    #: cut by the vehicle
+    watchdog_s: float = 0.1
 
     def __enter__(self):
         return self
@@ -91,7 +151,8 @@ class MavlinkUdpBackend:
                 raise BackendError(f"backend {self.uri}: signing key: {exc}") from None
         self._mc = mc
         self._mav = mc.mavlink
-        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key)
+        self._codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key,
+                                  link_id=self.link_id)
         self._own_sys, self._own_comp = mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID
         loopback = is_loopback(self.host)
         try:
@@ -110,6 +171,107 @@ class MavlinkUdpBackend:
         if self._link is not None:
             self._link.close()
             self._link = None
+
+    # -- vehicle status and control authority (both backends) ---------------------------
+    def _init_vehicle_status(self) -> None:
+        self.vehicle = VehicleStatus()
+        self._last_observe_hb_ns = 0
+
+    def _vehicle_message(self, m, mid: int, now: int) -> bool:
+        """``HEARTBEAT``, ``SYS_STATUS`` and ``COMMAND_ACK`` (control reports, and the
+        plant's acknowledgements into ``acks``); True when ``m`` was one of them."""
+        mav = self._mav
+        v = self.vehicle
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            if m.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                mode, bits, _locked = ctl.parse_custom_mode(m.custom_mode)
+                v.mode = mode
+                v.cut_reasons = ctl.cut_reasons(bits) if mode == "CUT" else []
+            return True
+        if mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            v.battery_v = None if m.voltage_battery in (0, 0xFFFF) else \
+                m.voltage_battery * 1e-3
+            v.battery_current_a = None if m.current_battery < 0 else \
+                m.current_battery * 0.01
+            v.battery_remaining_pct = None if m.battery_remaining < 0 else \
+                int(m.battery_remaining)
+            v.battery_rx_ns = now
+            return True
+        if mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            rep = ctl.parse_control_report(m)
+            if rep is None:
+                self.acks.append((int(m.command), int(m.result)))
+            elif m.target_system in (0, self._own_sys):
+                v.owner, v.owner_armed, v.owner_report_ns = rep.owner, rep.armed, now
+                v.reports += 1
+            return True
+        return False
+
+    @property
+    def in_control(self) -> bool:
+        """False while another controller owns the vehicle (a control report newer than
+        ``OWNED_REPORT_STALE_S``): then :meth:`send` sends no actuator command at all."""
+        t = self.vehicle.owner_report_ns
+        return not t or time.monotonic_ns() - t > OWNED_REPORT_STALE_S * 1e9
+
+    def control_refusal(self) -> str | None:
+        """Why arming is refused because another controller owns the vehicle, or None."""
+        if self.in_control:
+            return None
+        v = self.vehicle
+        state = "armed: no takeover" if v.owner_armed else \
+            f"not armed: free {ctl.OWNER_RELEASE_S:g} s after its owner falls silent"
+        return (f"vehicle controlled by another controller ({v.owner.describe()}; {state})"
+                if v.owner is not None else "vehicle controlled by another controller")
+
+    def control_status(self) -> dict:
+        """``status.link.control``: who controls the vehicle, and our identity."""
+        v = self.vehicle
+        ours = self.in_control
+        return {"state": "ours" if ours else "other",
+                "owner": None if ours or v.owner is None else v.owner.describe(),
+                "owner_armed": None if ours else v.owner_armed,
+                "reports": v.reports,
+                "identity": {"system_id": mc.SERVICE_SYSTEM_ID,
+                             "component_id": mc.SERVICE_COMPONENT_ID, "link_id": self.link_id}}
+
+    def vehicle_cut(self) -> str | None:
+        """The vehicle reports its motors cut (latched): why, or None."""
+        v = self.vehicle
+        if v.mode != "CUT":
+            return None
+        return ", ".join(v.cut_reasons) or "reason not reported"
+
+    def battery(self) -> dict:
+        """``status.battery``: ``voltage_v``, ``remaining_pct``, ``current_a`` and the
+        age of the newest report (``age_s``; None: never reported)."""
+        v = self.vehicle
+        age = (time.monotonic_ns() - v.battery_rx_ns) * 1e-9 if v.battery_rx_ns else None
+        return {"voltage_v": None if v.battery_v is None else round(v.battery_v, 3),
+                "remaining_pct": v.battery_remaining_pct,
+                "current_a": None if v.battery_current_a is None else
+                round(v.battery_current_a, 2),
+                "age_s": None if age is None else round(age, 3)}
+
+    def _observe(self, link) -> None:
+        """Another controller owns the vehicle: only a HEARTBEAT now and then (no actuator
+        command, not even "disarmed, zero")."""
+        now = time.monotonic_ns()
+        if now - self._last_observe_hb_ns >= OBSERVE_HEARTBEAT_S * 1e9:
+            mav = self._mav
+            link.send(self._codec.encode(self._mc.heartbeat(
+                mav.MAV_TYPE_GCS, autopilot=mav.MAV_AUTOPILOT_INVALID)))
+            self._last_observe_hb_ns = now
+
+    def kill_now(self) -> bool:
+        """Send the kill command (``spider_link.control.kill_command``) three times: the
+        vehicle cuts its motors whoever owns it. False when the link is not open."""
+        link = self._link
+        if link is None:
+            return False
+        for _ in range(3):
+            link.send(self._codec.encode(ctl.kill_command()))
+        return True
 
     def _init_edge_counts(self) -> None:
         """What the edge dropped, over the link's life (a vehicle restart keeps it)."""

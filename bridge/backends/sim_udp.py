@@ -99,13 +99,12 @@ class SimUdpBackend(MavlinkUdpBackend):
         self._last_hb_ns = 0
         self._send_ns = 0
         self._rtt_ema_ms: float | None = None
-        self.rx_odometry = 0
-        self.rx_heartbeats = 0
         self.retransmits = 0
         self.acks: list[tuple[int, int]] = []
         self.run_id = 0
         self._restart = RestartDetector()
         self._init_edge_counts()
+        self._init_vehicle_status()
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self, timeout_s: float = 5.0) -> None:
@@ -134,6 +133,8 @@ class SimUdpBackend(MavlinkUdpBackend):
             if self._newest is not None:
                 self._check_mode(deadline)
                 return
+            if not self.in_control:
+                return  # the plant is there, owned by another controller: observe it
             if time.monotonic() >= deadline:
                 self.close()
                 raise BackendError(f"no plant answering at {self.host}:{self.port} within "
@@ -178,7 +179,6 @@ class SimUdpBackend(MavlinkUdpBackend):
         return self._restart.restarted(t_usec, self._last_t_usec, self._last_rx_ns, now_ns)
 
     def _odometry(self, x: np.ndarray, t: int, rc: int) -> None:
-        self.rx_odometry += 1
         now = time.monotonic_ns()
         restarted = 0 <= t <= self._last_t_usec and self._restarted(t, now)
         self._last_rx_ns = now
@@ -223,6 +223,7 @@ class SimUdpBackend(MavlinkUdpBackend):
                     continue
                 self._odometry(x, t, rc)
                 continue
+            now = time.monotonic_ns()
             for m in codec.decode(data):
                 mid = m.get_msgId()
                 if mid == odom_id:
@@ -232,11 +233,9 @@ class SimUdpBackend(MavlinkUdpBackend):
                         self._reject("ODOMETRY", str(exc))
                         continue
                     self._odometry(x, int(m.time_usec), int(m.reset_counter))
-                elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                    self.rx_heartbeats += 1
-                    self._last_rx_ns = time.monotonic_ns()
-                elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
-                    self.acks.append((int(m.command), int(m.result)))
+                elif self._vehicle_message(m, mid, now) and \
+                        mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    self._last_rx_ns = now
 
     def loop_started(self) -> None:
         """The control loop runs from now: the RTT estimate starts afresh."""
@@ -288,7 +287,9 @@ class SimUdpBackend(MavlinkUdpBackend):
             if now >= deadline:
                 return None
             if now >= next_tx:
-                if self._last_cmd is not None:
+                if not self.in_control:
+                    self._observe(link)
+                elif self._last_cmd is not None:
                     # re-encode: a signed packet repeated byte for byte is a replay
                     link.send(self._codec.encode_payload(self._hac, self._last_cmd)
                               if self._codec.signing else self._last_cmd_bytes)
@@ -321,6 +322,9 @@ class SimUdpBackend(MavlinkUdpBackend):
             False cuts the motors.
         """
         link = self._require()
+        if not self.in_control:
+            self._observe(link)  # another controller owns the vehicle: no command at all
+            return
         if armed:
             inv = self._inv_omega_sq_max
             u0, u1, u2, u3 = u_omega_sq.tolist()
@@ -360,6 +364,17 @@ class SimUdpBackend(MavlinkUdpBackend):
         self._last_cmd = None
 
     # -- misc ------------------------------------------------------------------------------
+    def arm_allowed(self) -> tuple[bool, str]:
+        """May the vehicle arm now? ``(True, "")`` or ``(False, reason)``: not while another
+        controller owns the plant, nor while it reports its motors cut."""
+        why = self.control_refusal()
+        if why:
+            return False, why
+        cut = self.vehicle_cut()
+        if cut:
+            return False, f"the plant reports its motors cut ({cut}): disarm to clear"
+        return True, ""
+
     def make_estimator(self) -> IdentityEstimator:
         """Truth link: the identity estimator."""
         return IdentityEstimator()

@@ -213,12 +213,10 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._last_acc: np.ndarray | None = None
         self.truth: np.ndarray | None = None
         self.truth_t_s: float | None = None
-        self.battery_v: float | None = None
         self.relay_mode: str | None = None
         self.relay_locked = False
         self.relay_cut: list[str] = []
         self.relay_motors: tuple | None = None
-        self.vehicle_armed: bool | None = None
         self.rx_imu = 0
         self.stale = 0
         self.retransmits = 0
@@ -234,6 +232,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         """What outlives a vehicle restart: the edge's counts, the codec's bad-signature
         count seen, and our TIMESYNC requests (their answers stay ours across runs)."""
         self._init_edge_counts()
+        self._init_vehicle_status()
         self._last_bad = 0
         self._bad_sig_noted = False
         self.challenges_answered = 0
@@ -262,8 +261,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                 self._send_timesync()
                 next_hb = now + 0.2
             self._drain(self._link.recv(min(0.05, max(0.0, deadline - now))))
-            if self._pending_t_usec is not None:
-                return
+            if self._pending_t_usec is not None or not self.in_control:
+                return  # its first sample; or it is there, owned by another controller
             if time.monotonic() >= deadline:
                 self.close()
                 raise BackendError(
@@ -350,12 +349,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
                 if 0 <= rtt_ns < 10_000_000_000:
                     self._rtts_ms.append(rtt_ns * 1e-6)
                     self._clock_offset_ms = (m.tc1 - (m.ts1 + now) / 2) * 1e-6
-        elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            self.vehicle_armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-            self._last_rx_ns = now
-        elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            if m.voltage_battery not in (0, 0xFFFF):
-                self.battery_v = m.voltage_battery * 1e-3
+        elif self._vehicle_message(m, mid, now):
+            if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                self._last_rx_ns = now
         elif mid == mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             self.relay_mode = RELAY_MODES.get(m.port & 3, "?")
             bits = (m.port >> 2) & 0x0F
@@ -363,8 +359,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             self.relay_locked = bool(m.port & RELAY_STATUS_LOCKED)
             self.relay_motors = (m.servo1_raw, m.servo2_raw, m.servo3_raw,
                                  m.servo4_raw)
-        elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
-            self.acks.append((int(m.command), int(m.result)))
 
     def _on_imu(self, m, now: int) -> None:
         t = int(m.time_usec)
@@ -498,7 +492,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             if now >= deadline:
                 return None
             if now >= next_tx and self.lockstep:
-                if self._last_cmd is not None:
+                if not self.in_control:
+                    self._observe(link)
+                elif self._last_cmd is not None:
                     link.send(self._codec.encode(self._last_cmd))
                     self.retransmits += 1
                 else:
@@ -538,6 +534,10 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         """Send ``HIL_ACTUATOR_CONTROLS`` (ω² / ω_max², clipped to [0, 1]) for sample time
         ``t_s``; ``armed`` False cuts the motors. Adds a HEARTBEAT once a second."""
         link = self._require()
+        if not self.in_control:
+            self._observe(link)  # another controller owns the vehicle: no command at all
+            self._periodic()
+            return
         un = self._u_norm
         np.divide(u_omega_sq, self._omega_sq_max, out=un)
         np.clip(un, 0.0, 1.0, out=un)
@@ -631,15 +631,24 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             "loss_pct": loss,
             "last_rx_age_s": (now - self._last_rx_ns) * 1e-9 if self._last_rx_ns else None,
             "stale": self.stale, "bad_sig_per_s": bad, "rx_imu": self.rx_imu,
-            "battery_v": self.battery_v, "relay_mode": self.relay_mode,
+            "battery_v": self.vehicle.battery_v, "relay_mode": self.relay_mode,
             "relay_locked": self.relay_locked, "challenges_answered": self.challenges_answered,
             "relay_cut": list(self.relay_cut), "distrust": self.distrust_reason,
         }
+
+    def vehicle_cut(self) -> str | None:
+        """The relay (or the plant) reports its motors cut: why, or None."""
+        if self.relay_mode == "CUT":
+            return ", ".join(self.relay_cut) or "reason not reported"
+        return super().vehicle_cut()
 
     def arm_allowed(self) -> tuple[bool, str]:
         """May the vehicle arm now? ``(True, "")`` or ``(False, reason)``."""
         if self._link is None:
             return False, "link not open"
+        why = self.control_refusal()
+        if why:
+            return False, why
         s = self.link_stats()
         o = self.opts
         if s["last_rx_age_s"] is None or s["last_rx_age_s"] * 1e3 > o["max_age_ms"]:
