@@ -74,7 +74,13 @@ def register(sub) -> None:
                         "busy-polling — the choice on a small or loaded machine); in real "
                         "time unpinned. off (default): not pinned; in lockstep both sides "
                         "then busy-poll on two CPUs (fastest with two free cores)")
-    p.add_argument("--watchdog-ms", type=float, default=100.0)
+    p.add_argument("--watchdog-ms", type=float, default=100.0,
+                   help="real time: cut the motors (latched until a disarmed command) when "
+                        "no command came for this long while they run (default 100)")
+    p.add_argument("--battery-minutes", type=float, default=8.0, metavar="M",
+                   help="hover endurance of the simulated 1S LiPo from full to empty, in "
+                        "plant time (default 8, the Rolling Spider's); the motors are cut at "
+                        "empty; 0 = an ideal battery that never runs down")
     p.add_argument("--timing-log", default=None, metavar="PATH",
                    help="real time: write every step's lateness (ns) as JSON on exit")
     p.add_argument("--rt-priority", default="auto", metavar="PRIO",
@@ -166,7 +172,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
                           lockstep_spin_s=(args.lockstep_spin_us if args.lockstep_spin_us
                                            is not None else (0.0 if cpus else 2000.0))
                           * 1e-6,
-                          watchdog_s=args.watchdog_ms * 1e-3, **kw)
+                          watchdog_s=args.watchdog_ms * 1e-3,
+                          battery_minutes=args.battery_minutes, **kw)
     except ValidationError as exc:
         e = exc.errors()[0]
         loc = ".".join(str(x) for x in e.get("loc", ()))

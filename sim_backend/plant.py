@@ -25,15 +25,19 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
 from spider_link import codec as C
+from spider_link import control as K
 from spider_link.codec import MavCodec, mavlink
 from spider_link.netem import LinkImpairment, parse_fault_spec
 from spider_link.udp import UdpLink
 
+from .battery import Battery
 from .physics import make_physics
 from .sensors import SensorModel, SensorParams
 
 _ODOMETRY = mavlink.MAVLink_odometry_message
 _HAC_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+_HEARTBEAT = mavlink.MAVLink_heartbeat_message
+_HB_BASE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 __all__ = ["PlantConfig", "Vehicle", "VehicleStats", "Plant"]
 
@@ -76,7 +80,17 @@ class PlantConfig(BaseModel):
     resend_timeout_s : float
         Lockstep: re-send the newest state after this long without a valid message.
     watchdog_s : float
-        Real time: cut the motors when the newest command is older than this.
+        Real time: cut the motors (latched, ``CUT_LINK_TIMEOUT``) when the newest command
+        is older than this while they run.
+    battery_minutes : float
+        Hover endurance of the battery from full to empty (min, plant time;
+        :class:`sim_backend.battery.Battery`); 0 = an ideal battery that never runs down.
+    owner_release_s : float
+        Release the owner after this long without a valid packet from it (s, wall clock;
+        ``spider_link.control.OWNER_RELEASE_S``), once its motors are not running; in
+        lockstep its motors are cut then (``CUT_LINK_TIMEOUT``) and it is released.
+    report_min_interval_s : float
+        At most one control report per this interval per vehicle (s).
     heartbeat_period_s, stats_period_s : float
         Own HEARTBEAT and stats-line periods (s).
     spin_s : float
@@ -115,6 +129,9 @@ class PlantConfig(BaseModel):
     physics: Literal["fast", "reference"] = "fast"
     resend_timeout_s: float = Field(0.020, gt=0, le=10.0)
     watchdog_s: float = Field(0.100, gt=0, le=10.0)
+    battery_minutes: float = Field(8.0, ge=0, le=1e6)
+    owner_release_s: float = Field(K.OWNER_RELEASE_S, gt=0)
+    report_min_interval_s: float = Field(K.REPORT_MIN_INTERVAL_S, ge=0)
     heartbeat_period_s: float = Field(1.0, gt=0)
     stats_period_s: float = Field(1.0, gt=0)
     spin_s: float = Field(0.0002, ge=0, le=0.005)
@@ -143,7 +160,13 @@ class PlantConfig(BaseModel):
 
 @dataclasses.dataclass
 class VehicleStats:
-    """Protocol-level counts of one vehicle (the codec counts link-level drops)."""
+    """Protocol-level counts of one vehicle (the codec counts link-level drops).
+
+    ``not_owner`` counts commands (``HIL_ACTUATOR_CONTROLS`` and resets) from a controller
+    that is not the owner; ``reports`` the control reports sent; ``claims``/``releases``
+    the changes of owner; ``kills`` the kill commands; ``cuts`` the latched motor cuts
+    (watchdog, kill, battery, lockstep owner timeout); ``battery_cuts`` those at empty.
+    """
 
     steps: int = 0
     commands: int = 0
@@ -161,13 +184,27 @@ class VehicleStats:
     timesync: int = 0
     ignored: int = 0
     tx_datagrams: int = 0
+    not_owner: int = 0
+    reports: int = 0
+    claims: int = 0
+    releases: int = 0
+    kills: int = 0
+    cuts: int = 0
+    battery_cuts: int = 0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 class Vehicle:
-    """One simulated vehicle: physics, sensors and the protocol, without sockets.
+    """One simulated vehicle: physics, sensors, battery and the protocol, without sockets.
+
+    Control authority (``docs/protocol.md``, "Control authority"): one owner at a time,
+    identified by ``(source address, system id, component id, signing link id)``; the
+    first valid ``HIL_ACTUATOR_CONTROLS`` of a free vehicle claims it. Datagrams for the
+    owner (or, while free, the last valid sender) that are not answers to the datagram
+    being handled — the HEARTBEAT sent at once when the mode changes — are queued in
+    :attr:`outbox` for :attr:`remote`.
 
     Parameters
     ----------
@@ -194,8 +231,19 @@ class Vehicle:
         self.sensors = (SensorModel(cfg.sensors, [cfg.seed, self.index, 0], self.af.g_mps2)
                         if cfg.profile == "sensors" else None)
         self.stats = VehicleStats()
-        self.remote = None  # address that last sent a valid message
-        self.last_valid_ns = 0
+        self.remote = None  # the owner's address; while free, the last valid sender's
+        self.last_valid_ns = 0  # newest valid packet of the owner (while free: of anyone)
+        self.owner: tuple | None = None  # (addr, system id, component id, link id)
+        self.owner_id: K.ControllerId | None = None
+        self.cut_reason = 0  # latched cut reasons (K.CUT_*), 0 = not cut
+        self.outbox: list[bytes] = []  # datagrams for self.remote (mode changes)
+        self._release_ns = int(cfg.owner_release_s * 1e9)
+        self._report_ns = int(cfg.report_min_interval_s * 1e9)
+        self._report_next_ns = 0
+        self._hb_on = False  # (motors_on, cut_reason) last reported in a HEARTBEAT
+        self._hb_cut = 0
+        self.battery = Battery(endurance_s=cfg.battery_minutes * 60.0,
+                               hover_omega_sq_sum=4.0 * self.af.hover_omega_sq)
         self.last_tx_ns = 0
         self.reset_counter = 0
         self._state_vals: tuple = ()
@@ -216,6 +264,11 @@ class Vehicle:
         self.cmd_rx_ns = 0
         self.cmd_t_usec = -1
         self.watchdog_tripped = False
+        # a new run: motors off, the latch cleared, a full battery
+        self.cut_reason = 0
+        bat = self.battery
+        self.charge_c = bat.capacity_c
+        self.current_a = bat.current_a(0.0)
         self._gust_rng = np.random.default_rng([self.cfg.seed, self.index, 1])
         g0 = self._gust_rng.standard_normal(3) * self.cfg.gust_sigma_n
         self.gust = [float(v) for v in g0]
@@ -225,6 +278,7 @@ class Vehicle:
         if self.sensors is not None:
             self.sensors.reset(self.x)
         self._build_state()
+        self._mode_changed()
 
     @property
     def t_usec(self) -> int:
@@ -236,11 +290,25 @@ class Vehicle:
         g = self.gust
         return (w[0] + g[0], w[1] + g[1], w[2] + g[2])
 
+    @property
+    def motors_on(self) -> bool:
+        """The motors run: the held command is armed and no cut is latched."""
+        return self.armed and not self.cut_reason
+
     def step(self, u_omega_sq, armed: bool) -> None:
-        """Integrate one period with ``u`` (ω², rad²/s²; zero when disarmed)."""
+        """Integrate one period with ``u`` (ω², rad²/s²; zero when disarmed), and the
+        battery with it (an empty battery cuts the motors: ``CUT_BATTERY``)."""
+        if armed and self.charge_c <= 0.0:
+            self.stats.battery_cuts += 1
+            self.cut(K.CUT_BATTERY)
+            armed = False
         u = u_omega_sq if armed else (0.0, 0.0, 0.0, 0.0)
         self.x, self.omega = self.physics.step(self.x, u, self.dt_s, self.force_ned_n(),
                                                self.omega)
+        w0, w1, w2, w3 = self.omega
+        bat = self.battery
+        self.current_a = i = bat.current_a(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3)
+        self.charge_c = bat.discharge(self.charge_c, i, self.dt_s)
         if self._gust_b:
             n = self._gust_rng.standard_normal(3)
             a, b = self._gust_a, self._gust_b
@@ -268,8 +336,84 @@ class Vehicle:
             return self.codec.encode_payload(_ODOMETRY, self._state_vals)
         return b"".join(c.encode(m) for c, m in self._state_msgs)
 
+    def custom_mode(self) -> int:
+        """``HEARTBEAT.custom_mode``: mode (DISARMED/ARMED/CUT) and latched cut reasons."""
+        cut = self.cut_reason
+        mode = K.VEHICLE_CUT if cut else (K.VEHICLE_ARMED if self.armed else
+                                          K.VEHICLE_DISARMED)
+        return K.vehicle_custom_mode(mode, cut)
+
     def heartbeat_datagram(self) -> bytes:
-        return self.codec.encode(C.heartbeat(mavlink.MAV_TYPE_QUADROTOR, self.armed))
+        """The vehicle's HEARTBEAT: ``custom_mode`` (always with
+        ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED``), armed bit when the motors run."""
+        base = _HB_BASE | (C.ARMED_FLAG if self.motors_on else 0)
+        return self.codec.encode(_HEARTBEAT(mavlink.MAV_TYPE_QUADROTOR,
+                                            mavlink.MAV_AUTOPILOT_GENERIC, base,
+                                            self.custom_mode(), mavlink.MAV_STATE_ACTIVE, 3))
+
+    def sys_status(self) -> mavlink.MAVLink_sys_status_message:
+        """``SYS_STATUS`` with the battery: terminal voltage, current, remaining %."""
+        bat = self.battery
+        return K.sys_status(bat.voltage_v(self.charge_c, self.current_a),
+                            bat.remaining_pct(self.charge_c), self.current_a)
+
+    def status_datagram(self) -> bytes:
+        """The 1 Hz datagram for :attr:`remote`: HEARTBEAT and SYS_STATUS."""
+        self._hb_on, self._hb_cut = self.motors_on, self.cut_reason
+        return self.heartbeat_datagram() + self.codec.encode(self.sys_status())
+
+    def _mode_changed(self) -> None:
+        """Queue a HEARTBEAT for the owner when the mode or cut reasons changed."""
+        cut = self.cut_reason
+        on = self.armed and not cut
+        if on != self._hb_on or cut != self._hb_cut:
+            self._hb_on, self._hb_cut = on, cut
+            self.outbox.append(self.heartbeat_datagram())
+
+    def cut(self, reason: int) -> None:
+        """Cut the motors, latched with ``reason`` (``spider_link.control.CUT_*``) until a
+        disarmed command from the owner; the owner hears of it at once (:attr:`outbox`)."""
+        if not self.cut_reason & reason:
+            if not self.cut_reason:
+                self.stats.cuts += 1
+            self.cut_reason |= reason
+            self._mode_changed()
+
+    # ------------------------------------------------------------------ authority
+    def _claim(self, key: tuple) -> None:
+        self.owner = key
+        self.owner_id = K.ControllerId(key[1], key[2], key[3], key[0][1])
+        self.stats.claims += 1
+
+    def release(self) -> None:
+        """Free the vehicle (the next valid command claims it)."""
+        if self.owner is not None:
+            self.owner = None
+            self.owner_id = None
+            self.stats.releases += 1
+
+    def check_owner(self, now_ns: int) -> None:
+        """Release an owner silent for ``owner_release_s`` whose motors are not running;
+        in lockstep (nothing runs the watchdog) cut its motors first (``CUT_LINK_TIMEOUT``).
+        """
+        if self.owner is None or now_ns - self.last_valid_ns < self._release_ns:
+            return
+        if self.motors_on:
+            if not self.cfg.lockstep:
+                return  # the watchdog cuts first; released after that
+            self.cut(K.CUT_LINK_TIMEOUT)
+        self.release()
+
+    def _report(self, addr, sysid: int, compid: int, now_ns: int,
+                heartbeat: bool = False) -> list[bytes]:
+        """A control report for a non-owner (with our HEARTBEAT first when ``heartbeat``),
+        at most one per ``report_min_interval_s``."""
+        if now_ns < self._report_next_ns or self.owner_id is None:
+            return []
+        self._report_next_ns = now_ns + self._report_ns
+        self.stats.reports += 1
+        rep = self.codec.encode(K.control_report(self.owner_id, self.motors_on, sysid, compid))
+        return [self.heartbeat_datagram() + rep if heartbeat else rep]
 
     # ------------------------------------------------------------------ protocol
     def _validate(self, c0, c1, c2, c3, flags: int) -> list | None:
@@ -294,20 +438,26 @@ class Vehicle:
         return [u0 * s, u1 * s, u2 * s, u3 * s]
 
     def _on_command(self, tc: int, flags: int, c0, c1, c2, c3, mode: int,
-                    now_ns: int) -> bool:
-        """Apply one ``HIL_ACTUATOR_CONTROLS``; True if the newest state is to be sent."""
+                    now_ns: int, key: tuple) -> bool:
+        """Apply one ``HIL_ACTUATOR_CONTROLS`` of the owner (or of anyone while the vehicle
+        is free: a valid one claims it); True if the newest state is to be sent."""
         st = self.stats
         st.commands += 1
         u = self._validate(c0, c1, c2, c3, flags)
         if u is None:
             return False
+        if self.owner is None:
+            self._claim(key)
         t = self.t_usec
         tc = int(tc)
         armed = bool(mode & C.ARMED_FLAG)
         if self.cfg.lockstep:
             if tc == t:
                 self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
-                self.step(u, armed)
+                if not armed and self.cut_reason:
+                    self.cut_reason = 0  # a disarmed command clears the latched cut
+                self._mode_changed()
+                self.step(u, armed and not self.cut_reason)
             elif tc < t:
                 st.duplicates += 1
             else:
@@ -324,13 +474,20 @@ class Vehicle:
             st.rejected += 1
             st.stale += 1
             return False
+        # Accepted: "fresh" for the watchdog even while a cut is latched (the motors stay
+        # off until a disarmed command clears it).
         self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
         self.cmd_t_usec = tc
         self.watchdog_tripped = False
+        if not armed and self.cut_reason:
+            self.cut_reason = 0
+        self._mode_changed()
         return False
 
     def handle(self, data: bytes, addr, now_ns: int) -> list[bytes]:
         """Process one received datagram; return the datagrams to send back to ``addr``.
+
+        Datagrams for the owner (a mode change) are queued in :attr:`outbox`.
 
         Parameters
         ----------
@@ -340,54 +497,83 @@ class Vehicle:
             ``time.monotonic_ns()``.
         """
         # the usual datagram, one unsigned HIL_ACTUATOR_CONTROLS: straight from its values
-        # (time_usec, flags, controls[16], mode)
+        # (time_usec, flags, controls[16], mode); the sender's system and component ids
+        # are bytes 5 and 6 of its MAVLink 2 header (unsigned: link id 0)
         v = self.codec.decode_values(data, _HAC_ID)
         if v is not None:
+            own = self.owner
+            if own is not None and (addr != own[0] or data[5] != own[1]
+                                    or data[6] != own[2] or own[3]):
+                self.stats.not_owner += 1
+                return self._report(addr, data[5], data[6], now_ns)
             self.remote = addr
             self.last_valid_ns = now_ns
-            if self._on_command(v[0], v[1], v[2], v[3], v[4], v[5], v[18], now_ns):
+            if self._on_command(v[0], v[1], v[2], v[3], v[4], v[5], v[18], now_ns,
+                                own or (addr, data[5], data[6], 0)):
                 return [self.state_datagram()]
             return []
         msgs = self.codec.decode(data)
         if not msgs:
             return []
-        self.remote = addr
-        self.last_valid_ns = now_ns
         out: list[bytes] = []
         send_state = False
         st = self.stats
         for m in msgs:
-            mid = m.get_msgId()
+            hdr = m._header  # noqa: SLF001 - get_header() is a method call per packet
+            key = (addr, hdr.srcSystem, hdr.srcComponent, m._link_id or 0)  # noqa: SLF001
+            mine = self.owner is None or key == self.owner
+            if mine:
+                self.remote = addr
+                self.last_valid_ns = now_ns
+            mid = hdr.msgId
             if mid == _HAC_ID:
-                c = m.controls
-                send_state |= self._on_command(m.time_usec, m.flags, c[0], c[1], c[2], c[3],
-                                               m.mode, now_ns)
+                if mine:
+                    c = m.controls
+                    send_state |= self._on_command(m.time_usec, m.flags, c[0], c[1], c[2],
+                                                   c[3], m.mode, now_ns, key)
+                else:
+                    st.not_owner += 1
+                    out += self._report(addr, key[1], key[2], now_ns)
             elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                 st.heartbeats_rx += 1
-                send_state = True
+                if mine:
+                    send_state = True
+                else:  # our HEARTBEAT and who owns us, never the state
+                    out += self._report(addr, key[1], key[2], now_ns, heartbeat=True)
             elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
                 # Answer requests (tc1 == 0) with plant time in ns, echoing ts1: the peer
                 # measures round-trip time and clock offset (what the onboard relay does).
+                # Anyone may ask: it neither claims nor touches anything.
                 if m.tc1 == 0:
                     out.append(self.codec.encode(
                         mavlink.MAVLink_timesync_message(self.t_usec * 1000, m.ts1)))
                     st.timesync += 1
             elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
-                out.append(self._command(m))
-                if m.command == C.RESET_COMMAND:
-                    send_state = True
+                ack, reset = self._command(m, mine)
+                out.append(ack)
+                send_state |= reset
             else:
                 st.ignored += 1
         if send_state:
             out.append(self.state_datagram())
         return out
 
-    def _command(self, m) -> bytes:
+    def _command(self, m, mine: bool) -> tuple[bytes, bool]:
+        """A ``COMMAND_LONG``: the ack, and whether it reset the vehicle. The kill is
+        accepted from anyone; the reset only from the owner (or anyone while free)."""
         if m.target_system not in (0, self.system_id):
             self.stats.ignored += 1
-            return b""
-        if m.command != C.RESET_COMMAND:
+            return b"", False
+        accepted_reset = False
+        if K.is_kill_command(m):
+            self.stats.kills += 1
+            self.cut(K.CUT_KILL)
+            res = mavlink.MAV_RESULT_ACCEPTED
+        elif m.command != C.RESET_COMMAND:
             res = mavlink.MAV_RESULT_UNSUPPORTED
+        elif not mine:
+            self.stats.not_owner += 1
+            res = mavlink.MAV_RESULT_DENIED
         else:
             p = (m.param1, m.param2, m.param3, m.param4)
             if not all(math.isfinite(v) for v in p) or p[2] > 0.0:
@@ -395,20 +581,24 @@ class Vehicle:
             else:
                 self.reset(*p)
                 res = mavlink.MAV_RESULT_ACCEPTED
+                accepted_reset = True
         hdr = m.get_header()
         return self.codec.encode(C.command_ack(m.command, res, hdr.srcSystem,
-                                               hdr.srcComponent))
+                                               hdr.srcComponent)), accepted_reset
 
     def realtime_step(self, now_ns: int) -> None:
-        """Real time: one step with the held command, or motors off past the watchdog."""
+        """Real time: one step with the held command; past the watchdog a running motor
+        set is cut (latched, ``CUT_LINK_TIMEOUT``) until a disarmed command."""
         fresh = self.cmd_rx_ns and now_ns - self.cmd_rx_ns <= self.cfg.watchdog_s * 1e9
         if not fresh:
             if self.cmd_rx_ns and not self.watchdog_tripped:
                 self.watchdog_tripped = True
                 self.stats.watchdog += 1
+                if self.motors_on:
+                    self.cut(K.CUT_LINK_TIMEOUT)
             self.step(self.u_cmd, False)
         else:
-            self.step(self.u_cmd, self.armed)
+            self.step(self.u_cmd, self.armed and not self.cut_reason)
 
     def link_stats(self) -> dict:
         d = self.stats.as_dict()
@@ -510,7 +700,9 @@ class Plant:
                 f"resend={s['resends']} dropped={s['dropped']} badsig={s['bad_signature']} "
                 f"unsigned={s['unsigned_dropped']} replayed={s['replayed']} "
                 f"stale={s['stale']} wd={s['watchdog']} late={s['late_steps']} "
-                f"skipped={s['skipped']}")
+                f"skipped={s['skipped']} not_owner={s['not_owner']} "
+                f"reports={s['reports']} claims={s['claims']} released={s['releases']} "
+                f"kills={s['kills']} cuts={s['cuts']}")
 
     # ------------------------------------------------------------------ loop
     def _send(self, i: int, data: bytes, addr=None) -> None:
@@ -539,8 +731,18 @@ class Plant:
         else:
             batch = link.recv_all()
         for data, addr in batch:
-            for out in v.handle(data, addr, now_ns):
+            outs = v.handle(data, addr, now_ns)
+            if v.outbox:
+                self._flush(i)
+            for out in outs:
                 self._send(i, out, addr)
+
+    def _flush(self, i: int) -> None:
+        """Send vehicle ``i``'s queued datagrams to its owner (or last valid sender)."""
+        v = self.vehicles[i]
+        todo, v.outbox = v.outbox, []
+        for data in todo:
+            self._send(i, data)
 
     def serve_forever(self, stop: threading.Event | None = None) -> None:
         """Run until ``stop`` is set (checked at least every 20 ms)."""
@@ -553,11 +755,16 @@ class Plant:
             self._serve_realtime(stop)
 
     def _housekeeping(self, now_ns: int, hb_next: list, stats_next: list) -> None:
+        for i, v in enumerate(self.vehicles):
+            if v.owner is not None:
+                v.check_owner(now_ns)
+                if v.outbox:
+                    self._flush(i)
         if now_ns >= hb_next[0]:
             hb_next[0] = now_ns + int(self.cfg.heartbeat_period_s * 1e9)
             for i, v in enumerate(self.vehicles):
                 if v.remote is not None:
-                    self._send(i, v.heartbeat_datagram())
+                    self._send(i, v.status_datagram())
         if now_ns >= stats_next[0]:
             stats_next[0] += int(self.cfg.stats_period_s * 1e9)
             if stats_next[0] < now_ns:
@@ -663,6 +870,8 @@ class Plant:
                 for _ in range(int(missed) + 1):
                     for i, v in enumerate(vehicles):
                         v.realtime_step(now)
+                        if v.outbox:
+                            self._flush(i)
                         if v.remote is not None:
                             self._send(i, v.state_datagram())
                     deadline += period_ns

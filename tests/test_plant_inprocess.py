@@ -71,14 +71,17 @@ def test_vehicle_api_counts_rejections_and_gust_is_seeded():
     assert fly(a) == fly(b)  # same seed, same gusts
     c = Vehicle(0, cfg.model_copy(update={"seed": 4}))
     assert fly(c) != fly(Vehicle(0, cfg))
+    owner = ("127.0.0.1", 9)  # fly() claimed the vehicle from there: only it commands
     for u in ([float("nan")] * 4, [2.0] * 4):
-        a.handle(peer.encode(C.hil_actuator_controls(a.t_usec, u, True, True)), ("h", 1), 0)
-    a.handle(peer.encode(C.hil_actuator_controls(a.t_usec, [0.5] * 4, True, False)), ("h", 1), 0)
+        a.handle(peer.encode(C.hil_actuator_controls(a.t_usec, u, True, True)), owner, 0)
+    a.handle(peer.encode(C.hil_actuator_controls(a.t_usec, [0.5] * 4, True, False)), owner, 0)
     a.handle(peer.encode(C.hil_actuator_controls(a.t_usec + 5000, [0.5] * 4, True, True)),
-             ("h", 1), 0)
+             owner, 0)
+    # another address is not the owner: counted, never integrated
+    a.handle(peer.encode(C.hil_actuator_controls(a.t_usec, [0.5] * 4, True, True)), ("h", 1), 0)
     s = a.stats
     assert (s.rejected_nan, s.rejected_range, s.mode_mismatch, s.future) == (1, 1, 1, 1)
-    assert s.rejected == 4 and s.steps == 50
+    assert s.rejected == 4 and s.steps == 50 and s.not_owner == 1
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):

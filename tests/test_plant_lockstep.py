@@ -41,8 +41,10 @@ def _offline(x0: np.ndarray, cmds: np.ndarray) -> np.ndarray:
     return np.array(xs)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def plant():
+    # one plant per test: each test's clients are new sockets, and a vehicle stays its
+    # previous client's for 2 s after it went quiet (one controller per vehicle)
     with PlantProcess(["--lockstep", "--vehicles", "2"]) as p:
         yield p
 
