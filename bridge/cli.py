@@ -180,6 +180,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "it is rejected.")
     _client_args(c)
     cs = c.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    cs.add_parser("list", help="list the vehicles on the network and their services")
     for verb, helptext in (("arm", "DISARMED → ARMED (motors idle)"), ("disarm", "disarm"),
                            ("land", "land, then disarm"), ("hold", "hold position"),
                            ("stop", "stop the trajectory (hold)"),
@@ -387,9 +388,13 @@ def _parse_kv(items: list[str]) -> dict:
 
 def cmd_cmd(args: argparse.Namespace) -> int:
     """Send one command; print the JSON reply."""
-    def run() -> dict | None:
+    def run() -> dict | list | None:
         with _vehicle(args) as v:
             c = args.command
+            if c == "list":
+                from .client import list_vehicles
+
+                return list_vehicles(v.session, args.namespace, timeout_s=args.timeout)
             if c == "status":
                 return v.status()
             if c == "schema":
@@ -455,6 +460,7 @@ def _wait_tracking_done(v, seen: list[str], timeout_s: float) -> str:
     """Wait until the vehicle has been TRACKING and left it; return the mode it left to."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        v.check_alive()
         if "TRACKING" in seen:
             i = seen.index("TRACKING")
             after = [m for m in seen[i:] if m != "TRACKING"]

@@ -43,7 +43,7 @@ from typing import Any
 import zenoh
 
 from .security import register_exit_hook, session_config, to_json5
-from .zenoh_server import Keys
+from .zenoh_server import Keys, alive_tokens
 
 __all__ = [
     "Vehicle",
@@ -53,6 +53,9 @@ __all__ = [
     "VehicleUnavailable",
     "AccessDenied",
     "AuthenticationFailed",
+    "ServiceGone",
+    "DuplicateVehicle",
+    "list_vehicles",
 ]
 
 
@@ -101,6 +104,17 @@ class CommandRejected(ClientError):
 
 class VehicleUnavailable(ClientError):
     """No service answered (or no session could be opened)."""
+
+
+class ServiceGone(VehicleUnavailable):
+    """The service was there (its ``alive`` liveliness token was seen) and is gone: the
+    token vanished — at once when the service process ends, within the Zenoh lease when
+    its host or network vanishes."""
+
+
+class DuplicateVehicle(ClientError):
+    """More than one service answered for one vehicle id: the operator cannot tell which
+    vehicle a command reached."""
 
 
 class AccessDenied(VehicleUnavailable):
@@ -199,6 +213,9 @@ class Vehicle:
         self._events: queue.Queue = queue.Queue(maxsize=10000)
         self._state_sub = None
         self._setpoint_pub = None
+        #: the ``alive`` token: seen (monotonic time of the newest PUT), gone since (DELETE)
+        self._alive_seen_at: float | None = None
+        self._gone_at: float | None = None
 
     # ------------------------------------------------------------------ session
     def open(self) -> Vehicle:
@@ -255,6 +272,8 @@ class Vehicle:
         self._state_sub = s.declare_subscriber(self.keys.state, self._on_state)
         self._decls.append(self._state_sub)
         self._decls.append(s.declare_subscriber(self.keys.events, self._on_event))
+        self._decls.append(s.liveliness().declare_subscriber(self.keys.alive, self._on_alive,
+                                                             history=True))
         self._setpoint_pub = s.declare_publisher(
             self.keys.setpoint, encoding=zenoh.Encoding.APPLICATION_JSON,
             congestion_control=zenoh.CongestionControl.DROP,
@@ -305,6 +324,30 @@ class Vehicle:
             except Exception:  # a user callback must not kill zenoh's thread
                 pass
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        with self._state_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive_seen_at, self._gone_at = time.monotonic(), None
+            elif self._alive_seen_at is not None:
+                self._gone_at = time.monotonic()
+            self._state_lock.notify_all()
+
+    @property
+    def gone(self) -> str | None:
+        """Why the service is gone (its ``alive`` token was seen and vanished), or None."""
+        t = self._gone_at
+        if t is None:
+            return None
+        return (f"the service of {self.vehicle} is gone: its liveliness token "
+                f"{self.keys.alive} vanished {time.monotonic() - t:.1f} s ago (the service "
+                "stopped, or its host or network went away)")
+
+    def check_alive(self) -> None:
+        """Raise :class:`ServiceGone` when the service's ``alive`` token vanished."""
+        why = self.gone
+        if why is not None:
+            raise ServiceGone(why)
+
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
             ev = json.loads(sample.payload.to_bytes())
@@ -343,6 +386,7 @@ class Vehicle:
         with self._state_lock:
             n = self._state_count
             while self._state_count == n:
+                self.check_alive()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise VehicleUnavailable(
@@ -399,6 +443,7 @@ class Vehicle:
         confirmed: dict | None = None
         confirmed_at = 0.0
         while True:
+            self.check_alive()
             now = time.monotonic()
             if confirmed is None and now >= next_status:  # also covers filtered telemetry
                 next_status = now + 0.5
@@ -440,11 +485,17 @@ class Vehicle:
             key, payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=timeout)
         result: dict | None = None
         error: dict | None = None
+        n = 0
         for reply in replies:
+            n += 1
             if reply.ok is not None and result is None:
                 result = self._decode(reply.ok.payload.to_bytes())
             elif reply.err is not None and error is None:
                 error = self._decode(reply.err.payload.to_bytes())
+        if n > 1:
+            raise DuplicateVehicle(
+                f"{n} services answered {key}: vehicle id {self.vehicle!r} is served more "
+                "than once (`spider-hil cmd list` names them); stop all but one")
         if result is not None:
             return result
         if error is not None:
@@ -591,3 +642,48 @@ class AsyncVehicle:
 def recent_states(maxlen: int = 100000) -> collections.deque:
     """A bounded deque suited to collecting states from :meth:`Vehicle.subscribe_state`."""
     return collections.deque(maxlen=maxlen)
+
+
+def list_vehicles(session: zenoh.Session, namespace: str = "spider",
+                  timeout_s: float = 2.0) -> list[dict]:
+    """The vehicles served on the network: one ``alive`` token each.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (a client's).
+    namespace : str
+        First key chunk.
+    timeout_s : float
+        How long to collect tokens and ``status`` replies (s).
+
+    Returns
+    -------
+    list of dict
+        ``{"vehicle", "services", "status": [...]}`` sorted by vehicle id: ``services`` is
+        the number of services that answered ``status`` for that id (more than one: a
+        duplicated vehicle id), ``status`` their short identities (host, pid, backend,
+        mode, MAVLink identity).
+    """
+    ids = set()
+    for key in alive_tokens(session, f"{namespace}/*/alive", timeout_s):
+        parts = key.split("/")
+        if len(parts) == 3:
+            ids.add(parts[1])
+    out = []
+    for vid in sorted(ids):
+        who = []
+        for reply in session.get(f"{namespace}/{vid}/status", timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                st = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            svc = st.get("service") or {}
+            ctl = (st.get("link") or {}).get("control") or {}
+            who.append({"host": svc.get("host"), "pid": svc.get("pid"),
+                        "backend": st.get("backend"), "mode": st.get("mode"),
+                        "mavlink": ctl.get("identity"), "control": ctl.get("state")})
+        out.append({"vehicle": vid, "services": len(who), "status": who})
+    return out

@@ -375,9 +375,11 @@ class LoopConfig(_Model):
         Lockstep: re-send the last command when the next state is this late (s, wall).
     gc_mode : {"freeze", "disable", "normal"}
         Garbage-collector policy in the loop thread.
-    realtime_priority : int
+    realtime_priority : int or "auto"
         ``SCHED_FIFO`` priority (1…99) for the loop thread on Linux, 0 = off (normal
-        scheduling). Needs CAP_SYS_NICE; when refused the loop runs normally and
+        scheduling), ``"auto"`` = try ``SCHED_FIFO 10`` with a real-time backend (as the
+        plant's ``--rt-priority auto``) and run normally with a lockstep one. Needs
+        CAP_SYS_NICE or RLIMIT_RTPRIO; when refused the loop runs normally and
         ``status()["loop"]["realtime_priority"]`` says why.
     switch_interval_us : int
         The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
@@ -398,7 +400,7 @@ class LoopConfig(_Model):
     lockstep_retransmit_s: float = Field(0.02, gt=0, le=1.0)
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
     switch_interval_us: int = Field(500, ge=0, le=100_000)
-    realtime_priority: int = Field(0, ge=0, le=99)
+    realtime_priority: Literal["auto"] | Annotated[int, Field(ge=0, le=99)] = 0
     cpu: Literal["off", "auto"] | Annotated[int, Field(ge=0, le=4095)] = "off"
 
 

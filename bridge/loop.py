@@ -38,7 +38,7 @@ import numpy as np
 
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
-from spider_link.scheduling import pin_cpus, request_fifo
+from spider_link.scheduling import AUTO_RT_PRIORITY, pin_cpus, request_fifo
 
 from .supervisor import Mode, MotorState, Supervisor
 
@@ -175,6 +175,11 @@ class Pending:
         self.lock = threading.Lock()
 
 
+def self_lockstep(backend) -> bool:
+    """Whether ``backend`` owns the clock (lockstep)."""
+    return bool(getattr(backend, "lockstep", False))
+
+
 class ControlLoop:
     """The loop thread's body.
 
@@ -206,7 +211,7 @@ class ControlLoop:
                  clock: Clock | None = None, commands: queue.SimpleQueue | None = None,
                  telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
-                 wait_timeout_s: float = 0.05, realtime_priority: int = 0,
+                 wait_timeout_s: float = 0.05, realtime_priority: int | str = 0,
                  cpu: set[int] | None = None, recorder_min_free_bytes: int = 0,
                  recorder_on_failure: str = "continue"):
         self.backend = backend
@@ -228,6 +233,8 @@ class ControlLoop:
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
+        if realtime_priority == "auto":  # real time only: lockstep waits for its plant
+            realtime_priority = 0 if self_lockstep(backend) else AUTO_RT_PRIORITY
         self.realtime_priority = int(realtime_priority)
         #: "off", "SCHED_FIFO <p>", or why it was refused.
         self.priority_status = "off"

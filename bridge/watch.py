@@ -96,6 +96,7 @@ def watch(vehicles: list[Vehicle], *, out: TextIO = sys.stdout, refresh_s: float
         now = time.monotonic()
         lines = []
         for v in vehicles:
+            v.check_alive()  # a service that went away ends the view (exit non-zero)
             for ev in v.events(timeout_s=0.0):
                 events[v.vehicle] = ev
             st = v.latest_state()

@@ -40,7 +40,8 @@ import zenoh
 from .commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
 from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
 
-__all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES"]
+__all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES",
+           "alive_tokens"]
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,24 @@ QUERY_QUEUE_DEPTH = 64
 
 #: How long the start-up looks for another service's ``alive`` token (s).
 ALIVE_PROBE_S = 1.0
+
+
+def alive_tokens(session: Any, key: str, timeout_s: float) -> list[str]:
+    """The key expressions of the liveliness tokens matching ``key`` (may be a wildcard).
+
+    A query sent the moment a session opens can miss tokens routed through a router (its
+    interest is not in place yet): an empty answer from a connected session is asked again
+    after 0.2 s, twice. A session with nobody connected answers at once.
+    """
+    found: list[str] = []
+    for attempt in range(3):
+        found = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s)
+                 if r.ok is not None]
+        info = session.info
+        if found or not (list(info.peers_zid()) or list(info.routers_zid())) or attempt == 2:
+            return found
+        time.sleep(0.2)
+    return found
 
 
 def _describe_other(session: Any, keys: Keys) -> str:
@@ -351,10 +370,7 @@ class ZenohServer:
                 pass
         try:
             for where, session, _own in probes:
-                replies = [r for r in session.liveliness().get(self.keys.alive,
-                                                               timeout=ALIVE_PROBE_S)
-                           if r.ok is not None]
-                if replies:
+                if alive_tokens(session, self.keys.alive, ALIVE_PROBE_S):
                     return (f"vehicle id {self.keys.vehicle!r} is already served: its "
                             f"liveliness token {self.keys.alive} was seen via {where}"
                             f"{_describe_other(session, self.keys)}; stop that service or "

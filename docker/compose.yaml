@@ -27,6 +27,11 @@ services:
     depends_on:
       - plant
     command: ["serve", "--config", "/etc/spider-hil/bridge.toml"]
+    # `docker compose stop/down` sends SIGTERM: the service lands a flying vehicle first and
+    # exits at the latest after the FAILSAFE backstop (a landing from the geofence ceiling
+    # + 1 s: 11.7 s with bridge.toml). The grace period must be longer, or docker's SIGKILL
+    # leaves the vehicle to the relay's 50 ms cut in the air (docs/lab-guide.md, "Stopping").
+    stop_grace_period: 30s
     cap_add: ["SYS_NICE"]
     ulimits:
       rtprio: 99
@@ -47,6 +52,8 @@ services:
     # which only the host's network namespace sees.
     network_mode: host
     command: ["serve", "--config", "/etc/spider-hil/bridge-lab.toml"]
+    # SIGTERM lands first (backstop 7.9 s with bridge-lab.toml): see `bridge` above.
+    stop_grace_period: 30s
     cap_add: ["SYS_NICE"]
     ulimits:
       rtprio: 99

@@ -145,6 +145,12 @@ def why_fifo_refused(exc: BaseException) -> str:
     return "; ".join(parts)
 
 
+#: The SCHED_FIFO priority "auto" asks for (the real-time plant's ``--rt-priority auto``,
+#: the service's ``loop.realtime_priority = "auto"``): above normal work, below the
+#: kernel's own threads (50).
+AUTO_RT_PRIORITY = 10
+
+
 def request_fifo(priority: int) -> tuple[bool, str]:
     """Ask for ``SCHED_FIFO`` at ``priority`` for the calling thread; say what it got.
 
