@@ -17,8 +17,11 @@
  * /dev/urandom, so every start of the process is a new boot with a new nonce. --nonce N
  * (decimal) fixes it instead — for tests only (0: a HAL without entropy, never unlocks).
  *
- * Replies go to the address of the last datagram that held an authentic packet. On exit
- * (SIGINT/SIGTERM or --duration) it prints one JSON line of statistics to stdout.
+ * The port only moves datagrams: recv hands the relay core each datagram's source address
+ * (IPv4 address and port, as a relay_addr_t), send takes the destination the core chose.
+ * Where things go is the core's decision (relay.h, "Control authority"): the sensor stream
+ * to the owner (while free, to the last authentic sender), replies to their requester.
+ * On exit (SIGINT/SIGTERM or --duration) it prints one JSON line of statistics to stdout.
  */
 #include <arpa/inet.h>
 #include <errno.h>
@@ -45,7 +48,11 @@ typedef struct {
     uint32_t rx, tx;
 } plant_t;
 
-static int plant_open(plant_t *pl, const char *hostport)
+/* The plant side of the stub HAL binds 127.0.0.1:(listen port + 1) when it can (else any
+ * port): the plant takes commands from one controller, its owner = (address, identity), so
+ * a restarted relay_host (a battery swap) must come back as the same controller, as the
+ * wiring between a real drone's relay and its motors does not change across a reboot. */
+static int plant_open(plant_t *pl, const char *hostport, uint16_t listen_port)
 {
     char host[64];
     const char *colon = strrchr(hostport, ':');
@@ -61,6 +68,11 @@ static int plant_open(plant_t *pl, const char *hostport)
     memset(&any, 0, sizeof(any));
     any.sin_family = AF_INET;
     any.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    if (listen_port != 0 && listen_port < 65535) {
+        any.sin_port = htons((uint16_t)(listen_port + 1));
+        if (bind(pl->fd, (struct sockaddr *)&any, sizeof(any)) == 0) return 0;
+        any.sin_port = 0; /* taken: an ephemeral port (a restart is then a new controller) */
+    }
     return bind(pl->fd, (struct sockaddr *)&any, sizeof(any));
 }
 
@@ -141,35 +153,46 @@ static void plant_command(plant_t *pl, const HAL_command_t *cmd, const relay_con
 
 typedef struct {
     int fd;
-    struct sockaddr_in last_src, peer;
-    int have_peer;
 } io_t;
 
 static volatile sig_atomic_t g_stop = 0;
 static void on_signal(int s) { (void)s; g_stop = 1; }
 
-static int io_send(void *ctx, const uint8_t *buf, size_t len)
+/* relay_addr_t of the host build: the IPv4 address (4 bytes) and port (2), network order. */
+static void addr_from_sockaddr(relay_addr_t *a, const struct sockaddr_in *sa)
+{
+    memset(a, 0, sizeof(*a));
+    a->len = 6;
+    memcpy(a->bytes, &sa->sin_addr.s_addr, 4);
+    memcpy(a->bytes + 4, &sa->sin_port, 2);
+    a->port = ntohs(sa->sin_port);
+}
+
+static int io_send(void *ctx, const relay_addr_t *to, const uint8_t *buf, size_t len)
 {
     io_t *io = ctx;
-    if (!io->have_peer) return 0;
-    ssize_t n = sendto(io->fd, buf, len, 0, (struct sockaddr *)&io->peer, sizeof(io->peer));
+    if (to->len != 6) return -1;
+    struct sockaddr_in sa;
+    memset(&sa, 0, sizeof(sa));
+    sa.sin_family = AF_INET;
+    memcpy(&sa.sin_addr.s_addr, to->bytes, 4);
+    memcpy(&sa.sin_port, to->bytes + 4, 2);
+    ssize_t n = sendto(io->fd, buf, len, 0, (struct sockaddr *)&sa, sizeof(sa));
     return n < 0 ? -1 : (int)n;
 }
 
-static int io_recv(void *ctx, uint8_t *buf, size_t cap)
+static int io_recv(void *ctx, relay_addr_t *from, uint8_t *buf, size_t cap)
 {
     io_t *io = ctx;
-    socklen_t sl = sizeof(io->last_src);
-    ssize_t n = recvfrom(io->fd, buf, cap, MSG_DONTWAIT, (struct sockaddr *)&io->last_src, &sl);
-    if (n < 0) return (errno == EAGAIN || errno == EWOULDBLOCK) ? 0 : -1;
-    return (int)n;
-}
-
-static void io_authentic(void *ctx)
-{
-    io_t *io = ctx;
-    io->peer = io->last_src;
-    io->have_peer = 1;
+    struct sockaddr_in src;
+    for (;;) {
+        socklen_t sl = sizeof(src);
+        ssize_t n = recvfrom(io->fd, buf, cap, MSG_DONTWAIT, (struct sockaddr *)&src, &sl);
+        if (n < 0) return (errno == EAGAIN || errno == EWOULDBLOCK) ? 0 : -1;
+        if (src.sin_family != AF_INET || sl != sizeof(src)) continue; /* not IPv4: not ours */
+        addr_from_sockaddr(from, &src);
+        return (int)n;
+    }
 }
 
 static int parse_hex_key(const char *s, uint8_t key[32])
@@ -277,7 +300,6 @@ int main(int argc, char **argv)
     }
     cfg.send = io_send;
     cfg.recv = io_recv;
-    cfg.on_authentic = io_authentic;
     cfg.io_ctx = &io;
     relay_init(&g_relay, &cfg);
 
@@ -299,7 +321,7 @@ int main(int argc, char **argv)
     memset(&cmd, 0, sizeof(cmd));
     plant_t plant;
     if (plant_addr) {
-        if (plant_open(&plant, plant_addr) != 0) {
+        if (plant_open(&plant, plant_addr, ntohs(sa.sin_port)) != 0) {
             fprintf(stderr, "relay_host: bad --plant %s\n", plant_addr);
             return 2;
         }
@@ -324,17 +346,26 @@ int main(int argc, char **argv)
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR && !g_stop) {}
     }
     const relay_stats_t *s = &g_relay.stats;
+    const relay_t *g = &g_relay;
     printf("{\"ticks\": %u, \"mode\": %d, \"cut_reason\": %u, \"rx_datagrams\": %u, "
            "\"rx_packets\": %u, \"unsigned_dropped\": %u, \"bad_signature\": %u, "
            "\"replayed\": %u, \"parse_errors\": %u, \"cmd_accepted\": %u, \"cmd_invalid\": %u, "
            "\"cmd_stale\": %u, \"tx_datagrams\": %u, \"timesync_replies\": %u, "
            "\"locked\": %d, \"cmd_locked\": %u, \"cmd_outside_session\": %u, "
-           "\"challenge_sent\": %u, \"challenge_bad\": %u, \"own_dropped\": %u}\n",
-           g_relay.tick, (int)g_relay.mode, g_relay.cut_reason, s->rx_datagrams, s->rx_packets,
+           "\"challenge_sent\": %u, \"challenge_bad\": %u, \"own_dropped\": %u, "
+           "\"cmd_not_owner\": %u, \"control_reports\": %u, \"reports_suppressed\": %u, "
+           "\"kills\": %u, \"kill_refused\": %u, \"owner_claims\": %u, "
+           "\"owner_releases\": %u, \"streams_evicted\": %u, \"stream_too_old\": %u, "
+           "\"n_streams\": %u, \"owned\": %d, \"owner_system\": %u, \"owner_component\": %u, "
+           "\"owner_link\": %u, \"owner_port\": %u}\n",
+           g->tick, (int)g->mode, g->cut_reason, s->rx_datagrams, s->rx_packets,
            s->unsigned_dropped, s->bad_signature, s->replayed, s->parse_errors, s->cmd_accepted,
            s->cmd_invalid, s->cmd_stale, s->tx_datagrams, s->timesync_replies,
-           g_relay.locked ? 1 : 0, s->cmd_locked, s->cmd_outside_session, s->challenge_sent,
-           s->challenge_bad, s->own_dropped);
+           g->locked ? 1 : 0, s->cmd_locked, s->cmd_outside_session, s->challenge_sent,
+           s->challenge_bad, s->own_dropped, s->cmd_not_owner, s->control_reports,
+           s->reports_suppressed, s->kills, s->kill_refused, s->owner_claims, s->owner_releases,
+           s->streams_evicted, s->stream_too_old, g->n_streams, g->have_owner ? 1 : 0,
+           g->owner_key[0], g->owner_key[1], g->owner_key[2], g->owner_addr.port);
     fflush(stdout);
     close(io.fd);
     return 0;

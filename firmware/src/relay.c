@@ -10,6 +10,12 @@
  * Session (signed mode): see relay.h and docs/relay-session.md. Locked from init until an
  * authentic TIMESYNC response echoes this boot's nonce; commands only from that stream,
  * with signature timestamps above the response's.
+ *
+ * Control authority: the core, not the port, decides where each datagram goes. Every
+ * received datagram comes with its source address (relay_recv_fn); the owner is (address,
+ * stream); replies (TIMESYNC, control reports, kill ACKs) go to the sender, the sensor
+ * stream to the owner (while free: to the last authentic sender). Order within a tick:
+ * receive (claims, commands, kills), release check, decide (motors), send sensors.
  */
 #include <math.h>
 #include <string.h>
@@ -66,7 +72,14 @@ void relay_init(relay_t *r, const relay_config_t *cfg)
 uint8_t relay_status_port(const relay_t *r)
 {
     return (uint8_t)((uint32_t)r->mode | ((uint32_t)(r->cut_reason & 0x0Fu) << 2) |
-                     (r->locked ? RELAY_STATUS_LOCKED : 0u));
+                     (r->locked ? RELAY_STATUS_LOCKED : 0u) |
+                     ((r->cut_reason & RELAY_CUT_KILL) ? RELAY_STATUS_KILL : 0u));
+}
+
+static uint32_t status_custom_mode(const relay_t *r)
+{
+    return (uint32_t)r->mode | (r->locked ? RELAY_STATUS_LOCKED : 0u) |
+           ((uint32_t)r->cut_reason << 8);
 }
 
 int16_t relay_motor_cmd(const relay_config_t *cfg, float control)
@@ -115,6 +128,43 @@ static int own_packet(relay_t *r, const mavlink_message_t *msg)
     return 1;
 }
 
+uint64_t relay_derive_nonce(uint64_t boot, uint32_t k)
+{
+    uint8_t in[12];
+    for (int i = 0; i < 8; i++) in[i] = (uint8_t)(boot >> (56 - 8 * i));
+    for (int i = 0; i < 4; i++) in[8 + i] = (uint8_t)(k >> (24 - 8 * i));
+    mavlink_sha256_ctx ctx;
+    uint8_t first48[6];
+    mavlink_sha256_init(&ctx);
+    mavlink_sha256_update(&ctx, in, sizeof(in));
+    mavlink_sha256_final_48(&ctx, first48);
+    /* final_48 leaves the whole digest in the state words: take its first 8 bytes */
+    const uint64_t h = ((uint64_t)ctx.counter[0] << 32) | ctx.counter[1];
+    return h & RELAY_NONCE_MASK;
+}
+
+static uint8_t msg_link(const mavlink_message_t *msg)
+{
+    return (msg->incompat_flags & MAVLINK_IFLAG_SIGNED) ? msg->signature[0] : 0;
+}
+
+/* The slot to reuse when all are taken: the least recently used one that is not the
+ * owner's stream (-1: none, only possible with RELAY_STREAMS == 1). */
+static int lru_victim(const relay_t *r)
+{
+    int best = -1;
+    uint32_t best_age = 0;
+    for (int k = 0; k < r->n_streams; k++) {
+        if (r->have_owner && memcmp(r->rx_sign_key[k], r->owner_key, 3) == 0) continue;
+        const uint32_t age = r->tick - r->rx_sign_tick[k];
+        if (best < 0 || age > best_age) {
+            best = k;
+            best_age = age;
+        }
+    }
+    return best;
+}
+
 /* 1: authentic, fresh and not our own; 0: dropped (counted). */
 static int accept_signed(relay_t *r, const mavlink_message_t *msg)
 {
@@ -142,89 +192,256 @@ static int accept_signed(relay_t *r, const mavlink_message_t *msg)
             return 0;
         }
     } else {
-        if (r->n_streams >= 4) {
+        /* a new stream: above every evicted stream's newest timestamp (their replays stay
+         * refused), and at most 60 s older than the newest authentic one (the signing
+         * spec's rule, against our only clock: what key holders sent) */
+        if (ts <= r->evicted_floor || ts + RELAY_NEW_STREAM_MAX_AGE < r->rx_newest_ts) {
+            r->stats.stream_too_old++;
             r->stats.replayed++;
             return 0;
         }
-        k = r->n_streams++;
+        if (r->n_streams >= RELAY_STREAMS) {
+            k = lru_victim(r);
+            if (k < 0) {
+                r->stats.replayed++;
+                return 0;
+            }
+            if (r->rx_sign_ts[k] > r->evicted_floor) r->evicted_floor = r->rx_sign_ts[k];
+            r->stats.streams_evicted++;
+        } else {
+            k = r->n_streams++;
+        }
         r->rx_sign_key[k][0] = msg->sysid;
         r->rx_sign_key[k][1] = msg->compid;
         r->rx_sign_key[k][2] = link;
     }
     r->rx_sign_ts[k] = ts;
+    r->rx_sign_tick[k] = r->tick;
+    if (ts > r->rx_newest_ts) r->rx_newest_ts = ts;
     /* we have no clock: our own timestamps follow the newest authentic one */
     if (ts > r->tx_sign_ts) r->tx_sign_ts = ts;
     return 1;
 }
 
-/* ------------------------------------------------------------------ receive */
+/* ------------------------------------------------------------------ authority */
 
-static void send_datagram(relay_t *r, const uint8_t *buf, size_t n);
-
-static uint16_t pack_finish(relay_t *r, mavlink_message_t *msg, uint8_t *out)
+static bool addr_eq(const relay_addr_t *a, const relay_addr_t *b)
 {
-    (void)r;
-    return mavlink_msg_to_send_buffer(out, msg);
+    return a->len == b->len && memcmp(a->bytes, b->bytes, a->len) == 0;
 }
 
-/* An authentic TIMESYNC response (tc1 != 0): does it answer this boot's challenge? */
-static void on_challenge_response(relay_t *r, const mavlink_message_t *msg, int64_t ts1)
+/* Is this packet (from this address) the owner's? */
+static bool from_owner(const relay_t *r, const mavlink_message_t *msg, const relay_addr_t *from)
+{
+    return r->have_owner && addr_eq(from, &r->owner_addr) && r->owner_key[0] == msg->sysid &&
+           r->owner_key[1] == msg->compid && r->owner_key[2] == msg_link(msg);
+}
+
+static void claim(relay_t *r, const mavlink_message_t *msg, const relay_addr_t *from)
+{
+    r->have_owner = true;
+    r->owner_addr = *from;
+    r->owner_key[0] = msg->sysid;
+    r->owner_key[1] = msg->compid;
+    r->owner_key[2] = msg_link(msg);
+    r->owner_tick = r->tick;
+    r->have_cmd = false; /* an earlier owner's command times mean nothing to this one */
+    r->stats.owner_claims++;
+}
+
+/* Disarmed (or cut) and silent for RELAY_RELEASE_TICKS: free again. Signed, re-lock with a
+ * fresh nonce (a new session: the service sees a new run); unsigned, just forget. */
+static void check_release(relay_t *r)
+{
+    if (!r->have_owner || r->mode == RELAY_ARMED) return;
+    if (r->tick - r->owner_tick < RELAY_RELEASE_TICKS) return;
+    r->have_owner = false;
+    memset(&r->owner_addr, 0, sizeof(r->owner_addr));
+    memset(r->owner_key, 0, sizeof(r->owner_key));
+    r->have_cmd = false;
+    r->stats.owner_releases++;
+    if (!r->cfg.signing) return;
+    r->locked = true;
+    r->session_ts = 0;
+    memset(r->session_key, 0, sizeof(r->session_key));
+    /* a fresh nonce without new entropy: never 0, never this boot's earlier ones (a
+     * 63-bit hash; the loop guards the last one and the boot nonce explicitly) */
+    uint64_t n;
+    do {
+        n = relay_derive_nonce(r->cfg.boot_nonce, ++r->releases);
+    } while (n == 0 || n == r->nonce || n == (r->cfg.boot_nonce & RELAY_NONCE_MASK));
+    r->nonce = n;
+}
+
+/* ------------------------------------------------------------------ receive */
+
+static void send_datagram(relay_t *r, const relay_addr_t *to, const uint8_t *buf, size_t n);
+
+static size_t put(relay_t *r, mavlink_message_t *msg, uint8_t *dg, size_t used)
+{
+    (void)r;
+    uint16_t n = mavlink_msg_to_send_buffer(dg + used, msg);
+    return used + n;
+}
+
+static bool report_allowed(relay_t *r)
+{
+    if (r->have_report && r->tick - r->report_tick < RELAY_REPORT_TICKS) {
+        r->stats.reports_suppressed++;
+        return false;
+    }
+    r->have_report = true;
+    r->report_tick = r->tick;
+    return true;
+}
+
+static void pack_heartbeat(relay_t *r, mavlink_message_t *m)
+{
+    uint8_t base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED |
+                   (r->mode == RELAY_ARMED ? MAV_MODE_FLAG_SAFETY_ARMED : 0);
+    mavlink_msg_heartbeat_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, m,
+                                    MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_GENERIC, base,
+                                    status_custom_mode(r),
+                                    r->mode == RELAY_CUT ? MAV_STATE_CRITICAL : MAV_STATE_ACTIVE);
+}
+
+/* A controller that is not the owner spoke: tell it who is (spider_link.control.
+ * control_report), with our HEARTBEAT first when it sent one. At most one report per
+ * RELAY_REPORT_TICKS in all (a spoofed source address cannot make us an amplifier). */
+static void send_control_report(relay_t *r, const mavlink_message_t *msg,
+                                const relay_addr_t *to, bool with_heartbeat)
+{
+    if (!report_allowed(r)) return;
+    uint8_t dg[2 * MAVLINK_MAX_PACKET_LEN];
+    size_t used = 0;
+    mavlink_message_t m;
+    s_tx_signing.timestamp = r->tx_sign_ts + 1;
+    if (with_heartbeat) {
+        pack_heartbeat(r, &m);
+        used = put(r, &m, dg, used);
+    }
+    const uint32_t packed = (uint32_t)r->owner_key[0] | ((uint32_t)r->owner_key[2] << 8) |
+                            ((uint32_t)r->owner_addr.port << 16);
+    int32_t param2;
+    memcpy(&param2, &packed, sizeof(param2)); /* the same bits, as an int32 */
+    mavlink_msg_command_ack_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, &m,
+                                      RELAY_CONTROL_REPORT_COMMAND,
+                                      r->mode == RELAY_ARMED ? MAV_RESULT_DENIED
+                                                             : MAV_RESULT_TEMPORARILY_REJECTED,
+                                      r->owner_key[1], param2, msg->sysid, msg->compid);
+    used = put(r, &m, dg, used);
+    r->tx_sign_ts = s_tx_signing.timestamp;
+    send_datagram(r, to, dg, used);
+    r->stats.control_reports++;
+}
+
+static void cut(relay_t *r, uint8_t reason)
+{
+    r->mode = RELAY_CUT;
+    r->cut_reason |= reason;
+    r->cmd_since_cut = false; /* only a disarmed command after this clears it */
+}
+
+/* The kill, from any key holder (owner or not): cut now, latched; ACK to the sender. */
+static void on_kill(relay_t *r, const mavlink_message_t *msg, const relay_addr_t *from)
+{
+    /* signed: newer than this boot's newest session T0 — a kill recorded before the
+     * session opened (in an earlier boot: a stream this boot never saw) never acts */
+    if (r->cfg.signing && sig_timestamp(msg) <= r->kill_floor) {
+        r->stats.kill_refused++;
+        return;
+    }
+    cut(r, RELAY_CUT_KILL);
+    r->stats.kills++;
+    uint8_t dg[MAVLINK_MAX_PACKET_LEN];
+    mavlink_message_t m;
+    s_tx_signing.timestamp = r->tx_sign_ts + 1;
+    mavlink_msg_command_ack_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, &m,
+                                      RELAY_KILL_COMMAND, MAV_RESULT_ACCEPTED, 0, 0,
+                                      msg->sysid, msg->compid);
+    size_t used = put(r, &m, dg, 0);
+    r->tx_sign_ts = s_tx_signing.timestamp;
+    send_datagram(r, from, dg, used);
+}
+
+/* An authentic TIMESYNC response (tc1 != 0): does it answer the current challenge? */
+static void on_challenge_response(relay_t *r, const mavlink_message_t *msg, int64_t ts1,
+                                  const relay_addr_t *from)
 {
     if (!r->cfg.signing) return; /* no session without a key */
     if (r->nonce == 0 || (uint64_t)ts1 != r->nonce) {
-        r->stats.challenge_bad++; /* an earlier boot's nonce (a replay), or garbage */
+        r->stats.challenge_bad++; /* an earlier boot's (or session's) nonce, or garbage */
         return;
     }
     if (!r->locked) return;      /* a late answer to a second challenge: already up */
     r->locked = false;
     r->session_ts = sig_timestamp(msg);
+    if (r->session_ts > r->kill_floor) r->kill_floor = r->session_ts;
     r->session_key[0] = msg->sysid;
     r->session_key[1] = msg->compid;
     r->session_key[2] = msg->signature[0];
     r->session_tick = r->tick;
+    claim(r, msg, from);         /* the session's stream, at this address, is the owner */
 }
 
-/* Signed mode: may this authentic command move the motors? (unsigned: always) */
-static bool command_in_session(relay_t *r, const mavlink_message_t *msg)
+static void on_command(relay_t *r, const mavlink_message_t *msg, const relay_addr_t *from)
 {
-    if (!r->cfg.signing) return true;
-    if (r->locked) {
+    if (r->cfg.signing && r->locked) {
         r->stats.cmd_locked++;
-        return false;
+        return;
     }
-    if (!same_stream(r->session_key, msg) || sig_timestamp(msg) <= r->session_ts) {
-        r->stats.cmd_outside_session++;
-        return false;
+    if (r->have_owner && !from_owner(r, msg, from)) {
+        r->stats.cmd_not_owner++; /* never reaches the motors */
+        send_control_report(r, msg, from, false);
+        return;
     }
-    return true;
-}
-
-static void on_message(relay_t *r, const mavlink_message_t *msg)
-{
-    if (msg->msgid == MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS) {
-        if (!command_in_session(r, msg)) return;
-        mavlink_hil_actuator_controls_t c;
-        mavlink_msg_hil_actuator_controls_decode(msg, &c);
-        for (int i = 0; i < 4; i++) {
-            if (!isfinite(c.controls[i]) || c.controls[i] < 0.0f || c.controls[i] > 1.0f) {
-                r->stats.cmd_invalid++;
-                return;
-            }
-        }
-        if (r->have_cmd && c.time_usec < r->last_cmd_time_usec) {
-            r->stats.cmd_stale++;
+    mavlink_hil_actuator_controls_t c;
+    mavlink_msg_hil_actuator_controls_decode(msg, &c);
+    for (int i = 0; i < 4; i++) {
+        if (!isfinite(c.controls[i]) || c.controls[i] < 0.0f || c.controls[i] > 1.0f) {
+            r->stats.cmd_invalid++;
             return;
         }
-        memcpy(r->controls, c.controls, sizeof(r->controls));
-        r->cmd_armed = (c.mode & MAV_MODE_FLAG_SAFETY_ARMED) != 0;
-        r->last_cmd_time_usec = c.time_usec;
-        r->last_cmd_tick = r->tick;
-        r->have_cmd = true;
-        r->stats.cmd_accepted++;
+    }
+    if (!r->have_owner) {
+        if (r->cfg.signing) { /* signed and unlocked implies an owner: never here */
+            r->stats.cmd_locked++;
+            return;
+        }
+        claim(r, msg, from); /* unsigned: the first valid command of a free relay */
+    }
+    if (r->cfg.signing && sig_timestamp(msg) <= r->session_ts) {
+        r->stats.cmd_outside_session++;
+        return;
+    }
+    if (r->have_cmd && c.time_usec < r->last_cmd_time_usec) {
+        r->stats.cmd_stale++;
+        return;
+    }
+    memcpy(r->controls, c.controls, sizeof(r->controls));
+    r->cmd_armed = (c.mode & MAV_MODE_FLAG_SAFETY_ARMED) != 0;
+    r->last_cmd_time_usec = c.time_usec;
+    r->last_cmd_tick = r->tick;
+    r->have_cmd = true;
+    r->cmd_since_cut = true;
+    r->stats.cmd_accepted++;
+}
+
+static void on_message(relay_t *r, const mavlink_message_t *msg, const relay_addr_t *from)
+{
+    if (msg->msgid == MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS) {
+        on_command(r, msg, from);
+    } else if (msg->msgid == MAVLINK_MSG_ID_HEARTBEAT) {
+        if (r->have_owner && !from_owner(r, msg, from)) send_control_report(r, msg, from, true);
+    } else if (msg->msgid == MAVLINK_MSG_ID_COMMAND_LONG) {
+        mavlink_command_long_t cl;
+        mavlink_msg_command_long_decode(msg, &cl);
+        if (cl.command == RELAY_KILL_COMMAND && cl.param1 == 0.0f && cl.param2 == RELAY_KILL_MAGIC)
+            on_kill(r, msg, from);
     } else if (msg->msgid == MAVLINK_MSG_ID_TIMESYNC) {
         mavlink_timesync_t ts;
         mavlink_msg_timesync_decode(msg, &ts);
-        if (ts.tc1 == 0) { /* a request: answer with our clock (ns), echo theirs */
+        if (ts.tc1 == 0) { /* a request (anyone's): answered to its sender, our clock in ns */
             mavlink_message_t out;
             uint8_t buf[MAVLINK_MAX_PACKET_LEN];
             /* tc1 != 0: a reply must never look like a request (tick 0 would give 0) */
@@ -233,10 +450,10 @@ static void on_message(relay_t *r, const mavlink_message_t *msg)
             mavlink_msg_timesync_pack_chan(r->cfg.system_id, r->cfg.component_id, CH_TX, &out,
                                            now_ns > 0 ? now_ns : 1, ts.ts1);
             r->tx_sign_ts = s_tx_signing.timestamp;
-            send_datagram(r, buf, pack_finish(r, &out, buf));
+            send_datagram(r, from, buf, put(r, &out, buf, 0));
             r->stats.timesync_replies++;
         } else { /* a response: to our challenge? */
-            on_challenge_response(r, msg, ts.ts1);
+            on_challenge_response(r, msg, ts.ts1, from);
         }
     }
 }
@@ -245,8 +462,11 @@ static void receive_all(relay_t *r)
 {
     uint8_t dg[RELAY_MAX_DATAGRAM];
     for (int n_dg = 0; n_dg < 32 && r->cfg.recv; n_dg++) {
-        int n = r->cfg.recv(r->cfg.io_ctx, dg, sizeof(dg));
+        relay_addr_t from;
+        memset(&from, 0, sizeof(from));
+        int n = r->cfg.recv(r->cfg.io_ctx, &from, dg, sizeof(dg));
         if (n <= 0) break;
+        if (from.len > RELAY_ADDR_MAX) from.len = RELAY_ADDR_MAX; /* a port bug: stay in bounds */
         r->stats.rx_datagrams++;
         mavlink_status_t st;
         mavlink_message_t msg;
@@ -256,8 +476,10 @@ static void receive_all(relay_t *r)
             if (mavlink_parse_char(CH_RX, dg[i], &msg, &st) == MAVLINK_FRAMING_OK) {
                 if (accept_signed(r, &msg)) {
                     r->stats.rx_packets++;
-                    if (r->cfg.on_authentic) r->cfg.on_authentic(r->cfg.io_ctx);
-                    on_message(r, &msg);
+                    r->last_src = from; /* while free, the stream goes here */
+                    r->have_last_src = true;
+                    if (from_owner(r, &msg, &from)) r->owner_tick = r->tick;
+                    on_message(r, &msg, &from);
                 }
             }
         }
@@ -278,12 +500,6 @@ static float tilt_rad(const HAL_acquisition_t *a)
     if (c > 1.0f) c = 1.0f;
     if (c < -1.0f) c = -1.0f;
     return acosf(c);
-}
-
-static void cut(relay_t *r, uint8_t reason)
-{
-    r->mode = RELAY_CUT;
-    r->cut_reason |= reason;
 }
 
 static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
@@ -316,8 +532,8 @@ static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
             r->horiz_acc_count = 0;
         }
         break;
-    case RELAY_CUT: /* latched until a fresh disarmed command */
-        if (fresh && !r->cmd_armed) {
+    case RELAY_CUT: /* latched until a fresh disarmed command received after the cut */
+        if (fresh && !r->cmd_armed && r->cmd_since_cut) {
             r->mode = RELAY_DISARMED;
             r->cut_reason = 0;
         }
@@ -331,18 +547,11 @@ static void decide(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *out)
 
 /* ------------------------------------------------------------------ send */
 
-static void send_datagram(relay_t *r, const uint8_t *buf, size_t n)
+static void send_datagram(relay_t *r, const relay_addr_t *to, const uint8_t *buf, size_t n)
 {
-    if (!r->cfg.send || n == 0) return;
-    if (r->cfg.send(r->cfg.io_ctx, buf, n) < 0) r->stats.tx_errors++;
+    if (!r->cfg.send || n == 0 || to == NULL) return;
+    if (r->cfg.send(r->cfg.io_ctx, to, buf, n) < 0) r->stats.tx_errors++;
     else r->stats.tx_datagrams++;
-}
-
-static size_t put(relay_t *r, mavlink_message_t *msg, uint8_t *dg, size_t used)
-{
-    (void)r;
-    uint16_t n = mavlink_msg_to_send_buffer(dg + used, msg);
-    return used + n;
 }
 
 static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
@@ -361,15 +570,14 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
     for (int i = 0; i < 3; i++) r->gyro_int[i] += a->gyro_radps[i] * dt;
     r->flow_ticks++;
 
-    if (r->tick % TICKS_PER_S == 0) {
-        uint32_t custom = (uint32_t)r->mode | (r->locked ? RELAY_STATUS_LOCKED : 0u) |
-                          ((uint32_t)r->cut_reason << 8);
-        uint8_t base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED |
-                       (r->mode == RELAY_ARMED ? MAV_MODE_FLAG_SAFETY_ARMED : 0);
-        mavlink_msg_heartbeat_pack_chan(sys, comp, CH_TX, &m, MAV_TYPE_QUADROTOR,
-                                        MAV_AUTOPILOT_GENERIC, base, custom,
-                                        r->mode == RELAY_CUT ? MAV_STATE_CRITICAL : MAV_STATE_ACTIVE);
+    const uint32_t custom = status_custom_mode(r);
+    if (r->tick % TICKS_PER_S == 0 || custom != r->reported_custom) {
+        /* 1 Hz, and at once on a change of mode, cut reasons or locked */
+        pack_heartbeat(r, &m);
         used = put(r, &m, dg, used);
+        r->reported_custom = custom;
+    }
+    if (r->tick % TICKS_PER_S == 0) {
         uint16_t mv = (a->battery_v > 0.0f && a->battery_v < 60.0f)
                           ? (uint16_t)lroundf(a->battery_v * 1000.0f) : UINT16_MAX;
         mavlink_msg_sys_status_pack_chan(sys, comp, CH_TX, &m, 0, 0, 0, 0, mv, -1, -1,
@@ -422,12 +630,15 @@ static void send_sensors(relay_t *r, const HAL_acquisition_t *a)
         r->stats.challenge_sent++;
     }
     r->tx_sign_ts = s_tx_signing.timestamp;
-    send_datagram(r, dg, used);
+    /* the owner's address only; while free, the last authentic sender's (none yet: none) */
+    send_datagram(r, r->have_owner ? &r->owner_addr : (r->have_last_src ? &r->last_src : NULL),
+                  dg, used);
 }
 
 void relay_step(relay_t *r, const HAL_acquisition_t *acq, HAL_command_t *cmd)
 {
     receive_all(r);
+    check_release(r);
     decide(r, acq, cmd);
     send_sensors(r, acq);
     r->tick++;

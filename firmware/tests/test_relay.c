@@ -12,17 +12,33 @@ static int g_fail = 0, g_checks = 0;
     fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #cond); } } while (0)
 
 /* ---------------------------------------------------------------- fake transport */
+/* Datagrams carry addresses: the service-side clients send from ADDR[g_from] (A by
+ * default); what the relay sends is queued with its destination. */
+enum { A = 0, B = 1, C = 2, N_ADDR = 3 };
+static const relay_addr_t ADDR[N_ADDR] = {
+    {6, {127, 0, 0, 1, 0x9c, 0x40}, 40000},  /* A: 127.0.0.1:40000 */
+    {6, {127, 0, 0, 1, 0x9c, 0x41}, 40001},  /* B: 127.0.0.1:40001 */
+    {6, {127, 0, 0, 2, 0x9c, 0x40}, 40000},  /* C: 127.0.0.2:40000 (A's port, another host) */
+};
+static int g_from = A;
 #define QN 64
-typedef struct { uint8_t buf[QN][RELAY_MAX_DATAGRAM]; int len[QN]; int head, tail; } queue_t;
+typedef struct { uint8_t buf[QN][RELAY_MAX_DATAGRAM]; int len[QN]; relay_addr_t addr[QN];
+                 int head, tail; } queue_t;
 static queue_t inq, outq;
-static void q_push(queue_t *q, const uint8_t *b, int n) {
-    memcpy(q->buf[q->tail % QN], b, (size_t)n); q->len[q->tail % QN] = n; q->tail++; }
-static int q_pop(queue_t *q, uint8_t *b, size_t cap) {
+static void q_push_addr(queue_t *q, const relay_addr_t *a, const uint8_t *b, int n) {
+    memcpy(q->buf[q->tail % QN], b, (size_t)n); q->len[q->tail % QN] = n;
+    q->addr[q->tail % QN] = *a; q->tail++; }
+static void q_push(queue_t *q, const uint8_t *b, int n) { q_push_addr(q, &ADDR[g_from], b, n); }
+static int q_pop(queue_t *q, relay_addr_t *a, uint8_t *b, size_t cap) {
     if (q->head == q->tail) return 0;
     int n = q->len[q->head % QN]; if ((size_t)n > cap) n = (int)cap;
-    memcpy(b, q->buf[q->head % QN], (size_t)n); q->head++; return n; }
-static int fake_send(void *ctx, const uint8_t *b, size_t n) { (void)ctx; q_push(&outq, b, (int)n); return (int)n; }
-static int fake_recv(void *ctx, uint8_t *b, size_t cap) { (void)ctx; return q_pop(&inq, b, cap); }
+    memcpy(b, q->buf[q->head % QN], (size_t)n); *a = q->addr[q->head % QN]; q->head++; return n; }
+static int fake_send(void *ctx, const relay_addr_t *to, const uint8_t *b, size_t n) {
+    (void)ctx; q_push_addr(&outq, to, b, (int)n); return (int)n; }
+static int fake_recv(void *ctx, relay_addr_t *from, uint8_t *b, size_t cap) {
+    (void)ctx; return q_pop(&inq, from, b, cap); }
+static int addr_is(const relay_addr_t *a, int who) {
+    return a->len == ADDR[who].len && memcmp(a->bytes, ADDR[who].bytes, a->len) == 0; }
 
 /* ---------------------------------------------------------------- the service side */
 #define CH_GCS MAVLINK_COMM_2
@@ -89,6 +105,7 @@ static void boot(uint32_t max_flight_ticks, uint64_t nonce, bool signing) {
     cfg.boot_nonce = nonce; cfg.signing = signing;
     relay_init(&R, &cfg);
     memset(&inq, 0, sizeof(inq)); memset(&outq, 0, sizeof(outq));
+    g_from = A;
 }
 static HAL_command_t tick(const HAL_acquisition_t *a) {
     HAL_command_t c; memset(&c, 0x7f, sizeof(c)); relay_step(&R, a, &c); outq.head = outq.tail; return c; }
@@ -110,23 +127,35 @@ static int parse_out(mavlink_message_t *msgs, int cap, int *n_signed_ok) {
     return n;
 }
 
-/* The challenge (TIMESYNC request) in the newest outbound datagram: 1 and its ts1, or 0. */
+/* The challenge (TIMESYNC request) in the newest outbound datagram: 1 and its ts1, or 0.
+ * (Decoded into a local struct: the generated decoder copies with memcpy, so no int64 is
+ * read from an element of the packed mavlink_message_t array, which traps on 32-bit ARM.) */
 static int challenge_in_out(int64_t *ts1, int *signed_ok) {
     mavlink_message_t ms[8]; int ok = 0;
     int n = parse_out(ms, 8, &ok);
     *signed_ok = ok == n && n > 0;
-    for (int i = 0; i < n; i++)
-        if (ms[i].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[i]) == 0) {
-            *ts1 = mavlink_msg_timesync_get_ts1(&ms[i]);
-            return 1;
-        }
+    for (int i = 0; i < n; i++) {
+        if (ms[i].msgid != MAVLINK_MSG_ID_TIMESYNC) continue;
+        mavlink_timesync_t t; mavlink_msg_timesync_decode(&ms[i], &t);
+        if (t.tc1 == 0) { *ts1 = t.ts1; return 1; }
+    }
     return 0;
+}
+
+/* A HEARTBEAT from the service (A, its session stream): the relay learns where to send. */
+static void send_hello(void) {
+    gcs_signing(KEY, 1, ++gcs_ts, 0);
+    mavlink_message_t m;
+    mavlink_msg_heartbeat_pack_chan(255, 190, CH_GCS, &m, MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID,
+                                    0, 0, MAV_STATE_ACTIVE);
+    uint8_t b[300]; q_push(&inq, b, gcs_finish(b, &m));
 }
 
 /* The service's half of the handshake: run to the next challenge, answer it (queued for
  * the next tick). Returns the nonce it echoed (0: no challenge came). */
 static int64_t answer_challenge(const HAL_acquisition_t *a) {
     HAL_command_t c;
+    if (!R.have_last_src) send_hello(); /* nothing heard yet: the relay sends nowhere */
     while (R.tick % RELAY_CHALLENGE_TICKS != 0) tick(a);
     relay_step(&R, a, &c);
     int64_t n = 0; int ok = 0;
@@ -302,6 +331,7 @@ static void test_sensor_packets(void) {
     a.flow_radps[0] = 0.2f; a.flow_radps[1] = -0.4f; a.flow_quality = 200;
     a.sonar_m = 1.234f; a.sonar_new = 1;
     HAL_command_t c; mavlink_message_t ms[8]; int ok = 0;
+    send_hello();                                            /* where to send (free: A) */
     relay_step(&R, &a, &c);                                  /* tick 0: heartbeat too */
     int n = parse_out(ms, 8, &ok);
     CHECK(n == 6 && ok == 6);        /* HB, SYS_STATUS, SERVO_OUTPUT, IMU, sonar, challenge */
@@ -341,11 +371,11 @@ static void test_sensor_packets(void) {
 static int reply_in_out(int64_t *tc1, int64_t *ts1) {
     mavlink_message_t ms[8]; int ok = 0;
     int n = parse_out(ms, 8, &ok);
-    for (int i = 0; i < n; i++)
-        if (ms[i].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[i]) != 0) {
-            *tc1 = mavlink_msg_timesync_get_tc1(&ms[i]); *ts1 = mavlink_msg_timesync_get_ts1(&ms[i]);
-            return ok == n;
-        }
+    for (int i = 0; i < n; i++) {
+        if (ms[i].msgid != MAVLINK_MSG_ID_TIMESYNC) continue;
+        mavlink_timesync_t t; mavlink_msg_timesync_decode(&ms[i], &t); /* memcpy: see above */
+        if (t.tc1 != 0) { *tc1 = t.tc1; *ts1 = t.ts1; return ok == n; }
+    }
     return 0;
 }
 
@@ -433,6 +463,7 @@ static void test_challenge_response_unlocks(void) {
 static void test_bad_responses_do_not_unlock(void) {
     boot(0, NONCE_A, true);
     HAL_acquisition_t a = level();
+    send_hello();                                            /* the relay now sends to A */
     HAL_command_t c; relay_step(&R, &a, &c);                 /* tick 0: a challenge */
     const uint8_t *own_challenge = outq.buf[(outq.tail - 1) % QN];
     int own_len = outq.len[(outq.tail - 1) % QN];
@@ -465,9 +496,9 @@ static void test_bad_responses_do_not_unlock(void) {
     CHECK(R.locked && R.mode == RELAY_DISARMED && R.stats.cmd_accepted == 0);
     CHECK(R.stats.challenge_bad == 2 && R.stats.unsigned_dropped == 1);
     CHECK(R.stats.bad_signature == 1);          /* the flipped byte fails the CRC already */
-    CHECK(R.stats.rx_packets == 2 + 40);        /* the two wrong nonces and the commands */
+    CHECK(R.stats.rx_packets == 1 + 2 + 40);    /* hello, the two wrong nonces, the commands */
     CHECK(R.stats.own_dropped == 5 + 1);        /* the reflected datagram (HB, SYS_STATUS,
-                                                   SERVO, IMU, challenge) and the reply */       /* the reflected datagram's 6 + challenge, ours */
+                                                   SERVO, IMU, challenge) and the reply */
     CHECK(R.stats.timesync_replies == replies); /* the reflected challenge was not answered */
     CHECK(R.stats.cmd_locked == 40);
     /* the real answer still works */
@@ -495,6 +526,7 @@ static void test_bad_responses_do_not_unlock(void) {
     }
     /* all 64 bits set: N = 2^63 - 1, the largest positive int64 */
     boot(0, 0xFFFFFFFFFFFFFFFFull, true);
+    send_hello();
     relay_step(&R, &a, &c);
     int64_t nn = 0; int sok = 0;
     CHECK(challenge_in_out(&nn, &sok) && nn == INT64_MAX && sok);
@@ -582,7 +614,7 @@ static void test_commands_at_or_before_t0_dropped(void) {
     CHECK(!R.locked && R.session_ts == t0);
     CHECK(R.stats.cmd_locked == 1 && R.stats.cmd_accepted == 1 && c.motors_speed[0] == 250);
     /* after the session: older or equal on the session's stream (replayed), <= T0 on
-     * another stream or system, or newer but not the session's stream (outside it) */
+     * another stream or system, or newer but not the session's stream (not the owner) */
     uint8_t b[300]; int n;
     n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0, 255, 0); q_push(&inq, b, n);
     n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 - 1, 255, 0); q_push(&inq, b, n);
@@ -590,7 +622,9 @@ static void test_commands_at_or_before_t0_dropped(void) {
     n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 - 1000, 254, 0); q_push(&inq, b, n);
     n = gcs_cmd_from(b, HALF, 0, 10000, KEY, 1, t0 + 5, 255, 3); q_push(&inq, b, n);
     c = tick(&a);
-    CHECK(R.stats.replayed == 2 && R.stats.cmd_outside_session == 3);
+    /* (the three others are authentic, but not the owner's: counted, answered with a
+     * control report, never obeyed) */
+    CHECK(R.stats.replayed == 2 && R.stats.cmd_not_owner == 3 && R.stats.cmd_outside_session == 0);
     CHECK(R.stats.cmd_accepted == 1 && R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
     gcs_ts = t0 + 10;
     send_cmd(HALF, 0, 15000); c = tick(&a);                  /* the session's: obeyed */
@@ -619,6 +653,395 @@ static void test_unsigned_mode_has_no_session(void) {
     CHECK(!R.locked && (relay_status_port(&R) & RELAY_STATUS_LOCKED) == 0);
 }
 
+/* ---------------------------------------------------------------- control authority */
+/* A service-side client: its address (ADDR index), MAVLink identity and signing stream. */
+typedef struct { int who; uint8_t sysid, compid, link; uint64_t ts; uint64_t t_us; } client_t;
+static client_t client(int who, uint8_t link, uint64_t ts) {
+    client_t c = {who, 255, 190, link, ts, 0}; return c; }
+
+static int c_pack_push(client_t *cl, mavlink_message_t *m) {
+    uint8_t b[300]; int n = gcs_finish(b, m);
+    int saved = g_from; g_from = cl->who; q_push(&inq, b, n); g_from = saved;
+    return n;
+}
+static void c_cmd(client_t *cl, const float c4[4], int armed) {
+    float controls[16] = {0}; memcpy(controls, c4, 4 * sizeof(float));
+    gcs_signing(KEY, R.cfg.signing, ++cl->ts, cl->link);
+    mavlink_message_t m; cl->t_us += 5000;
+    mavlink_msg_hil_actuator_controls_pack_chan(cl->sysid, cl->compid, CH_GCS, &m, cl->t_us,
+                                                controls, armed ? MAV_MODE_FLAG_SAFETY_ARMED : 0, 0);
+    c_pack_push(cl, &m);
+}
+static void c_hb(client_t *cl) {
+    gcs_signing(KEY, R.cfg.signing, ++cl->ts, cl->link);
+    mavlink_message_t m;
+    mavlink_msg_heartbeat_pack_chan(cl->sysid, cl->compid, CH_GCS, &m, MAV_TYPE_GCS,
+                                    MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE);
+    c_pack_push(cl, &m);
+}
+static void c_timesync(client_t *cl, int64_t tc1, int64_t ts1) {
+    gcs_signing(KEY, R.cfg.signing, ++cl->ts, cl->link);
+    mavlink_message_t m;
+    mavlink_msg_timesync_pack_chan(cl->sysid, cl->compid, CH_GCS, &m, tc1, ts1);
+    c_pack_push(cl, &m);
+}
+/* The kill (spider_link.control.kill_command); returns its bytes in out (for replays). */
+static int c_kill(client_t *cl, uint8_t *out) {
+    gcs_signing(KEY, R.cfg.signing, ++cl->ts, cl->link);
+    mavlink_message_t m;
+    mavlink_msg_command_long_pack_chan(cl->sysid, cl->compid, CH_GCS, &m, 1, 1, 400, 0, 0.0f,
+                                       21196.0f, 0, 0, 0, 0, 0);
+    uint8_t b[300]; int n = gcs_finish(b, &m);
+    if (out) memcpy(out, b, (size_t)n);
+    int saved = g_from; g_from = cl->who; q_push(&inq, b, n); g_from = saved;
+    return n;
+}
+
+/* What the relay sent since the last flush, per destination. */
+typedef struct {
+    int datagrams, msgs, signed_ok, heartbeats, imu, servo, reports, kill_acks, ts_replies,
+        challenges;
+    mavlink_command_ack_t report;      /* the last control report */
+    mavlink_heartbeat_t hb;            /* the last HEARTBEAT */
+    mavlink_servo_output_raw_t servo_last;
+    int64_t challenge;                 /* ts1 of the last challenge */
+} seen_t;
+static seen_t seen_by(int who) {
+    seen_t s; memset(&s, 0, sizeof(s));
+    mavlink_get_channel_status(MAVLINK_COMM_3)->signing = NULL;
+    for (int d = outq.head; d < outq.tail; d++) {
+        if (!addr_is(&outq.addr[d % QN], who)) continue;
+        s.datagrams++;
+        const uint8_t *b = outq.buf[d % QN]; int len = outq.len[d % QN];
+        mavlink_status_t st; mavlink_message_t m;
+        for (int i = 0; i < len; i++) {
+            if (mavlink_parse_char(MAVLINK_COMM_3, b[i], &m, &st) != MAVLINK_FRAMING_OK) continue;
+            uint8_t fb[MAVLINK_MAX_PACKET_LEN]; uint16_t fl = mavlink_msg_to_send_buffer(fb, &m);
+            s.signed_ok += relay_signature_ok(KEY, fb, fl); s.msgs++;
+            if (m.msgid == MAVLINK_MSG_ID_HEARTBEAT) { s.heartbeats++; mavlink_msg_heartbeat_decode(&m, &s.hb); }
+            if (m.msgid == MAVLINK_MSG_ID_HIGHRES_IMU) s.imu++;
+            if (m.msgid == MAVLINK_MSG_ID_SERVO_OUTPUT_RAW) {
+                s.servo++; mavlink_msg_servo_output_raw_decode(&m, &s.servo_last); }
+            if (m.msgid == MAVLINK_MSG_ID_TIMESYNC) {
+                mavlink_timesync_t t; mavlink_msg_timesync_decode(&m, &t);
+                if (t.tc1 == 0) { s.challenges++; s.challenge = t.ts1; } else s.ts_replies++;
+            }
+            if (m.msgid == MAVLINK_MSG_ID_COMMAND_ACK) {
+                mavlink_command_ack_t ack; mavlink_msg_command_ack_decode(&m, &ack);
+                if (ack.command == RELAY_CONTROL_REPORT_COMMAND) { s.reports++; s.report = ack; }
+                if (ack.command == RELAY_KILL_COMMAND && ack.result == MAV_RESULT_ACCEPTED) s.kill_acks++;
+            }
+        }
+        mavlink_reset_channel_status(MAVLINK_COMM_3);
+    }
+    return s;
+}
+static HAL_command_t step(const HAL_acquisition_t *a) {
+    HAL_command_t c; memset(&c, 0x7f, sizeof(c)); relay_step(&R, a, &c); return c; }
+static void flush_out(void) { outq.head = outq.tail; }
+
+/* Run to the next challenge (sent to `cl`'s address) and answer it from `cl`; the answer is
+ * read on the next tick. Returns the nonce answered (0: no challenge reached cl). */
+static int64_t c_answer(client_t *cl, const HAL_acquisition_t *a) {
+    for (int k = 0; k < 2 * (int)RELAY_CHALLENGE_TICKS; k++) {
+        step(a);
+        seen_t s = seen_by(cl->who);
+        flush_out();
+        if (s.challenges) { c_timesync(cl, 424242, s.challenge); return s.challenge; }
+    }
+    return 0;
+}
+/* The owner reported in a control report: sysid | link << 8 | port << 16, as an int32. */
+static int report_names(const mavlink_command_ack_t *r, uint8_t compid, uint8_t sysid,
+                        uint8_t link, uint16_t port) {
+    uint32_t p; memcpy(&p, &r->result_param2, 4);
+    return r->progress == compid && (p & 0xFF) == sysid && ((p >> 8) & 0xFF) == link &&
+           (p >> 16) == port;
+}
+
+static const float FULL[4] = {1.0f, 1.0f, 1.0f, 1.0f};
+
+static void test_owner_gets_the_stream_others_get_reports(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    client_t ca = client(A, 7, 800000000000ull), cb = client(B, 9, 800000100000ull);
+    /* nothing heard: the relay sends nowhere (a challenge goes out with no address) */
+    step(&a);
+    CHECK(outq.tail == 0 && R.stats.challenge_sent == 1);
+    /* free (locked): the stream goes to whoever spoke last — B, then A */
+    c_hb(&cb); step(&a);
+    CHECK(seen_by(B).imu == 1 && seen_by(A).datagrams == 0); flush_out();
+    c_hb(&ca); step(&a);
+    CHECK(seen_by(A).imu == 1 && seen_by(B).datagrams == 0); flush_out();
+    /* A answers the challenge: A (address + stream) owns the relay */
+    CHECK(c_answer(&ca, &a) == (int64_t)NONCE_A);
+    step(&a); flush_out();
+    CHECK(!R.locked && R.have_owner && addr_is(&R.owner_addr, A));
+    CHECK(R.owner_key[0] == 255 && R.owner_key[1] == 190 && R.owner_key[2] == 7);
+    CHECK(R.stats.owner_claims == 1);
+    /* A flies; B sends armed full thrust and heartbeats every tick, and asks for the time */
+    int a_imu = 0, b_stream = 0, b_reports = 0, b_hb = 0, b_report_ok = 1, motors_ok = 1;
+    int a_reports = 0, ticks = 100;
+    c_cmd(&ca, HALF, 1); step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED);
+    uint32_t not_owner0 = R.stats.cmd_not_owner;
+    for (int k = 0; k < ticks; k++) {
+        c_cmd(&ca, HALF, 1);
+        if (k % 3 == 0) c_hb(&cb);                           /* the report's slot: HB first */
+        c_cmd(&cb, FULL, 1);
+        if (k == 50) c_timesync(&cb, 0, 4711);
+        HAL_command_t c = step(&a);
+        motors_ok &= c.motors_speed[0] == 250 && c.motors_speed[2] == 500 && c.motors_speed[3] == 0;
+        seen_t sa = seen_by(A), sb = seen_by(B);
+        a_imu += sa.imu; a_reports += sa.reports;
+        b_stream += sb.imu + sb.servo;
+        b_hb += sb.heartbeats; b_reports += sb.reports;
+        if (sb.reports) {
+            /* names A: component 190, system 255, link 7, port 40000; armed: DENIED */
+            b_report_ok &= report_names(&sb.report, 190, 255, 7, 40000) &&
+                           sb.report.result == MAV_RESULT_DENIED &&
+                           sb.report.target_system == 255 && sb.report.target_component == 190;
+        }
+        if (k == 50) CHECK(sb.ts_replies == 1 && sa.ts_replies == 0);
+        flush_out();
+    }
+    CHECK(motors_ok && R.mode == RELAY_ARMED);               /* B never moved a motor */
+    CHECK(a_imu == ticks && a_reports == 0);                 /* A: every tick, no gap */
+    CHECK(b_stream == 0);                                    /* B: no sensor stream */
+    CHECK(R.stats.cmd_not_owner - not_owner0 == (uint32_t)ticks);
+    CHECK(b_reports == ticks / (int)RELAY_REPORT_TICKS && b_report_ok); /* 1 per 100 ms */
+    CHECK(b_hb == 2);                   /* ticks 0 and 60: our HEARTBEAT with the report */
+    CHECK(R.stats.timesync_replies == 1 && R.have_owner && addr_is(&R.owner_addr, A));
+    /* not armed: TEMPORARILY_REJECTED; a HEARTBEAT from B: our HEARTBEAT + the report */
+    c_cmd(&ca, HALF, 0);
+    for (int k = 0; k < 25; k++) step(&a);
+    flush_out();
+    c_hb(&cb); step(&a);
+    seen_t sb = seen_by(B); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && sb.reports == 1 && sb.heartbeats == 1 && sb.imu == 0);
+    CHECK(sb.report.result == MAV_RESULT_TEMPORARILY_REJECTED && sb.signed_ok == sb.msgs);
+    CHECK((sb.hb.custom_mode & 3u) == RELAY_DISARMED);
+    /* the owner's stream from another address (a restarted service, same link id, new port;
+     * or another host with A's port) is not the owner */
+    client_t a_moved = ca; a_moved.who = C;
+    for (int k = 0; k < (int)RELAY_REPORT_TICKS; k++) step(&a); /* the report rate limit */
+    flush_out();
+    c_cmd(&a_moved, FULL, 1);
+    HAL_command_t c = step(&a);
+    CHECK(c.motors_speed[0] == 0 && R.mode == RELAY_DISARMED && seen_by(C).reports == 1);
+    CHECK(seen_by(C).imu == 0 && seen_by(A).imu == 1);
+    flush_out();
+}
+
+static void test_unsigned_first_command_claims(void) {
+    boot(0, 0, false);
+    HAL_acquisition_t a = level();
+    client_t ca = client(A, 0, 0), cb = client(B, 0, 0);
+    c_hb(&ca); step(&a); CHECK(seen_by(A).imu == 1); flush_out();
+    c_hb(&cb); step(&a); CHECK(seen_by(B).imu == 1 && seen_by(A).imu == 0); flush_out();
+    CHECK(!R.have_owner);                                    /* heartbeats never claim */
+    c_timesync(&cb, 0, 5); step(&a); flush_out();
+    CHECK(!R.have_owner && R.stats.timesync_replies == 1);   /* nor TIMESYNC requests */
+    const float bad[4] = {NAN, 0, 0, 0};
+    c_cmd(&cb, bad, 1); step(&a); flush_out();
+    CHECK(!R.have_owner && R.stats.cmd_invalid == 1);        /* an invalid command neither */
+    c_cmd(&ca, HALF, 1);
+    HAL_command_t c = step(&a);
+    CHECK(R.have_owner && addr_is(&R.owner_addr, A) && c.motors_speed[0] == 250);
+    CHECK(seen_by(A).imu == 1); flush_out();
+    int b_stream = 0, ok = 1, reports = 0;
+    for (int k = 0; k < 40; k++) {
+        c_cmd(&ca, HALF, 1); c_cmd(&cb, FULL, 1); c_hb(&cb);
+        c = step(&a);
+        ok &= c.motors_speed[0] == 250;
+        seen_t sb = seen_by(B);
+        b_stream += sb.imu; reports += sb.reports;
+        if (sb.reports) ok &= report_names(&sb.report, 190, 255, 0, 40000);
+        flush_out();
+    }
+    CHECK(ok && b_stream == 0 && reports == 2 && R.stats.cmd_not_owner == 40);
+    /* A disarms and goes silent: released after 2 s; B's first command claims it */
+    c_cmd(&ca, HALF, 0); step(&a);                           /* A's last packet */
+    for (int k = 0; k < (int)RELAY_RELEASE_TICKS - 1; k++) step(&a);
+    CHECK(R.have_owner);                                     /* 399 ticks later */
+    step(&a); flush_out();
+    CHECK(!R.have_owner && !R.locked && R.stats.owner_releases == 1);
+    c_cmd(&cb, HALF, 1); c = step(&a);
+    CHECK(R.have_owner && addr_is(&R.owner_addr, B) && c.motors_speed[0] == 250);
+    flush_out();
+}
+
+static void test_kill_from_any_key_holder(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    client_t ca = client(A, 7, 800000000000ull), cb = client(B, 9, 800000100000ull);
+    c_hb(&ca); c_answer(&ca, &a); step(&a); flush_out();
+    CHECK(R.have_owner && addr_is(&R.owner_addr, A));
+    c_cmd(&ca, HALF, 1); HAL_command_t c = step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
+    /* B (not the owner) kills: motors off in this very tick, ACK to B, status at once */
+    uint8_t kill[300]; int kill_n;
+    c_cmd(&ca, HALF, 1);
+    kill_n = c_kill(&cb, kill);
+    c = step(&a);
+    seen_t sa = seen_by(A), sb = seen_by(B); flush_out();
+    CHECK(c.motors_speed[0] == 0 && c.motors_speed[2] == 0 && R.mode == RELAY_CUT);
+    CHECK(R.cut_reason == RELAY_CUT_KILL && R.stats.kills == 1);
+    CHECK(sb.kill_acks == 1 && sb.imu == 0);
+    CHECK(sa.heartbeats == 1 && sa.hb.custom_mode == (RELAY_CUT | (RELAY_CUT_KILL << 8)));
+    CHECK(sa.servo == 1 && sa.servo_last.port == (RELAY_CUT | RELAY_STATUS_KILL));
+    /* latched: A's armed commands do not restart the motors */
+    int max_motor = 0;
+    for (int k = 0; k < 30; k++) { c_cmd(&ca, HALF, 1); c = step(&a); if (c.motors_speed[0] > max_motor) max_motor = c.motors_speed[0]; }
+    flush_out();
+    CHECK(max_motor == 0 && R.mode == RELAY_CUT);
+    /* the kill replayed byte for byte: refused (it would be refused as a stream too) */
+    g_from = B; q_push(&inq, kill, kill_n); g_from = A;
+    c_cmd(&ca, HALF, 0);                                     /* A's disarm clears the cut */
+    step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.cut_reason == 0 && R.stats.kills == 1);
+    /* a disarmed command before a kill in the same datagram does not clear it */
+    c_cmd(&ca, HALF, 1); step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED);
+    c_cmd(&ca, HALF, 0); c_kill(&ca, NULL);                  /* the owner may kill too */
+    step(&a); flush_out();
+    CHECK(R.mode == RELAY_CUT && R.stats.kills == 2);
+    for (int k = 0; k < 5; k++) step(&a);                    /* the old disarm is not after it */
+    CHECK(R.mode == RELAY_CUT);
+    c_cmd(&ca, HALF, 0); step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED);
+    /* a new stream's kill older than the newest authentic timestamp - 60 s: never acts */
+    client_t old = client(B, 30, ca.ts - RELAY_NEW_STREAM_MAX_AGE - 10);
+    c_kill(&old, NULL); c = step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.stats.stream_too_old == 1 && R.stats.kills == 2);
+    /* recorded before the session opened (a stream this boot never saw, < 60 s old, e.g.
+     * from an earlier boot): the T0 floor refuses it */
+    client_t before = client(B, 31, R.session_ts - 100);
+    c_kill(&before, NULL); step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.stats.kill_refused == 1 && R.stats.kills == 2);
+    /* forged: nothing */
+    uint8_t wrong[32]; memcpy(wrong, KEY, 32); wrong[3] ^= 1;
+    gcs_signing(wrong, 1, cb.ts + 1000, cb.link);
+    mavlink_message_t m;
+    mavlink_msg_command_long_pack_chan(255, 190, CH_GCS, &m, 1, 1, 400, 0, 0.0f, 21196.0f, 0, 0, 0, 0, 0);
+    uint8_t fb[300]; int fn = gcs_finish(fb, &m); g_from = B; q_push(&inq, fb, fn); g_from = A;
+    step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.stats.kills == 2);
+    /* a plain disarm (param2 = 0) is not a kill */
+    gcs_signing(KEY, 1, ++cb.ts, cb.link);
+    mavlink_msg_command_long_pack_chan(255, 190, CH_GCS, &m, 1, 1, 400, 0, 0.0f, 0.0f, 0, 0, 0, 0, 0);
+    fn = gcs_finish(fb, &m); g_from = B; q_push(&inq, fb, fn); g_from = A;
+    step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.stats.kills == 2);
+}
+
+static void test_release_relocks_with_a_fresh_nonce(void) {
+    CHECK(relay_derive_nonce(NONCE_A, 1) == 0x067ff37759348e7aull);   /* hashlib, by hand */
+    CHECK(relay_derive_nonce(NONCE_A, 2) == 0x543b8fd26b186431ull);
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    client_t ca = client(A, 7, 800000000000ull), cb = client(B, 9, 800000100000ull);
+    c_hb(&ca); c_answer(&ca, &a); step(&a); flush_out();
+    CHECK(R.have_owner && addr_is(&R.owner_addr, A));
+    /* an armed owner going silent: the 50 ms cut first, released only 2 s after its last
+     * packet; B talks all along and never takes over while armed */
+    c_cmd(&ca, HALF, 1);
+    HAL_command_t c = step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED);
+    const uint32_t last = R.tick - 1;
+    int released_while_armed = 0, took_over = 0;
+    while (R.tick - last < RELAY_RELEASE_TICKS) {
+        c_hb(&cb); c_cmd(&cb, FULL, 1);
+        c = step(&a); flush_out();
+        released_while_armed |= !R.have_owner && R.mode == RELAY_ARMED;
+        took_over |= c.motors_speed[0] == 500;
+    }
+    CHECK(!released_while_armed && !took_over && R.mode == RELAY_CUT);
+    CHECK(R.cut_reason == RELAY_CUT_LINK_TIMEOUT && R.have_owner);   /* B's packets don't count */
+    c_hb(&cb); step(&a); flush_out();
+    CHECK(!R.have_owner && R.locked && R.stats.owner_releases == 1);
+    CHECK(R.nonce == relay_derive_nonce(NONCE_A, 1) && R.nonce != (NONCE_A & RELAY_NONCE_MASK));
+    /* the fresh challenge goes to the last authentic sender (B); the old nonce is bad */
+    c_timesync(&cb, 424242, (int64_t)NONCE_A); step(&a); flush_out();
+    CHECK(R.locked && R.stats.challenge_bad == 1);
+    CHECK(c_answer(&cb, &a) == (int64_t)relay_derive_nonce(NONCE_A, 1));
+    step(&a); flush_out();
+    CHECK(!R.locked && R.have_owner && addr_is(&R.owner_addr, B) && R.owner_key[2] == 9);
+    /* the latched cut survives the change of owner until the new owner's disarm */
+    c_cmd(&cb, HALF, 1); c = step(&a); flush_out();
+    CHECK(R.mode == RELAY_CUT && c.motors_speed[0] == 0);
+    c_cmd(&cb, HALF, 0); step(&a); flush_out();
+    c_cmd(&cb, HALF, 1); c = step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED && c.motors_speed[0] == 250);
+    /* A now gets control reports naming B */
+    c_cmd(&cb, HALF, 1); c_cmd(&ca, FULL, 1); c = step(&a);
+    seen_t sa = seen_by(A); flush_out();
+    CHECK(c.motors_speed[0] == 250 && sa.reports == 1 && sa.imu == 0);
+    CHECK(report_names(&sa.report, 190, 255, 9, 40001) && sa.report.result == MAV_RESULT_DENIED);
+    /* a disarmed owner that keeps talking (heartbeats only) is never released */
+    c_cmd(&cb, HALF, 0); step(&a);
+    for (int k = 0; k < 3 * (int)RELAY_RELEASE_TICKS; k++) { if (k % 100 == 0) c_hb(&cb); step(&a); flush_out(); }
+    CHECK(R.have_owner && addr_is(&R.owner_addr, B) && R.stats.owner_releases == 1);
+    /* silent: released again, a third nonce */
+    for (int k = 0; k < (int)RELAY_RELEASE_TICKS; k++) { step(&a); flush_out(); }
+    CHECK(!R.have_owner && R.locked && R.nonce == relay_derive_nonce(NONCE_A, 2));
+}
+
+static void test_stream_slots_never_run_out(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    uint64_t now = 900000000000ull; /* wall clock of the service host, 10 us units */
+    uint8_t first_answer[300]; int first_n = 0;
+    /* 20 service restarts, each with a new link id (and port), each one flies, disarms and
+     * goes silent; a `lab check` with its own link id in between */
+    int all_flew = 1;
+    for (int i = 0; i < 20; i++) {
+        client_t s = client(i % 2 ? A : B, (uint8_t)(10 + i), now);
+        client_t lab = client(C, (uint8_t)(100 + i), now + 50);
+        c_hb(&s);
+        int64_t nonce = c_answer(&s, &a);
+        if (i == 0) { first_n = inq.len[(inq.tail - 1) % QN];
+                      memcpy(first_answer, inq.buf[(inq.tail - 1) % QN], (size_t)first_n); }
+        step(&a); flush_out();
+        all_flew &= nonce != 0 && R.have_owner && addr_is(&R.owner_addr, s.who) &&
+                    R.owner_key[2] == s.link;
+        c_timesync(&lab, 0, 1); step(&a);
+        all_flew &= seen_by(C).ts_replies == 1;              /* answered, not refused */
+        flush_out();
+        c_cmd(&s, HALF, 1); HAL_command_t c = step(&a);
+        all_flew &= c.motors_speed[0] == 250;
+        c_cmd(&s, HALF, 0); step(&a);
+        for (int k = 0; k < (int)RELAY_RELEASE_TICKS; k++) { step(&a); flush_out(); }
+        all_flew &= !R.have_owner && R.locked;
+        now = s.ts + 100000;                                 /* a second later */
+    }
+    CHECK(all_flew && R.n_streams == RELAY_STREAMS);
+    CHECK(R.stats.streams_evicted == 40 - RELAY_STREAMS && R.stats.owner_claims == 20);
+    /* the first restart's answer, replayed: its stream was evicted long ago; refused */
+    uint32_t too_old = R.stats.stream_too_old, bad = R.stats.challenge_bad;
+    q_push(&inq, first_answer, first_n); step(&a); flush_out();
+    CHECK(R.stats.stream_too_old == too_old + 1 && R.stats.challenge_bad == bad && R.locked);
+    /* a new stream at or below the evicted floor, too (a recorded stream of this boot
+     * never seen before cannot exist; anything not newer than what was evicted is refused) */
+    client_t low = client(B, 200, R.evicted_floor - 1);
+    c_timesync(&low, 0, 1); step(&a);
+    CHECK(seen_by(B).ts_replies == 0 && R.stats.stream_too_old == too_old + 2); flush_out();
+    /* the live owner's slot is never evicted: an owner flying while 30 new streams come */
+    client_t s = client(A, 250, now);
+    c_hb(&s); c_answer(&s, &a); step(&a); flush_out();
+    CHECK(R.have_owner && R.owner_key[2] == 250);
+    int ok = 1;
+    for (int i = 0; i < 30; i++) {
+        client_t lab = client(C, (uint8_t)(120 + i), s.ts + 10);
+        c_timesync(&lab, 0, 1);
+        c_cmd(&s, HALF, 1);
+        HAL_command_t c = step(&a);
+        ok &= c.motors_speed[0] == 250 && seen_by(C).ts_replies == 1;
+        flush_out();
+    }
+    CHECK(ok && R.mode == RELAY_ARMED && R.stats.cmd_accepted >= 20 + 30);
+}
+
 int main(void) {
     test_motor_mapping();
     test_sha256_vector();
@@ -636,6 +1059,11 @@ int main(void) {
     test_recorded_session_replayed_after_reboot();
     test_commands_at_or_before_t0_dropped();
     test_unsigned_mode_has_no_session();
+    test_owner_gets_the_stream_others_get_reports();
+    test_unsigned_first_command_claims();
+    test_kill_from_any_key_holder();
+    test_release_relocks_with_a_fresh_nonce();
+    test_stream_slots_never_run_out();
     printf("relay unit tests: %d checks, %d failed\n", g_checks, g_fail);
     return g_fail ? 1 : 0;
 }
