@@ -1,6 +1,6 @@
 # Real-time budget for hosts on cgroup v1 (docker info: "Cgroup Version: 1"). There a
 # container's cpu.rt_runtime_us is 0 unless given one, and SCHED_FIFO is refused whatever
-# its capabilities and rlimits (the plant then logs "scheduling normal (SCHED_FIFO 50
+# its capabilities and rlimits (the plant then logs "scheduling normal (SCHED_FIFO 10
 # refused: … cpu.rt_runtime_us is 0 …)"). Use with a daemon started with a budget to share:
 #   dockerd --cpu-rt-runtime=950000          (or "cpu-rt-runtime": 950000 in daemon.json)
 #   docker compose -f docker/compose.yaml -f docker/compose.rt-cgroupv1.yaml up
