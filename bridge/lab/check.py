@@ -21,7 +21,12 @@ Checks, in order, each PASS / WARN / FAIL with a one-line detail:
    when it stays locked (docs/relay-session.md). Unlocking arms nothing: the motors stay
    off until the service sends armed commands.
 
-The check never arms anything: it sends HEARTBEAT and TIMESYNC only.
+The check never arms anything: it sends HEARTBEAT and TIMESYNC only (and answers a free
+relay's challenge), so it never takes a vehicle from the controller that owns it. A vehicle
+owned by another controller sends its sensors to its owner only: the check then reports
+the owner (item **control**, WARN) and skips the sensor, battery and session items. A
+relay it unlocked is free again 2 s after the check ends (docs/protocol.md, "Control
+authority").
 """
 
 from __future__ import annotations
@@ -116,6 +121,7 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     CheckReport
     """
     from spider_link import codec as mc
+    from spider_link.control import parse_control_report
     from spider_link.udp import UdpLink, is_loopback
 
     mav = mc.mavlink
@@ -125,7 +131,7 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     loopback = is_loopback(host)
     st = {"imu": [], "flow": [], "sonar": [], "rtt": [], "offset": [], "battery": None,
           "types": set(), "hb": None, "relay": None, "relay_locked_seen": False,
-          "challenges": 0}
+          "challenges": 0, "owner": None}
 
     def on(m, now):
         t = m.get_type()
@@ -147,6 +153,10 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
         elif t == "SERVO_OUTPUT_RAW":
             st["relay"] = m.port
             st["relay_locked_seen"] |= bool(m.port & RELAY_LOCKED)
+        elif t == "COMMAND_ACK":
+            rep = parse_control_report(m)
+            if rep is not None:
+                st["owner"] = rep
 
     with UdpLink(("127.0.0.1" if loopback else "0.0.0.0", 0), remote=(host, port)) as link:
         def pump(timeout_s):
@@ -232,6 +242,17 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
                                "TIMESYNC (the software plant does not; the relay does)",
                                {"loss_pct": None}))
         items.append(CheckItem("clock offset", "WARN", "unknown (no TIMESYNC)"))
+    owner = st["owner"]
+    if owner is not None and len(st["imu"]) < 10:
+        # another controller owns the vehicle: it sends its sensors to its owner only, and
+        # the check takes nothing from it (HEARTBEAT and TIMESYNC never claim a vehicle)
+        items.append(CheckItem(
+            "control", "WARN",
+            f"the vehicle is controlled by another controller ({owner.owner.describe()}, "
+            f"motors {'armed' if owner.armed else 'not armed'}): sensor, battery and "
+            "session checks skipped (its sensor stream goes to its owner only)",
+            {"owner": owner.owner.describe(), "owner_armed": owner.armed}))
+        return CheckReport(target, items)
     imu = st["imu"]
     if len(imu) < 10:
         items.append(CheckItem("sensor stream", "FAIL",
