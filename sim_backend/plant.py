@@ -412,8 +412,10 @@ class Vehicle:
             return []
         self._report_next_ns = now_ns + self._report_ns
         self.stats.reports += 1
-        rep = self.codec.encode(K.control_report(self.owner_id, self.motors_on, sysid, compid))
-        return [self.heartbeat_datagram() + rep if heartbeat else rep]
+        # encoded in the order sent: signed, each packet's timestamp must increase
+        hb = self.heartbeat_datagram() if heartbeat else b""
+        return [hb + self.codec.encode(K.control_report(self.owner_id, self.motors_on,
+                                                        sysid, compid))]
 
     # ------------------------------------------------------------------ protocol
     def _validate(self, c0, c1, c2, c3, flags: int) -> list | None:

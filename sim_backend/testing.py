@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 
-__all__ = ["PlantProcess", "parse_stats_line", "HostileProxy", "hostile_burst"]
+__all__ = ["PlantProcess", "PlantClient", "parse_stats_line", "HostileProxy", "hostile_burst"]
 
 _LISTEN = re.compile(r"plant listening ((?:\S+:\d+ ?)+) \(")
 
@@ -107,6 +107,182 @@ class PlantProcess:
 
     def __exit__(self, *exc) -> None:
         self.kill()
+
+
+class PlantClient:
+    """One controller of a plant vehicle on its own UDP socket, recording all it receives.
+
+    A test double of a service: it sends what it is told (commands, heartbeats, resets,
+    kills) and keeps every message the vehicle sends it, by kind, in arrival order.
+
+    Parameters
+    ----------
+    plant_addr : (host, port)
+        The vehicle's address.
+    signing_key : bytes, optional
+        32-byte key (sign everything, require signatures).
+    link_id : int
+        Signing link id of this client's packets.
+    system_id, component_id : int
+        MAVLink identity (default: the service's, 255/190).
+    lockstep : bool
+        The lockstep flag of the commands it sends.
+
+    Attributes
+    ----------
+    t_usec : int
+        Time of the newest state received (-1: none yet).
+    x : ndarray, shape (12,) or None
+        Newest truth state (an ``ODOMETRY`` of any component).
+    states, heartbeats, sys_status, reports, acks, timesyncs : list
+        Messages received: states (the first message of each state datagram), the
+        vehicle's ``HEARTBEAT``, ``SYS_STATUS``, control reports
+        (:class:`spider_link.control.Owner`), other ``COMMAND_ACK``, ``TIMESYNC``.
+    events : list of (str, message)
+        Everything above in arrival order (``"state"``, ``"heartbeat"``, ...).
+    """
+
+    def __init__(self, plant_addr, signing_key: bytes | None = None, link_id: int = 0,
+                 system_id: int = 255, component_id: int = 190, lockstep: bool = True):
+        from spider_link import codec as C
+        from spider_link.udp import UdpLink
+
+        self._C = C
+        m = C.mavlink
+        self._ids = {m.MAVLINK_MSG_ID_ODOMETRY: "odometry",
+                     m.MAVLINK_MSG_ID_HIGHRES_IMU: "state",
+                     m.MAVLINK_MSG_ID_HEARTBEAT: "heartbeat",
+                     m.MAVLINK_MSG_ID_SYS_STATUS: "sys_status",
+                     m.MAVLINK_MSG_ID_COMMAND_ACK: "ack",
+                     m.MAVLINK_MSG_ID_TIMESYNC: "timesync"}
+        self.link = UdpLink(("127.0.0.1", 0), remote=tuple(plant_addr)).open()
+        self.codec = C.MavCodec(system_id, component_id, signing_key, link_id=link_id)
+        self.lockstep = lockstep
+        self.t_usec = -1
+        self.x = None
+        self.states: list = []
+        self.heartbeats: list = []
+        self.sys_status: list = []
+        self.reports: list = []
+        self.acks: list = []
+        self.timesyncs: list = []
+        self.events: list = []
+
+    @property
+    def port(self) -> int:
+        """This client's UDP source port."""
+        return self.link.local_addr[1]
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __enter__(self) -> PlantClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg) -> None:
+        """Encode and send one message."""
+        self.link.send(self.codec.encode(msg))
+
+    def command(self, t_usec: int, u_norm4, armed: bool) -> None:
+        """Send one ``HIL_ACTUATOR_CONTROLS`` for plant time ``t_usec``."""
+        self.send(self._C.hil_actuator_controls(t_usec, u_norm4, armed, self.lockstep))
+
+    def heartbeat(self) -> None:
+        """Send a ground station's ``HEARTBEAT``."""
+        m = self._C.mavlink
+        self.send(self._C.heartbeat(m.MAV_TYPE_GCS, autopilot=m.MAV_AUTOPILOT_INVALID))
+
+    # ------------------------------------------------------------------ receive
+    def poll(self, timeout_s: float = 0.02) -> bool:
+        """Take what arrives within ``timeout_s``; True if a newer state came."""
+        from spider_link import control as K
+
+        C = self._C
+        new = False
+        for data, _ in self.link.recv(timeout_s):
+            msgs = self.codec.decode(data)
+            first_state = True
+            for msg in msgs:
+                kind = self._ids.get(msg.get_msgId())
+                if kind in ("odometry", "state"):
+                    if kind == "odometry":
+                        self.x = C.odometry_to_x(msg)
+                    if first_state:
+                        first_state = False
+                        self.states.append(msg)
+                        self.events.append(("state", msg))
+                        if msg.time_usec > self.t_usec:
+                            self.t_usec, new = int(msg.time_usec), True
+                elif kind == "heartbeat":
+                    self.heartbeats.append(msg)
+                    self.events.append(("heartbeat", msg))
+                elif kind == "sys_status":
+                    self.sys_status.append(msg)
+                    self.events.append(("sys_status", msg))
+                elif kind == "ack":
+                    rep = K.parse_control_report(msg)
+                    if rep is not None:
+                        self.reports.append(rep)
+                        self.events.append(("report", rep))
+                    else:
+                        self.acks.append(msg)
+                        self.events.append(("ack", msg))
+                elif kind == "timesync":
+                    self.timesyncs.append(msg)
+                    self.events.append(("timesync", msg))
+        return new
+
+    def wait(self, pred, timeout_s: float = 10.0) -> bool:
+        """Poll until ``pred()`` is true or ``timeout_s`` (wall clock) has passed."""
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() >= deadline:
+                return False
+            self.poll(0.01)
+        return True
+
+    def step(self, u_norm4, armed: bool = True, timeout_s: float = 10.0,
+             retry_s: float = 0.02) -> int:
+        """Lockstep: command the newest state's time, wait for a newer state (re-sending
+        the same command every ``retry_s``); return its time."""
+        if self.t_usec < 0:
+            raise RuntimeError("no state yet")
+        t = self.t_usec
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.command(t, u_norm4, armed)
+            if self.poll(retry_s) or self.wait(lambda: self.t_usec > t, retry_s):
+                return self.t_usec
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no state after t_usec={t} within {timeout_s} s")
+
+    def handshake(self, timeout_s: float = 10.0) -> int:
+        """Send HEARTBEATs until a state arrives; return its time."""
+        deadline = time.monotonic() + timeout_s
+        n = len(self.states)
+        while len(self.states) == n:
+            if time.monotonic() >= deadline:
+                raise TimeoutError("no state from the plant")
+            self.heartbeat()
+            self.poll(0.05)
+        return self.t_usec
+
+    def reset(self, x_m=0.0, y_m=0.0, z_m=0.0, yaw_rad=0.0, timeout_s: float = 10.0) -> int:
+        """Send a reset; return the ``COMMAND_ACK`` result (the next run's states follow:
+        :attr:`t_usec` is reset to -1 on accept)."""
+        n = len(self.acks)
+        self.send(self._C.reset_command(x_m, y_m, z_m, yaw_rad))
+        if not self.wait(lambda: len(self.acks) > n, timeout_s):
+            raise TimeoutError("no COMMAND_ACK for the reset")
+        res = int(self.acks[-1].result)
+        if res == self._C.mavlink.MAV_RESULT_ACCEPTED:
+            self.t_usec = -1
+            self.wait(lambda: self.t_usec >= 0, timeout_s)
+        return res
 
 
 class HostileProxy:
