@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: venv test test-kernels lint bench demo clean lock
+.PHONY: venv test test-kernels test-safety lint bench demo clean lock
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,11 @@ test: $(STAMP)
 # (Haswell, Sandybridge, Prescott on x86-64): a solver can work on one kernel only.
 test-kernels: $(STAMP)
 	$(BIN)/python tests/blas_kernels.py pytest
+
+# The safety-contract tests alone (pytest marker `safety`): every failsafe, stop and kill
+# path and control-authority rule through real processes.
+test-safety: $(STAMP)
+	$(BIN)/python -m pytest -q -m safety
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -233,7 +233,8 @@ class MavlinkUdpBackend:
                 "owner_armed": None if ours else v.owner_armed,
                 "reports": v.reports,
                 "identity": {"system_id": mc.SERVICE_SYSTEM_ID,
-                             "component_id": mc.SERVICE_COMPONENT_ID, "link_id": self.link_id}}
+                             "component_id": mc.SERVICE_COMPONENT_ID, "link_id": self.link_id,
+                             "port": self._link.local_addr[1] if self._link else None}}
 
     def vehicle_cut(self) -> str | None:
         """The vehicle reports its motors cut (latched): why, or None."""

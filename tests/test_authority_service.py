@@ -1,0 +1,153 @@
+"""One controller per vehicle, a service that stalled, the battery — the service's side
+(issue 17), through real processes: the software plant and ``spider-hil serve`` as
+subprocesses, MAVLink over UDP on 127.0.0.1, Zenoh on free loopback ports.
+
+Each test cites the line of docs/lab-guide.md's failsafes table (or docs/zenoh-api.md's
+``status`` fields) it proves.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import stack
+from test_zenoh_server import free_port, wait_until
+
+from bridge.client import CommandRejected, Vehicle
+from sim_backend.testing import PlantProcess
+
+pytestmark = [pytest.mark.timeout(240), pytest.mark.safety]
+
+
+def _client(zport: int) -> Vehicle:
+    return Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=3.0)
+
+
+def _try(fn) -> bool:
+    try:
+        fn()
+        return True
+    except CommandRejected:
+        return False
+
+
+def _hover(v: Vehicle, altitude_m: float = 1.0) -> None:
+    wait_until(lambda: _try(v.arm), 20, "arm")
+    v.takeoff(altitude_m)
+    v.wait_for_mode("HOLD", timeout_s=60)
+
+
+def _serve(tmp: Path, name: str, backend: str, zport: int, extra: str = ""):
+    d = tmp / name
+    d.mkdir()
+    return d, stack.serve(d, stack.service_config(backend, zport, extra))
+
+
+def _end(*procs) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(30)
+            except Exception:  # noqa: BLE001
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.parametrize("profile", ["truth", "sensors"])
+def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, profile):
+    """failsafes table, "a second controller speaks to the vehicle": a second service
+    started against a hovering vehicle starts (it does not mistake the silence for a
+    lockstep plant), sends no actuator command at all, refuses ``arm`` naming the owner,
+    says so in ``status.link.control``; the vehicle does not move; once the first service
+    has landed and left, the second one takes over and flies."""
+    with PlantProcess(["--profile", profile, "--quiet"]) as plant:        # real time
+        h, p = plant.addresses[0]
+        backend = f"sim+udp://{h}:{p}" if profile == "truth" else \
+            f"spider+udp://{h}:{p}?unsigned=1&require_rtt=0"
+        za, zb = free_port(), free_port()
+        da, a = _serve(tmp_path, "a", backend, za)
+        b = None
+        try:
+            with _client(za) as va, _client(zb) as vb:
+                stack.wait_running(va, a, da / "serve.log")
+                _hover(va, 1.0)
+                a_port = va.status()["link"]["control"]["identity"]["port"]
+                z0 = va.status()["position_ned_m"][2]
+                db, b = _serve(tmp_path, "b", backend, zb)
+                stack.wait_running(vb, b, db / "serve.log")
+                st = wait_until(lambda: (s := vb.status())["link"]["control"]["state"] ==
+                                "other" and s, 10, "B sees the vehicle owned")
+                ctl = st["link"]["control"]
+                assert f"port {a_port}" in ctl["owner"], ctl
+                assert ctl["owner_armed"] is True, ctl
+                with pytest.raises(CommandRejected) as rej:
+                    vb.arm()
+                assert "controlled by another controller" in rej.value.error
+                assert f"port {a_port}" in rej.value.error
+                # while B runs, A's vehicle holds (the hover's own wander is ~1 cm; 5 cm
+                # is far below what a second controller's commands did before: > 1 m)
+                t_end = time.monotonic() + 3.0
+                while time.monotonic() < t_end:
+                    sa = va.status()
+                    assert sa["mode"] == "HOLD", sa["mode"]
+                    assert abs(sa["position_ned_m"][2] - z0) < 0.05, sa["position_ned_m"]
+                    time.sleep(0.2)
+                # A lands and leaves (SIGTERM lands first); B takes over once the vehicle
+                # is free (motors off, owner silent 2 s)
+                a.send_signal(signal.SIGTERM)
+                assert a.wait(60) == 0, (da / "serve.log").read_text()
+                wait_until(lambda: _try(vb.arm), 20, "B arms once the vehicle is free")
+                assert vb.status()["link"]["control"]["state"] == "ours"
+                vb.takeoff(0.5)
+                vb.wait_for_mode("HOLD", timeout_s=60)
+                vb.land()
+                vb.wait_for_mode("DISARMED", timeout_s=60)
+        finally:
+            _end(b, a)
+        final = plant.stop()
+        # B never sent one actuator command while A owned the vehicle: the plant counted
+        # no command from a non-owner
+        assert final.get("not_owner", 0) == 0, final
+
+
+def test_a_stalled_service_never_flies_the_fallen_vehicle_back_up(tmp_path):
+    """failsafes table, "the service stalls": frozen 2 s mid-hover (SIGSTOP/SIGCONT), the
+    plant's 100 ms watchdog cuts the motors (latched); on resume the service goes to
+    DISARMED with an event naming the stall and never climbs by itself; a fresh ``arm``
+    flies again."""
+    with PlantProcess(["--quiet"]) as plant:                              # real time
+        h, p = plant.addresses[0]
+        zport = free_port()
+        d, proc = _serve(tmp_path, "s", f"sim+udp://{h}:{p}", zport)
+        try:
+            with _client(zport) as v:
+                stack.wait_running(v, proc, d / "serve.log")
+                _hover(v, 1.0)
+                list(v.events(timeout_s=0.0))
+                proc.send_signal(signal.SIGSTOP)
+                time.sleep(2.0)
+                proc.send_signal(signal.SIGCONT)
+                ev = wait_until(lambda: next((e for e in v.events(timeout_s=0.1)
+                                              if e["to"] == "DISARMED"), None), 10,
+                                "DISARMED after the stall")
+                assert "stalled" in ev["reason"] or "cut" in ev["reason"], ev
+                # from now on the vehicle only falls or rests: its altitude never grows by
+                # more than the estimate's noise (the truth profile: none; 2 cm margin)
+                heights = []
+                t_end = time.monotonic() + 2.0
+                while time.monotonic() < t_end:
+                    st = v.latest_state()
+                    if st is not None and st["t"] >= ev["t"]:
+                        heights.append(-st["x"][2])
+                    time.sleep(0.02)
+                assert heights, "no telemetry after the stall"
+                assert max(heights) <= heights[0] + 0.02, heights
+                assert heights[-1] < 0.05, heights[-1]          # on the floor
+                assert v.status()["mode"] == "DISARMED"
+                _hover(v, 0.5)                                   # a fresh arm flies
+        finally:
+            _end(proc)
