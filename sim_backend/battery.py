@@ -154,10 +154,10 @@ class Battery(BaseModel):
         return self.ocv_v(self.soc(charge_c)) - self.internal_resistance_ohm * current_a
 
     def remaining_pct(self, charge_c: float) -> int:
-        """Remaining charge in whole percent (0 … 100; 0 only when empty), for
+        """Remaining charge in whole percent, rounded (0 … 100; 0 only when empty), for
         ``SYS_STATUS.battery_remaining``."""
         if self.ideal:
             return 100
         if charge_c <= 0.0:
             return 0
-        return max(1, min(100, int(100.0 * self.soc(charge_c))))
+        return max(1, min(100, round(100.0 * self.soc(charge_c))))
