@@ -57,33 +57,29 @@ def _challenge(m) -> bool:
     return m.get_type() == "TIMESYNC" and m.tc1 == 0
 
 
-class RelayHost:
-    """``relay_host`` subprocess on a loopback port, and a service-side codec + socket.
+class ServiceClient:
+    """A service-side client of a relay: its own loopback UDP socket and signing stream.
 
     Parameters
     ----------
-    build_dir : pathlib.Path
-        Where ``relay_host`` was built.
-    *args : str
-        Extra ``relay_host`` arguments.
+    remote : (str, int)
+        The relay's address.
     key : bytes or None
-        The relay's signing key (None: ``--unsigned``, and an unsigned codec); the codec
-        signs with KEY otherwise.
+        Signing key of the codec (None: unsigned).
+    link_id : int
+        Signing link id of the codec (its stream is (255, 190, link_id)).
     answer_challenges : bool
         Answer the relay's session challenges in :meth:`pump`, as the service does.
     """
 
-    def __init__(self, build_dir: pathlib.Path, *args: str, key: bytes | None = KEY,
+    def __init__(self, remote: tuple[str, int], key: bytes | None = KEY, link_id: int = 0,
                  answer_challenges: bool = True):
         self.link = UdpLink(("127.0.0.1", 0)).open()
-        port = free_port()
-        cmd = [str(build_dir / "relay_host"), "--listen", f"127.0.0.1:{port}", *args]
-        cmd += ["--key", key.hex()] if key is not None else ["--unsigned"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True)
-        self.link.remote = ("127.0.0.1", port)
-        self.codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID,
-                                 None if key is None else KEY)
+        self.link.remote = remote
+        #: The UDP source port of this client's datagrams.
+        self.port: int = self.link.local_addr[1]
+        self.codec = mc.MavCodec(mc.SERVICE_SYSTEM_ID, mc.SERVICE_COMPONENT_ID, key,
+                                 link_id=link_id)
         self.msgs: list = []
         self.answer_challenges = answer_challenges
         #: ts1 (the nonce) of every challenge received, in order.
@@ -124,10 +120,46 @@ class RelayHost:
                     return m
         raise AssertionError("timed out waiting for the relay")
 
+    def close(self) -> None:
+        self.link.close()
+
+
+class RelayHost(ServiceClient):
+    """``relay_host`` subprocess on a loopback port, and a service-side codec + socket
+    (:class:`ServiceClient`: more clients may talk to :attr:`address`).
+
+    Parameters
+    ----------
+    build_dir : pathlib.Path
+        Where ``relay_host`` was built.
+    *args : str
+        Extra ``relay_host`` arguments.
+    key : bytes or None
+        The relay's signing key (None: ``--unsigned``, and an unsigned codec); the codec
+        signs with KEY otherwise.
+    answer_challenges : bool
+        Answer the relay's session challenges in :meth:`pump`, as the service does.
+    link_id : int
+        The first client's signing link id.
+    """
+
+    def __init__(self, build_dir: pathlib.Path, *args: str, key: bytes | None = KEY,
+                 answer_challenges: bool = True, link_id: int = 0):
+        port = free_port()
+        super().__init__(("127.0.0.1", port), None if key is None else KEY, link_id,
+                         answer_challenges)
+        cmd = [str(build_dir / "relay_host"), "--listen", f"127.0.0.1:{port}", *args]
+        cmd += ["--key", key.hex()] if key is not None else ["--unsigned"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        #: The relay's address (for more clients).
+        self.address = ("127.0.0.1", port)
+
     def stop(self) -> dict:
+        """Stop the relay; its exit statistics (one JSON line)."""
         self.proc.terminate()
         out, err = self.proc.communicate(timeout=10)
-        self.link.close()
+        self.close()
         return json.loads(out.strip().splitlines()[-1])
 
 
