@@ -2,6 +2,9 @@
 # pymavlink's own mavgen from its bundled common.xml: nothing generated is committed.
 #   make -C firmware test            build and run the relay's unit tests (host gcc)
 #   make -C firmware host            POSIX host build of the relay (UDP, stub HAL)
+#   make -C firmware test-arm        the unit tests cross-built for 32-bit ARM (the drone's
+#                                    CPU), run under qemu-arm; one line and success when
+#                                    arm-linux-gnueabi-gcc or qemu-arm is missing
 #   make -C firmware BUILD=/tmp/x    build somewhere else
 PYTHON ?= $(firstword $(wildcard ../.venv/bin/python) python3)
 BUILD  ?= build
@@ -13,7 +16,10 @@ INC    := -Iinclude -Isrc -I$(MAVDIR)
 SRC    := src/relay.c
 HDRS   := src/relay.h include/rsedu_hal_stub.h
 
-.PHONY: all test host headers clean
+ARM_CC   ?= arm-linux-gnueabi-gcc
+QEMU_ARM ?= qemu-arm
+
+.PHONY: all test host headers clean test-arm
 
 all: test host
 
@@ -34,6 +40,16 @@ test: $(BUILD)/test_relay
 	$(BUILD)/test_relay
 
 host: $(BUILD)/relay_host
+
+# MAVLINK_ALIGNED_FIELDS=0: the generated accessors copy byte by byte (fields of packed
+# mavlink_message_t are not aligned; 8-byte loads from them trap on ARM).
+test-arm: $(MAVHDR)
+	@if ! command -v $(ARM_CC) >/dev/null 2>&1 || ! command -v $(QEMU_ARM) >/dev/null 2>&1; then \
+	  echo "test-arm: skipped: $(ARM_CC) or $(QEMU_ARM) not found (apt: gcc-arm-linux-gnueabi qemu-user)"; \
+	else \
+	  $(ARM_CC) $(CFLAGS) -DMAVLINK_ALIGNED_FIELDS=0 -static $(INC) -o $(BUILD)/test_relay_arm \
+	    $(SRC) tests/test_relay.c -lm && $(QEMU_ARM) $(BUILD)/test_relay_arm; \
+	fi
 
 clean:
 	rm -rf $(BUILD)

@@ -12,6 +12,8 @@
  * With --plant the stub HAL is fed by the software plant (`spider-hil plant --profile
  * sensors`, real time, unsigned): its IMU/ultrasound/flow become HAL_acquisition_t and
  * motors_speed goes back as HIL_ACTUATOR_CONTROLS — the whole physical path but the radio.
+ * Its plant socket binds 127.0.0.1:(listen port + 1) when free, so a restarted relay_host
+ * is the same controller for the plant (which takes commands from its owner only).
  *
  * Signed, it starts locked (docs/relay-session.md): its per-boot nonce comes from
  * /dev/urandom, so every start of the process is a new boot with a new nonce. --nonce N

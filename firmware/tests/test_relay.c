@@ -335,36 +335,47 @@ static void test_sensor_packets(void) {
     relay_step(&R, &a, &c);                                  /* tick 0: heartbeat too */
     int n = parse_out(ms, 8, &ok);
     CHECK(n == 6 && ok == 6);        /* HB, SYS_STATUS, SERVO_OUTPUT, IMU, sonar, challenge */
+    /* decoded into local structs (memcpy): no getter reads a wide field from an element of
+     * the packed mavlink_message_t array (misaligned: traps on 32-bit ARM) */
+    mavlink_heartbeat_t hb; mavlink_servo_output_raw_t so; mavlink_timesync_t ts;
+    mavlink_sys_status_t ss; mavlink_highres_imu_t imu; mavlink_distance_sensor_t ds;
+    mavlink_optical_flow_rad_t fl;
     CHECK(ms[0].msgid == MAVLINK_MSG_ID_HEARTBEAT);
-    CHECK(mavlink_msg_heartbeat_get_custom_mode(&ms[0]) == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
+    mavlink_msg_heartbeat_decode(&ms[0], &hb);
+    CHECK(hb.custom_mode == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
     CHECK(ms[2].msgid == MAVLINK_MSG_ID_SERVO_OUTPUT_RAW);
-    CHECK(mavlink_msg_servo_output_raw_get_servo1_raw(&ms[2]) == 0);
-    CHECK(mavlink_msg_servo_output_raw_get_port(&ms[2]) == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
-    CHECK(ms[5].msgid == MAVLINK_MSG_ID_TIMESYNC && mavlink_msg_timesync_get_tc1(&ms[5]) == 0 &&
-          mavlink_msg_timesync_get_ts1(&ms[5]) == (int64_t)NONCE_A);
-    for (int i = 2; i < 4; i++) ms[i] = ms[i + 1];
+    mavlink_msg_servo_output_raw_decode(&ms[2], &so);
+    CHECK(so.servo1_raw == 0 && so.port == (RELAY_DISARMED | RELAY_STATUS_LOCKED));
+    CHECK(ms[5].msgid == MAVLINK_MSG_ID_TIMESYNC);
+    mavlink_msg_timesync_decode(&ms[5], &ts);
+    CHECK(ts.tc1 == 0 && ts.ts1 == (int64_t)NONCE_A);
     CHECK(ms[1].msgid == MAVLINK_MSG_ID_SYS_STATUS);
-    CHECK(mavlink_msg_sys_status_get_voltage_battery(&ms[1]) == 3900);
-    CHECK(ms[2].msgid == MAVLINK_MSG_ID_HIGHRES_IMU);
-    CHECK(fabsf(mavlink_msg_highres_imu_get_zacc(&ms[2]) + 9.81f) < 1e-6f);
-    CHECK(fabsf(mavlink_msg_highres_imu_get_xgyro(&ms[2]) - 0.1f) < 1e-6f);
-    CHECK(fabsf(mavlink_msg_highres_imu_get_pressure_alt(&ms[2]) - 1.25f) < 1e-6f);
-    CHECK(ms[3].msgid == MAVLINK_MSG_ID_DISTANCE_SENSOR);
-    CHECK(mavlink_msg_distance_sensor_get_current_distance(&ms[3]) == 123);
-    CHECK(mavlink_msg_distance_sensor_get_signal_quality(&ms[3]) == 100);
+    mavlink_msg_sys_status_decode(&ms[1], &ss);
+    CHECK(ss.voltage_battery == 3900);
+    CHECK(ms[3].msgid == MAVLINK_MSG_ID_HIGHRES_IMU);
+    mavlink_msg_highres_imu_decode(&ms[3], &imu);
+    CHECK(fabsf(imu.zacc + 9.81f) < 1e-6f);
+    CHECK(fabsf(imu.xgyro - 0.1f) < 1e-6f);
+    CHECK(fabsf(imu.pressure_alt - 1.25f) < 1e-6f);
+    CHECK(ms[4].msgid == MAVLINK_MSG_ID_DISTANCE_SENSOR);
+    mavlink_msg_distance_sensor_decode(&ms[4], &ds);
+    CHECK(ds.current_distance == 123 && ds.signal_quality == 100);
     a.sonar_new = 0;
     relay_step(&R, &a, &c); relay_step(&R, &a, &c);
     a.flow_new = 1;
     relay_step(&R, &a, &c);                                   /* tick 3: flow, 3 ticks integrated */
     n = parse_out(ms, 8, &ok);
     CHECK(n == 2 && ok == 2);
-    CHECK(ms[0].msgid == MAVLINK_MSG_ID_HIGHRES_IMU && mavlink_msg_highres_imu_get_time_usec(&ms[0]) == 15000);
+    CHECK(ms[0].msgid == MAVLINK_MSG_ID_HIGHRES_IMU);
+    mavlink_msg_highres_imu_decode(&ms[0], &imu);
+    CHECK(imu.time_usec == 15000);
     CHECK(ms[1].msgid == MAVLINK_MSG_ID_OPTICAL_FLOW_RAD);
-    CHECK(mavlink_msg_optical_flow_rad_get_integration_time_us(&ms[1]) == 20000);
+    mavlink_msg_optical_flow_rad_decode(&ms[1], &fl);
+    CHECK(fl.integration_time_us == 20000);
     /* 4 ticks of 0.2 rad/s x 5 ms since start (the first flow sample integrates from tick 0) */
-    CHECK(fabsf(mavlink_msg_optical_flow_rad_get_integrated_x(&ms[1]) - 4 * 0.2f * 0.005f) < 1e-6f);
-    CHECK(fabsf(mavlink_msg_optical_flow_rad_get_integrated_xgyro(&ms[1]) - 4 * 0.1f * 0.005f) < 1e-6f);
-    CHECK(mavlink_msg_optical_flow_rad_get_quality(&ms[1]) == 200);
+    CHECK(fabsf(fl.integrated_x - 4 * 0.2f * 0.005f) < 1e-6f);
+    CHECK(fabsf(fl.integrated_xgyro - 4 * 0.1f * 0.005f) < 1e-6f);
+    CHECK(fl.quality == 200);
 }
 
 /* The TIMESYNC reply to the service's request (tc1 = 0) in the newest outbound datagram. */
