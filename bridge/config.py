@@ -272,10 +272,16 @@ class SafetyConfig(_Model):
     landed_z_m : float
         ``z`` above which (NED, ≥ −landed_z_m) the vehicle counts as on the ground.
     battery_warn_v, battery_refuse_arm_v, battery_land_v : float
-        Battery voltage (V, as the vehicle reports it: under load while flying) below which
-        an event warns, ``arm`` is refused, and a flying vehicle lands. In that order
-        (warn ≥ refuse-arm ≥ land): no flight starts that must land at once. The
-        defaults fit the Rolling Spider's 1S LiPo (docs/lab-guide.md, "Battery").
+        Battery voltage thresholds (V) below which an event warns, ``arm`` is refused, and
+        a flying vehicle lands. In that order (warn ≥ refuse-arm ≥ land): no flight starts
+        that must land at once. They compare the *resting* voltage: the reported voltage
+        plus the sag of the load now (``battery_sag_v``), so one scale serves the vehicle
+        at rest and in flight. The defaults fit the Rolling Spider's 1S LiPo (≈ 20 %,
+        15 % and 8 % charge; docs/lab-guide.md, "Battery").
+    battery_sag_v : float
+        The voltage sag at hover (V): internal resistance × hover current (0.05 Ω × 4 A
+        for the Rolling Spider's pack). Scaled with the commanded rotor power
+        ``(Σω² / Σω²_hover)^1.5``; 0 compares the reported voltage as it is.
     """
 
     geofence_min_ned_m: tuple[float, float, float] = (-5.0, -5.0, -4.0)
@@ -297,9 +303,10 @@ class SafetyConfig(_Model):
     landing_speed_mps: float = Field(0.4, gt=0, le=3)
     max_altitude_m: float = Field(3.5, gt=0)
     landed_z_m: float = Field(0.02, gt=0)
-    battery_warn_v: float = Field(3.6, ge=0, le=60)
-    battery_refuse_arm_v: float = Field(3.55, ge=0, le=60)
-    battery_land_v: float = Field(3.4, ge=0, le=60)
+    battery_warn_v: float = Field(3.66, ge=0, le=60)
+    battery_refuse_arm_v: float = Field(3.62, ge=0, le=60)
+    battery_land_v: float = Field(3.55, ge=0, le=60)
+    battery_sag_v: float = Field(0.2, ge=0, le=5)
 
     @property
     def ceiling_altitude_m(self) -> float:

@@ -276,6 +276,9 @@ class ControlLoop:
         self._vehicle = getattr(backend, "vehicle", None)
         self._kill_now = getattr(backend, "kill_now", None)
         self._battery_rx_ns = 0
+        #: Σω² of the four rotors at hover (rad²/s²), for the battery's sag under load
+        af = getattr(getattr(controller, "schedule", None), "airframe", None)
+        self.hover_omega_sq_sum = 4.0 * af.hover_omega_sq if af is not None else 0.0
         #: the vehicle's command watchdog (s): a real-time tick later than this after the
         #: previous one means the vehicle has cut its motors (we stalled)
         self.watchdog_s = float(getattr(backend, "watchdog_s", math.inf))
@@ -465,7 +468,10 @@ class ControlLoop:
         if v.battery_rx_ns != self._battery_rx_ns:
             self._battery_rx_ns = v.battery_rx_ns
             if v.battery_v is not None:
-                sup.battery(t_s, v.battery_v)
+                load = 0.0
+                if sup.motors != MotorState.OFF and self.hover_omega_sq_sum > 0:
+                    load = max(0.0, float(self.u_prev.sum()) / self.hover_omega_sq_sum) ** 1.5
+                sup.battery(t_s, v.battery_v, load)
 
     def _vehicle_restarted(self, t_s: float) -> None:
         """The backend saw a new run (battery swap): nothing of the old run is kept."""

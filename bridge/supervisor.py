@@ -691,27 +691,41 @@ class Supervisor:
         if self.mode != Mode.DISARMED:
             self._go(Mode.DISARMED, reason)
 
-    def battery(self, t_s: float, voltage_v: float) -> None:
-        """A new battery voltage (V): below ``battery_warn_v`` an event (once a flight),
-        below ``battery_land_v`` a flying vehicle lands (``battery_refuse_arm_v`` is an arm
-        check, :meth:`battery_refusal`)."""
+    def battery(self, t_s: float, voltage_v: float, load: float = 0.0) -> None:
+        """A new battery voltage: below ``battery_warn_v`` an event (once, until it
+        recovers), below ``battery_land_v`` a flying vehicle lands (``battery_refuse_arm_v``
+        is an arm check, :meth:`battery_refusal`).
+
+        Parameters
+        ----------
+        t_s : float
+            Vehicle time (s).
+        voltage_v : float
+            Reported battery voltage (V).
+        load : float
+            Rotor power now relative to hover, ``(Σω² / Σω²_hover)^1.5`` (0 with the
+            motors off): the thresholds compare ``voltage_v + battery_sag_v · load``.
+        """
         s = self.safety
-        self._battery_v = float(voltage_v)
+        v = float(voltage_v) + s.battery_sag_v * max(0.0, float(load))
+        self._battery_v = v
         m = self.mode
-        if voltage_v < s.battery_land_v and m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING):
+        what = f"{voltage_v:.2f} V" + (f" ({v:.2f} V at rest)" if v != voltage_v else "")
+        if v < s.battery_land_v and m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING):
             self._begin_landing(t_s)
-            self._go(Mode.LANDING, f"battery low: {voltage_v:.2f} V < safety.battery_land_v "
+            self._go(Mode.LANDING, f"battery low: {what} < safety.battery_land_v "
                                    f"{s.battery_land_v:g} V; land")
-        elif voltage_v < s.battery_warn_v and not self._battery_warned:
+        elif v < s.battery_warn_v and not self._battery_warned:
             self._battery_warned = True
             self.on_event({"t": t_s, "from": m.value, "to": m.value, "battery": True,
-                           "reason": f"battery low: {voltage_v:.2f} V < safety.battery_warn_v "
+                           "reason": f"battery low: {what} < safety.battery_warn_v "
                                      f"{s.battery_warn_v:g} V"})
-        elif voltage_v >= s.battery_warn_v + 0.05:
-            self._battery_warned = False  # a fresh battery (or one recovering at rest)
+        elif v >= s.battery_warn_v + 0.05:
+            self._battery_warned = False  # a fresh battery
 
     def battery_refusal(self) -> str | None:
-        """Why ``arm`` is refused for the battery, or None (unknown voltage: no refusal)."""
+        """Why ``arm`` is refused for the battery, or None (unknown voltage: no refusal).
+        Compares the newest resting voltage (:meth:`battery`)."""
         v = self._battery_v
         lim = self.safety.battery_refuse_arm_v
         if v is not None and v < lim:
