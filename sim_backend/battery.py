@@ -114,13 +114,19 @@ class Battery(BaseModel):
         """Open-circuit voltage when full (V)."""
         return self.ocv_points_v[-1]
 
+    @property
+    def current_coefficients(self) -> tuple[float, float]:
+        """``(I_idle, k)`` of ``I = I_idle + k · (Σω²)^1.5`` (A, A/(rad²/s²)^1.5): what
+        :meth:`current_a` computes, for a caller's inner loop."""
+        return self.idle_current_a, self.hover_current_a / self.hover_omega_sq_sum ** 1.5
+
     # ------------------------------------------------------------------ functions
     def current_a(self, omega_sq_sum: float) -> float:
         """Current drawn (A) at rotor speeds with ``Σω² = omega_sq_sum`` (rad²/s²)."""
-        r = omega_sq_sum / self.hover_omega_sq_sum
-        if r <= 0.0:
-            return self.idle_current_a
-        return self.idle_current_a + self.hover_current_a * r * r ** 0.5
+        idle, k = self.current_coefficients
+        if omega_sq_sum <= 0.0:
+            return idle
+        return idle + k * omega_sq_sum * omega_sq_sum ** 0.5
 
     def discharge(self, charge_c: float, current_a: float, dt_s: float) -> float:
         """Charge left (C, ≥ 0) after drawing ``current_a`` (A) for ``dt_s`` (s)."""

@@ -244,6 +244,9 @@ class Vehicle:
         self._hb_cut = 0
         self.battery = Battery(endurance_s=cfg.battery_minutes * 60.0,
                                hover_omega_sq_sum=4.0 * self.af.hover_omega_sq)
+        # the battery's step, inlined in step() (the hot path): I = idle + k (Σω²)^1.5
+        self._bat_idle, self._bat_k = self.battery.current_coefficients
+        self._bat_drains = not self.battery.ideal
         self.last_tx_ns = 0
         self.reset_counter = 0
         self._state_vals: tuple = ()
@@ -305,10 +308,13 @@ class Vehicle:
         u = u_omega_sq if armed else (0.0, 0.0, 0.0, 0.0)
         self.x, self.omega = self.physics.step(self.x, u, self.dt_s, self.force_ned_n(),
                                                self.omega)
+        # the battery (Battery.current_a and Battery.discharge, inlined)
         w0, w1, w2, w3 = self.omega
-        bat = self.battery
-        self.current_a = i = bat.current_a(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3)
-        self.charge_c = bat.discharge(self.charge_c, i, self.dt_s)
+        s = w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3
+        self.current_a = i = self._bat_idle + self._bat_k * s * math.sqrt(s)
+        if self._bat_drains:
+            q = self.charge_c - i * self.dt_s
+            self.charge_c = q if q > 0.0 else 0.0
         if self._gust_b:
             n = self._gust_rng.standard_normal(3)
             a, b = self._gust_a, self._gust_b
@@ -456,9 +462,11 @@ class Vehicle:
         if self.cfg.lockstep:
             if tc == t:
                 self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
-                if not armed and self.cut_reason:
-                    self.cut_reason = 0  # a disarmed command clears the latched cut
-                self._mode_changed()
+                cut = self.cut_reason
+                if cut and not armed:
+                    self.cut_reason = cut = 0  # a disarmed command clears the latched cut
+                if (armed and not cut) != self._hb_on or cut != self._hb_cut:
+                    self._mode_changed()
                 self.step(u, armed and not self.cut_reason)
             elif tc < t:
                 st.duplicates += 1
@@ -481,9 +489,11 @@ class Vehicle:
         self.u_cmd, self.armed, self.cmd_rx_ns = u, armed, now_ns
         self.cmd_t_usec = tc
         self.watchdog_tripped = False
-        if not armed and self.cut_reason:
-            self.cut_reason = 0
-        self._mode_changed()
+        cut = self.cut_reason
+        if cut and not armed:
+            self.cut_reason = cut = 0
+        if (armed and not cut) != self._hb_on or cut != self._hb_cut:
+            self._mode_changed()
         return False
 
     def handle(self, data: bytes, addr, now_ns: int) -> list[bytes]:
@@ -655,6 +665,7 @@ class Plant:
         self.step_times_ns = array.array("q")
         self.late_steps = 0
         self.skipped = 0
+        self._owner_check_next = 0
         self._opened = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -756,12 +767,17 @@ class Plant:
         else:
             self._serve_realtime(stop)
 
+    #: How often the owners' silence is checked (ns): 1/40 of the 2 s release time.
+    OWNER_CHECK_NS = 50_000_000
+
     def _housekeeping(self, now_ns: int, hb_next: list, stats_next: list) -> None:
-        for i, v in enumerate(self.vehicles):
-            if v.owner is not None:
-                v.check_owner(now_ns)
-                if v.outbox:
-                    self._flush(i)
+        if now_ns >= self._owner_check_next:
+            self._owner_check_next = now_ns + self.OWNER_CHECK_NS
+            for i, v in enumerate(self.vehicles):
+                if v.owner is not None:
+                    v.check_owner(now_ns)
+                    if v.outbox:
+                        self._flush(i)
         if now_ns >= hb_next[0]:
             hb_next[0] = now_ns + int(self.cfg.heartbeat_period_s * 1e9)
             for i, v in enumerate(self.vehicles):
