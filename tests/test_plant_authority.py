@@ -96,6 +96,7 @@ def _claim(a: PlantClient, lockstep: bool) -> None:
         _realtime_fly(a, OFF, False, 0.05)
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 @pytest.mark.parametrize("lockstep,profile,signed", [
     (True, "truth", False), (True, "sensors", False), (False, "truth", False),
     (False, "sensors", False), (True, "truth", True), (False, "sensors", True)])
@@ -169,6 +170,7 @@ def test_second_controller_never_moves_steps_or_streams_the_vehicle(tmp_path, lo
         assert stats["steps"] == 101
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 @pytest.mark.parametrize("lockstep", [True, False])
 def test_kill_from_anyone_cuts_at_once_latched_until_the_owner_disarms(lockstep):
     with PlantProcess(_args(lockstep, "truth")) as p, \
@@ -231,6 +233,7 @@ def test_kill_from_anyone_cuts_at_once_latched_until_the_owner_disarms(lockstep)
     assert stats["kills"] == 1 and stats["cuts"] >= 1
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 @pytest.mark.parametrize("lockstep", [True, False])
 def test_disarmed_owner_released_after_silence_then_another_claims(lockstep):
     with PlantProcess(_args(lockstep, "truth")) as p, \
@@ -261,6 +264,7 @@ def test_disarmed_owner_released_after_silence_then_another_claims(lockstep):
     assert stats["claims"] == 2 and stats["released"] == 1
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 def test_armed_silent_owner_is_taken_over_only_after_the_watchdog_cut_and_release():
     with PlantProcess(["--watchdog-ms", "100"]) as p, \
             PlantClient(p.addresses[0], lockstep=False) as a, \
@@ -305,6 +309,7 @@ def test_armed_silent_owner_is_taken_over_only_after_the_watchdog_cut_and_releas
     assert stats["wd"] >= 1 and stats["released"] == 1 and stats["claims"] == 2
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 def test_lockstep_silent_armed_owner_is_cut_and_released():
     with PlantProcess(_args(True, "truth")) as p, \
             PlantClient(p.addresses[0]) as a, PlantClient(p.addresses[0]) as b:
@@ -337,6 +342,7 @@ def test_lockstep_silent_armed_owner_is_cut_and_released():
     assert stats["released"] == 1 and stats["cuts"] == 1
 
 
+@pytest.mark.safety  # through real processes: control authority and cuts
 def test_realtime_watchdog_cut_latches_until_a_disarmed_command():
     with PlantProcess(["--watchdog-ms", "100"]) as p, \
             PlantClient(p.addresses[0], lockstep=False) as a:

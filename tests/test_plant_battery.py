@@ -90,6 +90,7 @@ def _wait_sys_status(c: PlantClient) -> mavlink.MAVLink_sys_status_message:
     return c.sys_status[-1]
 
 
+@pytest.mark.safety  # the motors are cut at empty, latched
 @pytest.mark.parametrize("profile", ["truth", "sensors"])
 def test_lockstep_hover_drains_the_battery_and_cuts_the_motors_at_empty(profile):
     minutes = 0.05  # 3 s of hover = 600 steps
