@@ -46,6 +46,21 @@ def _serve(tmp: Path, name: str, backend: str, zport: int, extra: str = ""):
     return d, stack.serve(d, stack.service_config(backend, zport, extra))
 
 
+def _open_when_listening(zport: int, proc, d: Path) -> Vehicle:
+    """A client of a service that is still starting (its Zenoh port opens first)."""
+    from bridge.client import VehicleUnavailable
+
+    deadline = time.monotonic() + 60
+    while True:
+        assert proc.poll() is None, (d / "serve.log").read_text()
+        try:
+            return _client(zport).open()
+        except VehicleUnavailable:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def _end(*procs) -> None:
     for p in procs:
         if p is not None and p.poll() is None:
@@ -72,12 +87,12 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
         da, a = _serve(tmp_path, "a", backend, za)
         b = None
         try:
-            with _client(za) as va, _client(zb) as vb:
+            with _open_when_listening(za, a, da) as va:
                 stack.wait_running(va, a, da / "serve.log")
                 _hover(va, 1.0)
                 a_port = va.status()["link"]["control"]["identity"]["port"]
-                z0 = va.status()["position_ned_m"][2]
                 db, b = _serve(tmp_path, "b", backend, zb)
+                vb = _open_when_listening(zb, b, db)
                 stack.wait_running(vb, b, db / "serve.log")
                 st = wait_until(lambda: (s := vb.status())["link"]["control"]["state"] ==
                                 "other" and s, 10, "B sees the vehicle owned")
@@ -88,13 +103,17 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                     vb.arm()
                 assert "controlled by another controller" in rej.value.error
                 assert f"port {a_port}" in rej.value.error
-                # while B runs, A's vehicle holds (the hover's own wander is ~1 cm; 5 cm
-                # is far below what a second controller's commands did before: > 1 m)
+                # while B runs, A's vehicle holds its hover. Tolerance: the hover's own
+                # wander — about 1 cm on truth, up to ~6 cm flown on the estimate (sensors,
+                # measured) — with a margin; far below what a second service did before
+                # (a 0.75 m drop and 0.44 m of drift on sensors, > 1 m on truth).
+                tol = 0.05 if profile == "truth" else 0.15
                 t_end = time.monotonic() + 3.0
                 while time.monotonic() < t_end:
                     sa = va.status()
                     assert sa["mode"] == "HOLD", sa["mode"]
-                    assert abs(sa["position_ned_m"][2] - z0) < 0.05, sa["position_ned_m"]
+                    pos = sa["position_ned_m"]
+                    assert max(abs(pos[0]), abs(pos[1]), abs(pos[2] + 1.0)) < tol, pos
                     time.sleep(0.2)
                 # A lands and leaves (SIGTERM lands first); B takes over once the vehicle
                 # is free (motors off, owner silent 2 s)
@@ -106,6 +125,7 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                 vb.wait_for_mode("HOLD", timeout_s=60)
                 vb.land()
                 vb.wait_for_mode("DISARMED", timeout_s=60)
+                vb.close()
         finally:
             _end(b, a)
         final = plant.stop()
@@ -124,7 +144,7 @@ def test_a_stalled_service_never_flies_the_fallen_vehicle_back_up(tmp_path):
         zport = free_port()
         d, proc = _serve(tmp_path, "s", f"sim+udp://{h}:{p}", zport)
         try:
-            with _client(zport) as v:
+            with _open_when_listening(zport, proc, d) as v:
                 stack.wait_running(v, proc, d / "serve.log")
                 _hover(v, 1.0)
                 list(v.events(timeout_s=0.0))

@@ -8,6 +8,7 @@ import json
 import pathlib
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -62,8 +63,13 @@ def test_check_relay_ready_json(relay_bin, key):
     try:
         res = _cli("--drone", f"127.0.0.1:{port}", "--sign", str(path), "--duration", "1",
                    "--json")
-        # a second check against the same (now unlocked) relay: the session carries on
+        # a second check at once: the relay is still the first check's (it answered the
+        # challenge; silent for less than 2 s): reported as owned, nothing taken from it
         again = run_check("127.0.0.1", port, k, duration_s=0.3)
+        # 2 s after the first check went silent (motors off) the relay is free again and
+        # re-locks with a fresh challenge, which a third check answers
+        time.sleep(2.5)
+        third = run_check("127.0.0.1", port, k, duration_s=0.3)
     finally:
         stats = _stop(proc)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -77,8 +83,12 @@ def test_check_relay_ready_json(relay_bin, key):
     # the relay started locked; the check answered its challenge and it unlocked
     assert items["session"]["values"]["challenges_answered"] >= 1
     assert "established" in items["session"]["detail"]
-    session = {i.name: i for i in again.items}["session"]
-    assert again.ok and session.status == "PASS" and "already established" in session.detail
+    control = {i.name: i for i in again.items}["control"]
+    assert control.status == "WARN" and "another controller" in control.detail, again
+    assert control.values["owner_armed"] is False and "session" not in \
+        {i.name for i in again.items}
+    session = {i.name: i for i in third.items}["session"]
+    assert third.ok and session.status == "PASS" and "established" in session.detail, third
     assert stats["locked"] == 0 and stats["challenge_bad"] == 0
     # ... and nothing was armed: no command was ever sent
     assert stats["mode"] == 0 and stats["cmd_accepted"] == 0 and stats["cmd_locked"] == 0

@@ -33,8 +33,10 @@ def keyfile(tmp_path_factory):
     return p
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def plant(keyfile):
+    """A plant per test: the plant has one owner at a time, so a backend of the previous
+    test would own it for 2 s more (docs/protocol.md, "Control authority")."""
     with PlantProcess(["--lockstep", "--profile", "sensors", "--emit-truth", "--seed", "5",
                        "--sign", str(keyfile), "--quiet"]) as p:
         yield p
