@@ -135,8 +135,9 @@ def _realtime_run(n_vehicles: int, seconds: float, rt_priority: int = 0) -> dict
     with tempfile.TemporaryDirectory() as tmp:
         log = os.path.join(tmp, "timing.json")
         extra = ["--rt-priority", str(rt_priority)]
+        # an ideal battery: a run of 600 s outlasts the default 8-minute one (timing only)
         with PlantProcess(["--vehicles", str(n_vehicles), "--timing-log", log,
-                           "--quiet", *extra]) as plant:
+                           "--battery-minutes", "0", "--quiet", *extra]) as plant:
             links = [UdpLink(remote=a).open() for a in plant.addresses]
             codecs = [MavCodec(C.SERVICE_SYSTEM_ID, C.SERVICE_COMPONENT_ID)
                       for _ in plant.addresses]
