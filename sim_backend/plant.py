@@ -228,6 +228,8 @@ class Vehicle:
         self.u_scale = self.af.omega_sq_max
         self.dt_s = cfg.period_us * 1e-6
         self.period_us = cfg.period_us
+        #: lockstep: steps between two SYS_STATUS in the state datagrams (1 s plant time)
+        self._status_every = max(1, round(cfg.heartbeat_period_s * 1e6 / cfg.period_us))
         self.sensors = (SensorModel(cfg.sensors, [cfg.seed, self.index, 0], self.af.g_mps2)
                         if cfg.profile == "sensors" else None)
         self.stats = VehicleStats()
@@ -337,10 +339,19 @@ class Vehicle:
                     t, self.x, C.mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN, self.reset_counter)))
 
     def state_datagram(self) -> bytes:
-        """The newest state as one datagram (freshly encoded: new signature timestamps)."""
+        """The newest state as one datagram (freshly encoded: new signature timestamps).
+
+        In lockstep the state of every whole second of plant time also carries
+        ``SYS_STATUS``: the battery runs in plant time, so its report does too (the 1 Hz
+        wall-clock one would come once every tens of plant seconds at lockstep speed).
+        """
         if self._state_msgs is None:
-            return self.codec.encode_payload(_ODOMETRY, self._state_vals)
-        return b"".join(c.encode(m) for c, m in self._state_msgs)
+            data = self.codec.encode_payload(_ODOMETRY, self._state_vals)
+        else:
+            data = b"".join(c.encode(m) for c, m in self._state_msgs)
+        if self.cfg.lockstep and self.k % self._status_every == 0:
+            data += self.codec.encode(self.sys_status())
+        return data
 
     def custom_mode(self) -> int:
         """``HEARTBEAT.custom_mode``: mode (DISARMED/ARMED/CUT) and latched cut reasons."""
