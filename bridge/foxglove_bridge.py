@@ -51,6 +51,14 @@ _T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _D = np.diag([1.0, -1.0, -1.0])
 
 
+def _finite_or_none(v) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
 def _num(desc: str) -> dict:
     return {"type": "number", "description": desc}
 
@@ -65,6 +73,7 @@ SCHEMAS: dict[str, dict] = {
             "ref": {"type": "object", "properties": {
                 "x_m": _num("m"), "y_m": _num("m"), "z_m": _num("m"), "yaw_rad": _num("rad")}},
             "altitude_m": _num("−z (m above the ground)"),
+            "battery_v": _num("battery voltage the vehicle reported last (V; null unknown)"),
             "error_m": {"type": "object", "properties": {
                 "x": _num("m"), "y": _num("m"), "z": _num("m"), "norm": _num("m")}},
         }},
@@ -210,7 +219,7 @@ class VehicleChannels:
                         **dict(zip(STATE_NAMES, x, strict=True)),
                         "ref": {"x_m": ref[0], "y_m": ref[1], "z_m": ref[2],
                                 "yaw_rad": ref[3]},
-                        "altitude_m": -x[2],
+                        "altitude_m": -x[2], "battery_v": _finite_or_none(s.get("battery_v")),
                         "error_m": {"x": err[0], "y": err[1], "z": err[2],
                                     "norm": math.sqrt(sum(e * e for e in err))}},
                        log_time=log_time_ns)
@@ -381,7 +390,7 @@ def export_mcap(flight, path, vehicle: str | None = None, state_every: int = 1) 
                 ei += 1
             ch.publish_state({"t": t, "x": r["x_est"].tolist(), "ref": r["ref"][:4].tolist(),
                               "u": r["u"].tolist(), "mode": names[int(r["mode"])],
-                              "seq": i}, t_ns)
+                              "seq": i, "battery_v": float(r["battery_v"])}, t_ns)
         for ev in events[ei:]:
             ch.publish_event(ev, int(round(float(ev.get("t", 0.0)) * 1e9)))
     finally:

@@ -120,7 +120,7 @@ def export_csv(flight: Flight, fh) -> int:
     cols = (["t_s", "wall_s", "obs_t_s"] + [f"obs_{n}" for n in _STATE_NAMES]
             + [f"est_{n}" for n in _STATE_NAMES] + [f"ref_{n}" for n in _REF_NAMES]
             + [f"u{i}_omega_sq_rad2ps2" for i in range(1, 5)]
-            + ["period_err_us", "compute_us", "mode", "fresh", "saturated"])
+            + ["period_err_us", "compute_us", "mode", "fresh", "saturated", "battery_v"])
     w = csv.writer(fh)
     w.writerow(cols)
     for row in r:
@@ -130,7 +130,8 @@ def export_csv(flight: Flight, fh) -> int:
                    + [f"{v:.7g}" for v in row["x_obs"]] + [f"{v:.7g}" for v in row["x_est"]]
                    + [f"{v:.7g}" for v in row["ref"]] + [f"{v:.7g}" for v in row["u"]]
                    + [f"{row['period_err_us']:.6g}", f"{row['compute_us']:.6g}",
-                      names[row["mode"]], int(row["flags"] & 1), int((row["flags"] >> 1) & 1)])
+                      names[row["mode"]], int(row["flags"] & 1), int((row["flags"] >> 1) & 1),
+                      f"{row['battery_v']:.4g}"])
     return int(r.size)
 
 

@@ -457,6 +457,12 @@ class ControlLoop:
         except Exception:  # noqa: BLE001 - the next tick's fault handling reports it
             pass
 
+    def _battery_now(self) -> float:
+        """The battery voltage the vehicle reported last (V), NaN when unknown."""
+        v = self._vehicle
+        bv = None if v is None else v.battery_v
+        return math.nan if bv is None else bv
+
     def _vehicle_says(self, t_s: float) -> None:
         """The vehicle's own report: a cut we did not command, a new battery voltage."""
         sup = self.sup
@@ -605,7 +611,8 @@ class ControlLoop:
                         rec.begin()
                     rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
                                u, _MODE_CODE[mode], period_err_ns, compute_ns,
-                               ctrl.saturated and motors == MotorState.CONTROL)
+                               ctrl.saturated and motors == MotorState.CONTROL,
+                               self._battery_now())
                     if mode == Mode.DISARMED:
                         rec.end("disarmed")
                 rec.service()
@@ -622,9 +629,11 @@ class ControlLoop:
                 self.recorder_error = f"{type(exc).__name__}: {exc}"
         self.seq += 1
         if self.seq % self.telemetry_every == 0:
+            bv = self._battery_now()
             self.telemetry.append({
                 "t": round(t_s, 6), "x": x.tolist(), "ref": self.ref[:4].tolist(),
-                "u": u.tolist(), "mode": mode.value, "seq": self.seq})
+                "u": u.tolist(), "mode": mode.value, "seq": self.seq,
+                "battery_v": None if bv != bv else round(bv, 3)})
         self.stats.add(period_err_ns, compute_ns)
         if self.stats.ticks == 1:
             self.ticks_done.set()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 import queue
 import threading
@@ -33,7 +34,9 @@ __all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_even
            "MODE_NAMES", "write_problem"]
 
 MAGIC = b"SPHILFLT"
-FORMAT_VERSION = 1
+#: 2 (2026-12-18): ``battery_v`` added (196-byte records); 1: 192-byte records, still read
+#: (``battery_v`` NaN).
+FORMAT_VERSION = 2
 MODE_NAMES = [m.value for m in Mode]
 
 #: One row per tick. Flags: bit 0 fresh observation this tick, bit 1 controller saturated.
@@ -50,11 +53,15 @@ RECORD_DTYPE = np.dtype([
     ("mode", "u1"),            # index into MODE_NAMES
     ("flags", "u1"),
     ("_pad", "u1", (2,)),
+    ("battery_v", "<f4"),      # battery voltage the vehicle reported last (V; NaN unknown)
 ])
+#: Format 1's rows (read only): the same without ``battery_v``.
+RECORD_DTYPE_V1 = np.dtype([(n, RECORD_DTYPE.fields[n][0]) for n in RECORD_DTYPE.names
+                            if n != "battery_v"])
 
 
 _COLS = ("t_s", "wall_s", "obs_t_s", "x_obs", "x_est", "ref", "u", "period_err_us",
-         "compute_us", "mode", "flags")
+         "compute_us", "mode", "flags", "battery_v")
 
 
 class FlightRecorder:
@@ -186,7 +193,7 @@ class FlightRecorder:
         self._cols = None if b is None else tuple(b[n] for n in _COLS)
 
     def record(self, t_s, wall_s, obs_t_s, fresh, x_obs, x_est, ref, u, mode_code,
-               period_err_ns, compute_ns, saturated) -> None:
+               period_err_ns, compute_ns, saturated, battery_v: float = math.nan) -> None:
         """Append one row (loop thread)."""
         if not self.active:
             return
@@ -208,6 +215,7 @@ class FlightRecorder:
         c[8][i] = compute_ns * 1e-3
         c[9][i] = mode_code
         c[10][i] = (1 if fresh else 0) | (2 if saturated else 0)
+        c[11][i] = battery_v
         self._n = i + 1
         self.rows += 1
         if self._n >= self.block_rows:
@@ -412,13 +420,22 @@ def read_flight(path: str | Path) -> Flight:
         header = json.loads(data[12:12 + hl])
     except ValueError as exc:
         raise ValueError(f"{path}: bad header: {exc}") from None
-    if header.get("format") != FORMAT_VERSION:
+    dtypes = {1: RECORD_DTYPE_V1, FORMAT_VERSION: RECORD_DTYPE}
+    dt = dtypes.get(header.get("format"))
+    if dt is None:
         raise ValueError(f"{path}: flight format {header.get('format')!r}, this reader "
-                         f"reads {FORMAT_VERSION}")
-    if header.get("record_size") != RECORD_DTYPE.itemsize:
+                         f"reads {', '.join(str(k) for k in sorted(dtypes))}")
+    if header.get("record_size") != dt.itemsize:
         raise ValueError(f"{path}: record size {header.get('record_size')} != "
-                         f"{RECORD_DTYPE.itemsize}")
+                         f"{dt.itemsize}")
     body = memoryview(data)[12 + hl:]
-    n = len(body) // RECORD_DTYPE.itemsize
-    rows = np.frombuffer(body[:n * RECORD_DTYPE.itemsize], dtype=RECORD_DTYPE).copy()
-    return Flight(path, header, rows, len(body) - n * RECORD_DTYPE.itemsize)
+    n = len(body) // dt.itemsize
+    raw = np.frombuffer(body[:n * dt.itemsize], dtype=dt)
+    if dt is RECORD_DTYPE:
+        rows = raw.copy()
+    else:  # an older format: the fields it has, the rest NaN
+        rows = np.zeros(n, dtype=RECORD_DTYPE)
+        for name in dt.names:
+            rows[name] = raw[name]
+        rows["battery_v"] = np.nan
+    return Flight(path, header, rows, len(body) - n * dt.itemsize)

@@ -592,6 +592,16 @@ class Vehicle:
             self.stats.kills += 1
             self.cut(K.CUT_KILL)
             res = mavlink.MAV_RESULT_ACCEPTED
+        elif K.is_release_command(m):
+            # the owner gives the vehicle up (a service that stops cleanly): free at once,
+            # never while the motors run; from anyone else: denied
+            if mine and not self.motors_on:
+                self.release()
+                res = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                if not mine:
+                    self.stats.not_owner += 1
+                res = mavlink.MAV_RESULT_DENIED
         elif m.command != C.RESET_COMMAND:
             res = mavlink.MAV_RESULT_UNSUPPORTED
         elif not mine:

@@ -271,6 +271,14 @@ class PlantClient:
             self.poll(0.05)
         return self.t_usec
 
+    def send_command(self, msg, timeout_s: float = 10.0):
+        """Send a ``COMMAND_LONG`` and return its ``COMMAND_ACK`` (TimeoutError if none)."""
+        n = len(self.acks)
+        self.send(msg)
+        if not self.wait(lambda: len(self.acks) > n, timeout_s):
+            raise TimeoutError(f"no COMMAND_ACK for command {msg.command}")
+        return self.acks[-1]
+
     def reset(self, x_m=0.0, y_m=0.0, z_m=0.0, yaw_rad=0.0, timeout_s: float = 10.0) -> int:
         """Send a reset; return the ``COMMAND_ACK`` result (the next run's states follow:
         :attr:`t_usec` is reset to -1 on accept)."""

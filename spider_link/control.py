@@ -21,9 +21,11 @@ import socket
 from .codec import mavlink
 
 __all__ = [
-    "CONTROL_REPORT_COMMAND", "KILL_COMMAND", "KILL_MAGIC", "OWNER_RELEASE_S",
+    "CONTROL_REPORT_COMMAND", "RELEASE_COMMAND", "KILL_COMMAND", "KILL_MAGIC",
+    "OWNER_RELEASE_S",
     "REPORT_MIN_INTERVAL_S", "ControllerId", "Owner", "control_report", "parse_control_report",
-    "kill_command", "is_kill_command", "VEHICLE_DISARMED", "VEHICLE_ARMED", "VEHICLE_CUT",
+    "kill_command", "is_kill_command", "release_command", "is_release_command",
+    "VEHICLE_DISARMED", "VEHICLE_ARMED", "VEHICLE_CUT",
     "VEHICLE_MODES", "STATUS_LOCKED", "CUT_LINK_TIMEOUT", "CUT_NOT_LEVEL",
     "CUT_MAX_FLIGHT_TIME", "CUT_HORIZ_ACC", "CUT_KILL", "CUT_BATTERY", "CUT_REASONS",
     "vehicle_custom_mode",
@@ -32,6 +34,8 @@ __all__ = [
 
 #: ``COMMAND_ACK.command`` of a control report (``MAV_CMD_USER_2``).
 CONTROL_REPORT_COMMAND = mavlink.MAV_CMD_USER_2
+#: The owner's release (``COMMAND_LONG``, ``MAV_CMD_USER_3``): free the vehicle now.
+RELEASE_COMMAND = mavlink.MAV_CMD_USER_3
 #: The motor cut any key holder may send: ``COMMAND_LONG`` ``MAV_CMD_COMPONENT_ARM_DISARM``
 #: with ``param1 = 0`` (disarm) and ``param2 = 21196`` (force, in flight: MAVLink's
 #: emergency-stop convention).
@@ -148,6 +152,23 @@ def kill_command(target_system: int = 0, target_component: int = 0
     return mavlink.MAVLink_command_long_message(
         int(target_system), int(target_component), KILL_COMMAND, 0,
         0.0, KILL_MAGIC, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def release_command(target_system: int = 0, target_component: int = 0
+                    ) -> mavlink.MAVLink_command_long_message:
+    """The owner's release: ``COMMAND_LONG`` :data:`RELEASE_COMMAND` (``MAV_CMD_USER_3``;
+    its ``COMMAND_ACK`` must not look like a control report). A vehicle frees itself at
+    once when its owner sends it with the motors not armed (a service that stops
+    cleanly), as after :data:`OWNER_RELEASE_S` of silence."""
+    return mavlink.MAVLink_command_long_message(
+        int(target_system), int(target_component), RELEASE_COMMAND, 0,
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def is_release_command(msg) -> bool:
+    """True for a ``COMMAND_LONG`` that is the owner's release."""
+    return (msg.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_LONG
+            and int(msg.command) == RELEASE_COMMAND)
 
 
 def is_kill_command(msg) -> bool:

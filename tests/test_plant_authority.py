@@ -422,3 +422,44 @@ def test_vehicle_api_lockstep_owner_timeout_cuts_armed_motors():
     v.check_owner(int(2e9))
     assert v.owner is None and v.cut_reason == K.CUT_LINK_TIMEOUT and not v.motors_on
     assert v.stats.cuts == 1
+
+
+@pytest.mark.safety  # through real processes: control authority
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_owner_release_command_frees_the_vehicle_at_once_but_never_while_armed(lockstep):
+    """docs/protocol.md, "Control authority", release: the owner's release command frees a
+    disarmed vehicle at once (a service that stops cleanly hands it on without 2 s of
+    silence); while the motors run it is denied and the owner stays; another controller's
+    release is denied."""
+    from spider_link import control as K
+
+    mav = K.mavlink
+    with PlantProcess(_args(lockstep, "truth")) as p, \
+            PlantClient(p.addresses[0], lockstep=lockstep) as a, \
+            PlantClient(p.addresses[0], lockstep=lockstep) as b:
+        _claim(a, lockstep)
+        if lockstep:
+            a.step([HOVER * 1.2] * 4, armed=True)
+        else:
+            _realtime_fly(a, [HOVER * 1.2] * 4, True, 0.1)
+        ack = a.send_command(K.release_command())            # armed: refused
+        assert ack.result == mav.MAV_RESULT_DENIED
+        ack = b.send_command(K.release_command())            # not the owner: refused
+        assert ack.result == mav.MAV_RESULT_DENIED
+        _ask(b)
+        assert b.reports[-1].owner.port == a.port
+        if lockstep:
+            a.step(OFF, armed=False)
+        else:
+            _realtime_fly(a, OFF, False, 0.05)
+        ack = a.send_command(K.release_command())            # disarmed owner: free now
+        assert ack.result == mav.MAV_RESULT_ACCEPTED
+        n = len(b.reports)
+        b.handshake()                                        # B claims with no wait
+        if lockstep:
+            b.step(OFF, armed=False)
+        else:
+            _realtime_fly(b, OFF, False, 0.05)
+        assert len(b.reports) == n and b.states, "B was not the owner at once"
+        stats = p.stop()
+    assert stats["released"] == 1 and stats["claims"] == 2

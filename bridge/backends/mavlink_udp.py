@@ -167,8 +167,18 @@ class MavlinkUdpBackend:
             raise BackendError(f"backend {self.uri}: {exc}") from None
 
     def close(self) -> None:
-        """Close the socket (idempotent)."""
+        """Give the vehicle up (the release command, when we own it: the next controller
+        need not wait for our 2 s of silence) and close the socket (idempotent)."""
         if self._link is not None:
+            if self.in_control:
+                try:
+                    # after the loop's last act (motors off): let the vehicle apply it first,
+                    # a release is refused while its motors run
+                    time.sleep(0.02)
+                    for _ in range(2):
+                        self._link.send(self._codec.encode(ctl.release_command()))
+                except Exception:  # noqa: BLE001 - best effort: silence releases it too
+                    pass
             self._link.close()
             self._link = None
 

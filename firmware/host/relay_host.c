@@ -357,7 +357,7 @@ int main(int argc, char **argv)
            "\"challenge_sent\": %u, \"challenge_bad\": %u, \"own_dropped\": %u, "
            "\"cmd_not_owner\": %u, \"control_reports\": %u, \"reports_suppressed\": %u, "
            "\"kills\": %u, \"kill_refused\": %u, \"owner_claims\": %u, "
-           "\"owner_releases\": %u, \"streams_evicted\": %u, \"stream_too_old\": %u, "
+           "\"owner_releases\": %u, \"released_by_owner\": %u, \"streams_evicted\": %u, \"stream_too_old\": %u, "
            "\"n_streams\": %u, \"owned\": %d, \"owner_system\": %u, \"owner_component\": %u, "
            "\"owner_link\": %u, \"owner_port\": %u}\n",
            g->tick, (int)g->mode, g->cut_reason, s->rx_datagrams, s->rx_packets,
@@ -366,7 +366,7 @@ int main(int argc, char **argv)
            g->locked ? 1 : 0, s->cmd_locked, s->cmd_outside_session, s->challenge_sent,
            s->challenge_bad, s->own_dropped, s->cmd_not_owner, s->control_reports,
            s->reports_suppressed, s->kills, s->kill_refused, s->owner_claims, s->owner_releases,
-           s->streams_evicted, s->stream_too_old, g->n_streams, g->have_owner ? 1 : 0,
+           s->owner_released_by_owner, s->streams_evicted, s->stream_too_old, g->n_streams, g->have_owner ? 1 : 0,
            g->owner_key[0], g->owner_key[1], g->owner_key[2], g->owner_addr.port);
     fflush(stdout);
     close(io.fd);

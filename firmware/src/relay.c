@@ -251,10 +251,18 @@ static void claim(relay_t *r, const mavlink_message_t *msg, const relay_addr_t *
 
 /* Disarmed (or cut) and silent for RELAY_RELEASE_TICKS: free again. Signed, re-lock with a
  * fresh nonce (a new session: the service sees a new run); unsigned, just forget. */
+static void release(relay_t *r);
+
 static void check_release(relay_t *r)
 {
     if (!r->have_owner || r->mode == RELAY_ARMED) return;
     if (r->tick - r->owner_tick < RELAY_RELEASE_TICKS) return;
+    release(r);
+}
+
+/* Free the relay now (the owner's silence, or its own release command). */
+static void release(relay_t *r)
+{
     r->have_owner = false;
     memset(&r->owner_addr, 0, sizeof(r->owner_addr));
     memset(r->owner_key, 0, sizeof(r->owner_key));
@@ -438,6 +446,13 @@ static void on_message(relay_t *r, const mavlink_message_t *msg, const relay_add
         mavlink_msg_command_long_decode(msg, &cl);
         if (cl.command == RELAY_KILL_COMMAND && cl.param1 == 0.0f && cl.param2 == RELAY_KILL_MAGIC)
             on_kill(r, msg, from);
+        else if (cl.command == RELAY_RELEASE_COMMAND && from_owner(r, msg, from) &&
+                 r->mode != RELAY_ARMED) {
+            /* the owner gives the vehicle up (a service that stops cleanly): free at once,
+             * as after 2 s of its silence; never while the motors run */
+            release(r);
+            r->stats.owner_released_by_owner++;
+        }
     } else if (msg->msgid == MAVLINK_MSG_ID_TIMESYNC) {
         mavlink_timesync_t ts;
         mavlink_msg_timesync_decode(msg, &ts);

@@ -63,6 +63,9 @@
 /** COMMAND_ACK.command of a control report (MAV_CMD_USER_2, spider_link.control). */
 #define RELAY_CONTROL_REPORT_COMMAND 31011u
 /** The kill: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400), param1 0, param2 21196. */
+/** COMMAND_LONG MAV_CMD_USER_3 from the owner, motors not armed: release the relay at once
+ *  (spider_link.control.release_command). */
+#define RELAY_RELEASE_COMMAND 31012u
 #define RELAY_KILL_COMMAND 400u
 #define RELAY_KILL_MAGIC 21196.0f
 
@@ -142,7 +145,9 @@ typedef struct {
     uint32_t kill_refused;        /**< signed: authentic kills not newer than the boot's
                                        newest session T0 (recorded before it: ignored) */
     uint32_t owner_claims;        /**< owners taken (session opened / first command) */
-    uint32_t owner_releases;      /**< owners released (disarmed or cut, silent 2 s) */
+    uint32_t owner_releases;      /**< owners released (disarmed or cut, silent 2 s; or by
+                                       their own release command) */
+    uint32_t owner_released_by_owner; /**< ... of which by the owner's release command */
     uint32_t streams_evicted;     /**< stream slots reused (LRU, never the owner's) */
     uint32_t stream_too_old;      /**< new streams refused: at or below the evicted floor, or
                                        older than the newest authentic timestamp - 60 s

@@ -708,6 +708,15 @@ static int c_kill(client_t *cl, uint8_t *out) {
     return n;
 }
 
+/* The owner's release (spider_link.control.release_command). */
+static void c_release(client_t *cl) {
+    gcs_signing(KEY, R.cfg.signing, ++cl->ts, cl->link);
+    mavlink_message_t m;
+    mavlink_msg_command_long_pack_chan(cl->sysid, cl->compid, CH_GCS, &m, 1, 1, 31012, 0, 0.0f,
+                                       0, 0, 0, 0, 0, 0);
+    c_pack_push(cl, &m);
+}
+
 /* What the relay sent since the last flush, per destination. */
 typedef struct {
     int datagrams, msgs, signed_ok, heartbeats, imu, servo, reports, kill_acks, ts_replies,
@@ -998,6 +1007,30 @@ static void test_release_relocks_with_a_fresh_nonce(void) {
     CHECK(!R.have_owner && R.locked && R.nonce == relay_derive_nonce(NONCE_A, 2));
 }
 
+static void test_owner_releases_at_once(void) {
+    boot(0, NONCE_A, true);
+    HAL_acquisition_t a = level();
+    client_t ca = client(A, 7, 800000000000ull), cb = client(B, 9, 800000100000ull);
+    c_hb(&ca); c_answer(&ca, &a); step(&a); flush_out();
+    CHECK(R.have_owner && addr_is(&R.owner_addr, A));
+    /* armed: a release is refused (never while the motors run) */
+    c_cmd(&ca, HALF, 1); step(&a); flush_out();
+    c_cmd(&ca, HALF, 1); c_release(&ca); step(&a); flush_out();
+    CHECK(R.mode == RELAY_ARMED && R.have_owner && R.stats.owner_releases == 0);
+    /* B's release is not the owner's: ignored */
+    c_cmd(&ca, HALF, 0); c_release(&cb); step(&a); flush_out();
+    CHECK(R.mode == RELAY_DISARMED && R.have_owner && R.stats.owner_releases == 0);
+    /* the disarmed owner's release: free at once, re-locked with a fresh nonce */
+    c_release(&ca); step(&a); flush_out();
+    CHECK(!R.have_owner && R.locked && R.stats.owner_releases == 1);
+    CHECK(R.stats.owner_released_by_owner == 1 && R.nonce == relay_derive_nonce(NONCE_A, 1));
+    /* and the next controller answers the new challenge */
+    c_hb(&cb); step(&a); flush_out();
+    CHECK(c_answer(&cb, &a) == (int64_t)relay_derive_nonce(NONCE_A, 1));
+    step(&a); flush_out();
+    CHECK(!R.locked && R.have_owner && addr_is(&R.owner_addr, B));
+}
+
 static void test_stream_slots_never_run_out(void) {
     boot(0, NONCE_A, true);
     HAL_acquisition_t a = level();
@@ -1073,6 +1106,7 @@ int main(void) {
     test_owner_gets_the_stream_others_get_reports();
     test_unsigned_first_command_claims();
     test_kill_from_any_key_holder();
+    test_owner_releases_at_once();
     test_release_relocks_with_a_fresh_nonce();
     test_stream_slots_never_run_out();
     printf("relay unit tests: %d checks, %d failed\n", g_checks, g_fail);
