@@ -324,6 +324,11 @@ class Vehicle:
         self.k += 1
         self.stats.steps += 1
         self._build_state()
+        if self.cfg.lockstep and self.k % self._status_every == 0:
+            # the battery runs in plant time, so in lockstep its report does too: once a
+            # plant second, in a datagram of its own before the state (the 1 Hz wall-clock
+            # one comes only every tens of plant seconds at lockstep speed)
+            self.outbox.append(self.codec.encode(self.sys_status()))
 
     def _build_state(self) -> None:
         t = self.t_usec
@@ -339,19 +344,10 @@ class Vehicle:
                     t, self.x, C.mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN, self.reset_counter)))
 
     def state_datagram(self) -> bytes:
-        """The newest state as one datagram (freshly encoded: new signature timestamps).
-
-        In lockstep the state of every whole second of plant time also carries
-        ``SYS_STATUS``: the battery runs in plant time, so its report does too (the 1 Hz
-        wall-clock one would come once every tens of plant seconds at lockstep speed).
-        """
+        """The newest state as one datagram (freshly encoded: new signature timestamps)."""
         if self._state_msgs is None:
-            data = self.codec.encode_payload(_ODOMETRY, self._state_vals)
-        else:
-            data = b"".join(c.encode(m) for c, m in self._state_msgs)
-        if self.cfg.lockstep and self.k % self._status_every == 0:
-            data += self.codec.encode(self.sys_status())
-        return data
+            return self.codec.encode_payload(_ODOMETRY, self._state_vals)
+        return b"".join(c.encode(m) for c, m in self._state_msgs)
 
     def custom_mode(self) -> int:
         """``HEARTBEAT.custom_mode``: mode (DISARMED/ARMED/CUT) and latched cut reasons."""

@@ -171,3 +171,53 @@ def test_a_stalled_service_never_flies_the_fallen_vehicle_back_up(tmp_path):
                 _hover(v, 0.5)                                   # a fresh arm flies
         finally:
             _end(proc)
+
+
+def test_low_battery_warns_refuses_arm_and_lands_before_empty(tmp_path):
+    """failsafes table, "battery low": a hover on a battery that lasts 2 minutes
+    (lockstep, plant time; the landing from 1 m, 3.2 s, then takes 2.7 % of the charge as
+    an 8-minute pack's landing from the 4 m ceiling, 10.7 s, takes 2.2 %): below
+    ``battery_warn_v`` an event, below ``battery_land_v`` it lands on its own (the reason
+    names the battery) and disarms on the ground before the plant's battery is empty (no
+    ``battery empty`` cut); then ``arm`` is refused naming the battery; ``status.battery``
+    and the flight file carry the voltage."""
+    from bridge.recorder import read_flight
+
+    flights = tmp_path / "flights"
+    with PlantProcess(["--lockstep", "--battery-minutes", "2", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        zport = free_port()
+        d, proc = _serve(tmp_path, "s", f"sim+udp://{h}:{p}?lockstep=1", zport,
+                         f'[recorder]\ndirectory = "{flights}"\n')
+        try:
+            with _open_when_listening(zport, proc, d) as v:
+                stack.wait_running(v, proc, d / "serve.log")
+                st0 = wait_until(lambda: (s := v.status())["battery"]["voltage_v"] and s, 10,
+                                 "a battery report")
+                assert st0["battery"]["remaining_pct"] >= 99, st0["battery"]
+                _hover(v, 1.0)
+                v.wait_for_mode("LANDING", timeout_s=120)
+                v.wait_for_mode("DISARMED", timeout_s=60)
+                evs = list(v.events(timeout_s=0.5))
+                st = v.status()
+                with pytest.raises(CommandRejected) as rej:
+                    v.arm()
+        finally:
+            _end(proc)
+    reasons = [(e["to"], e["reason"]) for e in evs]
+    i_warn = next(i for i, (_to, r) in enumerate(reasons) if "safety.battery_warn_v" in r)
+    i_land = next(i for i, (to, r) in enumerate(reasons)
+                  if to == "LANDING" and "safety.battery_land_v" in r)
+    i_down = next(i for i, (to, r) in enumerate(reasons) if to == "DISARMED" and "landed" in r)
+    assert i_warn < i_land < i_down, reasons
+    assert not any("battery empty" in r for _to, r in reasons), reasons
+    assert st["link"]["vehicle_cut"] is None, st["link"]
+    b = st["battery"]
+    # on the ground after the landing: below the arming threshold (3.62 V at rest), above
+    # the pack's empty 3.30 V (the landing left charge in it)
+    assert 3.30 < b["voltage_v"] < 3.62 and 0 < b["remaining_pct"] < 15, b
+    assert "battery" in rej.value.error and "battery_refuse_arm_v" in rej.value.error
+    (flight,) = sorted(flights.glob("*.flight"))
+    rows = read_flight(flight).rows
+    volts = rows["battery_v"][~(rows["battery_v"] != rows["battery_v"])]  # reported ones
+    assert volts.size > 0.9 * rows.size and volts[0] > volts[-1] + 0.3, (volts[0], volts[-1])
