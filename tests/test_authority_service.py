@@ -221,3 +221,41 @@ def test_low_battery_warns_refuses_arm_and_lands_before_empty(tmp_path):
     rows = read_flight(flight).rows
     volts = rows["battery_v"][~(rows["battery_v"] != rows["battery_v"])]  # reported ones
     assert volts.size > 0.9 * rows.size and volts[0] > volts[-1] + 0.3, (volts[0], volts[-1])
+
+
+def test_lab_check_observes_a_flying_vehicle_without_taking_it(tmp_path):
+    """docs/protocol.md, "Control authority": ``spider-hil lab check`` against a vehicle a
+    service is flying reports the owner (item ``control``) and takes nothing from it: the
+    service keeps the vehicle, its hover and its sensor stream."""
+    import json
+    import subprocess
+    import sys
+
+    with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:       # real time
+        h, p = plant.addresses[0]
+        zport = free_port()
+        d, proc = _serve(tmp_path, "s", f"spider+udp://{h}:{p}?unsigned=1&require_rtt=0",
+                         zport)
+        try:
+            with _open_when_listening(zport, proc, d) as v:
+                stack.wait_running(v, proc, d / "serve.log")
+                _hover(v, 1.0)
+                port = v.status()["link"]["control"]["identity"]["port"]
+                res = subprocess.run(
+                    [sys.executable, "-m", "spider_hil", "lab", "check", "--drone",
+                     f"{h}:{p}", "--unsigned", "--duration", "1", "--json"],
+                    capture_output=True, text=True, timeout=120)
+                st = v.status()
+        finally:
+            _end(proc)
+    rep = json.loads(res.stdout)
+    items = {i["name"]: i for i in rep["items"]}
+    assert items["control"]["status"] == "WARN", rep
+    assert f"port {port}" in items["control"]["detail"], rep
+    assert items["control"]["values"]["owner_armed"] is True, rep
+    assert "sensor stream" not in items, rep        # skipped: the stream is the owner's
+    assert st["mode"] == "HOLD" and st["link"]["control"]["state"] == "ours", st["link"]
+    assert st["link"]["vehicle_cut"] is None and st["link"]["fresh"], st["link"]
+    # the estimate-flown hover's own wander is a few cm (see the authority test above)
+    pos = st["position_ned_m"]
+    assert max(abs(pos[0]), abs(pos[1]), abs(pos[2] + 1.0)) < 0.15, pos
