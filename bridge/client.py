@@ -524,11 +524,24 @@ class Vehicle:
             f"{self.vehicle!r} (is `spider-hil serve --vehicle {self.vehicle}` running?)")
 
     def alive(self, timeout_s: float | None = None) -> bool:
-        """Whether the vehicle's liveliness token ``alive`` is visible."""
+        """Whether the vehicle's liveliness token ``alive`` is visible.
+
+        The token subscriber (with history) answers first; a query right after the session
+        opened can miss a token routed through a router, so the query is the fallback.
+        """
         timeout = self.timeout_s if timeout_s is None else timeout_s
-        for reply in self.session.liveliness().get(self.keys.alive, timeout=timeout):
-            if reply.ok is not None:
+        self.session  # noqa: B018  (opens, declares the token subscriber)
+        end = time.monotonic() + min(timeout, 1.0)
+        with self._state_lock:
+            while self._alive_seen_at is None and self._gone_at is None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                self._state_lock.wait(left)
+            if self._alive_seen_at is not None and self._gone_at is None:
                 return True
+        if alive_tokens(self.session, self.keys.alive, timeout):
+            return True
         return False
 
     def command(self, verb: str, payload: dict | None = None,

@@ -55,3 +55,19 @@ def wait_running(v: Vehicle, proc: subprocess.Popen, log: Path, timeout_s: float
             pass
         time.sleep(0.05)
     raise AssertionError(f"service not running after {timeout_s} s")
+
+
+def client_when_listening(zport: int, proc: subprocess.Popen, log: Path,
+                          timeout_s: float = 60.0, vehicle: str = "spider1") -> Vehicle:
+    """An open client of a service that is still starting: its Zenoh port opens before the
+    service answers, and a client opened before that fails; retry until it opens (fail with
+    the service's log if the process exits)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert proc.poll() is None, log.read_text() if log.exists() else "exited"
+        try:
+            return Vehicle(vehicle, connect=f"tcp/127.0.0.1:{zport}", timeout_s=3.0).open()
+        except VehicleUnavailable:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)

@@ -47,18 +47,7 @@ def _serve(tmp: Path, name: str, backend: str, zport: int, extra: str = ""):
 
 
 def _open_when_listening(zport: int, proc, d: Path) -> Vehicle:
-    """A client of a service that is still starting (its Zenoh port opens first)."""
-    from bridge.client import VehicleUnavailable
-
-    deadline = time.monotonic() + 60
-    while True:
-        assert proc.poll() is None, (d / "serve.log").read_text()
-        try:
-            return _client(zport).open()
-        except VehicleUnavailable:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+    return stack.client_when_listening(zport, proc, d / "serve.log")
 
 
 def _end(*procs) -> None:

@@ -167,7 +167,9 @@ def test_lockstep_loop_runs_on_plant_time_and_flies(schedule):
     tel = list(loop.telemetry)
     assert [m["seq"] for m in tel[:3]] == [4, 8, 12]
     assert len(tel) == n // 4
-    assert set(tel[-1]) == {"t", "x", "ref", "u", "mode", "seq"} and tel[-1]["mode"] == "HOLD"
+    assert set(tel[-1]) == {"t", "x", "ref", "u", "mode", "seq", "battery_v"}
+    assert tel[-1]["mode"] == "HOLD"
+    assert tel[-1]["battery_v"] is None  # this backend reports no battery
 
 
 def test_stale_observations_counted_and_link_loss_failsafe(schedule):

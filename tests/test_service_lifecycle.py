@@ -64,7 +64,7 @@ def test_sigint_and_sigterm_together_while_hovering_land_then_exit_0(tmp_path):
         proc = stack.serve(tmp_path, stack.service_config(f"sim+udp://{h}:{p}?lockstep=1",
                                                           zport))
         try:
-            with _client(zport) as v:
+            with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                 stack.wait_running(v, proc, tmp_path / "serve.log")
                 _hover(v, 1.0)
                 _events(v)  # drain
@@ -97,7 +97,7 @@ def test_second_signal_after_a_second_cuts_the_motors_at_once(tmp_path):
         zport = free_port()
         proc = stack.serve(tmp_path, stack.service_config(f"sim+udp://{h}:{p}", zport))
         try:
-            with _client(zport) as v:
+            with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                 stack.wait_running(v, proc, tmp_path / "serve.log")
                 _hover(v, 1.0)
                 _events(v)
@@ -129,7 +129,7 @@ def test_signal_when_armed_disarms_and_on_the_ground_exits_at_once(tmp_path):
             zport = free_port()
             proc = stack.serve(tmp_path, stack.service_config(backend, zport))
             try:
-                with _client(zport) as v:
+                with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                     stack.wait_running(v, proc, tmp_path / "serve.log")
                     if arm:
                         wait_until(lambda v=v: _try(v.arm), 20, "arm")
@@ -162,7 +162,7 @@ def test_fly_exits_when_the_service_goes_away(tmp_path):
         proc = stack.serve(tmp_path, stack.service_config(f"sim+udp://{h}:{p}", zport))
         fly = None
         try:
-            with _client(zport) as v:
+            with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                 stack.wait_running(v, proc, tmp_path / "serve.log")
                 fly = subprocess.Popen(
                     [*EXE, "fly", "figure8", "--connect", f"tcp/127.0.0.1:{zport}", "--ax",
@@ -221,7 +221,7 @@ def test_a_vehicle_id_served_already_refuses_to_start(tmp_path, topology):
         first = stack.serve(d1, first_cfg)
         second = None
         try:
-            with _client(endpoint) as v:
+            with stack.client_when_listening(endpoint, first, d1 / "serve.log") as v:
                 stack.wait_running(v, first, d1 / "serve.log")
                 second = stack.serve(d2, second_cfg)
                 rc = second.wait(60)
