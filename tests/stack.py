@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from bridge.client import Vehicle, VehicleUnavailable
+from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
 
 REPO = Path(__file__).resolve().parent.parent
 EXE = [sys.executable, "-m", "spider_hil"]
@@ -71,3 +71,34 @@ def client_when_listening(zport: int, proc: subprocess.Popen, log: Path,
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.2)
+
+
+def accepted(fn) -> bool:
+    """Call a client command; True if accepted, False if rejected (for retry loops)."""
+    try:
+        fn()
+        return True
+    except CommandRejected:
+        return False
+
+
+def hover(v: Vehicle, altitude_m: float = 1.0, arm_timeout_s: float = 20.0) -> None:
+    """Arm (retrying while the link is measured), take off, wait for HOLD."""
+    deadline = time.monotonic() + arm_timeout_s
+    while not accepted(v.arm):
+        assert time.monotonic() < deadline, "arm not accepted"
+        time.sleep(0.05)
+    v.takeoff(altitude_m)
+    v.wait_for_mode("HOLD", timeout_s=60)
+
+
+def end(*procs: subprocess.Popen | None, sig: int = signal.SIGTERM) -> None:
+    """Stop what still runs (``sig``, then SIGKILL after 30 s)."""
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()

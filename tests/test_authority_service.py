@@ -22,24 +22,6 @@ from sim_backend.testing import PlantProcess
 pytestmark = [pytest.mark.timeout(240), pytest.mark.safety]
 
 
-def _client(zport: int) -> Vehicle:
-    return Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=3.0)
-
-
-def _try(fn) -> bool:
-    try:
-        fn()
-        return True
-    except CommandRejected:
-        return False
-
-
-def _hover(v: Vehicle, altitude_m: float = 1.0) -> None:
-    wait_until(lambda: _try(v.arm), 20, "arm")
-    v.takeoff(altitude_m)
-    v.wait_for_mode("HOLD", timeout_s=60)
-
-
 def _serve(tmp: Path, name: str, backend: str, zport: int, extra: str = ""):
     d = tmp / name
     d.mkdir()
@@ -48,17 +30,6 @@ def _serve(tmp: Path, name: str, backend: str, zport: int, extra: str = ""):
 
 def _open_when_listening(zport: int, proc, d: Path) -> Vehicle:
     return stack.client_when_listening(zport, proc, d / "serve.log")
-
-
-def _end(*procs) -> None:
-    for p in procs:
-        if p is not None and p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(30)
-            except Exception:  # noqa: BLE001
-                p.kill()
-                p.wait()
 
 
 @pytest.mark.parametrize("profile", ["truth", "sensors"])
@@ -78,7 +49,7 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
         try:
             with _open_when_listening(za, a, da) as va:
                 stack.wait_running(va, a, da / "serve.log")
-                _hover(va, 1.0)
+                stack.hover(va, 1.0)
                 a_port = va.status()["link"]["control"]["identity"]["port"]
                 db, b = _serve(tmp_path, "b", backend, zb)
                 vb = _open_when_listening(zb, b, db)
@@ -108,7 +79,7 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                 # is free (motors off, owner silent 2 s)
                 a.send_signal(signal.SIGTERM)
                 assert a.wait(60) == 0, (da / "serve.log").read_text()
-                wait_until(lambda: _try(vb.arm), 20, "B arms once the vehicle is free")
+                wait_until(lambda: stack.accepted(vb.arm), 20, "B arms once the vehicle is free")
                 assert vb.status()["link"]["control"]["state"] == "ours"
                 vb.takeoff(0.5)
                 vb.wait_for_mode("HOLD", timeout_s=60)
@@ -116,7 +87,7 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                 vb.wait_for_mode("DISARMED", timeout_s=60)
                 vb.close()
         finally:
-            _end(b, a)
+            stack.end(b, a)
         final = plant.stop()
         # B never sent one actuator command while A owned the vehicle: the plant counted
         # no command from a non-owner
@@ -135,7 +106,7 @@ def test_a_stalled_service_never_flies_the_fallen_vehicle_back_up(tmp_path):
         try:
             with _open_when_listening(zport, proc, d) as v:
                 stack.wait_running(v, proc, d / "serve.log")
-                _hover(v, 1.0)
+                stack.hover(v, 1.0)
                 list(v.events(timeout_s=0.0))
                 proc.send_signal(signal.SIGSTOP)
                 time.sleep(2.0)
@@ -157,9 +128,9 @@ def test_a_stalled_service_never_flies_the_fallen_vehicle_back_up(tmp_path):
                 assert max(heights) <= heights[0] + 0.02, heights
                 assert heights[-1] < 0.05, heights[-1]          # on the floor
                 assert v.status()["mode"] == "DISARMED"
-                _hover(v, 0.5)                                   # a fresh arm flies
+                stack.hover(v, 0.5)                                   # a fresh arm flies
         finally:
-            _end(proc)
+            stack.end(proc)
 
 
 def test_low_battery_warns_refuses_arm_and_lands_before_empty(tmp_path):
@@ -184,15 +155,17 @@ def test_low_battery_warns_refuses_arm_and_lands_before_empty(tmp_path):
                 st0 = wait_until(lambda: (s := v.status())["battery"]["voltage_v"] and s, 10,
                                  "a battery report")
                 assert st0["battery"]["remaining_pct"] >= 99, st0["battery"]
-                _hover(v, 1.0)
+                stack.hover(v, 1.0)
                 v.wait_for_mode("LANDING", timeout_s=120)
                 v.wait_for_mode("DISARMED", timeout_s=60)
                 evs = list(v.events(timeout_s=0.5))
-                st = v.status()
+                # a report at rest (the one before may still be from the landing, loaded)
+                st = wait_until(lambda: (s := v.status())["battery"]["current_a"] < 0.5 and s,
+                                10, "a battery report at rest")
                 with pytest.raises(CommandRejected) as rej:
                     v.arm()
         finally:
-            _end(proc)
+            stack.end(proc)
     reasons = [(e["to"], e["reason"]) for e in evs]
     i_warn = next(i for i, (_to, r) in enumerate(reasons) if "safety.battery_warn_v" in r)
     i_land = next(i for i, (to, r) in enumerate(reasons)
@@ -228,7 +201,7 @@ def test_lab_check_observes_a_flying_vehicle_without_taking_it(tmp_path):
         try:
             with _open_when_listening(zport, proc, d) as v:
                 stack.wait_running(v, proc, d / "serve.log")
-                _hover(v, 1.0)
+                stack.hover(v, 1.0)
                 port = v.status()["link"]["control"]["identity"]["port"]
                 res = subprocess.run(
                     [sys.executable, "-m", "spider_hil", "lab", "check", "--drone",
@@ -236,7 +209,7 @@ def test_lab_check_observes_a_flying_vehicle_without_taking_it(tmp_path):
                     capture_output=True, text=True, timeout=120)
                 st = v.status()
         finally:
-            _end(proc)
+            stack.end(proc)
     rep = json.loads(res.stdout)
     items = {i["name"]: i for i in rep["items"]}
     assert items["control"]["status"] == "WARN", rep

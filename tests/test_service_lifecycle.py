@@ -19,30 +19,12 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import CommandRejected, ServiceGone, Vehicle
+from bridge.client import ServiceGone, Vehicle
 from sim_backend.testing import PlantProcess
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.safety]
 
 EXE = [sys.executable, "-m", "spider_hil"]
-
-
-def _client(zport: int, vehicle: str = "spider1") -> Vehicle:
-    return Vehicle(vehicle, connect=f"tcp/127.0.0.1:{zport}", timeout_s=3.0)
-
-
-def _hover(v: Vehicle, altitude_m: float = 1.0) -> None:
-    wait_until(lambda: _try(v.arm), 20, "arm")
-    v.takeoff(altitude_m)
-    v.wait_for_mode("HOLD", timeout_s=60)
-
-
-def _try(fn) -> bool:
-    try:
-        fn()
-        return True
-    except CommandRejected:
-        return False
 
 
 def _events(v: Vehicle) -> list[dict]:
@@ -66,7 +48,7 @@ def test_sigint_and_sigterm_together_while_hovering_land_then_exit_0(tmp_path):
         try:
             with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                 stack.wait_running(v, proc, tmp_path / "serve.log")
-                _hover(v, 1.0)
+                stack.hover(v, 1.0)
                 _events(v)  # drain
                 proc.send_signal(signal.SIGINT)
                 proc.send_signal(signal.SIGTERM)
@@ -74,9 +56,7 @@ def test_sigint_and_sigterm_together_while_hovering_land_then_exit_0(tmp_path):
                 evs = _events(v)
                 last = v.latest_state()
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            stack.end(proc, sig=signal.SIGKILL)
         log = _log(tmp_path)
         assert rc == 0, log
         assert "landing before exit; signal again to cut the motors now" in log, log
@@ -99,7 +79,7 @@ def test_second_signal_after_a_second_cuts_the_motors_at_once(tmp_path):
         try:
             with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                 stack.wait_running(v, proc, tmp_path / "serve.log")
-                _hover(v, 1.0)
+                stack.hover(v, 1.0)
                 _events(v)
                 proc.send_signal(signal.SIGTERM)
                 v.wait_for_mode("LANDING", timeout_s=5)
@@ -110,9 +90,7 @@ def test_second_signal_after_a_second_cuts_the_motors_at_once(tmp_path):
                 rc = proc.wait(30)
                 evs = _events(v)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            stack.end(proc, sig=signal.SIGKILL)
         log = _log(tmp_path)
         assert rc == 1, log
         assert "SIGTERM again: motors cut" in log, log
@@ -132,15 +110,13 @@ def test_signal_when_armed_disarms_and_on_the_ground_exits_at_once(tmp_path):
                 with stack.client_when_listening(zport, proc, tmp_path / "serve.log") as v:
                     stack.wait_running(v, proc, tmp_path / "serve.log")
                     if arm:
-                        wait_until(lambda v=v: _try(v.arm), 20, "arm")
+                        wait_until(lambda v=v: stack.accepted(v.arm), 20, "arm")
                     _events(v)
                     proc.send_signal(signal.SIGTERM)
                     rc = proc.wait(30)
                     evs = _events(v)
             finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+                stack.end(proc, sig=signal.SIGKILL)
             log = _log(tmp_path)
             assert rc == 0, log
             if arm:
@@ -178,10 +154,7 @@ def test_fly_exits_when_the_service_goes_away(tmp_path):
                 # loaded CI box; the token goes with the process's TCP session at once)
                 assert time.monotonic() - t_kill < 10.0
         finally:
-            for pr in (proc, fly):
-                if pr is not None and pr.poll() is None:
-                    pr.kill()
-                    pr.wait()
+            stack.end(proc, fly, sig=signal.SIGKILL)
         assert fly.returncode != 0, (out, err)
         assert "is gone" in err, err
 
@@ -231,13 +204,7 @@ def test_a_vehicle_id_served_already_refuses_to_start(tmp_path, topology):
                 assert first.poll() is None  # the first one still serves
                 assert v.status()["backend"].endswith(f":{p1}?lockstep=1")
         finally:
-            for pr in (second, first, router):
-                if pr is not None and pr.poll() is None:
-                    pr.send_signal(signal.SIGTERM)
-                    try:
-                        pr.wait(20)
-                    except subprocess.TimeoutExpired:
-                        pr.kill()
+            stack.end(second, first, router)
         log = _log(d2)
         assert rc != 0, log
         lines = [ln for ln in log.splitlines() if "already served" in ln]
