@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: venv test test-kernels test-safety lint bench demo clean lock
+.PHONY: venv test test-kernels test-safety arm-tools lint bench demo clean lock
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,10 +20,26 @@ venv: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP)
+test: $(STAMP) arm-tools
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 	$(BIN)/python tests/blas_kernels.py pytest
+	$(MAKE) -s -C firmware BUILD=$(CURDIR)/build/firmware-arm PYTHON=$(CURDIR)/$(BIN)/python test-arm
+
+# The relay runs on the drone's 32-bit ARM: its tests run there too, cross-built and under
+# qemu-arm (make -C firmware test-arm). Debian's gcc-arm-linux-gnueabi and qemu-user are
+# installed where that is possible (root with apt-get); otherwise test-arm says so in one
+# line.
+arm-tools:
+	@if ! command -v arm-linux-gnueabi-gcc >/dev/null 2>&1 || ! command -v qemu-arm >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing gcc-arm-linux-gnueabi qemu-user (Debian) for make -C firmware test-arm"; \
+	    (apt-get install -y -qq gcc-arm-linux-gnueabi qemu-user >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null 2>&1 && \
+	      apt-get install -y -qq gcc-arm-linux-gnueabi qemu-user >/dev/null 2>&1)) || \
+	      echo "arm-tools: could not install gcc-arm-linux-gnueabi qemu-user"; \
+	  fi; \
+	fi
 
 # The design/robustness/gain-table tests again under each OpenBLAS kernel this CPU runs
 # (Haswell, Sandybridge, Prescott on x86-64): a solver can work on one kernel only.

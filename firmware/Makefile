@@ -43,12 +43,16 @@ host: $(BUILD)/relay_host
 
 # MAVLINK_ALIGNED_FIELDS=0: the generated accessors copy byte by byte (fields of packed
 # mavlink_message_t are not aligned; 8-byte loads from them trap on ARM).
+# Then the host build for ARM, run under qemu-arm and flown a little by tests/arm_smoke.py.
 test-arm: $(MAVHDR)
 	@if ! command -v $(ARM_CC) >/dev/null 2>&1 || ! command -v $(QEMU_ARM) >/dev/null 2>&1; then \
-	  echo "test-arm: skipped: $(ARM_CC) or $(QEMU_ARM) not found (apt: gcc-arm-linux-gnueabi qemu-user)"; \
+	  echo "test-arm: NOT RUN: $(ARM_CC) or $(QEMU_ARM) not found (apt: gcc-arm-linux-gnueabi qemu-user)"; \
 	else \
 	  $(ARM_CC) $(CFLAGS) -DMAVLINK_ALIGNED_FIELDS=0 -static $(INC) -o $(BUILD)/test_relay_arm \
-	    $(SRC) tests/test_relay.c -lm && $(QEMU_ARM) $(BUILD)/test_relay_arm; \
+	    $(SRC) tests/test_relay.c -lm && $(QEMU_ARM) $(BUILD)/test_relay_arm && \
+	  $(ARM_CC) $(CFLAGS) -DMAVLINK_ALIGNED_FIELDS=0 -D_POSIX_C_SOURCE=200809L -static $(INC) \
+	    -o $(BUILD)/relay_host_arm $(SRC) host/relay_host.c -lm && \
+	  $(PYTHON) tests/arm_smoke.py $(BUILD)/relay_host_arm $(QEMU_ARM); \
 	fi
 
 clean:
