@@ -13,6 +13,10 @@ Figures (returned dict):
   ``realtime.lateness_ms``: wake-up after the absolute deadline;
 - ``vehicles``: per N, plant CPU share of one core, CPU µs per vehicle-step, timing p99;
   ``vehicles_per_core_est`` = 5 ms / (CPU per vehicle-step) at the largest N run.
+- ``spin``: plant CPU share of one core in lockstep against a paced peer (a command every
+  10 ms, beyond the 2 ms spin window; goal < 10 %: spinning through each window would cost
+  >= 20 %) and against a peer answering at once (the plant spins: goal > the paced share);
+  ``--only=spin``, moved here from ``tests/test_plant_lockstep.py`` (issue 18);
 - ``cpu_ref_us``: time of a fixed Python loop (``sum(range(1000))``), to compare runs made
   on a busy machine (≈ 10 µs on an idle core of this class).
 """
@@ -52,6 +56,51 @@ def _pct(a, qs=(50, 99, 99.9)) -> dict:
     d = {f"p{q:g}": float(np.percentile(a, q)) for q in qs}
     d["max"] = float(a.max())
     return d
+
+
+# ---------------------------------------------------------------------- spin
+def bench_spin(paced_steps: int = 100, fast_s: float = 1.0, repeats: int = 3) -> dict:
+    """Plant CPU share (of one core) in lockstep, paced peer (10 ms) vs a peer at once.
+
+    Parameters
+    ----------
+    paced_steps : int
+        Commands sent 10 ms apart (the plant's spin window is 2 ms).
+    fast_s : float
+        Seconds of back-to-back steps.
+    repeats : int
+        Plants started, one measurement each.
+
+    Returns
+    -------
+    dict
+        ``runs`` (``paced_cpu_share``, ``fast_cpu_share``, ``fast_steps``), the worst paced
+        share, the best fast share and whether the goals held.
+    """
+    from sim_backend.driver import LockstepDriver
+
+    runs = []
+    for _ in range(repeats):
+        with PlantProcess(["--lockstep", "--quiet", "--lockstep-spin-us=2000"]) as p, \
+                LockstepDriver(p.addresses[0]) as d:
+            d.handshake()
+            pid = p.proc.pid
+            c0, w0 = _proc_cpu_s(pid), time.monotonic()
+            for _ in range(paced_steps):
+                d.step([HOVER] * 4)
+                time.sleep(0.01)
+            paced = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
+            c0, w0, n = _proc_cpu_s(pid), time.monotonic(), 0
+            while time.monotonic() - w0 < fast_s:
+                d.step([HOVER] * 4)
+                n += 1
+            fast = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
+            runs.append({"paced_cpu_share": paced, "fast_cpu_share": fast, "fast_steps": n})
+    worst_paced = max(r["paced_cpu_share"] for r in runs)
+    best_fast = max(r["fast_cpu_share"] for r in runs)
+    return {"runs": runs, "paced_cpu_share_max": worst_paced, "fast_cpu_share_max": best_fast,
+            "goal_paced_lt": 0.10, "goal_met": worst_paced < 0.10 and all(
+                r["fast_cpu_share"] > r["paced_cpu_share"] for r in runs)}
 
 
 # ---------------------------------------------------------------------- lockstep
@@ -192,8 +241,9 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--rt-seconds", type=float, default=60.0)
     ap.add_argument("--vehicles", default="1,10,25,50,75,100")
     ap.add_argument("--vehicle-seconds", type=float, default=5.0)
-    ap.add_argument("--only", default="lockstep,realtime,fifo,vehicles",
-                    help="comma list of parts to run (lockstep, realtime, fifo, vehicles)")
+    ap.add_argument("--only", default="lockstep,spin,realtime,fifo,vehicles",
+                    help="comma list of parts to run (lockstep, spin, realtime, fifo, "
+                         "vehicles)")
     ap.add_argument("--rt-priority", type=int, default=10,
                     help="also run the real-time timing under SCHED_FIFO at this priority "
                          "(0: skip)")
@@ -214,6 +264,15 @@ def main(argv: list[str]) -> dict:
             print(f"lockstep, 1 vehicle, plant and driver SCHED_FIFO {a.rt_priority}: "
                   f"{lf['speedup_x']:.1f}x real time (median {lf['speedup_x_median']:.1f}x)",
                   flush=True)
+    if "spin" in parts:
+        sp = bench_spin()
+        res["spin"] = sp
+        for r in sp["runs"]:
+            print(f"lockstep spin window 2 ms: plant CPU {100 * r['paced_cpu_share']:.1f} % of "
+                  f"a core for a peer paced at 10 ms (goal < 10 %), "
+                  f"{100 * r['fast_cpu_share']:.1f} % for a peer at once ({r['fast_steps']} "
+                  "steps/s; goal: above the paced share)", flush=True)
+        print(f"spin goals {'met' if sp['goal_met'] else 'MISSED'}", flush=True)
     for part, prio in (("realtime", 0), ("fifo", a.rt_priority)):
         if part not in parts or (part == "fifo" and not prio):
             continue

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pathlib
 import time
 
 import numpy as np
@@ -198,29 +199,44 @@ def test_raw_pymavlink_peer_and_heartbeat(plant):
         assert hb is not None and hb.type == mavlink.MAV_TYPE_QUADROTOR
 
 
-def _proc_cpu_s(pid: int) -> float:
-    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+def _voluntary_switches(pid: int) -> int:
+    """Voluntary context switches of all of ``pid``'s threads (each sleep in select is one;
+    a busy poll makes none)."""
+    n = 0
+    for status in pathlib.Path(f"/proc/{pid}/task").glob("*/status"):
+        for line in status.read_text().splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                n += int(line.split()[1])
+    return n
 
 
 def test_busy_poll_only_while_the_peer_answers_fast():
     # A paced peer (one command every 10 ms, beyond the 2 ms spin window) must not make
-    # the plant spin: it sleeps in select. A peer answering at once gets a spinning plant.
-    # CPU shares, not times: 10 ms pacing with spinning would cost >= 20 % of a core.
+    # the plant spin: it sleeps in select, one voluntary context switch per command. A peer
+    # answering at once gets a spinning plant: it finds the next command by busy-polling,
+    # without sleeping. Counted in context switches, not CPU shares, so a busy host cannot
+    # fail it; the CPU shares (the performance figure) are `python -m bench plant
+    # --only=spin`.
     with PlantProcess(["--lockstep", "--quiet", "--lockstep-spin-us=2000"]) as p, \
             LockstepDriver(p.addresses[0]) as d:
         d.handshake()
         pid = p.proc.pid
-        c0, w0 = _proc_cpu_s(pid), time.monotonic()
+        v0 = _voluntary_switches(pid)
         for _ in range(100):
             d.step([HOVER] * 4)
             time.sleep(0.01)
-        paced = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
-        assert paced < 0.10, f"plant used {paced:.0%} of a core for a paced peer"
-        c0, w0 = _proc_cpu_s(pid), time.monotonic()
-        t0 = d.t_usec
+        paced = (_voluntary_switches(pid) - v0) / 100
+        # measured 1.00 per command (3 runs): each one found the plant asleep. A slower host
+        # only lengthens the gaps; a plant that kept spinning would sleep ~0 times
+        assert paced >= 0.9, f"plant slept for {paced:.0%} of a paced peer's commands"
+        v0, t0, n = _voluntary_switches(pid), d.t_usec, 0
+        w0 = time.monotonic()
         while time.monotonic() - w0 < 1.0:
             d.step([HOVER] * 4)
-        fast = (_proc_cpu_s(pid) - c0) / (time.monotonic() - w0)
-        assert d.t_usec > t0  # it stepped throughout
-        assert fast > paced
+            n += 1
+        fast = (_voluntary_switches(pid) - v0) / n
+        assert d.t_usec == t0 + n * 5000  # it stepped throughout
+        # measured 0.001-0.006 sleeps per step (3 runs, ~6,000 steps/s): the driver answers
+        # in ~0.15 ms, well inside the 2 ms window. The bound (half the steps) is a timing
+        # assumption: it fails only if the driver took > 2 ms for most of ~5,000 steps
+        assert fast < 0.5, f"plant slept on {fast:.0%} of a fast peer's commands"
