@@ -23,6 +23,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,10 +79,18 @@ class FlightRecorder:
         Blocks are handed to the writer at least this often (s, wall time).
     block_rows : int
         Rows per in-memory block.
+    utc_now : callable or None
+        Returns the UTC start time of a flight (``datetime``; default the clock): the file
+        name and ``started_utc`` (a test injects a fixed one).
+    pid : int or None
+        The process id in file names (default ``os.getpid()``).
     """
 
     def __init__(self, directory: Path, vehicle: str, meta: dict | None = None,
-                 flush_interval_s: float = 0.25, block_rows: int = 256):
+                 flush_interval_s: float = 0.25, block_rows: int = 256,
+                 utc_now: Callable[[], _dt.datetime] | None = None, pid: int | None = None):
+        self._utc_now = utc_now or (lambda: _dt.datetime.now(_dt.UTC))
+        self._pid = os.getpid() if pid is None else int(pid)
         self.directory = Path(directory)
         self.vehicle = vehicle
         self.meta = dict(meta or {})
@@ -149,9 +158,9 @@ class FlightRecorder:
 
     def _begin(self) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
-        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+        stamp = self._utc_now().strftime("%Y%m%dT%H%M%SZ")
         self._seq += 1
-        path = self.directory / f"{self.vehicle}-{stamp}-{os.getpid()}-{self._seq}.flight"
+        path = self.directory / f"{self.vehicle}-{stamp}-{self._pid}-{self._seq}.flight"
         header = {"format": FORMAT_VERSION, "vehicle": self.vehicle,
                   "started_utc": stamp, "record_size": RECORD_DTYPE.itemsize,
                   "dtype": [list(d) if len(d) == 2 else [d[0], d[1], list(d[2])]
