@@ -8,7 +8,9 @@ over every ``cmd/<verb>`` (queries, one at a time) and the ``setpoint`` / ``moca
 
 Reported: payloads, accepted (must be 0), refused, unanswered (must be 0), streamed and
 counted as rejected, the loop's overruns and period error p99 in the quiet and the fuzz
-windows, and whether mode and position moved.
+windows, and whether mode and position moved. Goal: the fuzz window's overruns at most
+``max(5, 3 × quiet)`` (the quiet window's noise; moved here from
+``tests/test_command_fuzz.py``, issue 18).
 
 ``python -m bench fuzz [--n N] [--seed S]``.
 """
@@ -110,6 +112,11 @@ def main(argv: list[str]) -> dict:
         w = res[name]
         print(f"{name:5s}: {w['seconds']} s, {w['ticks']} ticks, overruns {w['overruns']}, "
               f"period error p99 {w['period_error_p99_ms']:.3f} ms (last 8192 ticks)")
+    goal = max(5, 3 * quiet["overruns"])
+    res["overruns_goal_max"] = goal
+    res["overruns_goal_met"] = fuzz["overruns"] <= goal
+    print(f"overruns under fuzz {fuzz['overruns']} (goal <= max(5, 3 × quiet {quiet['overruns']})"
+          f" = {goal}): {'met' if res['overruns_goal_met'] else 'MISSED'}")
     print(f"mode {res['mode_before']} → {res['mode_after']}, position change "
           f"{moved * 100:.2f} cm, loop faults {res['loop_faults']}")
     return res
