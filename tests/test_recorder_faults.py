@@ -122,7 +122,8 @@ def _serve_with_file_limit(tmp: Path, plant_port: int, zport: int, on_failure: s
         f"sim+udp://127.0.0.1:{plant_port}?lockstep=1", zport, extra), preexec_fn=limit)
 
 
-@pytest.mark.parametrize("policy,end_mode", [("continue", "HOLD"), ("land", "DISARMED")])
+@pytest.mark.parametrize("policy,end_mode", [("continue", "HOLD"), ("land", "DISARMED"),
+                                             ("kill", "KILLED")])
 def test_recorder_failing_mid_flight_goes_to_the_configured_state(tmp_path, policy, end_mode):
     with PlantProcess(["--lockstep", "--quiet"]) as plant:
         zport = free_port()
