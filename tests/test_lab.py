@@ -75,11 +75,14 @@ def test_check_relay_ready_json(relay_bin, key):
     assert res.returncode == 0, res.stdout + res.stderr
     rep = json.loads(res.stdout)
     items = {i["name"]: i for i in rep["items"]}
+    # A ready relay passes every item. That includes the check's own link limits (RTT p95
+    # < 30 ms, loss < 5 %, IMU >= 150 Hz): they are the product's definition of a usable
+    # link, met here by ~6x (loopback). The figures themselves and their goals are
+    # `python -m bench lab` (measured: RTT p95 4.7-5.3 ms, IMU 200 Hz, docs/BENCHMARKS.md).
     assert rep["ok"] and all(i["status"] == "PASS" for i in rep["items"]), rep
-    assert items["rtt/loss"]["values"]["loss_pct"] < 5.0       # 200 requests, loopback
-    assert items["rtt/loss"]["values"]["rtt_p95_ms"] < 30.0
+    rtt = items["rtt/loss"]["values"]
+    assert 0 < rtt["rtt_ms"] <= rtt["rtt_p95_ms"] <= rtt["rtt_max_ms"], rtt
     assert items["battery"]["values"]["battery_v"] == pytest.approx(3.9)
-    assert items["sensor stream"]["values"]["imu_hz"] > 150     # 200 Hz relay clock
     # the relay started locked; the check answered its challenge and it unlocked
     assert items["session"]["values"]["challenges_answered"] >= 1
     assert "established" in items["session"]["detail"]
