@@ -252,3 +252,62 @@ def test_ned_to_enu_frames():
     # facing east, nose up 0.3 rad (FRD pitch +0.3) = −0.3 rad about the left (+y) axis
     _, q = ned_to_enu_pose((0, 0, 0), 0.0, 0.3, math.pi / 2)
     assert q[1] == pytest.approx(-math.sin(0.15), abs=1e-12) and q[0] == pytest.approx(0)
+
+
+def test_also_bridges_several_vehicles_through_a_router(tmp_path):
+    """``spider-hil foxglove --vehicle spider1 --also spider2`` through a ``spider-hil
+    router``: both vehicles' channel sets are advertised, and each vehicle's states reach
+    its own channels only (the one that flies shows altitude, the other stays on the floor).
+    """
+    with PlantProcess(["--lockstep", "--vehicles", "2", "--quiet"]) as plant:
+        rport, fport = free_port(), free_port()
+        router = subprocess.Popen([*EXE, "router", "--listen", f"tcp/127.0.0.1:{rport}"],
+                                  stderr=subprocess.PIPE, text=True)
+        ep = f"tcp/127.0.0.1:{rport}"
+        procs, client, fox = [], None, None
+        try:
+            for i, name in enumerate(("spider1", "spider2")):
+                d = tmp_path / name
+                d.mkdir()
+                h, p = plant.addresses[i]
+                cfg = (f'vehicle = "{name}"\nbackend = "sim+udp://{h}:{p}?lockstep=1"\n'
+                       f'gains = "{stack.GAINS}"\n[telemetry]\nstate_hz = {STATE_HZ}\n'
+                       f'[zenoh]\nlisten = []\nconnect = ["{ep}"]\n')
+                procs.append((name, d, stack.serve(d, cfg)))
+            for name, d, proc in procs:
+                with stack.client_when_listening(rport, proc, d / "serve.log",
+                                                 vehicle=name) as v:
+                    stack.wait_running(v, proc, d / "serve.log")
+            fox = subprocess.Popen([*EXE, "foxglove", "--connect", ep, "--vehicle", "spider1",
+                                    "--also", "spider2", "--listen", f"127.0.0.1:{fport}"],
+                                   cwd=tmp_path, stderr=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, text=True)
+
+            def connected():
+                nonlocal client
+                assert fox.poll() is None, fox.stderr.read()
+                try:
+                    client = FoxgloveClient(f"ws://127.0.0.1:{fport}")
+                    return True
+                except OSError:
+                    return False
+            wait_until(connected, 30, "foxglove server up")
+            want = set(CHANNELS) | {t.replace("/spider1/", "/spider2/") for t in CHANNELS}
+            wait_until(lambda: {c["topic"] for c in client.channels.values()} >= want, 10,
+                       "both vehicles advertised")
+            client.subscribe_all()
+            time.sleep(0.3)  # the subscription reaches the server
+            with Vehicle("spider2", connect=ep, timeout_s=5.0) as v2:
+                stack.hover(v2, 1.0)
+                time.sleep(0.5)  # samples in HOLD reach the client
+            msgs = client.messages
+            s1 = [json.loads(p) for _, p in msgs.get("/spider1/state", [])]
+            s2 = [json.loads(p) for _, p in msgs.get("/spider2/state", [])]
+        finally:
+            if client is not None:
+                client.close()
+            stack.end(fox, *(p for _n, _d, p in procs), router)
+    assert s1 and s2, (len(s1), len(s2))
+    assert max(s["altitude_m"] for s in s2) > 0.9          # spider2 flew
+    assert max(s["altitude_m"] for s in s1) < 0.05         # spider1 stayed on the floor
+    assert {s["mode"] for s in s1} == {"DISARMED"}
