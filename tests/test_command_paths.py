@@ -92,3 +92,25 @@ def test_land_while_armed_disarms_and_kill_twice_then_disarm(service):
     r = svc.submit("disarm")                                 # KILLED → DISARMED
     assert r["ok"] and r["mode"] == "DISARMED", r
     _hover(svc, 0.5)                                         # and it flies again
+
+
+def test_max_flight_time_lands_through_the_service():
+    """failsafes table, "max flight time": the service lands at ``max_flight_time_s``
+    (vehicle time since arming) and disarms on the ground."""
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        svc = FlightService(load_config(None, {"backend": f"sim+udp://{h}:{p}?lockstep=1",
+                                               "vehicle": "mft",
+                                               "safety.max_flight_time_s": 6.0}, env={}))
+        with svc:
+            svc.start(timeout_s=20)
+            _hover(svc, 0.5)
+            st = _mode(svc, "LANDING")
+            _mode(svc, "DISARMED")
+            evs = list(svc.events)
+    arm_t = next(e["t"] for e in evs if e["to"] == "ARMED")
+    land = next(e for e in evs if e["to"] == "LANDING")
+    assert "max flight time 6 s reached" in land["reason"], land
+    # at 6 s of vehicle time after arming, to the tick (5 ms)
+    assert abs(land["t"] - arm_t - 6.0) <= 0.005, (land["t"], arm_t)
+    assert st["position_ned_m"][2] < -0.3  # it was flying when the landing began
