@@ -221,3 +221,34 @@ def test_lab_check_observes_a_flying_vehicle_without_taking_it(tmp_path):
     # the estimate-flown hover's own wander is a few cm (see the authority test above)
     pos = st["position_ned_m"]
     assert max(abs(pos[0]), abs(pos[1]), abs(pos[2] + 1.0)) < 0.15, pos
+
+
+def test_a_cut_the_service_did_not_command_ends_in_disarmed_and_arm_flies_again(tmp_path):
+    """failsafes table, "the vehicle reports a cut we did not command": another key holder
+    sends the kill to a vehicle the service flies; the plant cuts (latched) and reports it;
+    the service goes to DISARMED naming the reason (never flies on against a cut), its
+    disarmed commands clear the latch, and a fresh ``arm`` flies again."""
+    from sim_backend.testing import PlantClient
+    from spider_link import control as K
+
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        h, p = plant.addresses[0]
+        zport = free_port()
+        d, proc = _serve(tmp_path, "s", f"sim+udp://{h}:{p}?lockstep=1", zport)
+        try:
+            with _open_when_listening(zport, proc, d) as v, \
+                    PlantClient(plant.addresses[0], lockstep=True) as other:
+                stack.wait_running(v, proc, d / "serve.log")
+                stack.hover(v, 1.0)
+                list(v.events(timeout_s=0.0))
+                ack = other.send_command(K.kill_command())    # not the owner: obeyed anyway
+                assert ack.result == K.mavlink.MAV_RESULT_ACCEPTED
+                ev = wait_until(lambda: next((e for e in v.events(timeout_s=0.1)
+                                              if e["to"] == "DISARMED"), None), 10,
+                                "DISARMED after the vehicle's cut")
+                assert "the vehicle reports its motors cut (kill command)" in ev["reason"], ev
+                wait_until(lambda: v.status()["link"]["vehicle_cut"] is None, 10,
+                           "the latch cleared by our disarmed commands")
+                stack.hover(v, 0.5)                           # a fresh arm flies again
+        finally:
+            stack.end(proc)
