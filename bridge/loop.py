@@ -175,11 +175,6 @@ class Pending:
         self.lock = threading.Lock()
 
 
-def self_lockstep(backend) -> bool:
-    """Whether ``backend`` owns the clock (lockstep)."""
-    return bool(getattr(backend, "lockstep", False))
-
-
 class ControlLoop:
     """The loop thread's body.
 
@@ -234,7 +229,8 @@ class ControlLoop:
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
         if realtime_priority == "auto":  # real time only: lockstep waits for its plant
-            realtime_priority = 0 if self_lockstep(backend) else AUTO_RT_PRIORITY
+            realtime_priority = 0 if getattr(backend, "lockstep", False) else \
+                AUTO_RT_PRIORITY
         self.realtime_priority = int(realtime_priority)
         #: "off", "SCHED_FIFO <p>", or why it was refused.
         self.priority_status = "off"
