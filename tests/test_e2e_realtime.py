@@ -60,7 +60,10 @@ def test_realtime_flight_then_plant_loss(tmp_path):
             v.wait_for_mode("TRACKING", timeout_s=10)
             v.wait_for_mode("HOLD", timeout_s=30)
             s = v.wait_for_state()
-            # real time: vehicle time advances like the wall clock (±50 %, loaded machine)
+            # Wall clock on purpose: this is what "real time" means (vehicle time advances
+            # like the wall clock), the claim of this test, not a performance goal. ±50 %
+            # (+0.5 s for the two status round trips) so a loaded 2-core box passes while a
+            # lockstep or a stalled plant (vehicle time 0x or >> 1x the wall) fails.
             dt_vehicle, dt_wall = s["t"] - t0, time.monotonic() - wall0
             assert 0.5 * dt_wall < dt_vehicle < 1.5 * dt_wall + 0.5, (dt_vehicle, dt_wall)
             # and it settles at the target (within 0.1 m)

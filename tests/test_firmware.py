@@ -509,6 +509,10 @@ def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path
                 until(lambda: not svc.status()["link"]["connected"], 5, "connected false")
                 r2 = relay(h, p)                               # new battery, new nonce
                 t_back = time.monotonic()
+                # a safety deadline on the wall clock (the relay's clock restarts at the
+                # reboot, the service's is wall time): arm again within 8 s of a battery
+                # swap — the relay's session handshake plus the RTT window, with margin
+                # for three real-time processes on 2 CPUs
                 until(lambda: svc.submit("arm")["ok"], 8, "arm after the reboot")
                 assert time.monotonic() - t_back < 8
                 assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]

@@ -81,12 +81,15 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
         zport = free_port()
         ph, pp = proxy.addr
         serve = _serve(tmp_path, f"spider+udp://{ph}:{pp}?sign={keyfile}", zport)
-        ep = f"tcp/127.0.0.1:{zport}"
         try:
-            with Vehicle("spider1", connect=ep, timeout_s=3.0) as v:
+            # a client opened before the service listens fails its handshake: retry
+            with stack.client_when_listening(zport, serve, tmp_path / "serve.log") as v:
                 stack.wait_running(v, serve, tmp_path / "serve.log")
                 t_running = time.monotonic()
-                # ready means ready: armed within 1 s of reporting running
+                # ready means ready: armed within 1 s of reporting running. Wall clock on
+                # purpose: the claim is the operator's (after ``running: true`` arm is not
+                # refused for long waiting on a first RTT; TIMESYNC goes at 2 Hz, so one
+                # comes within 0.5 s); 1 s is that plus a margin for the query round trips
                 wait_until(lambda: _try_arm(v), timeout_s=1.0, what="arm within 1 s")
                 assert time.monotonic() - t_running < 1.0
                 assert v.takeoff(1.0)["ok"]
@@ -281,7 +284,9 @@ def test_battery_swap_needs_no_service_restart(backend, keyfile):
     try:
         with svc:
             svc.start(timeout_s=20)
-            _wait(lambda: svc.submit("arm")["ok"], 10, "first arm")
+            # a precondition, not the claim (arming checks fill on a busy box: 10 s timed
+            # out once with a second suite running): generous
+            _wait(lambda: svc.submit("arm")["ok"], 30, "first arm")
             assert svc.submit("takeoff", {"altitude_m": 1.0})["ok"]
             _wait(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD")
             n_events = len(svc.events)
@@ -290,6 +295,9 @@ def test_battery_swap_needs_no_service_restart(backend, keyfile):
             _wait(lambda: svc.status()["mode"] in ("FAILSAFE", "DISARMED"), 3, "FAILSAFE")
             plant = _restartable_plant(args, port)             # new battery, same address
             t_back = time.monotonic()
+            # a safety deadline, on the wall clock: the operator's claim is "arm again
+            # within 5 s of a battery swap"; a new real-time plant's own clock restarts at
+            # 0, the service's loop time is wall time, so no slower clock exists to use
             _wait(lambda: svc.submit("arm")["ok"], 5.0, "arm within 5 s of the return")
             assert time.monotonic() - t_back < 5.0
             st = svc.status()

@@ -183,6 +183,8 @@ def test_recorder_survives_sigkill_of_the_service(tmp_path):
     assert fl.rows.size > 200
     assert fl.modes[0] == "ARMED"
     assert {"TAKEOFF"} <= set(fl.modes)
-    # lost at most the last second (wall clock; monotonic is system-wide)
+    # lost at most the last second: a safety claim on the wall clock, the recorder's own
+    # flush clock (flush_interval_s 0.25 s, wall time; monotonic is system-wide); 1 s is 4x
+    # the flush interval for a loaded host
     assert t_kill - float(fl.rows["wall_s"][-1]) < 1.0
     assert np.all(np.diff(fl.rows["t_s"][(fl.rows["flags"] & 1) == 1]) > 0)

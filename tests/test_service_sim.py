@@ -183,8 +183,10 @@ def test_plant_killed_mid_flight_failsafe_within_link_timeout():
             plant.proc.wait(10)
             t_kill = time.monotonic()
             wait_for(mode_is(svc, "FAILSAFE"), 10, "FAILSAFE")
-            # loaded-machine margin: the rule fires at link_timeout_s (0.5 s) after the last
-            # observation; allow 2 s more for scheduling
+            # a safety deadline, on the wall clock because no other clock moves: the plant
+            # is dead, so lockstep vehicle time stops and the link rule runs on the wall.
+            # The rule fires at link_timeout_s (0.5 s) after the last observation; 2 s
+            # more is the loaded-machine margin for scheduling
             assert time.monotonic() - t_kill < 2.5
             ev = [e for e in svc.events if e["to"] == "FAILSAFE"][0]
             assert "no observation" in ev["reason"] and ev["from"] == "HOLD"
@@ -193,6 +195,8 @@ def test_plant_killed_mid_flight_failsafe_within_link_timeout():
             # the ceiling + 1 s, not failsafe_disarm_s
             backstop = svc.config.safety.failsafe_backstop_s
             wait_for(mode_is(svc, "DISARMED"), backstop + 5, "DISARMED by the backstop")
+            # wall clock again (no vehicle time): the backstop did not fire early (a lower
+            # bound, which a slow host cannot fail); 0.5 s for the FAILSAFE detection time
             assert time.monotonic() - t_kill > backstop - 0.5
             assert "no estimate" in svc.events[-1]["reason"]
             assert svc.loop_stats()["stale_observations"] > 0
@@ -236,6 +240,8 @@ def test_start_errors_are_clear(tmp_path):
     t0 = time.monotonic()
     with pytest.raises(BackendError, match=f"no plant answering at 127.0.0.1:{port} within"):
         svc.start(timeout_s=0.5)
+    # wall clock: the claim is that start() gives up at its timeout (0.5 s) instead of
+    # hanging; 10 s is 20x that, for a loaded host
     assert time.monotonic() - t0 < 10
     svc.stop()
     svc.stop()  # idempotent
