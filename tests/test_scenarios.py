@@ -8,7 +8,32 @@ import pytest
 
 from spider_hil.cli import main
 from spider_hil.metrics import tracking_metrics
-from spider_hil.scenarios import SCENARIOS, get_scenario, load_schedule, run_scenario
+from spider_hil.scenarios import (
+    DEFAULT_TABLE,
+    SCENARIOS,
+    get_scenario,
+    load_schedule,
+    run_scenario,
+)
+from spider_hil.sim import initial_state, monte_carlo
+from spider_hil.trajectories import make_trajectory
+
+# The test's own bounds (the envelopes in spider_hil/scenarios.py are production code:
+# loosening them must not loosen this test). Measured 2026-12-18 with
+# ``run_scenario(name)``: (xy RMS m, max tilt rad, final position error m); identical to
+# the printed digits under the default OpenBLAS kernel and OPENBLAS_CORETYPE=Haswell.
+MEASURED = {
+    "figure8-pi3": (7.0e-5, 0.1814, 1.89e-3), "figure8-pi12": (6.0e-5, 0.2019, 1.90e-3),
+    "figure8-pi30": (6.0e-5, 0.2026, 1.90e-3), "figure8-1deg": (6.0e-5, 0.2028, 1.90e-3),
+    "figure8-exact": (6.0e-5, 0.2028, 1.90e-3), "helix": (1.7e-4, 0.6799, 1.54e-2),
+    "lemniscate": (6.0e-5, 0.1990, 2.62e-3),
+    "step-1": (1.1338, 0.0969, 2.62e-2), "step-2": (0.6957, 0.1283, 3.04e-3),
+    "step-3": (0.5142, 0.1364, 8.81e-5), "step-4": (0.4446, 0.4233, 3.5e-10),
+}
+
+
+def test_every_scenario_has_measured_bounds():
+    assert set(MEASURED) == set(SCENARIOS)
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
@@ -17,6 +42,19 @@ def test_scenario_stays_in_its_envelope(name):
     res = run_scenario(name)
     m = tracking_metrics(res)
     assert sc.check(m, res) == [], name
+    rms_xy, tilt, final = MEASURED[name]
+    err = float(np.linalg.norm(res.x_final[:3] - res.ref[-1, :3]))
+    if name.startswith("step-"):
+        # a step's xy RMS is how fast the published preset closes the 2.8 m offset: either
+        # way off is a changed response. ±5 % of the measured figure (digits printed: 1e-4)
+        assert m["rms_xy_m"] == pytest.approx(rms_xy, rel=0.05), m["rms_xy_m"]
+    else:
+        # tracking after the first loop is sub-mm (the feedforward form); 2x the measured
+        # figure still fails a feedforward that breaks (the thesis form lags 0.7 m)
+        assert m["rms_xy_m"] < 2 * rms_xy, m["rms_xy_m"]
+    # tilt: + 0.05 rad (3°) over the measured peak; final error: 2x measured + 1 µm
+    assert m["max_tilt_rad"] < tilt + 0.05, m["max_tilt_rad"]
+    assert err < 2 * final + 1e-6, err
     assert res.t[-1] == pytest.approx(sc.duration_s - res.t[1], abs=1e-9)
     if name.startswith("step-"):
         # the thesis step: lifts off from the origin and settles at (2, 2, −2, π/6)
@@ -30,8 +68,10 @@ def test_figure8_scenario_in_the_thesis_form_lags_but_stays_sane():
     res = run_scenario("figure8-pi3", form="thesis")
     m = tracking_metrics(res)
     assert m["finite"] and m["saturation_s"] == 0.0
-    assert 0.3 < m["rms_xy_m"] < 1.5  # integrators alone lag the moving reference
-    assert m["max_tilt_rad"] < 0.3
+    # integrators alone lag the moving reference: measured 0.6969 m xy RMS (both OpenBLAS
+    # kernels), held to ±5 %; a thesis form that tracked (or diverged) fails
+    assert m["rms_xy_m"] == pytest.approx(0.697, rel=0.05), m["rms_xy_m"]
+    assert m["max_tilt_rad"] < 0.1445 + 0.05  # measured 0.1445 rad, + 3°
 
 
 def test_unknown_names_are_refused():
@@ -77,6 +117,14 @@ def test_cli_overrides_reach_the_trajectory(capsys):
     assert rc == 0
     m = json.loads(out)
     assert m["trajectory"] == "lemniscate"
+    tp = m["trajectory_params"]  # the trajectory flown: the overrides and the defaults
+    assert tp["kind"] == "lemniscate" and tp["ax_m"] == 1.0 and tp["az_mps"] == 0.2
+    assert tp["ay_m"] == 2.0 and tp["period_s"] == 10.0  # not overridden: thesis values
+    rc, out, _ = _run_cli(capsys, "--trajectory", "lemniscate", "--duration", "10", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    assert d["trajectory_params"]["ax_m"] == 2.0 and d["trajectory_params"]["az_mps"] == 0.5
+    assert d["rms_xy_m"] != m["rms_xy_m"]  # and a different flight was flown
 
 
 def test_cli_monte_carlo(capsys):
@@ -84,7 +132,18 @@ def test_cli_monte_carlo(capsys):
                             "--monte-carlo", "20", "--json")
     assert rc == 0
     m = json.loads(out)
-    assert m["n_vehicles"] == 20 and 0.0 <= m["success_rate"] <= 1.0
+    assert m["n_vehicles"] == 20 and m["trajectory_params"]["kind"] == "figure8"
+    # the success rate the criteria give for this run, recomputed from the same batch
+    # (seed 0): 3 s is before the vehicles converge, so the criteria discriminate: 8 of
+    # 20 final errors < 0.5 m (measured; the nearest are 0.479 and 0.517 m, far from
+    # rounding), none tilted beyond 1 rad
+    traj = make_trajectory("figure8")
+    res = monte_carlo(load_schedule(DEFAULT_TABLE), traj, 3.0, 20, seed=0,
+                      form="feedforward", x0=initial_state(traj.start_pose()))
+    final = np.linalg.norm(res.x_final[:, :3] - res.ref[-1, :3], axis=1)
+    ok = res.finite & (res.tilt_max_rad < 1.0) & (final < 0.5)
+    assert 0 < ok.sum() < 20
+    assert m["success_rate"] == ok.sum() / 20
     assert set(m["rms_xy_m_percentiles"]) == {"p50", "p90", "p99"}
     from spider_hil.kernels import available
 

@@ -163,6 +163,7 @@ def run(args) -> int:
     m["realtime_factor"] = duration / res.wall_s if res.wall_s > 0 else None
     m["gains"] = sched.table_id or "?"
     m["trajectory"] = traj.kind
+    m["trajectory_params"] = traj.model_dump(mode="json")  # what was flown, overrides in
     m["form"] = res.form
     m["scheduling"] = res.scheduling
     m["engine"] = res.engine
@@ -244,7 +245,8 @@ def _run_mc(args, traj, sched, form, duration, x0, label) -> int:
         "max_tilt_rad_percentiles": {f"p{p}": float(np.percentile(res.tilt_max_rad, p))
                                      for p in pct},
         "wall_s": res.wall_s, "vehicle_s_per_wall_s": n * duration / res.wall_s,
-        "gains": sched.table_id, "trajectory": traj.kind, "form": form, "engine": res.engine,
+        "gains": sched.table_id, "trajectory": traj.kind,
+        "trajectory_params": traj.model_dump(mode="json"), "form": form, "engine": res.engine,
         "window_s": [float(skip), float(res.t[-1])],
     }
     if args.json:
