@@ -324,17 +324,22 @@ def test_feedforward_tracks_the_figure8_within_2cm():
     m = tracking_metrics(res)
     assert m["window_s"][0] == pytest.approx(first_loop_s(f8), abs=0.01)
     assert m["rms_xy_m"] < 0.02  # the quality goal
+    # what is flown: measured 5.91e-5 m (numpy and numba engines, default and Haswell
+    # OpenBLAS kernels, identical digits); 2x still fails a feedforward that partly breaks
+    assert m["rms_xy_m"] < 1.2e-4
     assert m["max_tilt_rad"] < 0.3 and m["saturation_s"] == 0.0
     assert m["omega_min_radps"] > 1700 and m["omega_max_radps"] < 2200
-    assert res.wall_s > 0
 
 
 def test_thesis_form_lags_but_stays_bounded():
     grid = load_schedule("sched-pi3-vel")
     res = simulate(grid, Figure8(), 70.0, form="thesis")
     m = tracking_metrics(res)
-    assert 0.1 < m["rms_xy_m"] < 1.5  # integrators alone: lags the moving reference
-    assert m["max_tilt_rad"] < 0.3
+    # integrators alone lag the moving reference: measured 0.7183 m xy RMS in the window
+    # after the first loop (both engines and OpenBLAS kernels), held to ±5 %; a thesis
+    # form that tracked like the feedforward (6e-5 m) or diverged fails
+    assert m["rms_xy_m"] == pytest.approx(0.718, rel=0.05), m["rms_xy_m"]
+    assert m["max_tilt_rad"] < 0.0206 + 0.05  # measured 0.0206 rad, + 3°
 
 
 def test_monte_carlo_small_batch(sched):
