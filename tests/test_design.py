@@ -83,17 +83,34 @@ def test_every_start_of_the_chain_lands_on_one_fixed_point(monkeypatch):
     k_ref, _, _, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv, kc / s)
     assert np.linalg.norm(k_ref * s - d.K) / np.linalg.norm(d.K) < 1e-9
     # Without the doubling start the chain goes on to scipy's DARE (balanced, then not).
+    # Which of the two outcomes applies is this BLAS kernel's (issue 13: scipy's QZ
+    # reordering fails on step-1 under Haswell): ask scipy directly, then hold the chain to
+    # that outcome.
+    scipy_solves = _scipy_dare_solves(d.phi, gv, d.Q, rv)
     monkeypatch.setattr(design_mod, "solve_dare_doubling",
                         lambda *a, **k: (_ for _ in ()).throw(np.linalg.LinAlgError("off")))
-    try:
+    if scipy_solves:
         k_sc, _, res, _ = solve_dlqr_refined(d.phi, gv, d.Q, rv)
-    except design_mod.RiccatiError as exc:  # this kernel's QZ reordering failed both
-        assert exc.attempts[0] == ("doubling", "LinAlgError: off")
-        assert [a[0] for a in exc.attempts] == ["doubling", "scipy-dare",
-                                                "scipy-dare-unbalanced"]
-    else:
         assert res < 1e-12
         assert np.linalg.norm(k_sc * s - d.K) / np.linalg.norm(d.K) < 1e-9
+    else:  # this kernel's QZ reordering fails both ways: the chain says so, start by start
+        with pytest.raises(design_mod.RiccatiError) as err:
+            solve_dlqr_refined(d.phi, gv, d.Q, rv)
+        assert err.value.attempts[0] == ("doubling", "LinAlgError: off")
+        assert [a[0] for a in err.value.attempts] == ["doubling", "scipy-dare",
+                                                      "scipy-dare-unbalanced"]
+
+
+def _scipy_dare_solves(phi, gamma, q, r) -> bool:
+    """Whether ``scipy.linalg.solve_discrete_are`` (balanced or not) returns under this
+    BLAS kernel rather than raising."""
+    for balanced in (True, False):
+        try:
+            scipy.linalg.solve_discrete_are(phi, gamma, q, r, balanced=balanced)
+            return True
+        except (np.linalg.LinAlgError, ValueError):
+            pass
+    return False
 
 
 def test_ill_posed_weights_name_the_weights_and_the_residual():

@@ -121,6 +121,16 @@ print(json.dumps(request_fifo(7)))
 """
 
 
+_KERNEL_PROBE = """
+import os
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(7))
+    print("granted")
+except OSError:
+    print("refused")
+"""
+
+
 def _fifo(mode: str) -> tuple[bool, str]:
     import json
 
@@ -135,6 +145,13 @@ def test_scheduling_status_says_what_the_kernel_granted():
     assert not granted
     assert status.startswith("normal (SCHED_FIFO 7 refused: PermissionError")
     assert "RLIMIT_RTPRIO is 0" in status
-    if os.geteuid() == 0:  # root (CI here) may have SCHED_FIFO: read back from the kernel
-        granted, status = _fifo("as-is")
-        assert (granted, status) == (True, "SCHED_FIFO 7") or "refused" in status
+    # as this process runs: whether the kernel grants SCHED_FIFO 7 here, asked directly in
+    # a child (root with CAP_SYS_NICE, as on CI: yes; a user with RLIMIT_RTPRIO 0: no);
+    # request_fifo must report exactly that outcome
+    may = subprocess.run([sys.executable, "-c", _KERNEL_PROBE], capture_output=True,
+                         text=True, timeout=60, check=True).stdout.strip() == "granted"
+    granted, status = _fifo("as-is")
+    if may:
+        assert (granted, status) == (True, "SCHED_FIFO 7")
+    else:
+        assert not granted and status.startswith("normal (SCHED_FIFO 7 refused: "), status
