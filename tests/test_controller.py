@@ -114,14 +114,17 @@ def test_agrees_with_gaintable_interpolation(grid, exact):
 
 
 def test_equivariant_schedule_equals_direct_designs(exact):
-    # SPEC §7: equal x/y weights ⇒ K(ψ) = K(0) T(ψ)⁻¹ exactly (DARE accuracy ~1e-4 rel.)
+    # SPEC §7: equal x/y weights ⇒ K(ψ) = K(0) T(ψ)⁻¹ exactly. Tolerance 1e-8 of the
+    # largest gain, as test_gaintable holds the same property: both designs are solved to
+    # roundoff (measured: ≤ 5.6e-14 relative under the default, Haswell and Prescott
+    # OpenBLAS kernels), so 1e-8 leaves 5 orders of margin and still fails any real error
     p = get_preset("schedule-penalties")
     for psi in (0.7, 2.5, 4.0, 5.9):
         d = design_tracking(psi, p.Q, p.R, ROLLING_SPIDER, SAMPLE_TIME_S, (0.0, 0.0, -2.0))
         k1, k2 = schedule_gains_at(exact, psi)
         scale = np.max(np.abs(d.K1))
-        np.testing.assert_allclose(k1, d.K1, rtol=0, atol=3e-4 * scale)
-        np.testing.assert_allclose(k2, d.K2, rtol=0, atol=3e-4 * np.max(np.abs(d.K2)))
+        np.testing.assert_allclose(k1, d.K1, rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(k2, d.K2, rtol=0, atol=1e-8 * np.max(np.abs(d.K2)))
 
 
 def test_yaw_error_is_the_shortest_angle_and_the_integrator_continuous(exact):
