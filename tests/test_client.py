@@ -1,22 +1,31 @@
-"""Client conveniences: async twin, wait_for_mode, events, watch view, fly summary math."""
+"""Client conveniences: async twin, wait_for_mode, events, watch view, fly summary math.
+
+Against the real FlightService on a lockstep plant (tests/service_fixtures.py).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import io
 import math
+import re
 
 import pytest
-from test_zenoh_server import served, wait_until  # noqa: F401  (fixture)
+import service_fixtures as sf
+from test_zenoh_server import hover, make_config, wait_until
 
 from bridge.cli import tracking_summary
 from bridge.client import AsyncVehicle, CommandRejected, Vehicle
 from bridge.watch import format_state, watch
+from bridge.zenoh_server import ZenohServer
 
 pytestmark = pytest.mark.timeout(60)
 
+# the module's plant and service (tests/service_fixtures.py)
+plant_vehicles, service, served = sf.plant_vehicles, sf.service, sf.served
 
-def test_async_vehicle(served):  # noqa: F811
+
+def test_async_vehicle(served):
     svc, _server, ep = served
 
     async def fly() -> tuple[dict, dict]:
@@ -32,7 +41,7 @@ def test_async_vehicle(served):  # noqa: F811
     assert svc.mode == "ARMED"
 
 
-def test_wait_for_mode_times_out_with_last_mode(served):  # noqa: F811
+def test_wait_for_mode_times_out_with_last_mode(served):
     _svc, _server, ep = served
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         with pytest.raises(TimeoutError, match="HOLD not reached.*last mode DISARMED"):
@@ -40,34 +49,33 @@ def test_wait_for_mode_times_out_with_last_mode(served):  # noqa: F811
         assert v.wait_for_mode(("ARMED", "DISARMED"), timeout_s=5)["mode"] == "DISARMED"
 
 
-def test_client_rejects_non_finite_locally(served):  # noqa: F811
-    svc, _server, ep = served
+def test_client_rejects_non_finite_locally(served):
+    svc, server, ep = served
+    before = sf.counts(svc)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         with pytest.raises(ValueError, match="x_m must be finite"):
             v.goto(math.nan, 0, -1)
         with pytest.raises(ValueError):
             v.command("takeoff", {"altitude_m": math.inf})
-    assert svc.submitted == []
+    # nothing was sent: the service counted no command (not even a refused one)
+    assert sf.counts(svc) == before and server.stats()["queries"] == 0
 
 
-def test_watch_plain_lines(served):  # noqa: F811
+def test_watch_plain_lines(served):
     svc, _server, ep = served
     out = io.StringIO()
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        seq = [0]
-
-        def stop() -> bool:
-            seq[0] += 1
-            svc.telemetry.append({"t": 1.0 + seq[0], "x": [1.0, 2.0, -1.0] + [0.0] * 9,
-                                  "ref": [1.0, 2.0, -1.5, 0.0], "u": [0.0] * 4,
-                                  "mode": "HOLD", "seq": seq[0]})
-            return "HOLD" in out.getvalue()
-
-        assert watch([v], out=out, refresh_s=0.05, duration_s=20, plain=True, stop=stop) == 0
+        hover(v)  # holding 1 m over the origin
+        assert watch([v], out=out, refresh_s=0.05, duration_s=20, plain=True,
+                     stop=lambda: "HOLD" in out.getvalue()) == 0
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("spider1")
     hold = [ln for ln in lines if "HOLD" in ln][0]
-    assert "pos=( +1.00, +2.00, -1.00) m" in hold and "err= 0.50 m" in hold
+    m = re.search(r"pos=\( *([-+]\d+\.\d\d), *([-+]\d+\.\d\d), *([-+]\d+\.\d\d)\) m.*"
+                  r"err= *(\d+\.\d\d) m", hold)
+    assert m, hold
+    x, y, z, err = (float(g) for g in m.groups())
+    assert (x, y, z) == pytest.approx((0.0, 0.0, -1.0), abs=0.02) and err <= 0.02, hold
 
 
 def test_format_state_handles_missing():
@@ -87,17 +95,21 @@ def test_tracking_summary():
     assert tracking_summary([]) == {"samples": 0}
 
 
-def test_wait_for_mode_prefers_state_samples(served):  # noqa: F811
-    svc, _server, ep = served
-    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        # no telemetry yet: the status reply answers
-        assert "x" not in v.wait_for_mode("DISARMED", timeout_s=5)
-
-        def publish():
-            svc.telemetry.append({"t": 1.0, "x": [0.5] + [0.0] * 11, "ref": [0.0] * 4,
-                                  "u": [0.0] * 4, "mode": "DISARMED", "seq": 1})
-            return v.latest_state()
-
-        wait_until(publish, what="telemetry")
-        st = v.wait_for_mode("DISARMED", timeout_s=5)
-        assert st["x"][0] == 0.5  # a state sample, so callers can read the pose
+def test_wait_for_mode_prefers_state_samples(plant_vehicles):
+    # A service whose edge is up before its loop (as `spider-hil serve` starts them):
+    # status answers, no telemetry yet. Its own plant vehicle (a fresh start).
+    svc = sf.flight_service(plant_vehicles[2])
+    port = sf.free_port("tcp")
+    try:
+        with ZenohServer(svc, make_config(port)), \
+                Vehicle("spider1", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v:
+            # no telemetry yet: the status reply answers
+            st = v.wait_for_mode("DISARMED", timeout_s=5)
+            assert "x" not in st and st["running"] is False
+            svc.start(timeout_s=20)
+            wait_until(v.latest_state, what="telemetry")
+            st = v.wait_for_mode("DISARMED", timeout_s=5)
+            # a state sample, so callers can read the pose (on the ground at the origin)
+            assert len(st["x"]) == 12 and st["x"][:3] == pytest.approx([0.0, 0.0, 0.0])
+    finally:
+        svc.stop()

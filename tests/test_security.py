@@ -3,6 +3,9 @@
 An observer's kill/arm/setpoint must have no effect on the vehicle (the policy drops them
 before they reach the service); a wrong password must fail with a clear error, in client
 mode and in peer mode (where zenoh alone would open silently with zero peers).
+
+Behind the edge is the real FlightService on a lockstep plant (tests/service_fixtures.py):
+what reached it is read from its command counters, ``status.setpoints`` and its mode.
 """
 
 from __future__ import annotations
@@ -10,7 +13,8 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_zenoh_server import StandInService, free_port, make_config, wait_until
+import service_fixtures as sf
+from test_zenoh_server import free_port, hover, make_config, wait_until
 
 from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
 from bridge.config import load_config
@@ -25,26 +29,29 @@ from bridge.zenoh_server import ZenohServer
 
 pytestmark = pytest.mark.timeout(90)
 
+# the module's plant and service (tests/service_fixtures.py)
+plant_vehicles, service, settled = sf.plant_vehicles, sf.service, sf.settled
+
 
 @pytest.fixture
-def secured(tmp_path):
+def secured(tmp_path, settled):
     users = tmp_path / "users.txt"
     users.write_text("# lab identities\nalice:op-secret\nbob:obs-secret\n")
     port = free_port()
     cfg = make_config(port, users_file=str(users),
                       users=[{"name": "alice", "role": "operator"},
                              {"name": "bob", "role": "observer"}])
-    svc = StandInService()
-    server = ZenohServer(svc, cfg)
+    server = ZenohServer(settled, cfg)
     server.start()
     try:
-        yield svc, f"tcp/127.0.0.1:{port}"
+        yield settled, f"tcp/127.0.0.1:{port}"
     finally:
         server.stop()
 
 
 def test_observer_commands_have_no_effect(secured):
     svc, ep = secured
+    before = sf.counts(svc)
     with Vehicle("spider1", connect=ep, timeout_s=2.0, user="bob", password="obs-secret") as obs, \
             Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
                     password="op-secret") as op:
@@ -57,30 +64,26 @@ def test_observer_commands_have_no_effect(secured):
             obs.arm()
         with pytest.raises(AccessDenied):
             obs.kill()
-        obs.send_setpoint(x_m=9.0, y_m=9.0, z_m=-1.0)
-        assert svc.submitted == []
+        assert sf.counts(svc) == before  # none reached the service, not even refused
         assert op.status()["mode"] == "DISARMED"
-        # The operator's setpoint arrives; the observer's (sent first) never does.
-        wait_until(lambda: (op.send_setpoint(x_m=1.0, y_m=0.0, z_m=-1.0), svc.setpoints)[1],
-                   what="operator setpoint")
-        assert all(json.loads(p)["x_m"] == 1.0 for p in svc.setpoints)
-        # The operator may command; the observer sees the result in its telemetry.
+        # The operator may command; the observer sees the result in its status ...
         assert op.arm()["ok"]
         assert obs.status()["mode"] == "ARMED"
-        seq = 0
-
-        def tick():
-            nonlocal seq
-            seq += 1
-            svc.telemetry.append({"t": 0.0, "x": [0.0] * 12, "ref": [0.0] * 4,
-                                  "u": [0.0] * 4, "mode": "ARMED", "seq": seq})
-            return obs.latest_state()
-
-        assert wait_until(tick, what="observer telemetry")["mode"] == "ARMED"
+        # ... and in its telemetry
+        assert wait_until(lambda: (s := obs.latest_state()) and s["mode"] == "ARMED" and s,
+                          what="observer telemetry")["mode"] == "ARMED"
+        assert op.takeoff(1.0)["ok"]
+        op.wait_for_mode("HOLD", timeout_s=30.0)
+        # The operator's setpoint arrives; the observer's (sent first) never does: the
+        # service would refuse it (outside the geofence) and count it in setpoints.rejected.
+        obs.send_setpoint(x_m=9.0, y_m=9.0, z_m=-1.0)
+        wait_until(lambda: (op.send_setpoint(x_m=0.3, y_m=0.0, z_m=-1.0),
+                            svc.status()["setpoints"]["applied"])[1], what="operator setpoint")
+        assert svc.status()["setpoints"]["rejected"] == 0
         with pytest.raises(AccessDenied):
             obs.kill()
-        assert op.status()["mode"] == "ARMED"
-        assert [v for v, _ in svc.submitted] == ["arm"]
+        assert op.status()["mode"] in ("HOLD", "TRACKING")  # flying on: the kill never came
+        assert sf.counts(svc) == (before[0] + 2, before[1])  # arm, takeoff: the operator's
 
 
 @pytest.mark.parametrize("mode", ["client", "peer"])
@@ -156,7 +159,7 @@ def _make_certs(d):
     return d / "ca.pem", d / "srv.pem", d / "srv.key"
 
 
-def test_tls_with_usrpwd(tmp_path):
+def test_tls_with_usrpwd(tmp_path, settled):
     ca, cert, key = _make_certs(tmp_path)
     (tmp_path / "users.txt").write_text("alice:op-secret\n")
     port = free_port()
@@ -165,7 +168,8 @@ def test_tls_with_usrpwd(tmp_path):
         "users": [{"name": "alice", "role": "operator"}],
         "tls": {"root_ca_certificate": str(ca), "listen_certificate": str(cert),
                 "listen_private_key": str(key)}}})
-    svc = StandInService()
+    svc = settled
+    before = sf.counts(svc)
     server = ZenohServer(svc, cfg).start()
     try:
         ep = f"tls/localhost:{port}"
@@ -176,7 +180,7 @@ def test_tls_with_usrpwd(tmp_path):
         with pytest.raises(AuthenticationFailed, match="TLS not trusted"):
             Vehicle("spider1", connect=ep, timeout_s=1.0, user="alice",
                     password="op-secret").open()
-        assert [v for v, _ in svc.submitted] == ["arm"]
+        assert sf.counts(svc) == (before[0] + 1, before[1]) and svc.mode == "ARMED"
     finally:
         server.stop()
 
@@ -189,6 +193,8 @@ def test_an_operator_cannot_answer_or_swallow_another_operators_kill(secured):
                  password="op-secret") as rogue, \
             Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
                     password="op-secret") as op:
+        hover(op)  # the kill matters in the air
+        before = sf.counts(svc)
         answered = []
 
         def fake(query):
@@ -201,9 +207,12 @@ def test_an_operator_cannot_answer_or_swallow_another_operators_kill(secured):
             for _ in range(5):
                 r = op.kill()
                 assert r["ok"] and r.get("mode") != "FAKE", r
-            assert op.status()["mode"] == "KILLED"
+            st = op.status()
+            assert st["mode"] == "KILLED" and svc.mode == "KILLED"
+            assert st["supervisor"]["motors"] == "OFF"
             assert answered == []
-            assert [v for v, _ in svc.submitted].count("kill") == 5
+            # all five reached the service and were accepted by it
+            assert sf.counts(svc) == (before[0] + 5, before[1])
         finally:
             for d in decls:
                 d.undeclare()

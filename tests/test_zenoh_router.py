@@ -1,9 +1,14 @@
-"""Several vehicles behind one Python zenoh router, one client; the policy in the router."""
+"""Several vehicles behind one Python zenoh router, one client; the policy in the router.
+
+Behind each edge is a real FlightService (spider1, spider2: two vehicles of one lockstep
+plant, tests/service_fixtures.py); what reached it is read from its counters and mode.
+"""
 
 from __future__ import annotations
 
 import pytest
-from test_zenoh_server import StandInService, free_port, make_config, wait_until
+import service_fixtures as sf
+from test_zenoh_server import free_port, make_config, wait_until
 
 from bridge.client import AccessDenied, AuthenticationFailed, Vehicle, VehicleUnavailable
 from bridge.config import load_config
@@ -12,18 +17,23 @@ from bridge.zenoh_server import ZenohServer
 
 pytestmark = pytest.mark.timeout(90)
 
+# the module's plant and services (tests/service_fixtures.py)
+plant_vehicles, service, service2 = sf.plant_vehicles, sf.service, sf.service2
+settled2 = sf.settled2
+counts = sf.counts
 
-def _service_behind(router_ep: str, vehicle: str, **zenoh_over) -> tuple:
-    svc = StandInService(vehicle)
-    cfg = make_config(free_port(), vehicle, connect=[router_ep], listen=[], **zenoh_over)
+
+def _service_behind(svc, router_ep: str, **zenoh_over) -> tuple:
+    """``svc`` served through the router only: ``(svc, server)``."""
+    cfg = make_config(free_port(), svc.vehicle_id, connect=[router_ep], listen=[], **zenoh_over)
     return svc, ZenohServer(svc, cfg).start()
 
 
-def test_two_vehicles_one_client_via_router():
+def test_two_vehicles_one_client_via_router(settled2):
     ep = f"tcp/127.0.0.1:{free_port()}"
     with Router([ep]):
-        a, sa = _service_behind(ep, "spider1")
-        b, sb = _service_behind(ep, "spider2")
+        a, sa = _service_behind(settled2[0], ep)
+        b, sb = _service_behind(settled2[1], ep)
         try:
             with Vehicle("spider1", connect=ep, timeout_s=5.0) as v1:
                 with Vehicle("spider2", session=v1.session, timeout_s=5.0) as v2:
@@ -40,7 +50,7 @@ def test_two_vehicles_one_client_via_router():
             sb.stop()
 
 
-def test_router_enforces_roles(tmp_path):
+def test_router_enforces_roles(tmp_path, settled2):
     users = tmp_path / "users.txt"
     users.write_text("svc1:s-pw\nalice:a-pw\nbob:b-pw\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -49,7 +59,8 @@ def test_router_enforces_roles(tmp_path):
         "users": [{"name": "svc1", "role": "service", "vehicle": "spider1"},
                   {"name": "alice", "role": "operator"}, {"name": "bob", "role": "observer"}]}})
     with Router([ep], zenoh_config=rcfg.zenoh):
-        svc, srv = _service_behind(ep, "spider1", service_user="svc1", service_password="s-pw")
+        svc, srv = _service_behind(settled2[0], ep, service_user="svc1", service_password="s-pw")
+        before = counts(svc)
         try:
             with Vehicle("spider1", connect=ep, timeout_s=2.0, user="bob",
                          password="b-pw") as obs:
@@ -60,7 +71,8 @@ def test_router_enforces_roles(tmp_path):
             with Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
                          password="a-pw") as op:
                 assert op.arm()["ok"]
-            assert [v for v, _ in svc.submitted] == ["arm"]
+            # the observer's arm never reached the service; the operator's did
+            assert counts(svc) == (before[0] + 1, before[1]) and svc.mode == "ARMED"
             with pytest.raises(AuthenticationFailed):
                 Vehicle("spider1", connect=ep, timeout_s=1.0, user="alice",
                         password="bad").open()
@@ -74,10 +86,10 @@ def test_router_port_in_use():
         Router([ep]).start()
 
 
-def test_two_vehicles_without_router_peer_client():
+def test_two_vehicles_without_router_peer_client(settled2):
     """No router: a peer-mode client connects to both services' endpoints at once."""
     p1, p2 = free_port(), free_port()
-    a, b = StandInService("spider1"), StandInService("spider2")
+    a, b = settled2
     s1 = ZenohServer(a, make_config(p1, "spider1")).start()
     s2 = ZenohServer(b, make_config(p2, "spider2")).start()
     try:
@@ -92,7 +104,7 @@ def test_two_vehicles_without_router_peer_client():
         s2.stop()
 
 
-def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path):
+def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path, settled2):
     """svc1 may act for spider1 only: its queryables/telemetry under spider2 are dropped by
     the router, so a client of spider2 never reaches it; svc2 serves spider2."""
     users = tmp_path / "users.txt"
@@ -104,26 +116,28 @@ def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path
                   {"name": "svc2", "role": "service", "vehicle": "spider2"},
                   {"name": "alice", "role": "operator"}]}})
     with Router([ep], zenoh_config=rcfg.zenoh):
-        # svc1 poses as spider2's service: everything it declares there is dropped
-        rogue, srogue = _service_behind(ep, "spider2", service_user="svc1",
+        # svc1 poses as spider2's service: everything it declares there is dropped (the
+        # real spider2 service, behind an edge presenting svc1's identity)
+        rogue, srogue = _service_behind(settled2[1], ep, service_user="svc1",
                                         service_password="s1")
+        before = counts(rogue)
         try:
             with Vehicle("spider2", connect=ep, timeout_s=1.5, user="alice",
                          password="a-pw") as op:
                 assert not op.alive(0.5)
                 with pytest.raises((AccessDenied, VehicleUnavailable)):
                     op.kill()
-            assert rogue.submitted == []
+            assert counts(rogue) == before and rogue.mode == "DISARMED"  # nothing reached it
         finally:
             srogue.stop()
-        real, sreal = _service_behind(ep, "spider2", service_user="svc2",
+        real, sreal = _service_behind(settled2[1], ep, service_user="svc2",
                                       service_password="s2")
         try:
             with Vehicle("spider2", connect=ep, timeout_s=5.0, user="alice",
                          password="a-pw") as op:
                 wait_until(lambda: op.alive(0.5), what="spider2 alive via its own service")
                 assert op.kill()["ok"]
-            assert [v for v, _ in real.submitted] == ["kill"]
+            assert counts(real) == (before[0] + 1, before[1]) and real.mode == "KILLED"
         finally:
             sreal.stop()
     bad = load_config(None, env={}, overrides={"zenoh": {
@@ -133,7 +147,8 @@ def test_router_scopes_each_service_to_its_vehicle_and_refuses_unscoped(tmp_path
         Router([f"tcp/127.0.0.1:{free_port()}"], zenoh_config=bad.zenoh).start()
 
 
-def test_router_policy_takes_two_identities_for_one_vehicle_and_a_vehicle_named_all(tmp_path):
+def test_router_policy_takes_two_identities_for_one_vehicle_and_a_vehicle_named_all(tmp_path,
+                                                                                   settled2):
     """(review) One rule per vehicle, ids that cannot collide: zenoh refused the policy
     ('Rule id must be unique') with two service users for one vehicle, or a vehicle 'all'."""
     users = tmp_path / "users.txt"
@@ -146,7 +161,7 @@ def test_router_policy_takes_two_identities_for_one_vehicle_and_a_vehicle_named_
                   {"name": "c", "role": "service", "vehicle": "all"},
                   {"name": "op", "role": "operator"}]}})
     with Router([ep], zenoh_config=rcfg.zenoh):
-        svc, srv = _service_behind(ep, "spider1", service_user="b", service_password="2")
+        svc, srv = _service_behind(settled2[0], ep, service_user="b", service_password="2")
         try:
             with Vehicle("spider1", connect=ep, timeout_s=5.0, user="op", password="4") as v:
                 wait_until(lambda: v.alive(0.5), what="spider1 via its second identity")

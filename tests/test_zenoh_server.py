@@ -1,28 +1,36 @@
 """Zenoh plumbing of the service edge: real zenoh sessions on loopback, scouting off.
 
-The service here is a stand-in with FlightService's methods (the flight itself is covered
-by tests/test_e2e_flight.py with the real service); it validates payloads with the real
-``bridge.commands`` models, so replies and errors are the production ones.
+Behind the edge is the real ``bridge.service.FlightService`` on a lockstep software plant
+(tests/service_fixtures.py): one plant and services spider1/spider2 per module, a fresh
+``ZenohServer`` per test; replies, errors, events and telemetry are the production ones.
+What reached the service is read from what it shows: its replies, ``status()`` (the
+command counters, ``setpoints``), its mode, its events and telemetry.
 """
 
 from __future__ import annotations
 
-import collections
 import json
+import math
 import threading
 import time
 
 import pytest
+import service_fixtures as sf
 import zenoh
 
 from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
-from bridge.commands import COMMAND_MODELS, CommandError, parse_payload
+from bridge.commands import COMMAND_MODELS
 from bridge.config import load_config
 from bridge.security import session_config, to_json5
 from bridge.zenoh_server import ServerError, ZenohServer, to_json_bytes
 from spider_link.udp import free_port as _free_port
 
 pytestmark = pytest.mark.timeout(60)
+
+# the module's plant and services (tests/service_fixtures.py)
+plant_vehicles, service, service2 = sf.plant_vehicles, sf.service, sf.service2
+served = sf.served
+counts, zenoh_edge = sf.counts, sf.zenoh_edge
 
 
 def free_port() -> int:
@@ -41,65 +49,16 @@ def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-class StandInService:
-    """Same surface as bridge.service.FlightService; records what reached it."""
-
-    def __init__(self, vehicle: str = "spider1") -> None:
-        self.vehicle_id = vehicle
-        self.telemetry: collections.deque = collections.deque(maxlen=1000)
-        self.events: collections.deque = collections.deque(maxlen=1000)
-        self.submitted: list[tuple[str, object]] = []
-        self.setpoints: list[bytes] = []
-        self.mode = "DISARMED"
-        self._lock = threading.Lock()
-
-    def submit(self, verb, payload):
-        try:
-            cmd = parse_payload(verb, payload)
-        except CommandError as exc:
-            return exc.as_reply()
-        with self._lock:
-            self.submitted.append((verb, cmd))
-            if verb == "arm":
-                if self.mode != "DISARMED":
-                    return {"ok": False, "error": f"arm refused in {self.mode}", "field": None}
-                self._transition("ARMED", "arm command")
-            elif verb == "kill":
-                self._transition("KILLED", "kill command")
-        return {"ok": True, "verb": verb, "mode": self.mode}
-
-    def _transition(self, to: str, reason: str) -> None:
-        self.events.append({"seq": len(self.submitted), "t": 0.0, "from": self.mode,
-                            "to": to, "reason": reason})
-        self.mode = to
-
-    def put_setpoint(self, payload):
-        self.setpoints.append(bytes(payload))
-        return None
-
-    def status(self):
-        return {"mode": self.mode, "armed": self.mode not in ("DISARMED", "KILLED")}
-
-    def loop_stats(self):
-        return {"ticks": 1, "overruns": 0}
-
-
 def make_config(port: int, vehicle: str = "spider1", **zenoh_over):
     over = {"vehicle": vehicle, "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], **zenoh_over}}
     return load_config(None, overrides=over, env={})
 
 
-@pytest.fixture
-def served():
-    """(service, server, endpoint) with a running ZenohServer on a free port."""
-    port = free_port()
-    svc = StandInService()
-    server = ZenohServer(svc, make_config(port))
-    server.start()
-    try:
-        yield svc, server, f"tcp/127.0.0.1:{port}"
-    finally:
-        server.stop()
+def hover(v: Vehicle, altitude_m: float = 1.0) -> dict:
+    """Arm, take off, wait for HOLD (the lockstep plant flies it in a fraction of a second)."""
+    assert v.arm()["ok"]
+    assert v.takeoff(altitude_m)["ok"]
+    return v.wait_for_mode("HOLD", timeout_s=30.0)
 
 
 def test_status_schema_and_liveliness(served):
@@ -107,6 +66,7 @@ def test_status_schema_and_liveliness(served):
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         st = v.status()
         assert st["mode"] == "DISARMED" and st["vehicle"] == "spider1"
+        assert st["running"] is True and st["backend"] == svc.config.backend
         assert "zenoh" in st  # the edge's own counters ride along
         schema = v.schema()
         assert set(schema) == set(COMMAND_MODELS)
@@ -117,27 +77,24 @@ def test_status_schema_and_liveliness(served):
         Vehicle("spider1", connect=ep, timeout_s=1.0).open()
 
 
-def test_token_gone_after_stop():
+def test_token_gone_after_stop(service, service2):
     port = free_port()
-    svc = StandInService()
-    server = ZenohServer(svc, make_config(port))
-    server.start()
-    other = free_port()
     # A second server (spider2) connects to the first, so an observer stays connected.
-    svc2 = StandInService("spider2")
-    s2 = ZenohServer(svc2, make_config(other, "spider2",
-                                       connect=[f"tcp/127.0.0.1:{port}"]))
-    s2.start()
-    try:
-        with Vehicle("spider2", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v2:
-            assert wait_until(lambda: v2.alive(timeout_s=1.0), what="spider2 alive via peer")
+    with zenoh_edge(service, port):
+        s2 = ZenohServer(service2, make_config(free_port(), "spider2",
+                                               connect=[f"tcp/127.0.0.1:{port}"]))
+        s2.start()
+        try:
+            with Vehicle("spider2", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v2:
+                assert wait_until(lambda: v2.alive(timeout_s=1.0),
+                                  what="spider2 alive via peer")
+                s2.stop()
+                wait_until(lambda: not v2.alive(timeout_s=0.5), what="spider2 token removed")
+                with pytest.raises(VehicleUnavailable, match="spider2"):
+                    v2.status(timeout_s=0.5)
+        finally:
             s2.stop()
-            wait_until(lambda: not v2.alive(timeout_s=0.5), what="spider2 token removed")
-            with pytest.raises(VehicleUnavailable, match="spider2"):
-                v2.status(timeout_s=0.5)
-    finally:
-        s2.stop()
-        server.stop()
+    assert service2.running  # the edge went away, the service did not
 
 
 def test_commands_ok_and_rejected(served):
@@ -146,9 +103,9 @@ def test_commands_ok_and_rejected(served):
         r = v.arm()
         assert r["ok"] is True and r["mode"] == "ARMED"
         # wrong state: the service's refusal comes back as CommandRejected
-        with pytest.raises(CommandRejected, match="arm refused in ARMED"):
+        with pytest.raises(CommandRejected, match=r"only DISARMED accepts arm \(mode is ARMED\)"):
             v.arm()
-        n = len(svc.submitted)
+        accepted, rejected = counts(svc)
         with pytest.raises(CommandRejected) as ei:
             v.command_raw("takeoff", b'{"altitude_m": ')
         assert "malformed JSON" in ei.value.error
@@ -161,13 +118,20 @@ def test_commands_ok_and_rejected(served):
         with pytest.raises(CommandRejected) as ei:
             v.command("goto", {"x_m": 1, "y_m": 0, "z_m": -1, "speed": 3})
         assert ei.value.field == "speed" and "unknown field" in ei.value.error
-        assert len(svc.submitted) == n  # nothing invalid reached the vehicle's state
-        # trajectory payload is flat, kind-tagged
-        assert v.trajectory("figure8", ax_m=2, ay_m=2, period_s=10, duration_s=62.8)["ok"]
+        # nothing invalid reached the vehicle's state: the service refused all four at its
+        # validator, accepted none, and is still ARMED on the ground
+        assert counts(svc) == (accepted, rejected + 4)
+        assert v.status()["mode"] == "ARMED" and svc.mode == "ARMED"
+        # trajectory payload is flat, kind-tagged (accepted from a hover)
+        assert v.takeoff(1.0)["ok"]
+        v.wait_for_mode("HOLD", timeout_s=30.0)
+        r = v.trajectory("figure8", ax_m=2, ay_m=2, period_s=10, duration_s=62.8)
+        assert r["ok"] and r["kind"] == "figure8" and r["mode"] == "TRACKING"
 
 
 def test_wildcard_query_never_triggers_commands(served):
     svc, server, ep = served
+    before = counts(svc)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         for selector in ("spider/spider1/cmd/*", "spider/**"):
             replies = list(v.session.get(selector, payload=b"{}", timeout=5.0))
@@ -177,22 +141,22 @@ def test_wildcard_query_never_triggers_commands(served):
             assert all("addressed exactly" in e["error"] for e in errs)
             if selector == "spider/**":
                 assert len(oks) == 2 and "DISARMED" in {o.get("mode") for o in oks}  # status+schema
-        assert svc.submitted == [] and svc.mode == "DISARMED"
+        # no command reached the service (not even its validator), and nothing moved
+        assert counts(svc) == before and svc.mode == "DISARMED"
         assert server.stats()["rejected_wildcard"] == 20
 
 
 def test_oversized_payload_refused_before_parsing(served):
     svc, server, ep = served
-    calls = []
-    orig = svc.submit
-    svc.submit = lambda verb, payload: (calls.append(verb), orig(verb, payload))[1]
+    before = counts(svc)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         with pytest.raises(CommandRejected, match="too large"):
             v.command_raw("arm", b"{" + b" " * 10000 + b"}")
-        assert calls == []
+        assert counts(svc) == before  # the service never saw it (its parser would count it)
+        assert svc.mode == "DISARMED"
         assert server.stats()["rejected_oversize"] == 1
         assert v.arm()["ok"]  # and the edge still works
-        assert calls == ["arm"]
+        assert counts(svc) == (before[0] + 1, before[1])
 
 
 def test_telemetry_events_and_loop_published(served):
@@ -200,26 +164,25 @@ def test_telemetry_events_and_loop_published(served):
     got = []
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         v.subscribe_state(got.append)
-        # subscriptions propagate asynchronously: publish until the first sample lands
-        seq = 0
-
-        def publish_one():
-            nonlocal seq
-            seq += 1
-            svc.telemetry.append({"t": seq * 0.02, "x": [0.0] * 12, "ref": [0, 0, -1, 0],
-                                  "u": [1.0, 1.0, 1.0, float("nan")], "mode": "HOLD",
-                                  "seq": seq})
-            return got
-
-        wait_until(publish_one, what="first telemetry sample")
+        # subscriptions propagate asynchronously; the service's loop publishes all along
+        wait_until(lambda: got, what="first telemetry sample")
         s = got[-1]
-        assert s["mode"] == "HOLD" and len(s["x"]) == 12
-        assert s["u"][3] is None  # NaN is not JSON: published as null
-        assert v.latest_state()["seq"] == s["seq"]
-        v.arm()  # the stand-in appends an event
+        assert s["mode"] == "DISARMED" and len(s["x"]) == 12 and len(s["u"]) == 4
+        assert v.latest_state()["seq"] >= s["seq"]
+        # NaN is not JSON: published as null. The loop publishes no NaN on a healthy
+        # plant, so one sample with a NaN goes into the deque the loop appends to (the
+        # publisher's input), marked by a seq the loop never uses.
+        svc.telemetry.append({"t": s["t"], "x": [0.0] * 12, "ref": [0.0, 0.0, 0.0, 0.0],
+                              "u": [1.0, 1.0, 1.0, math.nan], "mode": "DISARMED", "seq": -1})
+        marked = wait_until(lambda: [g for g in got if g["seq"] == -1], what="the NaN sample")
+        assert marked[0]["u"] == [1.0, 1.0, 1.0, None]
+        v.arm()
         ev = next(v.events(timeout_s=5.0))
         assert ev["to"] == "ARMED" and ev["reason"] == "arm command"
-        v.wait_for_mode("HOLD", timeout_s=5.0)
+        assert v.takeoff(1.0)["ok"]
+        st = v.wait_for_mode("HOLD", timeout_s=30.0)
+        assert st["mode"] == "HOLD" and st["x"][2] == pytest.approx(-1.0, abs=0.05)
+        assert [e["to"] for e in v.events(timeout_s=1.0)][:2] == ["TAKEOFF", "HOLD"]
     # loop stats at 1 Hz on their own key
     loops = []
     cfg = session_config("client", connect=[ep], connect_timeout_s=5.0)
@@ -228,15 +191,27 @@ def test_telemetry_events_and_loop_published(served):
                                    lambda smp: loops.append(json.loads(smp.payload.to_bytes())))
         wait_until(lambda: loops, timeout_s=10.0, what="telemetry/loop")
         sub.undeclare()
-    assert loops[0] == {"ticks": 1, "overruns": 0}
+    now = svc.loop_stats()
+    assert set(loops[0]) == set(now) and loops[0]["lockstep"] is True
+    assert 0 < loops[0]["ticks"] <= now["ticks"]
 
 
 def test_setpoint_reaches_service(served):
     svc, server, ep = served
+    refs = []
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        wait_until(lambda: (v.send_setpoint(x_m=1.0, y_m=0.0, z_m=-1.0), svc.setpoints)[1],
-                   what="setpoint delivered")
-    assert json.loads(svc.setpoints[0]) == {"x_m": 1.0, "y_m": 0.0, "z_m": -1.0}
+        hover(v)
+        v.subscribe_state(lambda st: refs.append(st["ref"]))
+        # 0.3 m from the hold pose (a larger jump is refused: safety.max_setpoint_jump_m)
+        wait_until(lambda: (v.send_setpoint(x_m=0.3, y_m=0.0, z_m=-1.0),
+                            svc.status()["setpoints"]["applied"])[1],
+                   what="setpoint applied")
+        # the payload arrived intact: the loop tracks exactly that reference
+        wait_until(lambda: [r for r in refs if r[:3] == [0.3, 0.0, -1.0]],
+                   what="the setpoint as the reference")
+        sp = svc.status()["setpoints"]
+        assert sp["rejected"] == 0 and sp["malformed"] == 0
+        assert server.stats()["setpoints"] >= sp["applied"]
 
 
 def test_unavailable_messages_name_key_and_endpoint(served):
@@ -250,36 +225,40 @@ def test_unavailable_messages_name_key_and_endpoint(served):
         assert ep in str(ei.value)
 
 
-def test_port_in_use_is_a_clear_error(served):
+def test_port_in_use_is_a_clear_error(served, service2):
     svc, server, ep = served
     port = int(ep.rsplit(":", 1)[1])
-    other = ZenohServer(StandInService("spider2"), make_config(port, "spider2"))
+    other = ZenohServer(service2, make_config(port, "spider2"))
     with pytest.raises(ServerError, match="address already in use"):
         other.start()
+    assert service2.running and server.session is not None
 
 
-def test_slow_command_does_not_delay_status(served):
+def test_slow_command_does_not_delay_status(served, monkeypatch):
     """A command waiting for the loop never delays status; commands stay in order."""
     svc, server, ep = served
     gate = threading.Event()
     orig = svc.submit
 
-    def slow(verb, payload):
-        if verb == "hold":
+    # The real service answers arm within a tick; to hold a command in the edge's command
+    # worker the gate delays the real service's answer (as a loop slow to take it would).
+    def slow(verb, payload=None):
+        if verb == "arm":
             gate.wait(10.0)
         return orig(verb, payload)
 
-    svc.submit = slow
+    monkeypatch.setattr(svc, "submit", slow)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         results = []
-        t = threading.Thread(target=lambda: results.append(v.hold()), daemon=True)
+        t = threading.Thread(target=lambda: results.append(v.arm()), daemon=True)
         t.start()
-        wait_until(lambda: server.counters["queries"] >= 1, what="hold taken by the worker")
-        assert v.status(timeout_s=2.0)["mode"] == "DISARMED"  # answered while hold waits
+        wait_until(lambda: server.counters["queries"] >= 1, what="arm taken by the worker")
+        assert v.status(timeout_s=2.0)["mode"] == "DISARMED"  # answered while arm waits
         assert t.is_alive()
         gate.set()
         t.join(5.0)
-        assert results and results[0]["ok"]
+        assert results and results[0]["ok"] and results[0]["mode"] == "ARMED"
+        assert v.status()["mode"] == "ARMED"
 
 
 def test_to_json_bytes_strict():
@@ -289,8 +268,10 @@ def test_to_json_bytes_strict():
     assert out == {"x": [1.0, None], "k": 2.5}
 
 
-def test_process_exits_without_explicit_close(tmp_path):
-    """Forgetting close() must not hang the process at exit (zenoh threads; FIELD-NOTES)."""
+def test_process_exits_without_explicit_close(tmp_path, plant_vehicles):
+    """Forgetting close() must not hang the process at exit (zenoh threads; FIELD-NOTES):
+    a real service on its own plant vehicle, its edge, a router and a client, none of
+    them stopped."""
     import pathlib
     import subprocess
     import sys
@@ -300,12 +281,14 @@ def test_process_exits_without_explicit_close(tmp_path):
     script.write_text(f"""
 import sys
 sys.path.insert(0, {str(here)!r})
-from test_zenoh_server import StandInService, make_config
+from service_fixtures import start_service
+from test_zenoh_server import make_config
 from bridge.client import Vehicle
 from bridge.router import Router
 from bridge.zenoh_server import ZenohServer
 port = {free_port()}
-ZenohServer(StandInService(), make_config(port)).start()
+svc = start_service({tuple(plant_vehicles[2])!r})
+ZenohServer(svc, make_config(port)).start()
 Router(["tcp/127.0.0.1:{free_port()}"]).start()
 v = Vehicle("spider1", connect=f"tcp/127.0.0.1:{{port}}", timeout_s=5.0).open()
 v.subscribe_state(lambda s: None)
@@ -322,6 +305,7 @@ def test_flood_of_bad_commands_all_answered(served):
     svc, server, ep = served
     replies: list = []
     lock = threading.Lock()
+    before = counts(svc)
 
     def on_reply(reply):
         with lock:
@@ -333,88 +317,94 @@ def test_flood_of_bad_commands_all_answered(served):
                           timeout=10.0)
         wait_until(lambda: len(replies) >= 300, timeout_s=30, what="all 300 replies")
         assert all(r is not None and r["ok"] is False and r["error"] for r in replies)
-        assert svc.submitted == []
+        # every one the edge did not answer "busy" was refused by the service's validator;
+        # none was accepted
+        busy = sum(r["error"] == "service busy, retry" for r in replies)
+        assert busy == server.stats()["busy"]
+        assert counts(svc) == (before[0], before[1] + 300 - busy)
         assert v.status()["mode"] == "DISARMED" and v.arm()["ok"]  # still fully working
 
 
-def test_deques_swapped_for_notifying_ones_before_start():
-    svc = StandInService()
-    svc.telemetry.append({"seq": 0})
-    before = svc.telemetry
-    server = ZenohServer(svc, make_config(free_port())).start()
+def test_deques_swapped_for_notifying_ones_before_start(service, plant_vehicles):
+    svc = sf.flight_service(plant_vehicles[2])  # not started, as `spider-hil serve` has it
     try:
-        assert svc.telemetry is not before and list(svc.telemetry) in ([{"seq": 0}], [])
-        assert svc.telemetry.maxlen == before.maxlen
-        running = StandInService()
-        running.running = True  # a service already flying keeps its deques (publisher polls)
-        keep = running.telemetry
-        s2 = ZenohServer(running, make_config(free_port(), "spider2")).start()
-        assert running.telemetry is keep
-        s2.stop()
+        svc.telemetry.append({"seq": 0})
+        before = svc.telemetry
+        server = ZenohServer(svc, make_config(free_port())).start()
+        try:
+            assert svc.telemetry is not before and svc.telemetry.maxlen == before.maxlen
+            # the sample already queued was carried over: the publisher sent it
+            wait_until(lambda: server.stats()["state_published"] == 1, what="published")
+            assert list(svc.telemetry) == []
+            # a service already flying keeps its deques (the publisher polls)
+            keep = service.telemetry
+            assert service.running
+            with zenoh_edge(service):
+                assert service.telemetry is keep
+        finally:
+            server.stop()
     finally:
-        server.stop()
+        svc.stop()
 
 
 def test_unknown_verb_gets_an_error_naming_the_known_ones(served):
     svc, server, ep = served
+    before = counts(svc)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         with pytest.raises(CommandRejected, match="unknown command 'frobnicate'; known: arm"):
             v.command("frobnicate", {})
         # A known verb still gets exactly one answer (the catch-all stays silent for it).
         replies = list(v.session.get("spider/spider1/cmd/arm", payload=b"{}", timeout=5.0))
         assert len(replies) == 1 and replies[0].ok is not None
-    assert [verb for verb, _ in svc.submitted] == ["arm"]
+    # the unknown verb never reached the service; the arm did, once
+    assert counts(svc) == (before[0] + 1, before[1]) and svc.mode == "ARMED"
 
 
 def test_mocap_poses_reach_the_backend_and_bad_ones_are_dropped():
-    port = free_port()
-    svc = StandInService()
+    """The real drone's backend (spider+udp, which fuses mocap) on the sensors plant: the
+    valid pose reaches its estimator, the malformed ones are dropped at the edge."""
+    from sim_backend.testing import PlantProcess
 
-    class _Backend:
-        poses: list = []
+    with PlantProcess([*sf.PLANT_ARGS, "--profile", "sensors"]) as plant:
+        h, p = plant.addresses[0]
+        svc = sf.start_service(plant.addresses[0], "spider1",
+                            backend=f"spider+udp://{h}:{p}?unsigned=1&lockstep=1&require_rtt=0")
+        try:
+            with zenoh_edge(svc) as (server, ep), \
+                    Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+                mocap = lambda: svc.status()["estimator"]["sensors"]["mocap"]  # noqa: E731
+                assert mocap()["accepted"] == 0
+                # where the vehicle is (on the ground at the origin, level), now
+                good = {"t_s": svc.status()["t_s"], "pos_ned_m": [0.0, 0.0, 0.0],
+                        "q_wxyz": [1, 0, 0, 0]}
+                bad = [b"not json", b'{"t_s": 1}', json.dumps({**good, "q_wxyz": [2, 0, 0, 0]}),
+                       b'{"t_s": NaN, "pos_ned_m": [0,0,0], "q_wxyz": [1,0,0,0]}']
+                for b in bad:
+                    v.session.put("spider/spider1/mocap", b)
+                v.session.put("spider/spider1/mocap", json.dumps(good))
+                wait_until(lambda: server.stats()["mocap"] == 1, what="the pose delivered")
+                wait_until(lambda: server.stats()["mocap_rejected"] == len(bad),
+                           what="rejections")
+                # the estimator fused exactly the one valid pose
+                wait_until(lambda: mocap()["accepted"] == 1, what="the pose fused")
+                assert mocap()["rejected"] == 0
+                assert server.stats()["mocap_ignored"] == 0
+        finally:
+            svc.stop()
 
-        def feed_mocap(self, t_s, pos, q):
-            self.poses.append((t_s, pos, q))
 
-    svc.backend = _Backend()
-    server = ZenohServer(svc, make_config(port))
-    server.start()
-    try:
-        with Vehicle("spider1", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v:
-            good = {"t_s": 1.5, "pos_ned_m": [0.1, -0.2, -1.0], "q_wxyz": [1, 0, 0, 0]}
-            bad = [b"not json", b'{"t_s": 1}', json.dumps({**good, "q_wxyz": [2, 0, 0, 0]}),
-                   b'{"t_s": NaN, "pos_ned_m": [0,0,0], "q_wxyz": [1,0,0,0]}']
-            for b in bad:
-                v.session.put("spider/spider1/mocap", b)
-            v.session.put("spider/spider1/mocap", json.dumps(good))
-            wait_until(lambda: server.stats()["mocap"] == 1, what="the pose delivered")
-            wait_until(lambda: server.stats()["mocap_rejected"] == len(bad), what="rejections")
-        assert svc.backend.poses == [(1.5, (0.1, -0.2, -1.0), (1.0, 0.0, 0.0, 0.0))]
-    finally:
-        server.stop()
-
-
-def test_valid_mocap_on_a_backend_without_mocap_is_ignored_not_rejected():
+def test_valid_mocap_on_a_backend_without_mocap_is_ignored_not_rejected(served):
     """sim+udp has no mocap input (its truth is the pose): a valid pose is counted as
     ignored — the docs say so — and a malformed one is still rejected."""
-    port = free_port()
-    svc = StandInService()
-
-    class _NoMocap:  # like SimUdpBackend: no feed_mocap
-        pass
-
-    svc.backend = _NoMocap()
-    server = ZenohServer(svc, make_config(port))
-    server.start()
-    try:
-        with Vehicle("spider1", connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0) as v:
-            good = {"t_s": 1.5, "pos_ned_m": [0.1, -0.2, -1.0], "q_wxyz": [1, 0, 0, 0]}
-            v.session.put("spider/spider1/mocap", json.dumps(good))
-            v.session.put("spider/spider1/mocap", b"\x0b")
-            wait_until(lambda: server.stats()["mocap_ignored"] == 1, what="ignored")
-            wait_until(lambda: server.stats()["mocap_rejected"] == 1, what="rejected")
-        assert server.stats()["mocap"] == 0
-    finally:
-        server.stop()
+    svc, server, ep = served
     from bridge.backends.sim_udp import SimUdpBackend
+
+    assert isinstance(svc.backend, SimUdpBackend)
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        good = {"t_s": 1.5, "pos_ned_m": [0.1, -0.2, -1.0], "q_wxyz": [1, 0, 0, 0]}
+        v.session.put("spider/spider1/mocap", json.dumps(good))
+        v.session.put("spider/spider1/mocap", b"\x0b")
+        wait_until(lambda: server.stats()["mocap_ignored"] == 1, what="ignored")
+        wait_until(lambda: server.stats()["mocap_rejected"] == 1, what="rejected")
+    assert server.stats()["mocap"] == 0
     assert not hasattr(SimUdpBackend, "feed_mocap")
