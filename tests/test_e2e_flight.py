@@ -183,9 +183,10 @@ def test_figure8_with_bad_commands_while_flying(stack):
     assert span == pytest.approx(duration, abs=2.0)  # flew the whole loop (±2 s)
     err = [math.dist(s["x"][:3], s["ref"][:3]) for s in tracking]
     rms = math.sqrt(sum(e * e for e in err) / len(err))
-    # Thesis-size figure-8 (2 m, Tp 10 s), feedforward form, eased: 0.3 cm rms / 1.4 cm max
-    # measured; bounds 3 cm rms / 10 cm max.
-    assert rms < 0.03 and max(err) < 0.10, (rms, max(err))
+    # Thesis-size figure-8 (2 m, Tp 10 s), feedforward form, eased: measured 0.267-0.270 cm
+    # rms / 1.354 cm max (2026-12-18, 2 runs; the telemetry samples that arrive vary).
+    # Bounds 0.5 cm rms / 2 cm max: ~1.5-1.9x the measured figures, for the sampling.
+    assert rms < 0.005 and max(err) < 0.02, (rms, max(err))
     seqs = [s["seq"] for s in states]
     assert seqs == sorted(seqs)
     reasons = [e.get("to") for e in events]
@@ -202,7 +203,9 @@ def test_fly_cli_prints_tracking_summary(stack):
     summary = json.loads(out.stdout)
     assert summary["ended_in"] == "HOLD" and summary["landed"] is True
     assert summary["samples"] > 300  # ~18.8 s at 50 Hz, minus a few dropped
-    assert summary["rms_error_m"] < 0.4  # 1 m figure-8 at Tp 3 s: bounded error (m)
+    # 1 m figure-8 at Tp 3 s: measured 0.81-0.89 cm rms, 1.72 cm max (2026-12-18, 5 runs;
+    # the client's 50 Hz samples vary). Bounds ~1.5-1.7x those, for the sampling.
+    assert summary["rms_error_m"] < 0.015 and summary["max_error_m"] < 0.025, summary
 
 
 def test_cmd_cli_errors_are_one_line(stack):
