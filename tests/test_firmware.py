@@ -383,7 +383,9 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
                 assert b.relay_mode == "ARMED"
                 assert b.relay_motors == (332,) * 4  # 1.3 · ū / 13840.8, rounded
                 assert b.link_stats()["rtt_samples"] > 0
-                deadline = time.monotonic() + 5.0    # silence → the relay cuts by itself
+                # silence → the relay cuts by itself (at 250 ms, --cmd-timeout-ms); the
+                # wall-clock 5 s only bounds a relay that never cuts (20x, loaded host)
+                deadline = time.monotonic() + 5.0
                 while b.relay_mode != "CUT":
                     assert time.monotonic() < deadline, b.relay_mode
                     b.wait(0.05)
@@ -433,7 +435,9 @@ def test_service_flies_through_the_relay(build, tmp_path):
             with FlightService(cfg) as svc:
                 svc.start(timeout_s=20)
                 # the relay's session challenge answered, the link measured afresh once the
-                # loop runs (TIMESYNC burst): arming allowed within a second or so
+                # loop runs (TIMESYNC burst): arming allowed within a second or so. Wall
+                # clock (the relay's and the service's clocks are both wall time here):
+                # 3 s is that second with margin for three real-time processes on 2 CPUs
                 deadline = time.monotonic() + 3.0
                 while not (allowed := svc.backend.arm_allowed())[0]:
                     assert time.monotonic() < deadline, allowed[1]
