@@ -77,6 +77,8 @@ def test_observer_commands_have_no_effect(secured):
         # The operator's setpoint arrives; the observer's (sent first) never does: the
         # service would refuse it (outside the geofence) and count it in setpoints.rejected.
         obs.send_setpoint(x_m=9.0, y_m=9.0, z_m=-1.0)
+        # a query after the put, on the same link: answered once the put was handled
+        assert obs.status()["zenoh"]["setpoints"] == 0  # the edge never saw it
         wait_until(lambda: (op.send_setpoint(x_m=0.3, y_m=0.0, z_m=-1.0),
                             svc.status()["setpoints"]["applied"])[1], what="operator setpoint")
         assert svc.status()["setpoints"]["rejected"] == 0
