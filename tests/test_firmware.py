@@ -167,6 +167,7 @@ def _servo(m):
     return m.get_type() == "SERVO_OUTPUT_RAW"
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_host_relay_signed_link_arm_timeout_and_forgery(build):
     out, res = build
     assert res.returncode == 0, res.stderr
@@ -323,6 +324,7 @@ def test_host_relay_unsigned_has_no_session(build):
     assert stats["locked"] == 0 and stats["cmd_locked"] == 0 and stats["cmd_accepted"] >= 1
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_host_relay_refuses_unsigned_and_tilted(build):
     out, _ = build
     r = RelayHost(out, "--tilt-deg", "20")
@@ -463,6 +465,7 @@ def test_service_flies_through_the_relay(build, tmp_path):
     assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path):
     """(review) A relay reboot (battery swap) on the same address: exactly one new run (the
     time going back and the new nonce are the same restart), commands stamped with the new

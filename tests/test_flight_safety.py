@@ -34,7 +34,7 @@ from spider_link import codec as mc
 from spider_link.keys import write_key
 from spider_link.udp import free_port as free_udp_port
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.safety]
 
 REPO = Path(__file__).resolve().parent.parent
 EXE = [sys.executable, "-m", "spider_hil"]

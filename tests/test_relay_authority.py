@@ -22,6 +22,8 @@ from test_firmware import KEY, RelayHost, ServiceClient, build  # noqa: F401
 from spider_link import codec as mc
 from spider_link import control as K
 
+pytestmark = pytest.mark.safety  # through the real relay_host: control authority
+
 mav = mc.mavlink
 
 #: SERVO_OUTPUT_RAW.port bits (relay.h): mode 0-1, locked 6, kill 7.

@@ -139,6 +139,7 @@ def test_lockstep_figure8_flight_with_bad_commands_rejected(lockstep_plant, tmp_
     assert m["rms_z_m"] < 0.05, m
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_kill_mid_air_cuts_motors_at_once(lockstep_plant):
     svc = make_service(lockstep_plant.addresses[0])
     with svc:
@@ -169,6 +170,7 @@ def test_kill_mid_air_cuts_motors_at_once(lockstep_plant):
         wait_for(mode_is(svc, "HOLD"), 60, "HOLD after the reset")
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_plant_killed_mid_flight_failsafe_within_link_timeout():
     with PlantProcess(["--lockstep", "--quiet"]) as plant:
         # a 1.5 m ceiling keeps the backstop short: (1.5 + 0.15) / 0.4 + 0.3 + 1 = 5.4 s

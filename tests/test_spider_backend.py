@@ -159,6 +159,7 @@ def test_takeoff_hover_on_estimate_with_link_measured(plant, keyfile):
         assert h_.rx_packets > 500 and h_.bad_signatures == 0
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
     proxy = Proxy(plant.addresses[0])
     try:
@@ -212,6 +213,7 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
         proxy.close()
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_service_failsafes_on_spider_link(plant, keyfile):
     """Through the whole service: a forged flood changes nothing; flow dropout and link
     loss each → FAILSAFE."""
