@@ -111,6 +111,14 @@ def settle(svc: FlightService, timeout_s: float = 30.0) -> None:
     svc.telemetry.clear()
 
 
+def hover(v, altitude_m: float = 1.0) -> dict:
+    """Through the client ``v``: arm, take off, wait for HOLD (the lockstep plant flies it
+    in a fraction of a second); the HOLD sample."""
+    assert v.arm()["ok"]
+    assert v.takeoff(altitude_m)["ok"]
+    return v.wait_for_mode("HOLD", timeout_s=30.0)
+
+
 @contextlib.contextmanager
 def zenoh_edge(svc, port: int | None = None, **zenoh_over) -> Iterator[tuple[ZenohServer, str]]:
     """A started ZenohServer around ``svc`` listening on ``port`` (free if None):

@@ -12,7 +12,7 @@ import re
 
 import pytest
 import service_fixtures as sf
-from test_zenoh_server import hover, make_config, wait_until
+from test_zenoh_server import make_config, wait_until
 
 from bridge.cli import tracking_summary
 from bridge.client import AsyncVehicle, CommandRejected, Vehicle
@@ -65,7 +65,7 @@ def test_watch_plain_lines(served):
     svc, _server, ep = served
     out = io.StringIO()
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        hover(v)  # holding 1 m over the origin
+        sf.hover(v)  # holding 1 m over the origin
         assert watch([v], out=out, refresh_s=0.05, duration_s=20, plain=True,
                      stop=lambda: "HOLD" in out.getvalue()) == 0
     lines = out.getvalue().splitlines()

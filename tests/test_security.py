@@ -14,7 +14,7 @@ import json
 
 import pytest
 import service_fixtures as sf
-from test_zenoh_server import free_port, hover, make_config, wait_until
+from test_zenoh_server import free_port, make_config, wait_until
 
 from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
 from bridge.config import load_config
@@ -195,7 +195,7 @@ def test_an_operator_cannot_answer_or_swallow_another_operators_kill(secured):
                  password="op-secret") as rogue, \
             Vehicle("spider1", connect=ep, timeout_s=5.0, user="alice",
                     password="op-secret") as op:
-        hover(op)  # the kill matters in the air
+        sf.hover(op)  # the kill matters in the air
         before = sf.counts(svc)
         answered = []
 

@@ -30,7 +30,7 @@ pytestmark = pytest.mark.timeout(60)
 # the module's plant and services (tests/service_fixtures.py)
 plant_vehicles, service, service2 = sf.plant_vehicles, sf.service, sf.service2
 served = sf.served
-counts, zenoh_edge = sf.counts, sf.zenoh_edge
+counts, hover, zenoh_edge = sf.counts, sf.hover, sf.zenoh_edge
 
 
 def free_port() -> int:
@@ -52,13 +52,6 @@ def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):
 def make_config(port: int, vehicle: str = "spider1", **zenoh_over):
     over = {"vehicle": vehicle, "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], **zenoh_over}}
     return load_config(None, overrides=over, env={})
-
-
-def hover(v: Vehicle, altitude_m: float = 1.0) -> dict:
-    """Arm, take off, wait for HOLD (the lockstep plant flies it in a fraction of a second)."""
-    assert v.arm()["ok"]
-    assert v.takeoff(altitude_m)["ok"]
-    return v.wait_for_mode("HOLD", timeout_s=30.0)
 
 
 def test_status_schema_and_liveliness(served):
