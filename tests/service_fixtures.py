@@ -38,9 +38,9 @@ FLYING = ("TAKEOFF", "HOLD", "TRACKING", "LANDING", "FAILSAFE")
 
 
 def plant(vehicles: int = 1) -> PlantProcess:
-    """A started lockstep plant with ``vehicles`` independent vehicles (use as a context
-    manager or ``.stop()`` it)."""
-    return PlantProcess([*PLANT_ARGS, "--vehicles", str(vehicles)]).start()
+    """A lockstep plant with ``vehicles`` independent vehicles, to use as a context manager
+    (entering starts it, leaving kills it)."""
+    return PlantProcess([*PLANT_ARGS, "--vehicles", str(vehicles)])
 
 
 def service_config(addr: tuple[str, int], vehicle: str = "spider1", **over):
