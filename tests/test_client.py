@@ -64,18 +64,27 @@ def test_client_rejects_non_finite_locally(served):
 def test_watch_plain_lines(served):
     svc, _server, ep = served
     out = io.StringIO()
+    samples: dict[str, dict] = {}  # by the time watch prints (t to 0.01 s; 50 Hz: unique)
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
-        sf.hover(v)  # holding 1 m over the origin
+        v.subscribe_state(lambda st: samples.setdefault(f"{st['t']:.2f}", st))
+        sf.hover(v)
+        assert v.goto(1.0, 0.5, -1.2)["ok"]
+        v.wait_for_mode("HOLD", timeout_s=30.0)  # holding the goto's end
         assert watch([v], out=out, refresh_s=0.05, duration_s=20, plain=True,
                      stop=lambda: "HOLD" in out.getvalue()) == 0
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("spider1")
     hold = [ln for ln in lines if "HOLD" in ln][0]
-    m = re.search(r"pos=\( *([-+]\d+\.\d\d), *([-+]\d+\.\d\d), *([-+]\d+\.\d\d)\) m.*"
-                  r"err= *(\d+\.\d\d) m", hold)
+    m = re.search(r"t= *(\d+\.\d\d) s +pos=\( *([-+]\d+\.\d\d), *([-+]\d+\.\d\d), *"
+                  r"([-+]\d+\.\d\d)\) m.*err= *(\d+\.\d\d) m", hold)
     assert m, hold
-    x, y, z, err = (float(g) for g in m.groups())
-    assert (x, y, z) == pytest.approx((0.0, 0.0, -1.0), abs=0.02) and err <= 0.02, hold
+    t, (x, y, z, err) = m.group(1), (float(g) for g in m.groups()[1:])
+    # near the goto's end (when its reference ends the vehicle still lags it by ~0.1 m)
+    assert (x, y, z) == pytest.approx((1.0, 0.5, -1.2), abs=0.15), hold
+    # the line shows the real sample of that time: its position and its tracking error
+    st = samples[t]
+    assert (x, y, z) == pytest.approx(st["x"][:3], abs=0.0051), hold
+    assert err == pytest.approx(math.dist(st["x"][:3], st["ref"][:3]), abs=0.0051), hold
 
 
 def test_format_state_handles_missing():
