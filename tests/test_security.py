@@ -187,6 +187,7 @@ def test_tls_with_usrpwd(tmp_path, settled):
         server.stop()
 
 
+@pytest.mark.safety  # docs/lab-guide.md §7, "Where each row is proved"
 def test_an_operator_cannot_answer_or_swallow_another_operators_kill(secured):
     """A rogue operator declares queryables on cmd/** on the service's session: the policy
     drops the declaration, so every kill reaches the service and is answered by it."""
