@@ -81,10 +81,8 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                 assert a.wait(60) == 0, (da / "serve.log").read_text()
                 wait_until(lambda: stack.accepted(vb.arm), 20, "B arms once the vehicle is free")
                 assert vb.status()["link"]["control"]["state"] == "ours"
-                vb.takeoff(0.5)
+                vb.takeoff(0.3)  # and its commands fly the vehicle (SIGTERM lands it below)
                 vb.wait_for_mode("HOLD", timeout_s=60)
-                vb.land()
-                vb.wait_for_mode("DISARMED", timeout_s=60)
                 vb.close()
         finally:
             stack.end(b, a)
