@@ -18,10 +18,10 @@ tests (the box has two).
 from __future__ import annotations
 
 import contextlib
-import time
 from collections.abc import Iterator
 
 import pytest
+from stack import wait_until
 
 from bridge.config import load_config
 from bridge.service import FlightService
@@ -60,21 +60,11 @@ def start_service(addr: tuple[str, int], vehicle: str = "spider1", **over) -> Fl
     svc = flight_service(addr, vehicle, **over)
     try:
         svc.start(timeout_s=20)
-        _wait(lambda: svc.status()["link"]["fresh"], 20, f"{vehicle}: a fresh link")
+        wait_until(lambda: svc.status()["link"]["fresh"], 20, f"{vehicle}: a fresh link")
     except BaseException:
         svc.stop()
         raise
     return svc
-
-
-def _wait(cond, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def counts(svc: FlightService) -> tuple[int, int]:
@@ -93,20 +83,20 @@ def settle(svc: FlightService, timeout_s: float = 30.0) -> None:
     """
     if svc.mode in FLYING:
         svc.submit("land")
-        _wait(lambda: svc.mode == "DISARMED" or svc.mode == "KILLED", timeout_s, "landed")
+        wait_until(lambda: svc.mode == "DISARMED" or svc.mode == "KILLED", timeout_s, "landed")
     if svc.mode != "DISARMED":
         r = svc.submit("disarm")
         assert r["ok"], r
     # a landing ends (DISARMED) a few millimetres up: wait until the vehicle rests on the
     # ground, or the next arm is refused ("vehicle not on the ground")
-    _wait(lambda: svc.status()["position_ned_m"][2] > -0.001, timeout_s, "on the ground")
+    wait_until(lambda: svc.status()["position_ned_m"][2] > -0.001, timeout_s, "on the ground")
     st = svc.status()
     if max(abs(v) for v in [*st["position_ned_m"], st["yaw_rad"] or 0.0]) > 0.001:
         r = svc.reset_vehicle((0.0, 0.0, 0.0, 0.0))  # landed elsewhere: back to the origin
         assert r["ok"], r
-        _wait(lambda: max(abs(v) for v in svc.status()["position_ned_m"]) < 0.001,
+        wait_until(lambda: max(abs(v) for v in svc.status()["position_ned_m"]) < 0.001,
               timeout_s, "the vehicle at the origin")
-    _wait(lambda: svc.status()["link"]["fresh"], timeout_s, "a fresh link")
+    wait_until(lambda: svc.status()["link"]["fresh"], timeout_s, "a fresh link")
     svc.events.clear()
     svc.telemetry.clear()
 

@@ -16,6 +16,17 @@ EXE = [sys.executable, "-m", "spider_hil"]
 GAINS = REPO / "gains" / "sched-1deg-vel.npz"
 
 
+def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):
+    """Poll ``cond()`` until truthy (returned) or fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def serve(tmp: Path, config_text: str, preexec_fn=None) -> subprocess.Popen:
     """``spider-hil serve --config tmp/service.toml`` (stderr to ``tmp/serve.log``)."""
     cfg = tmp / "service.toml"

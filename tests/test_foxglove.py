@@ -45,6 +45,17 @@ CHANNELS = {  # topic → schema name (what a layout binds to)
 }
 
 
+def _connect(fox: subprocess.Popen, port: int) -> FoxgloveClient:
+    """A client of ``spider-hil foxglove`` once its WebSocket server is up."""
+    def attempt():
+        assert fox.poll() is None, fox.stderr.read()
+        try:
+            return FoxgloveClient(f"ws://127.0.0.1:{port}")
+        except OSError:
+            return None
+    return wait_until(attempt, 30, "foxglove server up")
+
+
 def _serve(tmp: Path, plant_port: int, zport: int, recorder: bool = False):
     extra = f"[telemetry]\nstate_hz = {STATE_HZ}\n" + \
         ('[recorder]\ndirectory = "flights"\n' if recorder else "")
@@ -117,15 +128,7 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
                                        cwd=tmp_path, stderr=subprocess.PIPE,
                                        stdout=subprocess.PIPE, text=True)
 
-                def connected():
-                    nonlocal client
-                    assert fox.poll() is None, fox.stderr.read()
-                    try:
-                        client = FoxgloveClient(f"ws://127.0.0.1:{fport}")
-                        return True
-                    except OSError:
-                        return False
-                wait_until(connected, 30, "foxglove server up")
+                client = _connect(fox, fport)
                 wait_until(lambda: len(client.channels) >= len(CHANNELS), 10, "advertise")
                 assert client.server_info is not None
                 got = {ch["topic"]: ch["schemaName"] for ch in client.channels.values()}
@@ -282,16 +285,7 @@ def test_also_bridges_several_vehicles_through_a_router(tmp_path):
                                     "--also", "spider2", "--listen", f"127.0.0.1:{fport}"],
                                    cwd=tmp_path, stderr=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)
-
-            def connected():
-                nonlocal client
-                assert fox.poll() is None, fox.stderr.read()
-                try:
-                    client = FoxgloveClient(f"ws://127.0.0.1:{fport}")
-                    return True
-                except OSError:
-                    return False
-            wait_until(connected, 30, "foxglove server up")
+            client = _connect(fox, fport)
             want = set(CHANNELS) | {t.replace("/spider1/", "/spider2/") for t in CHANNELS}
             wait_until(lambda: {c["topic"] for c in client.channels.values()} >= want, 10,
                        "both vehicles advertised")

@@ -12,11 +12,11 @@ from __future__ import annotations
 import json
 import math
 import threading
-import time
 
 import pytest
 import service_fixtures as sf
 import zenoh
+from stack import wait_until  # noqa: F401  (imported from here by other tests)
 
 from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
 from bridge.commands import COMMAND_MODELS
@@ -36,17 +36,6 @@ counts, hover, zenoh_edge = sf.counts, sf.hover, sf.zenoh_edge
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
     return _free_port("tcp")
-
-
-def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):
-    """Poll ``cond()`` until truthy (returned) or fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def make_config(port: int, vehicle: str = "spider1", **zenoh_over):
