@@ -499,7 +499,10 @@ class FlightService:
             h["vehicle_mode"] = b.vehicle.mode
             h["vehicle_cut"] = b.vehicle_cut()
             out["battery"] = b.battery()
-            ok, why = b.arm_allowed() if hasattr(b, "arm_allowed") else (True, "")
+            try:  # read from the query thread while the loop thread updates the link
+                ok, why = b.arm_allowed() if hasattr(b, "arm_allowed") else (True, "")
+            except Exception as exc:  # noqa: BLE001 - status must always answer
+                ok, why = False, f"not known now ({type(exc).__name__})"
             h["arm_allowed"] = ok
             h["arm_refusal"] = why or None
         if loop is not None and loop.last_obs_wall_ns:
