@@ -11,6 +11,11 @@ answer with the next state; :meth:`SimUdpBackend.wait` re-sends the last command
 answer is late (``retransmit_s``), so a datagram lost in either direction never stalls the
 run (the plant treats a repeated command as a duplicate and re-sends its newest state).
 
+One controller per vehicle (docs/protocol.md, "Control authority"; shared with
+``spider+udp`` in :class:`~bridge.backends.mavlink_udp.MavlinkUdpBackend`): while the plant
+answers with control reports another controller owns it, and this backend sends no
+actuator command at all, only a HEARTBEAT every 0.2 s; ``arm_allowed`` names the owner.
+
 Query parameters: ``lockstep`` (``0``/``1``/``true``/``false``), ``sign`` (key file of 64 hex
 characters; MAVLink 2 signing both ways), ``retransmit_ms`` (lockstep re-send interval,
 default 20), ``spin_us`` (how long :meth:`SimUdpBackend.wait` busy-polls before sleeping in
