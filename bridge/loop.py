@@ -453,11 +453,10 @@ class ControlLoop:
         except Exception:  # noqa: BLE001 - the next tick's fault handling reports it
             pass
 
-    def _battery_now(self) -> float:
-        """The battery voltage the vehicle reported last (V), NaN when unknown."""
+    def _battery_now(self) -> float | None:
+        """The battery voltage the vehicle reported last (V), None when unknown."""
         v = self._vehicle
-        bv = None if v is None else v.battery_v
-        return math.nan if bv is None else bv
+        return None if v is None else v.battery_v
 
     def _vehicle_says(self, t_s: float) -> None:
         """The vehicle's own report: a cut we did not command, a new battery voltage."""
@@ -608,7 +607,7 @@ class ControlLoop:
                     rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
                                u, _MODE_CODE[mode], period_err_ns, compute_ns,
                                ctrl.saturated and motors == MotorState.CONTROL,
-                               self._battery_now())
+                               math.nan if (bv := self._battery_now()) is None else bv)
                     if mode == Mode.DISARMED:
                         rec.end("disarmed")
                 rec.service()
@@ -629,7 +628,7 @@ class ControlLoop:
             self.telemetry.append({
                 "t": round(t_s, 6), "x": x.tolist(), "ref": self.ref[:4].tolist(),
                 "u": u.tolist(), "mode": mode.value, "seq": self.seq,
-                "battery_v": None if bv != bv else round(bv, 3)})
+                "battery_v": None if bv is None else round(bv, 3)})
         self.stats.add(period_err_ns, compute_ns)
         if self.stats.ticks == 1:
             self.ticks_done.set()

@@ -10,12 +10,9 @@ import signal
 import sys
 import threading
 
-from spider_link.scheduling import pin_cpus, placement, request_fifo
+from spider_link.scheduling import AUTO_RT_PRIORITY, pin_cpus, placement, request_fifo
 
 __all__ = ["register", "cmd_plant", "cmd_netem", "AUTO_RT_PRIORITY"]
-
-#: SCHED_FIFO priority the real-time plant asks for by default (``--rt-priority auto``).
-AUTO_RT_PRIORITY = 10
 
 
 def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
