@@ -20,6 +20,31 @@ __all__ = ["tracking_metrics", "first_loop_s", "step_response"]
 _AXES = ("x", "y", "z", "yaw")
 
 
+def nearest_rank(values, q: float) -> float | None:
+    """The ``q``-quantile of ``values`` by the nearest-rank rule (no interpolation).
+
+    The smallest value with at least ``ceil(q * n)`` of the ``n`` values at or below it: a
+    95th percentile of 20 samples is the 19th smallest, so one outlier in 20 does not set
+    it, as a p95 must not; of fewer than 20 it is their largest.
+
+    Parameters
+    ----------
+    values : iterable of float, length n
+        The samples (any unit; the result has it).
+    q : float
+        The quantile, 0 < q <= 1.
+
+    Returns
+    -------
+    float or None
+        The quantile; None when ``values`` is empty.
+    """
+    s = sorted(values)
+    if not s:
+        return None
+    return s[max(0, math.ceil(q * len(s) - 1e-9) - 1)]  # 1e-9: 0.95 * 20 is 19, not 19+
+
+
 def first_loop_s(trajectory) -> float:
     """Time the error statistics skip for ``trajectory``: one loop for periodic paths.
 

@@ -91,8 +91,13 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
                 # purpose: the claim is the operator's (after ``running: true`` arm is not
                 # refused for long waiting on a first RTT; TIMESYNC goes at 2 Hz, so one
                 # comes within 0.5 s); 1 s is that plus a margin for the query round trips
-                wait_until(lambda: _try_arm(v), timeout_s=1.0, what="arm within 1 s")
-                assert time.monotonic() - t_running < 1.0
+                tries: list[tuple[float, str]] = []
+                try:
+                    wait_until(lambda: _try_arm(v, tries, t_running), timeout_s=1.0,
+                               what="arm within 1 s")
+                except AssertionError:
+                    raise AssertionError(f"arm within 1 s of running: {tries}") from None
+                assert time.monotonic() - t_running < 1.0, tries
                 assert v.takeoff(1.0)["ok"]
                 v.wait_for_mode("HOLD", timeout_s=30)
                 st0 = v.status()
@@ -142,11 +147,18 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
         assert "control loop stopped" not in log
 
 
-def _try_arm(v: Vehicle):
+def _try_arm(v: Vehicle, tries: list[tuple[float, str]], t0: float) -> bool:
+    """Send ``arm``; record (seconds after ``t0``, outcome) in ``tries`` either way."""
     try:
-        return v.arm()["ok"]
-    except CommandRejected:
+        ok = v.arm()["ok"]
+        tries.append((round(time.monotonic() - t0, 3), "accepted"))
+        return ok
+    except CommandRejected as e:
+        tries.append((round(time.monotonic() - t0, 3), e.error))
         return False
+    except Exception as e:  # a query that timed out, for the record, then fail the test
+        tries.append((round(time.monotonic() - t0, 3), repr(e)))
+        raise
 
 
 # ------------------------------------------------------------------ tick faults, dying loop

@@ -8,7 +8,7 @@ import pytest
 
 from spider_hil import ROLLING_SPIDER, kernels
 from spider_hil.controller import TrackingController
-from spider_hil.metrics import first_loop_s, step_response, tracking_metrics
+from spider_hil.metrics import first_loop_s, nearest_rank, step_response, tracking_metrics
 from spider_hil.model import plant_step
 from spider_hil.scenarios import load_schedule
 from spider_hil.sim import (
@@ -411,3 +411,16 @@ def test_measurement_noise_is_seeded(sched):
     assert np.max(np.abs(a.x[:, :3] - c.x[:, :3])) > 1e-4  # the noise reached the loop
     m = tracking_metrics(a)
     assert m["finite"] and m["max_xy_m"] < 0.5  # noisy but flying
+
+
+def test_nearest_rank_is_the_textbook_percentile():
+    """The nearest-rank rule against numpy's ``inverted_cdf`` (the same definition, written
+    differently): exact, on random sizes including the 20 the RTT gate relies on."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 19, 20, 21, 50, 101):
+        v = rng.exponential(5.0, n)
+        for q in (0.5, 0.95, 0.99, 1.0):
+            assert nearest_rank(v, q) == np.percentile(v, 100 * q, method="inverted_cdf")
+    assert nearest_rank([1.0] * 19 + [200.0], 0.95) == 1.0   # one outlier in 20: not p95
+    assert nearest_rank([1.0] * 18 + [200.0] * 2, 0.95) == 200.0
+    assert nearest_rank([], 0.95) is None

@@ -8,6 +8,7 @@ flood). Everything else is the real thing: plant subprocess, pymavlink encoding,
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -327,3 +328,80 @@ def test_external_mocap_reaches_the_estimator(plant, keyfile):
         assert obs2.sensors["mocap"]["pos_ned_m"] == (0.5, -0.25, 0.0)
         b.send(obs2.t_s, np.zeros(4), False)
         assert "mocap" not in b.wait(2.0).sensors  # used once
+
+
+# ------------------------------------------------- the RTT arming gate (real time, TIMESYNC)
+TIMESYNC_ID = 111
+
+
+class SlowTimesync(HostileProxy):
+    """Holds back the plant's next ``n`` TIMESYNC answers to requests sent after
+    ``after_ns`` (the backend's monotonic clock: same process) by ``delay_s``: authentic,
+    signed, late — what a host busy for a moment at the loop's start looks like."""
+
+    def __init__(self, target, n: int, delay_s: float):
+        self.n, self.delay_s, self.after_ns, self.held = n, delay_s, None, 0
+        super().__init__(target, transform=self._hold)
+
+    def _hold(self, data: bytes) -> list[bytes]:
+        if self.after_ns is None or self.held >= self.n:
+            return [data]
+        keep = []
+        for pkt in _split_packets(data):
+            # MAVLink 2 drops a payload's trailing zero bytes: pad before reading ts1
+            payload = pkt[10:10 + pkt[1]].ljust(16, b"\0")
+            ts1 = int.from_bytes(payload[8:16], "little", signed=True)
+            if (int.from_bytes(pkt[7:10], "little") == TIMESYNC_ID
+                    and ts1 > self.after_ns and self.held < self.n):
+                self.held += 1
+                threading.Timer(self.delay_s, self.inject, [[pkt]]).start()
+            else:
+                keep.append(pkt)
+        return [b"".join(keep)]
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("slow", [1, 2])
+def test_rtt_gate_judges_a_p95_of_twenty_answers(slow):
+    """``spider+udp`` in real time: after ``loop_started`` TIMESYNC goes at 50 Hz until 20
+    answers are in; arming waits for them ("RTT being measured (k of 20 answers)"), then
+    judges the nearest-rank p95 of the window. One answer 200 ms late among twenty does not
+    set a p95 (it is the largest, the p95 the 19th smallest): arm is allowed. Two late
+    answers are 10 % of the window: the p95 is one of them and arm stays refused.
+
+    Unsigned on purpose: a signed answer held back arrives behind newer ones and signing
+    drops it as a replay (which is right, and tested elsewhere); the gate is the same."""
+    with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
+        proxy = SlowTimesync(plant.addresses[0], n=slow, delay_s=0.2)
+        try:
+            h, p = proxy.addr
+            with create_backend(f"spider+udp://{h}:{p}?unsigned=1") as b:
+                b.open(10.0)
+                b.loop_started()
+                # the backend ignores answers to requests of the loop's first 100 ms
+                proxy.after_ns = time.monotonic_ns() + 120_000_000
+                refusals, t_end = set(), None
+                while True:
+                    obs = b.wait(2.0)
+                    assert obs is not None, "the plant stopped answering"
+                    b.send(obs.t_s, np.zeros(4), False)
+                    ok, why = b.arm_allowed()
+                    refusals.add(why.split(" (")[0])
+                    s = b.link_stats()
+                    if s["rtt_samples"] >= 20 and proxy.held == slow:
+                        t_end = obs.t_s if t_end is None else t_end
+                        # the late answers arrive 0.2 s after they were held: wait for
+                        # them (0.3 s of vehicle time), then judge
+                        if obs.t_s > t_end + 0.3 and s["rtt_max_ms"] >= 200:
+                            break
+                    assert s["rtt_samples"] < 50 or s["rtt_max_ms"] >= 200, \
+                        f"a held answer never counted: {s}"
+                assert "RTT being measured" in refusals, refusals
+                assert s["rtt_samples"] < 50  # judged on the burst's window, not later
+                if slow == 1:
+                    assert ok, (why, s)
+                    assert s["rtt_p95_ms"] < 30, s
+                else:
+                    assert not ok and why.startswith("RTT p95"), (why, s)
+        finally:
+            proxy.close()

@@ -54,16 +54,16 @@ Query parameters (all optional except signing):
 ``lockstep=0|1``        the plant's lockstep mode (sensors profile); the drone is real time
 ``retransmit_ms``       lockstep re-send interval (20)
 ``sensor_delay_ms``     age of a sample at its stamp (5: SPEC §9's one-sample delay)
-``max_rtt_ms``          arming limit on the RTT p95 (30)
+``max_rtt_ms``          arming limit on the RTT p95, judged from 20 answers on (30)
 ``max_loss_pct``        arming limit on IMU loss over 1 s (5)
 ``max_age_ms``          arming limit on the age of the newest sample (100)
 ``max_bad_sig_per_s``   bad signatures per second above which arming is refused (20)
 ``estimator_grace_ms``  unhealthy estimator for this long distrusts the link (200)
-``require_rtt=0|1``     refuse to arm while no RTT has been measured (1)
+``require_rtt=0|1``     refuse to arm until 20 RTT answers are in (1)
 ``mocap=none|truth``    ``truth``: emulate motion capture from the plant's truth (sim only)
 ``mocap_hz``            emulated mocap rate (100); ``mocap_noise_m`` (0.001); ``seed`` (0)
 ``truth=0|1``           put the plant's truth state into ``sensors["truth"]`` (evaluation)
-``timesync_hz``         TIMESYNC request rate (2)
+``timesync_hz``         TIMESYNC request rate (2; 50 until 20 answers after the loop starts)
 ``watchdog_ms``         the vehicle's command watchdog, as the relay is built or started
                         (``--cmd-timeout-ms``; 100): a stall of the service's loop longer
                         than this means the vehicle has cut its motors
@@ -81,6 +81,7 @@ import numpy as np
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
+from spider_hil.metrics import nearest_rank
 from spider_link import validate
 from spider_link.udp import is_loopback
 
@@ -104,6 +105,16 @@ RELAY_MODES = {0: "DISARMED", 1: "ARMED", 2: "CUT"}
 #: Relay cut-reason bits (``port >> 2``, ``custom_mode >> 8``), firmware/src/relay.h.
 RELAY_CUT_REASONS = {1: "link timeout", 2: "not level at arming", 4: "max flight time",
                      8: "horizontal acceleration"}
+#: Arming judges the RTT p95 only over at least this many answers: a 95th percentile of
+#: fewer samples is their largest, so one slow answer (a host busy when the loop starts)
+#: would refuse arming until it ages out of the window. With 20, the nearest-rank p95 is
+#: the second largest and one outlier in twenty does not set it.
+RTT_MIN_SAMPLES = 20
+#: TIMESYNC rate while the window fills after the loop starts (20 answers in 0.4 s) and
+#: how long that burst may last when the vehicle does not answer.
+RTT_BURST_HZ = 50.0
+RTT_BURST_S = 2.0
+
 _NUM = {  # name: (default, lo, hi)
     "retransmit_ms": (20.0, 0.5, 1000.0),
     "sensor_delay_ms": (5.0, 0.0, 100.0),
@@ -398,6 +409,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
     def _new_run(self, why: str) -> None:
         """The vehicle restarted (battery swap): forget everything of the old run."""
         self._clear()  # per-run state only (_clear_session's outlives it)
+        # the RTT window is empty again: fill it at the burst rate, as at the loop's start
+        self._burst_until_ns = time.monotonic_ns() + int(RTT_BURST_S * 1e9)
         self.run_id += 1
         self._nonce_of_new_run = True
         self._notices.append(f"vehicle restarted ({why}): new run {self.run_id}; time checks, link "
@@ -529,8 +542,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
     def _periodic(self) -> None:
         hz = self.opts["timesync_hz"]
         now = time.monotonic_ns()
-        if hz > 0 and now < self._burst_until_ns:
-            hz = max(hz, 20.0)
+        if hz > 0 and now < self._burst_until_ns and len(self._rtts_ms) < RTT_MIN_SAMPLES:
+            hz = max(hz, RTT_BURST_HZ)
         if hz > 0 and now >= self._next_ts_ns:
             self._send_timesync()
             self._next_ts_ns = now + int(1e9 / hz)
@@ -584,14 +597,15 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
         What was measured before (during the service's start-up, while nobody drained the
         socket) is not the link's quality: the RTT window is emptied and TIMESYNC goes out
-        at 20 Hz for the first second, so arming can be judged within it.
+        at ``RTT_BURST_HZ`` until ``RTT_MIN_SAMPLES`` answers are in (for at most
+        ``RTT_BURST_S``), so arming can be judged about half a second after the loop starts.
         """
         self._rtts_ms.clear()
         now = time.monotonic_ns()
         # answers to requests sent before (start-up) or in the loop's first 100 ms (its
         # warm-up ticks) are not the link's round trip
         self._rtt_floor_ns = now + 100_000_000
-        self._burst_until_ns = now + 1_000_000_000
+        self._burst_until_ns = now + int(RTT_BURST_S * 1e9)
         self._next_ts_ns = now + 100_000_000
 
     def pop_notices(self) -> list[str]:
@@ -616,7 +630,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         Returns
         -------
         dict
-            ``rtt_ms`` (median), ``rtt_p95_ms``, ``rtt_samples``, ``clock_offset_ms``
+            ``rtt_ms`` (median), ``rtt_p95_ms`` (nearest rank), ``rtt_max_ms``,
+            ``rtt_samples`` (of the last 50 answers), ``clock_offset_ms``
             (vehicle − host, TIMESYNC), ``loss_pct`` (IMU over the last second),
             ``last_rx_age_s``, ``stale`` (duplicate/out-of-order samples), ``bad_sig_per_s``,
             ``rx_imu``, ``battery_v``, ``relay_mode``, ``relay_locked``, ``challenges_answered``
@@ -632,7 +647,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         bad = sum(n for t, n in self._bad_sig_marks if now - t < 1_000_000_000)
         return {
             "rtt_ms": r[len(r) // 2] if r else None,
-            "rtt_p95_ms": r[min(len(r) - 1, int(0.95 * len(r)))] if r else None,
+            "rtt_p95_ms": nearest_rank(r, 0.95),
+            "rtt_max_ms": r[-1] if r else None,
             "rtt_samples": len(r),
             "clock_offset_ms": self._clock_offset_ms,
             "loss_pct": loss,
@@ -668,6 +684,10 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             if self.require_rtt:
                 return False, ("RTT not measured (the vehicle does not answer TIMESYNC; "
                                "require_rtt=0 to waive on the software plant)")
+        elif s["rtt_samples"] < RTT_MIN_SAMPLES:
+            if self.require_rtt:
+                return False, (f"RTT being measured ({s['rtt_samples']} of "
+                               f"{RTT_MIN_SAMPLES} answers)")
         elif s["rtt_p95_ms"] > o["max_rtt_ms"]:
             return False, f"RTT p95 {s['rtt_p95_ms']:.1f} ms > {o['max_rtt_ms']:g} ms"
         if s["bad_sig_per_s"] > o["max_bad_sig_per_s"]:

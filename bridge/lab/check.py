@@ -38,6 +38,8 @@ import time
 
 import numpy as np
 
+from spider_hil.metrics import nearest_rank
+
 __all__ = ["CheckItem", "CheckReport", "run_check"]
 
 G = 9.81
@@ -72,11 +74,6 @@ class CheckReport:
         lines += [f"  {i.status:4}  {i.name:<16} {i.detail}" for i in self.items]
         lines.append("  => " + ("ready" if self.ok else "NOT ready"))
         return "\n".join(lines)
-
-
-def _pct(vals, q):
-    s = sorted(vals)
-    return s[min(len(s) - 1, int(q * len(s)))]
 
 
 def _session_item(port: int, locked_seen: bool, challenges: int, signed: bool) -> CheckItem:
@@ -224,7 +221,7 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     rtt = st["rtt"]
     if rtt:
         loss = 100.0 * (1 - min(len(rtt), n_req) / n_req)
-        p50, p95, mx = statistics.median(rtt), _pct(rtt, 0.95), max(rtt)
+        p50, p95, mx = statistics.median(rtt), nearest_rank(rtt, 0.95), max(rtt)
         off = statistics.median(st["offset"])
         bad = p95 > max_rtt_ms or loss > max_loss_pct
         items.append(CheckItem(
