@@ -680,6 +680,13 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             return False, "loss not measured yet (fewer than 10 samples in the last second)"
         if s["loss_pct"] > o["max_loss_pct"]:
             return False, f"loss {s['loss_pct']:.1f} % > {o['max_loss_pct']:g} %"
+        # the vehicle's own state first: it says more than a measurement in progress
+        if self.relay_mode == "CUT":
+            return False, ("relay cut the motors (" + ", ".join(self.relay_cut)
+                           + "): send a disarmed command to clear")
+        if self.relay_locked:
+            return False, ("relay locked: no session yet (its signed TIMESYNC challenge not "
+                           "answered; docs/relay-session.md)")
         if s["rtt_p95_ms"] is None:
             if self.require_rtt:
                 return False, ("RTT not measured (the vehicle does not answer TIMESYNC; "
@@ -692,12 +699,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
             return False, f"RTT p95 {s['rtt_p95_ms']:.1f} ms > {o['max_rtt_ms']:g} ms"
         if s["bad_sig_per_s"] > o["max_bad_sig_per_s"]:
             return False, f"bad-signature flood ({s['bad_sig_per_s']}/s)"
-        if self.relay_mode == "CUT":
-            return False, ("relay cut the motors (" + ", ".join(self.relay_cut)
-                           + "): send a disarmed command to clear")
-        if self.relay_locked:
-            return False, ("relay locked: no session yet (its signed TIMESYNC challenge not "
-                           "answered; docs/relay-session.md)")
         if self._last_acc is not None:
             a = self._last_acc
             n = float(np.linalg.norm(a))
