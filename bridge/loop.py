@@ -541,7 +541,11 @@ class ControlLoop:
                 self.x_obs[:] = obs.x
             if (imu := obs.sensors.get("imu")) is not None:
                 self.imu_newest = (imu["acc_mps2"], imu["gyro_radps"])
-            self.last_obs_wall_ns = obs.recv_ns
+            if obs.link_trusted:
+                # a distrusted sample moves the estimate (a failsafe landing flies on it)
+                # but not the link's age: arming, hold/stop in FAILSAFE and the
+                # link-timeout FAILSAFE all see it as a silent link
+                self.last_obs_wall_ns = obs.recv_ns
             self.t_cmd_s = obs.t_s
             fresh_obs = True
         else:

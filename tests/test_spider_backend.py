@@ -185,8 +185,10 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
             # link (only the loss of authentic data may start a failsafe); arming is refused
             proxy.forge_per_datagram = 1
             seen = []
-            _fly(b, est, 0.5, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
-            assert len(seen) > 50 and len(set(seen)) == len(seen)  # trusted time moves on
+            _fly(b, est, 0.5, ctrl, u, on_obs=lambda o: seen.append((o.recv_ns,
+                                                                     o.link_trusted)))
+            assert len(seen) > 50 and len(set(seen)) == len(seen)  # arrival time moves on
+            assert all(trusted for _, trusted in seen)            # and the link is trusted
             assert b.distrust_reason == ""
             ok, why = b.arm_allowed()
             assert not ok and "bad-signature" in why
@@ -201,8 +203,11 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
             _fly_until(b, est, ctrl, u, lambda: "estimator unhealthy" in b.distrust_reason)
             assert "no velocity source" in b.distrust_reason
             seen.clear()
-            _fly(b, est, 0.2, ctrl, u, on_obs=lambda o: seen.append(o.recv_ns))
-            assert len(seen) > 20 and len(set(seen)) == 1
+            _fly(b, est, 0.2, ctrl, u, on_obs=lambda o: seen.append((o.recv_ns,
+                                                                     o.link_trusted)))
+            # still handed out (the landing flies on them), each at its arrival, distrusted
+            assert len(seen) > 20 and len({r for r, _ in seen}) == len(seen)
+            assert not any(trusted for _, trusted in seen)
             assert est.health()["sensors"]["flow"]["status"] == "silent"
 
             # 3. link loss: nothing arrives, the backend hands out nothing

@@ -55,18 +55,26 @@ class Observation:
         Vehicle time of the observation (s): plant time for the sim, sensor time for the
         drone.
     recv_ns : int
-        Local monotonic time it arrived (ns).
+        Local monotonic time it arrived (ns), always — trusted or not.
     x : ndarray, shape (12,) or None
         Full state, SPEC §1 order, when the link carries truth (``sim+udp`` truth profile);
         None for sensor-level links.
     sensors : dict
         Raw sensor fields for sensor-level links (the estimator reads them); empty for truth.
+    link_trusted : bool
+        False when the backend distrusts the link that brought it (an unhealthy estimator
+        past its grace, a relay that reports a cut). The estimator still reads it (a
+        failsafe landing flies on the best estimate), but every freshness judgement — the
+        arming check, hold/stop in FAILSAFE, the link-timeout FAILSAFE itself — treats it
+        as if it had not arrived: a link that is only distrusted fails exactly like a
+        silent one.
     """
 
     t_s: float
     recv_ns: int
     x: np.ndarray | None = None
     sensors: dict = dataclasses.field(default_factory=dict)
+    link_trusted: bool = True
 
 
 @dataclasses.dataclass

@@ -22,11 +22,11 @@ when any of them is worse than its limit, when the vehicle is not level, when th
 estimator is unhealthy or when the relay reports a cut.
 
 Defined failsafes. The service's supervisor goes to FAILSAFE when the newest observation
-is older than its link timeout; the backend uses that one path for every link failure:
-``Observation.recv_ns`` is the arrival time of the newest *trusted* sample. While the link
-is distrusted — an unhealthy estimator for longer than ``estimator_grace_ms`` (sensor
-dropout), or a relay that reports a cut — samples still reach the estimator (the landing
-flies on the best estimate) but ``recv_ns`` stays at the last trusted sample, so the
+is older than its link timeout; the backend uses that one path for every link failure.
+While the link is distrusted — an unhealthy estimator for longer than
+``estimator_grace_ms`` (sensor dropout), or a relay that reports a cut — samples still
+reach the estimator (the landing flies on the best estimate) but carry
+``Observation.link_trusted = False``, which the loop counts as no observation, so the
 supervisor's FAILSAFE (land, then disarm) follows within its link timeout. A silent link
 simply stops the observations. The onboard relay adds its own: no valid signed command for
 50 ms → motors cut. Packets with a bad signature never act and never distrust the link
@@ -219,7 +219,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._bad_sig_marks: collections.deque = collections.deque(maxlen=64)
         self._clock_offset_ms: float | None = None
         self._last_rx_ns = 0
-        self._trusted_ns = 0
         self._last_hb_ns = 0
         self._next_ts_ns = 0
         self._send_ns = 0
@@ -465,9 +464,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         recv = self._pending_recv_ns
         reason = self._distrust(recv)
         self.distrust_reason = reason
-        if not reason:
-            self._trusted_ns = recv
-        return Observation(t_s=t * 1e-6, recv_ns=self._trusted_ns, x=None, sensors=sensors)
+        return Observation(t_s=t * 1e-6, recv_ns=recv, x=None, sensors=sensors,
+                           link_trusted=not reason)
 
     def _distrust(self, now_ns: int) -> str:
         """Why the link is not trusted now ('' when it is)."""
