@@ -38,6 +38,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from spider_hil.gains import table_path
 from spider_link.udp import is_loopback
 
 __all__ = [
@@ -57,8 +58,9 @@ __all__ = [
 ]
 
 ENV_PREFIX = "SPIDER_HIL_"
-#: The shipped gain table the service flies by default.
-DEFAULT_GAINS = Path(__file__).resolve().parent.parent / "gains" / "sched-1deg-vel.npz"
+#: The shipped gain table the service flies by default: package data (gains/__init__.py), so
+#: an installed wheel has it as well as a source checkout.
+DEFAULT_GAINS = table_path("sched-1deg-vel")
 
 
 class ConfigError(ValueError):
@@ -75,10 +77,10 @@ class ControllerConfig(_Model):
     Attributes
     ----------
     form : {"thesis", "feedforward"}
-        ``thesis``: x̄ as designed (SPEC §5); ``feedforward``: x̄ from the reference's
+        ``thesis``: x̄ as designed (docs/design.md §1); ``feedforward``: x̄ from the reference's
         position, velocity and yaw rate.
     scheduling : {"measured_yaw", "reference_yaw"}
-        The variable that indexes the gain schedule (SPEC §7).
+        The variable that indexes the gain schedule (docs/design.md §3).
     """
 
     form: Literal["thesis", "feedforward"] = "feedforward"

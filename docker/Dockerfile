@@ -19,7 +19,7 @@ COPY docker/requirements.lock /tmp/requirements.lock
 RUN pip install --require-hashes --no-deps -r /tmp/requirements.lock && rm /tmp/requirements.lock
 
 # Package sources and the shipped gain tables (the service loads them from here).
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY spider_hil ./spider_hil
 COPY spider_link ./spider_link
 COPY sim_backend ./sim_backend

@@ -32,6 +32,7 @@ import numpy as np
 from .airframe import ROLLING_SPIDER
 from .conventions import SAMPLE_TIME_S
 from .design import design_tracking
+from .gains import tables_dir
 from .presets import get_preset
 from .schedule import GainSchedule
 from .sim import SimResult, design_schedule, initial_state, simulate
@@ -49,8 +50,8 @@ __all__ = [
     "run_scenario",
 ]
 
-#: The repository's ``gains/`` directory.
-GAINS_DIR = Path(__file__).resolve().parent.parent / "gains"
+#: The shipped tables' folder (package data: gains/__init__.py).
+GAINS_DIR = tables_dir()
 #: The default gain table of ``spider-hil sim`` and the service.
 DEFAULT_TABLE = "sched-1deg-vel"
 #: Shipped table names → (design preset, grid points or None for the exact schedule).
