@@ -1,5 +1,6 @@
-"""Verbs of the flight bridge: ``serve``, ``cmd``, ``fly``, ``watch``, ``router`` (and ``log``
-from :mod:`bridge.log_cli` when present).
+"""Verbs of the flight bridge: ``serve``, ``cmd``, ``fly``, ``watch``, ``foxglove``, ``router``
+and ``log`` (from :mod:`bridge.log_cli`); ``spider-hil`` finds :func:`register` through the
+``spider_hil.commands`` entry points (pyproject.toml).
 
 Errors a user can fix are one line (``spider_hil.cli.UserError``): bad config field, wrong
 path, port in use, no plant answering, no service answering, command rejected (with the
@@ -9,7 +10,6 @@ reason and field), wrong password.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -268,13 +268,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--gossip", action="store_true", help="enable gossip scouting")
     r.set_defaults(func=cmd_router)
 
-    try:
-        log_cli = importlib.import_module("bridge.log_cli")
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("bridge.log_cli",):
-            raise
-    else:
-        log_cli.register(sub)
+    from . import log_cli  # here, not at the top: `serve` does not need it
+
+    log_cli.register(sub)
 
 
 # ---------------------------------------------------------------------------- serve

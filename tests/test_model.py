@@ -195,7 +195,8 @@ def test_angle_helpers():
 
 
 def test_core_imports_no_network_code():
-    """spider_hil's own modules never import network code; importing it loads none."""
+    """spider_hil's own modules never import network code; importing all of them loads none,
+    nor the packages around the core (their verbs come in through entry points)."""
     import ast
     import pathlib
     import subprocess
@@ -212,11 +213,19 @@ def test_core_imports_no_network_code():
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 names = [node.module]
             offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] in banned]
+            # an import by name (importlib.import_module, __import__) hides from this scan
+            if isinstance(node, ast.Call) and getattr(node.func, "attr",
+                                                      getattr(node.func, "id", None)) in (
+                    "import_module", "__import__"):
+                offenders.append(f"{path.name}:{node.lineno}: import by name")
     assert offenders == []
     code = (
-        "import sys, spider_hil, spider_hil.model, spider_hil.design, spider_hil.schedule, "
-        "spider_hil.clock, spider_hil.cli.core\n"
-        "bad = [m for m in ('zenoh', 'pymavlink') if m in sys.modules]\n"
+        "import pkgutil, sys, spider_hil\n"
+        "for m in pkgutil.walk_packages(spider_hil.__path__, 'spider_hil.'):\n"
+        "    if m.name != 'spider_hil.__main__':\n"
+        "        __import__(m.name)\n"
+        "bad = [m for m in ('zenoh', 'pymavlink', 'spider_link', 'sim_backend', 'bridge')\n"
+        "       if m in sys.modules]\n"
         "print(bad); sys.exit(1 if bad else 0)\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -1,51 +1,51 @@
 """The ``spider-hil`` command line.
 
-Each package registers its own verbs, so the core never imports network code unless a
-network verb is asked for:
+The core registers its own verbs; the other packages register theirs through the
+``spider_hil.commands`` entry-point group (pyproject.toml), which this module reads with
+:mod:`importlib.metadata`. The core so names no network package, and imports one only when
+a parser with every installed verb is built:
 
-- core (this package): ``design``, ``gains``, ``sim``, ``fit``, ``reproduce``
+- core (:mod:`spider_hil.cli.core`): ``design``, ``gains``, ``sim``, ``fit``, ``reproduce``
 - :mod:`sim_backend.cli`: ``plant``, ``netem``
-- :mod:`bridge.cli`: ``serve``, ``cmd``, ``fly``, ``watch``, ``router``, ``log``, ``lab``
+- :mod:`bridge.cli`: ``serve``, ``cmd``, ``fly``, ``watch``, ``foxglove``, ``router``, ``log``
+- :mod:`bridge.lab.cli`: ``lab``
 
-A module ``M`` registers with ``M.register(subparsers)``; every sub-parser sets
-``func=callable(args) -> int``.
+An entry point names a callable ``register(subparsers)``; every sub-parser it adds sets
+``func=callable(args) -> int``. The group is part of the installed distribution's metadata:
+a source tree that was never installed (``pip install -e .``) has the core's verbs only.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+from importlib.metadata import entry_points
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "ENTRY_POINT_GROUP"]
 
-#: Modules that contribute verbs, in help order. A module that is missing is skipped.
-VERB_MODULES = (
-    "spider_hil.cli.core",
-    "sim_backend.cli",
-    "bridge.cli",
-    "bridge.lab.cli",
-)
+#: The entry-point group of the verbs outside the core, added in the order of their names.
+ENTRY_POINT_GROUP = "spider_hil.commands"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Build the full argument parser (imports each verb module's ``register``)."""
+    """Build the full argument parser: the core's verbs, then every registered group's."""
+    from spider_hil import __version__
+
+    from . import core
+
     parser = argparse.ArgumentParser(
         prog="spider-hil",
         description="Hardware-in-the-loop flight bridge for the Parrot Rolling Spider.",
     )
-    from spider_hil import __version__
-
     parser.add_argument("--version", action="version", version=f"spider-hil {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
-    for name in VERB_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and name.startswith(exc.name):
-                continue
-            raise
-        mod.register(sub)
+    core.register(sub)
+    outer = sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda ep: ep.name)
+    for ep in outer:
+        ep.load()(sub)
+    if not outer:
+        parser.epilog = (f"Only the core's verbs: no {ENTRY_POINT_GROUP!r} entry points are "
+                         "installed (install the distribution: pip install -e .).")
     return parser
 
 
