@@ -1,6 +1,6 @@
 /*
  * Stub of the educational firmware's control hook, declared from its public description
- * (SPEC §9): every 5 ms the firmware calls RSEDU_control(HAL_acquisition_t*, HAL_command_t*)
+ * (docs/drone.md): every 5 ms the firmware calls RSEDU_control(HAL_acquisition_t*, HAL_command_t*)
  * with the newest sensor data and reads int16 motors_speed[4] (0..500, omega^2 =
  * 13840.8 * cmd) back. The field names below are OURS; nothing is copied from the
  * firmware. On the drone, relay_port.h maps the firmware's real structures onto these
@@ -37,7 +37,7 @@ typedef struct {
 
 /** What the hook writes back. */
 typedef struct {
-    int16_t motors_speed[4];  /**< 0..500 per rotor (SPEC §1 rotor order) */
+    int16_t motors_speed[4];  /**< 0..500 per rotor (rotor order: docs/model.md §1) */
 } HAL_command_t;
 
 /** The hook, called by the firmware every 5 ms. */

@@ -207,7 +207,7 @@ typedef struct {
     relay_stats_t stats;
 } relay_t;
 
-/** Defaults of SPEC §9 (50 ms, 20 s, 10 deg, 6 m/s^2, 0..500); signing on, key zero, boot
+/** Defaults of docs/drone.md (50 ms, 20 s, 10 deg, 6 m/s^2, 0..500); signing on, key zero, boot
  *  nonce 0 (the port must set it, or the relay stays locked). */
 void relay_default_config(relay_config_t *cfg);
 /** Start (a boot) the relay: disarmed, motors off, no owner; signed: locked, nonce from
