@@ -292,7 +292,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
 def cmd_netem(args: argparse.Namespace) -> int:
     """Run the impairment proxy until SIGINT/SIGTERM."""
     from spider_hil.cli import UserError
-    from spider_link.netem import FAULT_KEYS, parse_fault_spec, run_proxy
+    from spider_link.netem import FAULT_KEYS, parse_fault_spec
+    from spider_link.proxy import run_proxy
     from spider_link.udp import parse_hostport
 
     try:

@@ -6,7 +6,8 @@ Two ways to use it:
 - in-process: give a :class:`LinkImpairment` to :class:`spider_link.udp.UdpLink`
   (``UdpLink(..., impairment=LinkImpairment(tx=NetemParams(drop_pct=5), seed=1))``); the
   link then impairs what it sends (``tx``) and what it receives (``rx``);
-- as a proxy between two peers: :func:`run_proxy` (the ``spider-hil netem`` verb).
+- as a proxy between two peers: :func:`spider_link.proxy.run_proxy` (the ``spider-hil
+  netem`` verb).
 
 Everything random comes from per-direction :class:`random.Random` generators seeded from
 ``(seed, direction)``, so a run with the same seed and the same packet sequence is impaired
@@ -30,7 +31,6 @@ __all__ = [
     "ImpairerStats",
     "LinkImpairment",
     "parse_fault_spec",
-    "run_proxy",
     "FAULT_KEYS",
 ]
 
@@ -294,76 +294,3 @@ def parse_fault_spec(spec: str | None, directions: tuple[str, str] = ("rx", "tx"
             loc = ".".join(str(x) for x in first.get("loc", ()))
             raise ValueError(f"fault spec ({d}): {loc} {first['msg']}") from None
     return out
-
-
-def run_proxy(listen: tuple[str, int], target: tuple[str, int], up: NetemParams,
-              down: NetemParams, seed: int = 0, stop: threading.Event | None = None,
-              ready=None, stats_period_s: float = 1.0, log=None) -> dict:
-    """Forward UDP between one client and ``target``, impairing each direction.
-
-    The client is whoever last sent a datagram to ``listen``; its datagrams go to
-    ``target`` through ``up`` and the target's replies come back through ``down``.
-
-    Parameters
-    ----------
-    listen : (host, port)
-        Where clients send.
-    target : (host, port)
-        The server.
-    up, down : NetemParams
-        Client → target and target → client impairments.
-    seed : int
-    stop : threading.Event, optional
-        Set to stop; runs forever otherwise.
-    ready : callable, optional
-        Called as ``ready((host, port))`` with the bound listen address once both sockets
-        are bound (``listen`` may use port 0).
-    stats_period_s : float
-        Interval of ``log`` calls (s).
-    log : callable, optional
-        ``log(str)`` for one stats line per period.
-
-    Returns
-    -------
-    dict
-        Final per-direction stats.
-    """
-    import select
-
-    from .udp import UdpLink
-
-    stop = stop or threading.Event()
-    up_imp = LinkImpairment(tx=up, seed=seed)
-    down_imp = LinkImpairment(tx=down, seed=seed + 1)
-    front = UdpLink(bind=listen, impairment=down_imp)
-    back = UdpLink(bind=("0.0.0.0" if target[0] not in ("127.0.0.1", "localhost")
-                         else "127.0.0.1", 0), remote=target, impairment=up_imp)
-    with front, back:
-        if ready is not None:
-            ready(front.local_addr)
-        client = None
-        next_log = time.monotonic() + stats_period_s
-        socks = [front.fileno(), back.fileno()]
-        while not stop.is_set():
-            now_ns = time.monotonic_ns()
-            due = [t for t in (up_imp.next_due_ns(), down_imp.next_due_ns()) if t is not None]
-            timeout = 0.05
-            if due:
-                timeout = max(0.0, min(timeout, (min(due) - now_ns) * 1e-9))
-            r, _, _ = select.select(socks, [], [], timeout)
-            for data, addr in front.recv_all():
-                client = addr
-                back.send(data)
-            for data, _ in back.recv_all():
-                if client is not None:
-                    front.send(data, client)
-            front.flush()
-            back.flush()
-            if log is not None and time.monotonic() >= next_log:
-                next_log += stats_period_s
-                u, d = up_imp.tx.stats, down_imp.tx.stats
-                log(f"netem up: in={u.submitted} drop={u.dropped} dup={u.duplicated} "
-                    f"reord={u.reordered} corrupt={u.corrupted} | down: in={d.submitted} "
-                    f"drop={d.dropped} dup={d.duplicated} reord={d.reordered} "
-                    f"corrupt={d.corrupted}")
-        return {"up": up_imp.tx.stats.as_dict(), "down": down_imp.tx.stats.as_dict()}
