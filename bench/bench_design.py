@@ -8,7 +8,7 @@ repeats plus CPU time (``time.process_time``), so a loaded machine shows up as w
   at 2π is the first one), including δ1/δ2 per point and the midpoint stability check.
 - ``gains_only_1deg``: the same designs without robustness figures.
 - ``control_dlqr_loop``: per grid point ``control.c2d`` + ``control.dlqr(method='scipy')``
-  (python-control's default slycot backend fails on these weights, FIELD-NOTES).
+  (python-control's default slycot backend fails on these weights, docs/platform-notes.md).
 - ``scipy_dare_loop``: per grid point our discretisation + ``scipy.linalg.solve_discrete_are``
   (scaled inputs) + gain, no refinement.
 - ``hinf``: one ‖H1‖∞ of preset step-4: ours vs ``control.norm(sys, p='inf')`` (its scipy
@@ -79,7 +79,7 @@ def main(argv: list[str]) -> dict:
                                 k_init=None if k is None else k @ rot).K
     res["gains_only_1deg_s"], res["gains_only_1deg_cpu_s"] = _timed(gains_only, repeat)
 
-    # The baselines can fail on some BLAS kernels (QZ reordering, FIELD-NOTES): such a
+    # The baselines can fail on some BLAS kernels (QZ reordering, docs/platform-notes.md): such a
     # point is counted, not fatal, so the timing still compares like with like.
     fails = {"control": 0, "scipy": 0}
 

@@ -24,7 +24,7 @@ One channel set per vehicle ``V`` (the same for the live WebSocket server and fo
 Frames. The vehicle flies in NED with an FRD body; Foxglove's 3D panel is ENU/FLU (z up).
 ``world`` is the NED origin seen in ENU: ``(x_e, y_e, z_e) = (y_n, x_n, −z_n)``, and the
 body ``base_link`` is FLU: ``R_enu_flu = T · R_ned_frd · D`` with ``T`` swapping x/y and
-negating z, ``D = diag(1, −1, −1)``. The JSON ``/V/state`` keeps NED/FRD (SPEC §1).
+negating z, ``D = diag(1, −1, −1)``. The JSON ``/V/state`` keeps NED/FRD (docs/model.md §1).
 
 Timestamps inside messages are vehicle time (s → ns). Log time: live, the wall clock
 (what the WebSocket protocol expects); in MCAP, vehicle time, so plots of both read alike.

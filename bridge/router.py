@@ -1,7 +1,7 @@
 """``spider-hil router``: a zenoh session in router mode, for several machines/vehicles.
 
-No ``zenohd`` is installable here (FIELD-NOTES); a Python session opened with
-``"mode": "router"`` routes between clients and peers (no REST or storage plugins).
+No ``zenohd`` is installable here (docs/platform-notes.md, "Eclipse Zenoh"); a Python session
+opened with ``"mode": "router"`` routes between clients and peers (no REST or storage plugins).
 
 Layout (see docs/zenoh-api.md)::
 

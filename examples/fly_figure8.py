@@ -7,7 +7,7 @@ Start a plant and a service first (``make demo`` does it all for you), e.g.::
     python examples/fly_figure8.py --connect tcp/127.0.0.1:7447
 
 The tracking error is measured here, from the service's own telemetry (``telemetry/state``:
-``x`` is the state in SPEC §1 order, ``ref`` is ``[x, y, z, yaw]``).
+``x`` is the state in the order of docs/model.md §1, ``ref`` is ``[x, y, z, yaw]``).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""The sensors profile: what the real drone's onboard relay would send (SPEC §9).
+"""The sensors profile: what the real drone's onboard relay would send (docs/drone.md).
 
 Per plant step one ``HIGHRES_IMU`` (specific force incl. gravity in FRD, gyro, pressure
 altitude) and one ``DISTANCE_SENSOR`` (downward ultrasound), and ``OPTICAL_FLOW_RAD`` at
-60 Hz; seeded white Gaussian noise with the variances of SPEC §9 and a one-sample delay.
+60 Hz; seeded white Gaussian noise with the variances of docs/drone.md and a one-sample delay.
 Field conventions: ``docs/protocol.md``.
 """
 
@@ -29,7 +29,7 @@ IMU_FIELDS_UPDATED = (mavlink.HIGHRES_IMU_UPDATED_XACC | mavlink.HIGHRES_IMU_UPD
 
 
 class SensorParams(BaseModel):
-    """Noise and geometry of the emulated sensors (SPEC §9 defaults).
+    """Noise and geometry of the emulated sensors (defaults: docs/drone.md).
 
     Attributes
     ----------
@@ -40,7 +40,8 @@ class SensorParams(BaseModel):
     baro_var_m2 : float
         Pressure-altitude noise variance (m²).
     sonar_var_cm2 : float
-        Ultrasound noise variance (cm²; SPEC's "50 raw units" read as cm²).
+        Ultrasound noise variance (cm²; the MIT toolbox's "50 raw units" read as cm²,
+        docs/drone.md).
     flow_var_rad2ps2 : float
         Optical-flow rate noise variance per axis ((rad/s)²); our choice.
     flow_rate_hz : float
@@ -48,7 +49,7 @@ class SensorParams(BaseModel):
     sonar_min_cm, sonar_max_cm : int
         Valid ultrasound range (cm).
     delay_steps : int
-        Sensor delay in plant steps (SPEC §9: one sample).
+        Sensor delay in plant steps (docs/drone.md: one sample).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)

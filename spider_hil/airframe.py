@@ -1,4 +1,4 @@
-"""Airframe parameters of the Rolling Spider (SPEC §2) as a frozen, validated model, and
+"""Airframe parameters of the Rolling Spider (docs/model.md §2) as a frozen, validated model, and
 the ``[airframe]`` TOML table that gain-table specs and ``spider-hil plant --airframe`` share
 (:func:`airframe_from_table`, :func:`load_airframe_toml`, :func:`airframe_toml`)."""
 
@@ -14,9 +14,9 @@ __all__ = ["Airframe", "ROLLING_SPIDER", "MOTOR_CMD_MAX", "OMEGA_SQ_PER_CMD",
            "AirframeFileError", "airframe_from_table", "load_airframe_toml", "airframe_toml",
            "validation_message"]
 
-#: Real drone: the educational firmware's ``motors_speed`` range is 0…500 (SPEC §9).
+#: Real drone: the educational firmware's ``motors_speed`` range is 0…500 (docs/drone.md).
 MOTOR_CMD_MAX = 500
-#: Real drone: ω² = 13840.8 · cmd (rad²/s² per command unit, SPEC §9).
+#: Real drone: ω² = 13840.8 · cmd (rad²/s² per command unit, docs/drone.md).
 OMEGA_SQ_PER_CMD = 13840.8
 
 
@@ -39,7 +39,7 @@ class Airframe(BaseModel):
     ixx_kgm2, iyy_kgm2, izz_kgm2 : float
         Diagonal inertia (kg·m²).
     arm_m : float
-        Rotor-to-centre lever arm d (m), "+" torque model of SPEC §3.
+        Rotor-to-centre lever arm d (m), "+" torque model of docs/model.md §3.
     mass_kg : float
         Mass m (kg).
     omega_max_radps : float
@@ -107,7 +107,7 @@ class Airframe(BaseModel):
         return self.model_dump(exclude={"cq", "rotor_area_m2", "ka", "km", "hover_omega_sq"})
 
 
-#: The default airframe (SPEC §2).
+#: The default airframe (docs/model.md §2).
 ROLLING_SPIDER = Airframe()
 
 

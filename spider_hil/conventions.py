@@ -1,4 +1,4 @@
-"""Conventions, written once (SPEC §1).
+"""Conventions, written once (docs/model.md §1 states them for readers).
 
 World frame NED (x north, y east, z **down**; altitude 2 m is ``z = -2``), body frame FRD
 (x forward toward rotor 1, y right toward rotor 2, z down). Attitude as Z-Y-X Euler angles
@@ -146,7 +146,7 @@ def wrap_to_pi(angle_rad):
 
 
 def wrap_to_2pi(angle_rad):
-    """Wrap an angle into ``[0, 2π)`` (the gain-table convention, SPEC §7).
+    """Wrap an angle into ``[0, 2π)`` (the gain-table convention, docs/design.md §3).
 
     Parameters
     ----------
@@ -166,7 +166,7 @@ def wrap_to_2pi(angle_rad):
 
 
 def rotation_ned_frd(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Rotation matrix mapping FRD body vectors into NED (Z-Y-X Euler, SPEC §1).
+    """Rotation matrix mapping FRD body vectors into NED (Z-Y-X Euler, docs/model.md §1).
 
     Parameters
     ----------

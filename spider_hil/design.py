@@ -1,4 +1,4 @@
-"""Digital tracking design (SPEC §5): augmented model, ZOH, discrete LQR → K1, K2.
+"""Digital tracking design (docs/design.md §1): augmented model, ZOH, discrete LQR → K1, K2.
 
 The inputs are ω² in rad²/s² (~3.5e6 at hover), which makes the Riccati equation badly
 scaled with the thesis's weights (python-control's default slycot ``dlqr`` fails on them).
@@ -46,7 +46,7 @@ __all__ = ["augmented_model", "discretize_zoh", "discretized_at_yaw", "TrackingD
 
 def augmented_model(yaw_rad: float, af: Airframe = ROLLING_SPIDER
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous augmented model with integrators of the tracked outputs (SPEC §5).
+    """Continuous augmented model with integrators of the tracked outputs (docs/design.md §1).
 
     Parameters
     ----------
@@ -99,7 +99,7 @@ def discretize_zoh(a: np.ndarray, b: np.ndarray, period_s: float = SAMPLE_TIME_S
 def yaw_rotation(psi_rad: float) -> np.ndarray:
     """``T(ψ)`` on the 12 plant states: rotates the (x, y) and (ẋ, ẏ) pairs by ψ.
 
-    ``A(ψ) = T(ψ) A(0) T(ψ)⁻¹`` and ``B = T(ψ) B`` (SPEC §7).
+    ``A(ψ) = T(ψ) A(0) T(ψ)⁻¹`` and ``B = T(ψ) B`` (docs/model.md §4, docs/design.md §3).
 
     Parameters
     ----------
@@ -248,7 +248,7 @@ def design_tracking(yaw_rad: float, Q, R, af: Airframe = ROLLING_SPIDER,
                     period_s: float = SAMPLE_TIME_S,
                     position_ned_m=(2.0, 2.0, -2.0), *,
                     k_init: np.ndarray | None = None) -> TrackingDesign:
-    """Digital LQR tracking design at hover with yaw ψ (SPEC §5).
+    """Digital LQR tracking design at hover with yaw ψ (docs/design.md §1).
 
     Parameters
     ----------
@@ -381,7 +381,7 @@ def solve_dare_doubling(phi: np.ndarray, gamma: np.ndarray, q: np.ndarray, r: np
     (Chu, Fan & Lin 2005); ``Hₖ → P`` quadratically, the error falling like ``ρ^(2^k)``
     with ρ the closed-loop spectral radius (18 steps for ρ = 1 − 1.3e-4, preset step-1).
     Only linear solves and products: no QZ reordering, whose success depends on the BLAS
-    kernel (FIELD-NOTES), so every CPU takes the same path.
+    kernel (docs/platform-notes.md, "OpenBLAS kernels"), so every CPU takes the same path.
 
     Parameters
     ----------

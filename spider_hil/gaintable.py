@@ -1,4 +1,5 @@
-"""Gain tables (SPEC §7): TOML specs, building, and validated table files.
+"""Gain tables (docs/gain-tables.md; the schedule: docs/design.md §3): TOML specs, building,
+and validated table files.
 
 A *spec* (:class:`TableSpec`, a TOML file in ``gains/``) says what to design; a *table*
 (``.npz``, loaded with ``allow_pickle=False``) holds the designs. :func:`load_table` checks
@@ -18,7 +19,7 @@ of the same spec on the same machine is byte-identical)::
     period_s         float64 ()
     spectral_radius  float64 (N,)        closed loop at each grid point
     spectral_radius_mid float64 (N,)     closed loop at each midpoint, interpolated gains
-    delta1, delta2   float64 (N,)        1/‖H1‖∞, 1/‖H2‖∞ per grid point (SPEC §6)
+    delta1, delta2   float64 (N,)        1/‖H1‖∞, 1/‖H2‖∞ per grid point (docs/design.md §2)
     spec_json        str ()              the TableSpec
     airframe_json    str ()              Airframe.fingerprint(), sorted keys
     sha256           str ()              over all of the above (see :func:`contents_sha256`)
@@ -87,7 +88,7 @@ class GainTableError(ValueError):
 
 def equivariant_gains(schedule: GainSchedule, yaw_rad: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact gains at any yaw from an ``equivariant`` schedule (SPEC §7).
+    """Exact gains at any yaw from an ``equivariant`` schedule (docs/design.md §3).
 
     ``[K1 | K2](ψ) = [K1 | K2](0) · T(ψ)⁻¹``, ``x̄(ψ) = T(ψ) x̄(0)`` with its yaw set to ψ.
 
@@ -124,7 +125,7 @@ def equivariant_gains(schedule: GainSchedule, yaw_rad: float
 
 def interpolate_gains(schedule: GainSchedule, s_rad: float
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """SPEC §7 linear interpolation with wrap-around (reference implementation).
+    """Linear interpolation with wrap-around of docs/design.md §3 (reference implementation).
 
     ``i = floor(s/Δ)``, ``c = (s − ψ_i)/Δ``, ``K = (1 − c) K_i + c K_{i+1}``, ``ψ_N ≡ ψ_0``.
     For an equivariant schedule, the exact gains.
@@ -326,7 +327,7 @@ class TableSchedule(GainSchedule):
     Attributes
     ----------
     delta1, delta2 : ndarray, shape (N,)
-        1/‖H1‖∞ and 1/‖H2‖∞ at each grid point (SPEC §6).
+        1/‖H1‖∞ and 1/‖H2‖∞ at each grid point (docs/design.md §2).
     spectral_radius_mid : ndarray, shape (N,)
         Closed-loop spectral radius at each midpoint ``ψ_i + Δ/2`` with the interpolated
         gains (equals ``spectral_radius`` for an equivariant table).
@@ -344,7 +345,7 @@ def _design_k(design) -> np.ndarray:
 
 
 def build_schedule(spec: TableSpec, progress: bool = False) -> TableSchedule:
-    """Design every point of a table (SPEC §5–§7).
+    """Design every point of a table (docs/design.md §1–§3).
 
     Grid points are designed in yaw order; each Newton–Hewer solve starts from the previous
     point's gain rotated by Δ (see :func:`spider_hil.design.design_tracking`) — the same
@@ -418,7 +419,7 @@ def grid_spectral_radius(schedule: GainSchedule) -> np.ndarray:
 
 def midpoint_spectral_radius(schedule: GainSchedule) -> np.ndarray:
     """Closed-loop spectral radius at each midpoint ``ψ_i + Δ/2`` of a grid, the plant
-    linearised at the midpoint yaw and the gains interpolated as SPEC §7 does there
+    linearised at the midpoint yaw and the gains interpolated as docs/design.md §3 does there
     (the average of the two neighbours, wrapping ψ_N ≡ ψ_0), shape (N,)."""
     n = schedule.n_points
     k = np.concatenate([schedule.K1, schedule.K2], axis=2)

@@ -15,7 +15,7 @@ __all__ = ["plot_result"]
 def plot_result(result, out_dir, prefix: str = "") -> list[Path]:
     """Write ``xy.png`` (path against reference), ``axes.png`` (x, y, z, ψ responses) and
     ``rotors.png`` (rotor speeds; ω1, ω3 drawn positive and ω2, ω4 negative, the spin
-    directions, SPEC §1) into ``out_dir``.
+    directions, docs/model.md §1) into ``out_dir``.
 
     Parameters
     ----------

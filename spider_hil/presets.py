@@ -1,4 +1,4 @@
-"""The six published designs of SPEC §5 as named presets."""
+"""The thesis's six published designs as named presets (docs/design.md §1)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Stability robustness of a tracking design (SPEC §6): accurate H∞ norms, δ1, δ2, margins.
+"""Stability robustness of a tracking design (docs/design.md §2): accurate H∞ norms, δ1, δ2,
+margins.
 
 The loop is broken at the plant input. With ``Φ_cl = Φ − Γ K``::
 
@@ -273,7 +274,7 @@ def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
 
 
 def margins_from_deltas(delta1: float, delta2: float) -> tuple[float, float, float]:
-    """Guaranteed simultaneous per-channel margins from δ1, δ2 (SPEC §6).
+    """Guaranteed simultaneous per-channel margins from δ1, δ2 (docs/design.md §2).
 
     ``UGM ≥ max(1 + δ1, 1/(1 − δ2))``, ``LGM ≤ min(1 − δ1, 1/(1 + δ2))``,
     ``PM ≥ max(2 asin(δ1/2), 2 asin(δ2/2))``.
@@ -297,7 +298,7 @@ def margins_from_deltas(delta1: float, delta2: float) -> tuple[float, float, flo
 
 @dataclass(frozen=True)
 class Robustness:
-    """Robustness figures of one design (SPEC §6).
+    """Robustness figures of one design (docs/design.md §2).
 
     Attributes
     ----------
@@ -361,7 +362,7 @@ def robustness_from_matrices(phi: np.ndarray, gamma: np.ndarray, k: np.ndarray,
         nan = math.nan
         return Robustness(rho, 0.0, 0.0, 0.0, 0.0, 0.0, nan, nan, nan, nan)
     m = gv.shape[1]
-    # rtol 1e-5: certified to 2e-5 relative, 50x inside the 1e-3 that SPEC §6 asks for.
+    # rtol 1e-5: certified to 2e-5 relative, 50x inside the 1e-3 that docs/design.md §2 asks for.
     r1 = hinf_norm_detail(acl, gv, kv, None, rtol=1e-5, eig=eig,
                           theta_hint_rad=theta_hints[0])
     r2 = hinf_norm_detail(acl, gv, -kv, np.eye(m), rtol=1e-5, eig=eig,
@@ -373,7 +374,7 @@ def robustness_from_matrices(phi: np.ndarray, gamma: np.ndarray, k: np.ndarray,
 
 
 def robustness(design) -> Robustness:
-    """Robustness of a :class:`spider_hil.design.TrackingDesign` (SPEC §6).
+    """Robustness of a :class:`spider_hil.design.TrackingDesign` (docs/design.md §2).
 
     An unstable closed loop gives δ1 = δ2 = 0 and zero margins (no guarantee).
     """

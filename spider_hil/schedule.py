@@ -1,4 +1,4 @@
-"""The in-memory gain schedule: what the controller interpolates (SPEC §7).
+"""The in-memory gain schedule: what the controller interpolates (docs/design.md §3).
 
 A :class:`GainSchedule` is plain arrays, validated on construction. Gain-table *files*
 (:mod:`spider_hil.gaintable`) load into one; the controller (:mod:`spider_hil.controller`)

@@ -1,5 +1,5 @@
-"""Reference trajectories (SPEC §8): step/hover/goto, figure-8, helix, lemniscate, a smooth
-point-to-point segment, the identification manoeuvre :class:`Ident`, and the composites
+"""Reference trajectories (docs/design.md §4): step/hover/goto, figure-8, helix, lemniscate, a
+smooth point-to-point segment, the identification manoeuvre :class:`Ident`, and the composites
 :class:`Shifted`, :class:`Chain` and :class:`Eased` (ease in from rest and out to rest along
 the same path).
 
@@ -313,7 +313,7 @@ class _Eight(_TrajectoryBase):
 
 
 class Figure8(_Eight):
-    """Planar figure-8 (SPEC §8): ``x = x0 + Ax sin(2t/Tp)``, ``y = y0 + Ay sin(t/Tp)``.
+    """Planar figure-8 (docs/design.md §4): ``x = x0 + Ax sin(2t/Tp)``, ``y = y0 + Ay sin(t/Tp)``.
 
     Thesis: Ax = Ay = 2 m, Tp = 10 s, z = −2 m; one loop every 2π·Tp ≈ 62.8 s.
     """
@@ -322,7 +322,7 @@ class Figure8(_Eight):
 
 
 class Lemniscate(_Eight):
-    """3-D figure-8 (SPEC §8): the figure-8 in x-y while climbing at ``az_mps``.
+    """3-D figure-8 (docs/design.md §4): the figure-8 in x-y while climbing at ``az_mps``.
 
     ``z(t) = z_m − az_mps · t`` (NED). Thesis: Ax = Ay = 2 m, Az = 0.5 m/s, Tp = 10 s, 70 s.
     """
@@ -333,7 +333,7 @@ class Lemniscate(_Eight):
 
 
 class Helix(_TrajectoryBase):
-    """Helix (SPEC §8): ``x = x0 + Ax sin(2t/Tp)``, ``y = y0 + Ay cos(2t/Tp)``, climbing.
+    """Helix (docs/design.md §4): ``x = x0 + Ax sin(2t/Tp)``, ``y = y0 + Ay cos(2t/Tp)``, climbing.
 
     ``z(t) = z_m − az_mps · t`` (NED). Thesis: Ax = Ay = 15 m, Az = 0.5 m/s, Tp = 10 s, 70 s.
     """
@@ -788,7 +788,7 @@ def parse_trajectory(d: dict) -> _TrajectoryBase:
     ----------
     d : dict
         E.g. ``{"kind": "figure8", "ax_m": 2, "period_s": 10}``; missing fields take the
-        thesis defaults (SPEC §8).
+        thesis defaults (docs/design.md §4).
 
     Returns
     -------
@@ -863,7 +863,7 @@ def join(from_pose, traj: _TrajectoryBase, speed_mps: float = 0.5,
     return Chain([Segment(start=p0, end=end, duration_s=dur), traj])
 
 
-#: The thesis's parameters per kind (SPEC §8), for the CLI and the service.
+#: The thesis's parameters per kind (docs/design.md §4), for the CLI and the service.
 DEFAULTS: dict[str, dict] = {
     "step": {"x_m": 2.0, "y_m": 2.0, "z_m": -2.0, "yaw_rad": math.pi / 6},
     "figure8": {"ax_m": 2.0, "ay_m": 2.0, "period_s": 10.0, "z_m": -2.0},

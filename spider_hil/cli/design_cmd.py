@@ -1,4 +1,4 @@
-"""The ``design`` verb: one LQR tracking design, its gains and robustness (SPEC §5–§6).
+"""The ``design`` verb: one LQR tracking design, its gains and robustness (docs/design.md §1–§2).
 
 ``spider-hil design --preset step-4 [--psi RAD] [--q 16 floats] [--r 4 floats] [--json]``
 """
@@ -22,8 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "design", help="LQR tracking design: gains, spectral radius, δ1, δ2, margins",
-        description="Digital LQR tracking design at hover (SPEC §5) and its stability "
-                    "robustness (SPEC §6). Presets: " + ", ".join(PRESETS) + ".")
+        description="Digital LQR tracking design at hover (docs/design.md §1) and its "
+                    "stability robustness (§2). Presets: " + ", ".join(PRESETS) + ".")
     p.add_argument("--preset", default="step-4", help="named thesis design (default step-4)")
     p.add_argument("--psi", type=float, default=None, metavar="RAD",
                    help="linearisation yaw ψ in rad (default: the preset's, π/6)")

@@ -1,4 +1,4 @@
-"""The ``gains`` verb: ``spider-hil gains build SPEC.toml [-o OUT]`` and ``gains show FILE``."""
+"""The ``gains`` verb: ``spider-hil gains build FILE.toml [-o OUT]`` and ``gains show FILE``."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from . import UserError
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``gains build`` and ``gains show`` to the ``spider-hil`` parser."""
-    p = sub.add_parser("gains", help="build and inspect yaw gain tables (SPEC §7)",
+    p = sub.add_parser("gains", help="build and inspect yaw gain tables (docs/gain-tables.md)",
                        description="Build gain tables from TOML specs in gains/ and inspect "
                                    "table files.")
     gsub = p.add_subparsers(dest="gains_cmd", metavar="ACTION")
@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "(default: the spec's path with .npz).")
     b.add_argument("spec", type=Path, help="table spec, e.g. gains/sched-1deg-vel.toml")
     b.add_argument("-o", "--output", type=Path, default=None,
-                   help="output table file (default: SPEC with suffix .npz)")
+                   help="output table file (default: the spec's path with suffix .npz)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=_build)
     s = gsub.add_parser("show", help="summarise a table file (validates it first)",

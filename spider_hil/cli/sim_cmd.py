@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="reference form (default feedforward; scenarios their own)")
     p.add_argument("--scheduling", choices=("measured_yaw", "reference_yaw"), default=None,
                    help="scheduling variable (default: the table's)")
-    g = p.add_argument_group("trajectory overrides (thesis defaults, SPEC §8)")
+    g = p.add_argument_group("trajectory overrides (thesis defaults, docs/design.md §4)")
     g.add_argument("--ax", type=float, help="x amplitude Ax (m)")
     g.add_argument("--ay", type=float, help="y amplitude Ay (m)")
     g.add_argument("--az", type=float, help="climb rate Az (m/s; helix, lemniscate)")
