@@ -1,4 +1,4 @@
-"""Run the numerics under several OpenBLAS kernels (FIELD-NOTES: BLAS kernels).
+"""Run the numerics under several OpenBLAS kernels (docs/platform-notes.md, "OpenBLAS kernels").
 
 OpenBLAS picks its kernel from the CPU when the process starts; ``OPENBLAS_CORETYPE``
 forces one, read once per process. A solver that works with one kernel can fail with

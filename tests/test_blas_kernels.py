@@ -1,4 +1,4 @@
-"""The same designs on every OpenBLAS kernel (issue 13; FIELD-NOTES: BLAS kernels).
+"""The same designs on every OpenBLAS kernel (issue 13; docs/platform-notes.md, "OpenBLAS kernels").
 
 Each kernel runs in its own subprocess (``OPENBLAS_CORETYPE`` is read at process start):
 every preset, cold designs at four more yaws and a whole table build must design, and

@@ -114,7 +114,7 @@ def test_agrees_with_gaintable_interpolation(grid, exact):
 
 
 def test_equivariant_schedule_equals_direct_designs(exact):
-    # SPEC §7: equal x/y weights ⇒ K(ψ) = K(0) T(ψ)⁻¹ exactly. Tolerance 1e-8 of the
+    # docs/design.md §3: equal x/y weights ⇒ K(ψ) = K(0) T(ψ)⁻¹ exactly. Tolerance 1e-8 of the
     # largest gain, as test_gaintable holds the same property: both designs are solved to
     # roundoff (measured: ≤ 5.6e-14 relative under the default, Haswell and Prescott
     # OpenBLAS kernels), so 1e-8 leaves 5 orders of margin and still fails any real error

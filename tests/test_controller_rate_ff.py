@@ -13,7 +13,7 @@ from spider_hil.sim import simulate
 def test_rate_feedforward_tracks_figure8_to_a_tenth_of_a_millimetre():
     sched = load_schedule("sched-1deg-vel")
     res = simulate(sched, tr.parse_trajectory({"kind": "figure8"}), 140.0)
-    k = int(2 * math.pi * 10 / sched.period_s)  # after the first loop (SPEC §8 metric)
+    k = int(2 * math.pi * 10 / sched.period_s)  # after the first loop (docs/design.md §4 metric)
     e = np.hypot(*(res.x[k:, :2] - res.ref[k:, :2]).T)
     # Attitude feedforward alone leaves ≈ 1 mm RMS (the rate loop fights the tilt changes);
     # with the rate feedforward it is ≈ 0.06 mm. Bound: 0.3 mm.

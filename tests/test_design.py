@@ -1,4 +1,4 @@
-"""Tracking design (SPEC §5): accuracy of the LQR solution on every preset."""
+"""Tracking design (docs/design.md §1): accuracy of the LQR solution on every preset."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The sensor-level state estimator (spider_hil.estimation) on simulated sensor streams.
 
 The streams come from this file's own generator: the nonlinear model of spider_hil.model
-flown closed-loop by a thesis LQR design, sensors with the noise variances of SPEC §9
+flown closed-loop by a thesis LQR design, sensors with the noise variances of docs/drone.md
 (accelerometer 0.3, 0.3, 0.5; gyro 0.002; pressure 0.001; ultrasound 0.005 m²), a
 one-sample (5 ms) delay, flow at 60 Hz, ultrasound at 40 Hz, mocap at 100 Hz; seeded.
 """
@@ -31,7 +31,7 @@ G_NED = np.array([0.0, 0.0, AF.g_mps2])
 
 
 class SensorSim:
-    """Closed-loop flight of the nonlinear model with SPEC §9 sensors (seeded).
+    """Closed-loop flight of the nonlinear model with the sensors of docs/drone.md (seeded).
 
     ``faults`` maps a sensor name to a callable ``(t, sample_dict) -> dict | None`` that
     may alter or drop (None) each sample.

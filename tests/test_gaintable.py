@@ -1,4 +1,5 @@
-"""Gain tables (SPEC §7): specs, build, save/load validation, equivariance."""
+"""Gain tables (docs/gain-tables.md, docs/design.md §3): specs, build, save/load validation,
+equivariance."""
 
 from __future__ import annotations
 

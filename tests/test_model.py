@@ -1,4 +1,4 @@
-"""Model (SPEC §1–§4): equilibrium, Jacobians, controllability, conventions."""
+"""Model (docs/model.md §1–§4): equilibrium, Jacobians, controllability, conventions."""
 
 import math
 
@@ -26,7 +26,7 @@ YAWS = np.linspace(-math.pi, 2 * math.pi, 37)
 
 
 def test_hover_rotor_speed():
-    # SPEC §2: ω ≈ 1879.7 rad/s; tolerance 0.05 rad/s (the spec's printed precision).
+    # docs/model.md §2: ω ≈ 1879.7 rad/s; tolerance 0.05 rad/s (the printed precision).
     assert ROLLING_SPIDER.hover_omega_radps == pytest.approx(1879.7, abs=0.05)
     assert ROLLING_SPIDER.ka == pytest.approx(4.72e-8, rel=1e-3)
     assert ROLLING_SPIDER.omega_max_radps == pytest.approx(2631, abs=0.5)
@@ -61,7 +61,8 @@ def test_jacobians_match_central_differences(yaw):
 
 
 def test_jacobian_is_not_the_thesis_simplification():
-    # SPEC §3: B = [0; I] of eq. (70) is wrong; the true B has thrust/torque gains.
+    # docs/model.md §3: B = [0; I] of the thesis's eq. (70) is wrong; the true B has thrust and
+    # torque gains.
     _, b = jacobians(0.0)
     assert b[8, 0] == pytest.approx(-ROLLING_SPIDER.ka / ROLLING_SPIDER.mass_kg)
     assert np.all(b[:8] == 0.0)

@@ -67,7 +67,7 @@ def test_sensors_at_rest_noise_and_delay():
     assert abs(imu[:, 2].mean() + 9.81) < 5 * math.sqrt(0.5 / n)
     assert abs(imu[:, 0].mean()) < 5 * math.sqrt(0.3 / n)
     assert abs(imu[:, 4].mean() - 1.0) < 5 * math.sqrt(0.001 / n)
-    # variances (SPEC §9): within 15 % at n = 2000 (≈ 4.7 sigma of a variance estimate)
+    # variances (docs/drone.md): within 15 % at n = 2000 (≈ 4.7 sigma of a variance estimate)
     np.testing.assert_allclose(imu[:, [0, 2, 3, 4]].var(axis=0), [0.3, 0.5, 0.002, 0.001],
                                rtol=0.15)
     dist = [m[1] for m in out]

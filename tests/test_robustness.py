@@ -1,4 +1,4 @@
-"""H∞ norms and stability robustness (SPEC §6)."""
+"""H∞ norms and stability robustness (docs/design.md §2)."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def test_hinf_matches_refined_dense_sweep_on_every_preset(name):
     for c, dd in ((k, np.zeros((4, 4))), (-k, np.eye(4))):
         ours = hinf_norm(a, g, c, dd, d.period_s)
         ref = _dense_reference(a, g, c, dd)
-        # SPEC §6 asks for relative error < 1e-3; the level-set method certifies 2e-6.
+        # docs/design.md §2 asks for relative error < 1e-3; the level-set method certifies 2e-6.
         assert abs(ours - ref) / ref < 1e-3
         # and it is never below a sampled value by more than roundoff (it is a sup)
         assert ours >= ref * (1 - 1e-9)

@@ -1,5 +1,5 @@
-"""Reference trajectories (SPEC §8): analytic derivatives, continuous tangent yaw, the scalar
-fast path, validation errors, and the composites used to join a trajectory."""
+"""Reference trajectories (docs/design.md §4): analytic derivatives, continuous tangent yaw, the
+scalar fast path, validation errors, and the composites used to join a trajectory."""
 
 import json
 import math

@@ -251,7 +251,7 @@ def test_to_json_bytes_strict():
 
 
 def test_process_exits_without_explicit_close(tmp_path, plant_vehicles):
-    """Forgetting close() must not hang the process at exit (zenoh threads; FIELD-NOTES):
+    """Forgetting close() must not hang the process at exit (zenoh threads; docs/platform-notes.md):
     a real service on its own plant vehicle, its edge, a router and a client, none of
     them stopped."""
     import pathlib
@@ -389,4 +389,4 @@ def test_valid_mocap_on_a_backend_without_mocap_is_ignored_not_rejected(served):
         wait_until(lambda: server.stats()["mocap_ignored"] == 1, what="ignored")
         wait_until(lambda: server.stats()["mocap_rejected"] == 1, what="rejected")
     assert server.stats()["mocap"] == 0
-    assert not hasattr(SimUdpBackend, "feed_mocap")
+    assert not SimUdpBackend.mocap_input
