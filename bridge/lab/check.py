@@ -6,8 +6,8 @@ Checks, in order, each PASS / WARN / FAIL with a one-line detail:
    come back within ``reach_timeout_s`` (a wrong key looks like silence: say so).
 2. **clock offset and RTT/loss** — a burst of TIMESYNC requests at ``rate_hz`` for
    ``duration_s`` (default 10 s at 200 Hz): answered fraction (loss), RTT median / p95 /
-   max, clock offset (vehicle − host, median). A vehicle that does not answer TIMESYNC (the
-   software plant) gets WARN and inbound loss only.
+   max, clock offset (vehicle − host, median). The relay and the software plant both
+   answer TIMESYNC; a vehicle that does not gets WARN and inbound loss only.
 3. **sensor stream** — during the burst: IMU rate (≈ 200 Hz) and inbound loss from the
    sample-time gaps; flow rate (≈ 60 Hz); ultrasound present.
 4. **sensor sanity** (the drone sits still and level on the floor): |accel| ≈ g,
@@ -236,7 +236,7 @@ def run_check(host: str, port: int, key: bytes | None, *, duration_s: float = 10
     else:
         items.append(CheckItem("rtt/loss", "WARN",
                                f"0/{n_req} TIMESYNC answered: the vehicle does not answer "
-                               "TIMESYNC (the software plant does not; the relay does)",
+                               "TIMESYNC (the relay and the software plant both do)",
                                {"loss_pct": None}))
         items.append(CheckItem("clock offset", "WARN", "unknown (no TIMESYNC)"))
     owner = st["owner"]
