@@ -12,7 +12,7 @@ TEST_WORKERS ?= 2
 
 .PHONY: venv test test-kernels test-safety arm-tools lint bench demo reproduce clean lock
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
