@@ -48,9 +48,9 @@ def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
         h, p = plant.addresses[0]
         zport = free_port()
         serve = stack.serve(tmp_path, stack.service_config(f"sim+udp://{h}:{p}", zport))
-        ep = f"tcp/127.0.0.1:{zport}"
         try:
-            with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+            # a client opened before the service listens fails its handshake: retry
+            with stack.client_when_listening(zport, serve, tmp_path / "serve.log") as v:
                 stack.wait_running(v, serve, tmp_path / "serve.log")
                 wait_until(lambda: _arm(v), timeout_s=10, what="armed")
                 assert v.takeoff(1.0)["ok"]

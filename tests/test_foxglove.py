@@ -121,7 +121,8 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
         fox = None
         client = None
         try:
-            with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+            # a client opened before the service listens fails its handshake: retry
+            with stack.client_when_listening(zport, serve, tmp_path / "serve.log") as v:
                 stack.wait_running(v, serve, tmp_path / "serve.log")
                 fox = subprocess.Popen([*EXE, "foxglove", "--connect", ep, "--vehicle",
                                         "spider1", "--listen", f"127.0.0.1:{fport}"],
@@ -199,7 +200,7 @@ def test_mcap_export_has_the_live_channels_in_vehicle_time(tmp_path):
         zport = free_port()
         serve = _serve(tmp_path, plant.addresses[0][1], zport, recorder=True)
         try:
-            with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0) as v:
+            with stack.client_when_listening(zport, serve, tmp_path / "serve.log") as v:
                 stack.wait_running(v, serve, tmp_path / "serve.log")
                 assert v.arm()["ok"] and v.takeoff(0.8)["ok"]
                 v.wait_for_mode("HOLD", timeout_s=60)

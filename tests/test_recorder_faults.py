@@ -130,7 +130,8 @@ def test_recorder_failing_mid_flight_goes_to_the_configured_state(tmp_path, poli
         # room for the header and ~1 s of rows: the disk "fills" in the hover
         serve = _serve_with_file_limit(tmp_path, plant.addresses[0][1], zport, policy, 60_000)
         try:
-            with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0) as v:
+            # a client opened before the service listens fails its handshake: retry
+            with stack.client_when_listening(zport, serve, tmp_path / "serve.log") as v:
                 stack.wait_running(v, serve, tmp_path / "serve.log")
                 watcher = Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=5.0)
                 watcher.open()  # its own event queue (wait_for_mode consumes v's)
