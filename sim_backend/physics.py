@@ -1,10 +1,12 @@
 """Scalar fast path of :func:`spider_hil.model.plant_step` for one vehicle.
 
-The dynamics are :func:`spider_hil.model.dynamics_scalar` (the one source of truth); this
-module only strings it into the same RK4, rotor-limit, motor-lag and ground-contact steps as
-:func:`spider_hil.model.plant_step`, on plain floats (about 5× faster for one vehicle). A
-test checks both agree to 1e-12 on random states, with and without motor lag and ground
-contact.
+The physics are :mod:`spider_hil.model`'s scalar functions — the vector field
+(:func:`~spider_hil.model.dynamics_scalar`), the RK4 (:func:`~spider_hil.model.rk4_scalar`)
+and the floor (:func:`~spider_hil.model.ground_contact_scalar`), the very functions the
+offline simulator runs and numba compiles; this module adds only the plant's rotor limits
+and motor lag, on plain floats (about 5× faster for one vehicle than the array
+:func:`~spider_hil.model.plant_step`). tests/test_plant_physics.py checks the two agree to
+1e-12 on random states, with and without motor lag and ground contact.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import math
 import numpy as np
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
-from spider_hil.model import PlantConstants, dynamics_scalar, plant_step
+from spider_hil.model import PlantConstants, ground_contact_scalar, plant_step, rk4_scalar
 
 __all__ = ["ScalarPhysics", "ReferencePhysics", "make_physics"]
 
@@ -36,7 +38,8 @@ class ScalarPhysics:
         self.u_max = af.omega_sq_max
         self.tau_s = af.motor_tau_s
         self.ka = af.ka
-        self.mg = af.mass_kg * af.g_mps2
+        self.mass = af.mass_kg
+        self.g = af.g_mps2
 
     def step(self, x: list, u_cmd, dt_s: float, force_ned_n=(0.0, 0.0, 0.0),
              omega_radps: list | None = None) -> tuple[list, list]:
@@ -77,40 +80,9 @@ class ScalarPhysics:
             u = uc
         fx, fy, fz = force_ned_n
         fx, fy, fz = float(fx), float(fy), float(fz)
-        c = self.c
-        h = dt_s / self.substeps
-        xs = x
-        f = dynamics_scalar
-        hh = 0.5 * h
-        h6 = h / 6.0
-        for _ in range(self.substeps):
-            k1 = f(xs, u, c, fx, fy, fz)
-            k2 = f(_axpy(xs, hh, k1), u, c, fx, fy, fz)
-            k3 = f(_axpy(xs, hh, k2), u, c, fx, fy, fz)
-            k4 = f(_axpy(xs, h, k3), u, c, fx, fy, fz)
-            xs = _rk4_sum(xs, h6, k1, k2, k3, k4)
-        # ground contact, as spider_hil.model.ground_contact
-        thrust = self.ka * (u[0] + u[1] + u[2] + u[3])
-        weight = self.mg + fz
-        stays = x[2] >= -1e-9 and thrust <= weight
-        if stays or xs[2] > 0.0:
-            src = x if stays else xs
-            xs = [src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        return xs, wn
-
-
-def _axpy(x, a: float, k) -> list:
-    """``x + a k`` for 12-vectors (unrolled: the hot path)."""
-    x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
-    k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11 = k
-    return [x0 + a * k0, x1 + a * k1, x2 + a * k2, x3 + a * k3, x4 + a * k4, x5 + a * k5,
-            x6 + a * k6, x7 + a * k7, x8 + a * k8, x9 + a * k9, x10 + a * k10, x11 + a * k11]
-
-
-def _rk4_sum(x, h6: float, k1, k2, k3, k4) -> list:
-    """``x + h/6 (k1 + 2 k2 + 2 k3 + k4)``, in :func:`spider_hil.model.rk4_step`'s order."""
-    return [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-            for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+        xs = rk4_scalar(x, u, self.c, dt_s / self.substeps, self.substeps, fx, fy, fz)
+        xs = ground_contact_scalar(x, xs, u, self.ka, self.mass, self.g, fz)
+        return list(xs), wn
 
 
 class ReferencePhysics:

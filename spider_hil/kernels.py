@@ -9,8 +9,10 @@
 - :func:`rk4_scalar` — :func:`spider_hil.sim.simulate`'s plant step (the controller stays
   interpreted: it is the service's code).
 
-Both integrate :func:`spider_hil.model.dynamics_scalar` itself, compiled (one RK4,
-``_rk4``, inlined in both): the vector field keeps one source.
+Both fly :mod:`spider_hil.model`'s own scalar physics, compiled: the vector field
+(:func:`~spider_hil.model.dynamics_scalar`), the RK4 (:func:`~spider_hil.model.rk4_scalar`)
+and the floor (:func:`~spider_hil.model.ground_contact_scalar`) each have one scalar
+source, which the interpreted single run and the software plant run as it is.
 
 Why: the numpy batch is bound by numpy's per-call overhead (~190 calls a step) and
 scalar-libm sin/cos, the interpreted single run by Python's float arithmetic; compiled,
@@ -19,20 +21,24 @@ measure both engines). Results: the single run is bit for bit the interpreted on
 the batch agrees with the numpy engine to rounding (tests: 1e-9 m with offsets, forces,
 per-vehicle airframes, motor lag, take-off; saturation alike).
 
-Compiled code is cached next to this file (``cache=True``); the first call in a fresh
-install compiles for a few seconds. :func:`warm_up` does that outside any timed region and
-checks the kernels against the interpreted physics: numba's cache tracks this file only,
-so after an edit of :mod:`spider_hil.model` a stale kernel is recompiled, not flown.
+Compiled code is cached (``cache=True``: the physics next to ``model.py``, the batch
+next to this file); the first call in a fresh install compiles for a few seconds.
+:func:`warm_up` does that outside any timed region and checks the kernels against the
+interpreted physics: numba's cache tracks a function's own file only, so after an edit of
+:mod:`spider_hil.model` a stale batch kernel (which holds a compiled copy of the physics)
+is recompiled, not flown.
 """
 
 from __future__ import annotations
 
 import math
+import types
 from collections import namedtuple
 
 import numpy as np
 
-from .model import dynamics_scalar
+from .model import dynamics_scalar, ground_contact_scalar
+from .model import rk4_scalar as _model_rk4_scalar
 
 try:  # optional dependency
     import numba
@@ -72,64 +78,31 @@ def constants_rows(pc, ka, n: int) -> np.ndarray:
                                           for r in rows]))
 
 
+def _bound(fn, **compiled):
+    """``fn``'s own code with some of the functions it calls (its globals) replaced by
+    their compiled versions: how one interpreted source becomes a kernel (numba resolves a
+    function's globals when it compiles it, and a plain Python callee does not compile)."""
+    g = dict(fn.__globals__)
+    g.update(compiled)
+    f = types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__, fn.__closure__)
+    f.__qualname__, f.__module__, f.__doc__ = fn.__qualname__, fn.__module__, fn.__doc__
+    return f
+
+
 if numba is not None:
+    # The physics are spider_hil.model's own scalar functions, compiled: the vector field,
+    # the RK4 and the floor each have one scalar source, interpreted elsewhere (simulate,
+    # the software plant) and compiled here. Their caches live next to model.py and follow
+    # its edits; batch_step's cache (next to this file) holds copies of them, which
+    # warm_up checks against the interpreted functions.
     _dyn = numba.njit(cache=True, inline="always")(dynamics_scalar)
-
-    @numba.njit(cache=True, inline="always")
-    def _axpy(x, a, k):
-        """``x + a k`` on 12-tuples."""
-        return (x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],
-                x[4] + a * k[4], x[5] + a * k[5], x[6] + a * k[6], x[7] + a * k[7],
-                x[8] + a * k[8], x[9] + a * k[9], x[10] + a * k[10], x[11] + a * k[11])
-
-    @numba.njit(cache=True, inline="always")
-    def _rk4(x, u, c, h, substeps, fx, fy, fz):
-        """``substeps`` classical RK4 steps of length ``h`` on a 12-tuple, the input held."""
-        hh, h6 = 0.5 * h, h / 6.0
-        for _ in range(substeps):
-            k1 = _dyn(x, u, c, fx, fy, fz)
-            k2 = _dyn(_axpy(x, hh, k1), u, c, fx, fy, fz)
-            k3 = _dyn(_axpy(x, hh, k2), u, c, fx, fy, fz)
-            k4 = _dyn(_axpy(x, h, k3), u, c, fx, fy, fz)
-            x = (x[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
-                 x[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
-                 x[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
-                 x[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
-                 x[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
-                 x[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
-                 x[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
-                 x[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
-                 x[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
-                 x[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
-                 x[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
-                 x[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]))
-        return x
-
-    @numba.njit(cache=True)
-    def rk4_scalar(x, u, c, h, substeps, fx, fy, fz):
-        """One plant step of the single-vehicle simulator, compiled: ``substeps`` RK4
-        steps of :func:`~spider_hil.model.dynamics_scalar` (the same arithmetic, in the
-        same order, as :func:`spider_hil.sim.simulate`'s interpreted loop).
-
-        Parameters
-        ----------
-        x : tuple of 12 float
-            State (SPEC §1 order).
-        u : tuple of 4 float
-            ω² applied (rad²/s²).
-        c : named tuple
-            :func:`constants` of the airframe.
-        h : float
-            RK4 step (s).
-        substeps : int
-        fx, fy, fz : float
-            External force (N, NED).
-
-        Returns
-        -------
-        tuple of 12 float
-        """
-        return _rk4(x, u, c, h, substeps, fx, fy, fz)
+    _floor = numba.njit(cache=True, inline="always")(ground_contact_scalar)
+    #: One plant step of the single-vehicle simulator, compiled:
+    #: :func:`spider_hil.model.rk4_scalar` itself (same signature; ``c`` is
+    #: :func:`constants` of the airframe, ``x`` and ``u`` tuples of floats). Bit for bit
+    #: the interpreted function here (tests/test_sim.py).
+    rk4_scalar = numba.njit(cache=True)(_bound(_model_rk4_scalar, dynamics_scalar=_dyn))
+    _rk4 = rk4_scalar
 
     @numba.njit(cache=True)
     def batch_step(x, xa, w, u_out, cs, force, umax_plant, sat_level, alpha, lagged, gext, g0,
@@ -296,13 +269,7 @@ if numba is not None:
                          cs[6, j], cs[7, j], cs[8, j])
             fx, fy, fz = force[0, j], force[1, j], force[2, j]
             xn = _rk4(xs, ut, cj, h, substeps, fx, fy, fz)
-            # the floor, as spider_hil.model.ground_contact
-            thrust = cs[9, j] * (((u[0] + u[1]) + u[2]) + u[3])
-            weight = cs[8, j] * cs[4, j] + fz
-            stays = x2 >= -1e-9 and thrust <= weight
-            if stays or xn[2] > 0.0:
-                src = xs if stays else xn
-                xn = (src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            xn = _floor(xs, xn, ut, cs[9, j], cs[8, j], cs[4, j], fz)
             for m in range(12):
                 x[m, j] = xn[m]
 else:  # pragma: no cover - exercised where numba is absent
@@ -320,27 +287,34 @@ _FORCE_PROBE_N = (0.01, -0.02, 0.03)
 
 def _probe(kernel: str) -> tuple[np.ndarray, np.ndarray]:
     """One period of a tumbling vehicle under a force by a compiled kernel — ``"batch"``:
-    :func:`batch_step` with zero gains (``u = ū`` open loop); ``"scalar"``:
-    :func:`rk4_scalar` — and by its interpreted twin :func:`spider_hil.model.rk4_scalar`:
+    :func:`batch_step` with zero gains (``u = ū`` open loop), beside a second vehicle that
+    sinks through the floor; ``"scalar"``: :func:`rk4_scalar` — and by the interpreted
+    :func:`spider_hil.model.rk4_scalar` and :func:`spider_hil.model.ground_contact_scalar`:
     ``(kernel, reference)``."""
     from . import model
 
     c = model.PlantConstants()
+    af = model.ROLLING_SPIDER
     u_sq = (3.3e6, 3.7e6, 3.4e6, 3.6e6)
     x0 = (0.1, -0.2, -1.5, 0.3, -0.2, 1.0, 0.5, -0.4, 0.2, 2.0, -1.5, 0.7)
     want = np.array(model.rk4_scalar(x0, u_sq, c, 0.005, 1, *_FORCE_PROBE_N))
     if kernel == "scalar":
         return np.array(rk4_scalar(x0, u_sq, constants(c), 0.005, 1, *_FORCE_PROBE_N)), want
+    x1 = (0.2, 0.3, -0.001, 0.1, 0.1, 0.5, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0)  # ends below z = 0
+    sunk = model.ground_contact_scalar(
+        x1, model.rk4_scalar(x1, u_sq, c, 0.005, 1, *_FORCE_PROBE_N), u_sq, af.ka,
+        af.mass_kg, af.g_mps2, _FORCE_PROBE_N[2])
+    want = np.stack([want, np.array(sunk)], axis=1)
     z = np.zeros
-    x = np.array(x0).reshape(12, 1)
-    big = np.full(1, 1e12)
-    batch_step(x, z((4, 1)), z((4, 1)), z((4, 1)), constants_rows(c, 1.0, 1),
-               np.array(_FORCE_PROBE_N).reshape(3, 1), big, big.copy(), z(1),
-               np.zeros(1, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)), z((1, 3)),
-               z(12), np.array(u_sq), z(11), 0.0, np.zeros(3, dtype=np.bool_), 1, 1.0,
-               0.005, 1e12, 0.005, 1, 1, z((2, 1)), z((2, 1)), np.ones(1), np.ones(1),
-               np.ones(1), z(1))
-    return x[:, 0], want
+    x = np.array([x0, x1]).T.copy()
+    big = np.full(2, 1e12)
+    batch_step(x, z((4, 2)), z((4, 2)), z((4, 2)), constants_rows(c, af.ka, 2),
+               np.tile(np.array(_FORCE_PROBE_N).reshape(3, 1), (1, 2)), big, big.copy(),
+               z(2), np.zeros(2, dtype=np.bool_), z((1, 8, 16)), z((4, 16)), z((1, 3)),
+               z((1, 3)), z(12), np.array(u_sq), z(11), 0.0, np.zeros(3, dtype=np.bool_), 1,
+               1.0, 0.005, 1e12, 0.005, 1, 1, z((2, 2)), z((2, 2)), np.ones(2), np.ones(2),
+               np.ones(2), z(2))
+    return x, want
 
 
 def _matches_interpreted_physics(kernel: str) -> bool:

@@ -29,6 +29,7 @@ __all__ = [
     "dynamics_rows",
     "ground_contact",
     "ground_contact_rows",
+    "ground_contact_scalar",
 ]
 
 
@@ -299,10 +300,14 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
 def rk4_scalar(x, u, c: PlantConstants, h: float, substeps: int, fx: float = 0.0,
                fy: float = 0.0, fz: float = 0.0) -> tuple:
     """``substeps`` classical RK4 steps of :func:`dynamics_scalar` on plain floats, the
-    input held (the single-vehicle simulator's plant step, unrolled: its hot path).
+    input held (unrolled: the one-vehicle hot path).
 
-    :func:`spider_hil.kernels.rk4_scalar` is its compiled twin (same signature, same
-    operations in the same order).
+    The one scalar RK4: the single-vehicle simulator and the software plant
+    (:class:`sim_backend.physics.ScalarPhysics`) run it interpreted, and
+    :mod:`spider_hil.kernels` compiles this very function (its call of
+    :func:`dynamics_scalar` bound to the compiled vector field) for the numba engines.
+    Written in the subset of Python numba compiles: tuples, ``math``, no closures. The
+    array RK4 (:func:`rk4_step`) is written apart and is its oracle in the tests.
 
     Parameters
     ----------
@@ -570,6 +575,42 @@ def ground_contact_rows(x_prev: np.ndarray, x_next: np.ndarray, u: np.ndarray, a
     pinned = np.where(stays, x_prev, x_next)
     _pin(pinned)
     return np.where(landed, pinned, x_next)
+
+
+def ground_contact_scalar(x_prev, x_next, u, ka: float, mass_kg: float, g_mps2: float,
+                          fz: float = 0.0) -> tuple:
+    """:func:`ground_contact` for one vehicle on plain floats (the scalar hot paths).
+
+    The one scalar form of the floor rule: the single-vehicle simulator and the software
+    plant run it interpreted, :mod:`spider_hil.kernels` compiles it (numba subset). A vehicle
+    that was on the floor (``z ≥ −1e-9``) and whose thrust does not exceed its weight stays
+    landed; one that would end below the floor (``z > 0``) is put on it; landed means
+    ``z = 0``, level, at rest, x, y and yaw kept.
+
+    Parameters
+    ----------
+    x_prev, x_next : sequence of 12 float
+        State before and after the step (docs/model.md §1 order).
+    u : sequence of 4 float
+        ω² applied over the step (rad²/s²).
+    ka : float
+        Thrust coefficient (N per rad²/s²).
+    mass_kg, g_mps2 : float
+        Mass (kg) and gravity (m/s²): the weight ``m g``.
+    fz : float
+        External force's NED z component (N), added to the weight.
+
+    Returns
+    -------
+    tuple of 12 float or sequence
+        The landed state, or ``x_next`` itself when the floor is not touched.
+    """
+    thrust = ka * (((u[0] + u[1]) + u[2]) + u[3])
+    stays = x_prev[2] >= -1e-9 and thrust <= mass_kg * g_mps2 + fz
+    if stays or x_next[2] > 0.0:
+        src = x_prev if stays else x_next
+        return (src[0], src[1], 0.0, 0.0, 0.0, src[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return x_next
 
 
 def _pin(x: np.ndarray) -> None:

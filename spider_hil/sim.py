@@ -35,8 +35,8 @@ from .model import (
     PlantConstants,
     dynamics_rows,
     forcing_rows,
-    ground_contact,
     ground_contact_rows,
+    ground_contact_scalar,
     plant_constants,
     rk4_scalar,
 )
@@ -217,7 +217,7 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
         raise ValueError("x0 has NaN or infinite entries")
     fx, fy, fz = (0.0, 0.0, 0.0) if force_ned_n is None else (
         float(v) for v in np.asarray(force_ned_n, dtype=float).reshape(3))
-    force_arr = None if force_ned_n is None else np.array([fx, fy, fz])
+    floor, ka, mass, g = ground_contact_scalar, af.ka, af.mass_kg, af.g_mps2
     noise = None
     if meas_noise_std is not None:
         std = np.asarray(meas_noise_std, dtype=float).reshape(N_STATES)
@@ -266,11 +266,7 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
             w = wn
         else:
             u = ucmd
-        x = rk4(xs, u, consts, h, substeps, fx, fy, fz)
-        if xs[2] >= -1e-9 or x[2] > 0.0:
-            x = tuple(ground_contact(np.array(xs), np.array(x), np.array(u), af,
-                                     force_arr).tolist())
-        xs = x
+        xs = floor(xs, rk4(xs, u, consts, h, substeps, fx, fy, fz), u, ka, mass, g, fz)
     wall = time.perf_counter() - t_start
 
     return SimResult(t=np.arange(n) * period, x=np.array(log_x), u=np.array(log_u),
