@@ -22,6 +22,7 @@ __all__ = [
     "hover_equilibrium",
     "jacobians",
     "rk4_step",
+    "RowsRK4",
     "plant_step",
     "PlantConstants",
     "plant_constants",
@@ -432,6 +433,91 @@ def jacobians(yaw_rad: float = 0.0, af: Airframe = ROLLING_SPIDER
     return a, b
 
 
+class RowsRK4:
+    """Classical RK4 on component-first arrays ``(12, ...)`` with its work buffers kept:
+    the one array RK4 (:func:`rk4_step` for any shape, the batched simulator's numpy
+    engine for ``(12, N)``).
+
+    Each step does the IEEE operations of :func:`rk4_scalar` (stage ``x + (h/2) k``, sum
+    ``x + (h/6)(k1 + 2 (k2 + k3) + k4)``) on whole rows, over the array vector field
+    :func:`dynamics_rows`: the two RK4s are written apart and are each other's oracle in
+    the tests, as are the two vector fields.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Trailing shape of the rows (``(N,)`` for N vehicles, ``()`` for one).
+    c : PlantConstants
+        Floats, or arrays broadcasting against ``shape``.
+    acc_ned : ndarray, shape (3, ...), optional
+        Constant external acceleration ``F / m`` (m/s², NED), added to ẍ, ÿ, z̈.
+
+    Attributes
+    ----------
+    cos_tilt : ndarray, shape ``shape``
+        ``cos φ cos θ`` of the state at the start of the last :meth:`step` (the first
+        stage's trigonometry, free).
+    """
+
+    def __init__(self, shape: tuple, c: PlantConstants, acc_ned: np.ndarray | None = None):
+        self.c = c
+        self.acc_ned = acc_ned
+        self.k1, self.k2, self.k3, self.k4 = (np.empty((N_STATES,) + shape) for _ in range(4))
+        self.tmp = np.zeros((N_STATES,) + shape)  # stage state; rows 0..2 stay unused
+        self.frc = np.empty((4,) + shape)
+        self.trig = np.empty((6,) + shape)
+        self.work = np.empty((6,) + shape)
+        self.cos_tilt = np.empty(shape)
+
+    def _f(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        dynamics_rows(x, self.frc, self.c, out, self.trig, self.work)
+        if self.acc_ned is not None:
+            out[6:9] += self.acc_ned
+        return out
+
+    def step(self, x: np.ndarray, u: np.ndarray, h: float, substeps: int = 1) -> np.ndarray:
+        """``substeps`` RK4 steps of length ``h`` (s), the input ``u`` held.
+
+        Parameters
+        ----------
+        x : ndarray, shape (12, ...)
+            State rows (docs/model.md §1 order); not modified.
+        u : ndarray, shape (4, ...)
+            ω² per rotor (rad²/s²).
+        h : float
+            Step (s).
+        substeps : int
+
+        Returns
+        -------
+        ndarray, shape (12, ...)
+            A new array.
+        """
+        forcing_rows(u, self.c, out=self.frc)
+        k1, k2, k3, k4, tmp = self.k1, self.k2, self.k3, self.k4, self.tmp
+        for sub in range(substeps):
+            self._f(x, k1)
+            if sub == 0:
+                np.multiply(self.trig[3], self.trig[4], out=self.cos_tilt)
+            # stage states: rows 3..11 only (the vector field never reads the position)
+            np.multiply(k1[3:], 0.5 * h, out=tmp[3:])
+            tmp[3:] += x[3:]
+            self._f(tmp, k2)
+            np.multiply(k2[3:], 0.5 * h, out=tmp[3:])
+            tmp[3:] += x[3:]
+            self._f(tmp, k3)
+            np.multiply(k3[3:], h, out=tmp[3:])
+            tmp[3:] += x[3:]
+            self._f(tmp, k4)
+            k2 += k3
+            k2 *= 2.0
+            k2 += k1
+            k2 += k4
+            k2 *= h / 6.0
+            x = x + k2
+        return x
+
+
 def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, af: Airframe = ROLLING_SPIDER,
              substeps: int = 1, force_ned_n: np.ndarray | None = None) -> np.ndarray:
     """Integrate ``ẋ = f(x, u)`` over ``dt_s`` with ``substeps`` classical RK4 steps.
@@ -453,15 +539,26 @@ def rk4_step(x: np.ndarray, u: np.ndarray, dt_s: float, af: Airframe = ROLLING_S
     -------
     ndarray, shape (..., 12)
         State at the end of the interval (no ground contact; see :func:`plant_step`).
+
+    Notes
+    -----
+    A wrapper of :class:`RowsRK4` (the one array RK4), as :func:`dynamics` is of
+    :func:`dynamics_rows`.
     """
-    h = dt_s / substeps
-    for _ in range(substeps):
-        k1 = dynamics(x, u, af, force_ned_n)
-        k2 = dynamics(x + 0.5 * h * k1, u, af, force_ned_n)
-        k3 = dynamics(x + 0.5 * h * k2, u, af, force_ned_n)
-        k4 = dynamics(x + h * k3, u, af, force_ned_n)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    if force_ned_n is not None:
+        force_ned_n = np.asarray(force_ned_n, dtype=float)
+        shape = np.broadcast_shapes(shape, force_ned_n.shape[:-1])
+    c = plant_constants(af)
+    xr = np.moveaxis(np.broadcast_to(x, shape + (N_STATES,)), -1, 0)
+    ur = np.moveaxis(np.broadcast_to(u, shape + (N_INPUTS,)), -1, 0)
+    acc = None
+    if force_ned_n is not None:
+        acc = np.moveaxis(np.broadcast_to(force_ned_n, shape + (3,)), -1, 0) / c.m
+    out = RowsRK4(shape, c, acc).step(xr, ur, dt_s / substeps, substeps)
+    return np.moveaxis(out, 0, -1)
 
 
 def plant_step(x: np.ndarray, u_cmd: np.ndarray, dt_s: float, af: Airframe = ROLLING_SPIDER,

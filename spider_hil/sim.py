@@ -33,8 +33,7 @@ from .conventions import N_INPUTS, N_REF, N_STATES, SAMPLE_TIME_S, State
 from .design import design_tracking
 from .model import (
     PlantConstants,
-    dynamics_rows,
-    forcing_rows,
+    RowsRK4,
     ground_contact_rows,
     ground_contact_scalar,
     plant_constants,
@@ -657,21 +656,10 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
         umax = omega_sq_max[None, :] if np.ndim(baf.omega_sq_max) else float(baf.omega_sq_max)
         per_vehicle_umax = np.ndim(baf.omega_sq_max) > 0 or (
             float(baf.omega_sq_max) != ctrl.u_max)
-        k1, k2, k3, k4 = (np.empty_like(x) for _ in range(4))
-        tmp = np.zeros_like(x)  # RK4 stage state; rows 0..2 stay unused
-        frc = np.empty((4, nv))
-        ctilt = np.empty(nv)
-        trig = np.empty((6, nv))
-        work = np.empty((6, nv))
+        rk4 = RowsRK4((nv,), pc, acc_f)
         dxy = np.empty((2, nv))
         r_xy = np.empty((2, 1))
         w = None  # rotor speeds of the motor lag
-
-        def dyn(xx, out):
-            dynamics_rows(xx, frc, pc, out, trig, work)
-            if acc_f is not None:
-                out[6:9] += acc_f
-            return out
 
         t_start = time.perf_counter()
         for k in range(n):
@@ -706,29 +694,10 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                 w = wn
             else:
                 ua = u
-            forcing_rows(ua, pc, out=frc)
             x_prev = x
-            for sub in range(substeps):
-                dyn(x, k1)
-                if sub == 0:  # tilt of the state at the step's start, from k1's cos φ, cos θ
-                    np.multiply(trig[3], trig[4], out=ctilt)
-                    np.minimum(cos_tilt_min, ctilt, out=cos_tilt_min)
-                # stage states: rows 3..11 only (the vector field never reads the position)
-                np.multiply(k1[3:], 0.5 * h, out=tmp[3:])
-                tmp[3:] += x[3:]
-                dyn(tmp, k2)
-                np.multiply(k2[3:], 0.5 * h, out=tmp[3:])
-                tmp[3:] += x[3:]
-                dyn(tmp, k3)
-                np.multiply(k3[3:], h, out=tmp[3:])
-                tmp[3:] += x[3:]
-                dyn(tmp, k4)
-                k2 += k3
-                k2 *= 2.0
-                k2 += k1
-                k2 += k4
-                k2 *= h / 6.0
-                x = x + k2
+            x = rk4.step(x, ua, h, substeps)
+            # tilt of the state at the step's start (from the first stage's cos φ, cos θ)
+            np.minimum(cos_tilt_min, rk4.cos_tilt, out=cos_tilt_min)
             landed = ground_contact_rows(x_prev, x, ua, baf, force_z)
             if landed is not None:
                 x = landed
