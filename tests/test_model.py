@@ -17,9 +17,13 @@ from spider_hil.model import (
     PlantConstants,
     dynamics,
     dynamics_scalar,
+    ground_contact,
+    ground_contact_scalar,
     hover_equilibrium,
     jacobians,
     plant_step,
+    rk4_scalar,
+    rk4_step,
 )
 
 YAWS = np.linspace(-math.pi, 2 * math.pi, 37)
@@ -150,6 +154,67 @@ def test_ground_holds_a_landed_vehicle_and_stops_falling():
     falling[8] = 2.0  # 2 m/s downward, 1 mm above the floor
     x2, _ = plant_step(falling, np.zeros(4), 0.005)
     assert x2[2] == 0.0 and x2[8] == 0.0
+
+
+def test_both_rk4s_integrate_as_an_adaptive_solver_does():
+    # independent oracle of model.rk4_scalar (scalar source: the simulators, the plant and
+    # the numba kernels) and model.rk4_step (array source, RowsRK4): scipy's DOP853 at
+    # 1e-12 over one 5 ms period of a tumbling vehicle under a force. Classical RK4's local
+    # error is O(h⁵): 7e-12 m here with one step, 16× less per halving of h (fourth order;
+    # the last halving, 3e-14, nears the oracle's own error, so only the first is timed)
+    from scipy.integrate import solve_ivp
+
+    c = PlantConstants()
+    x0 = np.array([0.1, -0.2, -1.5, 0.3, -0.2, 1.0, 0.5, -0.4, 0.2, 2.0, -1.5, 0.7])
+    u = np.array([3.3e6, 3.7e6, 3.4e6, 3.6e6])
+    f = np.array([0.01, -0.02, 0.03])
+    sol = solve_ivp(lambda t, x: dynamics(x, u, force_ned_n=f), (0.0, 0.005), x0,
+                    method="DOP853", rtol=1e-13, atol=1e-13)
+    want = sol.y[:, -1]
+    errs = []
+    for n in (1, 2, 4):
+        got = np.array(rk4_scalar(tuple(x0), tuple(u), c, 0.005 / n, n, *f))
+        errs.append(np.max(np.abs(got - want)))
+        np.testing.assert_allclose(rk4_step(x0, u, 0.005, substeps=n, force_ned_n=f), got,
+                                   rtol=0, atol=1e-13)
+    assert errs[0] < 1e-10
+    assert errs[0] / errs[1] > 10 and errs[2] < errs[1]  # fourth order (16×)
+
+
+def _floor_oracle(x_prev, x_next, u, af, fz):
+    """The floor rule of model.ground_contact's docstring, written out per vehicle."""
+    on_floor = x_prev[2] >= -1e-9
+    net_up = af.ka * sum(u) - (af.mass_kg * af.g_mps2 + fz)
+    if on_floor and net_up <= 0.0:
+        landed = np.array(x_prev, dtype=float)
+    elif x_next[2] > 0.0:
+        landed = np.array(x_next, dtype=float)
+    else:
+        return np.array(x_next, dtype=float)
+    landed[[2, 3, 4]] = 0.0
+    landed[6:] = 0.0
+    return landed
+
+
+def test_scalar_and_array_floor_agree_with_the_rule():
+    # model.ground_contact_scalar (the scalar hot paths, compiled by the kernels) and
+    # model.ground_contact (arrays) are two sources of one rule: equal to each other and to
+    # the rule written out here, on vehicles resting, lifting off, touching down, flying
+    rng = np.random.default_rng(3)
+    af = ROLLING_SPIDER
+    hover = af.hover_omega_sq
+    for _ in range(200):
+        x_prev = rng.normal(0, 0.3, 12)
+        x_prev[2] = rng.choice([0.0, -1e-10, -0.002, -1.0])
+        x_next = x_prev + rng.normal(0, 0.01, 12)
+        u = hover * rng.uniform(0.0, 2.0, 4)
+        fz = float(rng.choice([0.0, 0.05, -0.05]))
+        force = np.array([0.0, 0.0, fz])
+        want = _floor_oracle(x_prev, x_next, u, af, fz)
+        got = np.array(ground_contact_scalar(tuple(x_prev), tuple(x_next), tuple(u), af.ka,
+                                             af.mass_kg, af.g_mps2, fz))
+        np.testing.assert_array_equal(got, ground_contact(x_prev, x_next, u, af, force))
+        np.testing.assert_allclose(got, want, rtol=0, atol=0)
 
 
 def test_rotor_limits_clip_command():
