@@ -87,6 +87,43 @@ def test_law_equals_reference_implementation(form, sched_name):
         np.testing.assert_allclose(u, want, rtol=1e-9, atol=1e-3)
 
 
+def test_law_equals_python_control_gain_scheduled_state_feedback(grid):
+    # an oracle outside this repository: python-control's gain-scheduled state feedback
+    # (create_statefbk_iosystem, gains interpolated linearly over the yaw grid, scheduled
+    # on the measured yaw) on the plant augmented with the integrators ξ̇ = C x, so that
+    # u = ū − K ([x, ξ] − [x̄, ξ_d]) is the thesis law with xa = −(ξ − ξ_d). Inside the
+    # grid's span (python-control does not wrap around) and with small yaw errors (nor does
+    # it take the shortest angle)
+    import control as ct
+
+    from spider_hil.design import augmented_model
+
+    k = [np.hstack([grid.K1[i], grid.K2[i]]) for i in range(grid.n_points)]
+    a, b = augmented_model(0.0)
+    plant = ct.ss(a, b, np.eye(16), np.zeros((16, 4)))
+    pc, _ = ct.create_statefbk_iosystem(plant, (k, list(grid.psi_grid_rad)),
+                                        gainsched_indices=[16 + 4 + State.YAW])
+    c = TrackingController(grid, "thesis", "measured_yaw")
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        x = rng.normal(0, 0.05, 12)
+        x[:3] += (0.1, -0.2, -2.0)
+        x[State.YAW] = rng.uniform(0.0, grid.psi_grid_rad[-1])
+        ref = np.zeros(11)
+        ref[:4] = (0.2, -0.1, -2.05, x[State.YAW] + rng.uniform(-0.3, 0.3))
+        xa = rng.normal(0, 1e-3, 4)
+        c.reset()
+        c.xa = xa
+        u = c.step(x, ref).copy()
+        f = x[State.YAW] / grid.spacing_rad
+        i = int(f)
+        xd = np.zeros(16)  # x̄ as designed (interpolated like the gains), ψ̄ = ψ_ref
+        xd[:3] = (1 - (f - i)) * grid.x_bar[i, :3] + (f - i) * grid.x_bar[i + 1, :3]
+        xd[State.YAW] = ref[3]
+        want = pc.output(0.0, np.zeros(0), np.concatenate([xd, grid.u_bar, x, -xa]))
+        np.testing.assert_allclose(u, want, rtol=1e-9, atol=1e-3)  # ω² ~ 3.5e6
+
+
 def test_interpolation_wraps_and_is_continuous(grid):
     k_lo = schedule_gains_at(grid, 2 * np.pi - 1e-9)[0]
     k_hi = schedule_gains_at(grid, 0.0)[0]
