@@ -1,4 +1,5 @@
-"""The gain-scheduled digital tracking controller (SPEC §5, §7): the 200 Hz hot path.
+"""The gain-scheduled digital tracking controller (docs/design.md §1, §3): the 200 Hz hot
+path.
 
 Control law, every T (thesis sign convention)::
 
@@ -34,6 +35,16 @@ Two reference forms choose x̄ and ū:
 
 The step runs on plain Python floats (one small numpy mat-vec); :meth:`TrackingController.step`
 wraps it for numpy arrays and returns an internal buffer (valid until the next call).
+
+This is the law's source. The batched simulator holds two copies of its per-vehicle part
+for speed — vectorised over vehicles (:class:`spider_hil.sim._BatchController`) and a
+compiled vehicle loop (:func:`spider_hil.kernels.batch_step`) — kept equal to this one by
+tests/test_sim.py::test_batch_equals_single_runs and
+::test_batch_with_equivariant_and_reference_scheduling (both engines, both forms, grid and
+equivariant schedules, both scheduling variables); what all vehicles share (the
+feedforward x̄, ū and their memory) they take from this class. Its oracles are
+tests/test_controller.py::test_law_equals_reference_implementation and
+::test_law_equals_python_control_gain_scheduled_state_feedback.
 
 Gain lookup (``lookup``, grid schedules): the default ``"interpolate"`` is the law above.
 The other modes (:data:`LOOKUP_MODES`) exist only to reproduce the thesis's reported
@@ -114,7 +125,7 @@ def schedule_gains_at(schedule: GainSchedule, s_rad: float) -> tuple[np.ndarray,
 
 
 class TrackingController:
-    """Gain-scheduled LQR servo with integral action (SPEC §5, §7).
+    """Gain-scheduled LQR servo with integral action (docs/design.md §1, §3).
 
     Parameters
     ----------
@@ -303,7 +314,7 @@ class TrackingController:
         Parameters
         ----------
         x : ndarray, shape (12,)
-            State estimate (SPEC §1 order; yaw may be unwrapped).
+            State estimate (docs/model.md §1 order; yaw may be unwrapped).
         ref : ndarray, shape (11,)
             Reference (:class:`spider_hil.conventions.Ref` order); the thesis form reads the
             first four entries.

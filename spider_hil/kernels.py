@@ -111,6 +111,14 @@ if numba is not None:
                    sat_steps):
         """One control period for every vehicle (states advanced in place).
 
+        The controller part is a copy of
+        :meth:`spider_hil.controller.TrackingController.step_list`'s per-vehicle law for
+        speed (a compiled loop cannot call the interpreted controller): kept equal by
+        tests/test_sim.py::test_batch_equals_single_runs,
+        ::test_batch_with_equivariant_and_reference_scheduling and
+        ::test_numba_engine_equals_numpy_engine. The physics are the model's own scalar
+        functions, compiled.
+
         Parameters
         ----------
         x : ndarray, shape (12, N)

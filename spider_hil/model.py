@@ -1,5 +1,8 @@
-"""The nonlinear Rolling Spider model (SPEC §3), its hover equilibria and Jacobians (§4),
-and the plant step shared by the offline simulator and the software plant.
+"""The nonlinear Rolling Spider model (docs/model.md §3), its hover equilibria and Jacobians
+(docs/model.md §4), and the physics of one step in its array and scalar forms: the vector
+field, RK4 and the floor, each written once per form (the scalar form is what the offline
+simulator and the software plant run and what numba compiles; the array form serves the
+vectorised batch and is the scalar form's oracle in the tests).
 
 Everything here is a plain function of ``(x, u, airframe)``: no state, no IO. Arrays follow
 :mod:`spider_hil.conventions` (state order ``[x, y, z, φ, θ, ψ, ẋ, ẏ, ż, p, q, r]``, input
@@ -36,12 +39,12 @@ __all__ = [
 
 def dynamics(x: np.ndarray, u: np.ndarray, af: Airframe = ROLLING_SPIDER,
              force_ned_n: np.ndarray | None = None) -> np.ndarray:
-    """State derivative ``ẋ = f(x, u)`` of SPEC §3.
+    """State derivative ``ẋ = f(x, u)`` of docs/model.md §3.
 
     Parameters
     ----------
     x : ndarray, shape (..., 12)
-        State(s), SPEC §1 order (m, rad, m/s, rad/s).
+        State(s), docs/model.md §1 order (m, rad, m/s, rad/s).
     u : ndarray, shape (..., 4)
         Rotor speeds squared ω² (rad²/s²); broadcast against ``x``'s leading shape.
     af : Airframe
@@ -179,12 +182,12 @@ def forcing_rows(u: np.ndarray, c: PlantConstants, out: np.ndarray | None = None
 def dynamics_rows(x: np.ndarray, f: np.ndarray, c: PlantConstants,
                   out: np.ndarray, trig: np.ndarray | None = None,
                   work: np.ndarray | None = None) -> np.ndarray:
-    """SPEC §3's vector field on component-first arrays (the batched simulator's layout).
+    """docs/model.md §3's vector field on component-first arrays (the batched simulator's layout).
 
     Parameters
     ----------
     x : ndarray, shape (12, ...)
-        State, component first (``x[3]`` holds every vehicle's roll), SPEC §1 order.
+        State, component first (``x[3]`` holds every vehicle's roll), docs/model.md §1 order.
     f : ndarray, shape (4, ...)
         :func:`forcing_rows` of the input.
     c : PlantConstants
@@ -253,7 +256,7 @@ def dynamics_scalar(x, u, c: PlantConstants, fx: float = 0.0, fy: float = 0.0,
     Parameters
     ----------
     x : sequence of 12 float
-        State, SPEC §1 order.
+        State, docs/model.md §1 order.
     u : sequence of 4 float
         ω² per rotor (rad²/s²).
     c : PlantConstants
@@ -313,7 +316,7 @@ def rk4_scalar(x, u, c: PlantConstants, h: float, substeps: int, fx: float = 0.0
     Parameters
     ----------
     x : sequence of 12 float
-        State (SPEC §1 order).
+        State (docs/model.md §1 order).
     u : sequence of 4 float
         ω² applied (rad²/s²).
     c : PlantConstants
@@ -368,7 +371,7 @@ def rk4_scalar(x, u, c: PlantConstants, h: float, substeps: int, fx: float = 0.0
 
 def hover_equilibrium(yaw_rad: float = 0.0, position_ned_m=(0.0, 0.0, 0.0),
                       af: Airframe = ROLLING_SPIDER) -> tuple[np.ndarray, np.ndarray]:
-    """Hover equilibrium ``(x_eq, u_eq)`` at a yaw and position (SPEC §4).
+    """Hover equilibrium ``(x_eq, u_eq)`` at a yaw and position (docs/model.md §4).
 
     Parameters
     ----------
@@ -394,10 +397,10 @@ def hover_equilibrium(yaw_rad: float = 0.0, position_ned_m=(0.0, 0.0, 0.0),
 
 def jacobians(yaw_rad: float = 0.0, af: Airframe = ROLLING_SPIDER
               ) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic Jacobians ``A = ∂f/∂x`` and ``B = ∂f/∂u`` at hover with yaw ψ (SPEC §4).
+    """Analytic Jacobians ``A = ∂f/∂x`` and ``B = ∂f/∂u`` at hover with yaw ψ (docs/model.md §4).
 
     A depends on ψ only (the ẍ, ÿ rows); B not at all. Checked against central finite
-    differences in the tests (the thesis's eq. (70)/(71) are wrong; see SPEC §3).
+    differences in the tests (the thesis's eq. (70)/(71) are wrong; see docs/model.md §3).
 
     Parameters
     ----------

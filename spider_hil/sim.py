@@ -343,6 +343,12 @@ class BatchResult:
 class _BatchController:
     """:class:`TrackingController`'s law vectorised over N vehicles (same schedule).
 
+    Copy of :meth:`TrackingController.step_list`'s per-vehicle law for speed (the numpy
+    engine; :func:`spider_hil.kernels.batch_step` is the compiled one): kept equal by
+    tests/test_sim.py::test_batch_equals_single_runs and
+    ::test_batch_with_equivariant_and_reference_scheduling. What every vehicle shares
+    (:meth:`shared`) is the scalar controller's own code.
+
     Works in the component-first layout of the batched simulator: states ``(12, N)``,
     inputs ``(4, N)``, every row N contiguous floats. For a grid schedule the per-vehicle
     gain pair ``[G_i; G_{i+1} − G_i]`` is cached as (8, 16, N) and re-gathered only for the
