@@ -43,7 +43,8 @@ from typing import Any
 import zenoh
 
 from .security import register_exit_hook, session_config, to_json5
-from .zenoh_server import Keys, alive_tokens
+from .wire import NAMESPACE, Keys, error
+from .zenoh_server import alive_tokens
 
 __all__ = [
     "Vehicle",
@@ -60,7 +61,8 @@ __all__ = [
 
 
 #: Clients with an open session, closed at interpreter exit: a process that exits with a
-#: declared callback subscriber and an unclosed session hangs forever (FIELD-NOTES).
+#: declared callback subscriber and an unclosed session hangs forever
+#: (docs/platform-notes.md, the Zenoh section).
 _OPEN: weakref.WeakSet = weakref.WeakSet()
 
 
@@ -183,7 +185,7 @@ class Vehicle:
         password: str | None = None,
         *,
         mode: str = "client",
-        namespace: str = "spider",
+        namespace: str = NAMESPACE,
         session: zenoh.Session | None = None,
         tls_root_ca: str | os.PathLike | None = None,
         tls_cert: str | os.PathLike | None = None,
@@ -509,7 +511,7 @@ class Vehicle:
         try:
             d = json.loads(raw)
         except ValueError:
-            return {"ok": False, "error": f"undecodable reply {raw[:80]!r}", "field": None}
+            return error(f"undecodable reply {raw[:80]!r}")
         return d if isinstance(d, dict) else {"ok": True, "value": d}
 
     def _no_reply(self, key: str, timeout: float) -> VehicleUnavailable:
@@ -657,7 +659,7 @@ def recent_states(maxlen: int = 100000) -> collections.deque:
     return collections.deque(maxlen=maxlen)
 
 
-def list_vehicles(session: zenoh.Session, namespace: str = "spider",
+def list_vehicles(session: zenoh.Session, namespace: str = NAMESPACE,
                   timeout_s: float = 2.0) -> list[dict]:
     """The vehicles served on the network: one ``alive`` token each.
 
@@ -679,14 +681,14 @@ def list_vehicles(session: zenoh.Session, namespace: str = "spider",
         mode, MAVLink identity).
     """
     ids = set()
-    for key in alive_tokens(session, f"{namespace}/*/alive", timeout_s):
+    for key in alive_tokens(session, Keys("*", namespace).alive, timeout_s):
         parts = key.split("/")
         if len(parts) == 3:
             ids.add(parts[1])
     out = []
     for vid in sorted(ids):
         who = []
-        for reply in session.get(f"{namespace}/{vid}/status", timeout=timeout_s):
+        for reply in session.get(Keys(vid, namespace).status, timeout=timeout_s):
             if reply.ok is None:
                 continue
             try:

@@ -19,6 +19,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .wire import ErrorReply, error
+
 __all__ = [
     "COMMAND_MODELS",
     "CommandError",
@@ -49,9 +51,9 @@ class CommandError(ValueError):
         self.error = error
         self.field = field
 
-    def as_reply(self) -> dict:
+    def as_reply(self) -> ErrorReply:
         """The error reply ``{"ok": False, "error": …, "field": …}``."""
-        return {"ok": False, "error": self.error, "field": self.field}
+        return error(self.error, self.field)
 
 
 class _Cmd(BaseModel):

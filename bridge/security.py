@@ -1,7 +1,8 @@
 """Zenoh session configuration, authentication and access control for the flight bridge.
 
 Everything here builds plain JSON-able dicts for ``zenoh.Config.from_json5``; nothing opens
-a session. Facts this relies on (FIELD-NOTES, checked on zenoh-python 1.10.2):
+a session. Facts this relies on (docs/platform-notes.md, the Zenoh section; checked on
+zenoh-python 1.10.2):
 
 - ``transport.auth.usrpwd``: a listener checks connecting nodes against a dictionary file of
   ``user:password`` lines; the connecting node presents ``user`` and ``password``.
@@ -39,6 +40,8 @@ import threading
 from collections.abc import Callable
 from typing import Any, Literal
 
+from .wire import CMD, COMMAND_KEYS, READ_KEYS, STREAM_KEYS
+
 __all__ = [
     "register_exit_hook",
     "COMMAND_KEYS",
@@ -52,10 +55,6 @@ __all__ = [
     "session_config",
 ]
 
-#: Keys (relative to ``spider/<vehicle>``) an observer may read.
-READ_KEYS = ("telemetry/**", "events", "status", "schema", "alive")
-#: Keys (relative to ``spider/<vehicle>``) only an operator may use.
-COMMAND_KEYS = ("cmd/**", "setpoint", "mocap")
 
 
 def register_exit_hook(fn: Callable[[], None]) -> None:
@@ -257,6 +256,7 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
     """
     ns = namespace.rstrip("/")
     read = [f"{ns}/{k}" for k in READ_KEYS]
+    streams = [f"{ns}/{k}" for k in STREAM_KEYS]
     rules = [
         # What flows from the vehicle to a reader: samples, replies, declarations.
         {"id": "read_egress", "permission": "allow", "flows": ["egress"],
@@ -271,15 +271,15 @@ def access_control_policy(roles: Roles, namespace: str = "spider/*") -> dict[str
         # declarations out. Never a queryable *in*: an operator who could declare one on
         # cmd/** could answer — or swallow — another operator's kill.
         {"id": "command", "permission": "allow", "flows": ["ingress"],
-         "messages": ["query"], "key_exprs": [f"{ns}/cmd/**"]},
+         "messages": ["query"], "key_exprs": [f"{ns}/{CMD}/**"]},
         {"id": "command_reply", "permission": "allow", "flows": ["egress"],
-         "messages": ["reply", "declare_queryable"], "key_exprs": [f"{ns}/cmd/**"]},
+         "messages": ["reply", "declare_queryable"], "key_exprs": [f"{ns}/{CMD}/**"]},
         # Streamed setpoints and motion-capture poses: the operator's puts in, the service's
         # subscribers out.
         {"id": "setpoint", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put"], "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
+         "messages": ["put"], "key_exprs": streams},
         {"id": "setpoint_sub", "permission": "allow", "flows": ["egress"],
-         "messages": ["declare_subscriber"], "key_exprs": [f"{ns}/setpoint", f"{ns}/mocap"]},
+         "messages": ["declare_subscriber"], "key_exprs": streams},
         {"id": "service_all", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": list(_ALL_MESSAGES), "key_exprs": [f"{ns}/**"]},
     ]

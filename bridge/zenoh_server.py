@@ -1,19 +1,21 @@
 """The Zenoh edge of the flight service: telemetry out, commands and setpoints in.
 
 :class:`ZenohServer` wraps a running :class:`bridge.service.FlightService` (or anything with
-the same methods) and exposes it under ``<namespace>/<vehicle>/…`` (see ``docs/zenoh-api.md``):
+the same methods) and exposes it under ``<namespace>/<vehicle>/…`` (see ``docs/zenoh-api.md``;
+the keys and the payloads' shapes are :mod:`bridge.wire`):
 
 ========================  =========================================================
-``telemetry/state``       put, JSON ``{"t","x","ref","u","mode","seq"}`` at the state rate
+``telemetry/state``       put, :class:`~bridge.wire.StateSample` at the state rate
 ``telemetry/loop``        put, JSON loop timing statistics, at the loop rate (1 Hz)
-``events``                put, JSON ``{"seq","t","from","to","reason"}`` per transition
+``events``                put, :class:`~bridge.wire.Event` per transition
 ``cmd/<verb>``            queryable → ``service.submit(verb, payload)``
 ``status``, ``schema``    queryables
 ``setpoint``              subscriber → ``service.put_setpoint(payload)``
 ``alive``                 liveliness token
 ========================  =========================================================
 
-Threads and timing (FIELD-NOTES): zenoh callbacks run on zenoh's threads and wait for the
+Threads and timing (docs/platform-notes.md, the Zenoh section): zenoh callbacks run on
+zenoh's threads and wait for the
 GIL, so they do nothing but a size check and a hand-off. Queries go to one worker thread
 (bounded queue; a full queue answers "busy" at once), which calls ``service.submit`` and
 always finalises the query. One publisher thread drains ``service.telemetry`` and
@@ -24,10 +26,8 @@ congestion control DROP, so a slow subscriber can never push back into the servi
 from __future__ import annotations
 
 import collections
-import dataclasses
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -39,6 +39,7 @@ import zenoh
 
 from .commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
 from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
+from .wire import Keys, error, is_ok, to_json_bytes
 
 __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES",
            "alive_tokens"]
@@ -120,95 +121,6 @@ class _NotifyingDeque(collections.deque):
 
 class ServerError(RuntimeError):
     """The Zenoh side could not start (port in use, bad endpoint, bad security settings)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Keys:
-    """Key expressions of one vehicle.
-
-    Parameters
-    ----------
-    vehicle : str
-        Vehicle id (one key chunk).
-    namespace : str
-        First chunk, ``spider``.
-    """
-
-    vehicle: str
-    namespace: str = "spider"
-
-    @property
-    def root(self) -> str:
-        return f"{self.namespace}/{self.vehicle}"
-
-    @property
-    def state(self) -> str:
-        return f"{self.root}/telemetry/state"
-
-    @property
-    def loop(self) -> str:
-        return f"{self.root}/telemetry/loop"
-
-    @property
-    def events(self) -> str:
-        return f"{self.root}/events"
-
-    @property
-    def status(self) -> str:
-        return f"{self.root}/status"
-
-    @property
-    def schema(self) -> str:
-        return f"{self.root}/schema"
-
-    @property
-    def setpoint(self) -> str:
-        return f"{self.root}/setpoint"
-
-    @property
-    def mocap(self) -> str:
-        return f"{self.root}/mocap"
-
-    @property
-    def alive(self) -> str:
-        return f"{self.root}/alive"
-
-    def cmd(self, verb: str) -> str:
-        return f"{self.root}/cmd/{verb}"
-
-
-def _clean(obj: Any) -> Any:
-    """Make ``obj`` JSON-safe: arrays to lists, NaN/inf to None, numpy scalars to Python."""
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return _clean(obj.tolist())
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, bool | int | str) or obj is None:
-        return obj
-    return str(obj)
-
-
-def _default(obj: Any) -> Any:
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if hasattr(obj, "item"):
-        return obj.item()
-    if hasattr(obj, "name") and hasattr(obj, "value"):  # enums
-        return obj.name
-    return str(obj)
-
-
-def to_json_bytes(obj: Any) -> bytes:
-    """Serialise to strict JSON (no NaN literals; non-finite floats become ``null``)."""
-    try:
-        return json.dumps(obj, default=_default, allow_nan=False,
-                          separators=(",", ":")).encode()
-    except ValueError:
-        return json.dumps(_clean(obj), separators=(",", ":")).encode()
 
 
 def _command_verbs() -> list[str]:
@@ -446,7 +358,7 @@ class ZenohServer:
                     _verb, q = pending.get_nowait()
                 except queue.Empty:
                     break
-                self._finish(q, err={"ok": False, "error": "service stopping", "field": None})
+                self._finish(q, err=error("service stopping"))
         self._close_session()
 
     def _close_session(self) -> None:
@@ -495,8 +407,7 @@ class ZenohServer:
                 target.put_nowait((verb, query))
             except queue.Full:
                 self.counters["busy"] += 1
-                self._finish(query, err={"ok": False, "error": "service busy, retry",
-                                         "field": None})
+                self._finish(query, err=error("service busy, retry"))
 
         return on_query
 
@@ -584,37 +495,33 @@ class ZenohServer:
             if "*" in expr or asked in verbs:
                 query.drop()  # a known verb's own queryable (or the wildcard rule) answers
                 return
-            self._finish(query, err={"ok": False, "field": None,
-                                     "error": f"unknown command {asked!r}; known: "
-                                              f"{', '.join(sorted(verbs))}"})
+            self._finish(query, err=error(f"unknown command {asked!r}; known: "
+                                          f"{', '.join(sorted(verbs))}"))
             return
         key = self.keys.cmd(verb)
         if str(query.key_expr) != key:
             # A wildcard query (``cmd/*``, ``spider/**``) reaches every command queryable at
             # once: never let one get() arm, kill and land together.
             self.counters["rejected_wildcard"] += 1
-            self._finish(query, err={"ok": False, "field": None,
-                                     "error": f"commands must be addressed exactly ({key}), "
-                                              f"not by the wildcard {query.key_expr}"})
+            self._finish(query, err=error(f"commands must be addressed exactly ({key}), "
+                                          f"not by the wildcard {query.key_expr}"))
             return
         if len(raw) > self.max_payload_bytes:
             self.counters["rejected_oversize"] += 1
-            self._finish(query, err={"ok": False, "field": None,
-                                     "error": f"payload too large: {len(raw)} bytes "
-                                              f"(max {self.max_payload_bytes})"})
+            self._finish(query, err=error(f"payload too large: {len(raw)} bytes "
+                                          f"(max {self.max_payload_bytes})"))
             return
         try:
             result = self.service.submit(verb, raw)
         except Exception as exc:  # submit never raises for bad input; a bug must still reply
             self.counters["errors"] += 1
             log.exception("submit(%s) raised", verb)
-            result = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
-                      "field": None}
-        if isinstance(result, dict) and result.get("ok"):
+            result = error(f"internal error: {type(exc).__name__}: {exc}")
+        if is_ok(result):
             self._finish(query, ok=result, key=key)
         else:
             if not isinstance(result, dict):
-                result = {"ok": False, "error": f"bad service reply {result!r}", "field": None}
+                result = error(f"bad service reply {result!r}")
             result.setdefault("field", None)
             self._finish(query, err=result)
 
@@ -635,7 +542,7 @@ class ZenohServer:
             except Exception:  # never let the worker die
                 self.counters["errors"] += 1
                 log.exception("query handler failed")
-                self._finish(q, err={"ok": False, "error": "internal error", "field": None})
+                self._finish(q, err=error("internal error"))
 
     def _publisher(self) -> None:
         svc = self.service
