@@ -229,7 +229,7 @@ class ControlLoop:
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
         if realtime_priority == "auto":  # real time only: lockstep waits for its plant
-            realtime_priority = 0 if getattr(backend, "lockstep", False) else \
+            realtime_priority = 0 if backend.lockstep else \
                 AUTO_RT_PRIORITY
         self.realtime_priority = int(realtime_priority)
         #: "off", "SCHED_FIFO <p>", or why it was refused.
@@ -237,7 +237,7 @@ class ControlLoop:
         self.cpu = cpu
         #: "any" or the CPU the loop thread is pinned to, or why pinning was refused.
         self.cpu_status = "any"
-        self.lockstep = bool(getattr(backend, "lockstep", False))
+        self.lockstep = bool(backend.lockstep)
         self.stats = TimingStats()
         self.x = np.zeros(N_STATES)  # estimate (published copy)
         self.x_obs = np.full(N_STATES, np.nan)
@@ -268,22 +268,21 @@ class ControlLoop:
         self.last_fault = ""
         self.estimator_faults = 0
         #: the backend's run counter seen last (a vehicle restart increments it)
-        self.run_id = int(getattr(backend, "run_id", 0))
+        self.run_id = int(backend.run_id)
         self.vehicle_restarts = 0
-        self._pop_notices = getattr(backend, "pop_notices", None)
-        #: what the vehicle says about itself (MAVLink backends: HEARTBEAT, SYS_STATUS)
-        self._vehicle_cut = getattr(backend, "vehicle_cut", None)
-        self._vehicle = getattr(backend, "vehicle", None)
-        self._kill_now = getattr(backend, "kill_now", None)
+        self._pop_notices = backend.pop_notices
+        #: what the vehicle says about itself (MAVLink backends: HEARTBEAT, SYS_STATUS;
+        #: None: it says nothing)
+        self._vehicle_cut = backend.vehicle_cut
+        self._vehicle = backend.vehicle
         self._battery_rx_ns = 0
         #: Σω² of the four rotors at hover (rad²/s²), for the battery's sag under load
         af = getattr(getattr(controller, "schedule", None), "airframe", None)
         self.hover_omega_sq_sum = 4.0 * af.hover_omega_sq if af is not None else 0.0
         #: the vehicle's command watchdog (s): a real-time tick later than this after the
         #: previous one means the vehicle has cut its motors (we stalled)
-        self.watchdog_s = float(getattr(backend, "watchdog_s", math.inf))
+        self.watchdog_s = float(backend.watchdog_s)
         self.stalls = 0
-        self._has_run_id = hasattr(backend, "run_id")
         self._est_fault_tick = -10**9
 
     # -- inputs from other threads ---------------------------------------------------------
@@ -308,9 +307,7 @@ class ControlLoop:
             if self.gc_mode == "freeze":
                 gc.freeze()
             gc.disable()
-        started = getattr(self.backend, "loop_started", None)
-        if started is not None:
-            started()  # the link's quality is measured from now (not the start-up)
+        self.backend.loop_started()  # the link's quality is measured from now (not the start-up)
         self.running = True
         try:
             if self.lockstep:
@@ -507,11 +504,11 @@ class ControlLoop:
 
     def _tick(self, obs, now_ns: int, period_err_ns: int, t_s: float) -> None:
         sup = self.sup
-        rid = self.backend.run_id if self._has_run_id else 0
+        rid = self.backend.run_id
         if rid != self.run_id:
             self.run_id = rid
             self._vehicle_restarted(t_s)
-        if self._pop_notices is not None and self.stats.ticks % 20 == 0:
+        if self.stats.ticks % 20 == 0:
             self._notices()
         if self._vehicle is not None:
             self._vehicle_says(t_s)
@@ -647,10 +644,7 @@ class ControlLoop:
 
     def _arm_allowed(self) -> str | None:
         """Why the backend refuses to arm (link worse than its limits), or None."""
-        check = getattr(self.backend, "arm_allowed", None)
-        if check is None:
-            return None
-        ok, why = check()
+        ok, why = self.backend.arm_allowed()
         return None if ok else f"link not ready to arm: {why}"
 
     def _apply(self, p: Pending, t_s: float, wall_s: float, fresh: bool) -> None:
@@ -688,10 +682,10 @@ class ControlLoop:
                     res = self.sup._refuse("arm", f"recorder not ready: {why}")
                 else:
                     res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
-                    if p.verb == "kill" and self._kill_now is not None:
+                    if p.verb == "kill":
                         # the vehicle's own cut too: obeyed whoever owns it (a service that
                         # only observes a vehicle another controller flies can still stop it)
-                        res["kill_command_sent"] = bool(self._kill_now())
+                        res["kill_command_sent"] = bool(self.backend.kill_now())
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop
                 res = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
                        "field": None}

@@ -25,7 +25,6 @@ from spider_link.control import stable_link_id
 from spider_link.scheduling import placement
 
 from .backends import create_backend
-from .backends.mavlink_udp import MavlinkUdpBackend
 from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
 from .config import ConfigError, ServiceConfig
 from .loop import ControlLoop, Pending
@@ -70,10 +69,9 @@ class FlightService:
         self.telemetry: deque = deque(maxlen=512)
         self.events: deque = deque(maxlen=512)
         self.backend = create_backend(config.backend)
-        if isinstance(self.backend, MavlinkUdpBackend):
-            # one stable MAVLink identity per host and vehicle (docs/protocol.md, "Control
-            # authority"): a restart here keeps it, another host gets another
-            self.backend.link_id = stable_link_id(config.vehicle)
+        # one stable MAVLink identity per host and vehicle (docs/protocol.md, "Control
+        # authority"): a restart here keeps it, another host gets another
+        self.backend.link_id = stable_link_id(config.vehicle)
         self._event_seq = 0
         self._event_lock = threading.Lock()
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
@@ -137,7 +135,7 @@ class FlightService:
         if cfg.recorder.directory is not None:
             _check_writable(cfg.recorder.directory)
         try:  # "auto" in lockstep: the CPU the lockstep plant's --cpu auto takes too
-            loop_cpus = placement(cfg.loop.cpu, bool(getattr(self.backend, "lockstep", False)))
+            loop_cpus = placement(cfg.loop.cpu, bool(self.backend.lockstep))
         except ValueError as exc:
             raise ConfigError(f"loop.cpu: {exc}") from None
         self._schedule = load_table(cfg.gains)
@@ -169,11 +167,10 @@ class FlightService:
                 realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpus,
                 recorder_min_free_bytes=int(cfg.recorder.min_free_mb * 1e6),
                 recorder_on_failure=cfg.recorder.on_failure)
-            if loop_cpus and hasattr(self.backend, "share_cpu_with_plant"):
+            if loop_cpus:
                 self.backend.share_cpu_with_plant()
-            if hasattr(self.backend, "retransmit_s"):
-                self.backend.retransmit_s = min(self.backend.retransmit_s,
-                                                cfg.loop.lockstep_retransmit_s)
+            self.backend.retransmit_s = min(self.backend.retransmit_s,
+                                            cfg.loop.lockstep_retransmit_s)
             self._thread = threading.Thread(target=self._run, name=f"loop-{cfg.vehicle}",
                                             daemon=True)
             self._thread.start()
@@ -264,8 +261,7 @@ class FlightService:
             if verb == "kill" and self._loop is not None:
                 # the loop is gone (it sent motors off as its last act); obey anyway
                 sent = self._loop.motors_off()
-                if isinstance(self.backend, MavlinkUdpBackend):
-                    sent = self.backend.kill_now() or sent
+                sent = self.backend.kill_now() or sent
                 return {"ok": sent, "mode": "KILLED", "note": "control loop not running: "
                         "motors off sent to the vehicle directly",
                         **({} if sent else {"error": "sending motors off failed"})}
@@ -486,25 +482,23 @@ class FlightService:
         # everything the service uses to refuse arming or to start a failsafe
         # (docs/zenoh-api.md, "status"): counters, the measured link quality (RTT, loss,
         # relay cut and lock, distrust), and who controls the vehicle
-        for name in ("link_counters", "link_stats"):
-            fn = getattr(self.backend, name, None)
-            if fn is not None:
-                try:
-                    h.update(fn())
-                except Exception:  # noqa: BLE001
-                    pass
         b = self.backend
-        if isinstance(b, MavlinkUdpBackend):
-            h["control"] = b.control_status()
-            h["vehicle_mode"] = b.vehicle.mode
-            h["vehicle_cut"] = b.vehicle_cut()
-            out["battery"] = b.battery()
-            try:  # read from the query thread while the loop thread updates the link
-                ok, why = b.arm_allowed() if hasattr(b, "arm_allowed") else (True, "")
-            except Exception as exc:  # noqa: BLE001 - status must always answer
-                ok, why = False, f"not known now ({type(exc).__name__})"
-            h["arm_allowed"] = ok
-            h["arm_refusal"] = why or None
+        for fn in (b.link_counters, b.link_stats):
+            try:
+                h.update(fn())
+            except Exception:  # noqa: BLE001
+                pass
+        h["control"] = b.control_status()
+        h["vehicle_mode"] = b.vehicle.mode if b.vehicle is not None else None
+        h["vehicle_cut"] = b.vehicle_cut()
+        if (battery := b.battery()) is not None:
+            out["battery"] = battery
+        try:  # read from the query thread while the loop thread updates the link
+            ok, why = b.arm_allowed()
+        except Exception as exc:  # noqa: BLE001 - status must always answer
+            ok, why = False, f"not known now ({type(exc).__name__})"
+        h["arm_allowed"] = ok
+        h["arm_refusal"] = why or None
         if loop is not None and loop.last_obs_wall_ns:
             age = (time.monotonic_ns() - loop.last_obs_wall_ns) * 1e-9
             h["observation_age_s"] = round(age, 4)

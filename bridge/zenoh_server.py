@@ -11,6 +11,7 @@ the keys and the payloads' shapes are :mod:`bridge.wire`):
 ``cmd/<verb>``            queryable → ``service.submit(verb, payload)``
 ``status``, ``schema``    queryables
 ``setpoint``              subscriber → ``service.put_setpoint(payload)``
+``mocap``                 subscriber → ``service.backend.feed_mocap(…)``
 ``alive``                 liveliness token
 ========================  =========================================================
 
@@ -430,18 +431,18 @@ class ZenohServer:
         Only backends that fuse motion capture (``spider+udp``) take it; malformed poses are
         counted and dropped (a callback never raises, never blocks).
         """
-        feed = getattr(getattr(self.service, "backend", None), "feed_mocap", None)
+        backend = self.service.backend
         try:
             pose = parse_mocap(sample.payload.to_bytes(), self.max_payload_bytes)
         except CommandError as exc:
             self._mocap_rejected(exc.as_reply()["error"])
             return
-        if feed is None:
+        if not backend.mocap_input:
             # a backend with no mocap input (sim+udp: its truth already is the pose)
             self.counters["mocap_ignored"] += 1
             return
         try:
-            feed(pose.t_s, tuple(pose.pos_ned_m), tuple(pose.q_wxyz))
+            backend.feed_mocap(pose.t_s, tuple(pose.pos_ned_m), tuple(pose.q_wxyz))
             self.counters["mocap"] += 1
         except ValueError as exc:  # the backend's own edge checks (spider_link.validate)
             self._mocap_rejected(str(exc))

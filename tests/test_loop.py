@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from bridge.backends.base import IdentityEstimator, LinkHealth, Observation
+from bridge.backends.base import BackendBase, IdentityEstimator, LinkHealth, Observation
 from bridge.config import SafetyConfig
 from bridge.loop import ControlLoop, Pending, TimingStats
 from bridge.supervisor import Mode, Supervisor
@@ -30,7 +30,7 @@ def schedule():
     return load_table("gains/exact-vel.npz")
 
 
-class ModelBackend:
+class ModelBackend(BackendBase):
     """The nonlinear model, stepped in-process; real time (poll) or lockstep (wait)."""
 
     def __init__(self, clock: ManualClock, lockstep: bool, stop: threading.Event, n_ticks: int,

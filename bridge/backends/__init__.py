@@ -2,11 +2,13 @@
 
 from .base import (
     Backend,
+    BackendBase,
     BackendError,
     Estimator,
     IdentityEstimator,
     LinkHealth,
     Observation,
+    VehicleStatus,
     available_schemes,
     create_backend,
     register_backend,
@@ -14,11 +16,13 @@ from .base import (
 
 __all__ = [
     "Backend",
+    "BackendBase",
     "BackendError",
     "Estimator",
     "IdentityEstimator",
     "LinkHealth",
     "Observation",
+    "VehicleStatus",
     "available_schemes",
     "create_backend",
     "register_backend",

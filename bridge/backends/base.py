@@ -18,19 +18,24 @@ import dataclasses
 import math
 import urllib.parse
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
 
+if TYPE_CHECKING:
+    from spider_link.control import ControllerId
+
 __all__ = [
     "Backend",
+    "BackendBase",
     "BackendError",
     "Estimator",
     "IdentityEstimator",
     "LinkHealth",
     "Observation",
+    "VehicleStatus",
     "register_backend",
     "create_backend",
     "available_schemes",
@@ -133,9 +138,56 @@ class IdentityEstimator:
         return {"kind": "identity", "ok": True}
 
 
+@dataclasses.dataclass(slots=True)
+class VehicleStatus:
+    """What the vehicle says about itself (``HEARTBEAT``, ``SYS_STATUS``, control reports;
+    docs/protocol.md, "Vehicle status" and "Control authority").
+
+    Attributes
+    ----------
+    mode : str or None
+        ``DISARMED``, ``ARMED`` or ``CUT`` from the vehicle's ``HEARTBEAT.custom_mode``
+        (None before one arrived, or from a vehicle that does not report it).
+    cut_reasons : list of str
+        Why the motors are cut (latched until a disarmed command).
+    battery_v : float or None
+        Battery voltage (V) from ``SYS_STATUS``.
+    battery_current_a : float or None
+        Battery current (A), where the vehicle reports it.
+    battery_remaining_pct : int or None
+        Remaining charge (%), where the vehicle reports it (the plant; not the relay).
+    battery_rx_ns : int
+        Local time the newest ``SYS_STATUS`` arrived (ns; 0 never).
+    owner : spider_link.control.ControllerId or None
+        The controller that owns the vehicle, from the newest control report (None: no
+        report, i.e. we own it or it is free).
+    owner_armed : bool
+        The owner's motors were armed at the newest report.
+    owner_report_ns : int
+        Local time of the newest control report (ns; 0 never).
+    reports : int
+        Control reports received.
+    """
+
+    mode: str | None = None
+    cut_reasons: list[str] = dataclasses.field(default_factory=list)
+    battery_v: float | None = None
+    battery_current_a: float | None = None
+    battery_remaining_pct: int | None = None
+    battery_rx_ns: int = 0
+    owner: ControllerId | None = None
+    owner_armed: bool = False
+    owner_report_ns: int = 0
+    reports: int = 0
+
+
 @runtime_checkable
 class Backend(Protocol):
-    """One link to one vehicle.
+    """One link to one vehicle: everything the loop, the service and the API server use.
+
+    :class:`BackendBase` gives every member past the core (``open`` … ``health``) a
+    default that means "this link has none of it", so a backend implements only what its
+    vehicle has.
 
     Attributes
     ----------
@@ -146,11 +198,37 @@ class Backend(Protocol):
         (:meth:`wait`) instead of the wall clock.
     period_s : float
         Control period (s), 0.005.
+    run_id : int
+        The vehicle's run, incremented when the backend sees it restart (a battery swap):
+        the loop then resets the estimator and the controller.
+    watchdog_s : float
+        The vehicle's command watchdog (s): a stall of the loop longer than this means the
+        vehicle has cut its motors (``inf``: it has none).
+    retransmit_s : float
+        Lockstep re-send interval (s) of the last command while the answer is late; the
+        service caps it (``loop.lockstep_retransmit_s``). Unused by a backend that does not
+        re-send.
+    vehicle : VehicleStatus or None
+        What the vehicle says about itself (battery, its own cut); None when it says
+        nothing.
+    mocap_input : bool
+        Whether :meth:`feed_mocap` fuses motion capture; the server counts poses sent to
+        a backend without it as ignored.
+    link_id : int
+        Our signing link id, set by the service before :meth:`open` (one stable MAVLink
+        identity per host and vehicle, docs/protocol.md, "Control authority"); unused by a
+        link without one.
     """
 
     uri: str
     lockstep: bool
     period_s: float
+    run_id: int
+    watchdog_s: float
+    retransmit_s: float
+    vehicle: VehicleStatus | None
+    mocap_input: bool
+    link_id: int
 
     def open(self, timeout_s: float = 5.0) -> None:
         """Connect; raise :class:`BackendError` if the vehicle does not answer in time."""
@@ -173,7 +251,8 @@ class Backend(Protocol):
         ...
 
     def reset(self, x0: np.ndarray | None = None) -> None:
-        """Restart the vehicle's run where it supports it (the software plant)."""
+        """Restart the vehicle's run where it supports it (the software plant); raise
+        :class:`BackendError` where it does not."""
         ...
 
     def make_estimator(self, airframe: Airframe = ROLLING_SPIDER) -> Estimator:
@@ -185,9 +264,132 @@ class Backend(Protocol):
         """Current link health."""
         ...
 
+    def loop_started(self) -> None:
+        """The control loop runs from now (called once, in the loop thread): what the
+        backend measured before, while nobody drained the link, is not the link's."""
+        ...
+
+    def pop_notices(self) -> list[str]:
+        """Link notices since the last call (rejected messages, restarts, …) for the
+        service's event stream."""
+        ...
+
+    def arm_allowed(self) -> tuple[bool, str]:
+        """May the vehicle arm now, as far as the link can tell? ``(True, "")`` or
+        ``(False, reason)``."""
+        ...
+
+    def vehicle_cut(self) -> str | None:
+        """The vehicle reports its motors cut: why; None otherwise."""
+        ...
+
+    def kill_now(self) -> bool:
+        """Send the vehicle's own kill (obeyed whoever owns it); False when not sent."""
+        ...
+
+    def share_cpu_with_plant(self) -> None:
+        """The loop thread shares its CPU with the plant (``loop.cpu``): do not busy-wait."""
+        ...
+
+    def link_counters(self) -> dict:
+        """What the link's edge dropped, for ``status.link`` (empty: nothing counted)."""
+        ...
+
+    def link_stats(self) -> dict:
+        """Measured link quality, for ``status.link`` (empty: nothing measured)."""
+        ...
+
+    def control_status(self) -> dict | None:
+        """``status.link.control``: who controls the vehicle (None: no control authority
+        on this link)."""
+        ...
+
+    def battery(self) -> dict | None:
+        """``status.battery`` (None: the vehicle reports no battery)."""
+        ...
+
+    def feed_mocap(self, t_s: float, pos_ned_m, q_wxyz) -> None:
+        """Hand a motion-capture pose to the next observation (when :attr:`mocap_input`);
+        raise ``ValueError`` for a pose that fails the edge checks."""
+        ...
+
     def __enter__(self) -> Backend: ...
 
     def __exit__(self, *exc) -> None: ...
+
+
+class BackendBase:
+    """Defaults for every :class:`Backend` member past the core: a link with no vehicle
+    status, no link measurements, no control authority, no kill of its own and no mocap.
+
+    Subclasses set ``uri``, ``lockstep`` and ``period_s`` and implement ``open``,
+    ``close``, ``poll``, ``wait``, ``send``, ``make_estimator`` and ``health``.
+    """
+
+    uri: str
+    lockstep: bool = False
+    period_s: float = 0.005
+    run_id: int = 0
+    watchdog_s: float = math.inf
+    retransmit_s: float = math.inf
+    vehicle: VehicleStatus | None = None
+    mocap_input: bool = False
+    link_id: int = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """This vehicle has no reset."""
+        raise BackendError(f"backend {self.uri} cannot reset its vehicle")
+
+    def loop_started(self) -> None:
+        """Nothing measured before the loop."""
+
+    def pop_notices(self) -> list[str]:
+        """No notices."""
+        return []
+
+    def arm_allowed(self) -> tuple[bool, str]:
+        """The link sets no arming condition of its own."""
+        return True, ""
+
+    def vehicle_cut(self) -> str | None:
+        """The vehicle reports no cut."""
+        return None
+
+    def kill_now(self) -> bool:
+        """No kill of the vehicle's own: not sent."""
+        return False
+
+    def share_cpu_with_plant(self) -> None:
+        """No busy-waiting to give up."""
+
+    def link_counters(self) -> dict:
+        """Nothing counted."""
+        return {}
+
+    def link_stats(self) -> dict:
+        """Nothing measured."""
+        return {}
+
+    def control_status(self) -> dict | None:
+        """No control authority on this link."""
+        return None
+
+    def battery(self) -> dict | None:
+        """No battery reported."""
+        return None
+
+    def feed_mocap(self, t_s: float, pos_ned_m, q_wxyz) -> None:
+        """No motion-capture input (``mocap_input`` is False): never called by the server."""
+        raise BackendError(f"backend {self.uri} takes no motion capture")
 
 
 _REGISTRY: dict[str, Callable[[urllib.parse.SplitResult, str], Backend]] = {}

@@ -3,7 +3,6 @@ codec and socket, their lifecycle, and the acknowledged reset of the software pl
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -11,7 +10,7 @@ import numpy as np
 from spider_link import codec as mc
 from spider_link import control as ctl
 
-from .base import BackendError
+from .base import BackendBase, BackendError, VehicleStatus
 
 __all__ = ["MavlinkUdpBackend", "RECV_BATCH", "RestartDetector", "NEW_RUN_SILENCE_S",
            "NEW_RUN_BACK_S", "NEW_RUN_SAMPLES", "CONNECTED_TIMEOUT_S", "VehicleStatus",
@@ -24,48 +23,6 @@ OWNED_REPORT_STALE_S = 1.0
 #: vehicle's answer (a report, or its state once it is free) tells us when to take over.
 OBSERVE_HEARTBEAT_S = 0.2
 
-
-@dataclasses.dataclass(slots=True)
-class VehicleStatus:
-    """What the vehicle says about itself (``HEARTBEAT``, ``SYS_STATUS``, control reports;
-    docs/protocol.md, "Vehicle status" and "Control authority").
-
-    Attributes
-    ----------
-    mode : str or None
-        ``DISARMED``, ``ARMED`` or ``CUT`` from the vehicle's ``HEARTBEAT.custom_mode``
-        (None before one arrived, or from a vehicle that does not report it).
-    cut_reasons : list of str
-        Why the motors are cut (latched until a disarmed command).
-    battery_v : float or None
-        Battery voltage (V) from ``SYS_STATUS``.
-    battery_current_a : float or None
-        Battery current (A), where the vehicle reports it.
-    battery_remaining_pct : int or None
-        Remaining charge (%), where the vehicle reports it (the plant; not the relay).
-    battery_rx_ns : int
-        Local time the newest ``SYS_STATUS`` arrived (ns; 0 never).
-    owner : ControllerId or None
-        The controller that owns the vehicle, from the newest control report (None: no
-        report, i.e. we own it or it is free).
-    owner_armed : bool
-        The owner's motors were armed at the newest report.
-    owner_report_ns : int
-        Local time of the newest control report (ns; 0 never).
-    reports : int
-        Control reports received.
-    """
-
-    mode: str | None = None
-    cut_reasons: list[str] = dataclasses.field(default_factory=list)
-    battery_v: float | None = None
-    battery_current_a: float | None = None
-    battery_remaining_pct: int | None = None
-    battery_rx_ns: int = 0
-    owner: ctl.ControllerId | None = None
-    owner_armed: bool = False
-    owner_report_ns: int = 0
-    reports: int = 0
 
 #: New-run detection (a vehicle restarted on the same address; docs/protocol.md).
 NEW_RUN_SILENCE_S = 0.5
@@ -111,7 +68,7 @@ class RestartDetector:
         return self._n >= NEW_RUN_SAMPLES
 
 
-class MavlinkUdpBackend:
+class MavlinkUdpBackend(BackendBase):
     """Base of a backend speaking MAVLink 2 over UDP to one vehicle.
 
     Subclasses set ``uri``, ``host``, ``port``, ``key_path`` and ``acks`` (list of
@@ -125,17 +82,12 @@ class MavlinkUdpBackend:
     key_path: str | None
     acks: list
     _link = None
+    _codec = None
     #: our signing link id (set by the service before open: stable per host and vehicle)
     link_id: int = 0
     #: the vehicle's command watchdog (s): a service that stalls longer has had its motors
     #: cut by the vehicle
     watchdog_s: float = 0.1
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _open_link(self) -> None:
         """Load the signing key, make the codec, bind the socket (raises BackendError)."""
@@ -325,8 +277,8 @@ class MavlinkUdpBackend:
             ``rejected`` (decoded messages that failed the value checks, by type) and
             ``run_id`` (vehicle restarts seen).
         """
-        link, codec = self._link, getattr(self, "_codec", None)
-        out: dict = {"run_id": int(getattr(self, "run_id", 0))}
+        link, codec = self._link, self._codec
+        out: dict = {"run_id": int(self.run_id)}
         if link is not None:
             st = link.stats
             out.update(rx_foreign=st.rx_foreign, rx_oversize=st.rx_oversize,

@@ -164,6 +164,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         Malformed URI, unknown parameters, or signing neither configured nor waived.
     """
 
+    #: motion capture: the Zenoh ``mocap`` stream (:meth:`feed_mocap`) or ``mocap=truth``
+    mocap_input = True
+
     def __init__(self, parts: urllib.parse.SplitResult, uri: str,
                  omega_sq_max: float = ROLLING_SPIDER.omega_sq_max):
         self.run_id = 0
