@@ -19,6 +19,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from spider_link.validate import QUAT_NORM_TOL
+
 from .wire import ErrorReply, error
 
 __all__ = [
@@ -441,7 +443,8 @@ class Mocap(_Cmd):
     pos_ned_m : list of 3 float
         NED position (m).
     q_wxyz : list of 4 float
-        Unit quaternion ``[w, x, y, z]`` of ``R_ned_frd`` (norm within 0.05 of 1).
+        Unit quaternion ``[w, x, y, z]`` of ``R_ned_frd`` (norm within
+        ``spider_link.validate.QUAT_NORM_TOL`` = 0.01 of 1, as over MAVLink).
     """
 
     t_s: Finite
@@ -450,7 +453,7 @@ class Mocap(_Cmd):
 
     @model_validator(mode="after")
     def _unit(self) -> Mocap:
-        if abs(math.sqrt(sum(v * v for v in self.q_wxyz)) - 1.0) > 0.05:
+        if abs(math.sqrt(sum(v * v for v in self.q_wxyz)) - 1.0) > QUAT_NORM_TOL:
             raise ValueError("q_wxyz must be a unit quaternion")
         return self
 

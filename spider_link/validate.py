@@ -22,7 +22,7 @@ POS_MAX_M = 1000.0  # |x|, |y|, |z| in the local frame (m)
 VEL_MAX_MPS = 100.0  # |v| per axis (m/s)
 BARO_ALT_RANGE_M = (-1000.0, 10000.0)  # pressure altitude (m)
 FLOW_MAX_RAD = 100.0  # integrated flow / gyro per sample (rad)
-QUAT_NORM_TOL = 1e-2  # |‖q‖ − 1| allowed for a "unit" quaternion on a float32 wire
+QUAT_NORM_TOL = 1e-2  # |‖q‖ − 1| of a "unit" quaternion: float32 MAVLink and JSON mocap alike
 
 
 def finite_within(values, limit: float, what: str) -> tuple[float, ...]:

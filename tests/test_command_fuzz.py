@@ -89,3 +89,19 @@ def _arm(v: Vehicle) -> bool:
         return v.arm()["ok"]
     except CommandRejected:
         return False
+
+
+def test_mocap_quaternion_tolerance_is_the_link_s():
+    """One unit-quaternion tolerance, 0.01 (spider_link.validate.QUAT_NORM_TOL), for a pose
+    over Zenoh as over MAVLink: a norm of 1.005 passes, 1.02 is refused at the edge (it was
+    let through to the backend's own check before)."""
+    from spider_link.validate import QUAT_NORM_TOL, unit_quaternion
+
+    assert QUAT_NORM_TOL == 0.01
+    pose = {"t_s": 1.0, "pos_ned_m": [0.0, 0.0, -1.0]}
+    assert parse_mocap({**pose, "q_wxyz": [1.005, 0, 0, 0]}).q_wxyz[0] == 1.005
+    unit_quaternion([1.005, 0, 0, 0])  # the link agrees
+    with pytest.raises(CommandError, match="unit quaternion"):
+        parse_mocap({**pose, "q_wxyz": [1.02, 0, 0, 0]})
+    with pytest.raises(ValueError):
+        unit_quaternion([1.02, 0, 0, 0])
