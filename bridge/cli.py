@@ -432,26 +432,22 @@ def tracking_summary(states: list[dict]) -> dict:
         ``samples``, ``duration_s`` (vehicle time), ``rms_error_m`` and ``max_error_m``
         (3-D position error), ``rms_xy_error_m``, ``rms_z_error_m``, ``final_error_m``.
     """
-    errs, exy, ez = [], [], []
+    from spider_hil.metrics import position_error_stats  # the statistics' one source
+
+    errs = []
     for s in states:
         x, r = s.get("x"), s.get("ref")
         if not x or not r or any(v is None for v in (*x[:3], *r[:3])):
             continue
-        dx, dy, dz = x[0] - r[0], x[1] - r[1], x[2] - r[2]
-        errs.append(math.sqrt(dx * dx + dy * dy + dz * dz))
-        exy.append(math.hypot(dx, dy))
-        ez.append(abs(dz))
+        errs.append((x[0] - r[0], x[1] - r[1], x[2] - r[2]))
     if not errs:
         return {"samples": 0}
-
-    def rms(v: list[float]) -> float:
-        return math.sqrt(sum(e * e for e in v) / len(v))
-
+    p = position_error_stats(errs)
     ts = [s["t"] for s in states if s.get("t") is not None]
     return {"samples": len(errs), "duration_s": round(max(ts) - min(ts), 3) if ts else 0.0,
-            "rms_error_m": round(rms(errs), 4), "max_error_m": round(max(errs), 4),
-            "rms_xy_error_m": round(rms(exy), 4), "rms_z_error_m": round(rms(ez), 4),
-            "final_error_m": round(errs[-1], 4)}
+            "rms_error_m": round(p["rms_m"], 4), "max_error_m": round(p["max_m"], 4),
+            "rms_xy_error_m": round(p["rms_xy_m"], 4), "rms_z_error_m": round(p["rms_z_m"], 4),
+            "final_error_m": round(p["final_m"], 4)}
 
 
 def _wait_tracking_done(v, seen: list[str], timeout_s: float) -> str:

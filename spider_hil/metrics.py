@@ -1,5 +1,9 @@
 """Tracking metrics of a closed-loop run (the ``sim`` verb and the service's ``fly`` summary).
 
+The position-error statistics are computed in one place, :func:`position_error_stats`, for
+both: :func:`tracking_metrics` (a simulated run or a flight log) and the ``fly`` verb's
+summary of telemetry samples (``bridge.cli.tracking_summary``).
+
 :func:`tracking_metrics` takes anything with arrays ``t`` (n,), ``x`` (n, 12), ``u`` (n, 4),
 ``ref`` (n, 11) (a :class:`spider_hil.sim.SimResult`, or a flight log) and returns a plain,
 JSON-ready dict. Errors are ``y − r`` (yaw: the shortest angle). For periodic paths the
@@ -15,7 +19,7 @@ import numpy as np
 
 from .conventions import Ref, State
 
-__all__ = ["tracking_metrics", "first_loop_s", "step_response"]
+__all__ = ["tracking_metrics", "position_error_stats", "first_loop_s", "step_response"]
 
 _AXES = ("x", "y", "z", "yaw")
 
@@ -43,6 +47,45 @@ def nearest_rank(values, q: float) -> float | None:
     if not s:
         return None
     return s[max(0, math.ceil(q * len(s) - 1e-9) - 1)]  # 1e-9: 0.95 * 20 is 19, not 19+
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def position_error_stats(e_ned_m) -> dict:
+    """Statistics of position errors: the one place they are computed.
+
+    Parameters
+    ----------
+    e_ned_m : array_like, shape (n, 3), n ≥ 1
+        Position errors ``y − r`` (m, NED), one row per sample.
+
+    Returns
+    -------
+    dict
+        ``rms_m``, ``max_m`` (the 3-D error's norm), ``rms_xy_m``, ``max_xy_m``
+        (horizontal), ``rms_{x,y,z}_m``, ``max_{x,y,z}_m`` (absolute, per axis) and
+        ``final_m`` (the last sample's 3-D error), all in m.
+    """
+    e = np.asarray(e_ned_m, dtype=float).reshape(-1, 3)
+    if e.shape[0] == 0:
+        raise ValueError("no samples")
+    exy = np.hypot(e[:, 0], e[:, 1])
+    e3 = np.sqrt(np.square(e).sum(axis=1))
+    return {
+        "rms_m": _rms(e3),
+        "max_m": float(np.max(e3)),
+        "rms_xy_m": _rms(exy),
+        "max_xy_m": float(np.max(exy)),
+        "rms_x_m": _rms(e[:, 0]),
+        "rms_y_m": _rms(e[:, 1]),
+        "rms_z_m": _rms(e[:, 2]),
+        "max_x_m": float(np.max(np.abs(e[:, 0]))),
+        "max_y_m": float(np.max(np.abs(e[:, 1]))),
+        "max_z_m": float(np.max(np.abs(e[:, 2]))),
+        "final_m": float(e3[-1]),
+    }
 
 
 def first_loop_s(trajectory) -> float:
@@ -152,12 +195,8 @@ def tracking_metrics(result, *, skip_s: float | None = None, omega_max_radps: fl
     e = x[:, [State.X, State.Y, State.Z]] - ref[:, [Ref.X, Ref.Y, Ref.Z]]
     e_yaw = np.mod(x[:, State.YAW] - ref[:, Ref.YAW] + np.pi, 2 * np.pi) - np.pi
     ew, eyw = e[win], e_yaw[win]
-    exy = np.hypot(ew[:, 0], ew[:, 1])
+    pos = position_error_stats(ew)
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u)))
-
-    def rms(a):
-        return float(np.sqrt(np.mean(np.square(a))))
-
     tilt = np.arccos(np.clip(np.cos(x[:, State.ROLL]) * np.cos(x[:, State.PITCH]), -1.0, 1.0))
     if omega_max_radps is None:
         af = getattr(result, "airframe", None)
@@ -166,15 +205,9 @@ def tracking_metrics(result, *, skip_s: float | None = None, omega_max_radps: fl
     at_limit = np.any((u <= 0.0) | (omega >= omega_max_radps * (1.0 - 1e-9)), axis=1)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     out = {
-        "rms_xy_m": rms(exy),
-        "max_xy_m": float(np.max(exy)),
-        "rms_x_m": rms(ew[:, 0]),
-        "rms_y_m": rms(ew[:, 1]),
-        "rms_z_m": rms(ew[:, 2]),
-        "max_x_m": float(np.max(np.abs(ew[:, 0]))),
-        "max_y_m": float(np.max(np.abs(ew[:, 1]))),
-        "max_z_m": float(np.max(np.abs(ew[:, 2]))),
-        "rms_yaw_rad": rms(eyw),
+        **{k: pos[k] for k in ("rms_xy_m", "max_xy_m", "rms_x_m", "rms_y_m", "rms_z_m",
+                               "max_x_m", "max_y_m", "max_z_m")},
+        "rms_yaw_rad": _rms(eyw),
         "max_yaw_rad": float(np.max(np.abs(eyw))),
         "max_tilt_rad": float(np.max(tilt)),
         "max_roll_rad": float(np.max(np.abs(x[:, State.ROLL]))),
