@@ -50,7 +50,7 @@ def register(sub) -> None:
     p.add_argument("--sign", metavar="KEYFILE",
                    help="MAVLink 2 signing key file (64 hex chars); require signed input")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--faults", default="", metavar="SPEC",
+    p.add_argument("--faults", default="", metavar="KEY=VALUE,...",
                    help="fault injection, e.g. drop=5,tx.delay_ms=3,rx.dup=2 "
                         "(rx/tx as seen from the plant)")
     p.add_argument("--emit-truth", action="store_true",
@@ -112,7 +112,7 @@ def register(sub) -> None:
     n.add_argument("--reorder", type=float, default=0.0, metavar="PCT")
     n.add_argument("--reorder-ms", type=float, default=10.0)
     n.add_argument("--corrupt", type=float, default=0.0, metavar="PCT")
-    n.add_argument("--spec", default="", metavar="SPEC",
+    n.add_argument("--spec", default="", metavar="DIR.KEY=VALUE,...",
                    help="per-direction overrides, e.g. up.drop=5,down.delay_ms=2 "
                         "(up = client to target)")
     n.add_argument("--seed", type=int, default=0)
