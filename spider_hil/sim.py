@@ -3,16 +3,20 @@ nonlinear plant of :mod:`spider_hil.model` (the one source of physics).
 
 - :func:`simulate` — one vehicle on a pure-Python fast path: the controller's
   :meth:`~spider_hil.controller.TrackingController.step_list`, the trajectory's scalar
-  :attr:`fast_ref`, and classical RK4 over :func:`spider_hil.model.dynamics_scalar` with
-  ``substeps`` sub-steps per control period, rotor limits, the optional first-order motor lag
-  (the same exact-exponential update as :func:`spider_hil.model.plant_step`) and the floor
-  (:func:`spider_hil.model.ground_contact`, called only near ``z = 0``).
+  :attr:`fast_ref`, and the model's scalar step — :func:`spider_hil.model.rk4_scalar`
+  (``substeps`` sub-steps per control period; compiled under numba) and the floor
+  :func:`spider_hil.model.ground_contact_scalar` — with rotor limits and the optional
+  first-order motor lag (the same exact-exponential update as
+  :func:`spider_hil.model.plant_step`).
 - :func:`simulate_batch` — N vehicles at once (Monte Carlo over airframe uncertainty,
   initial offsets, constant disturbance forces), on one of two engines that agree to
-  rounding: ``"numpy"``, vectorised in a component-first layout ``(12, N)`` with RK4 over
-  :func:`spider_hil.model.dynamics_rows`, and ``"numba"`` (:mod:`spider_hil.kernels`,
-  the ``fast`` extra), a compiled vehicle loop over
-  :func:`spider_hil.model.dynamics_scalar`; the default picks numba when installed.
+  rounding: ``"numpy"``, vectorised in a component-first layout ``(12, N)`` with the
+  model's array RK4 (:class:`spider_hil.model.RowsRK4`) and floor
+  (:func:`spider_hil.model.ground_contact_rows`), and ``"numba"``
+  (:mod:`spider_hil.kernels`, the ``fast`` extra), a compiled vehicle loop over the model's
+  scalar physics; the default picks numba when installed. The controller's per-vehicle law
+  is copied into both engines for speed (:class:`_BatchController`,
+  :func:`spider_hil.kernels.batch_step`; the tests keep the copies equal).
 - :func:`monte_carlo` — draws those perturbations and runs the batch.
 - :func:`design_schedule` — an in-memory gain schedule straight from
   :func:`spider_hil.design.design_tracking` (when no table file is at hand).
@@ -193,10 +197,11 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
     controller : TrackingController, optional
         Use (and keep the state of) this controller instead of a new one.
     engine : {"auto", "numba", "numpy"}
-        The plant's RK4: compiled (:func:`spider_hil.kernels.rk4_scalar`, the ``fast``
-        extra) or interpreted; ``"auto"``: compiled when numba is installed. Same
-        arithmetic in the same order (tests: equal to 1e-12 m). The controller runs
-        interpreted either way.
+        The plant's RK4, :func:`spider_hil.model.rk4_scalar`: compiled
+        (:func:`spider_hil.kernels.rk4_scalar`, the ``fast`` extra) or interpreted;
+        ``"auto"``: compiled when numba is installed. One source, so the same arithmetic in
+        the same order (tests: equal to 1e-12 m). The controller runs interpreted either
+        way.
 
     Returns
     -------
@@ -532,9 +537,10 @@ def simulate_batch(schedule: GainSchedule, trajectory, duration_s: float, *,
                    engine: str = "auto") -> BatchResult:
     """Closed-loop runs of N vehicles at once (vectorised over vehicles).
 
-    Internally component-first (states ``(12, N)``): the vector field is
-    :func:`spider_hil.model.dynamics_rows` (the array implementation behind
-    :func:`spider_hil.model.dynamics`), with the rotor forcing computed once per step.
+    Internally component-first (states ``(12, N)``): the numpy engine integrates with
+    :class:`spider_hil.model.RowsRK4` (over :func:`spider_hil.model.dynamics_rows`, the
+    array implementation behind :func:`spider_hil.model.dynamics`), the rotor forcing
+    computed once per step.
 
     Parameters
     ----------
