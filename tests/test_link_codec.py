@@ -1,4 +1,5 @@
-"""spider_link: codec (framing, CRC, signing), key files, UDP link and netem."""
+"""spider_link: codec (framing, CRC, signing; messages; the split between them), key files, UDP
+link and netem (no import cycle with the link)."""
 
 from __future__ import annotations
 
@@ -314,3 +315,36 @@ def test_decode_values_fast_path_and_its_refusals():
     frames[57] = mavlink.MAV_FRAME_LOCAL_NED
     with pytest.raises(ValueError, match="frames"):
         C.odometry_values_to_x(tuple(frames))
+
+
+def _imported_by(module: str) -> set[str]:
+    """The spider_link modules a fresh interpreter has loaded after importing ``module``."""
+    import subprocess
+    import sys
+
+    code = (f"import sys, {module}; "
+            "print(' '.join(m for m in sys.modules if m.startswith('spider_link.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    return set(out.split())
+
+
+def test_framing_knows_no_messages_and_codec_reexports_both():
+    # the split: packets (framing) do not depend on what the messages mean (messages), and
+    # spider_link.codec is both under one name, as every caller imports it
+    from spider_link import framing, messages
+
+    assert "spider_link.messages" not in _imported_by("spider_link.framing")
+    public = (set(framing.__all__) - {"from_wire_values"}) | set(messages.__all__)
+    assert set(C.__all__) == public  # from_wire_values: the two halves' own seam
+    for name in public:
+        home = framing if name in framing.__all__ else messages
+        assert getattr(C, name) is getattr(home, name), name
+
+
+def test_netem_and_udp_import_without_a_cycle():
+    # the link takes an impairment; the impairment knows no sockets; only the proxy needs
+    # both (spider_link.proxy)
+    assert "spider_link.udp" not in _imported_by("spider_link.netem")
+    assert "spider_link.proxy" not in _imported_by("spider_link.udp")
+    assert {"spider_link.udp", "spider_link.netem"} <= _imported_by("spider_link.proxy")
