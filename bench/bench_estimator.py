@@ -26,6 +26,7 @@ import numpy as np
 
 from spider_hil.conventions import euler_to_q_wxyz, wrap_to_pi
 from spider_hil.estimation import SensorEstimator
+from spider_hil.samples import FlowSample, ImuSample, MocapPose, SensorFrame, SonarSample
 
 
 def _timing(n: int = 4000) -> dict:
@@ -38,17 +39,18 @@ def _timing(n: int = 4000) -> dict:
     dts = []
     for k in range(n):
         t = k * 0.005
-        s = {"imu": {"t_s": t, "gyro_radps": rng.normal(0, 0.045, 3),
-                     "acc_mps2": (0.0, 0.0, -9.81) + rng.normal(0, 0.6, 3),
-                     "pressure_alt_m": 1.0 + rng.normal(0, 0.03)},
-             "sonar": {"t_s": t, "distance_m": 1.0 + rng.normal(0, 0.07), "min_m": 0.2,
-                       "max_m": 4.0}}
+        s = SensorFrame(
+            imu=ImuSample(t_s=t, gyro_radps=rng.normal(0, 0.045, 3),
+                          acc_mps2=(0.0, 0.0, -9.81) + rng.normal(0, 0.6, 3),
+                          pressure_alt_m=1.0 + rng.normal(0, 0.03)),
+            sonar=SonarSample(t_s=t, distance_m=1.0 + rng.normal(0, 0.07), min_m=0.2,
+                              max_m=4.0))
         if k % 3 == 0:
-            s["flow"] = {"t_s": t, "integration_s": 1 / 60, "flow_xy_rad": (0.0, 0.0),
-                         "gyro_xy_rad": (0.0, 0.0), "quality": 255}
+            s.flow = FlowSample(t_s=t, integration_s=1 / 60, flow_xy_rad=(0.0, 0.0),
+                                gyro_xy_rad=(0.0, 0.0), quality=255)
         if k % 2 == 0:
-            s["mocap"] = {"t_s": t, "pos_ned_m": (0.0, 0.0, -1.0),
-                          "q_wxyz": euler_to_q_wxyz(0.0, 0.0, 0.0)}
+            s.mocap = MocapPose(t_s=t, pos_ned_m=(0.0, 0.0, -1.0),
+                                q_wxyz=euler_to_q_wxyz(0.0, 0.0, 0.0))
         t0 = time.perf_counter_ns()
         est.update_sensors(t, s, u)
         dts.append(time.perf_counter_ns() - t0)
@@ -74,7 +76,7 @@ class _Recorder:
 
     def update(self, obs, u_prev):
         x = self.inner.update(obs, u_prev)
-        truth = obs.x if obs.x is not None else obs.sensors.get("truth")
+        truth = obs.x if obs.x is not None else obs.sensors.truth
         if truth is not None:
             self.rows.append((obs.t_s, self.phase, np.array(x[:12]), np.array(truth),
                               self.loop.ref[:4].copy()))

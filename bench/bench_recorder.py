@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge import recorder as R
+from spider_hil.samples import ImuSample, SensorFrame
 
 
 def _record_ns(rows: int, imu: bool) -> float:
@@ -48,15 +49,15 @@ def _record_ns(rows: int, imu: bool) -> float:
 
 def _imu_copy_ns(n: int) -> dict:
     """ns per tick of the loop's IMU step: a sensor link's sample kept (its two tuples, no
-    copy), a truth link's empty ``sensors`` looked up."""
+    copy), a truth link's absent ``sensors`` looked at."""
     newest = (None, None)
-    sensed = {"imu": {"t_s": 0.0, "acc_mps2": (0.1, -0.2, -9.8), "gyro_radps": (0.0, 0.1, 0.2)}}
+    sensed = SensorFrame(imu=ImuSample(0.0, (0.1, -0.2, -9.8), (0.0, 0.1, 0.2)))
     out = {}
-    for name, sensors in (("sensors", sensed), ("truth", {})):
+    for name, sensors in (("sensors", sensed), ("truth", None)):
         t0 = time.perf_counter_ns()
         for _ in range(n):
-            if (imu := sensors.get("imu")) is not None:
-                newest = (imu["acc_mps2"], imu["gyro_radps"])  # bridge/loop.py keeps it
+            if sensors is not None and (imu := sensors.imu) is not None:
+                newest = (imu.acc_mps2, imu.gyro_radps)  # bridge/loop.py keeps it
         out[name] = (time.perf_counter_ns() - t0) / n
     assert newest[0] is not None
     return out

@@ -536,8 +536,8 @@ class ControlLoop:
             self.last_est_wall_ns = now_ns
             if obs.x is not None:
                 self.x_obs[:] = obs.x
-            if (imu := obs.sensors.get("imu")) is not None:
-                self.imu_newest = (imu["acc_mps2"], imu["gyro_radps"])
+            if (frame := obs.sensors) is not None and (imu := frame.imu) is not None:
+                self.imu_newest = (imu.acc_mps2, imu.gyro_radps)
             if obs.link_trusted:
                 # a distrusted sample moves the estimate (a failsafe landing flies on it)
                 # but not the link's age: arming, hold/stop in FAILSAFE and the

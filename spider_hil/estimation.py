@@ -4,7 +4,8 @@ The real Rolling Spider has no position sensor (SPEC §9). This module fuses wha
 onboard hook sees — gyro, accelerometer, pressure altitude, ultrasound, optical flow — and,
 when present, an external motion-capture pose, into ``x̂ = [x, y, z, φ, θ, ψ, ẋ, ẏ, ż, p, q,
 r]`` (SPEC §1 order) for the controller. Pure math: no sockets, no MAVLink; the backend
-(:mod:`bridge.backends.spider_udp`) turns packets into the ``sensors`` dictionary below.
+(:mod:`bridge.backends.spider_udp`) turns packets into the samples of
+:mod:`spider_hil.samples`, one :class:`~spider_hil.samples.SensorFrame` per observation.
 
 Design (assumptions, stated once)
 ---------------------------------
@@ -53,16 +54,13 @@ Design (assumptions, stated once)
   propagated with ``u_prev`` to the observation time, which absorbs the one-sample sensor
   delay of SPEC §9 when the link stamps it.
 
-Sensors dictionary (only new samples; every key optional)
----------------------------------------------------------
-``imu``:   ``t_s``, ``acc_mps2`` (3, specific force, FRD, reads (0, 0, −g) at rest level),
-           ``gyro_radps`` (3, FRD), ``pressure_alt_m`` (float, up positive, or absent)
-``sonar``: ``t_s``, ``distance_m``, ``min_m``, ``max_m``
-``flow``:  ``t_s``, ``integration_s``, ``flow_xy_rad`` (2, integrated), ``gyro_xy_rad``
-           (2, integrated), ``quality`` (0…255). MAVLink ``OPTICAL_FLOW_RAD`` convention:
-           a right-handed rotation about a sensor axis gives positive flow about it;
-           motion along +x body gives positive y-flow, along +y body negative x-flow.
-``mocap``: ``t_s``, ``pos_ned_m`` (3), ``q_wxyz`` (4)
+Sensor frame (only new samples; each one optional)
+--------------------------------------------------
+:class:`~spider_hil.samples.SensorFrame`: ``imu`` (:class:`~spider_hil.samples.ImuSample`:
+specific force and rates, FRD, optional pressure altitude), ``sonar``
+(:class:`~spider_hil.samples.SonarSample`), ``flow`` (:class:`~spider_hil.samples.FlowSample`,
+MAVLink ``OPTICAL_FLOW_RAD`` convention), ``mocap`` (:class:`~spider_hil.samples.MocapPose`).
+Its ``truth`` is never read here.
 """
 
 from __future__ import annotations
@@ -76,6 +74,7 @@ from .airframe import ROLLING_SPIDER, Airframe
 from .conventions import N_STATES, SAMPLE_TIME_S, State, q_wxyz_to_euler, wrap_to_pi
 from .design import discretize_zoh
 from .model import jacobians
+from .samples import FlowSample, ImuSample, MocapPose, SensorFrame, SonarSample
 
 __all__ = [
     "EstimatorParams",
@@ -281,7 +280,8 @@ class SensorEstimator:
 
     Satisfies the ``Estimator`` protocol of :mod:`bridge.backends.base` (``reset``,
     ``update(obs, u_prev)``, ``health``) by duck typing: ``obs`` needs ``t_s`` and
-    ``sensors``. See the module docstring for the model and the sensors dictionary.
+    ``sensors`` (a :class:`~spider_hil.samples.SensorFrame`). See the module docstring for
+    the model.
 
     Parameters
     ----------
@@ -357,7 +357,7 @@ class SensorEstimator:
         Parameters
         ----------
         obs : Observation-like
-            ``t_s`` (s) and ``sensors`` (dict, module docstring).
+            ``t_s`` (s) and ``sensors`` (:class:`~spider_hil.samples.SensorFrame`).
         u_prev : ndarray, shape (4,)
             The command (ω², rad²/s²) applied since the previous call.
 
@@ -369,12 +369,12 @@ class SensorEstimator:
         """
         return self.update_sensors(float(obs.t_s), obs.sensors, u_prev)
 
-    def update_sensors(self, t_s: float, sensors: dict, u_prev) -> np.ndarray:
+    def update_sensors(self, t_s: float, sensors: SensorFrame, u_prev) -> np.ndarray:
         """:meth:`update` with plain arguments (see there)."""
         du = np.asarray(u_prev, dtype=float) - self._u_hover
         thrust_sum = float(np.sum(u_prev))
-        imu = sensors.get("imu")
-        t_meas = imu["t_s"] if imu is not None else t_s
+        imu = sensors.imu
+        t_meas = imu.t_s if imu is not None else t_s
         if self._t is None:
             self._t = float(t_meas)
         self._predict_to(float(t_meas), du, thrust_sum)
@@ -385,7 +385,7 @@ class SensorEstimator:
         if imu is not None and thrust < 0.5 * weight:
             # Motors (nearly) off yet the accelerometer feels ~1 g: something holds the
             # vehicle up — it is on the ground, wherever the estimate thought it was.
-            a = imu["acc_mps2"]
+            a = imu.acc_mps2
             a_norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
             resting = abs(a_norm - self.af.g_mps2) < 0.2 * self.af.g_mps2
         if resting:
@@ -394,12 +394,12 @@ class SensorEstimator:
             self._landed = True
         if imu is not None:
             self._imu(imu, thrust_sum)
-        if "sonar" in sensors:
-            self._sonar(sensors["sonar"])
-        if "flow" in sensors:
-            self._flow(sensors["flow"])
-        if "mocap" in sensors:
-            self._mocap(sensors["mocap"])
+        if sensors.sonar is not None:
+            self._sonar(sensors.sonar)
+        if sensors.flow is not None:
+            self._flow(sensors.flow)
+        if sensors.mocap is not None:
+            self._mocap(sensors.mocap)
         now = self._t
         if self._landed:
             # on the floor: at rest, and the floor's reaction is not a disturbance force
@@ -603,10 +603,10 @@ class SensorEstimator:
 
     # ------------------------------------------------------------------ sensors
 
-    def _imu(self, imu: dict, thrust_sum: float) -> None:
-        t_s = float(imu["t_s"])
-        gyro = np.asarray(imu["gyro_radps"], dtype=float)
-        acc = np.asarray(imu["acc_mps2"], dtype=float)
+    def _imu(self, imu: ImuSample, thrust_sum: float) -> None:
+        t_s = float(imu.t_s)
+        gyro = np.asarray(imu.gyro_radps, dtype=float)
+        acc = np.asarray(imu.acc_mps2, dtype=float)
         if gyro.shape == (3,) and np.all(np.isfinite(gyro)):
             if self._landed and thrust_sum == 0.0 and float(gyro @ gyro) < 0.04:
                 # motors off on the floor: the rates are zero, the gyro reads its bias
@@ -634,7 +634,7 @@ class SensorEstimator:
                 y_pred = np.array([c * dx + s * dy, -s * dx + c * dy,
                                    self._x[_DZ] - self._ka_m * thrust_sum])
                 self._update("accel", h, acc, self._r_acc, y_pred, t_s=t_s)
-        alt = imu.get("pressure_alt_m")
+        alt = imu.pressure_alt_m
         if alt is not None and math.isfinite(alt):
             if not self._baro_init:
                 self._x[_BARO] = float(alt) + self._x[State.Z]
@@ -643,10 +643,10 @@ class SensorEstimator:
             self._update("baro", self._h_baro, np.array([float(alt)]),
                          np.array([[self.params.baro_var_m2]]), y_pred, t_s=t_s)
 
-    def _sonar(self, so: dict) -> None:
-        d = float(so["distance_m"])
-        t_s = float(so["t_s"])
-        if not (math.isfinite(d) and so.get("min_m", 0.0) < d < so.get("max_m", 10.0)):
+    def _sonar(self, so: SonarSample) -> None:
+        d = float(so.distance_m)
+        t_s = float(so.t_s)
+        if not (math.isfinite(d) and so.min_m < d < so.max_m):
             self._alive_unusable("sonar", t_s)  # alive, out of range: nothing to use
             return
         tilt = math.cos(self._x[State.ROLL]) * math.cos(self._x[State.PITCH])
@@ -654,16 +654,16 @@ class SensorEstimator:
         self._update("sonar", self._h_sonar, y, np.array([[self.params.sonar_var_m2]]),
                      np.array([-self._x[State.Z]]), t_s=t_s)
 
-    def _flow(self, fl: dict) -> None:
-        t_s = float(fl["t_s"])
+    def _flow(self, fl: FlowSample) -> None:
+        t_s = float(fl.t_s)
         height = -float(self._x[State.Z])
-        dt = float(fl.get("integration_s", 0.0))
-        if (fl.get("quality", 255) < self.params.flow_min_quality or dt <= 0.0
+        dt = float(fl.integration_s)
+        if (fl.quality < self.params.flow_min_quality or dt <= 0.0
                 or height < self.params.flow_min_height_m):
             self._alive_unusable("flow", t_s)
             return
         tilt = math.cos(self._x[State.ROLL]) * math.cos(self._x[State.PITCH])
-        vbx, vby = flow_to_body_velocity(fl["flow_xy_rad"], fl["gyro_xy_rad"], dt,
+        vbx, vby = flow_to_body_velocity(fl.flow_xy_rad, fl.gyro_xy_rad, dt,
                                          height / max(tilt, 0.5))
         if not (math.isfinite(vbx) and math.isfinite(vby)):
             return
@@ -676,9 +676,9 @@ class SensorEstimator:
         var = max(height, 0.2) ** 2 * self.params.flow_rate_var_radps_sq
         self._update("flow", h, np.array([vbx, vby]), np.eye(2) * var, y_pred, t_s=t_s)
 
-    def _mocap(self, mc: dict) -> None:
-        pos = np.asarray(mc["pos_ned_m"], dtype=float)
-        roll, pitch, yaw = q_wxyz_to_euler(mc["q_wxyz"])
+    def _mocap(self, mc: MocapPose) -> None:
+        pos = np.asarray(mc.pos_ned_m, dtype=float)
+        roll, pitch, yaw = q_wxyz_to_euler(mc.q_wxyz)
         y = np.array([pos[0], pos[1], pos[2], roll, pitch, yaw])
         if not np.all(np.isfinite(y)):
             return
@@ -686,4 +686,4 @@ class SensorEstimator:
         # yaw: compare on the circle, keep the filter's yaw continuous
         y[5] = y_pred[5] + wrap_to_pi(float(yaw - y_pred[5]))
         self._update("mocap", self._h_mocap, y, self._r_mocap, y_pred,
-                     t_s=float(mc["t_s"]))
+                     t_s=float(mc.t_s))

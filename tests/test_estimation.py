@@ -8,6 +8,7 @@ one-sample (5 ms) delay, flow at 60 Hz, ultrasound at 40 Hz, mocap at 100 Hz; se
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import types
 
@@ -25,6 +26,7 @@ from spider_hil.estimation import (
 )
 from spider_hil.model import dynamics, plant_step
 from spider_hil.presets import get_preset
+from spider_hil.samples import FlowSample, ImuSample, MocapPose, SensorFrame, SonarSample
 
 T = 0.005
 G_NED = np.array([0.0, 0.0, AF.g_mps2])
@@ -33,7 +35,7 @@ G_NED = np.array([0.0, 0.0, AF.g_mps2])
 class SensorSim:
     """Closed-loop flight of the nonlinear model with the sensors of docs/drone.md (seeded).
 
-    ``faults`` maps a sensor name to a callable ``(t, sample_dict) -> dict | None`` that
+    ``faults`` maps a sensor name to a callable ``(t, sample) -> sample | None`` that
     may alter or drop (None) each sample.
     """
 
@@ -61,40 +63,41 @@ class SensorSim:
         f = self.faults.get(name)
         return sample if f is None else f(t, sample)
 
-    def sensors(self) -> tuple[float, dict]:
+    def sensors(self) -> tuple[float, SensorFrame]:
         """The observation of this step: sensors of the previous sample (one-step delay)."""
         k, rng, xs = self.k, self.rng, self.x_prev
         t = k * T
         ts = max(t - T, 0.0)
         out = {}
-        imu = {"t_s": ts, "gyro_radps": xs[9:12] + self.gyro_bias
-               + rng.normal(0, math.sqrt(0.002), 3),
-               "acc_mps2": self.acc_prev + rng.normal(0, np.sqrt([0.3, 0.3, 0.5])),
-               "pressure_alt_m": -xs[2] + self.baro_bias + rng.normal(0, math.sqrt(0.001))}
+        imu = ImuSample(t_s=ts, gyro_radps=xs[9:12] + self.gyro_bias
+                        + rng.normal(0, math.sqrt(0.002), 3),
+                        acc_mps2=self.acc_prev + rng.normal(0, np.sqrt([0.3, 0.3, 0.5])),
+                        pressure_alt_m=-xs[2] + self.baro_bias
+                        + rng.normal(0, math.sqrt(0.001)))
         out["imu"] = self._fault("imu", t, imu)
         if k % 5 == 0:
             d = -xs[2] / (math.cos(xs[3]) * math.cos(xs[4]))
-            out["sonar"] = self._fault("sonar", t, {
-                "t_s": ts, "distance_m": d + rng.normal(0, math.sqrt(0.005)),
-                "min_m": 0.2, "max_m": 4.0})
+            out["sonar"] = self._fault("sonar", t, SonarSample(
+                t_s=ts, distance_m=d + rng.normal(0, math.sqrt(0.005)),
+                min_m=0.2, max_m=4.0))
         h = max(-xs[2], 1e-3)
         vb = rotation_ned_frd(*xs[3:6]).T @ xs[6:9]
         self.flow_int += T * np.array([xs[9] - vb[1] / h, xs[10] + vb[0] / h])
         self.gyro_int += T * xs[9:11]
         self.flow_t += T
         if self.flow_t >= 1 / 60 - 1e-9:
-            out["flow"] = self._fault("flow", t, {
-                "t_s": ts, "integration_s": self.flow_t,
-                "flow_xy_rad": self.flow_int + rng.normal(0, 0.1 * self.flow_t, 2),
-                "gyro_xy_rad": self.gyro_int.copy(), "quality": 200 if h > 0.1 else 0})
+            out["flow"] = self._fault("flow", t, FlowSample(
+                t_s=ts, integration_s=self.flow_t,
+                flow_xy_rad=self.flow_int + rng.normal(0, 0.1 * self.flow_t, 2),
+                gyro_xy_rad=self.gyro_int.copy(), quality=200 if h > 0.1 else 0))
             self.flow_int[:] = 0.0
             self.gyro_int[:] = 0.0
             self.flow_t = 0.0
         if self.mocap_every and k % self.mocap_every == 0:
-            out["mocap"] = self._fault("mocap", t, {
-                "t_s": ts, "pos_ned_m": xs[0:3] + rng.normal(0, 1e-3, 3),
-                "q_wxyz": euler_to_q_wxyz(*xs[3:6])})
-        return t, {n: s for n, s in out.items() if s is not None}
+            out["mocap"] = self._fault("mocap", t, MocapPose(
+                t_s=ts, pos_ned_m=xs[0:3] + rng.normal(0, 1e-3, 3),
+                q_wxyz=euler_to_q_wxyz(*xs[3:6])))
+        return t, SensorFrame(**{n: s for n, s in out.items() if s is not None})
 
     def control(self, x_fb: np.ndarray, ref: np.ndarray) -> np.ndarray:
         e = x_fb[[0, 1, 2, 5]].copy()
@@ -200,7 +203,7 @@ def test_pressure_jump_is_flagged_and_absorbed(est):
     """A +2 m pressure-altitude step: rejected by the gate, then the bias re-anchors."""
     def jump(t, s):
         if t > 4.0:
-            s = dict(s, pressure_alt_m=s["pressure_alt_m"] + 2.0)
+            s = dataclasses.replace(s, pressure_alt_m=s.pressure_alt_m + 2.0)
         return s
 
     sim = SensorSim(seed=4, faults={"imu": jump})
@@ -217,12 +220,12 @@ def test_pressure_jump_is_flagged_and_absorbed(est):
 def test_sonar_spikes_rejected_and_mocap_jump_reanchors(est):
     def spikes(t, s):  # every 10th ultrasound sample reads 1.5 m too far (an echo)
         if int(round(t / T)) % 50 == 0 and t > 3.0:
-            s = dict(s, distance_m=s["distance_m"] + 1.5)
+            s = dataclasses.replace(s, distance_m=s.distance_m + 1.5)
         return s
 
     def shift(t, s):  # the mocap origin moves by 0.5 m north at t = 5 s
         if t > 5.0:
-            s = dict(s, pos_ned_m=np.asarray(s["pos_ned_m"]) + [0.5, 0.0, 0.0])
+            s = dataclasses.replace(s, pos_ned_m=np.asarray(s.pos_ned_m) + [0.5, 0.0, 0.0])
         return s
 
     sim = SensorSim(seed=5, mocap_hz=100, faults={"sonar": spikes, "mocap": shift})
@@ -247,13 +250,14 @@ def test_converges_to_steady_state_design():
     rng = np.random.default_rng(0)
     for k in range(3000):
         t = k * T
-        sens = {"imu": {"t_s": t, "gyro_radps": rng.normal(0, 0.04, 3),
-                        "acc_mps2": np.array([0, 0, -AF.g_mps2]) + rng.normal(0, 0.5, 3),
-                        "pressure_alt_m": 1.0 + rng.normal(0, 0.03)},
-                "sonar": {"t_s": t, "distance_m": 1.0 + rng.normal(0, 0.07),
-                          "min_m": 0.2, "max_m": 4.0},
-                "flow": {"t_s": t, "integration_s": T, "flow_xy_rad": rng.normal(0, 5e-4, 2),
-                         "gyro_xy_rad": np.zeros(2), "quality": 255}}
+        sens = SensorFrame(
+            imu=ImuSample(t_s=t, gyro_radps=rng.normal(0, 0.04, 3),
+                          acc_mps2=np.array([0, 0, -AF.g_mps2]) + rng.normal(0, 0.5, 3),
+                          pressure_alt_m=1.0 + rng.normal(0, 0.03)),
+            sonar=SonarSample(t_s=t, distance_m=1.0 + rng.normal(0, 0.07),
+                              min_m=0.2, max_m=4.0),
+            flow=FlowSample(t_s=t, integration_s=T, flow_xy_rad=rng.normal(0, 5e-4, 2),
+                            gyro_xy_rad=np.zeros(2), quality=255))
         # the filter's covariance right after the predict step is the a-priori one
         est.update_sensors(t, sens, u)
     pf = est.covariance
@@ -276,9 +280,9 @@ def test_tilted_on_the_ground_reads_tilt(est):
     acc = -rotation_ned_frd(roll, 0.0, 0.0).T @ G_NED
     for k in range(400):
         t = k * T
-        xh = est.update_sensors(t, {"imu": {"t_s": t, "gyro_radps": rng.normal(0, 0.04, 3),
-                                            "acc_mps2": acc + rng.normal(0, 0.5, 3),
-                                            "pressure_alt_m": 12.0}}, np.zeros(4))
+        xh = est.update_sensors(t, SensorFrame(imu=ImuSample(
+            t_s=t, gyro_radps=rng.normal(0, 0.04, 3), acc_mps2=acc + rng.normal(0, 0.5, 3),
+            pressure_alt_m=12.0)), np.zeros(4))
     assert abs(xh[State.ROLL] - roll) < 0.02     # rad
     assert abs(xh[State.PITCH]) < 0.02
     assert abs(xh[State.Z]) < 1e-9 and np.all(np.abs(xh[6:9]) < 1e-3)

@@ -383,7 +383,7 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
                     o = b.wait(0.1)
                     if o is None:
                         continue
-                    alt = o.sensors["imu"]["pressure_alt_m"]
+                    alt = o.sensors.imu.pressure_alt_m
                     alt0 = alt if alt0 is None else alt0
                     b.send(o.t_s, np.full(4, 1.3 * AF.hover_omega_sq), True)
                 assert alt - alt0 > 0.3          # it climbed (pressure altitude, m)

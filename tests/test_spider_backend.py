@@ -91,7 +91,7 @@ def _fly(b, est, seconds, ctrl, u, on_obs=None):
         assert obs is not None, "the plant stopped answering"
         t_end = obs.t_s + seconds if t_end is None else t_end
         x_hat = est.update(obs, u)
-        truth = obs.sensors.get("truth")
+        truth = obs.sensors.truth
         if truth is not None:
             errs.append(x_hat - truth)
         if on_obs is not None:
@@ -330,9 +330,9 @@ def test_external_mocap_reaches_the_estimator(plant, keyfile):
         b.send(obs.t_s, np.zeros(4), False)
         b.feed_mocap(obs.t_s, (0.5, -0.25, 0.0), (1.0, 0.0, 0.0, 0.0))
         obs2 = b.wait(2.0)
-        assert obs2.sensors["mocap"]["pos_ned_m"] == (0.5, -0.25, 0.0)
+        assert obs2.sensors.mocap.pos_ned_m == (0.5, -0.25, 0.0)
         b.send(obs2.t_s, np.zeros(4), False)
-        assert "mocap" not in b.wait(2.0).sensors  # used once
+        assert b.wait(2.0).sensors.mocap is None  # used once
 
 
 # ------------------------------------------------- the RTT arming gate (real time, TIMESYNC)

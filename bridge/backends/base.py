@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
+from spider_hil.samples import SensorFrame
 
 if TYPE_CHECKING:
     from spider_link.control import ControllerId
@@ -64,8 +65,9 @@ class Observation:
     x : ndarray, shape (12,) or None
         Full state, SPEC §1 order, when the link carries truth (``sim+udp`` truth profile);
         None for sensor-level links.
-    sensors : dict
-        Raw sensor fields for sensor-level links (the estimator reads them); empty for truth.
+    sensors : SensorFrame or None
+        The sensor samples that arrived since the previous observation, for sensor-level
+        links (the estimator reads them); None for truth links.
     link_trusted : bool
         False when the backend distrusts the link that brought it (an unhealthy estimator
         past its grace, a relay that reports a cut). The estimator still reads it (a
@@ -78,7 +80,7 @@ class Observation:
     t_s: float
     recv_ns: int
     x: np.ndarray | None = None
-    sensors: dict = dataclasses.field(default_factory=dict)
+    sensors: SensorFrame | None = None
     link_trusted: bool = True
 
 

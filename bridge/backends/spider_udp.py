@@ -11,8 +11,8 @@ plant with ``--emit-truth``, truth ``ODOMETRY`` (component 25, evaluation only).
 
 The estimator (:meth:`SpiderUdpBackend.make_estimator`) is
 :class:`spider_hil.estimation.SensorEstimator` behind :class:`SpiderEstimator`; an
-observation carries the new sensor samples in ``sensors`` (the estimator's dictionary) and
-``x = None``.
+observation carries the new sensor samples in ``sensors`` (a
+:class:`spider_hil.samples.SensorFrame`, the estimator's input) and ``x = None``.
 
 Link quality is measured all the time (:meth:`SpiderUdpBackend.link_stats`): RTT from
 ``TIMESYNC`` (median and p95 of the last 50; lockstep: command → next sample), loss from
@@ -62,7 +62,7 @@ Query parameters (all optional except signing):
 ``require_rtt=0|1``     refuse to arm until 20 RTT answers are in (1)
 ``mocap=none|truth``    ``truth``: emulate motion capture from the plant's truth (sim only)
 ``mocap_hz``            emulated mocap rate (100); ``mocap_noise_m`` (0.001); ``seed`` (0)
-``truth=0|1``           put the plant's truth state into ``sensors["truth"]`` (evaluation)
+``truth=0|1``           put the plant's truth state into ``sensors.truth`` (evaluation)
 ``timesync_hz``         TIMESYNC request rate (2; 50 until 20 answers after the loop starts)
 ``watchdog_ms``         the vehicle's command watchdog, as the relay is built or started
                         (``--cmd-timeout-ms``; 100): a stall of the service's loop longer
@@ -82,6 +82,7 @@ import numpy as np
 from spider_hil.airframe import ROLLING_SPIDER, Airframe
 from spider_hil.conventions import SAMPLE_TIME_S, euler_to_q_wxyz
 from spider_hil.metrics import nearest_rank
+from spider_hil.samples import FlowSample, ImuSample, MocapPose, SensorFrame, SonarSample
 from spider_link import validate
 from spider_link.udp import is_loopback
 
@@ -212,8 +213,8 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._clear()
 
     def _clear(self) -> None:
-        self._pending: dict = {}
-        self._ext_mocap: dict | None = None
+        self._pending = SensorFrame()
+        self._ext_mocap: MocapPose | None = None
         self._pending_t_usec: int | None = None
         self._pending_recv_ns = 0
         self._newest_imu_usec = -1
@@ -230,7 +231,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._unhealthy_since_ns: int | None = None
         self._last_acc: np.ndarray | None = None
         self.truth: np.ndarray | None = None
-        self.truth_t_s: float | None = None
         self.relay_mode: str | None = None
         self.relay_locked = False
         self.relay_cut: list[str] = []
@@ -238,7 +238,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self.rx_imu = 0
         self.stale = 0
         self.retransmits = 0
-        self.timesync_sent = 0
         self.acks: list[tuple[int, int]] = []
         self.distrust_reason = ""
         self._restart = RestartDetector()
@@ -322,24 +321,23 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         elif mid == mav.MAVLINK_MSG_ID_DISTANCE_SENSOR:
             ok = m.signal_quality != 1 and m.min_distance <= m.current_distance \
                 <= m.max_distance
-            self._pending["sonar"] = {
-                "t_s": m.time_boot_ms * 1e-3 - self._delay_s,
-                "distance_m": m.current_distance * 0.01 if ok else -1.0,
-                "min_m": m.min_distance * 0.01, "max_m": m.max_distance * 0.01}
+            self._pending.sonar = SonarSample(
+                t_s=m.time_boot_ms * 1e-3 - self._delay_s,
+                distance_m=m.current_distance * 0.01 if ok else -1.0,
+                min_m=m.min_distance * 0.01, max_m=m.max_distance * 0.01)
         elif mid == mav.MAVLINK_MSG_ID_OPTICAL_FLOW_RAD:
             validate.check_flow(m.integration_time_us,
                                 (m.integrated_x, m.integrated_y),
                                 (m.integrated_xgyro, m.integrated_ygyro))
-            self._pending["flow"] = {
-                "t_s": m.time_usec * 1e-6 - self._delay_s,
-                "integration_s": m.integration_time_us * 1e-6,
-                "flow_xy_rad": (m.integrated_x, m.integrated_y),
-                "gyro_xy_rad": (m.integrated_xgyro, m.integrated_ygyro),
-                "quality": m.quality}
+            self._pending.flow = FlowSample(
+                t_s=m.time_usec * 1e-6 - self._delay_s,
+                integration_s=m.integration_time_us * 1e-6,
+                flow_xy_rad=(m.integrated_x, m.integrated_y),
+                gyro_xy_rad=(m.integrated_xgyro, m.integrated_ygyro),
+                quality=m.quality)
         elif mid == mav.MAVLINK_MSG_ID_ATT_POS_MOCAP:
             pos, q = validate.check_pose((m.x, m.y, m.z), m.q)
-            self._pending["mocap"] = {"t_s": m.time_usec * 1e-6,
-                                      "pos_ned_m": pos, "q_wxyz": q}
+            self._pending.mocap = MocapPose(m.time_usec * 1e-6, pos, q)
         elif mid == mav.MAVLINK_MSG_ID_ODOMETRY and \
                 m.get_srcComponent() == self._mc.TRUTH_COMPONENT_ID:
             self._on_truth(m)
@@ -395,10 +393,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._imu_times.append(t)
         self._last_rx_ns = now
         self._last_acc = np.array(acc)
-        imu = {"t_s": t * 1e-6 - self._delay_s, "acc_mps2": acc, "gyro_radps": gyro}
-        if alt is not None:
-            imu["pressure_alt_m"] = alt
-        self._pending["imu"] = imu
+        self._pending.imu = ImuSample(t * 1e-6 - self._delay_s, acc, gyro, alt)
         self._pending_t_usec = t
         self._pending_recv_ns = now
         if self._send_ns and self.lockstep:
@@ -424,16 +419,15 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         except ValueError:
             return
         t_us = int(m.time_usec)
-        self.truth, self.truth_t_s = x, t_us * 1e-6
+        self.truth = x
         if self.pass_truth:
-            self._pending["truth"] = x
+            self._pending.truth = x
         if self.mocap_source == "truth" and t_us - self._last_mocap_us >= \
                 self._mocap_every_us - 100:
             self._last_mocap_us = t_us
             n = self.opts["mocap_noise_m"]
             pos = x[0:3] + (self._rng.normal(0.0, n, 3) if n > 0 else 0.0)
-            self._pending["mocap"] = {"t_s": t_us * 1e-6, "pos_ned_m": pos,
-                                      "q_wxyz": euler_to_q_wxyz(x[3], x[4], x[5])}
+            self._pending.mocap = MocapPose(t_us * 1e-6, pos, euler_to_q_wxyz(x[3], x[4], x[5]))
 
     def feed_mocap(self, t_s: float, pos_ned_m, q_wxyz) -> None:
         """Hand an external motion-capture pose (e.g. from Zenoh ``spider/<v>/mocap``) to the
@@ -452,18 +446,18 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         if not math.isfinite(t):
             raise ValueError("mocap t_s must be finite")
         pos, q = validate.check_pose(pos_ned_m, q_wxyz)
-        self._ext_mocap = {"t_s": t, "pos_ned_m": pos, "q_wxyz": q}
+        self._ext_mocap = MocapPose(t, pos, q)
 
     def _take(self) -> Observation | None:
         t = self._pending_t_usec
         if t is None:
             return None
         sensors = self._pending
-        self._pending = {}
+        self._pending = SensorFrame()
         self._pending_t_usec = None
         ext, self._ext_mocap = self._ext_mocap, None
         if ext is not None:
-            sensors["mocap"] = ext
+            sensors.mocap = ext
         recv = self._pending_recv_ns
         reason = self._distrust(recv)
         self.distrust_reason = reason
@@ -538,7 +532,6 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         now = time.monotonic_ns()
         self._link.send(self._codec.encode(self._mav.MAVLink_timesync_message(0, now)))
         self._ts_sent.append(now)
-        self.timesync_sent += 1
 
     def _periodic(self) -> None:
         hz = self.opts["timesync_hz"]
