@@ -5,27 +5,40 @@ an empty payload is ``{}``; only JSON objects; unknown fields, ``NaN``/``Infinit
 numbers that overflow to infinity), strings where numbers belong, booleans where numbers
 belong and payloads over ``max_bytes`` are errors. Units are SI and in the field names.
 
-Range checks that depend only on the payload live here (positive durations, sane
-trajectory sizes); checks that depend on the configuration (geofence, altitude limit) are
-done by the service, and those that depend on the vehicle's state (join distance, mode) by
-the supervisor.
+Range checks that depend only on the payload live in the models (positive durations, sane
+trajectory sizes). Then each verb has one handler in :data:`VERBS`: ``validate`` runs in the
+caller's thread (checks that need the configuration or a file: a trajectory inside the
+geofence and the speed limit, a gain table that loads), ``apply`` in the loop thread at its
+next tick (the checks that need the vehicle's state — mode, join distance — are the
+supervisor's, one method per verb; the reply comes from there).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-from typing import Annotated, Any, Literal
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from spider_hil import trajectories as tr
 from spider_link.validate import QUAT_NORM_TOL
 
 from .wire import ErrorReply, error
 
+if TYPE_CHECKING:
+    from .config import SafetyConfig
+
 __all__ = [
     "COMMAND_MODELS",
+    "VERBS",
+    "Verb",
     "CommandError",
+    "build_trajectory",
+    "check_reference",
     "Mocap",
     "parse_mocap",
     "parse_payload",
@@ -504,3 +517,161 @@ def command_schemas() -> dict:
         else:
             out[verb] = model.model_json_schema()
     return out
+
+
+# -- validation that needs the configuration ------------------------------------------
+_CHECK_DT_S = 0.05  # reference sampling step for geofence / speed checks (s)
+
+
+def build_trajectory(cmd: TrajectoryCmd, z_now_m: float) -> tr._TrajectoryBase:
+    """Turn a validated ``trajectory`` command into a :mod:`spider_hil.trajectories` object.
+
+    Parameters
+    ----------
+    cmd : TrajectoryCmd
+    z_now_m : float
+        Current altitude (m, NED), used where the command leaves ``z_m`` unset.
+
+    Returns
+    -------
+    trajectory
+        Finite duration (a figure-8 without ``duration_s`` flies one loop).
+
+    Raises
+    ------
+    CommandError
+    """
+    spec = cmd.spec
+    d = spec.model_dump()
+    if "z_m" in d and d["z_m"] is None:
+        d["z_m"] = float(z_now_m)
+    if d.get("duration_s") is None and isinstance(spec, Figure8Traj):
+        d["duration_s"] = 2.0 * math.pi * spec.period_s
+    try:
+        return tr.parse_trajectory(d)
+    except tr.TrajectoryError as exc:
+        raise CommandError(str(exc)) from None
+
+
+_AXIS_FIELD = {"step": ("x_m", "y_m", "z_m"), "segment": ("x_m", "y_m", "z_m"),
+               "figure8": ("ax_m", "ay_m", "z_m"), "lemniscate": ("ax_m", "ay_m", "az_mps"),
+               "helix": ("ax_m", "ay_m", "az_mps")}
+
+
+def check_reference(traj, safety: SafetyConfig, kind: str | None = None) -> None:
+    """Refuse a reference that leaves the geofence or exceeds the speed limit anywhere.
+
+    Samples the whole trajectory every 50 ms (vectorised).
+
+    Parameters
+    ----------
+    traj : trajectory
+        Finite duration.
+    safety : SafetyConfig
+    kind : str or None
+        Command kind, to name the field that is out of range.
+
+    Raises
+    ------
+    CommandError
+        Naming the first point outside the box or the peak speed.
+    """
+    dur = traj.duration_s
+    if dur is None:
+        raise CommandError("trajectory must have a finite duration_s", "duration_s")
+    n = max(2, int(math.ceil(dur / _CHECK_DT_S)) + 1)
+    s = traj.sample(np.linspace(0.0, dur, n))
+    lo = np.asarray(safety.geofence_min_ned_m)
+    hi = np.asarray(safety.geofence_max_ned_m)
+    out = (s.pos_m < lo) | (s.pos_m > hi)
+    if np.any(out):
+        i, axis = (int(v[0]) for v in np.nonzero(out))
+        p = s.pos_m[i]
+        names = _AXIS_FIELD.get(kind or "", (None, None, None))
+        raise CommandError(
+            f"leaves the geofence at t={s.t_s[i]:.2f} s: {'xyz'[axis]}={p[axis]:.3f} m outside "
+            f"[{lo[axis]:g}, {hi[axis]:g}] (safety.geofence_*_ned_m)", names[axis])
+    speed = np.linalg.norm(s.vel_mps, axis=-1)
+    vmax = float(np.max(speed))
+    if vmax > safety.max_speed_mps:
+        raise CommandError(f"peak speed {vmax:.2f} m/s exceeds safety.max_speed_mps "
+                           f"{safety.max_speed_mps:g}", "duration_s" if kind in
+                           ("step", "segment", None) else "period_s")
+
+
+# -- one handler per verb ----------------------------------------------------------------
+@dataclasses.dataclass(frozen=True, slots=True)
+class Verb:
+    """One command's two halves.
+
+    Attributes
+    ----------
+    validate : callable
+        ``validate(service, model) -> arg`` in the caller's thread
+        (``FlightService.submit``): the checks that need the configuration or a file;
+        raises :class:`CommandError`. ``arg`` is what the loop applies.
+    apply : callable
+        ``apply(loop, arg, fresh) -> reply`` in the loop thread (``ControlLoop``) at its
+        next tick, after ``loop.sup.at(…)`` gave the supervisor the tick's time and
+        estimate: the supervisor's decision and what goes with it; ``fresh`` is whether
+        the link is fresh now (``Supervisor.link_fresh``).
+    urgent : bool
+        Goes ahead of the commands queued before it (``kill``).
+    """
+
+    validate: Callable[[Any, Any], Any]
+    apply: Callable[[Any, Any, bool], dict]
+    urgent: bool = False
+
+
+def _as_parsed(svc, model):
+    return model
+
+
+def _trajectory(svc, model: TrajectoryCmd):
+    traj = build_trajectory(model, float(svc.current_x()[2]))
+    check_reference(traj, svc.config.safety, model.spec.kind)
+    return traj
+
+
+def _load_gains(svc, model: Gains):
+    # the mode (DISARMED only) is checked once, in the loop thread (_swap_gains)
+    return svc.load_gains(model.path)
+
+
+def _arm(loop, _cmd, fresh: bool) -> dict:
+    return loop.sup.arm(loop.arm_checks(fresh))
+
+
+def _kill(loop, _cmd, _fresh: bool) -> dict:
+    res = loop.sup.kill()
+    # the vehicle's own cut too: obeyed whoever owns it (a service that only observes a
+    # vehicle another controller flies can still stop it)
+    res["kill_command_sent"] = bool(loop.backend.kill_now())
+    return res
+
+
+def _swap_gains(loop, arg, _fresh: bool) -> dict:
+    sup = loop.sup
+    if not sup.may_swap_gains():
+        return sup.refuse("gains", "gain tables can only be swapped while DISARMED "
+                                   f"(mode is {sup.mode.value})")
+    return loop.on_gains(arg) if loop.on_gains else error("gain swap not supported")
+
+
+#: Every verb the loop applies: the ``cmd/<verb>`` commands, and the service's own
+#: ``shutdown`` (``FlightService.shutdown``) and ``reset`` (``FlightService.reset_vehicle``).
+VERBS: dict[str, Verb] = {
+    "arm": Verb(_as_parsed, _arm),
+    "disarm": Verb(_as_parsed, lambda loop, _cmd, _fresh: loop.sup.disarm()),
+    "takeoff": Verb(_as_parsed, lambda loop, cmd, _fresh: loop.sup.takeoff(cmd)),
+    "land": Verb(_as_parsed, lambda loop, _cmd, _fresh: loop.sup.land()),
+    "hold": Verb(_as_parsed, lambda loop, _cmd, fresh: loop.sup.hold("hold", fresh)),
+    "stop": Verb(_as_parsed, lambda loop, _cmd, fresh: loop.sup.hold("stop", fresh)),
+    "goto": Verb(_as_parsed, lambda loop, cmd, _fresh: loop.sup.goto(cmd)),
+    "trajectory": Verb(_trajectory, lambda loop, traj, _fresh: loop.sup.trajectory(traj)),
+    "kill": Verb(_as_parsed, _kill, urgent=True),
+    "gains": Verb(_load_gains, _swap_gains),
+    "shutdown": Verb(_as_parsed, lambda loop, why, _fresh: loop.sup.shutdown(why)),
+    "reset": Verb(_as_parsed, lambda loop, x0, _fresh: loop.reset_vehicle(x0)),
+}

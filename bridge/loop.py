@@ -7,7 +7,9 @@ Each tick:
    blocks); lockstep: ``backend.wait()`` for the plant's next state (the plant's time is the
    loop's time, so a flight runs as fast as the work allows);
 2. the estimator folds it in (identity for truth links);
-3. queued commands and the newest streamed setpoint are applied (:class:`Supervisor`);
+3. queued commands (the urgent ``kill`` first, then at most 8 others; each by its handler in
+   :data:`bridge.commands.VERBS`) and the newest streamed setpoint are applied
+   (:class:`Supervisor`);
 4. the supervisor's safety rules and mode progression;
 5. the reference at the loop time, the controller step (integrator frozen on the ground),
    or motors off / idle by the supervisor;
@@ -40,7 +42,9 @@ from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
 from spider_link.scheduling import AUTO_RT_PRIORITY, pin_cpus, request_fifo
 
+from .commands import VERBS
 from .supervisor import Mode, MotorState, Supervisor
+from .wire import error, event, reply, state_sample
 
 __all__ = ["ControlLoop", "TimingStats", "Pending", "FAULT_FAILSAFE_TICKS",
            "FAULT_KILL_TICKS"]
@@ -49,6 +53,9 @@ __all__ = ["ControlLoop", "TimingStats", "Pending", "FAULT_FAILSAFE_TICKS",
 FAULT_FAILSAFE_TICKS = 20
 #: … and before the motors are cut (KILLED): 1 s with no tick that completes.
 FAULT_KILL_TICKS = 200
+#: Commands applied per tick, urgent ones (``kill``) first: a flood cannot stretch a tick.
+URGENT_PER_TICK = 8
+COMMANDS_PER_TICK = 8
 
 _MODE_CODE = {m: i for i, m in enumerate(Mode)}
 _MODES = list(Mode)
@@ -157,18 +164,19 @@ class Pending:
     Attributes
     ----------
     verb : str
+        A key of :data:`bridge.commands.VERBS`.
     arg : object
-        Parsed payload (or prebuilt trajectory / controller for ``trajectory`` / ``gains``).
+        What its ``validate`` returned (the parsed payload, a built trajectory, a loaded
+        gain table), applied by its ``apply``.
     done : threading.Event
     result : dict or None
     """
 
-    __slots__ = ("verb", "arg", "done", "result", "cancelled", "lock", "extra")
+    __slots__ = ("verb", "arg", "done", "result", "cancelled", "lock")
 
-    def __init__(self, verb: str, arg, extra: dict | None = None):
+    def __init__(self, verb: str, arg):
         self.verb = verb
         self.arg = arg
-        self.extra = extra or {}
         self.done = threading.Event()
         self.result: dict | None = None
         self.cancelled = False
@@ -190,6 +198,9 @@ class ControlLoop:
     clock : Clock or None
         Wall clock for real-time pacing (default :class:`MonotonicClock`).
     commands : queue.SimpleQueue of Pending
+        Commands in arrival order; at most ``COMMANDS_PER_TICK`` are applied per tick.
+    urgent : queue.SimpleQueue of Pending or None
+        Commands that go ahead of ``commands`` (``kill``).
     telemetry : deque
         Decimated telemetry dicts are appended here.
     telemetry_every : int
@@ -198,13 +209,14 @@ class ControlLoop:
         Flight recorder (``begin``/``record``/``end``), see :mod:`bridge.recorder`.
     gc_mode : {"freeze", "disable", "normal"}
     on_gains : callable or None
-        Called in the loop thread as ``on_gains(pending)`` to swap the controller; returns
-        the reply dict.
+        Called in the loop thread as ``on_gains(arg)`` (what ``gains``' validate loaded) to
+        swap the controller; returns the reply dict.
     """
 
     def __init__(self, backend, estimator, controller, supervisor: Supervisor, period_s: float,
                  clock: Clock | None = None, commands: queue.SimpleQueue | None = None,
-                 telemetry: deque | None = None, telemetry_every: int = 4, recorder=None,
+                 urgent: queue.SimpleQueue | None = None, telemetry: deque | None = None,
+                 telemetry_every: int = 4, recorder=None,
                  gc_mode: str = "freeze", on_gains: Callable | None = None,
                  wait_timeout_s: float = 0.05, realtime_priority: int | str = 0,
                  cpu: set[int] | None = None, recorder_min_free_bytes: int = 0,
@@ -217,6 +229,7 @@ class ControlLoop:
         self.period_ns = int(round(period_s * 1e9))
         self.clock = clock or MonotonicClock()
         self.commands = commands if commands is not None else queue.SimpleQueue()
+        self.urgent = urgent if urgent is not None else queue.SimpleQueue()
         self.telemetry = telemetry if telemetry is not None else deque(maxlen=512)
         self.telemetry_every = max(1, int(telemetry_every))
         self.recorder = recorder
@@ -224,7 +237,6 @@ class ControlLoop:
         self.recorder_min_free_bytes = int(recorder_min_free_bytes)
         self.recorder_on_failure = recorder_on_failure
         self._rec_failures_seen = 0
-        self._rec_begun = False
         self.gc_mode = gc_mode
         self.on_gains = on_gains
         self.wait_timeout_s = float(wait_timeout_s)
@@ -420,9 +432,9 @@ class ControlLoop:
         sup = self.sup
         try:
             if self.fault_streak == 1:
-                sup.on_event({"t": self.t_s, "from": sup.mode.value, "to": sup.mode.value,
-                              "reason": f"loop fault (tick raised, caught): {self.last_fault}",
-                              "fault": True})
+                sup.on_event(event(self.t_s, sup.mode.value, sup.mode.value,
+                                   f"loop fault (tick raised, caught): {self.last_fault}",
+                                   fault=True))
             if self.fault_streak == FAULT_FAILSAFE_TICKS:
                 sup.fault_failsafe(self.t_s, f"{self.fault_streak} ticks in a row raised: "
                                    f"{self.last_fault}")
@@ -493,8 +505,7 @@ class ControlLoop:
     def _notices(self) -> None:
         sup = self.sup
         for text in self._pop_notices():
-            sup.on_event({"t": self.t_s, "from": sup.mode.value, "to": sup.mode.value,
-                          "reason": text, "link": True})
+            sup.on_event(event(self.t_s, sup.mode.value, sup.mode.value, text, link=True))
 
     def _collect(self, k: int) -> None:
         if self.gc_mode == "normal":
@@ -519,9 +530,9 @@ class ControlLoop:
                 self.estimator_faults += 1
                 self.last_fault = f"estimator: {type(exc).__name__}: {exc}"
                 if self.stats.ticks - self._est_fault_tick > 200:  # first of a run of them
-                    sup.on_event({"t": t_s, "from": sup.mode.value, "to": sup.mode.value,
-                                  "reason": f"estimator fault (sample ignored): "
-                                            f"{type(exc).__name__}: {exc}", "fault": True})
+                    sup.on_event(event(t_s, sup.mode.value, sup.mode.value,
+                                       "estimator fault (sample ignored): "
+                                       f"{type(exc).__name__}: {exc}", fault=True))
                 self._est_fault_tick = self.stats.ticks
                 x = self.x
                 obs = None
@@ -552,17 +563,9 @@ class ControlLoop:
         wall_s = now_ns * 1e-9
         obs_age_s = (now_ns - self.last_obs_wall_ns) * 1e-9 if self.last_obs_wall_ns else \
             math.inf
-        fresh = obs_age_s <= sup.safety.link_timeout_s
-        # commands (bounded per tick)
-        cq = self.commands
-        for _ in range(8):
-            if cq.empty():
-                break
-            try:
-                p = cq.get_nowait()
-            except queue.Empty:
-                break
-            self._apply(p, t_s, wall_s, fresh)
+        fresh = sup.link_fresh(obs_age_s)
+        if not (self.urgent.empty() and self.commands.empty()):
+            self._take_commands(t_s, wall_s, fresh)
         sp = self._setpoint
         if sp is not None and sp[2] != self._sp_seen:
             self._sp_seen = sp[2]
@@ -575,9 +578,9 @@ class ControlLoop:
                 self.setpoints_rejected += 1
                 self._sp_rejects += 1
                 if self._sp_rejects == 1:  # note the first of a run of rejections
-                    sup.on_event({"t": t_s, "from": sup.mode.value, "to": sup.mode.value,
-                                  "reason": f"rejected setpoint: {err['error']}",
-                                  "rejected": "setpoint"})
+                    sup.on_event(event(t_s, sup.mode.value, sup.mode.value,
+                                       f"rejected setpoint: {err['error']}",
+                                       rejected="setpoint"))
         sp_age = (now_ns - self._sp_wall_ns) * 1e-9 if self._sp_wall_ns else math.inf
         est_age = (now_ns - self.last_est_wall_ns) * 1e-9 if self.last_est_wall_ns else math.inf
         sup.tick(t_s, wall_s, x, obs_age_s, sp_age, est_age)
@@ -606,12 +609,10 @@ class ControlLoop:
         compute_ns = self.clock.now_ns() - now_ns
         if rec is not None:
             try:
-                # only flights make flight files: from arming to DISARMED (a kill while
-                # DISARMED is not a flight)
-                if rec.active or (sup.armed and not self._rec_begun):
-                    if not rec.active:
-                        self._rec_begun = True  # once per arming, even if it fails
-                        rec.begin()
+                # only flights make flight files: the service begins one at the arming
+                # event (FlightService._on_event: the file starts with it), it ends here on
+                # DISARMED (a kill while DISARMED is not a flight)
+                if rec.active:
                     rec.record(t_s, wall_s, self.t_cmd_s, fresh_obs, self.x_obs, x, self.ref,
                                u, _MODE_CODE[mode], period_err_ns, compute_ns,
                                ctrl.saturated and motors == MotorState.CONTROL,
@@ -620,8 +621,6 @@ class ControlLoop:
                     if mode == Mode.DISARMED:
                         rec.end("disarmed")
                 rec.service()
-                if not sup.armed and not rec.active:
-                    self._rec_begun = False
                 if rec.flight_failures != self._rec_failures_seen:
                     self._rec_failures_seen = rec.flight_failures
                     self.recorder_error = rec.error
@@ -633,61 +632,58 @@ class ControlLoop:
                 self.recorder_error = f"{type(exc).__name__}: {exc}"
         self.seq += 1
         if self.seq % self.telemetry_every == 0:
-            bv = self._battery_now()
-            self.telemetry.append({
-                "t": round(t_s, 6), "x": x.tolist(), "ref": self.ref[:4].tolist(),
-                "u": u.tolist(), "mode": mode.value, "seq": self.seq,
-                "battery_v": None if bv is None else round(bv, 3)})
+            self.telemetry.append(state_sample(t_s, x, self.ref, u, mode.value, self.seq,
+                                               self._battery_now()))
         self.stats.add(period_err_ns, compute_ns)
         if self.stats.ticks == 1:
             self.ticks_done.set()
 
-    def _arm_allowed(self) -> str | None:
-        """Why the backend refuses to arm (link worse than its limits), or None."""
-        ok, why = self.backend.arm_allowed()
-        return None if ok else f"link not ready to arm: {why}"
+    def arm_checks(self, fresh: bool) -> list[str]:
+        """Every reason not to arm now, the first first (:meth:`Supervisor.arm_checks`
+        orders them), with what only the loop can ask: the backend's verdict on its link
+        and, while DISARMED, the recorder's on its folder."""
+        ok, link = self.backend.arm_allowed()
+        rec = self.recorder
+        recorder = rec.check(self.recorder_min_free_bytes) \
+            if rec is not None and self.sup.mode == Mode.DISARMED else None
+        return self.sup.arm_checks(fresh, link=None if ok else link, recorder=recorder)
 
-    def _apply(self, p: Pending, t_s: float, wall_s: float, fresh: bool) -> None:
+    def reset_vehicle(self, x0: np.ndarray) -> dict:
+        """``reset`` (loop thread): restart the vehicle's run at ``x0`` (shape (12,)) where
+        the backend can (the software plant); only while DISARMED."""
+        sup = self.sup
+        if sup.mode != Mode.DISARMED:
+            return sup.refuse("reset", "the vehicle can only be reset while DISARMED "
+                                       f"(mode is {sup.mode.value})")
+        try:
+            self.backend.reset(x0)
+        except Exception as exc:  # noqa: BLE001 - BackendError, OSError
+            return error(f"reset failed: {exc}")
+        self.estimator.reset(None)
+        self.controller.reset()
+        return reply(sup.mode.value)
+
+    def _take_commands(self, t_s: float, wall_s: float, fresh: bool) -> None:
+        """Apply the urgent commands first, then the others in arrival order (each queue
+        bounded per tick: a flood cannot stretch a tick)."""
+        self.sup.at(t_s, wall_s, self.x)
+        for q, most in ((self.urgent, URGENT_PER_TICK), (self.commands, COMMANDS_PER_TICK)):
+            for _ in range(most):
+                try:
+                    p = q.get_nowait()
+                except queue.Empty:
+                    break
+                self._apply(p, fresh)
+
+    def _apply(self, p: Pending, fresh: bool) -> None:
         with p.lock:
             if p.cancelled:
                 return
+            verb = VERBS.get(p.verb)
             try:
-                if p.verb == "reset":
-                    if self.sup.mode != Mode.DISARMED:
-                        res = self.sup._refuse("reset", "the vehicle can only be reset while "
-                                               f"DISARMED (mode is {self.sup.mode.value})")
-                    else:
-                        try:
-                            self.backend.reset(p.arg)
-                        except Exception as exc:  # noqa: BLE001 - BackendError, OSError
-                            res = {"ok": False, "error": f"reset failed: {exc}", "field": None}
-                        else:
-                            self.estimator.reset(None)
-                            self.controller.reset()
-                            res = {"ok": True, "mode": self.sup.mode.value}
-                elif p.verb == "gains":
-                    if not self.sup.may_swap_gains():
-                        res = self.sup._refuse("gains", "gain tables can only be swapped while "
-                                               f"DISARMED (mode is {self.sup.mode.value})")
-                    else:
-                        res = self.on_gains(p) if self.on_gains else \
-                            {"ok": False, "error": "gain swap not supported", "field": None}
-                elif p.verb == "arm" and (ready := self._arm_allowed()) is not None:
-                    res = self.sup._refuse("arm", ready)
-                elif p.verb == "arm" and (low := self.sup.battery_refusal()) is not None:
-                    res = self.sup._refuse("arm", low)
-                elif p.verb == "arm" and self.recorder is not None and self.sup.mode == \
-                        Mode.DISARMED and (why := self.recorder.check(
-                            self.recorder_min_free_bytes)) is not None:
-                    res = self.sup._refuse("arm", f"recorder not ready: {why}")
-                else:
-                    res = self.sup.request(p.verb, p.arg, t_s, wall_s, self.x, fresh)
-                    if p.verb == "kill":
-                        # the vehicle's own cut too: obeyed whoever owns it (a service that
-                        # only observes a vehicle another controller flies can still stop it)
-                        res["kill_command_sent"] = bool(self.backend.kill_now())
+                res = verb.apply(self, p.arg, fresh) if verb is not None else \
+                    self.sup.refuse(p.verb, f"unknown command {p.verb!r}", "verb")
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop
-                res = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}",
-                       "field": None}
+                res = error(f"internal error: {type(exc).__name__}: {exc}")
             p.result = res
             p.done.set()

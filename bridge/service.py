@@ -1,9 +1,10 @@
 """The flight service core: backend + estimator + controller + supervisor + loop thread.
 
-:class:`FlightService` is what the Zenoh edge (:mod:`bridge.server`) wraps. It is thread
-safe from the outside: :meth:`FlightService.submit` validates a command in the caller's
-thread (payload, geofence, gain-table file), queues it, and waits for the loop thread to
-apply it at its next tick; nothing a caller does can block or disturb the loop.
+:class:`FlightService` is what the Zenoh edge (:mod:`bridge.zenoh_server`) wraps. It is
+thread safe from the outside: :meth:`FlightService.submit` parses a command and has its
+handler (:data:`bridge.commands.VERBS`) validate it in the caller's thread (payload,
+geofence, gain-table file), queues it, and waits for the loop thread to apply it at its
+next tick; nothing a caller does can block or disturb the loop.
 """
 
 from __future__ import annotations
@@ -25,10 +26,11 @@ from spider_link.control import stable_link_id
 from spider_link.scheduling import placement
 
 from .backends import create_backend
-from .commands import CommandError, Goto, Setpoint, TrajectoryCmd, parse_payload
+from .commands import VERBS, CommandError, Setpoint, parse_payload
 from .config import ConfigError, ServiceConfig
 from .loop import ControlLoop, Pending
-from .supervisor import Supervisor, build_trajectory, check_reference
+from .supervisor import Supervisor
+from .wire import error, event, is_ok, reply
 
 __all__ = ["FlightService"]
 
@@ -49,12 +51,11 @@ class FlightService:
     ----------
     vehicle_id : str
     telemetry : collections.deque
-        Dicts ``{"t", "x" (12), "ref" [x, y, z, ψ], "u" (4, ω²), "mode", "seq"}`` appended by
-        the loop at ``config.telemetry.state_hz`` (maxlen 512; the publisher pops from the
-        left).
+        :class:`bridge.wire.StateSample` s appended by the loop at
+        ``config.telemetry.state_hz`` (maxlen 512; the publisher pops from the left).
     events : collections.deque
-        Dicts ``{"seq", "t", "from", "to", "reason"}`` (plus ``"rejected": verb`` for state
-        refusals) on every supervisor transition (maxlen 512).
+        :class:`bridge.wire.Event` s (``seq`` numbered here) on every supervisor transition
+        and refusal (maxlen 512).
 
     Raises
     ------
@@ -75,6 +76,7 @@ class FlightService:
         self._event_seq = 0
         self._event_lock = threading.Lock()
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._urgent: queue.SimpleQueue = queue.SimpleQueue()  # kill: ahead of the others
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._loop: ControlLoop | None = None
@@ -103,7 +105,9 @@ class FlightService:
         rec = self._recorder
         if rec is not None:
             if ev.get("from") == "DISARMED" and ev.get("to") == "ARMED" and not rec.active:
-                rec.begin()  # the flight starts with its first event (the loop records on)
+                # the one place a flight file begins: with the flight's first event (the
+                # loop records rows while it is active and ends it on DISARMED)
+                rec.begin()
             rec.note_event(ev)
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -161,7 +165,8 @@ class FlightService:
             every = max(1, int(round(1.0 / (cfg.telemetry.state_hz * period))))
             self._loop = ControlLoop(
                 self.backend, estimator, controller, sup, period, clock=self.clock,
-                commands=self._commands, telemetry=self.telemetry, telemetry_every=every,
+                commands=self._commands, urgent=self._urgent, telemetry=self.telemetry,
+                telemetry_every=every,
                 recorder=rec, gc_mode=cfg.loop.gc_mode, on_gains=self._swap_gains,
                 wait_timeout_s=min(0.05, cfg.safety.link_timeout_s / 2),
                 realtime_priority=cfg.loop.realtime_priority, cpu=loop_cpus,
@@ -185,9 +190,9 @@ class FlightService:
         try:
             self._loop.run(self._stop)
         except BaseException as exc:  # noqa: BLE001 - reported via status and an event
-            self._on_event({"t": self._loop.t_s, "from": self._supervisor.mode.value,
-                            "to": self._supervisor.mode.value,
-                            "reason": f"loop crashed: {type(exc).__name__}: {exc}"})
+            mode = self._supervisor.mode.value
+            self._on_event(event(self._loop.t_s, mode, mode,
+                                 f"loop crashed: {type(exc).__name__}: {exc}"))
 
     def _recorder_meta(self) -> dict:
         s = self._schedule
@@ -228,8 +233,21 @@ class FlightService:
         self.rejected_commands += 1
         return err.as_reply() if isinstance(err, CommandError) else err
 
-    def _current_x(self) -> np.ndarray:
+    def current_x(self) -> np.ndarray:
+        """A copy of the newest state estimate, shape (12,) (zeros before the start)."""
         return self._loop.x.copy() if self._loop is not None else np.zeros(12)
+
+    def _queue(self, p: Pending, urgent: bool, timeout_s: float, late: str) -> dict:
+        """Hand ``p`` to the loop thread and wait for its reply; ``late`` is the error when
+        the loop does not take it within ``timeout_s`` (the command is then cancelled: it
+        is never applied later)."""
+        (self._urgent if urgent else self._commands).put(p)
+        if not p.done.wait(timeout_s):
+            with p.lock:
+                if not p.done.is_set():
+                    p.cancelled = True
+                    return error(late)
+        return p.result or error("no result")
 
     def submit(self, verb: str, payload: bytes | str | dict | None = None) -> dict:
         """Validate and execute a command at the loop's next tick.
@@ -247,6 +265,12 @@ class FlightService:
         dict
             ``{"ok": True, "mode": …, …}`` with what was done, or
             ``{"ok": False, "error": …, "field": …}``. Never raises for bad input.
+
+        Notes
+        -----
+        The payload is parsed here (:func:`bridge.commands.parse_payload`), then the verb's
+        handler (:data:`bridge.commands.VERBS`) validates it in this thread and applies it
+        in the loop thread; ``kill`` goes ahead of the commands queued before it.
         """
         try:
             if not isinstance(verb, str):
@@ -254,7 +278,7 @@ class FlightService:
             model = parse_payload(verb, payload)
         except CommandError as exc:
             return self._reject(exc)
-        if verb == "setpoint":
+        if verb == "setpoint":  # streamed: no reply from the loop
             err = self._put_model_setpoint(model)
             return err if err is not None else {"ok": True, "queued": True}
         if not self.running:
@@ -265,35 +289,16 @@ class FlightService:
                 return {"ok": sent, "mode": "KILLED", "note": "control loop not running: "
                         "motors off sent to the vehicle directly",
                         **({} if sent else {"error": "sending motors off failed"})}
-            return self._reject({"ok": False, "error": "service not running", "field": None})
-        arg = model
+            return self._reject(error("service not running"))
+        handler = VERBS[verb]
         try:
-            if verb == "trajectory":
-                assert isinstance(model, TrajectoryCmd)
-                traj = build_trajectory(model, float(self._current_x()[2]))
-                check_reference(traj, self.config.safety, model.spec.kind)
-                arg = traj
-            elif verb == "goto":
-                assert isinstance(model, Goto)
-            elif verb == "gains":
-                if not self._supervisor.may_swap_gains():
-                    return self._reject(self._supervisor._refuse(
-                        "gains", "gain tables can only be swapped while DISARMED "
-                        f"(mode is {self._supervisor.mode.value})"))
-                arg = self._load_gains(model.path)
+            arg = handler.validate(self, model)
         except CommandError as exc:
             return self._reject(exc)
-        p = Pending(verb, arg)
-        self._commands.put(p)
-        if not p.done.wait(_REPLY_TIMEOUT_S):
-            with p.lock:
-                if not p.done.is_set():
-                    p.cancelled = True
-                    return self._reject({"ok": False, "error": "the control loop did not take "
-                                         f"the command within {_REPLY_TIMEOUT_S:g} s",
-                                         "field": None})
-        res = p.result or {"ok": False, "error": "no result", "field": None}
-        if res.get("ok"):
+        res = self._queue(Pending(verb, arg), handler.urgent, _REPLY_TIMEOUT_S,
+                          f"the control loop did not take the command within "
+                          f"{_REPLY_TIMEOUT_S:g} s")
+        if is_ok(res):
             self.accepted_commands += 1
         else:
             self.rejected_commands += 1
@@ -315,16 +320,9 @@ class FlightService:
             not running (nothing to land: the loop's last act was motors off).
         """
         if not self.running:
-            return {"ok": False, "error": "service not running", "field": None}
-        p = Pending("shutdown", why)
-        self._commands.put(p)
-        if not p.done.wait(_REPLY_TIMEOUT_S):
-            with p.lock:
-                if not p.done.is_set():
-                    p.cancelled = True
-                    return {"ok": False, "error": "the control loop did not take the "
-                            "shutdown", "field": None}
-        return p.result
+            return error("service not running")
+        return self._queue(Pending("shutdown", why), False, _REPLY_TIMEOUT_S,
+                           "the control loop did not take the shutdown")
 
     @property
     def mode(self) -> str:
@@ -349,26 +347,32 @@ class FlightService:
             ``{"ok": True, …}`` or an error reply.
         """
         if not self.running:
-            return {"ok": False, "error": "service not running", "field": None}
+            return error("service not running")
         try:
             x, y, z, yaw = (float(v) for v in pose_ned)
         except (TypeError, ValueError):
-            return {"ok": False, "error": "pose_ned must be 4 numbers", "field": "pose_ned"}
+            return error("pose_ned must be 4 numbers", "pose_ned")
         if not all(math.isfinite(v) for v in (x, y, z, yaw)) or z > 0.0:
-            return {"ok": False, "error": "pose must be finite with z <= 0", "field": "pose_ned"}
+            return error("pose must be finite with z <= 0", "pose_ned")
         x0 = np.zeros(12)
         x0[[0, 1, 2, 5]] = x, y, z, yaw
-        p = Pending("reset", x0)
-        self._commands.put(p)
-        if not p.done.wait(_REPLY_TIMEOUT_S + 2.0):
-            with p.lock:
-                if not p.done.is_set():
-                    p.cancelled = True
-                    return {"ok": False, "error": "the control loop did not take the reset",
-                            "field": None}
-        return p.result
+        return self._queue(Pending("reset", x0), False, _REPLY_TIMEOUT_S + 2.0,
+                           "the control loop did not take the reset")
 
-    def _load_gains(self, path_text: str):
+    def load_gains(self, path_text: str) -> tuple:
+        """``gains``' validation (caller's thread): load the table at ``path_text`` and
+        build its controller.
+
+        Returns
+        -------
+        tuple
+            ``(schedule, controller, path)`` for :meth:`_swap_gains`.
+
+        Raises
+        ------
+        CommandError
+            The table does not load, or its period is not the loop's (field ``path``).
+        """
         from spider_hil.gaintable import GainTableError, load_table
 
         path = Path(path_text).expanduser()
@@ -393,20 +397,22 @@ class FlightService:
                                f"{self._schedule.period_s} s", "path")
         return (schedule, controller, path)
 
-    def _swap_gains(self, p: Pending) -> dict:
-        schedule, controller, path = p.arg
+    def _swap_gains(self, arg: tuple) -> dict:
+        """``gains`` in the loop thread (DISARMED: checked by its handler): fly ``arg``,
+        what :meth:`load_gains` returned."""
+        schedule, controller, path = arg
         self._loop.controller = controller
         self._schedule = schedule
         self._gains_path = path
-        self._on_event({"t": self._loop.t_s, "from": self._supervisor.mode.value,
-                        "to": self._supervisor.mode.value,
-                        "reason": f"gain table swapped to {schedule.table_id} ({path})"})
-        return {"ok": True, "mode": self._supervisor.mode.value,
-                "gains": {"id": schedule.table_id, "sha256": schedule.sha256, "path": str(path)}}
+        mode = self._supervisor.mode.value
+        self._on_event(event(self._loop.t_s, mode, mode,
+                             f"gain table swapped to {schedule.table_id} ({path})"))
+        return reply(mode, gains={"id": schedule.table_id, "sha256": schedule.sha256,
+                                  "path": str(path)})
 
     def _put_model_setpoint(self, model: Setpoint) -> dict | None:
         if not self.running:
-            return self._reject({"ok": False, "error": "service not running", "field": None})
+            return self._reject(error("service not running"))
         self._loop.put_setpoint(model)
         return None
 
@@ -440,9 +446,9 @@ class FlightService:
             sup = self._supervisor
             mode = sup.mode.value if sup is not None else "DISARMED"
             t = self._loop.t_s if self._loop is not None else 0.0
-            self._on_event({"t": t, "from": mode, "to": mode, "rejected": stream,
-                            "reason": f"rejected {stream}: {why} (first of a run; counted in "
-                                      f"status.setpoints / status.zenoh)"})
+            self._on_event(event(t, mode, mode, f"rejected {stream}: {why} (first of a run; "
+                                                "counted in status.setpoints / status.zenoh)",
+                                 rejected=stream))
 
     # -- status ----------------------------------------------------------------------------
     def loop_stats(self) -> dict:
@@ -502,7 +508,7 @@ class FlightService:
         if loop is not None and loop.last_obs_wall_ns:
             age = (time.monotonic_ns() - loop.last_obs_wall_ns) * 1e-9
             h["observation_age_s"] = round(age, 4)
-            h["fresh"] = age <= self.config.safety.link_timeout_s
+            h["fresh"] = sup is not None and sup.link_fresh(age)
         else:
             h["observation_age_s"] = None
             h["fresh"] = False

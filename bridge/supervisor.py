@@ -7,10 +7,12 @@ States::
 
 The loop calls :meth:`Supervisor.tick` every period with the state estimate, the vehicle
 time ``t_s`` (plant time in lockstep, loop time in real time) and wall-clock ages (link,
-setpoint stream); commands come in through :meth:`Supervisor.request` and
-:meth:`Supervisor.setpoint`. The supervisor decides the mode, whether the motors are off,
-idle or under control, whether the controller's integrator is frozen, and the reference
-(:meth:`Supervisor.fill_ref`). Every transition is reported through ``on_event`` as
+setpoint stream); commands come in through one method per verb (:meth:`Supervisor.arm`,
+:meth:`Supervisor.takeoff`, …, called by :data:`bridge.commands.VERBS` at
+:meth:`Supervisor.at` the tick's time and estimate) and :meth:`Supervisor.setpoint`. The
+supervisor decides the mode, whether the motors are off, idle or under control, whether
+the controller's integrator is frozen, and the reference (:meth:`Supervisor.fill_ref`).
+Every transition is reported through ``on_event`` as a :class:`bridge.wire.Event`
 ``{"t", "from", "to", "reason"}``.
 
 Rules
@@ -40,7 +42,9 @@ import numpy as np
 from spider_hil import trajectories as tr
 from spider_hil.conventions import State
 
-from .commands import CommandError, Figure8Traj, Goto, Setpoint, TrajectoryCmd
+# build_trajectory and check_reference: validation in the caller's thread (bridge.commands),
+# here too for the callers that know them from here
+from .commands import Goto, Setpoint, Takeoff, build_trajectory, check_reference
 from .config import (
     LAND_BELOW_M,
     LANDED_SETTLE_S,
@@ -48,6 +52,7 @@ from .config import (
     TAKEOFF_REACHED_M,
     SafetyConfig,
 )
+from .wire import ErrorReply, error, event, reply
 
 __all__ = ["Mode", "Supervisor", "build_trajectory", "check_reference", "MotorState"]
 
@@ -74,83 +79,6 @@ class MotorState(enum.IntEnum):
 
 
 _FLYING = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING, Mode.LANDING})
-_CHECK_DT_S = 0.05  # reference sampling step for geofence / speed checks (s)
-
-
-def build_trajectory(cmd: TrajectoryCmd, z_now_m: float) -> tr._TrajectoryBase:
-    """Turn a validated ``trajectory`` command into a :mod:`spider_hil.trajectories` object.
-
-    Parameters
-    ----------
-    cmd : TrajectoryCmd
-    z_now_m : float
-        Current altitude (m, NED), used where the command leaves ``z_m`` unset.
-
-    Returns
-    -------
-    trajectory
-        Finite duration (a figure-8 without ``duration_s`` flies one loop).
-
-    Raises
-    ------
-    CommandError
-    """
-    spec = cmd.spec
-    d = spec.model_dump()
-    if "z_m" in d and d["z_m"] is None:
-        d["z_m"] = float(z_now_m)
-    if d.get("duration_s") is None and isinstance(spec, Figure8Traj):
-        d["duration_s"] = 2.0 * math.pi * spec.period_s
-    try:
-        return tr.parse_trajectory(d)
-    except tr.TrajectoryError as exc:
-        raise CommandError(str(exc)) from None
-
-
-_AXIS_FIELD = {"step": ("x_m", "y_m", "z_m"), "segment": ("x_m", "y_m", "z_m"),
-               "figure8": ("ax_m", "ay_m", "z_m"), "lemniscate": ("ax_m", "ay_m", "az_mps"),
-               "helix": ("ax_m", "ay_m", "az_mps")}
-
-
-def check_reference(traj, safety: SafetyConfig, kind: str | None = None) -> None:
-    """Refuse a reference that leaves the geofence or exceeds the speed limit anywhere.
-
-    Samples the whole trajectory every 50 ms (vectorised).
-
-    Parameters
-    ----------
-    traj : trajectory
-        Finite duration.
-    safety : SafetyConfig
-    kind : str or None
-        Command kind, to name the field that is out of range.
-
-    Raises
-    ------
-    CommandError
-        Naming the first point outside the box or the peak speed.
-    """
-    dur = traj.duration_s
-    if dur is None:
-        raise CommandError("trajectory must have a finite duration_s", "duration_s")
-    n = max(2, int(math.ceil(dur / _CHECK_DT_S)) + 1)
-    s = traj.sample(np.linspace(0.0, dur, n))
-    lo = np.asarray(safety.geofence_min_ned_m)
-    hi = np.asarray(safety.geofence_max_ned_m)
-    out = (s.pos_m < lo) | (s.pos_m > hi)
-    if np.any(out):
-        i, axis = (int(v[0]) for v in np.nonzero(out))
-        p = s.pos_m[i]
-        names = _AXIS_FIELD.get(kind or "", (None, None, None))
-        raise CommandError(
-            f"leaves the geofence at t={s.t_s[i]:.2f} s: {'xyz'[axis]}={p[axis]:.3f} m outside "
-            f"[{lo[axis]:g}, {hi[axis]:g}] (safety.geofence_*_ned_m)", names[axis])
-    speed = np.linalg.norm(s.vel_mps, axis=-1)
-    vmax = float(np.max(speed))
-    if vmax > safety.max_speed_mps:
-        raise CommandError(f"peak speed {vmax:.2f} m/s exceeds safety.max_speed_mps "
-                           f"{safety.max_speed_mps:g}", "duration_s" if kind in
-                           ("step", "segment", None) else "period_s")
 
 
 def _in_box(p, safety: SafetyConfig) -> str | None:
@@ -210,7 +138,6 @@ class Supervisor:
         self._x = np.zeros(12)
         self._xl = [0.0] * 12  # the same state as plain floats (read by the rules)
         self._traj_dur: float | None = None
-        self.fresh = False
         self._battery_v: float | None = None
         self._battery_warned = False
         #: why the service is stopping (set by the ``shutdown`` request); from then on only
@@ -238,12 +165,13 @@ class Supervisor:
         if to == Mode.TAKEOFF:
             self._reset_controller = True
         self._landed_since = None
-        self.on_event({"t": self._t_s, "from": frm.value, "to": to.value, "reason": reason})
+        self.on_event(event(self._t_s, frm.value, to.value, reason))
 
-    def _refuse(self, verb: str, msg: str, field: str | None = None) -> dict:
-        self.on_event({"t": self._t_s, "from": self.mode.value, "to": self.mode.value,
-                       "reason": f"rejected {verb}: {msg}", "rejected": verb})
-        return {"ok": False, "error": msg, "field": field}
+    def refuse(self, verb: str, msg: str, field: str | None = None) -> ErrorReply:
+        """Refuse ``verb``: an event (``"rejected": verb``) and the error reply."""
+        self.on_event(event(self._t_s, self.mode.value, self.mode.value,
+                            f"rejected {verb}: {msg}", rejected=verb))
+        return error(msg, field)
 
     def _set_x(self, x: np.ndarray) -> None:
         self._x = x
@@ -308,175 +236,271 @@ class Supervisor:
         out[4:] = 0.0
         return out
 
-    # -- commands --------------------------------------------------------------------------
+    # -- commands (one method per verb; bridge.commands.VERBS calls them from the loop) --
+    def at(self, t_s: float, wall_s: float, x: np.ndarray) -> None:
+        """The vehicle time, wall time (s) and state estimate (shape (12,)) the commands of
+        this tick are applied at."""
+        self._t_s, self._wall_s = t_s, wall_s
+        self._set_x(x)
+
+    def link_fresh(self, obs_age_s: float) -> bool:
+        """The one rule of a fresh link: the newest observation arrived at most
+        ``safety.link_timeout_s`` ago (wall time, s)."""
+        return obs_age_s <= self.safety.link_timeout_s
+
     def request(self, verb: str, cmd, t_s: float, wall_s: float, x: np.ndarray,
                 fresh: bool = True) -> dict:
-        """Apply a validated command.
+        """Apply a validated command as the loop would, without one (tests, tools).
+
+        The loop applies commands through :data:`bridge.commands.VERBS` (which adds what
+        only the loop knows: the link's and the recorder's arm verdicts, the vehicle's own
+        cut); this is the supervisor's share of it.
 
         Parameters
         ----------
         verb : str
             ``arm``, ``disarm``, ``takeoff``, ``land``, ``hold``, ``stop``, ``goto``,
-            ``trajectory``, ``kill``.
-        cmd : BaseModel or trajectory
+            ``trajectory``, ``kill``, ``shutdown``.
+        cmd : BaseModel, trajectory or str
             The parsed payload; for ``trajectory`` the built (and checked) trajectory
-            object (:func:`build_trajectory`, :func:`check_reference`).
+            object (:func:`build_trajectory`, :func:`check_reference`); for ``shutdown``
+            why.
         t_s, wall_s : float
             Vehicle time and wall time (s).
         x : ndarray, shape (12,)
             State estimate.
         fresh : bool
-            Whether the link is currently fresh.
+            Whether the link is currently fresh (:meth:`link_fresh`).
 
         Returns
         -------
         dict
-            ``{"ok": True, "mode": …, …}`` or ``{"ok": False, "error": …, "field": …}``.
+            A :class:`bridge.wire.Reply` or :class:`bridge.wire.ErrorReply`.
         """
-        self._t_s, self._wall_s = t_s, wall_s
-        self._set_x(x)
-        self.fresh = fresh
-        m = self.mode
-        s = self.safety
-        if verb == "kill":
-            prev = m.value
-            if m != Mode.KILLED:
-                self._go(Mode.KILLED, "kill command")
-            return {"ok": True, "mode": self.mode.value, "from": prev}
-        if verb == "shutdown":
-            return self._shutdown(str(cmd), t_s)
-        if self.stopping is not None and verb not in ("land", "disarm"):
-            return self._refuse(verb, f"service stopping ({self.stopping}): only land, disarm "
-                                      "and kill are accepted")
+        self.at(t_s, wall_s, x)
         if verb == "arm":
-            if m != Mode.DISARMED:
-                return self._refuse(verb, f"only DISARMED accepts arm (mode is {m.value})")
-            if not fresh:
-                return self._refuse(verb, "no fresh observation from the vehicle (link down)")
-            if not self._landed():
-                return self._refuse(verb, f"vehicle not on the ground (z={x[State.Z]:.3f} m)")
-            why = _in_box((x[0], x[1], x[2]), s)
-            if why:
-                return self._refuse(verb, f"vehicle outside the geofence: {why}")
-            tilt = max(abs(float(x[State.ROLL])), abs(float(x[State.PITCH])))
-            if tilt > 0.2:
-                return self._refuse(verb, f"vehicle not level (tilt {tilt:.2f} rad)")
-            self._set_hold(self._pose())
-            self._armed_t = t_s
-            self._go(Mode.ARMED, "arm command")
-            return {"ok": True, "mode": self.mode.value}
-        if verb == "disarm":
-            if m == Mode.DISARMED:
-                return {"ok": True, "mode": m.value, "note": "already disarmed"}
-            if m in (Mode.ARMED, Mode.KILLED) or (m == Mode.FAILSAFE and self._landed()):
-                self._go(Mode.DISARMED, "disarm command")
-                return {"ok": True, "mode": self.mode.value}
-            return self._refuse(verb, f"cannot disarm in flight (mode {m.value}); "
-                                      "use land, or kill to cut the motors")
-        if verb == "takeoff":
-            if m != Mode.ARMED:
-                return self._refuse(verb, f"only ARMED accepts takeoff (mode is {m.value})",)
-            alt = float(cmd.altitude_m)
-            if alt > s.max_altitude_m:
-                return self._refuse(verb, f"altitude {alt:g} m above safety.max_altitude_m "
-                                          f"{s.max_altitude_m:g}", "altitude_m")
-            if -alt < s.geofence_min_ned_m[2]:
-                return self._refuse(verb, f"altitude {alt:g} m is above the geofence ceiling "
-                                          f"z={s.geofence_min_ned_m[2]:g}", "altitude_m")
-            p0 = self._pose()
-            start = (p0[0], p0[1], min(p0[2], 0.0), p0[3])
-            end = (p0[0], p0[1], -alt, p0[3])
-            dur = tr.min_jerk_duration_s(start, end, s.takeoff_speed_mps * 1.875)
-            self._start(tr.Segment(start=start, end=end, duration_s=dur), t_s)
-            self._go(Mode.TAKEOFF, f"takeoff to {alt:g} m")
-            return {"ok": True, "mode": self.mode.value, "altitude_m": alt,
-                    "duration_s": round(dur, 3)}
-        if verb == "land":
-            if m == Mode.ARMED:
-                self._go(Mode.DISARMED, "land command while on the ground")
-                return {"ok": True, "mode": self.mode.value}
-            if m in (Mode.DISARMED, Mode.KILLED):
-                return self._refuse(verb, f"not flying (mode {m.value})")
-            if m == Mode.LANDING:
-                return {"ok": True, "mode": m.value, "note": "already landing"}
-            dur = self._begin_landing(t_s)
-            self._go(Mode.LANDING, "land command")
-            return {"ok": True, "mode": self.mode.value, "duration_s": round(dur, 3)}
+            return self.arm(self.arm_checks(fresh))
         if verb in ("hold", "stop"):
-            if m in (Mode.DISARMED, Mode.ARMED, Mode.KILLED):
-                return self._refuse(verb, f"not flying (mode {m.value})")
-            if m == Mode.FAILSAFE and not fresh:
-                return self._refuse(verb, "link still down; FAILSAFE continues")
-            self._set_hold(self._pose())
-            self._go(Mode.HOLD, f"{verb} command")
-            return {"ok": True, "mode": self.mode.value,
-                    "hold": [round(v, 4) for v in self._hold], "stopping": self.stopping}
-        if verb in ("goto", "trajectory"):
-            if m not in (Mode.HOLD, Mode.TRACKING):
-                return self._refuse(verb, f"only HOLD or TRACKING accept {verb} "
-                                          f"(mode is {m.value})")
-            p0 = self._pose()
-            if verb == "goto":
-                assert isinstance(cmd, Goto)
-                end = (cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad)
-                why = _in_box(end, s)
-                if why:
-                    return self._refuse(verb, f"target outside the geofence: {why}",
-                                        {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]])
-                yaw1 = p0[3] + ((end[3] - p0[3] + math.pi) % (2 * math.pi) - math.pi)
-                end = (end[0], end[1], end[2], yaw1)
-                dur = cmd.duration_s or tr.min_jerk_duration_s(p0, end, s.join_speed_mps * 1.875)
-                seg = tr.Segment(start=p0, end=end, duration_s=dur)
-                peak = 1.875 * math.dist(p0[:3], end[:3]) / dur
-                if peak > s.max_speed_mps:
-                    return self._refuse(verb, f"peak speed {peak:.2f} m/s exceeds "
-                                              f"safety.max_speed_mps {s.max_speed_mps:g}",
-                                        "duration_s")
-                self._start(seg, t_s)
-                self._go(Mode.TRACKING, f"goto ({end[0]:g}, {end[1]:g}, {end[2]:g})")
-                return {"ok": True, "mode": self.mode.value, "duration_s": round(dur, 3)}
-            # Fly the path easing in from rest and out to rest (same geometry, time-warped):
-            # no velocity step at the start nor a dead stop at the end (SPEC §8 paths start
-            # at speed; a step of 0.45 m/s costs ≈ 25 cm of tracking error).
-            traj = tr.eased(cmd)
-            ramps = ([round(traj.ramp_in_s, 3), round(traj.ramp_out_s, 3)]
-                     if isinstance(traj, tr.Eased) else [0.0, 0.0])
-            start = traj.start_pose()
-            dist = math.dist(p0[:3], start[:3])
-            joined = False
-            if dist > s.max_join_distance_m:
-                return self._refuse(verb, f"trajectory starts {dist:.2f} m from the vehicle "
-                                          f"(limit safety.max_join_distance_m "
-                                          f"{s.max_join_distance_m:g})")
-            if dist > s.join_tolerance_m or abs(_wrap(start[3] - p0[3])) > 0.1:
-                traj = tr.join(p0, traj, speed_mps=s.join_speed_mps * 1.875)
-                joined = True
-            self._start(traj, t_s)
-            self._go(Mode.TRACKING, f"trajectory {getattr(cmd, 'kind', '?')}"
-                                    + (f" (joining segment {dist:.2f} m first)" if joined else ""))
-            return {"ok": True, "mode": self.mode.value, "kind": getattr(cmd, "kind", None),
-                    "join_distance_m": round(dist, 3), "joined": joined,
-                    "ease_s": ramps, "duration_s": round(float(traj.duration_s), 3)}
-        return self._refuse(verb, f"unknown command {verb!r}", "verb")
+            return self.hold(verb, fresh)
+        if verb in ("kill", "disarm", "land"):
+            return getattr(self, verb)()
+        if verb in ("takeoff", "goto", "trajectory", "shutdown"):
+            return getattr(self, verb)(cmd)
+        return self.refuse(verb, f"unknown command {verb!r}", "verb")
 
-    def _shutdown(self, why: str, t_s: float) -> dict:
+    def _stopping_refusal(self, verb: str) -> dict | None:
+        """Once the service is stopping only ``land``, ``disarm`` and ``kill`` go on."""
+        if self.stopping is None:
+            return None
+        return self.refuse(verb, f"service stopping ({self.stopping}): only land, disarm "
+                                 "and kill are accepted")
+
+    def arm_checks(self, fresh: bool, link: str | None = None,
+                   recorder: str | None = None) -> list[str]:
+        """Every reason not to arm now, the most telling first (empty: arm).
+
+        Parameters
+        ----------
+        fresh : bool
+            Whether the link is fresh (:meth:`link_fresh`).
+        link : str or None
+            Why the backend refuses to arm (its ``arm_allowed``: the link's quality, the
+            relay's state), or None.
+        recorder : str or None
+            Why the flight recorder could not record a flight (``FlightRecorder.check``),
+            or None.
+
+        Returns
+        -------
+        list of str
+            The link's verdict, the battery (:meth:`battery_refusal`), the recorder, then
+            the supervisor's own: the mode, a fresh observation, on the ground, inside the
+            geofence, level. Outside DISARMED the mode is the last reason (the vehicle's
+            pose is no reason then).
+        """
+        why = []
+        if link is not None:
+            why.append(f"link not ready to arm: {link}")
+        if (low := self.battery_refusal()) is not None:
+            why.append(low)
+        if recorder is not None:
+            why.append(f"recorder not ready: {recorder}")
+        m = self.mode
+        if m != Mode.DISARMED:
+            why.append(f"only DISARMED accepts arm (mode is {m.value})")
+            return why
+        x = self._xl
+        if not fresh:
+            why.append("no fresh observation from the vehicle (link down)")
+        if not self._landed():
+            why.append(f"vehicle not on the ground (z={x[State.Z]:.3f} m)")
+        if box := _in_box((x[0], x[1], x[2]), self.safety):
+            why.append(f"vehicle outside the geofence: {box}")
+        tilt = max(abs(x[State.ROLL]), abs(x[State.PITCH]))
+        if tilt > 0.2:
+            why.append(f"vehicle not level (tilt {tilt:.2f} rad)")
+        return why
+
+    def arm(self, why: list[str]) -> dict:
+        """``arm``: DISARMED → ARMED, unless ``why`` (:meth:`arm_checks`) names a reason;
+        the refusal names them all, the first first."""
+        if (no := self._stopping_refusal("arm")) is not None:
+            return no
+        if why:
+            return self.refuse("arm", "; ".join(why))
+        self._set_hold(self._pose())
+        self._armed_t = self._t_s
+        self._go(Mode.ARMED, "arm command")
+        return reply(self.mode.value)
+
+    def disarm(self) -> dict:
+        """``disarm``: motors off on the ground (ARMED, KILLED, a landed FAILSAFE)."""
+        m = self.mode  # not refused while stopping: a stop may end on the ground
+        if m == Mode.DISARMED:
+            return reply(m.value, note="already disarmed")
+        if m in (Mode.ARMED, Mode.KILLED) or (m == Mode.FAILSAFE and self._landed()):
+            self._go(Mode.DISARMED, "disarm command")
+            return reply(self.mode.value)
+        return self.refuse("disarm", f"cannot disarm in flight (mode {m.value}); "
+                                     "use land, or kill to cut the motors")
+
+    def takeoff(self, cmd: Takeoff) -> dict:
+        """``takeoff``: ARMED → TAKEOFF, a min-jerk climb to ``cmd.altitude_m``."""
+        if (no := self._stopping_refusal("takeoff")) is not None:
+            return no
+        m, s = self.mode, self.safety
+        if m != Mode.ARMED:
+            return self.refuse("takeoff", f"only ARMED accepts takeoff (mode is {m.value})")
+        alt = float(cmd.altitude_m)
+        if alt > s.max_altitude_m:
+            return self.refuse("takeoff", f"altitude {alt:g} m above safety.max_altitude_m "
+                                          f"{s.max_altitude_m:g}", "altitude_m")
+        if -alt < s.geofence_min_ned_m[2]:
+            return self.refuse("takeoff", f"altitude {alt:g} m is above the geofence ceiling "
+                                          f"z={s.geofence_min_ned_m[2]:g}", "altitude_m")
+        p0 = self._pose()
+        start = (p0[0], p0[1], min(p0[2], 0.0), p0[3])
+        end = (p0[0], p0[1], -alt, p0[3])
+        dur = tr.min_jerk_duration_s(start, end, s.takeoff_speed_mps * 1.875)
+        self._start(tr.Segment(start=start, end=end, duration_s=dur), self._t_s)
+        self._go(Mode.TAKEOFF, f"takeoff to {alt:g} m")
+        return reply(self.mode.value, altitude_m=alt, duration_s=round(dur, 3))
+
+    def land(self) -> dict:
+        """``land``: descend where the vehicle is and disarm on the ground (ARMED: disarm)."""
+        m = self.mode
+        if m == Mode.ARMED:
+            self._go(Mode.DISARMED, "land command while on the ground")
+            return reply(self.mode.value)
+        if m in (Mode.DISARMED, Mode.KILLED):
+            return self.refuse("land", f"not flying (mode {m.value})")
+        if m == Mode.LANDING:
+            return reply(m.value, note="already landing")
+        dur = self._begin_landing(self._t_s)
+        self._go(Mode.LANDING, "land command")
+        return reply(self.mode.value, duration_s=round(dur, 3))
+
+    def hold(self, verb: str, fresh: bool) -> dict:
+        """``hold`` and ``stop`` (``verb``): hold the current pose (not in FAILSAFE while the
+        link is still down)."""
+        if (no := self._stopping_refusal(verb)) is not None:
+            return no
+        m = self.mode
+        if m in (Mode.DISARMED, Mode.ARMED, Mode.KILLED):
+            return self.refuse(verb, f"not flying (mode {m.value})")
+        if m == Mode.FAILSAFE and not fresh:
+            return self.refuse(verb, "link still down; FAILSAFE continues")
+        self._set_hold(self._pose())
+        self._go(Mode.HOLD, f"{verb} command")
+        return reply(self.mode.value, hold=[round(v, 4) for v in self._hold],
+                     stopping=self.stopping)
+
+    def goto(self, cmd: Goto) -> dict:
+        """``goto``: HOLD/TRACKING → TRACKING, a min-jerk segment to the target pose."""
+        if (no := self._stopping_refusal("goto")) is not None:
+            return no
+        m, s = self.mode, self.safety
+        if m not in (Mode.HOLD, Mode.TRACKING):
+            return self.refuse("goto", f"only HOLD or TRACKING accept goto (mode is {m.value})")
+        p0 = self._pose()
+        end = (cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad)
+        why = _in_box(end, s)
+        if why:
+            return self.refuse("goto", f"target outside the geofence: {why}",
+                               {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]])
+        yaw1 = p0[3] + ((end[3] - p0[3] + math.pi) % (2 * math.pi) - math.pi)
+        end = (end[0], end[1], end[2], yaw1)
+        dur = cmd.duration_s or tr.min_jerk_duration_s(p0, end, s.join_speed_mps * 1.875)
+        seg = tr.Segment(start=p0, end=end, duration_s=dur)
+        peak = 1.875 * math.dist(p0[:3], end[:3]) / dur
+        if peak > s.max_speed_mps:
+            return self.refuse("goto", f"peak speed {peak:.2f} m/s exceeds "
+                                       f"safety.max_speed_mps {s.max_speed_mps:g}", "duration_s")
+        self._start(seg, self._t_s)
+        self._go(Mode.TRACKING, f"goto ({end[0]:g}, {end[1]:g}, {end[2]:g})")
+        return reply(self.mode.value, duration_s=round(dur, 3))
+
+    def trajectory(self, traj) -> dict:
+        """``trajectory``: HOLD/TRACKING → TRACKING along ``traj`` (built and checked by
+        :func:`build_trajectory` and :func:`check_reference`), joined from the vehicle by
+        a smooth segment when it starts elsewhere."""
+        if (no := self._stopping_refusal("trajectory")) is not None:
+            return no
+        m, s = self.mode, self.safety
+        if m not in (Mode.HOLD, Mode.TRACKING):
+            return self.refuse("trajectory", "only HOLD or TRACKING accept trajectory "
+                                             f"(mode is {m.value})")
+        p0 = self._pose()
+        kind = getattr(traj, "kind", None)
+        what = getattr(traj, "kind", "?")
+        # Fly the path easing in from rest and out to rest (same geometry, time-warped):
+        # no velocity step at the start nor a dead stop at the end (the reference paths of
+        # docs/design.md §4 start at speed; a step of 0.45 m/s costs ≈ 25 cm of tracking
+        # error).
+        traj = tr.eased(traj)
+        ramps = ([round(traj.ramp_in_s, 3), round(traj.ramp_out_s, 3)]
+                 if isinstance(traj, tr.Eased) else [0.0, 0.0])
+        start = traj.start_pose()
+        dist = math.dist(p0[:3], start[:3])
+        joined = False
+        if dist > s.max_join_distance_m:
+            return self.refuse("trajectory", f"trajectory starts {dist:.2f} m from the vehicle "
+                                             f"(limit safety.max_join_distance_m "
+                                             f"{s.max_join_distance_m:g})")
+        if dist > s.join_tolerance_m or abs(_wrap(start[3] - p0[3])) > 0.1:
+            traj = tr.join(p0, traj, speed_mps=s.join_speed_mps * 1.875)
+            joined = True
+        self._start(traj, self._t_s)
+        self._go(Mode.TRACKING, f"trajectory {what}"
+                                + (f" (joining segment {dist:.2f} m first)" if joined else ""))
+        return reply(self.mode.value, kind=kind, join_distance_m=round(dist, 3), joined=joined,
+                     ease_s=ramps, duration_s=round(float(traj.duration_s), 3))
+
+    def kill(self) -> dict:
+        """``kill``: KILLED (motors off) from any state, at once."""
+        prev = self.mode.value
+        if self.mode != Mode.KILLED:
+            self._go(Mode.KILLED, "kill command")
+        return {**reply(self.mode.value), "from": prev}
+
+    def shutdown(self, why: str) -> dict:
         """The service is asked to stop: land a flying vehicle first (docs/lab-guide.md,
         "Stopping the service"). FAILSAFE and LANDING go on as they are (their timers are
         not touched); ARMED disarms; on the ground nothing is left to do."""
+        why = str(why)
         first = self.stopping is None
         self.stopping = why
         m = self.mode
         if m in (Mode.TAKEOFF, Mode.HOLD, Mode.TRACKING):
-            self._begin_landing(t_s)
+            self._begin_landing(self._t_s)
             self._go(Mode.LANDING, f"service stopping ({why}): landing before exit")
         elif m == Mode.ARMED:
             self._go(Mode.DISARMED, f"service stopping ({why}): disarmed on the ground")
         elif first:
             what = "exiting" if m in (Mode.DISARMED, Mode.KILLED) else f"{m.value} goes on"
-            self.on_event({"t": self._t_s, "from": m.value, "to": m.value,
-                           "reason": f"service stopping ({why}): {what}"})
-        return {"ok": True, "mode": self.mode.value, "landing": self.mode in
-                (Mode.LANDING, Mode.FAILSAFE)}
+            self.on_event(event(self._t_s, m.value, m.value,
+                                f"service stopping ({why}): {what}"))
+        return reply(self.mode.value, landing=self.mode in (Mode.LANDING, Mode.FAILSAFE))
 
     def setpoint(self, sp: Setpoint, t_s: float, wall_s: float, x: np.ndarray) -> dict | None:
         """Accept a streamed setpoint (HOLD or setpoint-TRACKING only).
@@ -490,32 +514,31 @@ class Supervisor:
         self._set_x(x)
         m = self.mode
         if self.stopping is not None:
-            return {"ok": False, "error": f"service stopping ({self.stopping})", "field": None}
+            return error(f"service stopping ({self.stopping})")
         if m not in (Mode.HOLD, Mode.TRACKING) or (m == Mode.TRACKING and self._traj is not None):
             what = "flying a trajectory; send stop first" if m == Mode.TRACKING else \
                 f"setpoints need HOLD or TRACKING (mode is {m.value})"
-            return {"ok": False, "error": what, "field": None}
+            return error(what)
         p = (sp.x_m, sp.y_m, sp.z_m)
         why = _in_box(p, self.safety)
         if why:
-            return {"ok": False, "error": f"setpoint outside the geofence: {why}",
-                    "field": {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]]}
+            return error(f"setpoint outside the geofence: {why}",
+                         {"x": "x_m", "y": "y_m", "z": "z_m"}[why[0]])
         s = self.safety
         speed = math.sqrt(sp.vx_mps ** 2 + sp.vy_mps ** 2 + sp.vz_mps ** 2)
         if speed > s.max_speed_mps:
-            return {"ok": False, "error": f"setpoint velocity {speed:.2f} m/s exceeds "
-                    f"safety.max_speed_mps {s.max_speed_mps:g}", "field": "vx_mps"}
+            return error(f"setpoint velocity {speed:.2f} m/s exceeds "
+                         f"safety.max_speed_mps {s.max_speed_mps:g}", "vx_mps")
         ref = self._setpoint[:3] if self._setpoint is not None else self._hold[:3]
         jump = math.dist(p, ref)
         if jump > s.max_setpoint_jump_m:
-            return {"ok": False, "error": f"setpoint jumps {jump:.2f} m from the current "
-                    f"reference (limit safety.max_setpoint_jump_m {s.max_setpoint_jump_m:g}):"
-                    " stream a continuous path, or use goto for a large move", "field": None}
+            return error(f"setpoint jumps {jump:.2f} m from the current reference (limit "
+                         f"safety.max_setpoint_jump_m {s.max_setpoint_jump_m:g}): stream a "
+                         "continuous path, or use goto for a large move")
         dist = math.dist(p, self._pose()[:3])
         if dist > self.safety.max_join_distance_m:
-            return {"ok": False, "error": f"setpoint {dist:.2f} m from the vehicle (limit "
-                    f"safety.max_join_distance_m {self.safety.max_join_distance_m:g})",
-                    "field": None}
+            return error(f"setpoint {dist:.2f} m from the vehicle (limit "
+                         f"safety.max_join_distance_m {self.safety.max_join_distance_m:g})")
         yaw = self._pose()[3] + _wrap(sp.yaw_rad - self._pose()[3])
         self._setpoint = [sp.x_m, sp.y_m, sp.z_m, yaw, sp.vx_mps, sp.vy_mps, sp.vz_mps,
                           sp.yaw_rate_radps]
@@ -557,8 +580,7 @@ class Supervisor:
         self._set_x(x)
         s = self.safety
         m = self.mode
-        fresh = obs_age_s <= s.link_timeout_s
-        self.fresh = fresh
+        fresh = self.link_fresh(obs_age_s)
         landed = self._landed()
         self.freeze_integrator = (landed and m != Mode.TAKEOFF) or not fresh or \
             self.motors != MotorState.CONTROL
@@ -688,9 +710,8 @@ class Supervisor:
         elif policy == "land" and m == Mode.ARMED:
             self._go(Mode.DISARMED, f"{msg}; recorder.on_failure = land")
         else:
-            self.on_event({"t": t_s, "from": m.value, "to": m.value,
-                           "reason": f"{msg}; the flight goes on unrecorded "
-                                     f"(recorder.on_failure = {policy})"})
+            self.on_event(event(t_s, m.value, m.value, f"{msg}; the flight goes on unrecorded "
+                                                      f"(recorder.on_failure = {policy})"))
 
     def vehicle_restarted(self, t_s: float, reason: str) -> None:
         """The vehicle rebooted (battery swap): its motors are off, whatever we thought.
@@ -741,9 +762,8 @@ class Supervisor:
                                    f"{s.battery_land_v:g} V; land")
         elif v < s.battery_warn_v and not self._battery_warned:
             self._battery_warned = True
-            self.on_event({"t": t_s, "from": m.value, "to": m.value, "battery": True,
-                           "reason": f"battery low: {what} < safety.battery_warn_v "
-                                     f"{s.battery_warn_v:g} V"})
+            self.on_event(event(t_s, m.value, m.value, f"battery low: {what} < "
+                                f"safety.battery_warn_v {s.battery_warn_v:g} V", battery=True))
         elif v >= s.battery_warn_v + 0.05:
             self._battery_warned = False  # a fresh battery
 

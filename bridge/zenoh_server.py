@@ -17,11 +17,13 @@ the keys and the payloads' shapes are :mod:`bridge.wire`):
 
 Threads and timing (docs/platform-notes.md, the Zenoh section): zenoh callbacks run on
 zenoh's threads and wait for the
-GIL, so they do nothing but a size check and a hand-off. Queries go to one worker thread
-(bounded queue; a full queue answers "busy" at once), which calls ``service.submit`` and
-always finalises the query. One publisher thread drains ``service.telemetry`` and
-``service.events`` (``popleft``, never blocking the loop that appends) and puts with
-congestion control DROP, so a slow subscriber can never push back into the service.
+GIL, so they do nothing but a size check and a hand-off. Commands go to one worker thread,
+``kill`` to a second (it never waits behind other commands), ``status`` and ``schema`` to a
+third (bounded queues; a full queue answers "busy" at once); a worker calls
+``service.submit`` and always finalises the query. One publisher thread drains
+``service.telemetry`` and ``service.events`` (``popleft``, never blocking the loop that
+appends) and puts with congestion control DROP, so a slow subscriber can never push back
+into the service.
 """
 
 from __future__ import annotations
@@ -187,9 +189,12 @@ class ZenohServer:
         self._decls: list[Any] = []
         self._pubs: dict[str, Any] = {}
         # Commands are applied in arrival order by one worker; reads (status, schema) have
-        # their own worker so a command waiting for the loop never delays them.
+        # their own worker so a command waiting for the loop never delays them, and so has
+        # kill: it never waits behind the commands queued before it (nor does the loop
+        # apply it after them).
         self._queries: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._reads: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
+        self._kills: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -252,6 +257,7 @@ class ZenohServer:
         self._hook_deques()
         self._stop.clear()
         for target, args, name in ((self._query_worker, (self._queries,), "zenoh-commands"),
+                                   (self._query_worker, (self._kills,), "zenoh-kill"),
                                    (self._query_worker, (self._reads,), "zenoh-reads"),
                                    (self._publisher, (), "zenoh-publisher")):
             t = threading.Thread(target=target, args=args, name=f"{name}-{self.keys.vehicle}",
@@ -353,7 +359,7 @@ class ZenohServer:
             t.join(timeout=5.0)
         self._threads.clear()
         # Queries still waiting: finalise them so no caller waits its whole timeout.
-        for pending in (self._queries, self._reads):
+        for pending in (self._queries, self._kills, self._reads):
             while True:
                 try:
                     _verb, q = pending.get_nowait()
@@ -401,7 +407,8 @@ class ZenohServer:
 
     # ------------------------------------------------------------------ callbacks (short!)
     def _make_query_cb(self, verb: str) -> Callable[[zenoh.Query], None]:
-        target = self._reads if verb.startswith(":") else self._queries
+        target = self._reads if verb.startswith(":") else \
+            self._kills if verb == "kill" else self._queries
 
         def on_query(query: zenoh.Query) -> None:
             try:
