@@ -4,7 +4,9 @@
 thread safe from the outside: :meth:`FlightService.submit` parses a command and has its
 handler (:data:`bridge.commands.VERBS`) validate it in the caller's thread (payload,
 geofence, gain-table file), queues it, and waits for the loop thread to apply it at its
-next tick; nothing a caller does can block or disturb the loop.
+next tick; nothing a caller does can block or disturb the loop. What the loop publishes
+goes out through two :class:`bridge.wire.Outbox` es (``telemetry``, ``events``) made here,
+before anything starts, so a publisher can wait on them whatever starts first.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ import socket
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from .commands import VERBS, CommandError, Setpoint, parse_payload
 from .config import ConfigError, ServiceConfig
 from .loop import ControlLoop, Pending
 from .supervisor import Supervisor
-from .wire import error, event, is_ok, reply
+from .wire import Outbox, error, event, is_ok, reply
 
 __all__ = ["FlightService"]
 
@@ -50,12 +51,14 @@ class FlightService:
     Attributes
     ----------
     vehicle_id : str
-    telemetry : collections.deque
+    telemetry : bridge.wire.Outbox
         :class:`bridge.wire.StateSample` s appended by the loop at
         ``config.telemetry.state_hz`` (maxlen 512; the publisher pops from the left).
-    events : collections.deque
+    events : bridge.wire.Outbox
         :class:`bridge.wire.Event` s (``seq`` numbered here) on every supervisor transition
         and refusal (maxlen 512).
+    ready : threading.Event
+        Set on every append to either (a publisher waits on it).
 
     Raises
     ------
@@ -67,8 +70,9 @@ class FlightService:
         self.config = config
         self.vehicle_id = config.vehicle
         self.clock = clock or MonotonicClock(spin_ns=config.loop.spin_us * 1000)
-        self.telemetry: deque = deque(maxlen=512)
-        self.events: deque = deque(maxlen=512)
+        self.ready = threading.Event()
+        self.telemetry = Outbox(512, self.ready)
+        self.events = Outbox(512, self.ready)
         self.backend = create_backend(config.backend)
         # one stable MAVLink identity per host and vehicle (docs/protocol.md, "Control
         # authority"): a restart here keeps it, another host gets another

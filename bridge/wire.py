@@ -24,16 +24,18 @@ Every key is ``<namespace>/<vehicle>/<key>`` with these ``<key>`` s:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
+import threading
 from typing import Any, Literal, TypedDict
 
 __all__ = [
     "NAMESPACE", "STATE", "LOOP", "EVENTS", "STATUS", "SCHEMA", "SETPOINT", "MOCAP", "ALIVE",
     "CMD", "READ_KEYS", "COMMAND_KEYS", "STREAM_KEYS", "Keys",
     "Reply", "ErrorReply", "Event", "StateSample",
-    "reply", "error", "event", "state_sample", "is_ok", "to_json_bytes",
+    "reply", "error", "event", "state_sample", "is_ok", "to_json_bytes", "Outbox",
 ]
 
 # -- key expressions (relative to <namespace>/<vehicle>) ---------------------------------
@@ -246,3 +248,28 @@ def to_json_bytes(obj: Any) -> bytes:
                           separators=(",", ":")).encode()
     except ValueError:
         return json.dumps(_clean(obj), separators=(",", ":")).encode()
+
+
+# -- the hand-off to the publisher ------------------------------------------------------
+class Outbox(collections.deque):
+    """A bounded deque of outgoing samples or events: the loop thread appends, a publisher
+    (:class:`bridge.zenoh_server.ZenohServer`) pops from the left; each append also sets
+    ``ready``, so the publisher wakes at once instead of polling (one ``Event.set`` per
+    append, ~1 µs in the appending thread). Nothing here can block the appending thread:
+    a full outbox drops its oldest item.
+
+    Parameters
+    ----------
+    maxlen : int
+        Items kept when nobody pops.
+    ready : threading.Event
+        Set on every append; several outboxes may share one (a publisher waits on it).
+    """
+
+    def __init__(self, maxlen: int, ready: threading.Event) -> None:
+        super().__init__((), maxlen)
+        self.ready = ready
+
+    def append(self, item: Any) -> None:
+        super().append(item)
+        self.ready.set()

@@ -16,19 +16,17 @@ the keys and the payloads' shapes are :mod:`bridge.wire`):
 ========================  =========================================================
 
 Threads and timing (docs/platform-notes.md, the Zenoh section): zenoh callbacks run on
-zenoh's threads and wait for the
-GIL, so they do nothing but a size check and a hand-off. Commands go to one worker thread,
-``kill`` to a second (it never waits behind other commands), ``status`` and ``schema`` to a
-third (bounded queues; a full queue answers "busy" at once); a worker calls
-``service.submit`` and always finalises the query. One publisher thread drains
-``service.telemetry`` and ``service.events`` (``popleft``, never blocking the loop that
-appends) and puts with congestion control DROP, so a slow subscriber can never push back
-into the service.
+zenoh's threads and wait for the GIL, so they do nothing but a size check and a hand-off.
+Commands go to one worker thread, ``kill`` to a second (it never waits behind other
+commands), ``status`` and ``schema`` to a third (bounded queues; a full queue answers
+"busy" at once); a worker calls ``service.submit`` and always finalises the query. One
+publisher thread drains ``service.telemetry`` and
+``service.events`` (``popleft``, never blocking the loop that appends) and puts with
+congestion control DROP, so a slow subscriber can never push back into the service.
 """
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import queue
@@ -42,7 +40,7 @@ import zenoh
 
 from .commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
 from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
-from .wire import Keys, error, is_ok, to_json_bytes
+from .wire import Keys, Outbox, error, is_ok, to_json_bytes
 
 __all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES",
            "alive_tokens"]
@@ -109,19 +107,6 @@ def _stop_all() -> None:
 register_exit_hook(_stop_all)
 
 
-class _NotifyingDeque(collections.deque):
-    """A deque whose ``append`` also sets an event, so the publisher wakes at once instead of
-    polling (one ``Event.set`` per append, ~1 µs in the appending thread)."""
-
-    def __init__(self, iterable, maxlen: int | None, event: threading.Event) -> None:
-        super().__init__(iterable, maxlen)
-        self.event = event
-
-    def append(self, item: Any) -> None:
-        super().append(item)
-        self.event.set()
-
-
 class ServerError(RuntimeError):
     """The Zenoh side could not start (port in use, bad endpoint, bad security settings)."""
 
@@ -146,7 +131,9 @@ class ZenohServer:
     ----------
     service : FlightService
         Needs ``vehicle_id``, ``submit(verb, payload) -> dict``, ``put_setpoint(payload)``,
-        ``status()``, ``loop_stats()``, and the deques ``telemetry`` and ``events``.
+        ``status()``, ``loop_stats()``, and the deques ``telemetry`` and ``events``
+        (:class:`bridge.wire.Outbox` es sharing one ``ready`` event wake the publisher at
+        once; plain deques are polled).
     config : bridge.config.ServiceConfig
         Uses ``vehicle``, ``zenoh`` (mode, listen, connect, scouting, namespace, users…),
         ``telemetry.loop_hz``.
@@ -196,7 +183,10 @@ class ZenohServer:
         self._reads: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._kills: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_DEPTH)
         self._stop = threading.Event()
-        self._wake = threading.Event()
+        # The publisher sleeps on the service's outboxes' event (set by every append, made
+        # with the service: whichever starts first); a service without outboxes is polled.
+        tele = service.telemetry
+        self._wake = tele.ready if isinstance(tele, Outbox) else threading.Event()
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
         #: Counters (published in :meth:`stats`).
@@ -254,7 +244,6 @@ class ZenohServer:
             self._close_session()
             raise
         _OPEN.add(self)
-        self._hook_deques()
         self._stop.clear()
         for target, args, name in ((self._query_worker, (self._queries,), "zenoh-commands"),
                                    (self._query_worker, (self._kills,), "zenoh-kill"),
@@ -299,20 +288,6 @@ class ZenohServer:
                 if own:
                     session.close()
         return ""
-
-    def _hook_deques(self) -> None:
-        """Before the service starts, swap its plain telemetry/events deques for notifying
-        ones (same contents and maxlen), so samples go out as soon as they are appended.
-        A service that already runs keeps its deques; the publisher then polls."""
-        if getattr(self.service, "running", False):
-            return
-        for name in ("telemetry", "events"):
-            d = getattr(self.service, name, None)
-            if type(d) is collections.deque:
-                try:
-                    setattr(self.service, name, _NotifyingDeque(d, d.maxlen, self._wake))
-                except AttributeError:  # read-only attribute: keep polling
-                    pass
 
     def _explain_open_error(self, exc: Exception) -> str:
         zc = self.config.zenoh
@@ -559,7 +534,7 @@ class ZenohServer:
         state_hz = float(getattr(self.config.telemetry, "state_hz", 50.0))
         loop_period = 1.0 / float(getattr(self.config.telemetry, "loop_hz", 1.0))
         # Woken by appends when the deques notify; otherwise (or as a fallback) poll.
-        notified = isinstance(tele, _NotifyingDeque)
+        notified = isinstance(tele, Outbox)
         poll_s = 0.05 if notified else min(0.005, 0.25 / state_hz)
         poll_s = min(poll_s, loop_period)
         next_loop = time.monotonic() + loop_period

@@ -22,6 +22,7 @@ from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
 from bridge.commands import COMMAND_MODELS
 from bridge.config import load_config
 from bridge.security import session_config, to_json5
+from bridge.wire import Outbox
 from bridge.zenoh_server import ServerError, ZenohServer, to_json_bytes
 from spider_link.udp import free_port as _free_port
 
@@ -307,22 +308,26 @@ def test_flood_of_bad_commands_all_answered(served):
         assert v.status()["mode"] == "DISARMED" and v.arm()["ok"]  # still fully working
 
 
-def test_deques_swapped_for_notifying_ones_before_start(service, plant_vehicles):
+def test_the_service_s_outboxes_wake_the_publisher_whatever_starts_first(service,
+                                                                        plant_vehicles):
+    """The service makes its telemetry and event outboxes (bridge.wire.Outbox) at its
+    construction; a server started before it (as `spider-hil serve` does) or after it
+    waits on them, nothing is swapped."""
     svc = sf.flight_service(plant_vehicles[2])  # not started, as `spider-hil serve` has it
     try:
         svc.telemetry.append({"seq": 0})
         before = svc.telemetry
         server = ZenohServer(svc, make_config(free_port())).start()
         try:
-            assert svc.telemetry is not before and svc.telemetry.maxlen == before.maxlen
-            # the sample already queued was carried over: the publisher sent it
+            assert svc.telemetry is before and isinstance(before, Outbox)
+            # the sample already queued went out
             wait_until(lambda: server.stats()["state_published"] == 1, what="published")
             assert list(svc.telemetry) == []
-            # a service already flying keeps its deques (the publisher polls)
+            # a service already flying: the publisher waits on its outboxes too
             keep = service.telemetry
             assert service.running
-            with zenoh_edge(service):
-                assert service.telemetry is keep
+            with zenoh_edge(service) as (edge, _ep):
+                assert service.telemetry is keep and edge._wake is service.ready
         finally:
             server.stop()
     finally:
