@@ -21,7 +21,6 @@ Usage: ``python -m bench zenoh`` or ``python -m bench.bench_zenoh [--duration S]
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import socket
@@ -97,12 +96,14 @@ def _child(mode: str, port: int, duration_s: float, rate_hz: float) -> dict:
         s.close()
     else:
         from bridge.config import load_config
+        from bridge.wire import Outbox
         from bridge.zenoh_server import ZenohServer
 
-        class Svc:
+        class Svc:  # the service's outboxes wake the publisher, as FlightService's do
             vehicle_id = "bench1"
-            telemetry: collections.deque = collections.deque(maxlen=512)
-            events: collections.deque = collections.deque(maxlen=512)
+            ready = threading.Event()
+            telemetry = Outbox(512, ready)
+            events = Outbox(512, ready)
 
             def submit(self, verb, payload):
                 return {"ok": True}
