@@ -1,21 +1,22 @@
 """State estimation for the real drone (output feedback): sensors → the 12-state estimate.
 
-The real Rolling Spider has no position sensor (SPEC §9). This module fuses what its
+The real Rolling Spider has no position sensor (docs/drone.md). This module fuses what its
 onboard hook sees — gyro, accelerometer, pressure altitude, ultrasound, optical flow — and,
 when present, an external motion-capture pose, into ``x̂ = [x, y, z, φ, θ, ψ, ẋ, ẏ, ż, p, q,
-r]`` (SPEC §1 order) for the controller. Pure math: no sockets, no MAVLink; the backend
-(:mod:`bridge.backends.spider_udp`) turns packets into the samples of
+r]`` (docs/model.md §1 order) for the controller. Pure math: no sockets, no MAVLink; the
+backend (:mod:`bridge.backends.spider_udp`) turns packets into the samples of
 :mod:`spider_hil.samples`, one :class:`~spider_hil.samples.SensorFrame` per observation.
 
 Design (assumptions, stated once)
 ---------------------------------
-- **Model.** The linearisation of SPEC §3 at hover (small roll and pitch, any yaw), ZOH at
-  T = 5 ms, augmented with four random-walk states: the external specific force
-  ``d = (dx, dy, dz)`` (m/s², NED; wind, thrust-model error, motor lag) and the pressure
-  altitude bias ``b`` (m). 16 states; the last command ``u_prev`` (ω²) is a known input.
-  Only yaw enters the linearisation, through the (ẋ, ẏ) rows, and the model is exactly
-  equivariant under yaw rotation (SPEC §7), so one design at ψ = 0 serves every yaw: the
-  horizontal pairs are rotated into the heading frame for prediction and back.
+- **Model.** The linearisation of docs/model.md §3 at hover (small roll and pitch, any
+  yaw), ZOH at T = 5 ms, augmented with four random-walk states: the external specific
+  force ``d = (dx, dy, dz)`` (m/s², NED; wind, thrust-model error, motor lag) and the
+  pressure altitude bias ``b`` (m). 16 states; the last command ``u_prev`` (ω²) is a known
+  input. Only yaw enters the linearisation, through the (ẋ, ẏ) rows, and the model is
+  exactly equivariant under yaw rotation (docs/design.md §3), so one design at ψ = 0 serves
+  every yaw: the horizontal pairs are rotated into the heading frame for prediction and
+  back.
 - **What each sensor tells.** Gyro → p, q, r. Accelerometer (specific force, body FRD) →
   the disturbance ``d`` and, on the ground only, roll and pitch from gravity: for this
   model (thrust along body −z, no rotor drag) a flying quadrotor's accelerometer reads
@@ -26,8 +27,8 @@ Design (assumptions, stated once)
   velocity. Motion capture → x, y, z, φ, θ, ψ. Position without mocap is the integral of
   the velocity (it drifts; its variance says so).
 - **Gains.** Steady-state Kalman design from the linearised model with the noise variances
-  of SPEC §9 (accelerometer 0.3, 0.3, 0.5 (m/s²)²; gyro 0.002 (rad/s)²; pressure altitude
-  0.001 m²; ultrasound 50 taken as cm², i.e. 0.005 m²), computed with python-control's
+  of docs/drone.md (accelerometer 0.3, 0.3, 0.5 (m/s²)²; gyro 0.002 (rad/s)²; pressure
+  altitude 0.001 m²; ultrasound 50 taken as cm², i.e. 0.005 m²), computed with python-control's
   :func:`control.dlqe` (:func:`design_steady_state`). The sensors arrive at different rates
   (IMU 200 Hz, flow 60 Hz, mocap 100 Hz) and come and go (ultrasound out of range, flow
   lost), so the filter carries its covariance and recomputes the gain per sample — it
@@ -52,7 +53,7 @@ Design (assumptions, stated once)
   15 cm and ultrasound out of range are alive but unused.
 - **Delay.** Samples are applied at their own time stamps; the returned estimate is
   propagated with ``u_prev`` to the observation time, which absorbs the one-sample sensor
-  delay of SPEC §9 when the link stamps it.
+  delay of docs/drone.md when the link stamps it.
 
 Sensor frame (only new samples; each one optional)
 --------------------------------------------------
@@ -100,7 +101,7 @@ _CHI2_9999 = {1: 15.137, 2: 18.421, 3: 21.108, 6: 27.856}
 class EstimatorParams(BaseModel):
     """Noise model and health limits of :class:`SensorEstimator` (SI units).
 
-    Measurement variances default to SPEC §9 (the MIT toolbox's simulation values);
+    Measurement variances default to docs/drone.md's (the MIT toolbox's simulation values);
     process noise is a per-step standard deviation (T = 5 ms) chosen for model mismatch.
     """
 
@@ -338,7 +339,7 @@ class SensorEstimator:
         if x0 is not None:
             x0 = np.asarray(x0, dtype=float)
             if x0.shape != (N_STATES,) or not np.all(np.isfinite(x0)):
-                raise ValueError("x0 must be 12 finite floats (SPEC §1 order)")
+                raise ValueError("x0 must be 12 finite floats (docs/model.md §1 order)")
             self._x[:N_STATES] = x0
         self._P = self._p_init.copy()
         self._t: float | None = None

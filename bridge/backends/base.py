@@ -63,7 +63,7 @@ class Observation:
     recv_ns : int
         Local monotonic time it arrived (ns), always — trusted or not.
     x : ndarray, shape (12,) or None
-        Full state, SPEC §1 order, when the link carries truth (``sim+udp`` truth profile);
+        Full state, docs/model.md §1 order, when the link carries truth (``sim+udp`` truth profile);
         None for sensor-level links.
     sensors : SensorFrame or None
         The sensor samples that arrived since the previous observation, for sensor-level

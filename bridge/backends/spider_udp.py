@@ -53,7 +53,7 @@ Query parameters (all optional except signing):
 ``unsigned=1``          allow an unsigned link (refused without it)
 ``lockstep=0|1``        the plant's lockstep mode (sensors profile); the drone is real time
 ``retransmit_ms``       lockstep re-send interval (20)
-``sensor_delay_ms``     age of a sample at its stamp (5: SPEC §9's one-sample delay)
+``sensor_delay_ms``     age of a sample at its stamp (5: the one-sample delay, docs/drone.md)
 ``max_rtt_ms``          arming limit on the RTT p95, judged from 20 answers on (30)
 ``max_loss_pct``        arming limit on IMU loss over 1 s (5)
 ``max_age_ms``          arming limit on the age of the newest sample (100)
