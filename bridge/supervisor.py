@@ -282,10 +282,13 @@ class Supervisor:
             return self.arm(self.arm_checks(fresh))
         if verb in ("hold", "stop"):
             return self.hold(verb, fresh)
-        if verb in ("kill", "disarm", "land"):
-            return getattr(self, verb)()
-        if verb in ("takeoff", "goto", "trajectory", "shutdown"):
-            return getattr(self, verb)(cmd)
+        bare = {"kill": self.kill, "disarm": self.disarm, "land": self.land}
+        if verb in bare:
+            return bare[verb]()
+        given = {"takeoff": self.takeoff, "goto": self.goto, "trajectory": self.trajectory,
+                 "shutdown": self.shutdown}
+        if verb in given:
+            return given[verb](cmd)
         return self.refuse(verb, f"unknown command {verb!r}", "verb")
 
     def _stopping_refusal(self, verb: str) -> dict | None:
