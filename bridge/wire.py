@@ -254,9 +254,9 @@ def to_json_bytes(obj: Any) -> bytes:
 class Outbox(collections.deque):
     """A bounded deque of outgoing samples or events: the loop thread appends, a publisher
     (:class:`bridge.zenoh_server.ZenohServer`) pops from the left; each append also sets
-    ``ready``, so the publisher wakes at once instead of polling (one ``Event.set`` per
-    append, ~1 µs in the appending thread). Nothing here can block the appending thread:
-    a full outbox drops its oldest item.
+    ``ready``, so the publisher wakes at once instead of polling (~0.3 µs in the appending
+    thread while it is set, ~1.6 µs when it sets it). Nothing here can block the appending
+    thread: a full outbox drops its oldest item.
 
     Parameters
     ----------
@@ -272,4 +272,7 @@ class Outbox(collections.deque):
 
     def append(self, item: Any) -> None:
         super().append(item)
-        self.ready.set()
+        # Event.set takes a lock (~1.5 µs); an event still set needs none. No wake-up is
+        # lost: the publisher clears the event before it drains the outboxes.
+        if not self.ready.is_set():
+            self.ready.set()
