@@ -102,7 +102,9 @@ if numba is not None:
     #: :func:`constants` of the airframe, ``x`` and ``u`` tuples of floats). Bit for bit
     #: the interpreted function here (tests/test_sim.py).
     rk4_scalar = numba.njit(cache=True)(_bound(_model_rk4_scalar, dynamics_scalar=_dyn))
-    _rk4 = rk4_scalar
+    # the same function inlined into batch_step (a call per vehicle costs it ~5 % of its
+    # instructions: python -m bench instructions)
+    _rk4 = numba.njit(inline="always")(_bound(_model_rk4_scalar, dynamics_scalar=_dyn))
 
     @numba.njit(cache=True)
     def batch_step(x, xa, w, u_out, cs, force, umax_plant, sat_level, alpha, lagged, gext, g0,

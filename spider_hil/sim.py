@@ -270,7 +270,10 @@ def simulate(schedule: GainSchedule, trajectory, duration_s: float, *, x0=None,
             w = wn
         else:
             u = ucmd
-        xs = floor(xs, rk4(xs, u, consts, h, substeps, fx, fy, fz), u, ka, mass, g, fz)
+        x = rk4(xs, u, consts, h, substeps, fx, fy, fz)
+        if xs[2] >= -1e-9 or x[2] > 0.0:  # the floor rule's precondition: a call saved
+            x = floor(xs, x, u, ka, mass, g, fz)
+        xs = x
     wall = time.perf_counter() - t_start
 
     return SimResult(t=np.arange(n) * period, x=np.array(log_x), u=np.array(log_u),
