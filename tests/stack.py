@@ -3,9 +3,11 @@ text, stopping a process, waiting until a service reports ``running``."""
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
+import sysconfig
 import time
 from pathlib import Path
 
@@ -14,6 +16,29 @@ from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
 REPO = Path(__file__).resolve().parent.parent
 EXE = [sys.executable, "-m", "spider_hil"]
 GAINS = REPO / "gains" / "sched-1deg-vel.npz"
+
+
+def copy_tracked_sources(dst: Path) -> Path:
+    """Copy the repository's tracked (and untracked, not ignored) files to ``dst``: a clean
+    source tree to build or install from, without build output or the venv."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for rel in files:
+        p = REPO / rel
+        if p.is_file():
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, dst / rel)
+    return dst
+
+
+def bare_venv(path: Path) -> Path:
+    """A new venv at ``path`` with no pip and no packages of its own; a ``.pth`` file puts
+    the test environment's site-packages after its own, so third-party dependencies come
+    from there (no network) while what is installed into it comes first."""
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(path)], check=True)
+    site = next((path / "lib").glob("python3*/site-packages"))
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    return path
 
 
 def wait_until(cond, timeout_s: float = 10.0, what: str = "condition"):

@@ -12,13 +12,11 @@ import os
 import pathlib
 import re
 import shlex
-import shutil
 import subprocess
-import sys
-import sysconfig
 import time
 
 import pytest
+import stack
 import yaml
 
 from bridge.config import load_config
@@ -95,18 +93,8 @@ def fresh_venv(tmp_path_factory) -> pathlib.Path:
     itself is installed — not linked — from a clean copy of the tracked sources.
     """
     tmp = tmp_path_factory.mktemp("image")
-    src = tmp / "src"
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
-    for rel in files:
-        p = ROOT / rel
-        if p.is_file():
-            (src / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(p, src / rel)
-    venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    site = next((venv / "lib").glob("python3*/site-packages"))
-    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    src = stack.copy_tracked_sources(tmp / "src")
+    venv = stack.bare_venv(tmp / "venv")
     # The Dockerfile's install step, without dependency resolution (no network here).
     subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-deps",
                     "--no-build-isolation", "."], cwd=src, check=True)

@@ -16,10 +16,8 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
-import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -49,23 +47,13 @@ def _env() -> dict[str, str]:
 def installed(tmp_path_factory) -> tuple[Path, Path]:
     """(venv, wheel): the wheel built from the tracked sources, installed into a new venv."""
     tmp = tmp_path_factory.mktemp("wheel")
-    src = tmp / "src"
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
-    for rel in files:
-        p = ROOT / rel
-        if p.is_file():
-            (src / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(p, src / rel)
+    src = stack.copy_tracked_sources(tmp / "src")
     dist = tmp / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
                     "--no-build-isolation", "--no-index", "-w", str(dist), str(src)],
                    cwd=tmp, check=True, env=_env())
     (wheel,) = dist.glob("spider_hil-*.whl")
-    venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    site = next((venv / "lib").glob("python3*/site-packages"))
-    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    venv = stack.bare_venv(tmp / "venv")
     # --ignore-installed: the editable install seen through deps.pth is not this venv's
     # to uninstall (pip would only say so) and must not stand in for the wheel
     subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-index",
