@@ -331,23 +331,24 @@ def rk4_scalar(x, u, c: PlantConstants, h: float, substeps: int, fx: float = 0.0
     -------
     tuple of 12 float
     """
-    dyn = dynamics_scalar
+    # dynamics_scalar is called by its global name: kernels rebinds it to the compiled
+    # vector field, which numba then inlines (a local alias would be called, not inlined)
     hh, h6 = 0.5 * h, h / 6.0
     for _ in range(substeps):
         # classical RK4, unrolled on local floats (no per-stage list building)
         x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
-        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dyn(x, u, c, fx, fy, fz)
-        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dyn(
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = dynamics_scalar(x, u, c, fx, fy, fz)
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11 = dynamics_scalar(
             (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5,
              x6 + hh * a6, x7 + hh * a7, x8 + hh * a8,
              x9 + hh * a9, x10 + hh * a10, x11 + hh * a11),
             u, c, fx, fy, fz)
-        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dyn(
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = dynamics_scalar(
             (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5,
              x6 + hh * b6, x7 + hh * b7, x8 + hh * b8,
              x9 + hh * b9, x10 + hh * b10, x11 + hh * b11),
             u, c, fx, fy, fz)
-        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dyn(
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dynamics_scalar(
             (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5,
              x6 + h * c6, x7 + h * c7, x8 + h * c8,
              x9 + h * c9, x10 + h * c10, x11 + h * c11),
