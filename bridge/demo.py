@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import json
 import math
 import os
@@ -20,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -93,11 +95,25 @@ class ChildProcesses:
         self.stop_all()
 
 
+#: Set by the demo's SIGINT handler. A KeyboardInterrupt raised while the main thread is
+#: inside a Zenoh call can come back out of it as a query error (a ClientError, which the
+#: waits below retry), so the interrupt would be lost and the demo fly on; the waits check
+#: this flag and raise it again.
+_INTERRUPTED = threading.Event()
+
+
+def _on_sigint(signum, frame) -> None:
+    _INTERRUPTED.set()
+    raise KeyboardInterrupt
+
+
 def _wait_until(pred, timeout_s: float, what: str, children: ChildProcesses,
                 poll_s: float = 0.05):
     deadline = time.monotonic() + timeout_s
     last_exc: Exception | None = None
     while time.monotonic() < deadline:
+        if _INTERRUPTED.is_set():
+            raise KeyboardInterrupt
         children.check_alive()
         try:
             out = pred()
@@ -224,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--altitude", type=float, default=2.0, help="flight altitude (m)")
     ap.add_argument("--no-plots", action="store_true", help="summary only")
     args = ap.parse_args(argv)
+    # SIGUSR1 prints every thread's stack to stderr: how to see where a demo that will not
+    # stop is stuck (tests/test_examples.py asks for it when the demo outlives its Ctrl-C)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    signal.signal(signal.SIGINT, _on_sigint)
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

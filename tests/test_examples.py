@@ -56,22 +56,46 @@ def test_demo_flies_figure8_and_writes_report(tmp_path):
 
 
 @pytest.mark.realtime
-def test_demo_stops_every_process_on_ctrl_c(tmp_path):
+@pytest.mark.parametrize("when", ["arming", "tracking"])
+def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):
+    """Ctrl-C stops the demo (exit 130) and every process it started, whether it comes as
+    the demo arms or in the middle of the figure-8. A KeyboardInterrupt raised while the
+    demo's main thread was inside a Zenoh query came back as a query error, which the demo's
+    waits retried: it flew on until its 246 s wait ran out. That depends on where the signal
+    lands (inside the query or in the 20 ms sleep between queries), so the ``tracking`` case
+    does not fail every time on the old demo; a Ctrl-C 8 s into a real-time demo did, 3 of 3.
+    """
     out = tmp_path / "demo"
     proc = subprocess.Popen([sys.executable, "-m", "bridge.demo", "--out", str(out), "--realtime",
                              "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         # Wait until it has started both children and is flying.
-        line = ""
+        line, endpoint = "", None
         deadline = time.monotonic() + 120
         while "arm → take off" not in line and time.monotonic() < deadline:
             line = proc.stdout.readline()
             assert line or proc.poll() is None, proc.stderr.read()
+            if "service on " in line:
+                endpoint = line.rsplit("service on ", 1)[1].strip()
         kids = _children(proc.pid)
         assert len(kids) == 2, kids
+        if when == "tracking":
+            from bridge.client import Vehicle
+            from bridge.demo import VEHICLE
+
+            with Vehicle(VEHICLE, connect=endpoint, timeout_s=5.0) as v:
+                v.wait_for_mode("TRACKING", timeout_s=60)
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=60)
+        try:
+            rc = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            # where it is stuck: bridge.demo prints every thread's stack on SIGUSR1
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(2.0)  # the stacks reach the pipe
+            proc.kill()
+            raise AssertionError("the demo did not exit within 60 s of Ctrl-C:\n"
+                                 + proc.communicate()[1][-8000:]) from None
         assert rc == 130, proc.stderr.read()
         deadline = time.monotonic() + 15
         while any(_alive(k) for k in kids) and time.monotonic() < deadline:
