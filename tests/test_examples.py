@@ -63,7 +63,8 @@ def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):
     demo's main thread was inside a Zenoh query came back as a query error, which the demo's
     waits retried: it flew on until its 246 s wait ran out. That depends on where the signal
     lands (inside the query or in the 20 ms sleep between queries), so the ``tracking`` case
-    does not fail every time on the old demo; a Ctrl-C 8 s into a real-time demo did, 3 of 3.
+    does not fail every time on the old demo; a Ctrl-C 3 s or 8 s into a real-time demo did,
+    3 of 3 (2026-12-20).
     """
     out = tmp_path / "demo"
     proc = subprocess.Popen([sys.executable, "-m", "bridge.demo", "--out", str(out), "--realtime",
