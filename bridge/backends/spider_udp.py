@@ -406,8 +406,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
     def _new_run(self, why: str) -> None:
         """The vehicle restarted (battery swap): forget everything of the old run."""
         self._clear()  # per-run state only (_clear_session's outlives it)
-        # the RTT window is empty again: fill it at the burst rate, as at the loop's start
-        self._burst_until_ns = time.monotonic_ns() + int(RTT_BURST_S * 1e9)
+        self._start_rtt_burst(time.monotonic_ns())  # the RTT window is empty again
         self.run_id += 1
         self._nonce_of_new_run = True
         self._notices.append(f"vehicle restarted ({why}): new run {self.run_id}; time checks, link "
@@ -533,6 +532,11 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._link.send(self._codec.encode(self._mav.MAVLink_timesync_message(0, now)))
         self._ts_sent.append(now)
 
+    def _start_rtt_burst(self, now_ns: int) -> None:
+        """Ask for TIMESYNC at ``RTT_BURST_HZ`` from ``now_ns`` until the (emptied) RTT
+        window holds ``RTT_MIN_SAMPLES`` answers, for at most ``RTT_BURST_S``."""
+        self._burst_until_ns = now_ns + int(RTT_BURST_S * 1e9)
+
     def _periodic(self) -> None:
         hz = self.opts["timesync_hz"]
         now = time.monotonic_ns()
@@ -599,7 +603,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         # answers to requests sent before (start-up) or in the loop's first 100 ms (its
         # warm-up ticks) are not the link's round trip
         self._rtt_floor_ns = now + 100_000_000
-        self._burst_until_ns = now + int(RTT_BURST_S * 1e9)
+        self._start_rtt_burst(now)
         self._next_ts_ns = now + 100_000_000
 
     def pop_notices(self) -> list[str]:
