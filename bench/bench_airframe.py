@@ -1,7 +1,7 @@
 """The nominal gain table against non-nominal airframes (``spider-hil plant --airframe``).
 
 The demo flight (take-off to 2 m → one 2 m × 2 m figure-8 loop of period 10 s → landing,
-:func:`bridge.demo.fly`), flown by the real FlightService over loopback Zenoh on one
+:func:`bridge.tools.demo.fly`), flown by the real FlightService over loopback Zenoh on one
 lockstep plant (``--airframe`` once per vehicle, plant and loop on one CPU), for:
 
 - ``nominal``: the Rolling Spider, the nominal table (``gains/sched-1deg-vel.npz``);
@@ -29,13 +29,13 @@ import time
 import numpy as np
 
 from bench.host import wait_for
-from bridge.client import Vehicle
-from bridge.config import DEFAULT_GAINS, load_config
-from bridge.demo import ChildProcesses, fly
-from bridge.log_cli import summarize
-from bridge.recorder import read_flight
-from bridge.service import FlightService
-from bridge.zenoh_server import ZenohServer
+from bridge.api.client import Vehicle
+from bridge.api.server import ZenohServer
+from bridge.flight.config import DEFAULT_GAINS, load_config
+from bridge.flight.recorder import read_flight
+from bridge.flight.service import FlightService
+from bridge.tools.demo import ChildProcesses, fly
+from bridge.tools.log import summarize
 from sim_backend.testing import PlantProcess
 from spider_hil.airframe import Airframe, airframe_toml, load_airframe_toml
 from spider_hil.gaintable import build_schedule, load_spec, save_table

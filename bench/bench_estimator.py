@@ -100,8 +100,8 @@ def _wait(pred, timeout_s, what, svc=None, ok_modes=()):
 
 
 def _fly(uri: str, hover_s: float, fig8_s: float) -> dict:
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
 
     cfg = load_config(None, {"backend": uri, "vehicle": "bench"}, env={})
     svc = FlightService(cfg)

@@ -2,7 +2,7 @@
 
 The real-time software plant (truth profile) and the service with its Zenoh server (this
 process, as ``spider-hil serve`` runs them) hover at 1 m; a client sends ``--n`` payloads
-(default 12,000) from :mod:`bridge.fuzzing` — each invalid by construction — round-robin
+(default 12,000) from :mod:`bench.fuzzing` — each invalid by construction — round-robin
 over every ``cmd/<verb>`` (queries, one at a time) and the ``setpoint`` / ``mocap`` streams
 (puts). A quiet window of the same length comes first.
 
@@ -20,11 +20,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from bridge.client import CommandRejected, Vehicle
-from bridge.config import load_config
-from bridge.fuzzing import hostile_payloads, new_tally, send_payload
-from bridge.service import FlightService
-from bridge.zenoh_server import ZenohServer
+from bench.fuzzing import hostile_payloads, new_tally, send_payload
+from bridge.api.client import CommandRejected, Vehicle
+from bridge.api.server import ZenohServer
+from bridge.flight.config import load_config
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 from spider_link.udp import free_port
 

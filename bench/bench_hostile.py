@@ -25,8 +25,8 @@ import time
 
 import numpy as np
 
-from bridge.config import load_config
-from bridge.service import FlightService
+from bridge.flight.config import load_config
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 
 

@@ -75,8 +75,8 @@ def _fly(uri: str, gains: Path, recdir: Path, plan: str):
     """One flight through the service; returns its flight file and the recorded rows
     ``(t, phase, x̂, truth, ref[:4])`` (the truth from the plant on either link)."""
     from bench.bench_estimator import _Recorder
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
 
     recdir.mkdir(parents=True, exist_ok=True)
     cfg = load_config(None, {"backend": uri, "vehicle": "bench", "gains": str(gains),

@@ -1,7 +1,7 @@
 """``spider-hil lab check`` against the C relay's host build on loopback: link figures.
 
 The relay (``firmware/``, ``make host``; signed, answers TIMESYNC, 200 Hz sensor clock)
-runs as a subprocess; :func:`bridge.lab.check.run_check` runs ``--repeats`` times against
+runs as a subprocess; :func:`bridge.tools.lab.check.run_check` runs ``--repeats`` times against
 it (``--duration`` seconds of TIMESYNC each). Reported per run: TIMESYNC loss, RTT median
 and p95, IMU rate. Goals (loopback; moved here from ``tests/test_lab.py``, issue 18): RTT
 p95 < 30 ms (the check's own limit), IMU > 150 Hz (a 200 Hz relay clock, the check's own
@@ -19,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 
-from bridge.lab.check import run_check
+from bridge.tools.lab.check import run_check
 from spider_link.keys import write_key
 from spider_link.udp import free_port
 

@@ -24,9 +24,9 @@ import time
 import numpy as np
 
 from bench.host import cpu_times, steal_share, wait_for
-from bridge.config import load_config
-from bridge.recorder import read_flight
-from bridge.service import FlightService
+from bridge.flight.config import load_config
+from bridge.flight.recorder import read_flight
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 
 

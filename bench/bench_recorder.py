@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import recorder as R
+from bridge.flight import recorder as R
 from spider_hil.samples import ImuSample, SensorFrame
 
 
@@ -57,7 +57,7 @@ def _imu_copy_ns(n: int) -> dict:
         t0 = time.perf_counter_ns()
         for _ in range(n):
             if sensors is not None and (imu := sensors.imu) is not None:
-                newest = (imu.acc_mps2, imu.gyro_radps)  # bridge/loop.py keeps it
+                newest = (imu.acc_mps2, imu.gyro_radps)  # bridge/flight/loop.py keeps it
         out[name] = (time.perf_counter_ns() - t0) / n
     assert newest[0] is not None
     return out

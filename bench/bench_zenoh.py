@@ -10,7 +10,7 @@ raw
     ``Publisher.put`` of a telemetry-sized JSON payload (DROP, REAL_TIME, express), with
     the cost of each ``put`` call measured around it.
 server
-    The real :class:`bridge.zenoh_server.ZenohServer` path: a stand-in loop appends state
+    The real :class:`bridge.api.server.ZenohServer` path: a stand-in loop appends state
     dicts to ``service.telemetry`` and the server's publisher thread drains and publishes
     them; latency is from the append to the subscriber's callback (includes the drain poll).
 
@@ -42,7 +42,7 @@ def _free_port() -> int:
 
 
 def _cfg(mode: str, listen=(), connect=()) -> zenoh.Config:
-    from bridge.security import session_config, to_json5
+    from bridge.api.security import session_config, to_json5
 
     return zenoh.Config.from_json5(to_json5(session_config(
         mode, listen=list(listen), connect=list(connect),
@@ -95,9 +95,9 @@ def _child(mode: str, port: int, duration_s: float, rate_hz: float) -> dict:
         pub.undeclare()
         s.close()
     else:
-        from bridge.config import load_config
+        from bridge.api.server import ZenohServer
+        from bridge.flight.config import load_config
         from bridge.wire import Outbox
-        from bridge.zenoh_server import ZenohServer
 
         class Svc:  # the service's outboxes wake the publisher, as FlightService's do
             vehicle_id = "bench1"

@@ -1,8 +1,8 @@
 """What the flight service puts on the wire: key expressions, replies, events, samples, JSON.
 
 One module for every shape the Zenoh API carries (docs/zenoh-api.md describes them): the
-service builds them, :mod:`bridge.zenoh_server` sends them, :mod:`bridge.client` reads them,
-:mod:`bridge.security` guards their keys. Everything is a plain JSON object on the wire; the
+service builds them, :mod:`bridge.api.server` sends them, :mod:`bridge.api.client` reads them,
+:mod:`bridge.api.security` guards their keys. Everything is a plain JSON object on the wire; the
 types below are ``TypedDict`` s, so building one costs what building a dict costs (the
 loop builds a telemetry sample every few 5 ms ticks).
 
@@ -16,8 +16,8 @@ Every key is ``<namespace>/<vehicle>/<key>`` with these ``<key>`` s:
 ``events``                put, :class:`Event`, one per transition or refusal
 ``cmd/<verb>``            query → :class:`Reply` or :class:`ErrorReply`
 ``status``, ``schema``    queries
-``setpoint``              put, a streamed setpoint (``bridge.commands.Setpoint``)
-``mocap``                 put, a motion-capture pose (``bridge.commands.Mocap``)
+``setpoint``              put, a streamed setpoint (``bridge.flight.commands.Setpoint``)
+``mocap``                 put, a motion-capture pose (``bridge.flight.commands.Mocap``)
 ``alive``                 liveliness token
 ========================  =========================================================
 """
@@ -253,7 +253,7 @@ def to_json_bytes(obj: Any) -> bytes:
 # -- the hand-off to the publisher ------------------------------------------------------
 class Outbox(collections.deque):
     """A bounded deque of outgoing samples or events: the loop thread appends, a publisher
-    (:class:`bridge.zenoh_server.ZenohServer`) pops from the left; each append also sets
+    (:class:`bridge.api.server.ZenohServer`) pops from the left; each append also sets
     ``ready``, so the publisher wakes at once instead of polling (~0.3 µs in the appending
     thread while it is set, ~1.6 µs when it sets it). Nothing here can block the appending
     thread: a full outbox drops its oldest item.

@@ -16,7 +16,7 @@ import argparse
 import math
 import sys
 
-from bridge.client import ClientError, Vehicle
+from bridge.api.client import ClientError, Vehicle
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ import math
 import sys
 import time
 
-from bridge.client import ClientError, Vehicle
+from bridge.api.client import ClientError, Vehicle
 
 
 def main(argv: list[str] | None = None) -> int:

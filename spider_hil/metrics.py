@@ -2,7 +2,7 @@
 
 The position-error statistics are computed in one place, :func:`position_error_stats`, for
 both: :func:`tracking_metrics` (a simulated run or a flight log) and the ``fly`` verb's
-summary of telemetry samples (``bridge.cli.tracking_summary``).
+summary of telemetry samples (``bridge.tools.cli.tracking_summary``).
 
 :func:`tracking_metrics` takes anything with arrays ``t`` (n,), ``x`` (n, 12), ``u`` (n, 4),
 ``ref`` (n, 11) (a :class:`spider_hil.sim.SimResult`, or a flight log) and returns a plain,

@@ -15,7 +15,7 @@
 
 The marks cannot drift: a test that starts a real-time plant (``spider-hil plant`` without
 ``--lockstep``, an in-process :class:`sim_backend.plant.Plant` with ``lockstep=False``), the
-relay (``relay_host``) or ``bridge.demo --realtime`` without the ``realtime`` mark fails at
+relay (``relay_host``) or ``bridge.tools.demo --realtime`` without the ``realtime`` mark fails at
 that call, naming the mark.
 """
 
@@ -48,8 +48,8 @@ def _realtime_reason(args: object) -> str | None:
         if a in ("spider_hil", "spider-hil") or a.endswith("/spider-hil"):
             if argv[i + 1] == "plant" and "--lockstep" not in argv:
                 return "a real-time plant (spider-hil plant without --lockstep)"
-        if a == "bridge.demo" and "--realtime" in argv:
-            return "the real-time demo (bridge.demo --realtime)"
+        if a == "bridge.tools.demo" and "--realtime" in argv:
+            return "the real-time demo (bridge.tools.demo --realtime)"
     return None
 
 

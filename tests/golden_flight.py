@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.recorder import FlightRecorder  # noqa: E402
+from bridge.flight.recorder import FlightRecorder  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "data" / "golden.flight"
 START = dt.datetime(2026, 12, 18, 1, 2, 3, tzinfo=dt.UTC)

@@ -1,6 +1,6 @@
 """The real flight service behind the Zenoh API tests.
 
-``bridge.service.FlightService`` in-process (the tests reach into the edge's counters and
+``bridge.flight.service.FlightService`` in-process (the tests reach into the edge's counters and
 the service's state) on a lockstep software plant (``spider-hil plant`` subprocess),
 wrapped by a real ``ZenohServer`` on a free loopback port, scouting off.
 
@@ -23,9 +23,9 @@ from collections.abc import Iterator
 import pytest
 from stack import wait_until
 
-from bridge.config import load_config
-from bridge.service import FlightService
-from bridge.zenoh_server import ZenohServer
+from bridge.api.server import ZenohServer
+from bridge.flight.config import load_config
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 from spider_link.udp import free_port
 

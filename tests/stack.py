@@ -11,7 +11,7 @@ import sysconfig
 import time
 from pathlib import Path
 
-from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.api.client import CommandRejected, Vehicle, VehicleUnavailable
 
 REPO = Path(__file__).resolve().parent.parent
 EXE = [sys.executable, "-m", "spider_hil"]

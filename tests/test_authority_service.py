@@ -16,7 +16,7 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import CommandRejected, Vehicle
+from bridge.api.client import CommandRejected, Vehicle
 from sim_backend.testing import PlantProcess
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.safety]
@@ -141,7 +141,7 @@ def test_low_battery_warns_refuses_arm_and_lands_before_empty(tmp_path):
     names the battery) and disarms on the ground before the plant's battery is empty (no
     ``battery empty`` cut); then ``arm`` is refused naming the battery; ``status.battery``
     and the flight file carry the voltage."""
-    from bridge.recorder import read_flight
+    from bridge.flight.recorder import read_flight
 
     flights = tmp_path / "flights"
     with PlantProcess(["--lockstep", "--battery-minutes", "2", "--quiet"]) as plant:

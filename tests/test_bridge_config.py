@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from bridge.commands import COMMAND_MODELS, CommandError, command_schemas, parse_payload
-from bridge.config import ConfigError, ServiceConfig, load_config
+from bridge.flight.commands import COMMAND_MODELS, CommandError, command_schemas, parse_payload
+from bridge.flight.config import ConfigError, ServiceConfig, load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -14,10 +14,10 @@ import pytest
 import service_fixtures as sf
 from test_zenoh_server import make_config, wait_until
 
-from bridge.cli import tracking_summary
-from bridge.client import AsyncVehicle, CommandRejected, Vehicle
-from bridge.watch import format_state, watch
-from bridge.zenoh_server import ZenohServer
+from bridge.api.client import AsyncVehicle, CommandRejected, Vehicle
+from bridge.api.server import ZenohServer
+from bridge.tools.cli import tracking_summary
+from bridge.tools.watch import format_state, watch
 
 pytestmark = pytest.mark.timeout(60)
 

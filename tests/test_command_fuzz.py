@@ -1,6 +1,6 @@
 """A seeded fuzz of the Zenoh edge while hovering (issue 12): every ``cmd/<verb>``, the
 ``setpoint`` and ``mocap`` streams, ~3,000 payloads each invalid by construction
-(:mod:`bridge.fuzzing`), through a real ``spider-hil serve`` (real-time plant, real Zenoh on
+(:mod:`bench.fuzzing`), through a real ``spider-hil serve`` (real-time plant, real Zenoh on
 loopback). Nothing is accepted, every query is answered, every refused stream input is
 counted, the vehicle's mode and position do not move and the loop never faults. The loop's
 timing against a quiet window of the same run is a performance figure with a goal: the full
@@ -16,9 +16,9 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import CommandRejected, Vehicle
-from bridge.commands import CommandError, parse_mocap, parse_payload
-from bridge.fuzzing import KINDS, VALID, hostile_payloads, new_tally, send_payload
+from bench.fuzzing import KINDS, VALID, hostile_payloads, new_tally, send_payload
+from bridge.api.client import CommandRejected, Vehicle
+from bridge.flight.commands import CommandError, parse_mocap, parse_payload
 from sim_backend.testing import PlantProcess
 
 pytestmark = pytest.mark.timeout(300)

@@ -10,8 +10,8 @@ import math
 import pytest
 from test_zenoh_server import wait_until
 
-from bridge.config import load_config
-from bridge.service import FlightService
+from bridge.flight.config import load_config
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.safety]

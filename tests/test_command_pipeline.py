@@ -1,4 +1,4 @@
-"""The command pipeline without processes: one handler per verb (bridge.commands.VERBS),
+"""The command pipeline without processes: one handler per verb (bridge.flight.commands.VERBS),
 the arm checks gathered in one list, kill ahead of the queued commands, the gains mode
 check in the loop thread only."""
 
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from bridge.backends.base import BackendBase
-from bridge.commands import COMMAND_MODELS, VERBS, CommandError, parse_payload
-from bridge.config import SafetyConfig
-from bridge.loop import COMMANDS_PER_TICK, ControlLoop, Pending
-from bridge.supervisor import Mode, Supervisor
+from bridge.flight.commands import COMMAND_MODELS, VERBS, CommandError, parse_payload
+from bridge.flight.config import SafetyConfig
+from bridge.flight.loop import COMMANDS_PER_TICK, ControlLoop, Pending
+from bridge.flight.supervisor import Mode, Supervisor
 from spider_hil.airframe import ROLLING_SPIDER
 
 

@@ -19,7 +19,7 @@ import pytest
 import stack
 import yaml
 
-from bridge.config import load_config
+from bridge.flight.config import load_config
 from spider_link.udp import free_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.commands import parse_payload
-from bridge.config import SafetyConfig
-from bridge.supervisor import build_trajectory, check_reference
+from bridge.flight.commands import parse_payload
+from bridge.flight.config import SafetyConfig
+from bridge.flight.supervisor import build_trajectory, check_reference
 from spider_link import codec as mc
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
@@ -57,7 +57,7 @@ def test_documented_sizes_and_defaults_hold():
     big = {"t": 123456.789012, "x": [-1.2345678901234567e-05] * 12,
            "ref": [-1.2345678901234567] * 4, "u": [3533632.345678901] * 4,
            "mode": "TRACKING", "seq": 123456789}  # the longest numbers JSON gets
-    from bridge.zenoh_server import to_json_bytes
+    from bridge.wire import to_json_bytes
 
     assert lo <= len(to_json_bytes(small)) <= lo + 10
     assert hi - 40 <= len(to_json_bytes(big)) <= hi

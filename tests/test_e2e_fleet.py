@@ -10,7 +10,7 @@ import pytest
 from test_e2e_flight import EXE, REPO, stop_proc
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle
+from bridge.api.client import Vehicle
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -18,7 +18,7 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import AccessDenied, CommandRejected, Vehicle
+from bridge.api.client import AccessDenied, CommandRejected, Vehicle
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -11,7 +11,7 @@ import pytest
 from test_e2e_flight import EXE, REPO, stop_proc, write_config
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle
+from bridge.api.client import Vehicle
 
 pytestmark = pytest.mark.timeout(120)
 

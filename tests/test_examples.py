@@ -39,7 +39,7 @@ def _alive(pid: int) -> bool:
 
 def test_demo_flies_figure8_and_writes_report(tmp_path):
     out = tmp_path / "demo"
-    res = subprocess.run([sys.executable, "-m", "bridge.demo", "--out", str(out)], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-m", "bridge.tools.demo", "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "report written to" in res.stdout
@@ -67,8 +67,8 @@ def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):
     3 of 3 (2026-12-20).
     """
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "bridge.demo", "--out", str(out), "--realtime",
-                             "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.tools.demo", "--out", str(out),
+                             "--realtime", "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         # Wait until it has started both children and is flying.
@@ -82,8 +82,8 @@ def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):
         kids = _children(proc.pid)
         assert len(kids) == 2, kids
         if when == "tracking":
-            from bridge.client import Vehicle
-            from bridge.demo import VEHICLE
+            from bridge.api.client import Vehicle
+            from bridge.tools.demo import VEHICLE
 
             with Vehicle(VEHICLE, connect=endpoint, timeout_s=5.0) as v:
                 v.wait_for_mode("TRACKING", timeout_s=60)
@@ -91,7 +91,7 @@ def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):
         try:
             rc = proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
-            # where it is stuck: bridge.demo prints every thread's stack on SIGUSR1
+            # where it is stuck: bridge.tools.demo prints every thread's stack on SIGUSR1
             proc.send_signal(signal.SIGUSR1)
             time.sleep(2.0)  # the stacks reach the pipe
             proc.kill()

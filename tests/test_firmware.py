@@ -412,8 +412,8 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
 def test_service_flies_through_the_relay(build, tmp_path):
     """Real time, closed loop through the C relay: FlightService (spider+udp, estimator in
     the loop) ⇄ signed UDP ⇄ relay ⇄ plant. Take off to 1 m, hold, land, disarm."""
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
     from sim_backend.testing import PlantProcess
     from spider_link.keys import write_key
 
@@ -481,8 +481,8 @@ def test_relay_reboot_is_one_new_run_and_the_vehicle_flies_again(build, tmp_path
     dropped as stale: armed, nothing spins), and the vehicle climbs again."""
     import signal
 
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
     from sim_backend.testing import PlantProcess
     from spider_link.keys import write_key
 

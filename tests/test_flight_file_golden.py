@@ -14,8 +14,8 @@ import math
 import golden_flight as G
 import numpy as np
 
-from bridge.log_cli import export_csv
-from bridge.recorder import FORMAT_VERSION, MAGIC, RECORD_DTYPE, read_flight
+from bridge.flight.recorder import FORMAT_VERSION, MAGIC, RECORD_DTYPE, read_flight
+from bridge.tools.log import export_csv
 
 #: docs/flight-files.md, "Columns of spider-hil log export": the CSV columns in order.
 _STATE = ["x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "p", "q", "r"]
@@ -106,7 +106,7 @@ def test_the_format_2_golden_file_is_still_read():
 
 def test_a_format_1_file_is_still_read(tmp_path):
     """Format 1 (192-byte records, no ``battery_v``, no IMU): read, those NaN."""
-    from bridge.recorder import RECORD_DTYPE_V1
+    from bridge.flight.recorder import RECORD_DTYPE_V1
 
     g = read_flight(G.GOLDEN)
     old = np.zeros(g.rows.size, dtype=RECORD_DTYPE_V1)

@@ -26,9 +26,9 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import CommandRejected, Vehicle
-from bridge.config import load_config
-from bridge.service import FlightService
+from bridge.api.client import CommandRejected, Vehicle
+from bridge.flight.config import load_config
+from bridge.flight.service import FlightService
 from sim_backend.testing import HostileProxy, PlantProcess
 from spider_link import codec as mc
 from spider_link.keys import write_key
@@ -186,7 +186,7 @@ def _hovering_in_lockstep(**safety):
 
 
 def test_a_raising_tick_is_caught_counted_and_persisting_ends_in_failsafe_then_kill():
-    from bridge.loop import FAULT_FAILSAFE_TICKS, FAULT_KILL_TICKS
+    from bridge.flight.loop import FAULT_FAILSAFE_TICKS, FAULT_KILL_TICKS
 
     with _hovering_in_lockstep() as svc:
         ctrl = svc._loop.controller

@@ -21,7 +21,7 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle
+from bridge.api.client import Vehicle
 from sim_backend.testing import PlantProcess
 
 pytest.importorskip("foxglove", reason="the foxglove extra (dev installs it)")
@@ -194,7 +194,7 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
 def test_mcap_export_has_the_live_channels_in_vehicle_time(tmp_path):
     from mcap.reader import make_reader
 
-    from bridge.recorder import read_flight
+    from bridge.flight.recorder import read_flight
 
     with PlantProcess(["--lockstep", "--quiet"]) as plant:
         zport = free_port()
@@ -252,7 +252,7 @@ def test_shipped_layout_binds_only_to_channels_the_bridge_makes():
 def test_ned_to_enu_frames():
     import math
 
-    from bridge.foxglove_bridge import ned_to_enu_pose
+    from bridge.tools.foxglove import ned_to_enu_pose
 
     # north is ENU +y, down is −z; a vehicle facing north (ψ = 0) has its FLU x along +y
     p, q = ned_to_enu_pose((1.0, 2.0, -3.0), 0.0, 0.0, 0.0)

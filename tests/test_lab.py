@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from bridge.lab.check import run_check
+from bridge.tools.lab.check import run_check
 from sim_backend.testing import PlantProcess
 from spider_hil.cli import main
 from spider_link.keys import write_key

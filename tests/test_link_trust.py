@@ -12,9 +12,9 @@ from __future__ import annotations
 import pytest
 from test_loop import make_loop
 
-from bridge.commands import parse_payload
-from bridge.loop import Pending
-from bridge.supervisor import Mode
+from bridge.flight.commands import parse_payload
+from bridge.flight.loop import Pending
+from bridge.flight.supervisor import Mode
 from spider_hil.gaintable import load_table
 
 _PAYLOAD = {"takeoff": {"altitude_m": 1.0}}

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from bridge.backends.base import BackendBase, IdentityEstimator, LinkHealth, Observation
-from bridge.config import SafetyConfig
-from bridge.loop import ControlLoop, Pending, TimingStats
-from bridge.supervisor import Mode, Supervisor
+from bridge.flight.config import SafetyConfig
+from bridge.flight.loop import ControlLoop, Pending, TimingStats
+from bridge.flight.supervisor import Mode, Supervisor
 from spider_hil.clock import ManualClock
 from spider_hil.controller import TrackingController
 from spider_hil.gaintable import load_table
@@ -142,7 +142,7 @@ def test_lockstep_loop_runs_on_plant_time_and_flies(schedule):
     n = int(8.0 / 0.005)
     loop, be, stop, cmds, events = make_loop(schedule, True, n)
     script = {10: ("arm", None), 20: ("takeoff", None)}
-    from bridge.commands import parse_payload
+    from bridge.flight.commands import parse_payload
 
     orig = be._obs
 
@@ -176,7 +176,7 @@ def test_stale_observations_counted_and_link_loss_failsafe(schedule):
     loop, be, stop, cmds, events = make_loop(schedule, False, 500)
     be.x[2] = 0.0
     orig = be.poll
-    from bridge.commands import parse_payload
+    from bridge.flight.commands import parse_payload
 
     def poll():
         if be.k == 5:

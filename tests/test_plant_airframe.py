@@ -5,7 +5,7 @@
   line.
 - The real ``spider-hil plant`` CLI: a bad file or a wrong count of ``--airframe`` for
   ``--vehicles N`` exits 2 with ``spider-hil plant: error: --airframe …``, no traceback.
-- The demo flight (take-off → one figure-8 loop → landing, :func:`bridge.demo.fly`) flown
+- The demo flight (take-off → one figure-8 loop → landing, :func:`bridge.tools.demo.fly`) flown
   by the real FlightService over loopback Zenoh in lockstep, with the NOMINAL gain table,
   against one plant whose vehicles fly different airframes (``--airframe`` once per
   vehicle): the nominal one and a heavier one (mass +15 %, Izz +20 %) both land and track,
@@ -30,10 +30,10 @@ import stack
 from service_fixtures import PLANT_ARGS, start_service, zenoh_edge
 from stack import wait_until
 
-from bridge.client import Vehicle
-from bridge.demo import ChildProcesses, fly
-from bridge.log_cli import summarize
-from bridge.recorder import read_flight
+from bridge.api.client import Vehicle
+from bridge.flight.recorder import read_flight
+from bridge.tools.demo import ChildProcesses, fly
+from bridge.tools.log import summarize
 from sim_backend.cli import plant_airframes
 from sim_backend.testing import PlantProcess
 from spider_hil.airframe import (
@@ -51,7 +51,7 @@ REPO = Path(__file__).resolve().parent.parent
 HEAVY = REPO / "examples" / "airframe-heavy.toml"
 EXE = [sys.executable, "-m", "spider_hil"]
 
-#: The demo's flight (bridge/demo.py ``main``): 2 m altitude, one 2 m × 2 m figure-8 loop of
+#: The demo's flight (bridge/tools/demo.py ``main``): 2 m altitude, one 2 m × 2 m figure-8 loop of
 #: period 10 s (62.8 s of plant time).
 ALTITUDE_M, LOOPS, PERIOD_S, AMPLITUDE_M = 2.0, 1, 10.0, 2.0
 
@@ -240,7 +240,7 @@ def test_a_take_off_that_never_leaves_the_ground_gives_up_and_stops_the_motors(p
     """docs/lab-guide.md §7, "the take-off does not leave the ground": a vehicle the rotors
     cannot lift (:data:`TOO_HEAVY`) never reaches HOLD (it would "track" on the floor):
     TAKEOFF waits ``TAKEOFF_LIFTOFF_GRACE_S`` after its reference ends, then DISARMED."""
-    from bridge.config import TAKEOFF_LIFTOFF_GRACE_S
+    from bridge.flight.config import TAKEOFF_LIFTOFF_GRACE_S
 
     svc = start_service(plant3[2], "too-heavy")
     try:

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge import log_cli
-from bridge.recorder import MAGIC, RECORD_DTYPE, FlightRecorder, read_flight
-from bridge.supervisor import Mode
+from bridge.flight.recorder import MAGIC, RECORD_DTYPE, FlightRecorder, read_flight
+from bridge.flight.supervisor import Mode
+from bridge.tools import log as log_cli
 from sim_backend.testing import PlantProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -137,8 +137,8 @@ def test_plot_data_uses_vehicle_time_and_draws_no_reference_where_none_is_flown(
 
 _CHILD = textwrap.dedent("""
     import sys, time
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
     cfg = load_config(None, {"backend": sys.argv[1], "recorder.directory": sys.argv[2],
                              "recorder.flush_interval_s": 0.25,
                              "safety.link_timeout_s": 2.0}, env={})

@@ -19,10 +19,10 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import Vehicle
-from bridge.config import load_config
-from bridge.recorder import FlightRecorder, read_flight
-from bridge.service import FlightService
+from bridge.api.client import Vehicle
+from bridge.flight.config import load_config
+from bridge.flight.recorder import FlightRecorder, read_flight
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 
 pytestmark = pytest.mark.timeout(180)
@@ -167,7 +167,7 @@ def test_failures_are_charged_to_their_own_flight_and_a_failed_begin_leaves_no_f
     """(review) Every failure of the flight being recorded counts (the same message twice
     is two failures, so the policy acts twice); a late write error of a previous flight
     does not count against the new one; a header that cannot be written leaves no file."""
-    import bridge.recorder as recmod
+    import bridge.flight.recorder as recmod
 
     rec = FlightRecorder(tmp_path, "ff", flush_interval_s=0.01)
     real = recmod._write_all

@@ -10,8 +10,8 @@ import threading
 
 import pytest
 
-from bridge.config import ConfigError, load_config
-from bridge.service import FlightService
+from bridge.flight.config import ConfigError, load_config
+from bridge.flight.service import FlightService
 from spider_link.scheduling import parse_cpus, pin_cpus, placement
 
 ALLOWED = os.sched_getaffinity(0)

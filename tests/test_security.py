@@ -16,16 +16,16 @@ import pytest
 import service_fixtures as sf
 from test_zenoh_server import free_port, make_config, wait_until
 
-from bridge.client import AccessDenied, AuthenticationFailed, Vehicle
-from bridge.config import load_config
-from bridge.security import (
+from bridge.api.client import AccessDenied, AuthenticationFailed, Vehicle
+from bridge.api.security import (
     Roles,
     SecurityError,
     access_control_policy,
     read_dictionary,
     server_auth,
 )
-from bridge.zenoh_server import ZenohServer
+from bridge.api.server import ZenohServer
+from bridge.flight.config import load_config
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -19,7 +19,7 @@ import pytest
 import stack
 from test_zenoh_server import free_port, wait_until
 
-from bridge.client import ServiceGone, Vehicle
+from bridge.api.client import ServiceGone, Vehicle
 from sim_backend.testing import PlantProcess
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.safety]

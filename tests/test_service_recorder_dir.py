@@ -2,8 +2,8 @@
 
 import pytest
 
-from bridge.config import ConfigError, load_config
-from bridge.service import FlightService
+from bridge.flight.config import ConfigError, load_config
+from bridge.flight.service import FlightService
 
 
 def test_unwritable_recorder_directory_refuses_to_start(tmp_path):

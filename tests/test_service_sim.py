@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from bridge.backends import BackendError, create_backend
-from bridge.config import load_config
-from bridge.recorder import read_events, read_flight
-from bridge.service import FlightService
+from bridge.flight.config import load_config
+from bridge.flight.recorder import read_events, read_flight
+from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 from spider_hil.gaintable import GainTableError
 from spider_hil.metrics import tracking_metrics

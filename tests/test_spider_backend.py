@@ -228,8 +228,8 @@ def test_failsafes_flood_dropout_and_link_loss(plant, keyfile):
 def test_service_failsafes_on_spider_link(plant, keyfile):
     """Through the whole service: a forged flood changes nothing; flow dropout and link
     loss each → FAILSAFE."""
-    from bridge.config import load_config
-    from bridge.service import FlightService
+    from bridge.flight.config import load_config
+    from bridge.flight.service import FlightService
 
     proxy = Proxy(plant.addresses[0])
     h, p = proxy.addr

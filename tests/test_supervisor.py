@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from bridge.commands import parse_payload
-from bridge.config import SafetyConfig
-from bridge.supervisor import Mode, MotorState, Supervisor, build_trajectory, check_reference
+from bridge.flight.commands import parse_payload
+from bridge.flight.config import SafetyConfig
+from bridge.flight.supervisor import Mode, MotorState, Supervisor, build_trajectory, check_reference
 from spider_hil.airframe import ROLLING_SPIDER
 from spider_hil.trajectories import Figure8
 
@@ -410,7 +410,7 @@ def test_check_reference_geofence_and_speed():
     s = SafetyConfig(geofence_min_ned_m=(-3, -3, -4), geofence_max_ned_m=(3, 3, 0.5),
                      max_speed_mps=2.0)
     check_reference(Figure8(z_m=-2, duration_s=20), s, "figure8")  # fits: no exception
-    from bridge.commands import CommandError
+    from bridge.flight.commands import CommandError
 
     with pytest.raises(CommandError) as ei:
         check_reference(Figure8(ax_m=4, z_m=-2, duration_s=20), s, "figure8")

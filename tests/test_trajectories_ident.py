@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import spider_hil.trajectories as tr
-from bridge.commands import CommandError, IdentTraj, parse_payload
-from bridge.config import SafetyConfig, load_config
-from bridge.supervisor import build_trajectory, check_reference
+from bridge.flight.commands import CommandError, IdentTraj, parse_payload
+from bridge.flight.config import SafetyConfig, load_config
+from bridge.flight.supervisor import build_trajectory, check_reference
 
 IDENT = tr.Ident(z_m=-1.0)
 #: The lab's safety box (docker/config/bridge-lab.toml): ±2 m, 2.5 m ceiling, 12 s.

@@ -78,7 +78,7 @@ def test_the_wheel_holds_every_shipped_table_and_the_verb_entry_points(installed
 
 def test_installed_package_is_the_wheel_and_lists_every_verb(installed, tmp_path):
     venv, _wheel = installed
-    probe = ("import json, spider_hil, bridge.config as c\n"
+    probe = ("import json, spider_hil, bridge.flight.config as c\n"
              "print(json.dumps({'core': spider_hil.__file__, 'gains': str(c.DEFAULT_GAINS)}))\n")
     out = subprocess.run([str(venv / "bin" / "python"), "-c", probe], cwd=tmp_path,
                          capture_output=True, text=True, check=True, env=_env()).stdout

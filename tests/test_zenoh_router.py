@@ -10,10 +10,10 @@ import pytest
 import service_fixtures as sf
 from test_zenoh_server import free_port, make_config, wait_until
 
-from bridge.client import AccessDenied, AuthenticationFailed, Vehicle, VehicleUnavailable
-from bridge.config import load_config
-from bridge.router import Router, RouterError
-from bridge.zenoh_server import ZenohServer
+from bridge.api.client import AccessDenied, AuthenticationFailed, Vehicle, VehicleUnavailable
+from bridge.api.router import Router, RouterError
+from bridge.api.server import ZenohServer
+from bridge.flight.config import load_config
 
 pytestmark = pytest.mark.timeout(90)
 

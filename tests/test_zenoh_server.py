@@ -1,6 +1,6 @@
 """Zenoh plumbing of the service edge: real zenoh sessions on loopback, scouting off.
 
-Behind the edge is the real ``bridge.service.FlightService`` on a lockstep software plant
+Behind the edge is the real ``bridge.flight.service.FlightService`` on a lockstep software plant
 (tests/service_fixtures.py): one plant and services spider1/spider2 per module, a fresh
 ``ZenohServer`` per test; replies, errors, events and telemetry are the production ones.
 What reached the service is read from what it shows: its replies, ``status()`` (the
@@ -18,12 +18,12 @@ import service_fixtures as sf
 import zenoh
 from stack import wait_until  # noqa: F401  (imported from here by other tests)
 
-from bridge.client import CommandRejected, Vehicle, VehicleUnavailable
-from bridge.commands import COMMAND_MODELS
-from bridge.config import load_config
-from bridge.security import session_config, to_json5
-from bridge.wire import Outbox
-from bridge.zenoh_server import ServerError, ZenohServer, to_json_bytes
+from bridge.api.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.api.security import session_config, to_json5
+from bridge.api.server import ServerError, ZenohServer
+from bridge.flight.commands import COMMAND_MODELS
+from bridge.flight.config import load_config
+from bridge.wire import Outbox, to_json_bytes
 from spider_link.udp import free_port as _free_port
 
 pytestmark = pytest.mark.timeout(60)
@@ -266,9 +266,9 @@ import sys
 sys.path.insert(0, {str(here)!r})
 from service_fixtures import start_service
 from test_zenoh_server import make_config
-from bridge.client import Vehicle
-from bridge.router import Router
-from bridge.zenoh_server import ZenohServer
+from bridge.api.client import Vehicle
+from bridge.api.router import Router
+from bridge.api.server import ZenohServer
 port = {free_port()}
 svc = start_service({tuple(plant_vehicles[2])!r})
 ZenohServer(svc, make_config(port)).start()

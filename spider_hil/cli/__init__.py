@@ -7,8 +7,8 @@ a parser with every installed verb is built:
 
 - core (:mod:`spider_hil.cli.core`): ``design``, ``gains``, ``sim``, ``fit``, ``reproduce``
 - :mod:`sim_backend.cli`: ``plant``, ``netem``
-- :mod:`bridge.cli`: ``serve``, ``cmd``, ``fly``, ``watch``, ``foxglove``, ``router``, ``log``
-- :mod:`bridge.lab.cli`: ``lab``
+- :mod:`bridge.tools.cli`: ``serve``, ``cmd``, ``fly``, ``watch``, ``foxglove``, ``router``, ``log``
+- :mod:`bridge.tools.lab.cli`: ``lab``
 
 An entry point names a callable ``register(subparsers)``; every sub-parser it adds sets
 ``func=callable(args) -> int``. The group is part of the installed distribution's metadata:

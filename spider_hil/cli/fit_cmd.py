@@ -66,11 +66,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def flight_data(flight, source: str = "auto"):
-    """:class:`spider_hil.identify.FlightData` of a flight read by ``bridge.recorder``.
+    """:class:`spider_hil.identify.FlightData` of a flight read by ``bridge.flight.recorder``.
 
     Parameters
     ----------
-    flight : bridge.recorder.Flight
+    flight : bridge.flight.recorder.Flight
     source : {"auto", "truth", "estimate"}
 
     Returns
@@ -130,8 +130,8 @@ def _check_args(args) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the ``fit`` verb."""
     _check_args(args)
-    from bridge.log_cli import resolve_flight  # lazily: the core imports no bridge code
-    from bridge.recorder import read_flight
+    from bridge.flight.recorder import read_flight
+    from bridge.tools.log import resolve_flight  # lazily: the core imports no bridge code
 
     from ..identify import airframe_toml_text, derive_airframe, identify
 

@@ -114,10 +114,10 @@ def send_payload(vehicle, target: str, raw: bytes, tally: dict[str, int],
 
     Parameters
     ----------
-    vehicle : bridge.client.Vehicle
+    vehicle : bridge.api.client.Vehicle
         An open client.
     """
-    from .client import CommandRejected, VehicleUnavailable
+    from bridge.api.client import CommandRejected, VehicleUnavailable
 
     if target in ("setpoint", "mocap"):
         vehicle.session.put(f"{vehicle.keys.root}/{target}", raw)

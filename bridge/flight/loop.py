@@ -8,7 +8,7 @@ Each tick:
    loop's time, so a flight runs as fast as the work allows);
 2. the estimator folds it in (identity for truth links);
 3. queued commands (the urgent ``kill`` first, then at most 8 others; each by its handler in
-   :data:`bridge.commands.VERBS`) and the newest streamed setpoint are applied
+   :data:`bridge.flight.commands.VERBS`) and the newest streamed setpoint are applied
    (:class:`Supervisor`);
 4. the supervisor's safety rules and mode progression;
 5. the reference at the loop time, the controller step (integrator frozen on the ground),
@@ -38,13 +38,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bridge.flight.commands import VERBS
+from bridge.flight.supervisor import Mode, MotorState, Supervisor
+from bridge.wire import error, event, reply, state_sample
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
 from spider_link.scheduling import AUTO_RT_PRIORITY, pin_cpus, request_fifo
-
-from .commands import VERBS
-from .supervisor import Mode, MotorState, Supervisor
-from .wire import error, event, reply, state_sample
 
 __all__ = ["ControlLoop", "TimingStats", "Pending", "FAULT_FAILSAFE_TICKS",
            "FAULT_KILL_TICKS"]
@@ -164,7 +163,7 @@ class Pending:
     Attributes
     ----------
     verb : str
-        A key of :data:`bridge.commands.VERBS`.
+        A key of :data:`bridge.flight.commands.VERBS`.
     arg : object
         What its ``validate`` returned (the parsed payload, a built trajectory, a loaded
         gain table), applied by its ``apply``.
@@ -206,7 +205,7 @@ class ControlLoop:
     telemetry_every : int
         Append telemetry every this many ticks.
     recorder : object or None
-        Flight recorder (``begin``/``record``/``end``), see :mod:`bridge.recorder`.
+        Flight recorder (``begin``/``record``/``end``), see :mod:`bridge.flight.recorder`.
     gc_mode : {"freeze", "disable", "normal"}
     on_gains : callable or None
         Called in the loop thread as ``on_gains(arg)`` (what ``gains``' validate loaded) to

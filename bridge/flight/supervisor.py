@@ -8,7 +8,7 @@ States::
 The loop calls :meth:`Supervisor.tick` every period with the state estimate, the vehicle
 time ``t_s`` (plant time in lockstep, loop time in real time) and wall-clock ages (link,
 setpoint stream); commands come in through one method per verb (:meth:`Supervisor.arm`,
-:meth:`Supervisor.takeoff`, …, called by :data:`bridge.commands.VERBS` at
+:meth:`Supervisor.takeoff`, …, called by :data:`bridge.flight.commands.VERBS` at
 :meth:`Supervisor.at` the tick's time and estimate) and :meth:`Supervisor.setpoint`. The
 supervisor decides the mode, whether the motors are off, idle or under control, whether
 the controller's integrator is frozen, and the reference (:meth:`Supervisor.fill_ref`).
@@ -39,20 +39,19 @@ from collections.abc import Callable
 
 import numpy as np
 
-from spider_hil import trajectories as tr
-from spider_hil.conventions import State
-
-# build_trajectory and check_reference: validation in the caller's thread (bridge.commands),
+# build_trajectory and check_reference: validation in the caller's thread (bridge.flight.commands),
 # here too for the callers that know them from here
-from .commands import Goto, Setpoint, Takeoff, build_trajectory, check_reference
-from .config import (
+from bridge.flight.commands import Goto, Setpoint, Takeoff, build_trajectory, check_reference
+from bridge.flight.config import (
     LAND_BELOW_M,
     LANDED_SETTLE_S,
     TAKEOFF_LIFTOFF_GRACE_S,
     TAKEOFF_REACHED_M,
     SafetyConfig,
 )
-from .wire import ErrorReply, error, event, reply
+from bridge.wire import ErrorReply, error, event, reply
+from spider_hil import trajectories as tr
+from spider_hil.conventions import State
 
 __all__ = ["Mode", "Supervisor", "build_trajectory", "check_reference", "MotorState"]
 
@@ -236,7 +235,7 @@ class Supervisor:
         out[4:] = 0.0
         return out
 
-    # -- commands (one method per verb; bridge.commands.VERBS calls them from the loop) --
+    # -- commands (one method per verb; bridge.flight.commands.VERBS calls them from the loop) --
     def at(self, t_s: float, wall_s: float, x: np.ndarray) -> None:
         """The vehicle time, wall time (s) and state estimate (shape (12,)) the commands of
         this tick are applied at."""
@@ -252,7 +251,7 @@ class Supervisor:
                 fresh: bool = True) -> dict:
         """Apply a validated command as the loop would, without one (tests, tools).
 
-        The loop applies commands through :data:`bridge.commands.VERBS` (which adds what
+        The loop applies commands through :data:`bridge.flight.commands.VERBS` (which adds what
         only the loop knows: the link's and the recorder's arm verdicts, the vehicle's own
         cut); this is the supervisor's share of it.
 

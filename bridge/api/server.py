@@ -1,6 +1,6 @@
 """The Zenoh edge of the flight service: telemetry out, commands and setpoints in.
 
-:class:`ZenohServer` wraps a running :class:`bridge.service.FlightService` (or anything with
+:class:`ZenohServer` wraps a running :class:`bridge.flight.service.FlightService` (or anything with
 the same methods) and exposes it under ``<namespace>/<vehicle>/…`` (see ``docs/zenoh-api.md``;
 the keys and the payloads' shapes are :mod:`bridge.wire`):
 
@@ -38,12 +38,17 @@ from typing import Any
 
 import zenoh
 
-from .commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
-from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
-from .wire import Keys, Outbox, error, is_ok, to_json_bytes
+from bridge.api.security import (
+    ServerAuth,
+    register_exit_hook,
+    server_auth,
+    session_config,
+    to_json5,
+)
+from bridge.flight.commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
+from bridge.wire import Keys, Outbox, error, is_ok, to_json_bytes
 
-__all__ = ["Keys", "ZenohServer", "ServerError", "to_json_bytes", "DEFAULT_MAX_PAYLOAD_BYTES",
-           "alive_tokens"]
+__all__ = ["ZenohServer", "ServerError", "DEFAULT_MAX_PAYLOAD_BYTES", "alive_tokens"]
 
 log = logging.getLogger(__name__)
 
@@ -112,14 +117,14 @@ class ServerError(RuntimeError):
 
 
 def _command_verbs() -> list[str]:
-    from .commands import COMMAND_MODELS
+    from bridge.flight.commands import COMMAND_MODELS
 
     # ``setpoint`` is streamed (a put on ``setpoint``), not a request.
     return [v for v in COMMAND_MODELS if v != "setpoint"]
 
 
 def _command_schemas() -> dict:
-    from .commands import command_schemas
+    from bridge.flight.commands import command_schemas
 
     return command_schemas()
 
@@ -134,13 +139,13 @@ class ZenohServer:
         ``status()``, ``loop_stats()``, and the deques ``telemetry`` and ``events``
         (:class:`bridge.wire.Outbox` es sharing one ``ready`` event wake the publisher at
         once; plain deques are polled).
-    config : bridge.config.ServiceConfig
+    config : bridge.flight.config.ServiceConfig
         Uses ``vehicle``, ``zenoh`` (mode, listen, connect, scouting, namespace, users…),
         ``telemetry.loop_hz``.
     verbs : iterable of str or None
-        Command verbs to serve (default: ``bridge.commands.COMMAND_MODELS``).
+        Command verbs to serve (default: ``bridge.flight.commands.COMMAND_MODELS``).
     schemas : callable or None
-        Returns the ``schema`` reply (default: ``bridge.commands.command_schemas``).
+        Returns the ``schema`` reply (default: ``bridge.flight.commands.command_schemas``).
     max_payload_bytes : int
         Larger command/setpoint payloads are refused before parsing.
     auth : ServerAuth or None

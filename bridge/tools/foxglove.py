@@ -300,7 +300,7 @@ def run_live(session, vehicles: list[str], host: str, port: int, namespace: str 
 
     import foxglove
 
-    from .zenoh_server import Keys
+    from bridge.wire import Keys
 
     bridge = FoxgloveBridge(vehicles)
     server = foxglove.start_server(name="spider-hil", host=host, port=port,
@@ -354,7 +354,7 @@ def export_mcap(flight, path, vehicle: str | None = None, state_every: int = 1) 
 
     Parameters
     ----------
-    flight : bridge.recorder.Flight
+    flight : bridge.flight.recorder.Flight
     path : str or Path
         Output file (overwritten).
     vehicle : str or None
@@ -369,7 +369,7 @@ def export_mcap(flight, path, vehicle: str | None = None, state_every: int = 1) 
     """
     import foxglove
 
-    from .recorder import read_events
+    from bridge.flight.recorder import read_events
 
     v = vehicle or str(flight.header.get("vehicle", "spider1"))
     ctx = foxglove.Context()

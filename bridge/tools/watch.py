@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
-from .client import Vehicle, VehicleUnavailable
+from bridge.api.client import Vehicle, VehicleUnavailable
 
 __all__ = ["format_state", "watch"]
 

@@ -1,8 +1,8 @@
 """The flight service core: backend + estimator + controller + supervisor + loop thread.
 
-:class:`FlightService` is what the Zenoh edge (:mod:`bridge.zenoh_server`) wraps. It is
+:class:`FlightService` is what the Zenoh edge (:mod:`bridge.api.server`) wraps. It is
 thread safe from the outside: :meth:`FlightService.submit` parses a command and has its
-handler (:data:`bridge.commands.VERBS`) validate it in the caller's thread (payload,
+handler (:data:`bridge.flight.commands.VERBS`) validate it in the caller's thread (payload,
 geofence, gain-table file), queues it, and waits for the loop thread to apply it at its
 next tick; nothing a caller does can block or disturb the loop. What the loop publishes
 goes out through two :class:`bridge.wire.Outbox` es (``telemetry``, ``events``) made here,
@@ -22,16 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.backends import create_backend
+from bridge.flight.commands import VERBS, CommandError, Setpoint, parse_payload
+from bridge.flight.config import ConfigError, ServiceConfig
+from bridge.flight.loop import ControlLoop, Pending
+from bridge.flight.supervisor import Supervisor
+from bridge.wire import Outbox, error, event, is_ok, reply
 from spider_hil.clock import Clock, MonotonicClock
 from spider_link.control import stable_link_id
 from spider_link.scheduling import placement
-
-from .backends import create_backend
-from .commands import VERBS, CommandError, Setpoint, parse_payload
-from .config import ConfigError, ServiceConfig
-from .loop import ControlLoop, Pending
-from .supervisor import Supervisor
-from .wire import Outbox, error, event, is_ok, reply
 
 __all__ = ["FlightService"]
 
@@ -159,7 +158,7 @@ class FlightService:
             self._supervisor = sup
             rec = None
             if cfg.recorder.directory is not None:
-                from .recorder import FlightRecorder
+                from bridge.flight.recorder import FlightRecorder
 
                 rec = FlightRecorder(cfg.recorder.directory, cfg.vehicle,
                                      meta=self._recorder_meta(),
@@ -272,8 +271,8 @@ class FlightService:
 
         Notes
         -----
-        The payload is parsed here (:func:`bridge.commands.parse_payload`), then the verb's
-        handler (:data:`bridge.commands.VERBS`) validates it in this thread and applies it
+        The payload is parsed here (:func:`bridge.flight.commands.parse_payload`), then the verb's
+        handler (:data:`bridge.flight.commands.VERBS`) validates it in this thread and applies it
         in the loop thread; ``kill`` goes ahead of the commands queued before it.
         """
         try:
@@ -555,8 +554,8 @@ class FlightService:
 
 def _check_writable(directory) -> None:
     """Refuse to start when the recorder cannot write its folder (say which and why)."""
-    from .config import ConfigError
-    from .recorder import write_problem
+    from bridge.flight.config import ConfigError
+    from bridge.flight.recorder import write_problem
 
     why = write_problem(directory)
     if why is not None:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .recorder import Flight, read_events, read_flight
+from bridge.flight.recorder import Flight, read_events, read_flight
 
 __all__ = ["register", "summarize", "export_csv", "plot_flight", "resolve_flight"]
 
@@ -310,7 +310,7 @@ def _cmd_export(args) -> int:
         if args.out in (None, "-"):
             raise SystemExit("spider-hil log export: --format mcap needs -o FILE.mcap")
         try:
-            from .foxglove_bridge import export_mcap
+            from bridge.tools.foxglove import export_mcap
         except ModuleNotFoundError as exc:
             raise SystemExit(f"spider-hil log export: {exc.name} is not installed: pip "
                              "install 'spider-hil[foxglove]'") from None

@@ -42,9 +42,9 @@ from typing import Any
 
 import zenoh
 
-from .security import register_exit_hook, session_config, to_json5
-from .wire import NAMESPACE, Keys, error
-from .zenoh_server import alive_tokens
+from bridge.api.security import register_exit_hook, session_config, to_json5
+from bridge.api.server import alive_tokens
+from bridge.wire import NAMESPACE, Keys, error
 
 __all__ = [
     "Vehicle",

@@ -33,11 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _check(args) -> int:
+    from bridge.tools.lab.check import run_check
     from spider_hil.cli import UserError
     from spider_link.keys import KeyFileError, load_key
     from spider_link.udp import parse_hostport
-
-    from .check import run_check
 
     try:
         host, port = parse_hostport(args.drone)

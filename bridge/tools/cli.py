@@ -1,5 +1,5 @@
 """Verbs of the flight bridge: ``serve``, ``cmd``, ``fly``, ``watch``, ``foxglove``, ``router``
-and ``log`` (from :mod:`bridge.log_cli`); ``spider-hil`` finds :func:`register` through the
+and ``log`` (from :mod:`bridge.tools.log`); ``spider-hil`` finds :func:`register` through the
 ``spider_hil.commands`` entry points (pyproject.toml).
 
 Errors a user can fix are one line (``spider_hil.cli.UserError``): bad config field, wrong
@@ -268,7 +268,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--gossip", action="store_true", help="enable gossip scouting")
     r.set_defaults(func=cmd_router)
 
-    from . import log_cli  # here, not at the top: `serve` does not need it
+    from bridge.tools import log as log_cli  # here, not at the top: `serve` does not need it
 
     log_cli.register(sub)
 
@@ -276,12 +276,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ---------------------------------------------------------------------------- serve
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the service until SIGINT/SIGTERM (exit 0), or fail with one line (exit 2)."""
+    from bridge.api.security import SecurityError
+    from bridge.api.server import ServerError, ZenohServer
+    from bridge.backends.base import BackendError
+    from bridge.flight.config import ConfigError, load_config
     from spider_hil.gaintable import GainTableError
-
-    from .backends.base import BackendError
-    from .config import ConfigError, load_config
-    from .security import SecurityError
-    from .zenoh_server import ServerError, ZenohServer
 
     over: dict = {"vehicle": args.vehicle, "backend": args.backend, "gains": args.gains}
     if args.listen:
@@ -299,7 +298,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
               f"client that reaches {', '.join(cfg.zenoh.listen + cfg.zenoh.connect)} can "
               f"command {cfg.vehicle} ({cfg.backend.split('?')[0]})", file=sys.stderr,
               flush=True)
-    from .service import FlightService
+    from bridge.flight.service import FlightService
 
     try:
         service = FlightService(cfg)
@@ -352,7 +351,7 @@ def _password(args: argparse.Namespace) -> str | None:
 
 
 def _vehicle(args: argparse.Namespace, name: str | None = None):
-    from .client import Vehicle
+    from bridge.api.client import Vehicle
 
     return Vehicle(name or args.vehicle, connect=args.connect or [DEFAULT_CONNECT],
                    timeout_s=args.timeout, user=args.user, password=_password(args),
@@ -361,7 +360,7 @@ def _vehicle(args: argparse.Namespace, name: str | None = None):
 
 def _client_call(fn):
     """Run ``fn()`` and turn client errors into one-line UserErrors."""
-    from .client import ClientError
+    from bridge.api.client import ClientError
 
     try:
         return fn()
@@ -390,7 +389,7 @@ def cmd_cmd(args: argparse.Namespace) -> int:
         with _vehicle(args) as v:
             c = args.command
             if c == "list":
-                from .client import list_vehicles
+                from bridge.api.client import list_vehicles
 
                 return list_vehicles(v.session, args.namespace, timeout_s=args.timeout)
             if c == "status":
@@ -472,7 +471,7 @@ def _wait_tracking_done(v, seen: list[str], timeout_s: float) -> str:
 
 def _arm_when_settled(v, timeout_s: float = 10.0) -> dict:
     """Arm, retrying while the vehicle is still settling after a landing."""
-    from .client import CommandRejected
+    from bridge.api.client import CommandRejected
 
     deadline = time.monotonic() + timeout_s
     while True:
@@ -563,8 +562,8 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 def cmd_watch(args: argparse.Namespace) -> int:
     """Live terminal view until Ctrl-C or ``--duration``."""
-    from .client import Vehicle
-    from .watch import watch
+    from bridge.api.client import Vehicle
+    from bridge.tools.watch import watch
 
     def run() -> int:
         with _vehicle(args) as first:
@@ -585,7 +584,7 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
     from spider_link.udp import parse_hostport
 
     try:
-        from .foxglove_bridge import run_live
+        from bridge.tools.foxglove import run_live
     except ModuleNotFoundError as exc:
         raise _user_error(f"{exc.name} is not installed: pip install "
                           "'spider-hil[foxglove]'") from None
@@ -615,9 +614,9 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
 
 def cmd_router(args: argparse.Namespace) -> int:
     """Run a zenoh router until SIGINT/SIGTERM."""
-    from .config import ConfigError, load_config
-    from .router import Router, RouterError
-    from .security import SecurityError
+    from bridge.api.router import Router, RouterError
+    from bridge.api.security import SecurityError
+    from bridge.flight.config import ConfigError, load_config
 
     zc = None
     namespace = "spider"

@@ -20,7 +20,13 @@ import weakref
 
 import zenoh
 
-from .security import ServerAuth, register_exit_hook, server_auth, session_config, to_json5
+from bridge.api.security import (
+    ServerAuth,
+    register_exit_hook,
+    server_auth,
+    session_config,
+    to_json5,
+)
 
 __all__ = ["Router", "RouterError"]
 
@@ -52,7 +58,7 @@ class Router:
         Endpoints to listen on (``tcp/0.0.0.0:7447``).
     connect : list of str
         Other routers to connect to (a router mesh), optional.
-    zenoh_config : bridge.config.ZenohConfig or None
+    zenoh_config : bridge.flight.config.ZenohConfig or None
         Source of users/roles (``users_file``, ``users``) and TLS; None = no authentication.
     namespace : str
         First key chunk the policy guards (``spider``); all vehicles ``spider/*``.

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .supervisor import Mode
+from bridge.flight.supervisor import Mode
 
 __all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_events", "MAGIC",
            "MODE_NAMES", "write_problem"]

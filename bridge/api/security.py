@@ -40,7 +40,7 @@ import threading
 from collections.abc import Callable
 from typing import Any, Literal
 
-from .wire import CMD, COMMAND_KEYS, READ_KEYS, STREAM_KEYS
+from bridge.wire import CMD, COMMAND_KEYS, READ_KEYS, STREAM_KEYS
 
 __all__ = [
     "register_exit_hook",
@@ -164,7 +164,7 @@ def server_auth(zcfg: Any) -> ServerAuth | None:
 
     Parameters
     ----------
-    zcfg : bridge.config.ZenohConfig
+    zcfg : bridge.flight.config.ZenohConfig
         Uses ``users_file`` (``user:password`` lines), ``users`` (name, optional inline
         password, role), ``service_user`` and ``service_password``.
 
@@ -345,7 +345,7 @@ def session_config(
         :func:`access_control_policy` for ``acl_namespace``.
     acl_namespace : str
         Namespace guarded by the policy (``spider/<vehicle>`` or ``spider/*``).
-    tls : bridge.config.TlsConfig, dict or None
+    tls : bridge.flight.config.TlsConfig, dict or None
         Passed through to ``transport.link.tls`` (fields named as in zenoh:
         ``root_ca_certificate``, ``listen_certificate``, ``listen_private_key``,
         ``connect_certificate``, ``connect_private_key``, ``enable_mtls``).

@@ -24,13 +24,12 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bridge.wire import ErrorReply, error
 from spider_hil import trajectories as tr
 from spider_link.validate import QUAT_NORM_TOL
 
-from .wire import ErrorReply, error
-
 if TYPE_CHECKING:
-    from .config import SafetyConfig
+    from bridge.flight.config import SafetyConfig
 
 __all__ = [
     "COMMAND_MODELS",

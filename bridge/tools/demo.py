@@ -6,7 +6,7 @@ by default, so it takes seconds; ``--realtime`` for the wall clock), then writes
 summary table and thesis-style plots — to ``out/demo/`` and says where it is. Every process
 it started is stopped, also on Ctrl-C or failure.
 
-Run it as ``python -m bridge.demo [--realtime] [--out DIR] [--loops N]``.
+Run it as ``python -m bridge.tools.demo [--realtime] [--out DIR] [--loops N]``.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ import threading
 import time
 from pathlib import Path
 
-from bridge.client import ClientError, Vehicle
-from bridge.config import DEFAULT_GAINS
-from bridge.log_cli import plot_flight, summarize
-from bridge.recorder import Flight, read_flight
+from bridge.api.client import ClientError, Vehicle
+from bridge.flight.config import DEFAULT_GAINS
+from bridge.flight.recorder import Flight, read_flight
+from bridge.tools.log import plot_flight, summarize
 from spider_hil.cli import UserError
 from spider_link.udp import free_port
 
@@ -154,14 +154,14 @@ def fly(v: Vehicle, children: ChildProcesses, altitude_m: float, loops: int,
 def flight_report(flight: Flight, out: Path, *, plots: bool = True) -> dict:
     """Summary table and thesis-style plots of a recorded flight.
 
-    The metrics are :func:`bridge.log_cli.summarize`'s (``spider-hil log summary``) and the
-    figures :func:`bridge.log_cli.plot_flight`'s (``spider-hil log plot``), plus a histogram
+    The metrics are :func:`bridge.tools.log.summarize`'s (``spider-hil log summary``) and the
+    figures :func:`bridge.tools.log.plot_flight`'s (``spider-hil log plot``), plus a histogram
     of the loop's timing.
 
     Parameters
     ----------
     flight : Flight
-        A flight read with :func:`bridge.recorder.read_flight`.
+        A flight read with :func:`bridge.flight.recorder.read_flight`.
     out : Path
         Directory for ``report.md``, ``summary.json`` and the PNG figures.
     plots : bool
@@ -231,7 +231,8 @@ def _timing_plot(flight: Flight, out: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bridge.demo", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bridge.tools.demo",
+                                 description=__doc__.split("\n\n")[0])
     ap.add_argument("--realtime", action="store_true",
                     help="fly on the wall clock (default: lockstep, faster than real time)")
     ap.add_argument("--out", type=Path, default=Path("out/demo"), help="report directory")
