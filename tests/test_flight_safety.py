@@ -319,7 +319,13 @@ def test_battery_swap_needs_no_service_restart(backend, keyfile):
             assert st["link"]["connected"] and st["loop"]["vehicle_restarts"] == 1
             assert st["link"]["run_id"] == 1
             new = list(svc.events)[n_events:]
-            assert any("vehicle restarted" in e["reason"] for e in new), new
+            # the restart is reported before the new run's arm, even when the failsafe had
+            # already disarmed (then only the backend's notice reports it: it used to wait
+            # for the loop's next batch of notices, 100 ms, and came after the arm)
+            restart = [i for i, e in enumerate(new) if "vehicle restarted" in e["reason"]]
+            armed = [i for i, e in enumerate(new) if e["to"] == "ARMED"]
+            assert restart and armed and restart[0] < armed[-1], \
+                [(e["from"], e["to"], e["reason"]) for e in new]
             assert svc.submit("takeoff", {"altitude_m": 0.5})["ok"]  # and it flies again
             _wait(lambda: svc.status()["mode"] == "HOLD", 30, "HOLD after the swap")
             assert abs(svc.status()["position_ned_m"][2] + 0.5) < 0.15

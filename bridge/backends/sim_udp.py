@@ -191,13 +191,14 @@ class SimUdpBackend(MavlinkUdpBackend):
         new_run = self._reset_counter is not None and rc != self._reset_counter
         best = self._newest
         if restarted:
+            # the notice first: a loop that sees the new run id finds it queued
+            self._notices.append(
+                f"vehicle restarted (plant time went back from {self._last_t_usec * 1e-6:.3f}"
+                f" s to {t * 1e-6:.3f} s): new run {self.run_id + 1}")
             self.run_id += 1
             self._restart.reset()
             self._rtt_ema_ms = None
             self._last_cmd = None
-            self._notices.append(
-                f"vehicle restarted (plant time went back from {self._last_t_usec * 1e-6:.3f}"
-                f" s to {t * 1e-6:.3f} s): new run {self.run_id}")
             self._reset_counter = rc
             self._last_t_usec = -1
             self._newest = (t, rc, x, now)

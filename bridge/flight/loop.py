@@ -517,6 +517,10 @@ class ControlLoop:
         rid = self.backend.run_id
         if rid != self.run_id:
             self.run_id = rid
+            # the backend's notice says why (it is queued before the run id changes): out
+            # now, in this tick, ahead of any command the tick applies (an arm in the new
+            # run), not with the next batch of notices
+            self._notices()
             self._vehicle_restarted(t_s)
         if self.stats.ticks % 20 == 0:
             self._notices()
