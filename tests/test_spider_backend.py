@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from bridge.backends.base import BackendError, create_backend
+from bridge.backends.spider_udp import RTT_BURST_S
 from sim_backend.testing import HostileProxy, PlantProcess
 from spider_hil.airframe import ROLLING_SPIDER as AF
 from spider_hil.design import design_tracking
@@ -366,18 +367,25 @@ class SlowTimesync(HostileProxy):
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("slow", [1, 2])
-def test_rtt_gate_judges_a_p95_of_twenty_answers(slow):
-    """``spider+udp`` in real time: after ``loop_started`` TIMESYNC goes at 50 Hz until 20
-    answers are in; arming waits for them ("RTT being measured (k of 20 answers)"), then
-    judges the nearest-rank p95 of the window. One answer 200 ms late among twenty does not
-    set a p95 (it is the largest, the p95 the 19th smallest): arm is allowed. Two late
-    answers are 10 % of the window: the p95 is one of them and arm stays refused.
+@pytest.mark.parametrize(("slow", "delay_s"), [(1, 0.2), (2, 0.2), (10**9, 0.04)],
+                         ids=["one-late", "two-late", "every-late"])
+def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
+    """``spider+udp`` in real time: after ``loop_started`` TIMESYNC goes at 100 Hz until the
+    window holds 50 answers; arming waits for 20 ("RTT being measured (k of 20 answers)"),
+    then judges the nearest-rank p95 of what the window holds.
+
+    - one answer 200 ms late among twenty does not set the p95 (the largest; the p95 is the
+      19th smallest): arm is allowed;
+    - two late answers set the p95 of twenty (refused, "RTT p95"), not of forty: the burst
+      goes on and arm is allowed before the window is full (a host busy for a moment at
+      the loop's start, the cause of the "arm within 1 s" failures);
+    - every answer 40 ms late is a slow link: refused, and still refused with the window
+      full.
 
     Unsigned on purpose: a signed answer held back arrives behind newer ones and signing
     drops it as a replay (which is right, and tested elsewhere); the gate is the same."""
     with PlantProcess(["--profile", "sensors", "--quiet"]) as plant:
-        proxy = SlowTimesync(plant.addresses[0], n=slow, delay_s=0.2)
+        proxy = SlowTimesync(plant.addresses[0], n=slow, delay_s=delay_s)
         try:
             h, p = proxy.addr
             with create_backend(f"spider+udp://{h}:{p}?unsigned=1") as b:
@@ -385,28 +393,39 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers(slow):
                 b.loop_started()
                 # the backend ignores answers to requests of the loop's first 100 ms
                 proxy.after_ns = time.monotonic_ns() + 120_000_000
-                refusals, t_end = set(), None
+                refusals: set[str] = set()
+                allowed_at = None  # answers in the window when arm was first allowed
+                t0 = t_allowed = None  # plant time (s): first sample, first allowed
                 while True:
                     obs = b.wait(2.0)
                     assert obs is not None, "the plant stopped answering"
+                    t0 = obs.t_s if t0 is None else t0
                     b.send(obs.t_s, np.zeros(4), False)
                     ok, why = b.arm_allowed()
-                    refusals.add(why.split(" (")[0])
                     s = b.link_stats()
-                    if s["rtt_samples"] >= 20 and proxy.held == slow:
-                        t_end = obs.t_s if t_end is None else t_end
-                        # the late answers arrive 0.2 s after they were held: wait for
-                        # them (0.3 s of vehicle time), then judge
-                        if obs.t_s > t_end + 0.3 and s["rtt_max_ms"] >= 200:
-                            break
-                    assert s["rtt_samples"] < 50 or s["rtt_max_ms"] >= 200, \
-                        f"a held answer never counted: {s}"
+                    if ok and allowed_at is None:
+                        allowed_at, t_allowed = s["rtt_samples"], obs.t_s
+                    else:
+                        refusals.add(why.split(" (")[0].split(" p95")[0])
+                    if s["rtt_samples"] >= 50:  # the window is full: judge
+                        break
+                    if slow < 10 and allowed_at is not None and proxy.held == slow \
+                            and s["rtt_max_ms"] >= 200:
+                        break  # allowed with the late answers in the window: judge
                 assert "RTT being measured" in refusals, refusals
-                assert s["rtt_samples"] < 50  # judged on the burst's window, not later
                 if slow == 1:
-                    assert ok, (why, s)
-                    assert s["rtt_p95_ms"] < 30, s
+                    assert ok and s["rtt_max_ms"] >= 200, (why, s)
+                    assert "RTT" not in refusals, refusals  # never refused for the p95
+                elif slow == 2:
+                    assert ok and s["rtt_max_ms"] >= 200, (why, s)
+                    assert "RTT" in refusals, refusals  # refused while twenty held them
+                    assert allowed_at < 50, (allowed_at, s)  # outvoted within the burst
+                    # ... in plant time, within the burst's 2 s (+0.5 s margin: the first
+                    # answers come 0.1 s after the start); the old 20-answer burst, then
+                    # 2 Hz, took 10 s to outvote them
+                    assert t_allowed - t0 < RTT_BURST_S + 0.5, (t0, t_allowed, s)
                 else:
                     assert not ok and why.startswith("RTT p95"), (why, s)
+                    assert s["rtt_p95_ms"] >= 40, s
         finally:
             proxy.close()

@@ -54,7 +54,7 @@ Query parameters (all optional except signing):
 ``lockstep=0|1``        the plant's lockstep mode (sensors profile); the drone is real time
 ``retransmit_ms``       lockstep re-send interval (20)
 ``sensor_delay_ms``     age of a sample at its stamp (5: the one-sample delay, docs/drone.md)
-``max_rtt_ms``          arming limit on the RTT p95, judged from 20 answers on (30)
+``max_rtt_ms``          arming limit on the RTT p95 of the last 50 answers, judged from 20 on (30)
 ``max_loss_pct``        arming limit on IMU loss over 1 s (5)
 ``max_age_ms``          arming limit on the age of the newest sample (100)
 ``max_bad_sig_per_s``   bad signatures per second above which arming is refused (20)
@@ -63,7 +63,7 @@ Query parameters (all optional except signing):
 ``mocap=none|truth``    ``truth``: emulate motion capture from the plant's truth (sim only)
 ``mocap_hz``            emulated mocap rate (100); ``mocap_noise_m`` (0.001); ``seed`` (0)
 ``truth=0|1``           put the plant's truth state into ``sensors.truth`` (evaluation)
-``timesync_hz``         TIMESYNC request rate (2; 50 until 20 answers after the loop starts)
+``timesync_hz``         TIMESYNC request rate (2; 100 until 50 answers after the loop starts)
 ``watchdog_ms``         the vehicle's command watchdog, as the relay is built or started
                         (``--cmd-timeout-ms``; 100): a stall of the service's loop longer
                         than this means the vehicle has cut its motors
@@ -111,9 +111,13 @@ RELAY_CUT_REASONS = {1: "link timeout", 2: "not level at arming", 4: "max flight
 #: would refuse arming until it ages out of the window. With 20, the nearest-rank p95 is
 #: the second largest and one outlier in twenty does not set it.
 RTT_MIN_SAMPLES = 20
-#: TIMESYNC rate while the window fills after the loop starts (20 answers in 0.4 s) and
-#: how long that burst may last when the vehicle does not answer.
-RTT_BURST_HZ = 50.0
+#: Answers the RTT window holds (its p95 is judged over what it holds).
+RTT_WINDOW = 50
+#: TIMESYNC rate while the window fills after the loop starts (the whole window, 50
+#: answers, in 0.5 s: arming is judged from 20 on, and two slow answers of a host busy at
+#: the start set a p95 of twenty but not of forty), and how long that burst may last when
+#: the vehicle does not answer.
+RTT_BURST_HZ = 100.0
 RTT_BURST_S = 2.0
 
 _NUM = {  # name: (default, lo, hi)
@@ -219,7 +223,7 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         self._pending_recv_ns = 0
         self._newest_imu_usec = -1
         self._imu_times: collections.deque = collections.deque(maxlen=400)
-        self._rtts_ms: collections.deque = collections.deque(maxlen=50)
+        self._rtts_ms: collections.deque = collections.deque(maxlen=RTT_WINDOW)
         self._bad_sig_marks: collections.deque = collections.deque(maxlen=64)
         self._clock_offset_ms: float | None = None
         self._last_rx_ns = 0
@@ -407,10 +411,11 @@ class SpiderUdpBackend(MavlinkUdpBackend):
         """The vehicle restarted (battery swap): forget everything of the old run."""
         self._clear()  # per-run state only (_clear_session's outlives it)
         self._start_rtt_burst(time.monotonic_ns())  # the RTT window is empty again
+        # the notice first: a loop that sees the new run id finds it queued
+        self._notices.append(f"vehicle restarted ({why}): new run {self.run_id + 1}; time "
+                             "checks, link statistics and the estimator start afresh")
         self.run_id += 1
         self._nonce_of_new_run = True
-        self._notices.append(f"vehicle restarted ({why}): new run {self.run_id}; time checks, link "
-                             "statistics and the estimator start afresh")
 
     def _on_truth(self, m) -> None:
         try:
@@ -534,13 +539,13 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
     def _start_rtt_burst(self, now_ns: int) -> None:
         """Ask for TIMESYNC at ``RTT_BURST_HZ`` from ``now_ns`` until the (emptied) RTT
-        window holds ``RTT_MIN_SAMPLES`` answers, for at most ``RTT_BURST_S``."""
+        window is full (``RTT_WINDOW`` answers), for at most ``RTT_BURST_S``."""
         self._burst_until_ns = now_ns + int(RTT_BURST_S * 1e9)
 
     def _periodic(self) -> None:
         hz = self.opts["timesync_hz"]
         now = time.monotonic_ns()
-        if hz > 0 and now < self._burst_until_ns and len(self._rtts_ms) < RTT_MIN_SAMPLES:
+        if hz > 0 and now < self._burst_until_ns and len(self._rtts_ms) < RTT_WINDOW:
             hz = max(hz, RTT_BURST_HZ)
         if hz > 0 and now >= self._next_ts_ns:
             self._send_timesync()
@@ -595,8 +600,9 @@ class SpiderUdpBackend(MavlinkUdpBackend):
 
         What was measured before (during the service's start-up, while nobody drained the
         socket) is not the link's quality: the RTT window is emptied and TIMESYNC goes out
-        at ``RTT_BURST_HZ`` until ``RTT_MIN_SAMPLES`` answers are in (for at most
-        ``RTT_BURST_S``), so arming can be judged about half a second after the loop starts.
+        at ``RTT_BURST_HZ`` until the window is full (for at most ``RTT_BURST_S``), so
+        arming is judged from ``RTT_MIN_SAMPLES`` answers, about 0.3 s after the loop
+        starts, and a p95 set by two slow first answers is outvoted by 0.5 s.
         """
         self._rtts_ms.clear()
         now = time.monotonic_ns()
