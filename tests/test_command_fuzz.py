@@ -61,13 +61,26 @@ def test_fuzz_while_hovering_nothing_acts_everything_answered(tmp_path):
                 tally = new_tally()
                 for target, _kind, raw in payloads:
                     send_payload(v, target, raw, tally)
+                # a put is fire and forget: the service counts the last ones after they
+                # arrive, and a status query can overtake them; wait for the count (a put
+                # lost for good fails the equality below, 10 s later)
+                n_sp = sum(1 for t, _, _ in payloads if t == "setpoint")
+                n_mc = sum(1 for t, _, _ in payloads if t == "mocap")
+
+                def counted(s: dict) -> bool:
+                    z = s["zenoh"]
+                    return (s["setpoints"]["malformed"] >= n_sp
+                            and z["mocap_rejected"] + z["rejected_oversize"] >= n_mc)
+
                 st = v.status()
+                deadline = time.monotonic() + 10.0
+                while not counted(st) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    st = v.status()
         finally:
             rc = stack.stop(serve)
         assert rc == 0, (tmp_path / "serve.log").read_text()
     n_cmd = sum(1 for t, _, _ in payloads if t not in ("setpoint", "mocap"))
-    n_sp = sum(1 for t, _, _ in payloads if t == "setpoint")
-    n_mc = sum(1 for t, _, _ in payloads if t == "mocap")
     print(json.dumps({"tally": tally, "loop": st["loop"]}))
     assert tally["accepted"] == 0 and tally["unanswered"] == 0, tally
     assert tally["refused"] == n_cmd
