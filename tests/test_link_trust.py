@@ -71,7 +71,7 @@ def test_distrusted_link_in_flight_is_the_link_loss_failsafe(schedule):
     assert modes[1000] == Mode.HOLD
     fs = [i for i, e in enumerate(events) if e["to"] == "FAILSAFE"]
     assert fs, events
-    assert "no observation for" in events[fs[0]]["reason"]
+    assert "no trusted observation for" in events[fs[0]]["reason"]  # it says why
     # within the link timeout (1 s = 200 ticks) of the last trusted sample, not before it
     first = min(k for k, m in modes.items() if m == Mode.FAILSAFE)
     assert 1195 <= first <= 1205, first

@@ -590,8 +590,12 @@ class Supervisor:
             self._hold[:] = self._pose()
             return
         if not fresh:
+            # samples that still arrive but are not trusted (the backend distrusts the
+            # link) move the estimate, not the link's age: say which
+            silent = "no trusted observation" if estimate_age_s <= s.link_timeout_s else \
+                "no observation"
             if m == Mode.ARMED:
-                self._go(Mode.DISARMED, f"link lost on the ground: no observation for "
+                self._go(Mode.DISARMED, f"link lost on the ground: {silent} for "
                                         f"{obs_age_s:.2f} s")
             elif m != Mode.FAILSAFE:
                 self._failsafe_wall = wall_s
@@ -600,7 +604,7 @@ class Supervisor:
                     self._begin_landing(t_s)
                 else:
                     self._set_hold(self.reference_pose())
-                self._go(Mode.FAILSAFE, f"no observation for {obs_age_s:.2f} s "
+                self._go(Mode.FAILSAFE, f"{silent} for {obs_age_s:.2f} s "
                                         f"(link_timeout_s {s.link_timeout_s:g}); "
                                         f"{s.on_link_loss}")
             elif self._failsafe_lands and estimate_age_s <= s.link_timeout_s and \
