@@ -215,3 +215,38 @@ def test_timing_stats_percentiles():
     snap = st.snapshot()
     assert snap["period_error_ms"]["max_all"] == pytest.approx(3.0)
     assert snap["compute_ms"]["max_all"] == pytest.approx(60.0)
+
+
+def test_sensor_to_command_latency_is_measured_from_the_observation_s_arrival(schedule):
+    """``latency_ms``: from an observation's arrival (its ``recv_ns``) to the command built
+    from it leaving. Observations here arrived 3 ms before the tick polls them (on the
+    manual clock nothing else moves time after the poll), so every latency is 3 ms: the
+    percentiles are the 10 µs histogram bin's upper edge, the maximum is exact."""
+    loop, be, stop, _, _ = make_loop(schedule, False, 200)
+    obs_of = be._obs
+
+    def aged():
+        o = obs_of()
+        return Observation(t_s=o.t_s, recv_ns=o.recv_ns - 3_000_000, x=o.x)
+
+    be._obs = aged
+    loop.run(stop)
+    lat = loop.stats.snapshot()["latency_ms"]
+    assert lat["max"] == pytest.approx(3.0, abs=1e-9)
+    assert lat["p50"] == pytest.approx(3.01, abs=1e-9) and lat["p99"] == lat["p50"]
+
+
+def test_the_collector_is_given_back_by_the_last_loop_of_a_fleet():
+    """Every loop of a fleet shares the process's collector: the first to start disables
+    (and freezes) it, a loop that stops while another flies leaves it off, the last one
+    restores it as it found it."""
+    from bridge.flight.loop import _gc_hold, _gc_release
+
+    assert gc.isenabled()
+    _gc_hold(True)
+    _gc_hold(True)
+    assert not gc.isenabled() and gc.get_freeze_count() > 0
+    _gc_release(True)
+    assert not gc.isenabled() and gc.get_freeze_count() > 0  # one loop still flies
+    _gc_release(True)
+    assert gc.isenabled() and gc.get_freeze_count() == 0

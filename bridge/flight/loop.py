@@ -18,8 +18,9 @@ Each tick:
 
 An overrun (the tick ends past the next deadline) is counted and the loop resumes on the
 next future deadline — no burst of catch-up ticks. The garbage collector is kept out of the
-hot path: ``gc.freeze()`` + ``gc.disable()`` in the loop thread, with young-generation
-collections only in the slack after a tick's work.
+hot path: ``gc.freeze()`` + ``gc.disable()`` while any loop of the process runs (the first
+to start takes the collector over, the last to stop gives it back: a fleet's loops share
+it), with young-generation collections only in the slack after a tick's work.
 
 In lockstep, while the vehicle is DISARMED (or KILLED) the loop is paced at the wall clock,
 so an idle service does not spin the plant at full speed.
@@ -60,6 +61,36 @@ _MODE_CODE = {m: i for i, m in enumerate(Mode)}
 _MODES = list(Mode)
 
 
+#: The collector is the process's, shared by every loop of a fleet (docs/fleet.md): the
+#: first loop to start takes it over (collect, freeze, disable), the last one to stop
+#: gives it back as it found it, so a loop that stops never turns automatic collection
+#: back on under the loops still flying.
+_GC = {"holders": 0, "frozen": 0, "was_enabled": True}
+_GC_LOCK = threading.Lock()
+
+
+def _gc_hold(freeze: bool) -> None:
+    with _GC_LOCK:
+        if _GC["holders"] == 0:
+            _GC["was_enabled"] = gc.isenabled()
+            gc.collect()
+            gc.disable()
+        if freeze and _GC["frozen"] == 0:
+            gc.freeze()
+        _GC["holders"] += 1
+        _GC["frozen"] += int(freeze)
+
+
+def _gc_release(freeze: bool) -> None:
+    with _GC_LOCK:
+        _GC["holders"] -= 1
+        _GC["frozen"] -= int(freeze)
+        if freeze and _GC["frozen"] == 0:
+            gc.unfreeze()
+        if _GC["holders"] == 0 and _GC["was_enabled"]:
+            gc.enable()
+
+
 class TimingStats:
     """Loop timing, kept continuously without per-tick allocation.
 
@@ -85,7 +116,9 @@ class TimingStats:
         nb = int(hist_max_ms * 1e6 / self.BIN_NS) + 1
         self._herr = array.array("q", bytes(8 * nb))
         self._hcpu = array.array("q", bytes(8 * nb))
+        self._hlat = array.array("q", bytes(8 * nb))
         self._nb = nb
+        self.max_lat_ns = 0
         self.ticks = 0
         self.overruns = 0
         self.stale = 0
@@ -115,6 +148,14 @@ class TimingStats:
             self.max_cpu_ns = compute_ns
         self.ticks += 1
 
+    def add_latency(self, latency_ns: int) -> None:
+        """Record one sensor-to-command latency: from the observation's arrival to the
+        command built from it leaving (ns)."""
+        b = latency_ns // self.BIN_NS
+        self._hlat[b if 0 <= b < self._nb else (0 if b < 0 else self._nb - 1)] += 1
+        if latency_ns > self.max_lat_ns:
+            self.max_lat_ns = latency_ns
+
     @staticmethod
     def _hist_pct(h, q: float, bin_ns: int) -> float:
         h = np.frombuffer(h, dtype=np.int64).copy()  # the loop thread keeps counting
@@ -133,7 +174,10 @@ class TimingStats:
         dict
             ``ticks``, ``overruns``, ``stale_observations``, ``period_error_ms`` and
             ``compute_ms`` (each ``p50``/``p99``/``max`` over the recent window, plus
-            ``p99_all`` from the all-time histogram, upper bin edge, 10 µs bins).
+            ``p99_all`` from the all-time histogram, upper bin edge, 10 µs bins), and
+            ``latency_ms``: sensor to command (an observation's arrival to the command
+            built from it leaving), ``p50``/``p99``/``max`` over the whole run
+            (histogram, upper bin edge).
         """
         n = min(self.ticks, self.window)
         err = np.abs(np.frombuffer(self._err, dtype=np.int64)[:n]) * 1e-6
@@ -154,7 +198,10 @@ class TimingStats:
         return {"ticks": self.ticks, "overruns": self.overruns,
                 "stale_observations": self.stale, "nonfinite_estimates": self.nonfinite,
                 "retransmits": self.retransmits,
-                "window_ticks": n, "period_error_ms": pe, "compute_ms": pc}
+                "window_ticks": n, "period_error_ms": pe, "compute_ms": pc,
+                "latency_ms": {"p50": round(self._hist_pct(self._hlat, 0.50, self.BIN_NS), 3),
+                               "p99": round(self._hist_pct(self._hlat, 0.99, self.BIN_NS), 3),
+                               "max": round(self.max_lat_ns * 1e-6, 4)}}
 
 
 class Pending:
@@ -312,12 +359,8 @@ class ControlLoop:
                 self.cpu_status = f"refused: {exc}"
         if self.realtime_priority > 0:
             _ok, self.priority_status = request_fifo(self.realtime_priority)
-        gc_was = gc.isenabled()
         if self.gc_mode != "normal":
-            gc.collect()
-            if self.gc_mode == "freeze":
-                gc.freeze()
-            gc.disable()
+            _gc_hold(self.gc_mode == "freeze")
         self.backend.loop_started()  # the link's quality is measured from now (not the start-up)
         self.running = True
         try:
@@ -338,10 +381,7 @@ class ControlLoop:
                 except Exception:  # noqa: BLE001 - a full disk must not mask the stop
                     pass
             if self.gc_mode != "normal":
-                if self.gc_mode == "freeze":
-                    gc.unfreeze()
-                if gc_was:
-                    gc.enable()
+                _gc_release(self.gc_mode == "freeze")
 
     def _run_realtime(self, stop: threading.Event) -> None:
         clock = self.clock
@@ -606,6 +646,8 @@ class ControlLoop:
             ctrl.freeze_integrator = True
             u[:] = 0.0
         self.backend.send(self.t_cmd_s, u, motors != MotorState.OFF)
+        if fresh_obs:  # arrivals are stamped on the service's clock (monotonic_ns)
+            self.stats.add_latency(self.clock.now_ns() - obs.recv_ns)
         self.u_prev[:] = u
         mode = sup.mode
         rec = self.recorder
