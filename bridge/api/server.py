@@ -48,7 +48,8 @@ from bridge.api.security import (
 from bridge.flight.commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
 from bridge.wire import Keys, Outbox, error, is_ok, to_json_bytes
 
-__all__ = ["ZenohServer", "ServerError", "DEFAULT_MAX_PAYLOAD_BYTES", "alive_tokens"]
+__all__ = ["ZenohServer", "FleetServer", "ServerError", "DEFAULT_MAX_PAYLOAD_BYTES",
+           "alive_tokens"]
 
 log = logging.getLogger(__name__)
 
@@ -150,12 +151,16 @@ class ZenohServer:
         Larger command/setpoint payloads are refused before parsing.
     auth : ServerAuth or None
         Override the authentication derived from ``config.zenoh``.
+    acl_namespace : str or None
+        Key prefix the session's access control guards (default this vehicle's,
+        ``<namespace>/<vehicle>``; a fleet's shared session guards ``<namespace>/*``).
 
     Notes
     -----
     The constructor opens nothing; :meth:`start` opens the session (raises
-    :class:`ServerError` with a one-line reason) and :meth:`stop` closes everything.
-    Usable as a context manager.
+    :class:`ServerError` with a one-line reason), or declares on a session it is given
+    (a fleet's: :class:`bridge.api.fleet.FleetServer`), and :meth:`stop` undeclares
+    everything and closes the session it opened. Usable as a context manager.
     """
 
     def __init__(
@@ -167,6 +172,7 @@ class ZenohServer:
         schemas: Callable[[], dict] | None = None,
         max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
         auth: ServerAuth | None = None,
+        acl_namespace: str | None = None,
     ) -> None:
         self.service = service
         self.config = config
@@ -177,7 +183,9 @@ class ZenohServer:
         self._schemas = schemas
         self.max_payload_bytes = int(max_payload_bytes)
         self._auth = auth
+        self._acl_namespace = acl_namespace or self.keys.root
         self._session: zenoh.Session | None = None
+        self._owns_session = True
         self._decls: list[Any] = []
         self._pubs: dict[str, Any] = {}
         # Commands are applied in arrival order by one worker; reads (status, schema) have
@@ -216,13 +224,13 @@ class ZenohServer:
             user=getattr(zc, "service_user", None) if self._auth is None else None,
             password=getattr(zc, "service_password", None) if self._auth is None else None,
             auth=self._auth,
-            acl_namespace=self.keys.root,
+            acl_namespace=self._acl_namespace,
             tls=getattr(zc, "tls", None),
             extra=getattr(zc, "extra", None),
         )
 
-    def start(self) -> ZenohServer:
-        """Open the session and declare everything.
+    def open_session(self) -> zenoh.Session:
+        """Open a session with :meth:`session_config` (the caller closes it).
 
         Raises
         ------
@@ -230,16 +238,28 @@ class ZenohServer:
             The session could not open (e.g. the listen port is in use); the message names
             the endpoint.
         """
-        if self._session is not None:
-            return self
         cfg = self.session_config()
         try:
-            zconf = zenoh.Config.from_json5(to_json5(cfg))
-            self._session = zenoh.open(zconf)
+            return zenoh.open(zenoh.Config.from_json5(to_json5(cfg)))
         except Exception as exc:  # zenoh raises ZError for every failure
             if self._auth is not None:
                 self._auth.cleanup()
             raise ServerError(self._explain_open_error(exc)) from None
+
+    def start(self, session: zenoh.Session | None = None) -> ZenohServer:
+        """Open the session (or use ``session``, left open by :meth:`stop`) and declare
+        everything.
+
+        Raises
+        ------
+        ServerError
+            The session could not open (e.g. the listen port is in use), or this vehicle
+            id is served elsewhere; the message says which.
+        """
+        if self._session is not None:
+            return self
+        self._owns_session = session is None
+        self._session = self.open_session() if session is None else session
         try:
             clash = self._served_elsewhere()
             if clash:
@@ -362,6 +382,9 @@ class ZenohServer:
             except Exception:
                 pass
         self._pubs.clear()
+        if not self._owns_session:
+            self._session = None  # the fleet's: its owner closes it
+            return
         if self._session is not None:
             try:
                 self._session.close()
@@ -569,3 +592,90 @@ class ZenohServer:
                 return
             self._wake.wait(poll_s)
             self._wake.clear()
+
+
+class FleetServer:
+    """Several flight services behind one Zenoh session (one ``spider-hil serve`` process).
+
+    Each vehicle keeps its own :class:`ZenohServer` (its keys ``<namespace>/<vehicle>/…``,
+    its command, kill and read workers, its publisher), so one vehicle's queries or
+    telemetry never queue behind another's; they share the session, its endpoints and its
+    access control (which then guards ``<namespace>/*``). A fleet of one is exactly one
+    :class:`ZenohServer` on a session of its own.
+
+    Parameters
+    ----------
+    services : sequence of FlightService
+        One per vehicle, in the order of ``config.vehicles``.
+    config : bridge.flight.config.FleetConfig
+        The vehicles' configurations (one shared ``zenoh`` section).
+    """
+
+    def __init__(self, services: Any, config: Any) -> None:
+        vehicles = list(config.vehicles)
+        if len(services) != len(vehicles):
+            raise ValueError(f"{len(services)} services for {len(vehicles)} vehicles")
+        ns = config.zenoh.namespace
+        acl = None if len(vehicles) == 1 else f"{ns}/*"
+        self.servers = [ZenohServer(svc, cfg, acl_namespace=acl)
+                        for svc, cfg in zip(services, vehicles, strict=True)]
+        self._session: zenoh.Session | None = None
+
+    def start(self) -> FleetServer:
+        """Open the session and start every vehicle's server on it.
+
+        Raises
+        ------
+        ServerError
+            The session could not open, or a vehicle id is served elsewhere (nothing of
+            the fleet stays declared then).
+        """
+        if self._session is not None:
+            return self
+        if len(self.servers) == 1:
+            self.servers[0].start()
+            self._session = self.servers[0].session
+            return self
+        self._session = self.servers[0].open_session()
+        _OPEN.add(self)
+        started: list[ZenohServer] = []
+        try:
+            for srv in self.servers:
+                srv.start(session=self._session)
+                started.append(srv)
+        except BaseException:
+            for srv in reversed(started):
+                srv.stop()
+            self._close()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop every vehicle's server (flushing its last events), then close the session."""
+        for srv in reversed(self.servers):
+            srv.stop()
+        if len(self.servers) > 1:
+            self._close()
+        self._session = None
+
+    def _close(self) -> None:
+        _OPEN.discard(self)
+        if self._session is not None:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+        auth = self.servers[0]._auth
+        if auth is not None:
+            auth.cleanup()
+
+    def __enter__(self) -> FleetServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The shared session (None before :meth:`start` / after :meth:`stop`)."""
+        return self._session

@@ -54,7 +54,9 @@ __all__ = [
     "ZenohUser",
     "DEFAULT_GAINS",
     "ENV_PREFIX",
+    "FleetConfig",
     "load_config",
+    "load_fleet_config",
 ]
 
 ENV_PREFIX = "SPIDER_HIL_"
@@ -567,9 +569,42 @@ def _format_error(exc: ValidationError, source: str) -> str:
     return f"{source}: " + "; ".join(lines)
 
 
+def _layers(path: Path | None, overrides: Mapping | None,
+            env: Mapping[str, str] | None) -> tuple[dict, dict, dict, str]:
+    """The file's table, the environment's and the overrides' (paths resolved), and the
+    name of their source for error messages."""
+    env = os.environ if env is None else env
+    data: dict[str, Any] = {}
+    source = "configuration"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+        _resolve_paths(data, path.resolve().parent)
+        for table in data.get("vehicles", []) if isinstance(data.get("vehicles"), list) else []:
+            if isinstance(table, dict):
+                _resolve_paths(table, path.resolve().parent)
+    env_layer = _env_layer(env)
+    _resolve_paths(env_layer, Path.cwd())
+    over = _undot(overrides or {})
+    _resolve_paths(over, Path.cwd())
+    if env_layer:
+        source += " + environment"
+    if over:
+        source += " + overrides"
+    return data, env_layer, over, source
+
+
 def load_config(path: Path | None = None, overrides: Mapping | None = None,
                 env: Mapping[str, str] | None = None) -> ServiceConfig:
-    """Load and validate the service configuration.
+    """Load and validate the configuration of one vehicle's service.
 
     Parameters
     ----------
@@ -588,33 +623,116 @@ def load_config(path: Path | None = None, overrides: Mapping | None = None,
     Raises
     ------
     ConfigError
-        Unreadable file, TOML syntax error, or a field that fails validation (named).
+        Unreadable file, TOML syntax error, a field that fails validation (named), or a
+        file naming a fleet (``[[vehicles]]``: use :func:`load_fleet_config`).
     """
-    env = os.environ if env is None else env
-    data: dict[str, Any] = {}
-    source = "configuration"
-    if path is not None:
-        path = Path(path)
-        source = str(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
-        _resolve_paths(data, path.resolve().parent)
-    env_layer = _env_layer(env)
-    _resolve_paths(env_layer, Path.cwd())
-    over = _undot(overrides or {})
-    _resolve_paths(over, Path.cwd())
-    if env_layer:
-        source += " + environment"
-    if over:
-        source += " + overrides"
+    data, env_layer, over, source = _layers(path, overrides, env)
+    if "vehicles" in data:
+        raise ConfigError(f"{source}: names a fleet ([[vehicles]]); load it with "
+                          "load_fleet_config")
     merged = _merge(_merge(data, env_layer), over)
     try:
         return ServiceConfig.model_validate(merged)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(exc, source)) from None
+
+
+class FleetConfig(_Model):
+    """The vehicles one ``spider-hil serve`` process flies, sharing one Zenoh session.
+
+    Attributes
+    ----------
+    vehicles : tuple of ServiceConfig
+        One per vehicle, in the file's order; ids and backend endpoints are distinct, and
+        every vehicle has the same ``zenoh`` section (the process has one session).
+    """
+
+    vehicles: tuple[ServiceConfig, ...] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _one_of_each(self) -> FleetConfig:
+        seen: dict[str, int] = {}
+        ends: dict[str, str] = {}
+        for i, v in enumerate(self.vehicles):
+            if v.vehicle in seen:
+                raise ValueError(f"vehicles[{i}]: vehicle id {v.vehicle!r} is also "
+                                 f"vehicles[{seen[v.vehicle]}]'s: an id names one vehicle")
+            seen[v.vehicle] = i
+            end = urllib.parse.urlsplit(v.backend).netloc
+            if end in ends:
+                raise ValueError(f"vehicles[{i}] ({v.vehicle}): backend endpoint {end} is "
+                                 f"also {ends[end]}'s: one link, one controller")
+            ends[end] = v.vehicle
+            if v.zenoh != self.vehicles[0].zenoh:
+                raise ValueError(f"vehicles[{i}] ({v.vehicle}): a zenoh section of its own; "
+                                 "the fleet shares one session: set [zenoh] once, at the top")
+        return self
+
+    @property
+    def zenoh(self) -> ZenohConfig:
+        """The session's configuration (the same in every vehicle)."""
+        return self.vehicles[0].zenoh
+
+
+def load_fleet_config(path: Path | None = None, overrides: Mapping | None = None,
+                      env: Mapping[str, str] | None = None) -> FleetConfig:
+    """Load and validate a service configuration that may name several vehicles.
+
+    A file with ``[[vehicles]]`` tables is a fleet: its top-level fields and sections are
+    every vehicle's defaults, and each table sets that vehicle's own (at least ``vehicle``
+    and ``backend``; any field or section but ``zenoh``). Precedence, later wins: defaults
+    < the file's top level < the vehicle's table < environment < ``overrides``. A file
+    without ``[[vehicles]]`` is a fleet of one, exactly :func:`load_config`'s.
+
+    Parameters
+    ----------
+    path, overrides, env
+        As :func:`load_config`. With a fleet, ``overrides`` may not set ``vehicle`` or
+        ``backend`` (each names one vehicle).
+
+    Returns
+    -------
+    FleetConfig
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load_config`; a vehicle's error names it (``vehicles[1] (spider2):
+        safety.max_tilt_rad: ...``); a repeated id or backend endpoint, a ``zenoh``
+        section inside a vehicle, or a vehicle-naming override is refused.
+    """
+    data, env_layer, over, source = _layers(path, overrides, env)
+    tables = data.pop("vehicles", None)
+    if tables is None:
+        merged = _merge(_merge(data, env_layer), over)
+        try:
+            return FleetConfig(vehicles=(ServiceConfig.model_validate(merged),))
+        except ValidationError as exc:
+            raise ConfigError(_format_error(exc, source)) from None
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict)
+                                                              for t in tables):
+        raise ConfigError(f"{source}: vehicles: expected one or more [[vehicles]] tables")
+    for name in ("vehicle", "backend"):
+        if name in over or name in env_layer:
+            raise ConfigError(f"{source}: {name} is set for the whole fleet (a command-line "
+                              f"flag or {ENV_PREFIX}{name.upper()}), but each of the "
+                              f"{len(tables)} [[vehicles]] names its own")
+    vehicles = []
+    for i, table in enumerate(tables):
+        label = f"vehicles[{i}]" + (f" ({table['vehicle']})" if "vehicle" in table else "")
+        for name in ("vehicle", "backend"):
+            if name not in table:
+                raise ConfigError(f"{source}: {label}: {name} missing (each vehicle names "
+                                  "its own id and backend)")
+        if "zenoh" in table:
+            raise ConfigError(f"{source}: {label}: a zenoh section of its own; the fleet "
+                              "shares one session: set [zenoh] once, at the top")
+        merged = _merge(_merge(_merge(data, table), env_layer), over)
+        try:
+            vehicles.append(ServiceConfig.model_validate(merged))
+        except ValidationError as exc:
+            raise ConfigError(_format_error(exc, f"{source}: {label}")) from None
+    try:
+        return FleetConfig(vehicles=tuple(vehicles))
     except ValidationError as exc:
         raise ConfigError(_format_error(exc, source)) from None

@@ -50,22 +50,35 @@ class _StopSignals:
     """SIGINT/SIGTERM as they arrive: ``(monotonic time, name)`` each; the main thread
     reads them (a handler does nothing else)."""
 
-    def __init__(self) -> None:
+    def __init__(self, install: bool = True) -> None:
         self.arrived = threading.Event()
         self.seen: list[tuple[float, str]] = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
+        self._views: list[_StopSignals] = []
+        if install:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._handler)
+
+    def view(self) -> _StopSignals:
+        """The same signals for one more reader (one vehicle's shutdown in a fleet): its own
+        ``arrived``, the shared ``seen``."""
+        v = _StopSignals(install=False)
+        v.seen = self.seen
+        self._views.append(v)
+        return v
 
     def _handler(self, signum, _frame) -> None:
         self.seen.append((time.monotonic(), signal.Signals(signum).name))
         self.arrived.set()
+        for v in self._views:
+            v.arrived.set()
 
 
-def _say_serve(text: str) -> None:
-    print(f"spider-hil serve: {text}", file=sys.stderr, flush=True)
+def _say_serve(text: str, vehicle: str | None = None) -> None:
+    who = f" {vehicle}:" if vehicle else ""
+    print(f"spider-hil serve:{who} {text}", file=sys.stderr, flush=True)
 
 
-def _serve_until_stopped(service, cfg, signals: _StopSignals) -> int:
+def _serve_until_stopped(service, cfg, signals: _StopSignals, name_it: bool = False) -> int:
     """The service's main thread: run until a signal, then land before exit.
 
     - the first SIGINT/SIGTERM while airborne lands the vehicle (the loop keeps running),
@@ -75,8 +88,12 @@ def _serve_until_stopped(service, cfg, signals: _StopSignals) -> int:
       one cuts the motors at once and exits 1;
     - the exit comes at the latest at the first signal + the FAILSAFE backstop
       (``safety.failsafe_backstop_s``): then the motors are cut (exit 1).
+
+    In a fleet each vehicle runs this on a thread of its own, on its own view of the same
+    signals (``name_it``: its lines say which vehicle).
     """
     backstop_s = cfg.safety.failsafe_backstop_s
+    who = cfg.vehicle if name_it else None
     first: tuple[float, str] | None = None
     handled = 0
     reported = False
@@ -91,26 +108,26 @@ def _serve_until_stopped(service, cfg, signals: _StopSignals) -> int:
                 first = (t_sig, name)
                 mode = service.mode
                 if not service.running:
-                    _say_serve(f"{name}: control loop not running (motors off); exiting")
+                    _say_serve(f"{name}: control loop not running (motors off); exiting", who)
                     return 1 if reported else 0
                 if mode not in _AIRBORNE and mode != "ARMED":
-                    _say_serve(f"{name} in {mode}: on the ground; exiting")
+                    _say_serve(f"{name} in {mode}: on the ground; exiting", who)
                     return 0
                 res = service.shutdown(name)
                 mode = res.get("mode", service.mode)
                 if mode in ("DISARMED", "KILLED"):
                     _say_serve(f"{name}: {'disarmed' if mode == 'DISARMED' else mode} on the "
-                               "ground; exiting")
+                               "ground; exiting", who)
                     return 0
                 deadline = t_sig + backstop_s
                 _say_serve(f"{name} while {mode}: landing before exit; signal again to cut "
-                           f"the motors now (exit within {backstop_s:.1f} s at the latest)")
+                           f"the motors now (exit within {backstop_s:.1f} s at the latest)", who)
             elif t_sig - first[0] <= SAME_REQUEST_S:
                 continue  # the same request (SIGINT and SIGTERM together)
             else:
                 res = service.submit("kill")
                 _say_serve(f"{name} again: motors cut ({res.get('mode', '?')}) in "
-                           f"{service.mode}; exiting")
+                           f"{service.mode}; exiting", who)
                 return 1
         if first is None:
             if not service.running and not reported:
@@ -118,20 +135,20 @@ def _serve_until_stopped(service, cfg, signals: _StopSignals) -> int:
                 # status says what happened and kill is still obeyed (Ctrl-C/SIGTERM ends).
                 err = service.status().get("loop_error")
                 _say_serve(f"control loop stopped ({err or 'no error'}); motors off sent; "
-                           "still answering status and kill")
+                           "still answering status and kill", who)
                 reported = True
             continue
         mode = service.mode
         if mode in ("DISARMED", "KILLED"):
-            _say_serve(f"{'landed and disarmed' if mode == 'DISARMED' else mode}; exiting")
+            _say_serve(f"{'landed and disarmed' if mode == 'DISARMED' else mode}; exiting", who)
             return 0
         if not service.running:
-            _say_serve("control loop stopped while landing (motors off sent); exiting")
+            _say_serve("control loop stopped while landing (motors off sent); exiting", who)
             return 1
         if now >= deadline:
             res = service.submit("kill")
             _say_serve(f"still {mode} {backstop_s:.1f} s after {first[1]} (the FAILSAFE "
-                       f"backstop): motors cut; exiting")
+                       f"backstop): motors cut; exiting", who)
             return 1
 
 
@@ -158,7 +175,9 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``serve``, ``cmd``, ``fly``, ``watch``, ``router`` (and ``log``) to the parser."""
     s = sub.add_parser("serve", help="run the flight service (loop + supervisor + Zenoh API)",
-                       description="Run one vehicle's flight service until SIGINT/SIGTERM.")
+                       description="Run the flight service of one vehicle, or of every vehicle a "
+                                   "config's [[vehicles]] names (one process, one Zenoh "
+                                   "session), until SIGINT/SIGTERM.")
     s.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="service TOML (see config/example.toml); default: built-in defaults")
     s.add_argument("--vehicle", default=None, help="override vehicle id")
@@ -277,9 +296,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the service until SIGINT/SIGTERM (exit 0), or fail with one line (exit 2)."""
     from bridge.api.security import SecurityError
-    from bridge.api.server import ServerError, ZenohServer
+    from bridge.api.server import FleetServer, ServerError
     from bridge.backends.base import BackendError
-    from bridge.flight.config import ConfigError, load_config
+    from bridge.flight.config import ConfigError, load_fleet_config
     from spider_hil.gaintable import GainTableError
 
     over: dict = {"vehicle": args.vehicle, "backend": args.backend, "gains": args.gains}
@@ -290,42 +309,74 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.recorder_dir:
         over["recorder.directory"] = args.recorder_dir
     try:
-        cfg = load_config(args.config, overrides=over)
+        fleet = load_fleet_config(args.config, overrides=over)
     except ConfigError as exc:
         raise _user_error(str(exc)) from None
-    if cfg.zenoh.insecure and cfg.zenoh.users_file is None and not cfg.zenoh.users:
+    cfgs = fleet.vehicles
+    many = len(cfgs) > 1
+    zc = fleet.zenoh
+    if zc.insecure and zc.users_file is None and not zc.users:
+        names = ", ".join(f"{c.vehicle} ({c.backend.split('?')[0]})" for c in cfgs)
         print("spider-hil serve: WARNING: zenoh.insecure = true: NO AUTHENTICATION — every "
-              f"client that reaches {', '.join(cfg.zenoh.listen + cfg.zenoh.connect)} can "
-              f"command {cfg.vehicle} ({cfg.backend.split('?')[0]})", file=sys.stderr,
-              flush=True)
+              f"client that reaches {', '.join(zc.listen + zc.connect)} can "
+              f"command {names}", file=sys.stderr, flush=True)
     from bridge.flight.service import FlightService
 
+    services: list[FlightService] = []
     try:
-        service = FlightService(cfg)
-    except (BackendError, ValueError) as exc:
-        raise _user_error(f"backend: {exc}") from None
-    server = ZenohServer(service, cfg)
+        for cfg in cfgs:
+            try:
+                services.append(FlightService(cfg))
+            except (BackendError, ValueError) as exc:
+                raise _user_error(f"{cfg.vehicle + ': ' if many else ''}backend: {exc}") \
+                    from None
+    except BaseException:
+        for svc in services:
+            svc.stop()
+        raise
+    server = FleetServer(services, fleet)
     signals = _StopSignals()
     try:
         server.start()
     except (ServerError, SecurityError) as exc:
-        service.stop()
+        for svc in services:
+            svc.stop()
         raise _user_error(str(exc)) from None
     try:
-        try:
-            service.start(timeout_s=args.start_timeout)
-        except BackendError as exc:
-            raise _user_error(f"no plant answering at {cfg.backend}: {exc}") from None
-        except GainTableError as exc:
-            raise _user_error(f"gain table: {exc}") from None
-        except (OSError, ValueError, RuntimeError) as exc:
-            raise _user_error(f"cannot start: {exc}") from None
-        eps = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect)
-        print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
-              f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
-        return _serve_until_stopped(service, cfg, signals)
+        for svc, cfg in zip(services, cfgs, strict=True):
+            who = f"{cfg.vehicle}: " if many else ""
+            try:
+                svc.start(timeout_s=args.start_timeout)
+            except BackendError as exc:
+                raise _user_error(f"{who}no plant answering at {cfg.backend}: {exc}") from None
+            except GainTableError as exc:
+                raise _user_error(f"{who}gain table: {exc}") from None
+            except (OSError, ValueError, RuntimeError) as exc:
+                raise _user_error(f"{who}cannot start: {exc}") from None
+        eps = ", ".join(zc.listen + zc.connect)
+        for cfg in cfgs:
+            print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
+                  f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
+        if not many:
+            return _serve_until_stopped(services[0], cfgs[0], signals)
+        # one shutdown per vehicle, side by side: each lands its own vehicle on a signal
+        codes = [0] * len(services)
+
+        def one(i: int, view: _StopSignals) -> None:
+            codes[i] = _serve_until_stopped(services[i], cfgs[i], view, name_it=True)
+
+        threads = [threading.Thread(target=one, args=(i, signals.view()),
+                                    name=f"shutdown-{cfg.vehicle}", daemon=True)
+                   for i, cfg in enumerate(cfgs)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():
+                t.join(0.5)
+        return max(codes)
     finally:
-        service.stop()
+        for svc in services:
+            svc.stop()
         server.stop()
 
 

@@ -1,0 +1,169 @@
+"""Several vehicles in one ``spider-hil serve`` process (``[[vehicles]]`` in its config, one
+Zenoh session): the configuration's rules, and each vehicle as its own failure domain
+through real processes (two lockstep plants, one service process, one client session)."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import stack
+from stack import EXE, GAINS, REPO, wait_until
+
+from bridge.api.client import Vehicle
+from bridge.flight.config import ConfigError, load_config, load_fleet_config
+from spider_link.udp import free_port
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _fleet_text(backends: dict[str, str], zport: int, extra: str = "") -> str:
+    tables = "".join(f'\n[[vehicles]]\nvehicle = "{v}"\nbackend = "{b}"\n'
+                     for v, b in backends.items())
+    return (f'gains = "{GAINS}"\n{extra}\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n'
+            f'[safety]\nmax_tilt_rad = 0.6\n{tables}')
+
+
+# ------------------------------------------------------------------------- the config
+def test_a_fleet_file_gives_each_vehicle_the_top_level_defaults_and_its_own_table(tmp_path):
+    p = tmp_path / "fleet.toml"
+    p.write_text(_fleet_text({"a": "sim+udp://127.0.0.1:1", "b": "sim+udp://127.0.0.1:2"}, 7)
+                 + '[vehicles.safety]\nmax_tilt_rad = 0.3\n[vehicles.recorder]\n'
+                   'directory = "b-flights"\n')
+    fleet = load_fleet_config(p, env={})
+    a, b = fleet.vehicles
+    assert (a.vehicle, b.vehicle) == ("a", "b")
+    assert a.safety.max_tilt_rad == 0.6 and b.safety.max_tilt_rad == 0.3  # table wins
+    assert b.recorder.directory == tmp_path / "b-flights"  # relative to the file
+    assert a.gains == b.gains == GAINS
+    assert fleet.zenoh.listen == ["tcp/127.0.0.1:7"] == a.zenoh.listen == b.zenoh.listen
+    # a file without [[vehicles]] is a fleet of one, the same as load_config's
+    one = tmp_path / "one.toml"
+    one.write_text(stack.service_config("sim+udp://127.0.0.1:1", 7))
+    assert load_fleet_config(one, env={}).vehicles == (load_config(one, env={}),)
+    with pytest.raises(ConfigError, match=r"names a fleet \(\[\[vehicles\]\]\)"):
+        load_config(p, env={})
+
+
+def test_the_documented_fleet_example_loads():
+    """config/fleet-example.toml (README, docs/fleet.md): three vehicles on the ports a
+    ``plant --bind 127.0.0.1:14560 --vehicles 3`` binds (vehicle i on port + i), the
+    shipped gain table, spider3's own altitude limit."""
+    f = load_fleet_config(REPO / "config" / "fleet-example.toml", env={})
+    assert [v.vehicle for v in f.vehicles] == ["spider1", "spider2", "spider3"]
+    assert [v.backend for v in f.vehicles] == [f"sim+udp://127.0.0.1:{14560 + i}"
+                                               for i in range(3)]
+    assert all(v.gains.resolve() == GAINS.resolve() for v in f.vehicles)
+    assert [v.safety.max_altitude_m for v in f.vehicles][2] == 1.5
+    assert f.vehicles[0].safety.max_altitude_m != 1.5
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1", "b": "sim+udp://127.0.0.1:1"}, 7),
+     r"vehicles\[1\] \(b\): backend endpoint 127.0.0.1:1 is also a's"),
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7)
+     + '[[vehicles]]\nvehicle = "a"\nbackend = "sim+udp://127.0.0.1:2"\n',
+     r"vehicles\[1\]: vehicle id 'a' is also vehicles\[0\]'s"),
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7) + '[vehicles.zenoh]\nlisten = []\n',
+     r"vehicles\[0\] \(a\): a zenoh section of its own"),
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7) + '[[vehicles]]\nvehicle = "b"\n',
+     r"vehicles\[1\] \(b\): backend missing"),
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7) + '[vehicles.safety]\nmax_tilt_rad = -1\n',
+     r"vehicles\[0\] \(a\): safety.max_tilt_rad: Input should be greater than 0"),
+])
+def test_a_fleet_file_that_breaks_a_rule_is_refused_with_the_vehicle_named(tmp_path, text,
+                                                                           match):
+    p = tmp_path / "fleet.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        load_fleet_config(p, env={})
+
+
+def test_an_override_that_names_one_vehicle_is_refused_for_a_fleet(tmp_path):
+    p = tmp_path / "fleet.toml"
+    p.write_text(_fleet_text({"a": "sim+udp://127.0.0.1:1", "b": "sim+udp://127.0.0.1:2"}, 7))
+    with pytest.raises(ConfigError, match="vehicle is set for the whole fleet"):
+        load_fleet_config(p, overrides={"vehicle": "x"}, env={})
+    with pytest.raises(ConfigError, match="SPIDER_HIL_BACKEND"):
+        load_fleet_config(p, env={"SPIDER_HIL_BACKEND": "sim+udp://127.0.0.1:3"})
+    # fleet-wide sections still override every vehicle
+    f = load_fleet_config(p, overrides={"safety.max_tilt_rad": 0.4}, env={})
+    assert [v.safety.max_tilt_rad for v in f.vehicles] == [0.4, 0.4]
+
+
+# ------------------------------------------------------------------------- the process
+def _plant(tmp: Path, name: str, vehicles: int) -> tuple[subprocess.Popen, list[int]]:
+    log = open(tmp / f"{name}.log", "w+")
+    proc = subprocess.Popen([*EXE, "plant", "--bind", "127.0.0.1:0", "--lockstep",
+                             "--vehicles", str(vehicles)], stderr=log,
+                            stdout=subprocess.DEVNULL, cwd=REPO)
+
+    def ports():
+        assert proc.poll() is None, (tmp / f"{name}.log").read_text()
+        log.seek(0)
+        found = re.findall(r"127\.0\.0\.1:(\d+)", log.read().split("\n")[0])
+        return [int(p) for p in found] if len(found) == vehicles else None
+
+    return proc, wait_until(ports, timeout_s=30, what=f"{name} listening")
+
+
+@pytest.mark.serial  # two plants and a service flying three vehicles: more than one CPU
+@pytest.mark.safety
+def test_one_service_flies_three_vehicles_and_contains_a_broken_one(tmp_path):
+    """docs/fleet.md: a vehicle whose link dies goes to FAILSAFE alone, ``kill`` acts on
+    its vehicle only, and SIGTERM lands every airborne vehicle before the process exits."""
+    procs: list[subprocess.Popen | None] = []
+    try:
+        pa, (p1, p2) = _plant(tmp_path, "plant-a", 2)
+        pb, (p3,) = _plant(tmp_path, "plant-b", 1)
+        procs += [pa, pb]
+        zport = free_port("tcp")
+        names = ("spider1", "spider2", "spider3")
+        text = _fleet_text({n: f"sim+udp://127.0.0.1:{p}?lockstep=1"
+                            for n, p in zip(names, (p1, p2, p3), strict=True)}, zport)
+        svc = stack.serve(tmp_path, text)
+        procs.insert(0, svc)
+        log = tmp_path / "serve.log"
+        v1 = stack.client_when_listening(zport, svc, log)
+        v2 = Vehicle("spider2", session=v1.session, timeout_s=3.0)
+        v3 = Vehicle("spider3", session=v1.session, timeout_s=3.0)
+        with v1, v2, v3:
+            for v in (v1, v2, v3):
+                stack.wait_running(v, svc, log)
+            # one process, one session: every vehicle's status names the same pid
+            pids = {v.status()["service"]["pid"] for v in (v1, v2, v3)}
+            assert pids == {svc.pid}
+            for v in (v1, v2, v3):
+                stack.hover(v, 0.8)
+            # spider3's link dies (its plant is SIGKILLed): it alone goes to FAILSAFE
+            pb.kill()
+            pb.wait()
+            v3.wait_for_mode("FAILSAFE", timeout_s=30)
+            t1, t2 = v1.status()["t_s"], v2.status()["t_s"]
+            time.sleep(1.0)  # let the healthy vehicles fly on (vehicle time, below)
+            s1, s2 = v1.status(), v2.status()
+            assert s1["mode"] == s2["mode"] == "HOLD"
+            # their loops still tick: vehicle time moved on (lockstep: faster than wall)
+            assert s1["t_s"] > t1 + 0.5 and s2["t_s"] > t2 + 0.5, (t1, t2, s1["t_s"],
+                                                                   s2["t_s"])
+            for s in (s1, s2):
+                assert s["position_ned_m"][2] == pytest.approx(-0.8, abs=0.1)  # m: hover
+            # kill acts on its vehicle only
+            assert v2.kill()["ok"]
+            assert v2.status()["mode"] == "KILLED"
+            assert v1.status()["mode"] == "HOLD"
+            assert v3.kill()["ok"]
+            # SIGTERM: spider1 lands and disarms, the killed ones are on the ground: exit 0
+            svc.send_signal(signal.SIGTERM)
+            assert svc.wait(60) == 0, log.read_text()
+        text = log.read_text()
+        assert re.search(r"spider1: SIGTERM while (HOLD|LANDING): landing before exit", text), \
+            text  # (the mode the landing request left it in)
+        assert "spider1: landed and disarmed; exiting" in text, text
+        assert "spider2: SIGTERM in KILLED: on the ground; exiting" in text, text
+    finally:
+        stack.end(*procs)
