@@ -59,7 +59,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 demo: $(STAMP)
-	$(BIN)/python -m bridge.tools.demo $(if $(REALTIME),--realtime,)
+	$(BIN)/python -m bridge.tools.demo $(if $(REALTIME),--realtime,) $(if $(FLEET),--fleet $(FLEET),)
 
 # The thesis reproduced as a report (docs/thesis.md): out/reproduce/report.md + figures.
 reproduce: $(STAMP)

@@ -55,6 +55,29 @@ def test_demo_flies_figure8_and_writes_report(tmp_path):
     assert "rms_xy_m" in (out / "report.md").read_text()
 
 
+@pytest.mark.serial  # a plant and a service flying three vehicles in lockstep: both CPUs
+def test_fleet_demo_flies_every_vehicle_and_reports_each(tmp_path):
+    """``FLEET=3 make demo``: three vehicles, one plant and one service process; the report
+    has one row and one report per vehicle, and the figure of every track."""
+    out = tmp_path / "demo"
+    res = subprocess.run([sys.executable, "-m", "bridge.tools.demo", "--out", str(out),
+                          "--fleet", "3"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(summary["vehicles"]) == ["demo1", "demo2", "demo3"]
+    for name, s in summary["vehicles"].items():
+        assert s["tracking_s"] > 62.0, name  # one whole figure-8 loop each
+        assert {"TRACKING", "LANDING", "DISARMED"} <= set(s["modes"]), name
+        assert s["rms_xy_m"] < 0.10, name  # the one-vehicle demo's bound
+        assert (out / name / "report.md").exists()
+    report = (out / "report.md").read_text()
+    assert all(f"| {n} |" in report for n in summary["vehicles"]), report
+    assert (out / "tracks.png").stat().st_size > 1000
+    # one service process served them all
+    assert (out / "service.log").read_text().count(" ready on ") == 3
+
+
 @pytest.mark.realtime
 @pytest.mark.parametrize("when", ["arming", "tracking"])
 def test_demo_stops_every_process_on_ctrl_c(tmp_path, when):

@@ -6,7 +6,11 @@ by default, so it takes seconds; ``--realtime`` for the wall clock), then writes
 summary table and thesis-style plots — to ``out/demo/`` and says where it is. Every process
 it started is stopped, also on Ctrl-C or failure.
 
-Run it as ``python -m bridge.tools.demo [--realtime] [--out DIR] [--loops N]``.
+Run it as ``python -m bridge.tools.demo [--realtime] [--out DIR] [--loops N] [--fleet N]``.
+``--fleet N`` (``FLEET=N make demo``) flies N vehicles at once: one plant process hosting
+them, one service process serving them all (docs/fleet.md), every vehicle flying the
+figure-8 in its own plant; the report has a row and a report of its own per vehicle
+and one figure with every track.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import faulthandler
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -28,7 +33,7 @@ from pathlib import Path
 from bridge.api.client import ClientError, Vehicle
 from bridge.flight.config import DEFAULT_GAINS
 from bridge.flight.recorder import Flight, read_flight
-from bridge.tools.log import plot_flight, summarize
+from bridge.tools.log import plot_data, plot_flight, summarize
 from spider_hil.cli import UserError
 from spider_link.udp import free_port
 
@@ -240,7 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loops", type=int, default=1, help="figure-8 loops (62.8 s each)")
     ap.add_argument("--altitude", type=float, default=2.0, help="flight altitude (m)")
     ap.add_argument("--no-plots", action="store_true", help="summary only")
+    ap.add_argument("--fleet", type=int, default=1, metavar="N",
+                    help="fly N vehicles at once, served by one service process")
     args = ap.parse_args(argv)
+    if not 1 <= args.fleet <= 50:
+        ap.error("--fleet: between 1 and 50 vehicles")
     # SIGUSR1 prints every thread's stack to stderr: how to see where a demo that will not
     # stop is stuck (tests/test_examples.py asks for it when the demo outlives its Ctrl-C)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
@@ -258,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ, SPIDER_HIL_RECORDER__DIRECTORY=str(flights.resolve()))
     mode = "lockstep" if lockstep else "real time"
     print(f"demo: plant on udp 127.0.0.1:{udp} ({mode}), service on {endpoint}", flush=True)
+    if args.fleet > 1:
+        return _fleet_demo(args, out, flights, endpoint, tcp, lockstep, exe, env)
     t0 = time.monotonic()
     try:
         with ChildProcesses(out) as children:
@@ -296,6 +307,140 @@ def main(argv: list[str] | None = None) -> int:
     print(f"demo: flew {summary['flight_s']:.1f} s of flight in {wall_s:.1f} s wall "
           f"({mode}); xy RMS while tracking {summary.get('rms_xy_m', float('nan')) * 100:.2f} cm, "
           f"max {summary.get('max_xy_m', float('nan')) * 100:.2f} cm")
+    print(f"demo: report written to {(out / 'report.md').resolve()}")
+    return 0
+
+
+def _plant_ports(children: ChildProcesses, n: int) -> list[int] | None:
+    """The UDP ports of the plant's ``n`` vehicles, from its first log line."""
+    text = (children.log_dir / "plant.log").read_text(errors="replace").split("\n")[0]
+    found = [int(p) for p in re.findall(r"127\.0\.0\.1:(\d+)", text)]
+    return found if len(found) == n else None
+
+
+def _fleet_demo(args, out: Path, flights: Path, endpoint: str, tcp: int, lockstep: bool,
+                exe: list[str], env: dict) -> int:
+    """``--fleet N``: N vehicles, one plant process, one service process, flying at once."""
+    n = args.fleet
+    names = [f"{VEHICLE}{i + 1}" for i in range(n)]
+    mode = "lockstep" if lockstep else "real time"
+    t0 = time.monotonic()
+    try:
+        with ChildProcesses(out) as children:
+            children.start("plant", exe + ["plant", "--bind", "127.0.0.1:0", "--vehicles",
+                                           str(n)] + (["--lockstep"] if lockstep else []), env)
+            ports = _wait_until(lambda: _plant_ports(children, n), 60.0,
+                                f"the plant's {n} vehicles to listen", children)
+            q = "?lockstep=1" if lockstep else ""
+            cfg = out / "fleet.toml"
+            cfg.write_text(f'gains = "{Path(args.gains).resolve()}"\n[zenoh]\n'
+                           f'listen = ["{endpoint}"]\n' + "".join(
+                               f'\n[[vehicles]]\nvehicle = "{nm}"\n'
+                               f'backend = "sim+udp://127.0.0.1:{p}{q}"\n'
+                               for nm, p in zip(names, ports, strict=True)))
+            children.start("service", exe + ["serve", "--config", str(cfg)], env)
+            _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
+                        children)
+            with Vehicle(names[0], connect=endpoint, timeout_s=5.0) as first:
+                vs = [first] + [Vehicle(nm, session=first.session, timeout_s=5.0)
+                                for nm in names[1:]]
+                for v in vs:
+                    _wait_until(lambda v=v: v.alive(timeout_s=1.0), 60.0,
+                                f"{v.vehicle}'s service to come up", children)
+                print(f"demo: {n} vehicles: arm → take off → figure-8 → land", flush=True)
+                errors: list[str] = []
+
+                def one(v: Vehicle) -> None:
+                    try:
+                        fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
+                    except Exception as exc:  # noqa: BLE001 - reported below, per vehicle
+                        errors.append(f"{v.vehicle}: {exc}")
+
+                threads = [threading.Thread(target=one, args=(v,), daemon=True) for v in vs]
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    while t.is_alive():
+                        t.join(0.2)
+                        if _INTERRUPTED.is_set():
+                            raise KeyboardInterrupt
+                for v in reversed(vs[1:]):
+                    v.close()
+                if errors:
+                    raise RuntimeError("; ".join(errors))
+            rc = children.stop("service")
+            if rc not in (0, None):
+                print(f"demo: warning: service exited with status {rc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("demo: interrupted; every process it started has been stopped", file=sys.stderr)
+        return 130
+    except (ClientError, RuntimeError, TimeoutError) as exc:
+        print(f"demo: failed: {exc}\n(logs in {out}/plant.log and {out}/service.log)",
+              file=sys.stderr)
+        return 1
+    wall_s = time.monotonic() - t0
+    return _fleet_report(names, flights, out, wall_s, mode, plots=not args.no_plots)
+
+
+def _fleet_report(names: list[str], flights: Path, out: Path, wall_s: float, mode: str,
+                  plots: bool) -> int:
+    """One report per vehicle (``out/<vehicle>/``), a table of them and every track in one
+    plot (``out/report.md``, ``out/tracks.png``)."""
+    rows, tracks = [], []
+    for nm in names:
+        files = sorted(flights.glob(f"{nm}-*.flight"), key=lambda p: p.stat().st_mtime)
+        if not files:
+            print(f"demo: failed: no flight file of {nm} in {flights}", file=sys.stderr)
+            return 1
+        flight = read_flight(files[-1])
+        sub = out / nm
+        sub.mkdir(exist_ok=True)
+        s = flight_report(flight, sub, plots=plots)
+        rows.append((nm, s))
+        tracks.append((nm, flight))
+    lines = ["# spider-hil demo: a fleet", "",
+             f"{len(names)} vehicles, one plant process, one service process ({mode}); "
+             f"{wall_s:.1f} s wall.", "",
+             "| vehicle | flight (s) | xy RMS tracking (cm) | xy max (cm) | compute p50 (µs) "
+             "| report |", "|---|---|---|---|---|---|"]
+    for nm, s in rows:
+        lines.append(f"| {nm} | {s['flight_s']:.1f} | {s.get('rms_xy_m', math.nan) * 100:.2f} "
+                     f"| {s.get('max_xy_m', math.nan) * 100:.2f} | "
+                     f"{s.get('compute_us_p50') or math.nan:.0f} | [{nm}]({nm}/report.md) |")
+    if plots:
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            cols = math.ceil(math.sqrt(len(tracks)))
+            rows_n = math.ceil(len(tracks) / cols)
+            fig, axes = plt.subplots(rows_n, cols, figsize=(2.6 * cols, 2.6 * rows_n),
+                                     squeeze=False, sharex=True, sharey=True)
+            for ax, (nm, flight) in zip(axes.flat, tracks, strict=False):
+                d = plot_data(flight)
+                ax.plot(d["ref"][:, 1], d["ref"][:, 0], lw=0.8, color="0.6", label="reference")
+                ax.plot(d["x"][:, 1], d["x"][:, 0], lw=0.8, color="C0", label="flown")
+                ax.set_title(nm, fontsize=8)
+                ax.set_aspect("equal")
+            for ax in axes.flat[len(tracks):]:
+                ax.set_visible(False)
+            axes[-1][0].set_xlabel("east (m)")
+            axes[-1][0].set_ylabel("north (m)")
+            axes.flat[0].legend(fontsize=6)
+            fig.tight_layout()
+            fig.savefig(out / "tracks.png", dpi=110)
+            plt.close(fig)
+            lines += ["", "![every track](tracks.png)"]
+        except ImportError:
+            lines += ["", "(plots skipped: matplotlib is not installed)"]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    worst = max(s.get("rms_xy_m", math.nan) for _, s in rows)
+    (out / "summary.json").write_text(json.dumps(
+        {"wall_s": wall_s, "vehicles": {nm: s for nm, s in rows}}, indent=2))
+    print(f"demo: {len(names)} vehicles flew in {wall_s:.1f} s wall ({mode}); worst xy RMS "
+          f"while tracking {worst * 100:.2f} cm")
     print(f"demo: report written to {(out / 'report.md').resolve()}")
     return 0
 
