@@ -1,0 +1,278 @@
+"""A fleet on one machine: N vehicles flying at once, one service process against one
+process per vehicle.
+
+For each fleet size N and each layout, one software plant process hosts the N vehicles
+(``spider-hil plant --vehicles N``) and either one ``spider-hil serve`` serves all N (a
+config with ``[[vehicles]]``, one Zenoh session: docs/fleet.md) or N ``serve`` processes
+serve one each (the layout real drones use, one per host). Every vehicle flies take-off
+→ figure-8 → landing at the same time; per vehicle the bench reports the share of ticks
+that overran (during the flight, from ``status.loop``), the sensor-to-command latency
+(``latency_ms``), the compute per tick and the tracking RMS (its flight file, as
+``spider-hil log summary`` computes it); per run the CPU the services and the plant used
+(``/proc/<pid>/stat``, % of one core over the flight).
+
+``python -m bench fleet [--sizes 1,5,10,20] [--layouts one,each] [--runs 3]
+[--period S] [--lockstep]`` — runs alternate layouts at each size so both see the same
+host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
+the loop waits for the plant) and reports vehicle seconds per wall second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from bench.host import wait_for
+from bridge.api.client import CommandRejected, Vehicle, VehicleUnavailable
+from bridge.flight.recorder import read_flight
+from bridge.tools.log import summarize
+from sim_backend.testing import PlantProcess
+from spider_link.udp import free_port
+
+REPO = Path(__file__).resolve().parents[1]
+GAINS = REPO / "gains" / "sched-1deg-vel.npz"
+EXE = [sys.executable, "-m", "spider_hil"]
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU of a process so far (s)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool) -> str:
+    q = "?lockstep=1" if lockstep else ""
+    tables = "".join(f'\n[[vehicles]]\nvehicle = "f{i:02d}"\nbackend = "{b}{q}"\n'
+                     for i, b in enumerate(backends))
+    return (f'gains = "{GAINS}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n'
+            f'[recorder]\ndirectory = "{rec}"\n[safety]\nmax_flight_time_s = 600\n{tables}')
+
+
+def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool
+                    ) -> tuple[list[subprocess.Popen], list[str]]:
+    rec = tmp / "flights"
+    rec.mkdir()
+    procs, eps = [], []
+    groups = [backends] if layout == "one" else [[b] for b in backends]
+    for g, group in enumerate(groups):
+        zport = free_port("tcp")
+        first = 0 if layout == "one" else g
+        text = _fleet_toml(group, zport, rec, lockstep)
+        if layout == "each":  # ids stay f00…: one [[vehicles]] table per process
+            text = text.replace('vehicle = "f00"', f'vehicle = "f{first:02d}"')
+        cfg = tmp / f"service-{g}.toml"
+        cfg.write_text(text)
+        procs.append(subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp,
+                                      stdout=subprocess.DEVNULL,
+                                      stderr=open(tmp / f"serve-{g}.log", "w")))
+        eps.append(f"tcp/127.0.0.1:{zport}")
+    return procs, eps
+
+
+def _fly(v: Vehicle, period_s: float, out: dict, lockstep: bool) -> None:
+    """Arm, take off, one figure-8 loop, land; ``out`` gets the loop statistics of the
+    flight (before/after the figure-8) or ``error``."""
+    def mode() -> str:
+        return v.status(timeout_s=10.0)["mode"]
+
+    def until(m: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while (now := mode()) != m:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{v.vehicle}: still {now}, waiting for {m}")
+            time.sleep(0.5)
+
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                v.arm()
+                break
+            except CommandRejected:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        s0 = v.status(timeout_s=10.0)
+        v.takeoff(1.0)
+        until("HOLD", 120)
+        v.trajectory(kind="figure8", ax_m=0.5, ay_m=0.5, period_s=period_s, z_m=-1.0)
+        until("HOLD", 4 * 3.2 * period_s * 2 + 120)
+        s1 = v.status(timeout_s=10.0)
+        v.land()
+        until("DISARMED", 120)
+        out.update(before=s0["loop"], after=s1["loop"], t0=s0["t_s"], t1=s1["t_s"])
+    except Exception as exc:  # noqa: BLE001 - reported per vehicle
+        out["error"] = f"{type(exc).__name__}: {exc}"
+
+
+def one_run(layout: str, n: int, period_s: float, lockstep: bool) -> dict:
+    """One fleet flight; per-vehicle and per-run figures."""
+    plant_args = ["--vehicles", str(n), "--quiet"] + (["--lockstep"] if lockstep else [])
+    with tempfile.TemporaryDirectory() as tmp_s, PlantProcess(plant_args) as plant:
+        tmp = Path(tmp_s)
+        backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
+        procs, eps = _start_services(layout, backends, tmp, lockstep)
+        try:
+            names = [f"f{i:02d}" for i in range(n)]
+            first = _open(names[0], eps, timeout_s=60)
+            vs = [first] + [Vehicle(nm, session=first.session, timeout_s=10.0).open()
+                            for nm in names[1:]]
+            for v in vs:
+                wait_for(lambda v=v: _running(v), 120, f"{v.vehicle} running")
+            pids = [p.pid for p in procs]
+            c0 = sum(_cpu_s(p) for p in pids), _cpu_s(plant.proc.pid)
+            w0 = time.monotonic()
+            outs: list[dict] = [{} for _ in vs]
+            threads = [threading.Thread(target=_fly, args=(v, period_s, o, lockstep))
+                       for v, o in zip(vs, outs, strict=True)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            wall = time.monotonic() - w0
+            c1 = sum(_cpu_s(p) for p in pids), _cpu_s(plant.proc.pid)
+            for v in reversed(vs):
+                v.close()
+        finally:
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(60)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        tracking = {}
+        for f in (tmp / "flights").glob("*.flight"):
+            tr = summarize(read_flight(f))["tracking"] or {}
+            tracking[f.name.split("-")[0]] = tr.get("rms_xy_m")
+    per = []
+    for name, o in zip(names, outs, strict=True):
+        if "error" in o:
+            per.append({"vehicle": name, "error": o["error"]})
+            continue
+        b, a = o["before"], o["after"]
+        ticks = a["ticks"] - b["ticks"]
+        per.append({"vehicle": name, "ticks": ticks,
+                    "overrun_pct": 100.0 * (a["overruns"] - b["overruns"]) / max(1, ticks),
+                    "compute_ms_p50": a["compute_ms"]["p50"],
+                    "compute_ms_p99": a["compute_ms"]["p99"],
+                    "latency_ms": a.get("latency_ms"),
+                    "vehicle_s": o["t1"] - o["t0"],
+                    "rms_xy_m": tracking.get(name)})
+    ok = [p for p in per if "error" not in p]
+    return {"layout": layout, "n": n, "lockstep": lockstep, "wall_s": round(wall, 2),
+            "service_cpu_pct": round(100 * (c1[0] - c0[0]) / wall, 1),
+            "plant_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
+            "errors": [p for p in per if "error" in p],
+            "worst_overrun_pct": max((p["overrun_pct"] for p in ok), default=None),
+            "worst_rms_xy_m": max((p["rms_xy_m"] or 0.0 for p in ok), default=None),
+            "worst_latency_p99_ms": max((p["latency_ms"]["p99"] for p in ok
+                                         if p["latency_ms"]), default=None),
+            "compute_ms_p50": statistics.median(p["compute_ms_p50"] for p in ok) if ok
+            else None,
+            "speed_x": round(statistics.median(p["vehicle_s"] for p in ok) / wall, 2)
+            if ok else None,
+            "vehicles": per}
+
+
+def _open(name: str, eps: list[str], timeout_s: float) -> Vehicle:
+    """A client session to every endpoint, retried while the services start listening."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            # peer mode: a client-mode session connects to one endpoint only, and the
+            # one-process-per-vehicle layout has one endpoint per vehicle
+            return Vehicle(name, connect=eps, timeout_s=10.0, mode="peer").open()
+        except VehicleUnavailable:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def _running(v: Vehicle) -> bool:
+    try:
+        return bool(v.status(timeout_s=2.0)["running"])
+    except VehicleUnavailable:
+        return False
+
+
+def main(argv: list[str]) -> dict:
+    ap = argparse.ArgumentParser(prog="bench fleet")
+    ap.add_argument("--sizes", default="1,5,10,20")
+    ap.add_argument("--layouts", default="one,each")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--period", type=float, default=5.0,
+                    help="figure-8 period (s); one loop is 2π periods")
+    ap.add_argument("--lockstep", action="store_true")
+    ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                    help="draw the curve (worst overruns and CPU against N, per layout)")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    layouts = args.layouts.split(",")
+    rows: list[dict] = []
+    for n in sizes:
+        for _ in range(args.runs):
+            for layout in layouts:
+                r = one_run(layout, n, args.period, args.lockstep)
+                rows.append(r)
+                lat = r["worst_latency_p99_ms"]
+                print(f"{layout:4s} N={n:3d}: worst overruns {r['worst_overrun_pct']:.3f} % "
+                      f"of ticks, worst rms xy {100 * (r['worst_rms_xy_m'] or 0):.2f} cm, "
+                      f"worst latency p99 {lat} ms, compute p50 {r['compute_ms_p50']} ms, "
+                      f"services {r['service_cpu_pct']} % / plant {r['plant_cpu_pct']} % "
+                      f"of a core, {r['speed_x']}x real time, errors {len(r['errors'])}",
+                      flush=True)
+    summary = []
+    for n in sizes:
+        for layout in layouts:
+            rs = [r for r in rows if r["n"] == n and r["layout"] == layout]
+            med = {k: statistics.median(r[k] for r in rs if r[k] is not None)
+                   for k in ("worst_overrun_pct", "worst_rms_xy_m", "service_cpu_pct",
+                             "plant_cpu_pct", "speed_x", "worst_latency_p99_ms",
+                             "compute_ms_p50")
+                   if any(r[k] is not None for r in rs)}
+            summary.append({"layout": layout, "n": n, "runs": len(rs),
+                            "errors": sum(len(r["errors"]) for r in rs), **med})
+            print(f"median of {len(rs)}: {layout} N={n}: {summary[-1]}", flush=True)
+    if args.plot is not None:
+        _plot(summary, layouts, args.plot)
+    return {"runs": rows, "summary": summary}
+
+
+def _plot(summary: list[dict], layouts: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    label = {"one": "one service process", "each": "one process per vehicle"}
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for layout in layouts:
+        rs = [r for r in summary if r["layout"] == layout]
+        ns = [r["n"] for r in rs]
+        a1.plot(ns, [r.get("worst_overrun_pct", float("nan")) for r in rs], "o-",
+                label=label.get(layout, layout))
+        a2.plot(ns, [r.get("service_cpu_pct", float("nan")) for r in rs], "o-",
+                label=label.get(layout, layout))
+    a1.axhline(0.1, color="0.5", ls="--", lw=0.8)
+    a1.set_xlabel("vehicles")
+    a1.set_ylabel("worst vehicle's overruns (% of ticks)")
+    a1.set_yscale("symlog", linthresh=0.01)
+    a2.set_xlabel("vehicles")
+    a2.set_ylabel("service CPU (% of one core)")
+    a1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
