@@ -250,16 +250,3 @@ def test_the_collector_is_given_back_by_the_last_loop_of_a_fleet():
     assert not gc.isenabled() and gc.get_freeze_count() > 0  # one loop still flies
     _gc_release(True)
     assert gc.isenabled() and gc.get_freeze_count() == 0
-
-
-def test_the_collection_schedule_is_the_process_s_not_each_loop_s():
-    """Loops of a fleet asking for a collection in their slack share one schedule: the
-    young generation at most every 100 ms of the service's clock, whoever asks."""
-    from bridge.flight import loop as L
-
-    t = 10**15  # far ahead of anything a previous test scheduled
-    assert L._gc_collect(t)                             # due: runs
-    assert not L._gc_collect(t + 1)                     # another loop, same moment
-    assert not L._gc_collect(t + L.GC_YOUNG_EVERY_NS - 1)
-    assert L._gc_collect(t + L.GC_YOUNG_EVERY_NS)      # 100 ms later: runs again
-    L._GC_SCHEDULE["next_ns"] = 0  # let the loops of later tests (other clocks) collect

@@ -81,27 +81,6 @@ def _gc_hold(freeze: bool) -> None:
         _GC["frozen"] += int(freeze)
 
 
-#: The process's collection schedule, whichever loop runs it: the young generation at
-#: most every 100 ms (one loop asks every 20 ticks, in a tick's slack), the middle one
-#: every 100th collection (10 s), all of them every 600th (60 s). Per process, not per
-#: loop: twenty loops asking each for their own would collect twenty times as often, and
-#: each collection stops every loop of the process.
-GC_YOUNG_EVERY_NS = 100_000_000
-_GC_SCHEDULE = {"next_ns": 0, "count": 0}
-
-
-def _gc_collect(now_ns: int) -> bool:
-    """Run the process's next scheduled collection if it is due; True if it ran."""
-    with _GC_LOCK:
-        if now_ns < _GC_SCHEDULE["next_ns"]:
-            return False
-        _GC_SCHEDULE["next_ns"] = now_ns + GC_YOUNG_EVERY_NS
-        _GC_SCHEDULE["count"] += 1
-        n = _GC_SCHEDULE["count"]
-    gc.collect(2 if n % 600 == 0 else (1 if n % 100 == 0 else 0))
-    return True
-
-
 def _gc_release(freeze: bool) -> None:
     with _GC_LOCK:
         _GC["holders"] -= 1
@@ -570,7 +549,8 @@ class ControlLoop:
     def _collect(self, k: int) -> None:
         if self.gc_mode == "normal":
             return
-        _gc_collect(self.clock.now_ns())
+        # young generation every call (every 20 ticks), older ones now and then
+        gc.collect(2 if k % 12000 == 0 else (1 if k % 2000 == 0 else 0))
 
     def _tick(self, obs, now_ns: int, period_err_ns: int, t_s: float) -> None:
         sup = self.sup
