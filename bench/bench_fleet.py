@@ -266,6 +266,7 @@ def _plot(summary: list[dict], layouts: list[str], path: Path) -> None:
     a1.set_xlabel("vehicles")
     a1.set_ylabel("worst vehicle's overruns (% of ticks)")
     a1.set_yscale("symlog", linthresh=0.01)
+    a1.set_ylim(bottom=0)
     a2.set_xlabel("vehicles")
     a2.set_ylabel("service CPU (% of one core)")
     a1.legend(fontsize=8)
