@@ -235,6 +235,26 @@ def _timing_plot(flight: Flight, out: Path) -> str:
     return "timing.png"
 
 
+def _with_children(out: Path, flight) -> int | None:
+    """Run ``flight(children)`` with the demo's child processes, then stop the service (a
+    non-zero exit is a warning); every child is stopped whatever happens. Returns None when
+    it flew, 130 after Ctrl-C, 1 after a failure (said on stderr)."""
+    try:
+        with ChildProcesses(out) as children:
+            flight(children)
+            rc = children.stop("service")
+            if rc not in (0, None):
+                print(f"demo: warning: service exited with status {rc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("demo: interrupted; every process it started has been stopped", file=sys.stderr)
+        return 130
+    except (ClientError, RuntimeError, TimeoutError) as exc:
+        print(f"demo: failed: {exc}\n(logs in {out}/plant.log and {out}/service.log)",
+              file=sys.stderr)
+        return 1
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bridge.tools.demo",
                                  description=__doc__.split("\n\n")[0])
@@ -270,31 +290,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.fleet > 1:
         return _fleet_demo(args, out, flights, endpoint, tcp, lockstep, exe, env)
     t0 = time.monotonic()
-    try:
-        with ChildProcesses(out) as children:
-            children.start("plant", exe + ["plant", "--bind", f"127.0.0.1:{udp}"]
-                           + (["--lockstep"] if lockstep else []), env)
-            backend = f"sim+udp://127.0.0.1:{udp}" + ("?lockstep=1" if lockstep else "")
-            children.start("service", exe + ["serve", "--vehicle", VEHICLE, "--backend", backend,
-                                             "--listen", endpoint, "--gains", str(args.gains)],
-                           env)
-            _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
+
+    def flight(children: ChildProcesses) -> None:
+        children.start("plant", exe + ["plant", "--bind", f"127.0.0.1:{udp}"]
+                       + (["--lockstep"] if lockstep else []), env)
+        backend = f"sim+udp://127.0.0.1:{udp}" + ("?lockstep=1" if lockstep else "")
+        children.start("service", exe + ["serve", "--vehicle", VEHICLE, "--backend", backend,
+                                         "--listen", endpoint, "--gains", str(args.gains)],
+                       env)
+        _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
+                    children)
+        with Vehicle(VEHICLE, connect=endpoint, timeout_s=5.0) as v:
+            _wait_until(lambda: v.alive(timeout_s=1.0), 60.0, "the service to come up",
                         children)
-            with Vehicle(VEHICLE, connect=endpoint, timeout_s=5.0) as v:
-                _wait_until(lambda: v.alive(timeout_s=1.0), 60.0, "the service to come up",
-                            children)
-                print("demo: arm → take off → figure-8 → land", flush=True)
-                fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
-            rc = children.stop("service")
-            if rc not in (0, None):
-                print(f"demo: warning: service exited with status {rc}", file=sys.stderr)
-    except KeyboardInterrupt:
-        print("demo: interrupted; every process it started has been stopped", file=sys.stderr)
-        return 130
-    except (ClientError, RuntimeError, TimeoutError) as exc:
-        print(f"demo: failed: {exc}\n(logs in {out}/plant.log and {out}/service.log)",
-              file=sys.stderr)
-        return 1
+            print("demo: arm → take off → figure-8 → land", flush=True)
+            fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
+
+    failed = _with_children(out, flight)
+    if failed is not None:
+        return failed
     wall_s = time.monotonic() - t0
     files = sorted(flights.glob("*.flight"), key=lambda p: p.stat().st_mtime)
     if not files:
@@ -325,59 +339,53 @@ def _fleet_demo(args, out: Path, flights: Path, endpoint: str, tcp: int, lockste
     names = [f"{VEHICLE}{i + 1}" for i in range(n)]
     mode = "lockstep" if lockstep else "real time"
     t0 = time.monotonic()
-    try:
-        with ChildProcesses(out) as children:
-            children.start("plant", exe + ["plant", "--bind", "127.0.0.1:0", "--vehicles",
-                                           str(n)] + (["--lockstep"] if lockstep else []), env)
-            ports = _wait_until(lambda: _plant_ports(children, n), 60.0,
-                                f"the plant's {n} vehicles to listen", children)
-            q = "?lockstep=1" if lockstep else ""
-            cfg = out / "fleet.toml"
-            cfg.write_text(f'gains = "{Path(args.gains).resolve()}"\n[zenoh]\n'
-                           f'listen = ["{endpoint}"]\n' + "".join(
-                               f'\n[[vehicles]]\nvehicle = "{nm}"\n'
-                               f'backend = "sim+udp://127.0.0.1:{p}{q}"\n'
-                               for nm, p in zip(names, ports, strict=True)))
-            children.start("service", exe + ["serve", "--config", str(cfg)], env)
-            _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
-                        children)
-            with Vehicle(names[0], connect=endpoint, timeout_s=5.0) as first:
-                vs = [first] + [Vehicle(nm, session=first.session, timeout_s=5.0)
-                                for nm in names[1:]]
-                for v in vs:
-                    _wait_until(lambda v=v: v.alive(timeout_s=1.0), 60.0,
-                                f"{v.vehicle}'s service to come up", children)
-                print(f"demo: {n} vehicles: arm → take off → figure-8 → land", flush=True)
-                errors: list[str] = []
 
-                def one(v: Vehicle) -> None:
-                    try:
-                        fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
-                    except Exception as exc:  # noqa: BLE001 - reported below, per vehicle
-                        errors.append(f"{v.vehicle}: {exc}")
+    def flight(children: ChildProcesses) -> None:
+        children.start("plant", exe + ["plant", "--bind", "127.0.0.1:0", "--vehicles",
+                                       str(n)] + (["--lockstep"] if lockstep else []), env)
+        ports = _wait_until(lambda: _plant_ports(children, n), 60.0,
+                            f"the plant's {n} vehicles to listen", children)
+        q = "?lockstep=1" if lockstep else ""
+        cfg = out / "fleet.toml"
+        cfg.write_text(f'gains = "{Path(args.gains).resolve()}"\n[zenoh]\n'
+                       f'listen = ["{endpoint}"]\n' + "".join(
+                           f'\n[[vehicles]]\nvehicle = "{nm}"\n'
+                           f'backend = "sim+udp://127.0.0.1:{p}{q}"\n'
+                           for nm, p in zip(names, ports, strict=True)))
+        children.start("service", exe + ["serve", "--config", str(cfg)], env)
+        _wait_until(lambda: _tcp_listening(tcp), 60.0, f"the service to listen on {endpoint}",
+                    children)
+        with Vehicle(names[0], connect=endpoint, timeout_s=5.0) as first:
+            vs = [first] + [Vehicle(nm, session=first.session, timeout_s=5.0)
+                            for nm in names[1:]]
+            for v in vs:
+                _wait_until(lambda v=v: v.alive(timeout_s=1.0), 60.0,
+                            f"{v.vehicle}'s service to come up", children)
+            print(f"demo: {n} vehicles: arm → take off → figure-8 → land", flush=True)
+            errors: list[str] = []
 
-                threads = [threading.Thread(target=one, args=(v,), daemon=True) for v in vs]
-                for t in threads:
-                    t.start()
-                for t in threads:
-                    while t.is_alive():
-                        t.join(0.2)
-                        if _INTERRUPTED.is_set():
-                            raise KeyboardInterrupt
-                for v in reversed(vs[1:]):
-                    v.close()
-                if errors:
-                    raise RuntimeError("; ".join(errors))
-            rc = children.stop("service")
-            if rc not in (0, None):
-                print(f"demo: warning: service exited with status {rc}", file=sys.stderr)
-    except KeyboardInterrupt:
-        print("demo: interrupted; every process it started has been stopped", file=sys.stderr)
-        return 130
-    except (ClientError, RuntimeError, TimeoutError) as exc:
-        print(f"demo: failed: {exc}\n(logs in {out}/plant.log and {out}/service.log)",
-              file=sys.stderr)
-        return 1
+            def one(v: Vehicle) -> None:
+                try:
+                    fly(v, children, args.altitude, args.loops, 10.0, 2.0, timeout_s=120.0)
+                except Exception as exc:  # noqa: BLE001 - reported below, per vehicle
+                    errors.append(f"{v.vehicle}: {exc}")
+
+            threads = [threading.Thread(target=one, args=(v,), daemon=True) for v in vs]
+            for t in threads:
+                t.start()
+            for t in threads:
+                while t.is_alive():
+                    t.join(0.2)
+                    if _INTERRUPTED.is_set():
+                        raise KeyboardInterrupt
+            for v in reversed(vs[1:]):
+                v.close()
+            if errors:
+                raise RuntimeError("; ".join(errors))
+
+    failed = _with_children(out, flight)
+    if failed is not None:
+        return failed
     wall_s = time.monotonic() - t0
     return _fleet_report(names, flights, out, wall_s, mode, plots=not args.no_plots)
 
