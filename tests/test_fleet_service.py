@@ -167,3 +167,53 @@ def test_one_service_flies_three_vehicles_and_contains_a_broken_one(tmp_path):
         assert "spider2: SIGTERM in KILLED: on the ground; exiting" in text, text
     finally:
         stack.end(*procs)
+
+
+@pytest.mark.serial  # a plant and a service flying two vehicles: more than one CPU
+@pytest.mark.safety
+def test_a_fleet_s_shared_session_applies_the_roles_to_every_vehicle(tmp_path):
+    """docs/fleet.md: the fleet's one session guards ``spider/*``. An observer reads every
+    vehicle and commands none of them (``kill`` included); an operator commands each."""
+    from bridge.api.client import AccessDenied
+
+    pa, ports = _plant(tmp_path, "plant", 2)
+    svc = None
+    try:
+        (tmp_path / "users.txt").write_text("alice:op-pw\nbob:obs-pw\n")
+        zport = free_port("tcp")
+        text = _fleet_text({n: f"sim+udp://127.0.0.1:{p}?lockstep=1"
+                            for n, p in zip(("spider1", "spider2"), ports, strict=True)},
+                           zport)
+        text = text.replace("[zenoh]\n", '[zenoh]\nusers_file = "users.txt"\nusers = [{name = '
+                            '"alice", role = "operator"}, {name = "bob", role = "observer"}]\n')
+        svc = stack.serve(tmp_path, text)
+        log = tmp_path / "serve.log"
+        ep = f"tcp/127.0.0.1:{zport}"
+
+        def as_user(name: str, user: str, pw: str) -> Vehicle | None:
+            try:
+                return Vehicle(name, connect=ep, timeout_s=3.0, user=user, password=pw).open()
+            except Exception:  # noqa: BLE001 - not listening yet: retried
+                assert svc.poll() is None, log.read_text()
+                return None
+
+        bob1 = wait_until(lambda: as_user("spider1", "bob", "obs-pw"), timeout_s=60,
+                          what="an observer session")
+        bob2 = Vehicle("spider2", session=bob1.session, timeout_s=3.0).open()
+        alice2 = wait_until(lambda: as_user("spider2", "alice", "op-pw"), timeout_s=30,
+                            what="an operator session")
+        with bob1, bob2, alice2:
+            for v in (bob1, bob2):
+                stack.wait_running(v, svc, log)  # reads allowed on every vehicle
+            for v in (bob1, bob2):
+                with pytest.raises(AccessDenied):
+                    v.kill()
+                with pytest.raises(AccessDenied):
+                    v.arm()
+            assert bob1.status()["mode"] == bob2.status()["mode"] == "DISARMED"
+            stack.hover(alice2, 0.5)  # the operator commands spider2
+            assert bob2.status()["mode"] == "HOLD" and bob1.status()["mode"] == "DISARMED"
+            assert alice2.land()["ok"]
+            alice2.wait_for_mode("DISARMED", timeout_s=60)
+    finally:
+        stack.end(svc, pa)
