@@ -630,7 +630,14 @@ def load_config(path: Path | None = None, overrides: Mapping | None = None,
     if "vehicles" in data:
         raise ConfigError(f"{source}: names a fleet ([[vehicles]]); load it with "
                           "load_fleet_config")
-    merged = _merge(_merge(data, env_layer), over)
+    return _service((data, env_layer, over), source)
+
+
+def _service(layers: tuple[Mapping, ...], source: str) -> ServiceConfig:
+    """The layers merged in order (later wins) and validated; errors name ``source``."""
+    merged: dict = {}
+    for layer in layers:
+        merged = _merge(merged, layer)
     try:
         return ServiceConfig.model_validate(merged)
     except ValidationError as exc:
@@ -704,11 +711,7 @@ def load_fleet_config(path: Path | None = None, overrides: Mapping | None = None
     data, env_layer, over, source = _layers(path, overrides, env)
     tables = data.pop("vehicles", None)
     if tables is None:
-        merged = _merge(_merge(data, env_layer), over)
-        try:
-            return FleetConfig(vehicles=(ServiceConfig.model_validate(merged),))
-        except ValidationError as exc:
-            raise ConfigError(_format_error(exc, source)) from None
+        return FleetConfig(vehicles=(_service((data, env_layer, over), source),))
     if not isinstance(tables, list) or not tables or not all(isinstance(t, dict)
                                                               for t in tables):
         raise ConfigError(f"{source}: vehicles: expected one or more [[vehicles]] tables")
@@ -727,11 +730,7 @@ def load_fleet_config(path: Path | None = None, overrides: Mapping | None = None
         if "zenoh" in table:
             raise ConfigError(f"{source}: {label}: a zenoh section of its own; the fleet "
                               "shares one session: set [zenoh] once, at the top")
-        merged = _merge(_merge(_merge(data, table), env_layer), over)
-        try:
-            vehicles.append(ServiceConfig.model_validate(merged))
-        except ValidationError as exc:
-            raise ConfigError(_format_error(exc, f"{source}: {label}")) from None
+        vehicles.append(_service((data, table, env_layer, over), f"{source}: {label}"))
     try:
         return FleetConfig(vehicles=tuple(vehicles))
     except ValidationError as exc:
