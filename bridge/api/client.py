@@ -36,13 +36,12 @@ import queue
 import socket
 import threading
 import time
-import weakref
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
 
-from bridge.api.security import register_exit_hook, session_config, to_json5
+from bridge.api.security import ClosedAtExit, session_config, to_json5
 from bridge.api.server import alive_tokens
 from bridge.wire import NAMESPACE, Keys, error
 
@@ -63,18 +62,7 @@ __all__ = [
 #: Clients with an open session, closed at interpreter exit: a process that exits with a
 #: declared callback subscriber and an unclosed session hangs forever
 #: (docs/platform-notes.md, the Zenoh section).
-_OPEN: weakref.WeakSet = weakref.WeakSet()
-
-
-def _close_all() -> None:
-    for v in list(_OPEN):
-        try:
-            v.close()
-        except Exception:
-            pass
-
-
-register_exit_hook(_close_all)
+_OPEN = ClosedAtExit("close")
 
 
 class ClientError(RuntimeError):

@@ -16,13 +16,11 @@ receives the message, so behind a router the policy must live in the router).
 
 from __future__ import annotations
 
-import weakref
-
 import zenoh
 
 from bridge.api.security import (
+    ClosedAtExit,
     ServerAuth,
-    register_exit_hook,
     server_auth,
     session_config,
     to_json5,
@@ -31,18 +29,7 @@ from bridge.api.security import (
 __all__ = ["Router", "RouterError"]
 
 
-_OPEN: weakref.WeakSet = weakref.WeakSet()
-
-
-def _stop_all() -> None:
-    for r in list(_OPEN):
-        try:
-            r.stop()
-        except Exception:
-            pass
-
-
-register_exit_hook(_stop_all)
+_OPEN = ClosedAtExit("stop")
 
 
 class RouterError(RuntimeError):

@@ -37,12 +37,14 @@ import os
 import pathlib
 import tempfile
 import threading
+import weakref
 from collections.abc import Callable
 from typing import Any, Literal
 
 from bridge.wire import CMD, COMMAND_KEYS, READ_KEYS, STREAM_KEYS
 
 __all__ = [
+    "ClosedAtExit",
     "register_exit_hook",
     "COMMAND_KEYS",
     "READ_KEYS",
@@ -72,6 +74,36 @@ def register_exit_hook(fn: Callable[[], None]) -> None:
         except RuntimeError:  # already shutting down
             pass
     atexit.register(fn)
+
+
+class ClosedAtExit:
+    """The objects holding an open Zenoh session, each ended at interpreter exit with its
+    ``method`` (:func:`register_exit_hook`: before zenoh's threads are joined), so a
+    process that exits with a session still open does not hang.
+
+    Parameters
+    ----------
+    method : str
+        The method that ends one (``"close"``, ``"stop"``); what it raises is ignored.
+    """
+
+    def __init__(self, method: str) -> None:
+        self._method = method
+        self._open: weakref.WeakSet = weakref.WeakSet()
+        register_exit_hook(self._end_all)
+
+    def add(self, obj: Any) -> None:
+        self._open.add(obj)
+
+    def discard(self, obj: Any) -> None:
+        self._open.discard(obj)
+
+    def _end_all(self) -> None:
+        for obj in list(self._open):
+            try:
+                getattr(obj, self._method)()
+            except Exception:  # noqa: BLE001 - the others are still ended
+                pass
 
 
 class SecurityError(ValueError):

@@ -32,15 +32,14 @@ import logging
 import queue
 import threading
 import time
-import weakref
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
 
 from bridge.api.security import (
+    ClosedAtExit,
     ServerAuth,
-    register_exit_hook,
     server_auth,
     session_config,
     to_json5,
@@ -99,18 +98,7 @@ def _describe_other(session: Any, keys: Keys) -> str:
 
 #: Servers with an open session, stopped at interpreter exit (an unclosed session with
 #: declared callbacks hangs the process at exit).
-_OPEN: weakref.WeakSet = weakref.WeakSet()
-
-
-def _stop_all() -> None:
-    for srv in list(_OPEN):
-        try:
-            srv.stop()
-        except Exception:
-            pass
-
-
-register_exit_hook(_stop_all)
+_OPEN = ClosedAtExit("stop")
 
 
 class ServerError(RuntimeError):
