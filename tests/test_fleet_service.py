@@ -8,14 +8,14 @@ import re
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 import stack
-from stack import EXE, GAINS, REPO, wait_until
+from stack import GAINS, REPO, wait_until
 
 from bridge.api.client import Vehicle
 from bridge.flight.config import ConfigError, load_config, load_fleet_config
+from sim_backend.testing import PlantProcess
 from spider_link.udp import free_port
 
 pytestmark = pytest.mark.timeout(240)
@@ -96,19 +96,10 @@ def test_an_override_that_names_one_vehicle_is_refused_for_a_fleet(tmp_path):
 
 
 # ------------------------------------------------------------------------- the process
-def _plant(tmp: Path, name: str, vehicles: int) -> tuple[subprocess.Popen, list[int]]:
-    log = open(tmp / f"{name}.log", "w+")
-    proc = subprocess.Popen([*EXE, "plant", "--bind", "127.0.0.1:0", "--lockstep",
-                             "--vehicles", str(vehicles)], stderr=log,
-                            stdout=subprocess.DEVNULL, cwd=REPO)
-
-    def ports():
-        assert proc.poll() is None, (tmp / f"{name}.log").read_text()
-        log.seek(0)
-        found = re.findall(r"127\.0\.0\.1:(\d+)", log.read().split("\n")[0])
-        return [int(p) for p in found] if len(found) == vehicles else None
-
-    return proc, wait_until(ports, timeout_s=30, what=f"{name} listening")
+def _plant(vehicles: int) -> tuple[PlantProcess, list[int]]:
+    """A lockstep plant hosting ``vehicles`` vehicles, started; its UDP ports."""
+    plant = PlantProcess(["--lockstep", "--vehicles", str(vehicles)]).start()
+    return plant, [p for _h, p in plant.addresses]
 
 
 @pytest.mark.serial  # two plants and a service flying three vehicles: more than one CPU
@@ -117,10 +108,11 @@ def test_one_service_flies_three_vehicles_and_contains_a_broken_one(tmp_path):
     """docs/fleet.md: a vehicle whose link dies goes to FAILSAFE alone, ``kill`` acts on
     its vehicle only, and SIGTERM lands every airborne vehicle before the process exits."""
     procs: list[subprocess.Popen | None] = []
+    plants: list[PlantProcess] = []
     try:
-        pa, (p1, p2) = _plant(tmp_path, "plant-a", 2)
-        pb, (p3,) = _plant(tmp_path, "plant-b", 1)
-        procs += [pa, pb]
+        pa, (p1, p2) = _plant(2)
+        pb, (p3,) = _plant(1)
+        plants += [pa, pb]
         zport = free_port("tcp")
         names = ("spider1", "spider2", "spider3")
         text = _fleet_text({n: f"sim+udp://127.0.0.1:{p}?lockstep=1"
@@ -141,7 +133,6 @@ def test_one_service_flies_three_vehicles_and_contains_a_broken_one(tmp_path):
                 stack.hover(v, 0.8)
             # spider3's link dies (its plant is SIGKILLed): it alone goes to FAILSAFE
             pb.kill()
-            pb.wait()
             v3.wait_for_mode("FAILSAFE", timeout_s=30)
             t1, t2 = v1.status()["t_s"], v2.status()["t_s"]
             time.sleep(1.0)  # let the healthy vehicles fly on (vehicle time, below)
@@ -167,6 +158,8 @@ def test_one_service_flies_three_vehicles_and_contains_a_broken_one(tmp_path):
         assert "spider2: SIGTERM in KILLED: on the ground; exiting" in text, text
     finally:
         stack.end(*procs)
+        for plant in plants:
+            plant.kill()
 
 
 @pytest.mark.serial  # a plant and a service flying two vehicles: more than one CPU
@@ -176,7 +169,7 @@ def test_a_fleet_s_shared_session_applies_the_roles_to_every_vehicle(tmp_path):
     vehicle and commands none of them (``kill`` included); an operator commands each."""
     from bridge.api.client import AccessDenied
 
-    pa, ports = _plant(tmp_path, "plant", 2)
+    pa, ports = _plant(2)
     svc = None
     try:
         (tmp_path / "users.txt").write_text("alice:op-pw\nbob:obs-pw\n")
@@ -216,4 +209,5 @@ def test_a_fleet_s_shared_session_applies_the_roles_to_every_vehicle(tmp_path):
             assert alice2.land()["ok"]
             alice2.wait_for_mode("DISARMED", timeout_s=60)
     finally:
-        stack.end(svc, pa)
+        stack.end(svc)
+        pa.kill()
