@@ -77,7 +77,7 @@ def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool
     return procs, eps
 
 
-def _fly(v: Vehicle, period_s: float, out: dict, lockstep: bool) -> None:
+def _fly(v: Vehicle, period_s: float, out: dict) -> None:
     """Arm, take off, one figure-8 loop, land; ``out`` gets the loop statistics of the
     flight (before/after the figure-8) or ``error``."""
     def mode() -> str:
@@ -131,7 +131,7 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool) -> dict:
             c0 = sum(_cpu_s(p) for p in pids), _cpu_s(plant.proc.pid)
             w0 = time.monotonic()
             outs: list[dict] = [{} for _ in vs]
-            threads = [threading.Thread(target=_fly, args=(v, period_s, o, lockstep))
+            threads = [threading.Thread(target=_fly, args=(v, period_s, o))
                        for v, o in zip(vs, outs, strict=True)]
             for t in threads:
                 t.start()
