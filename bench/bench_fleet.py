@@ -3,15 +3,17 @@ process per vehicle.
 
 For each fleet size N and each layout, one software plant process hosts the N vehicles
 (``spider-hil plant --vehicles N``) and either one ``spider-hil serve`` serves all N (a
-config with ``[[vehicles]]``, one Zenoh session: docs/fleet.md) or N ``serve`` processes
-serve one each (the layout real drones use, one per host). Every vehicle flies take-off
+config with ``[[vehicles]]``, one Zenoh session: docs/fleet.md) — layout ``shared``: one
+loop thread ticks them all (``loop.scheduler = "shared"``), ``one``: a loop thread per
+vehicle — or N ``serve`` processes serve one each (``each``: the layout real drones use,
+one per host). Every vehicle flies take-off
 → figure-8 → landing at the same time; per vehicle the bench reports the share of ticks
 that overran (during the flight, from ``status.loop``), the sensor-to-command latency
 (``latency_ms``), the compute per tick and the tracking RMS (its flight file, as
 ``spider-hil log summary`` computes it); per run the CPU the services and the plant used
 (``/proc/<pid>/stat``, % of one core over the flight).
 
-``python -m bench fleet [--sizes 1,5,10,20] [--layouts one,each] [--runs 3]
+``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period S] [--lockstep]`` — runs alternate layouts at each size so both see the same
 host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
 the loop waits for the plant) and reports vehicle seconds per wall second.
@@ -48,12 +50,14 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / _TICK
 
 
-def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool) -> str:
+def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool,
+                scheduler: str = "own") -> str:
     q = "?lockstep=1" if lockstep else ""
     tables = "".join(f'\n[[vehicles]]\nvehicle = "f{i:02d}"\nbackend = "{b}{q}"\n'
                      for i, b in enumerate(backends))
     return (f'gains = "{GAINS}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n'
-            f'[recorder]\ndirectory = "{rec}"\n[safety]\nmax_flight_time_s = 600\n{tables}')
+            f'[recorder]\ndirectory = "{rec}"\n[safety]\nmax_flight_time_s = 600\n'
+            f'[loop]\nscheduler = "{scheduler}"\n{tables}')
 
 
 def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool
@@ -61,11 +65,12 @@ def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool
     rec = tmp / "flights"
     rec.mkdir()
     procs, eps = [], []
-    groups = [backends] if layout == "one" else [[b] for b in backends]
+    groups = [[b] for b in backends] if layout == "each" else [backends]
     for g, group in enumerate(groups):
         zport = free_port("tcp")
-        first = 0 if layout == "one" else g
-        text = _fleet_toml(group, zport, rec, lockstep)
+        first = g if layout == "each" else 0
+        text = _fleet_toml(group, zport, rec, lockstep,
+                           "shared" if layout == "shared" else "own")
         if layout == "each":  # ids stay f00…: one [[vehicles]] table per process
             text = text.replace('vehicle = "f00"', f'vehicle = "f{first:02d}"')
         cfg = tmp / f"service-{g}.toml"
@@ -101,7 +106,9 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
                     raise
                 time.sleep(0.2)
         s0 = v.status(timeout_s=10.0)
-        v.takeoff(1.0)
+        res = v.takeoff(1.0)
+        if not res.get("ok"):
+            raise RuntimeError(f"takeoff refused: {res}")
         until("HOLD", 120)
         v.trajectory(kind="figure8", ax_m=0.5, ay_m=0.5, period_s=period_s, z_m=-1.0)
         until("HOLD", 4 * 3.2 * period_s * 2 + 120)
@@ -110,7 +117,11 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
         until("DISARMED", 120)
         out.update(before=s0["loop"], after=s1["loop"], t0=s0["t_s"], t1=s1["t_s"])
     except Exception as exc:  # noqa: BLE001 - reported per vehicle
-        out["error"] = f"{type(exc).__name__}: {exc}"
+        try:
+            last = [e["reason"] for e in v.events(timeout_s=0.2)][-3:]
+        except Exception:  # noqa: BLE001
+            last = []
+        out["error"] = f"{type(exc).__name__}: {exc} (events: {last})"
 
 
 def one_run(layout: str, n: int, period_s: float, lockstep: bool) -> dict:
@@ -207,7 +218,7 @@ def _running(v: Vehicle) -> bool:
 def main(argv: list[str]) -> dict:
     ap = argparse.ArgumentParser(prog="bench fleet")
     ap.add_argument("--sizes", default="1,5,10,20")
-    ap.add_argument("--layouts", default="one,each")
+    ap.add_argument("--layouts", default="shared,one,each")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--period", type=float, default=5.0,
                     help="figure-8 period (s); one loop is 2π periods")
@@ -224,7 +235,12 @@ def main(argv: list[str]) -> dict:
                 r = one_run(layout, n, args.period, args.lockstep)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
-                print(f"{layout:4s} N={n:3d}: worst overruns {r['worst_overrun_pct']:.3f} % "
+                if r["errors"]:
+                    print(f"{layout} N={n}: {len(r['errors'])} flights failed, first: "
+                          f"{r['errors'][0]}", flush=True)
+                if r["worst_overrun_pct"] is None:
+                    continue
+                print(f"{layout:6s} N={n:3d}: worst overruns {r['worst_overrun_pct']:.3f} % "
                       f"of ticks, worst rms xy {100 * (r['worst_rms_xy_m'] or 0):.2f} cm, "
                       f"worst latency p99 {lat} ms, compute p50 {r['compute_ms_p50']} ms, "
                       f"services {r['service_cpu_pct']} % / plant {r['plant_cpu_pct']} % "
@@ -253,7 +269,8 @@ def _plot(summary: list[dict], layouts: list[str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    label = {"one": "one service process", "each": "one process per vehicle"}
+    label = {"one": "one process, a thread per vehicle",
+             "shared": "one process, one loop thread", "each": "one process per vehicle"}
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
     for layout in layouts:
         rs = [r for r in summary if r["layout"] == layout]

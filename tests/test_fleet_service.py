@@ -72,6 +72,9 @@ def test_the_documented_fleet_example_loads():
      r"vehicles\[0\] \(a\): a zenoh section of its own"),
     (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7) + '[[vehicles]]\nvehicle = "b"\n',
      r"vehicles\[1\] \(b\): backend missing"),
+    (_fleet_text({"a": "sim+udp://127.0.0.1:1", "b": "sim+udp://127.0.0.1:2"}, 7,
+                 '[loop]\nscheduler = "shared"\n') + '[vehicles.loop]\nspin_us = 100\n',
+     r"vehicles\[1\] \(b\): a \[loop\] of its own, but the vehicles of a shared loop \(a"),
     (_fleet_text({"a": "sim+udp://127.0.0.1:1"}, 7) + '[vehicles.safety]\nmax_tilt_rad = -1\n',
      r"vehicles\[0\] \(a\): safety.max_tilt_rad: Input should be greater than 0"),
 ])
@@ -211,3 +214,86 @@ def test_a_fleet_s_shared_session_applies_the_roles_to_every_vehicle(tmp_path):
     finally:
         stack.end(svc)
         pa.kill()
+
+
+# ----------------------------------------------------------- faults inside one vehicle
+def _fleet_services(tmp_path, ports: list[int], scheduler: str, lockstep: bool):
+    from bridge.flight.scheduler import SharedLoop
+    from bridge.flight.service import FlightService
+
+    shared = SharedLoop() if scheduler == "shared" else None
+    q = "?lockstep=1" if lockstep else ""
+    return [FlightService(load_config(None, {
+        "vehicle": f"v{i}", "backend": f"sim+udp://127.0.0.1:{p}{q}",
+        "recorder.directory": str(tmp_path / f"v{i}"), "recorder.on_failure": "land",
+        "recorder.flush_interval_s": 0.05, "loop.scheduler": scheduler}, env={}),
+        scheduler=shared) for i, p in enumerate(ports)]
+
+
+@pytest.mark.serial  # a plant and three vehicles in this process: more than one CPU
+@pytest.mark.safety
+@pytest.mark.parametrize(("scheduler", "lockstep"), [
+    ("own", True), ("shared", True),
+    pytest.param("shared", False, marks=pytest.mark.realtime)])
+def test_a_vehicle_whose_tick_raises_or_whose_recorder_fails_stops_no_other(
+        tmp_path, scheduler, lockstep):
+    """docs/fleet.md, failure domains: three vehicles of one process fly; v0's every tick
+    raises (its controller is broken), v1's flight file is on a full disk (its descriptor
+    now writes to /dev/full: ENOSPC). v0 ends KILLED by the fault rule, v1 lands by its
+    recorder policy — and v2 flies on, untouched, whether each vehicle has a loop thread of
+    its own or all three share one."""
+    import os
+
+    from bridge.flight.scheduler import SharedLoop
+
+    plant = PlantProcess([*(["--lockstep"] if lockstep else []), "--quiet", "--vehicles",
+                          "3"]).start()
+    services = _fleet_services(tmp_path, [p for _h, p in plant.addresses], scheduler,
+                               lockstep)
+    try:
+        for svc in services:
+            svc.start(timeout_s=30)
+        if scheduler == "shared":  # one thread ticks all three
+            assert isinstance(services[0].scheduler, SharedLoop)
+            assert {svc.loop_thread for svc in services} == {services[0].scheduler.thread}
+        else:
+            assert len({svc.loop_thread for svc in services}) == 3
+        for svc in services:
+            wait_until(lambda s=svc: s.submit("arm")["ok"], 20, "arm accepted")
+            assert svc.submit("takeoff", {"altitude_m": 0.8})["ok"]
+        for svc in services:
+            wait_until(lambda s=svc: s.mode == "HOLD", 60, "HOLD")
+        v0, v1, v2 = services
+        before = v2.status()
+
+        def boom(x, ref):
+            raise RuntimeError("injected: controller broken")
+        v0._loop.controller.step = boom
+        full = os.open("/dev/full", os.O_WRONLY)
+        try:
+            os.dup2(full, v1._recorder._fd)
+        finally:
+            os.close(full)
+        wait_until(lambda: v0.mode == "KILLED", 60, "v0 KILLED by its faults")
+        wait_until(lambda: v1.mode == "DISARMED", 90, "v1 landed by its recorder policy")
+        st0, st1 = v0.status(), v1.status()
+        assert st0["loop"]["faults"] >= 200 and "injected" in st0["loop"]["last_fault"]
+        assert "No space left" in st1["recorder"]["error"], st1["recorder"]
+        assert st1["loop"]["faults"] == 0
+        reasons = [e["reason"] for e in v1.events]
+        assert any("flight recorder failed" in r and "land" in r for r in reasons), reasons
+        after = v2.status()
+        # v2: still in HOLD at 0.8 m, every tick its own, none of the others' faults
+        assert after["mode"] == "HOLD", after["mode"]
+        assert after["position_ned_m"][2] == pytest.approx(-0.8, abs=0.1)  # m: hover band
+        assert after["loop"]["faults"] == 0 and after["recorder"]["error"] is None
+        assert after["loop"]["ticks"] > before["loop"]["ticks"] + 200
+        assert after["t_s"] > before["t_s"] + 1.0  # v0 ticked ≥ 200 times meanwhile: ≥ 1 s
+        assert v2.submit("land")["ok"]
+        wait_until(lambda: v2.mode == "DISARMED", 60, "v2 landed")
+    finally:
+        for svc in services:
+            svc.stop()
+        plant.kill()
+    for svc in services:
+        assert not svc.running

@@ -412,6 +412,12 @@ class LoopConfig(_Model):
         loaded machine this is the faster and steadier choice (``docs/BENCHMARKS.md``);
         with a real-time backend unpinned. Pinned, the lockstep backend does not busy-poll
         (that would take the CPU from the plant) unless its URI sets ``spin_us``.
+    scheduler : {"own", "shared"}
+        ``"own"`` (default): the vehicle's loop has a thread of its own. ``"shared"``: the
+        vehicles of one ``spider-hil serve`` that say so are ticked by one loop thread, in
+        turn (:mod:`bridge.flight.scheduler`): a fleet of many vehicles in one process then
+        never hands the interpreter's lock over in the middle of a tick (docs/fleet.md).
+        They share one control period, one kind of link and one ``[loop]`` section.
     """
 
     spin_us: int = Field(300, ge=0, le=4000)
@@ -420,6 +426,7 @@ class LoopConfig(_Model):
     switch_interval_us: int = Field(500, ge=0, le=100_000)
     realtime_priority: Literal["auto"] | Annotated[int, Field(ge=0, le=99)] = 0
     cpu: Literal["off", "auto"] | Annotated[int, Field(ge=0, le=4095)] = "off"
+    scheduler: Literal["own", "shared"] = "own"
 
 
 class ServiceConfig(_Model):
@@ -670,6 +677,12 @@ class FleetConfig(_Model):
                 raise ValueError(f"vehicles[{i}] ({v.vehicle}): backend endpoint {end} is "
                                  f"also {ends[end]}'s: one link, one controller")
             ends[end] = v.vehicle
+            if v.loop.scheduler == "shared":
+                first = next(w for w in self.vehicles if w.loop.scheduler == "shared")
+                if v.loop != first.loop:
+                    raise ValueError(f"vehicles[{i}] ({v.vehicle}): a [loop] of its own, but "
+                                     f"the vehicles of a shared loop ({first.vehicle}, …) are "
+                                     "ticked by one thread: give them one [loop] section")
             if v.zenoh != self.vehicles[0].zenoh:
                 raise ValueError(f"vehicles[{i}] ({v.vehicle}): a zenoh section of its own; "
                                  "the fleet shares one session: set [zenoh] once, at the top")

@@ -352,17 +352,8 @@ class ControlLoop:
     # -- the loop --------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         """Run until ``stop`` is set (call in the loop thread)."""
-        if self.cpu:
-            try:
-                self.cpu_status = ",".join(str(c) for c in sorted(pin_cpus(self.cpu)))
-            except ValueError as exc:
-                self.cpu_status = f"refused: {exc}"
-        if self.realtime_priority > 0:
-            _ok, self.priority_status = request_fifo(self.realtime_priority)
-        if self.gc_mode != "normal":
-            _gc_hold(self.gc_mode == "freeze")
-        self.backend.loop_started()  # the link's quality is measured from now (not the start-up)
-        self.running = True
+        self.begin_thread()
+        self.begin()
         try:
             if self.lockstep:
                 self._run_lockstep(stop)
@@ -372,16 +363,42 @@ class ControlLoop:
             self.error = exc
             raise
         finally:
-            # Whatever ended the loop, its last act is motors off.
-            self.running = False
-            self.motors_off()
-            if self.recorder is not None:
-                try:
-                    self.recorder.end("loop stopped")
-                except Exception:  # noqa: BLE001 - a full disk must not mask the stop
-                    pass
-            if self.gc_mode != "normal":
-                _gc_release(self.gc_mode == "freeze")
+            self.finish()
+            self.finish_thread()
+
+    def begin_thread(self) -> None:
+        """What the thread that ticks this loop takes on for it: its CPU, its scheduling
+        priority and the collector (a shared loop does this once for all its vehicles)."""
+        if self.cpu:
+            try:
+                self.cpu_status = ",".join(str(c) for c in sorted(pin_cpus(self.cpu)))
+            except ValueError as exc:
+                self.cpu_status = f"refused: {exc}"
+        if self.realtime_priority > 0:
+            _ok, self.priority_status = request_fifo(self.realtime_priority)
+        if self.gc_mode != "normal":
+            _gc_hold(self.gc_mode == "freeze")
+
+    def finish_thread(self) -> None:
+        """Give back what :meth:`begin_thread` took."""
+        if self.gc_mode != "normal":
+            _gc_release(self.gc_mode == "freeze")
+
+    def begin(self) -> None:
+        """The vehicle's first tick comes next."""
+        self.backend.loop_started()  # the link's quality is measured from now (not the start-up)
+        self.running = True
+
+    def finish(self) -> None:
+        """Whatever ended the vehicle's ticking, its last act is motors off (then the
+        flight file's end)."""
+        self.running = False
+        self.motors_off()
+        if self.recorder is not None:
+            try:
+                self.recorder.end("loop stopped")
+            except Exception:  # noqa: BLE001 - a full disk must not mask the stop
+                pass
 
     def _run_realtime(self, stop: threading.Event) -> None:
         clock = self.clock
@@ -397,13 +414,7 @@ class ControlLoop:
             if now - prev > stall_ns:
                 self._stalled(now - prev)
             prev = now
-            try:
-                obs = self.backend.poll()
-                self._tick(obs, now, now - deadline, self.t_s)
-            except Exception as exc:  # noqa: BLE001 - no input may end the loop
-                self._fault(exc)
-            else:
-                self.fault_streak = 0
+            self.tick_polled(now, now - deadline, self.t_s)
             k += 1
             end = clock.now_ns()
             nxt = t0 + k * period
@@ -412,6 +423,34 @@ class ControlLoop:
                 k = (end - t0) // period + 1
             elif k % 20 == 0 and nxt - end > 1_500_000:
                 self._collect(k)
+
+    def tick_polled(self, now_ns: int, period_err_ns: int, t_s: float) -> None:
+        """One real-time tick: the backend's newest observation (never blocks), then the
+        tick's work; a tick that raises is counted and handled (:meth:`_fault`), never
+        passed on — no input may end the loop, nor delay another vehicle's tick."""
+        try:
+            self._tick(self.backend.poll(), now_ns, period_err_ns, t_s)
+        except Exception as exc:  # noqa: BLE001 - no input may end the loop
+            self._fault(exc)
+        else:
+            self.fault_streak = 0
+
+    def tick_observed(self, obs, now_ns: int) -> None:
+        """One lockstep tick on ``obs`` (None: the plant's state is late; the last command
+        is sent again), at the observation's plant time; faults as :meth:`tick_polled`."""
+        try:
+            t = obs.t_s if obs is not None else self.t_s
+            self.t_s = t
+            self._tick(obs, now_ns, 0, t)
+        except Exception as exc:  # noqa: BLE001 - no input may end the loop
+            self._fault(exc)
+        else:
+            self.fault_streak = 0
+
+    @property
+    def idle(self) -> bool:
+        """DISARMED or KILLED: a lockstep loop is then paced at the wall clock."""
+        return self.sup.mode in (Mode.DISARMED, Mode.KILLED)
 
     def _run_lockstep(self, stop: threading.Event) -> None:
         wall = self.clock
@@ -422,16 +461,11 @@ class ControlLoop:
         while not stop.is_set():
             try:
                 obs = self.backend.wait(self.wait_timeout_s)
-                now = wall.now_ns()
-                t = obs.t_s if obs is not None else self.t_s
-                self.t_s = t
-                self._tick(obs, now, 0, t)
             except Exception as exc:  # noqa: BLE001 - no input may end the loop
                 self._fault(exc)
-                now = wall.now_ns()
             else:
-                self.fault_streak = 0
-            if self.sup.mode in (Mode.DISARMED, Mode.KILLED):
+                self.tick_observed(obs, wall.now_ns())
+            if self.idle:
                 # idle: pace at the wall clock (the plant waits for us; no busy stepping)
                 if not paced:
                     paced, w0, k = True, wall.now_ns(), 0

@@ -26,6 +26,7 @@ from bridge.backends import create_backend
 from bridge.flight.commands import VERBS, CommandError, Setpoint, parse_payload
 from bridge.flight.config import ConfigError, ServiceConfig
 from bridge.flight.loop import ControlLoop, Pending
+from bridge.flight.scheduler import SharedLoop
 from bridge.flight.supervisor import Supervisor
 from bridge.wire import Outbox, error, event, is_ok, reply
 from spider_hil.clock import Clock, MonotonicClock
@@ -65,8 +66,13 @@ class FlightService:
         The backend URI is invalid (unknown scheme, bad parameters); nothing is opened.
     """
 
-    def __init__(self, config: ServiceConfig, clock: Clock | None = None):
+    def __init__(self, config: ServiceConfig, clock: Clock | None = None,
+                 scheduler: SharedLoop | None = None):
         self.config = config
+        #: the loop thread this vehicle shares with others (``loop.scheduler = "shared"``),
+        #: None: a thread of its own
+        self.scheduler = scheduler
+        self._left: threading.Event | None = None
         self.vehicle_id = config.vehicle
         self.clock = clock or MonotonicClock(spin_ns=config.loop.spin_us * 1000)
         self.ready = threading.Event()
@@ -179,9 +185,15 @@ class FlightService:
                 self.backend.share_cpu_with_plant()
             self.backend.retransmit_s = min(self.backend.retransmit_s,
                                             cfg.loop.lockstep_retransmit_s)
-            self._thread = threading.Thread(target=self._run, name=f"loop-{cfg.vehicle}",
-                                            daemon=True)
-            self._thread.start()
+            if self.scheduler is not None:
+                try:
+                    self._left = self.scheduler.add(self._loop, self._stop, self._loop_ended)
+                except ValueError as exc:
+                    raise ConfigError(f"loop.scheduler: {exc}") from None
+            else:
+                self._thread = threading.Thread(target=self._run,
+                                                name=f"loop-{cfg.vehicle}", daemon=True)
+                self._thread.start()
             if not self._loop.ticks_done.wait(timeout_s):
                 raise RuntimeError("control loop did not start ticking within "
                                    f"{timeout_s:g} s")
@@ -193,9 +205,19 @@ class FlightService:
         try:
             self._loop.run(self._stop)
         except BaseException as exc:  # noqa: BLE001 - reported via status and an event
+            self._loop_ended(exc)
+
+    def _loop_ended(self, exc: BaseException | None) -> None:
+        """The loop thread stopped ticking this vehicle: ``exc`` ended it (None: asked)."""
+        if exc is not None:
             mode = self._supervisor.mode.value
             self._on_event(event(self._loop.t_s, mode, mode,
                                  f"loop crashed: {type(exc).__name__}: {exc}"))
+
+    @property
+    def loop_thread(self) -> threading.Thread | None:
+        """The thread that ticks this vehicle (its own, or the shared loop's)."""
+        return self.scheduler.thread if self.scheduler is not None else self._thread
 
     def _recorder_meta(self) -> dict:
         s = self._schedule
@@ -214,6 +236,8 @@ class FlightService:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(5.0)
+        if self._left is not None and self.loop_thread is not threading.current_thread():
+            self._left.wait(5.0)
         try:
             self.backend.close()
         finally:

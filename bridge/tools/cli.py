@@ -75,7 +75,10 @@ class _StopSignals:
 
 def _say_serve(text: str, vehicle: str | None = None) -> None:
     who = f" {vehicle}:" if vehicle else ""
-    print(f"spider-hil serve:{who} {text}", file=sys.stderr, flush=True)
+    # one write per line: a fleet's vehicles shut down side by side, and print() writes the
+    # text and its newline apart (lines of two vehicles would run into each other)
+    sys.stderr.write(f"spider-hil serve:{who} {text}\n")
+    sys.stderr.flush()
 
 
 def _serve_until_stopped(service, cfg, signals: _StopSignals, name_it: bool = False) -> int:
@@ -320,13 +323,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print("spider-hil serve: WARNING: zenoh.insecure = true: NO AUTHENTICATION — every "
               f"client that reaches {', '.join(zc.listen + zc.connect)} can "
               f"command {names}", file=sys.stderr, flush=True)
+    from bridge.flight.scheduler import SharedLoop
     from bridge.flight.service import FlightService
 
     services: list[FlightService] = []
+    shared = SharedLoop()  # the vehicles with loop.scheduler = "shared" (a thread once used)
     try:
         for cfg in cfgs:
             try:
-                services.append(FlightService(cfg))
+                services.append(FlightService(
+                    cfg, scheduler=shared if cfg.loop.scheduler == "shared" else None))
             except (BackendError, ValueError) as exc:
                 raise _user_error(f"{cfg.vehicle + ': ' if many else ''}backend: {exc}") \
                     from None

@@ -1,0 +1,275 @@
+"""One loop thread for several vehicles: ``loop.scheduler = "shared"`` (docs/fleet.md).
+
+A fleet whose vehicles each have their own loop thread (``loop.scheduler = "own"``, the
+default) hands the interpreter's lock from thread to thread in the middle of ticks: from
+ten vehicles on, on a 2-vCPU machine, a tick waits for the lock longer than it works
+(docs/BENCHMARKS.md, "A fleet"). :class:`SharedLoop` ticks every vehicle that joins it in
+one thread, one after the other in the order they joined, so no tick waits for another
+thread's:
+
+- **Real time:** one deadline ``t0 + k·T`` for the round; at it each vehicle polls its
+  backend (never blocks) and ticks. A vehicle's deadline error is the time its tick started
+  after the round's deadline, so it includes the vehicles ahead of it — and so does its
+  sensor-to-command latency. A round that ends past the next deadline is an overrun of
+  every vehicle in it (each of them misses a tick).
+- **Lockstep:** a vehicle ticks as soon as its plant's next state is in (it is polled,
+  never waited for, so a silent plant delays no other vehicle); with no state for
+  ``loop.lockstep_retransmit_s`` it ticks on the last one (the last command is sent again:
+  the lockstep re-send); DISARMED or KILLED it is paced at the wall clock as a loop of its
+  own is.
+
+Each vehicle stays its own failure domain for what a thread can contain: a tick that raises
+is caught and handled for that vehicle alone (:meth:`ControlLoop.tick_polled`), a recorder
+that fails is that vehicle's recorder. What it cannot contain is shared fate, as for every
+vehicle of one process: a tick that blocks (no backend call blocks in a shared loop), and
+this thread itself failing — then every vehicle of the loop gets its motors-off and the
+"loop crashed" event, and each vehicle's watchdog (plant, relay) still applies.
+
+Every vehicle of a shared loop has the same control period and the same kind of link
+(real time or lockstep); the thread takes the CPU, priority and collector policy of the
+first vehicle that joins (a fleet file gives shared vehicles one ``[loop]``:
+:class:`bridge.flight.config.FleetConfig`).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from bridge.flight.loop import ControlLoop
+from spider_hil.clock import Clock, MonotonicClock
+
+__all__ = ["SharedLoop"]
+
+#: After this long with no vehicle ticked, a lockstep round sleeps (s) before it polls
+#: again: every plant is silent or every vehicle idle, and busy-polling would take the CPU
+#: from the plants.
+_SPIN_S = 0.001
+_NAP_S = 0.0002
+
+
+@dataclass(eq=False)
+class _Member:
+    loop: ControlLoop
+    stop: threading.Event
+    on_exit: Callable[[BaseException | None], None]
+    finished: threading.Event = field(default_factory=threading.Event)
+    t0_ns: int = 0  # real time: the member's loop time 0 (its first round's deadline)
+    prev_ns: int = 0  # real time: when its last tick started (stall detection)
+    last_tick_ns: int = 0  # lockstep: wall time of its last tick
+    next_idle_ns: int = 0  # lockstep, idle: when it ticks next
+
+
+class SharedLoop:
+    """A loop thread that ticks several :class:`ControlLoop` s in turn.
+
+    Parameters
+    ----------
+    clock : Clock or None
+        Wall clock for pacing (default :class:`MonotonicClock`).
+    name : str
+        The thread's name.
+
+    Notes
+    -----
+    The thread starts with the first vehicle that joins and ends when the last one has
+    left; a vehicle that joins later starts it again.
+    """
+
+    def __init__(self, clock: Clock | None = None, name: str = "loop-shared"):
+        self.clock = clock or MonotonicClock()
+        self.name = name
+        self._lock = threading.Lock()
+        self._joining: list[_Member] = []
+        self._members: list[_Member] = []
+        self._thread: threading.Thread | None = None
+        self._period_ns: int | None = None
+        self._lockstep: bool | None = None
+        #: rounds run (real time) or polling passes (lockstep), for status and tests
+        self.rounds = 0
+        self.error: BaseException | None = None
+
+    @property
+    def thread(self) -> threading.Thread | None:
+        """The thread that ticks the vehicles (None before the first one joins)."""
+        return self._thread
+
+    def add(self, loop: ControlLoop, stop: threading.Event,
+            on_exit: Callable[[BaseException | None], None]) -> threading.Event:
+        """Tick ``loop`` from the next round on, until ``stop`` is set.
+
+        Parameters
+        ----------
+        loop : ControlLoop
+            Built, not running.
+        stop : threading.Event
+            Set it to take the vehicle out: its last act is motors off
+            (:meth:`ControlLoop.finish`).
+        on_exit : callable
+            Called in the loop thread once the vehicle is out, with the exception that
+            ended the thread (None: ``stop`` was set).
+
+        Returns
+        -------
+        threading.Event
+            Set when the vehicle is out.
+
+        Raises
+        ------
+        ValueError
+            Its control period or its kind of link is not the other vehicles'.
+        """
+        m = _Member(loop, stop, on_exit)
+        with self._lock:
+            if self._period_ns is not None and (loop.period_ns != self._period_ns
+                                                or loop.lockstep != self._lockstep):
+                raise ValueError(
+                    f"a shared loop ticks one period and one kind of link: this vehicle "
+                    f"has {loop.period_s * 1e3:g} ms {'lockstep' if loop.lockstep else 'real time'}"
+                    f", the loop {self._period_ns * 1e-6:g} ms "
+                    f"{'lockstep' if self._lockstep else 'real time'}")
+            self._period_ns, self._lockstep = loop.period_ns, loop.lockstep
+            self._joining.append(m)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, args=(m.loop,),
+                                                name=self.name, daemon=True)
+                self._thread.start()
+        return m.finished
+
+    # -- the thread ------------------------------------------------------------------------
+    def _take_joiners(self, now_ns: int) -> bool:
+        """Move the vehicles that joined into the round; False when none is left (the
+        thread then ends, under the lock, so a vehicle joining now starts a new one)."""
+        with self._lock:
+            for m in self._joining:
+                m.loop.begin()
+                m.t0_ns = m.prev_ns = m.last_tick_ns = m.next_idle_ns = now_ns
+                self._members.append(m)
+            self._joining.clear()
+            if not self._members:
+                self._thread = None
+                self._period_ns = self._lockstep = None
+                return False
+            return True
+
+    def _leave(self, m: _Member, exc: BaseException | None) -> None:
+        try:
+            m.loop.finish()
+        finally:
+            try:
+                m.on_exit(exc)
+            finally:
+                m.finished.set()
+
+    def _drop_stopped(self) -> None:
+        members = self._members
+        if any(m.stop.is_set() for m in members):
+            for m in [m for m in members if m.stop.is_set()]:
+                members.remove(m)
+                self._leave(m, None)
+
+    def _run(self, first: ControlLoop) -> None:
+        first.begin_thread()
+        try:
+            if first.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        except BaseException as exc:  # noqa: BLE001 - every vehicle of the loop is told
+            self.error = exc
+            with self._lock:
+                gone = self._members + self._joining
+                self._members, self._joining = [], []
+                self._thread = None
+            for m in gone:
+                m.loop.error = exc
+                try:
+                    self._leave(m, exc)
+                except BaseException:  # noqa: BLE001, S110 - the others still get theirs
+                    pass
+        finally:
+            first.finish_thread()
+
+    def _run_realtime(self) -> None:
+        clock = self.clock
+        now = clock.now_ns()
+        if not self._take_joiners(now):
+            return
+        period = self._period_ns
+        t0 = now
+        k = 0
+        members = self._members
+        first = members[0].loop
+        while True:
+            self._drop_stopped()
+            deadline = t0 + k * period
+            if not self._take_joiners(deadline):
+                return
+            clock.sleep_until(deadline)
+            for m in members:
+                lp = m.loop
+                start = clock.now_ns()
+                lp.t_s = (deadline - m.t0_ns) * 1e-9
+                if start - m.prev_ns > lp.watchdog_s * 1e9:
+                    lp._stalled(start - m.prev_ns)
+                m.prev_ns = start
+                lp.tick_polled(start, start - deadline, lp.t_s)
+            k += 1
+            self.rounds += 1
+            end = clock.now_ns()
+            nxt = t0 + k * period
+            if end > nxt:
+                for m in members:
+                    m.loop.stats.overruns += 1
+                k = (end - t0) // period + 1
+            elif k % 20 == 0 and nxt - end > 1_500_000:
+                first._collect(k)
+
+    def _run_lockstep(self) -> None:
+        clock = self.clock
+        now = clock.now_ns()
+        if not self._take_joiners(now):
+            return
+        period = self._period_ns
+        members = self._members
+        first = members[0].loop
+        spin_ns = int(_SPIN_S * 1e9)
+        last_any = now
+        ticks = 0
+        while True:
+            self._drop_stopped()
+            now = clock.now_ns()
+            if not self._take_joiners(now):
+                return
+            ticked = False
+            for m in members:
+                lp = m.loop
+                idle = lp.idle
+                if idle and now < m.next_idle_ns:
+                    continue
+                try:
+                    obs = lp.backend.poll()
+                except Exception as exc:  # noqa: BLE001 - no input may end the loop
+                    lp._fault(exc)
+                    m.last_tick_ns = now
+                    continue
+                if obs is None and now - m.last_tick_ns < lp.backend.retransmit_s * 1e9:
+                    continue  # its plant has not answered yet: the next vehicle
+                lp.tick_observed(obs, now)
+                now = clock.now_ns()
+                m.last_tick_ns = now
+                if lp.idle:  # paced at the wall clock, as a loop of its own (no catch-up)
+                    nxt = m.next_idle_ns + period
+                    m.next_idle_ns = nxt if nxt > now else now
+                else:
+                    m.next_idle_ns = now
+                ticked = True
+                ticks += 1
+                if ticks % 20 == 0:
+                    first._collect(ticks)
+            self.rounds += 1
+            if ticked:
+                last_any = now
+            elif now - last_any > spin_ns:
+                clock.sleep_until(now + int(_NAP_S * 1e9))
