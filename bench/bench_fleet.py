@@ -6,7 +6,8 @@ For each fleet size N and each layout, one software plant process hosts the N ve
 config with ``[[vehicles]]``, one Zenoh session: docs/fleet.md) — layout ``shared``: one
 loop thread ticks them all (``loop.scheduler = "shared"``), ``one``: a loop thread per
 vehicle — or N ``serve`` processes serve one each (``each``: the layout real drones use,
-one per host). Every vehicle flies take-off
+one per host), or ``sharedK``: K ``serve`` processes, one per CPU, each a shared loop
+holding its share of the vehicles. Every vehicle flies take-off
 → figure-8 → landing at the same time; per vehicle the bench reports the share of ticks
 that overran (during the flight, from ``status.loop``), the sensor-to-command latency
 (``latency_ms``), the compute per tick and the tracking RMS (its flight file, as
@@ -14,7 +15,8 @@ that overran (during the flight, from ``status.loop``), the sensor-to-command la
 (``/proc/<pid>/stat``, % of one core over the flight).
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
-[--period S] [--lockstep]`` — runs alternate layouts at each size so both see the same
+[--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--plot=PNG]`` —
+runs alternate layouts at each size so both see the same
 host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
 the loop waits for the plant) and reports vehicle seconds per wall second.
 """
@@ -51,28 +53,46 @@ def _cpu_s(pid: int) -> float:
 
 
 def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool,
-                scheduler: str = "own") -> str:
+                scheduler: str = "own", loop_set: str = "", first: int = 0) -> str:
     q = "?lockstep=1" if lockstep else ""
-    tables = "".join(f'\n[[vehicles]]\nvehicle = "f{i:02d}"\nbackend = "{b}{q}"\n'
+    tables = "".join(f'\n[[vehicles]]\nvehicle = "f{first + i:02d}"\nbackend = "{b}{q}"\n'
                      for i, b in enumerate(backends))
     return (f'gains = "{GAINS}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n'
             f'[recorder]\ndirectory = "{rec}"\n[safety]\nmax_flight_time_s = 600\n'
-            f'[loop]\nscheduler = "{scheduler}"\n{tables}')
+            f'[loop]\nscheduler = "{scheduler}"\n{_loop_lines(loop_set)}{tables}')
 
 
-def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool
-                    ) -> tuple[list[subprocess.Popen], list[str]]:
+def _loop_lines(loop_set: str) -> str:
+    """``switch_interval_us=100,spin_us=300`` → TOML lines of ``[loop]`` (integers)."""
+    return "".join(f"{k.strip()} = {int(v)}\n" for k, v in
+                   (kv.split("=", 1) for kv in loop_set.split(",") if kv.strip()))
+
+
+def _processes(layout: str, n: int) -> int:
+    """Service processes of a layout: ``each`` one per vehicle, ``one`` and ``shared``
+    one, ``sharedK`` K (each a shared loop holding its share of the vehicles)."""
+    if layout == "each":
+        return n
+    if layout in ("one", "shared"):
+        return 1
+    if layout.startswith("shared") and layout[6:].isdigit():
+        return max(1, min(n, int(layout[6:])))
+    raise ValueError(f"unknown layout {layout!r} (shared, sharedK, one, each)")
+
+
+def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
+                    loop_set: str = "") -> tuple[list[subprocess.Popen], list[str]]:
     rec = tmp / "flights"
     rec.mkdir()
     procs, eps = [], []
-    groups = [[b] for b in backends] if layout == "each" else [backends]
+    k = _processes(layout, len(backends))
+    size = -(-len(backends) // k)  # vehicles per process: the first ones take one more
+    groups = [backends[i:i + size] for i in range(0, len(backends), size)]
     for g, group in enumerate(groups):
         zport = free_port("tcp")
-        first = g if layout == "each" else 0
         text = _fleet_toml(group, zport, rec, lockstep,
-                           "shared" if layout == "shared" else "own")
-        if layout == "each":  # ids stay f00…: one [[vehicles]] table per process
-            text = text.replace('vehicle = "f00"', f'vehicle = "f{first:02d}"')
+                           "shared" if layout.startswith("shared") else "own", loop_set,
+                           first=g * size)
         cfg = tmp / f"service-{g}.toml"
         cfg.write_text(text)
         procs.append(subprocess.Popen([*EXE, "serve", "--config", str(cfg)], cwd=tmp,
@@ -124,13 +144,15 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
         out["error"] = f"{type(exc).__name__}: {exc} (events: {last})"
 
 
-def one_run(layout: str, n: int, period_s: float, lockstep: bool) -> dict:
+def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str = "",
+            physics: str = "fast") -> dict:
     """One fleet flight; per-vehicle and per-run figures."""
-    plant_args = ["--vehicles", str(n), "--quiet"] + (["--lockstep"] if lockstep else [])
+    plant_args = ["--vehicles", str(n), "--quiet", f"--physics={physics}"] + \
+        (["--lockstep"] if lockstep else [])
     with tempfile.TemporaryDirectory() as tmp_s, PlantProcess(plant_args) as plant:
         tmp = Path(tmp_s)
         backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
-        procs, eps = _start_services(layout, backends, tmp, lockstep)
+        procs, eps = _start_services(layout, backends, tmp, lockstep, loop_set)
         try:
             names = [f"f{i:02d}" for i in range(n)]
             first = _open(names[0], eps, timeout_s=60)
@@ -223,6 +245,11 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--period", type=float, default=5.0,
                     help="figure-8 period (s); one loop is 2π periods")
     ap.add_argument("--lockstep", action="store_true")
+    ap.add_argument("--loop-set", default="", metavar="K=V,…",
+                    help="[loop] settings of every service (integers), e.g. "
+                         "switch_interval_us=100")
+    ap.add_argument("--physics", default="fast", choices=("fast", "compiled"),
+                    help="the plant's physics (spider-hil plant --physics)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="draw the curve (worst overruns and CPU against N, per layout)")
     args = ap.parse_args(argv)
@@ -232,7 +259,8 @@ def main(argv: list[str]) -> dict:
     for n in sizes:
         for _ in range(args.runs):
             for layout in layouts:
-                r = one_run(layout, n, args.period, args.lockstep)
+                r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
+                            args.physics)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:
@@ -270,7 +298,8 @@ def _plot(summary: list[dict], layouts: list[str], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     label = {"one": "one process, a thread per vehicle",
-             "shared": "one process, one loop thread", "each": "one process per vehicle"}
+             "shared": "one process, one loop thread", "each": "one process per vehicle",
+             "shared2": "two processes, one loop thread each"}
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
     for layout in layouts:
         rs = [r for r in summary if r["layout"] == layout]

@@ -7,9 +7,15 @@
    error p50/p99/max, overruns, stale observations, compute per tick, and the loop
    thread's CPU per tick (``pthread_getcpuclockid``).
 
-``python -m bench loop [--duration S] [--skip-realtime] [--skip-lockstep] [--cpu N]
-[--lockstep-runs K]`` — lockstep flights alternate between the plant and the loop thread on
-any CPU and both pinned to CPU ``N`` (``spider-hil plant --cpu N``, ``loop.cpu = N``).
+3. The floor, in the same run after the lockstep flights (:func:`floor`): a bare UDP
+   ping-pong, the plant with a minimal driver, the plant's physics step interpreted and
+   compiled; and each lockstep flight's tick split into the service's compute, the plant
+   with the transport, and the rest (:func:`_profile`).
+
+``python -m bench loop [--duration=S] [--skip-realtime] [--skip-lockstep] [--skip-floor]
+[--cpu=N] [--lockstep-runs=K]`` — lockstep flights alternate between the plant and the loop
+thread on any CPU and both pinned to CPU ``N`` (``spider-hil plant --cpu N``,
+``loop.cpu = N``).
 """
 
 from __future__ import annotations
@@ -142,6 +148,95 @@ def realtime(duration_s: float, recorder_dir: str | None, priority: int = 0,
             "recorder": recorder_dir is not None}
 
 
+_ECHO = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+while True:
+    data, addr = s.recvfrom(2048)
+    if data == b"end":
+        break
+    s.sendto(data, addr)
+"""
+
+
+def floor(steps: int = 4000) -> dict:
+    """What one lockstep tick cannot go below, measured now (µs per tick):
+
+    - ``udp_pingpong_us``: a bare UDP round trip on loopback to an echo process (Python at
+      both ends, a ODOMETRY-sized datagram, blocking receive): the transport alone;
+    - ``plant_round_trip_us``: the software plant with a minimal driver (``bench plant``'s
+      lockstep: encode a command, the plant's decode, step, encode, decode the state): the
+      plant's side of a tick and the transport;
+    - ``plant_step_us``: the plant's physics step alone (interpreted scalar RK4, what
+      ``spider-hil plant`` runs) and ``compiled_step_us`` the same RK4 compiled with numba
+      (``spider_hil.kernels.rk4_scalar``; None without numba).
+    """
+    import subprocess
+    import sys
+
+    from bench.bench_plant import _bench_lockstep
+    from sim_backend.physics import ScalarPhysics
+    from spider_hil import kernels
+    from spider_hil.airframe import ROLLING_SPIDER as AF
+    from spider_hil.model import PlantConstants
+
+    echo = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(echo.stdout.readline())
+        import socket
+
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.connect(("127.0.0.1", port))
+        msg = bytes(245)  # an ODOMETRY frame's size
+        rtt = []
+        for _ in range(steps):
+            a = time.perf_counter_ns()
+            s.send(msg)
+            s.recv(2048)
+            rtt.append(time.perf_counter_ns() - a)
+        s.send(b"end")
+        s.close()
+    finally:
+        echo.wait(5)
+    plant = _bench_lockstep(steps, 1, 0)["runs"][0]
+    phys = ScalarPhysics(AF)
+    x = [0.0, 0.0, -1.0] + [0.0] * 9
+    u = [AF.hover_omega_sq] * 4
+    om = [math.sqrt(AF.hover_omega_sq)] * 4
+    a = time.perf_counter_ns()
+    for _ in range(steps):
+        phys.step(x, u, 0.005, (0.0, 0.0, 0.0), om)
+    step_us = (time.perf_counter_ns() - a) / steps * 1e-3
+    compiled = None
+    if kernels.available():
+        kernels.warm_up("scalar")
+        c = kernels.constants(PlantConstants(AF))
+        xt, ut = tuple(x), tuple(u)
+        a = time.perf_counter_ns()
+        for _ in range(steps):
+            kernels.rk4_scalar(xt, ut, c, 0.005, 1, 0.0, 0.0, 0.0)
+        compiled = round((time.perf_counter_ns() - a) / steps * 1e-3, 2)
+    return {"udp_pingpong_us": round(float(np.median(rtt)) * 1e-3, 1),
+            "plant_round_trip_us": round(plant["step_us"], 1),
+            "plant_speed_x": round(plant["speedup_x"], 1),
+            "plant_step_us": round(step_us, 2), "compiled_step_us": compiled}
+
+
+def _profile(speed_x: float, compute_ms: float, fl: dict) -> dict:
+    """Where a lockstep tick's wall time goes (µs): the service's tick compute, the
+    plant's side with the transport (its round trip with a minimal driver), the rest (the
+    service's wait and decode of the state, scheduling)."""
+    total = 5000.0 / speed_x
+    tick = compute_ms * 1e3
+    plant = fl["plant_round_trip_us"]
+    return {"tick_us": round(total, 1), "service_tick_compute_us": round(tick, 1),
+            "plant_and_transport_us": plant,
+            "rest_us": round(total - tick - plant, 1),
+            "ceiling_x": round(5000.0 / (plant + tick), 1)}
+
+
 def _late_ticks(recorder_dir: str, w0: float, w1: float) -> dict | None:
     """Classify the ticks that ended past the next deadline, from the flight file.
 
@@ -173,6 +268,8 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--skip-lockstep", action="store_true")
     ap.add_argument("--no-recorder", action="store_true")
+    ap.add_argument("--skip-floor", action="store_true",
+                    help="no floor profile after the lockstep flights")
     ap.add_argument("--keep", default=None, metavar="DIR",
                     help="write the flight-recorder files here (default: a temporary dir)")
     ap.add_argument("--cpu", type=int, default=0,
@@ -205,6 +302,22 @@ def main(argv: list[str]) -> dict:
                       f"(all runs {r['flight_speed_x_all']}); compute p50 "
                       f"{r['compute_ms']['p50']} ms/tick; loop CPU "
                       f"{r['loop_cpu_us_per_tick']} us/tick", flush=True)
+        if not args.skip_lockstep and not args.skip_floor:
+            fl = floor()
+            out["floor"] = fl
+            print(f"floor (this run): bare UDP ping-pong {fl['udp_pingpong_us']} us; plant + "
+                  f"minimal driver {fl['plant_round_trip_us']} us a step "
+                  f"({fl['plant_speed_x']}x); plant physics step {fl['plant_step_us']} us "
+                  f"interpreted, {fl['compiled_step_us']} us compiled", flush=True)
+            for name in ("lockstep", "lockstep_pinned"):
+                r = out[name]
+                prof = _profile(r["flight_speed_x"], r["compute_ms"]["p50"], fl)
+                r["profile"] = prof
+                print(f"  {name}: a tick {prof['tick_us']} us = service tick compute "
+                      f"{prof['service_tick_compute_us']} + plant and transport "
+                      f"{prof['plant_and_transport_us']} + rest {prof['rest_us']} "
+                      f"(the service's wait and decode, scheduling); with no rest: "
+                      f"{prof['ceiling_x']}x", flush=True)
         if not args.skip_realtime:
             r = realtime(args.duration, rec, args.priority, args.switch_us)
             out["realtime"] = r

@@ -70,7 +70,10 @@ def register(sub) -> None:
                    help="Gauss-Markov gust force std per axis (N) and correlation time (s)")
     p.add_argument("--initial-pose", default=None, metavar="X,Y,Z,YAW",
                    help="start pose (m NED, rad); z=0 landed")
-    p.add_argument("--physics", choices=("fast", "reference"), default="fast")
+    p.add_argument("--physics", choices=("fast", "compiled", "reference"), default="fast",
+                   help="fast: scalar RK4 (default); compiled: the same RK4 compiled "
+                        "(numba, spider-hil[fast]): for fleets and fast lockstep; "
+                        "reference: the array model")
     p.add_argument("--substeps", type=int, default=1)
     p.add_argument("--resend-timeout-ms", type=float, default=20.0)
     p.add_argument("--lockstep-spin-us", type=float, default=None, metavar="US",

@@ -29,12 +29,26 @@ class ScalarPhysics:
     af : Airframe
     substeps : int
         RK4 sub-steps per step (≥ 1).
+    compiled : bool
+        Run :func:`spider_hil.kernels.rk4_scalar` (numba) in place of the interpreted
+        :func:`spider_hil.model.rk4_scalar`: the same function, compiled (bit for bit here:
+        tests/test_plant_physics.py); ValueError without numba.
     """
 
-    def __init__(self, af: Airframe = ROLLING_SPIDER, substeps: int = 1):
+    def __init__(self, af: Airframe = ROLLING_SPIDER, substeps: int = 1,
+                 compiled: bool = False):
         self.af = af
         self.c = PlantConstants(af)
         self.substeps = int(substeps)
+        self._rk4, self._rk4_c = rk4_scalar, self.c
+        if compiled:
+            from spider_hil import kernels
+
+            if not kernels.available():
+                raise ValueError("physics 'compiled' needs numba (pip install "
+                                 "'spider-hil[fast]'); 'fast' runs the same RK4 interpreted")
+            kernels.warm_up("scalar")  # compiled or loaded from its cache, and checked
+            self._rk4, self._rk4_c = kernels.rk4_scalar, kernels.constants(self.c)
         self.u_max = af.omega_sq_max
         self.tau_s = af.motor_tau_s
         self.ka = af.ka
@@ -80,7 +94,8 @@ class ScalarPhysics:
             u = uc
         fx, fy, fz = force_ned_n
         fx, fy, fz = float(fx), float(fy), float(fz)
-        xs = rk4_scalar(x, u, self.c, dt_s / self.substeps, self.substeps, fx, fy, fz)
+        xs = self._rk4(tuple(x), tuple(u), self._rk4_c, dt_s / self.substeps, self.substeps,
+                       fx, fy, fz)
         xs = ground_contact_scalar(x, xs, u, self.ka, self.mass, self.g, fz)
         return list(xs), wn
 
@@ -100,9 +115,11 @@ class ReferencePhysics:
 
 
 def make_physics(kind: str, af: Airframe = ROLLING_SPIDER, substeps: int = 1):
-    """``"fast"`` → :class:`ScalarPhysics`, ``"reference"`` → :class:`ReferencePhysics`."""
-    if kind == "fast":
-        return ScalarPhysics(af, substeps)
+    """``"fast"`` → :class:`ScalarPhysics`, ``"compiled"`` → the same with its RK4
+    compiled (numba: :func:`spider_hil.kernels.rk4_scalar`, bit for bit the interpreted
+    one), ``"reference"`` → :class:`ReferencePhysics`."""
+    if kind in ("fast", "compiled"):
+        return ScalarPhysics(af, substeps, compiled=kind == "compiled")
     if kind == "reference":
         return ReferencePhysics(af, substeps)
-    raise ValueError(f"unknown physics {kind!r} (fast or reference)")
+    raise ValueError(f"unknown physics {kind!r} (fast, compiled or reference)")

@@ -79,8 +79,9 @@ class PlantConfig(BaseModel):
         Step T (s).
     substeps : int
         RK4 sub-steps per step.
-    physics : {"fast", "reference"}
-        Scalar fast path or :func:`spider_hil.model.plant_step` itself.
+    physics : {"fast", "compiled", "reference"}
+        Scalar fast path, the same with its RK4 compiled (numba; a step in a few µs, for
+        fleets and fast lockstep), or :func:`spider_hil.model.plant_step` itself.
     resend_timeout_s : float
         Lockstep: re-send the newest state after this long without a valid message.
     watchdog_s : float
@@ -131,7 +132,7 @@ class PlantConfig(BaseModel):
     gust_tau_s: float = Field(1.0, gt=0)
     period_s: float = Field(0.005, gt=0, le=1.0)
     substeps: int = Field(1, ge=1, le=100)
-    physics: Literal["fast", "reference"] = "fast"
+    physics: Literal["fast", "compiled", "reference"] = "fast"
     resend_timeout_s: float = Field(0.020, gt=0, le=10.0)
     watchdog_s: float = Field(0.100, gt=0, le=10.0)
     battery_minutes: float = Field(8.0, ge=0, le=1e6)

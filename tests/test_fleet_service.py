@@ -271,7 +271,8 @@ def test_a_vehicle_whose_tick_raises_or_whose_recorder_fails_stops_no_other(
         v0._loop.controller.step = boom
         full = os.open("/dev/full", os.O_WRONLY)
         try:
-            os.dup2(full, v1._recorder._fd)
+            rec = v1._recorder  # its flight file, once the writer has created it
+            os.dup2(full, wait_until(lambda: rec._fds.get(rec._flight), 10, "flight file"))
         finally:
             os.close(full)
         wait_until(lambda: v0.mode == "KILLED", 60, "v0 KILLED by its faults")

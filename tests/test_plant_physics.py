@@ -16,11 +16,14 @@ AF = ROLLING_SPIDER
 LAG = Airframe(**{**AF.fingerprint(), "motor_tau_s": 0.02})
 
 
+@pytest.mark.parametrize("compiled", [False, True], ids=["interpreted", "compiled"])
 @pytest.mark.parametrize("af", [AF, LAG], ids=["no-lag", "motor-lag"])
 @pytest.mark.parametrize("substeps", [1, 3])
-def test_fast_path_equals_plant_step(af, substeps):
+def test_fast_path_equals_plant_step(af, substeps, compiled):
     rng = np.random.default_rng(7)
-    fast = ScalarPhysics(af, substeps)
+    fast = ScalarPhysics(af, substeps, compiled=compiled)
+    if compiled:  # bit for bit the interpreted path (the same function, compiled)
+        interp = ScalarPhysics(af, substeps)
     n_ground = 0
     for i in range(300):
         x = rng.normal(0, 0.3, 12)
@@ -37,6 +40,9 @@ def test_fast_path_equals_plant_step(af, substeps):
         # same arithmetic in another order/libm: 1e-12 relative + 1e-12 absolute
         np.testing.assert_allclose(xf, xr, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(wf, wr, rtol=1e-12, atol=1e-12)
+        if compiled:
+            assert (xf, wf) == interp.step(x.tolist(), u.tolist(), 0.005, f.tolist(),
+                                           w.tolist())
         n_ground += xr[2] == 0.0
     assert n_ground > 100
 

@@ -175,14 +175,18 @@ def test_failures_are_charged_to_their_own_flight_and_a_failed_begin_leaves_no_f
     def refuse(fd, data):
         raise OSError(28, "No space left on device")
     monkeypatch.setattr(recmod, "_write_all", refuse)
-    assert rec.begin() is None and rec.begin() is None
-    assert rec.flight_failures == 2 and "No space left" in rec.error
+    # the writer creates the file: begin() never touches the disk (the loop thread)
+    for n in (1, 2):
+        rec.begin()
+        assert rec.drain()
+        assert rec.flight_failures == n and "No space left" in rec.error
     assert list(tmp_path.glob("*.flight")) == []  # no headerless files
     monkeypatch.setattr(recmod, "_write_all", real)
-    assert rec.begin() is not None and rec.error is None
+    path = rec.begin()
+    assert rec.drain() and rec.error is None and path.exists() and path in rec.flights
     before = rec.flight_failures
-    rec._fail("write failed: EIO", fd=-1)  # another file's (a previous flight's) error
+    rec._fail("write failed: EIO", flight=1)  # another (a previous) flight's error
     assert rec.flight_failures == before and rec.write_errors == 3
-    rec._fail("write failed: EIO", fd=rec._fd)
+    rec._fail("write failed: EIO", flight=rec._flight)
     assert rec.flight_failures == before + 1
     rec.close()

@@ -638,8 +638,15 @@ def _load_gains(svc, model: Gains):
     return svc.load_gains(model.path)
 
 
-def _arm(loop, _cmd, fresh: bool) -> dict:
-    return loop.sup.arm(loop.arm_checks(fresh))
+def _recorder_problem(svc, _model):
+    # the recorder's folder is probed here, in the caller's thread (a file is created,
+    # written and removed): no file-system call in the loop thread, where a slow disk
+    # would stretch the tick (every vehicle's, in a shared loop)
+    return svc.recorder_problem()
+
+
+def _arm(loop, recorder_problem: str | None, fresh: bool) -> dict:
+    return loop.sup.arm(loop.arm_checks(fresh, recorder_problem))
 
 
 def _kill(loop, _cmd, _fresh: bool) -> dict:
@@ -661,7 +668,7 @@ def _swap_gains(loop, arg, _fresh: bool) -> dict:
 #: Every verb the loop applies: the ``cmd/<verb>`` commands, and the service's own
 #: ``shutdown`` (``FlightService.shutdown``) and ``reset`` (``FlightService.reset_vehicle``).
 VERBS: dict[str, Verb] = {
-    "arm": Verb(_as_parsed, _arm),
+    "arm": Verb(_recorder_problem, _arm),
     "disarm": Verb(_as_parsed, lambda loop, _cmd, _fresh: loop.sup.disarm()),
     "takeoff": Verb(_as_parsed, lambda loop, cmd, _fresh: loop.sup.takeoff(cmd)),
     "land": Verb(_as_parsed, lambda loop, _cmd, _fresh: loop.sup.land()),

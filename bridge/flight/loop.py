@@ -717,15 +717,22 @@ class ControlLoop:
         if self.stats.ticks == 1:
             self.ticks_done.set()
 
-    def arm_checks(self, fresh: bool) -> list[str]:
+    def arm_checks(self, fresh: bool, recorder_problem: str | None = None) -> list[str]:
         """Every reason not to arm now, the first first (:meth:`Supervisor.arm_checks`
         orders them), with what only the loop can ask: the backend's verdict on its link
-        and, while DISARMED, the recorder's on its folder."""
+        and, while DISARMED and recording, ``recorder_problem`` — the recorder's verdict on
+        its folder, probed by the caller before the command reached the loop
+        (:meth:`recorder_problem`: a file-system call, kept out of the tick)."""
         ok, link = self.backend.arm_allowed()
-        rec = self.recorder
-        recorder = rec.check(self.recorder_min_free_bytes) \
-            if rec is not None and self.sup.mode == Mode.DISARMED else None
+        recorder = recorder_problem \
+            if self.recorder is not None and self.sup.mode == Mode.DISARMED else None
         return self.sup.arm_checks(fresh, link=None if ok else link, recorder=recorder)
+
+    def recorder_problem(self) -> str | None:
+        """Why the recorder could not record a flight now (folder, permissions, free
+        space), or None; probes the folder (any thread but this loop's)."""
+        rec = self.recorder
+        return None if rec is None else rec.check(self.recorder_min_free_bytes)
 
     def reset_vehicle(self, x0: np.ndarray) -> dict:
         """``reset`` (loop thread): restart the vehicle's run at ``x0`` (shape (12,)) where

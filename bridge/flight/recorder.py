@@ -109,11 +109,16 @@ class FlightRecorder:
         self._allocated = 8
         #: Most blocks ever held in memory (beyond that, rows are dropped and counted).
         self.max_blocks = 256
-        self._todo: queue.SimpleQueue = queue.SimpleQueue()  # (fd, block, n) / (fd, None, 0)
+        #: to the writer: ("open", flight, path, stamp), (flight, block, n), (flight, None,
+        #: 0) = end, ("event", flight, path, text), ("mark", Event)
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
         self._block = None
         self._n = 0
         self._block_ns = 0
-        self._fd: int | None = None
+        #: the flight being recorded (its number; 0: none)
+        self._flight = 0
+        #: writer thread: the open files by flight number
+        self._fds: dict[int, int] = {}
         self.active = False
         self.path: Path | None = None
         self.flights: list[Path] = []
@@ -141,33 +146,39 @@ class FlightRecorder:
             return "recorder closed"
         return write_problem(self.directory, min_free_bytes)
 
-    def begin(self) -> Path | None:
-        """Open a new flight file (header written at once); None when that fails (the
-        reason is in :attr:`error`, never raised: the loop thread calls this)."""
+    def begin(self) -> Path:
+        """Begin a new flight: its rows are recorded from now; the writer thread creates its
+        file (header first). Returns the file's path. No file-system call is made here —
+        the loop thread calls this (a slow or failing disk must not stretch a tick, nor
+        another vehicle's of a shared loop): when the file cannot be created, the writer
+        charges that to this flight (:attr:`error`, :attr:`flight_failures`), writes
+        nothing of it and leaves no file."""
         if self.active:
             self.end("new flight")
-        try:
-            return self._begin()
-        except OSError as exc:
-            self.error = None
-            self._fail(f"cannot open a flight file in {self.directory}: "
-                       f"{exc.strerror or exc}")
-            return None
+        stamp = self._utc_now().strftime("%Y%m%dT%H%M%SZ")
+        self._seq += 1
+        path = self.directory / f"{self.vehicle}-{stamp}-{self._pid}-{self._seq}.flight"
+        self.error = None
+        self._flight = self._seq
+        self.path = path
+        self.active = True
+        self._new_block()
+        self._todo.put(("open", self._seq, path, stamp))
+        return path
 
-    def _fail(self, reason: str, fd: int | None = None) -> None:
+    def _fail(self, reason: str, flight: int | None = None) -> None:
         """Count a failure; it is the current flight's (``error``, ``flight_failures``)
-        unless it belongs to another file (``fd``: a previous flight still being written)."""
+        unless it belongs to another flight (``flight``: a previous one still being
+        written)."""
         self.write_errors += 1
-        if fd is None or fd == self._fd:
+        if flight is None or flight == self._flight:
             if self.error is None:
                 self.error = reason
             self.flight_failures += 1
 
-    def _begin(self) -> Path:
+    def _create(self, path: Path, stamp: str) -> int:
+        """The flight's file, with its header (writer thread); OSError leaves no file."""
         self.directory.mkdir(parents=True, exist_ok=True)
-        stamp = self._utc_now().strftime("%Y%m%dT%H%M%SZ")
-        self._seq += 1
-        path = self.directory / f"{self.vehicle}-{stamp}-{self._pid}-{self._seq}.flight"
         header = {"format": FORMAT_VERSION, "vehicle": self.vehicle,
                   "started_utc": stamp, "record_size": RECORD_DTYPE.itemsize,
                   "dtype": [list(d) if len(d) == 2 else [d[0], d[1], list(d[2])]
@@ -184,13 +195,14 @@ class FlightRecorder:
             except OSError:
                 pass
             raise
-        self.error = None
-        self._fd = fd
-        self.path = path
-        self.flights.append(path)
-        self.active = True
-        self._new_block()
-        return path
+        return fd
+
+    def drain(self, timeout_s: float = 5.0) -> bool:
+        """Wait until the writer has done everything handed to it so far (any thread but
+        the writer); False on timeout."""
+        done = threading.Event()
+        self._todo.put(("mark", done))
+        return done.wait(timeout_s)
 
     def _new_block(self) -> None:
         try:
@@ -259,18 +271,15 @@ class FlightRecorder:
 
     def _hand_over(self) -> None:
         if self._block is not None and self._n:
-            self._todo.put((self._fd, self._block, self._n))
+            self._todo.put((self._flight, self._block, self._n))
         elif self._block is not None:
             self._blocks.put(self._block)
         self._new_block()
 
-    def _events_path(self) -> Path | None:
-        return None if self.path is None else self.path.with_suffix(".events.jsonl")
-
     def note_event(self, ev: dict) -> None:
         """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread)."""
         if self.active and self.path is not None:
-            self._todo.put(("event", self.path.with_suffix(".events.jsonl"),
+            self._todo.put(("event", self._flight, self.path.with_suffix(".events.jsonl"),
                             json.dumps(ev, default=str)))
 
     def end(self, reason: str = "") -> None:
@@ -281,15 +290,16 @@ class FlightRecorder:
         if self._block is not None:
             self._blocks.put(self._block)
             self._block = None
-        self._todo.put((self._fd, None, 0))
-        self._fd = None
+        self._todo.put((self._flight, None, 0))
+        self._flight = 0
         self.active = False
 
     # -- writer thread ---------------------------------------------------------------------
     def _write_loop(self) -> None:
         last_sync = time.monotonic()
-        dirty: set[int] = set()
-        failed: set[int] = set()  # files whose writes failed: nothing more goes into them
+        fds = self._fds
+        dirty: set[int] = set()  # flights written since their last fsync
+        failed: set[int] = set()  # flights whose writes failed: nothing more goes into them
         while True:
             try:
                 item = self._todo.get(timeout=0.5)
@@ -297,29 +307,46 @@ class FlightRecorder:
                 item = ()
             if item is None:
                 break
-            if item and item[0] == "event":
+            kind = item[0] if item else None
+            if kind == "mark":
+                item[1].set()
+            elif kind == "open":
+                _k, flight, path, stamp = item
                 try:
-                    with open(item[1], "a", encoding="utf-8") as fh:
-                        fh.write(item[2] + "\n")
+                    fds[flight] = self._create(path, stamp)
+                    self.flights.append(path)
                 except OSError as exc:
-                    self._fail(f"event sidecar: {exc.strerror or exc}",
-                               self._fd if item[1] == self._events_path() else -1)
+                    failed.add(flight)
+                    self._fail(f"cannot open a flight file in {self.directory}: "
+                               f"{exc.strerror or exc}", flight)
+            elif kind == "event":
+                _k, flight, path, text = item
+                if flight in failed:
+                    continue
+                try:
+                    with open(path, "a", encoding="utf-8") as fh:
+                        fh.write(text + "\n")
+                except OSError as exc:
+                    self._fail(f"event sidecar: {exc.strerror or exc}", flight)
             elif item:
-                fd, block, n = item
+                flight, block, n = item
+                fd = fds.get(flight)
                 if block is None:
-                    try:
-                        os.fsync(fd)
-                    except OSError:
-                        pass
-                    os.close(fd)
-                    dirty.discard(fd)
-                    failed.discard(fd)
+                    failed.discard(flight)
+                    dirty.discard(flight)
+                    if fd is not None:
+                        del fds[flight]
+                        try:
+                            os.fsync(fd)
+                        except OSError:
+                            pass
+                        os.close(fd)
                 else:
-                    if fd not in failed:
+                    if fd is not None and flight not in failed:
                         try:
                             end = os.lseek(fd, 0, os.SEEK_END)
                             _write_all(fd, block[:n].tobytes())
-                            dirty.add(fd)
+                            dirty.add(flight)
                         except OSError as exc:
                             # the file stops at the last whole row: cut what a short write
                             # left of this block, and write nothing more into it
@@ -327,19 +354,19 @@ class FlightRecorder:
                                 os.ftruncate(fd, end)
                             except OSError:
                                 pass
-                            failed.add(fd)
+                            failed.add(flight)
                             self.dropped_rows += n
-                            self._fail(f"write failed: {exc.strerror or exc}", fd)
+                            self._fail(f"write failed: {exc.strerror or exc}", flight)
                     else:
                         self.dropped_rows += n
                     self._blocks.put(block)
             now = time.monotonic()
             if dirty and now - last_sync >= 1.0:
-                for fd in list(dirty):
+                for flight in list(dirty):
                     try:
-                        os.fsync(fd)
-                    except OSError:
-                        dirty.discard(fd)
+                        os.fsync(fds[flight])
+                    except (OSError, KeyError):
+                        dirty.discard(flight)
                 last_sync = now
 
     def close(self, timeout_s: float = 5.0) -> None:

@@ -477,6 +477,12 @@ class FlightService:
                                                 "counted in status.setpoints / status.zenoh)",
                                  rejected=stream))
 
+    def recorder_problem(self) -> str | None:
+        """Why this vehicle's flight could not be recorded now, or None (``arm``'s
+        validation: probes the recorder's folder in the caller's thread)."""
+        loop = self._loop
+        return None if loop is None else loop.recorder_problem()
+
     # -- status ----------------------------------------------------------------------------
     def loop_stats(self) -> dict:
         """Timing statistics (period error and compute time p50/p99/max in ms, overruns,
