@@ -152,55 +152,104 @@ _ECHO = """
 import socket, sys
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
+s.setblocking(False)
 print(s.getsockname()[1], flush=True)
-while True:
-    data, addr = s.recvfrom(2048)
+while True:  # busy-polls, as the lockstep plant and backend do
+    try:
+        data, addr = s.recvfrom(2048)
+    except BlockingIOError:
+        continue
     if data == b"end":
         break
     s.sendto(data, addr)
 """
 
 
+def _spin_recv(sock, timeout_s: float = 0.05) -> bytes | None:
+    end = time.perf_counter() + timeout_s
+    while True:
+        try:
+            return sock.recv(65535)
+        except BlockingIOError:
+            if time.perf_counter() > end:
+                return None
+
+
 def floor(steps: int = 4000) -> dict:
-    """What one lockstep tick cannot go below, measured now (µs per tick):
+    """What one lockstep tick cannot go below, measured now (µs per tick), both ends
+    busy-polling as the lockstep plant and backend do:
 
     - ``udp_pingpong_us``: a bare UDP round trip on loopback to an echo process (Python at
-      both ends, a ODOMETRY-sized datagram, blocking receive): the transport alone;
-    - ``plant_round_trip_us``: the software plant with a minimal driver (``bench plant``'s
-      lockstep: encode a command, the plant's decode, step, encode, decode the state): the
-      plant's side of a tick and the transport;
+      both ends, an ODOMETRY-sized datagram): the transport alone;
+    - ``plant_round_trip_us``: the software plant with a minimal driver (encode a command,
+      the plant's decode, step, encode, decode the state, nothing else): the plant's side
+      of a tick with the transport;
     - ``plant_step_us``: the plant's physics step alone (interpreted scalar RK4, what
-      ``spider-hil plant`` runs) and ``compiled_step_us`` the same RK4 compiled with numba
-      (``spider_hil.kernels.rk4_scalar``; None without numba).
+      ``spider-hil plant`` runs by default) and ``compiled_step_us`` the same RK4 compiled
+      (``--physics compiled``; None without numba).
     """
+    import socket
     import subprocess
     import sys
 
-    from bench.bench_plant import _bench_lockstep
     from sim_backend.physics import ScalarPhysics
     from spider_hil import kernels
     from spider_hil.airframe import ROLLING_SPIDER as AF
-    from spider_hil.model import PlantConstants
+    from spider_link import codec as C
+    from spider_link.codec import MavCodec, mavlink
 
     echo = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True)
     try:
         port = int(echo.stdout.readline())
-        import socket
-
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.connect(("127.0.0.1", port))
+        s.setblocking(False)
         msg = bytes(245)  # an ODOMETRY frame's size
         rtt = []
         for _ in range(steps):
             a = time.perf_counter_ns()
             s.send(msg)
-            s.recv(2048)
+            while _spin_recv(s) is None:
+                s.send(msg)
             rtt.append(time.perf_counter_ns() - a)
         s.send(b"end")
         s.close()
     finally:
         echo.wait(5)
-    plant = _bench_lockstep(steps, 1, 0)["runs"][0]
+    with PlantProcess(["--lockstep", "--quiet"]) as plant:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.connect(plant.addresses[0])
+        s.setblocking(False)
+        codec = MavCodec(C.SERVICE_SYSTEM_ID, C.SERVICE_COMPONENT_ID)
+        hover = AF.hover_omega_sq / AF.omega_sq_max
+        cmd = C.hil_actuator_controls(0, [hover] * 4, True, True)
+        s.send(codec.encode(C.reset_command(0.0, 0.0, -1.0, 0.0)))
+        t = None
+        deadline = time.monotonic() + 10
+        while t is None and time.monotonic() < deadline:
+            data = _spin_recv(s)
+            for m in codec.decode(data) if data else ():
+                if m.get_msgId() == mavlink.MAVLINK_MSG_ID_ODOMETRY and m.time_usec == 0:
+                    t = 0
+        if t is None:
+            raise RuntimeError("plant did not answer the reset")
+        a = time.perf_counter_ns()
+        for _ in range(steps):
+            cmd.time_usec = t
+            s.send(codec.encode(cmd))
+            while True:
+                data = _spin_recv(s)
+                if data is None:
+                    s.send(codec.encode(cmd))
+                    continue
+                ms = codec.decode(data)
+                if ms and ms[0].get_msgId() == mavlink.MAVLINK_MSG_ID_ODOMETRY \
+                        and ms[0].time_usec > t:
+                    t = ms[0].time_usec
+                    C.odometry_to_x(ms[0])
+                    break
+        plant_us = (time.perf_counter_ns() - a) / steps * 1e-3
+        s.close()
     phys = ScalarPhysics(AF)
     x = [0.0, 0.0, -1.0] + [0.0] * 9
     u = [AF.hover_omega_sq] * 4
@@ -211,16 +260,14 @@ def floor(steps: int = 4000) -> dict:
     step_us = (time.perf_counter_ns() - a) / steps * 1e-3
     compiled = None
     if kernels.available():
-        kernels.warm_up("scalar")
-        c = kernels.constants(PlantConstants(AF))
-        xt, ut = tuple(x), tuple(u)
+        fast = ScalarPhysics(AF, compiled=True)
         a = time.perf_counter_ns()
         for _ in range(steps):
-            kernels.rk4_scalar(xt, ut, c, 0.005, 1, 0.0, 0.0, 0.0)
+            fast.step(x, u, 0.005, (0.0, 0.0, 0.0), om)
         compiled = round((time.perf_counter_ns() - a) / steps * 1e-3, 2)
     return {"udp_pingpong_us": round(float(np.median(rtt)) * 1e-3, 1),
-            "plant_round_trip_us": round(plant["step_us"], 1),
-            "plant_speed_x": round(plant["speedup_x"], 1),
+            "plant_round_trip_us": round(plant_us, 1),
+            "plant_speed_x": round(5000.0 / plant_us, 1),
             "plant_step_us": round(step_us, 2), "compiled_step_us": compiled}
 
 
