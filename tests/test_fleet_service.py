@@ -253,6 +253,7 @@ def test_a_vehicle_whose_tick_raises_or_whose_recorder_fails_stops_no_other(
     try:
         for svc in services:
             svc.start(timeout_s=30)
+        assert {svc.loop_stats()["scheduler"] for svc in services} == {scheduler}
         if scheduler == "shared":  # one thread ticks all three
             assert isinstance(services[0].scheduler, SharedLoop)
             assert {svc.loop_thread for svc in services} == {services[0].scheduler.thread}

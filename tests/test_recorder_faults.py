@@ -190,3 +190,26 @@ def test_failures_are_charged_to_their_own_flight_and_a_failed_begin_leaves_no_f
     rec._fail("write failed: EIO", flight=rec._flight)
     assert rec.flight_failures == before + 1
     rec.close()
+
+
+def test_the_folder_checks_of_vehicles_arming_side_by_side_never_collide(tmp_path):
+    """A fleet's vehicles share a flights folder, and their ``arm`` checks run side by
+    side (each in its Zenoh worker): each probe file has a name of its own, so one check
+    never deletes another's probe (with one name per process, ``FLEET=3 make demo`` had an
+    arm refused: "No such file or directory")."""
+    import threading
+
+    from bridge.flight.recorder import write_problem
+
+    problems: list = []
+
+    def check():
+        for _ in range(100):
+            problems.append(write_problem(tmp_path / "flights"))
+    threads = [threading.Thread(target=check) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(problems) == 800 and set(problems) == {None}
+    assert list((tmp_path / "flights").iterdir()) == []  # every probe removed

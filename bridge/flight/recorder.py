@@ -21,6 +21,7 @@ import json
 import math
 import os
 import queue
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -388,8 +389,9 @@ def write_problem(directory: Path, min_free_bytes: int = 0) -> str | None:
     directory = Path(directory)
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / f".write-check-{os.getpid()}"
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        # a name of its own (the vehicles of a fleet share a folder, and their arms are
+        # checked side by side: one name per process made one probe delete another's)
+        fd, probe = tempfile.mkstemp(prefix=".write-check-", dir=directory)
         try:
             if os.write(fd, b"x" * 512) != 512:
                 return f"short write to {directory}"

@@ -493,6 +493,7 @@ class FlightService:
         d["lockstep"] = self._loop.lockstep
         d["realtime_priority"] = self._loop.priority_status
         d["cpu"] = self._loop.cpu_status
+        d["scheduler"] = "own" if self.scheduler is None else "shared"
         d["period_ms"] = self._loop.period_s * 1e3
         d["t_s"] = round(self._loop.t_s, 6)
         lp = self._loop

@@ -8,7 +8,8 @@ it started is stopped, also on Ctrl-C or failure.
 
 Run it as ``python -m bridge.tools.demo [--realtime] [--out DIR] [--loops N] [--fleet N]``.
 ``--fleet N`` (``FLEET=N make demo``) flies N vehicles at once: one plant process hosting
-them, one service process serving them all (docs/fleet.md), every vehicle flying the
+them, one service process serving them all with one loop thread (``loop.scheduler =
+"shared"``, docs/fleet.md), every vehicle flying the
 figure-8 in its own plant; the report has a row and a report of its own per vehicle
 and one figure with every track.
 """
@@ -347,8 +348,10 @@ def _fleet_demo(args, out: Path, flights: Path, endpoint: str, tcp: int, lockste
                             f"the plant's {n} vehicles to listen", children)
         q = "?lockstep=1" if lockstep else ""
         cfg = out / "fleet.toml"
-        cfg.write_text(f'gains = "{Path(args.gains).resolve()}"\n[zenoh]\n'
-                       f'listen = ["{endpoint}"]\n' + "".join(
+        # one loop thread ticks them all (docs/fleet.md: faster in lockstep, steadier in
+        # real time than a thread per vehicle)
+        cfg.write_text(f'gains = "{Path(args.gains).resolve()}"\n[loop]\n'
+                       f'scheduler = "shared"\n[zenoh]\nlisten = ["{endpoint}"]\n' + "".join(
                            f'\n[[vehicles]]\nvehicle = "{nm}"\n'
                            f'backend = "sim+udp://127.0.0.1:{p}{q}"\n'
                            for nm, p in zip(names, ports, strict=True)))
