@@ -299,3 +299,31 @@ def test_a_vehicle_whose_tick_raises_or_whose_recorder_fails_stops_no_other(
         plant.kill()
     for svc in services:
         assert not svc.running
+
+
+@pytest.mark.realtime  # one of the two plants runs in real time
+def test_a_shared_loop_refuses_a_vehicle_with_another_kind_of_link(tmp_path):
+    """docs/fleet.md: the vehicles of a shared loop have one period and one kind of link.
+    A real-time vehicle joining a lockstep one's loop is refused at start, with the reason,
+    and the lockstep vehicle flies on."""
+    from bridge.flight.config import ConfigError
+    from bridge.flight.scheduler import SharedLoop
+    from bridge.flight.service import FlightService
+
+    shared = SharedLoop()
+    with PlantProcess(["--lockstep", "--quiet"]) as ls, PlantProcess(["--quiet"]) as rt:
+        a = FlightService(load_config(None, {
+            "vehicle": "a", "backend": f"sim+udp://127.0.0.1:{ls.addresses[0][1]}?lockstep=1",
+            "loop.scheduler": "shared"}, env={}), scheduler=shared)
+        b = FlightService(load_config(None, {
+            "vehicle": "b", "backend": f"sim+udp://127.0.0.1:{rt.addresses[0][1]}",
+            "loop.scheduler": "shared"}, env={}), scheduler=shared)
+        with a, b:
+            a.start(timeout_s=30)
+            with pytest.raises(ConfigError, match=r"loop.scheduler: a shared loop ticks one "
+                                                  r"period and one kind of link: this vehicle "
+                                                  r"has 5 ms real time, the loop 5 ms lockstep"):
+                b.start(timeout_s=30)
+            assert not b.running and a.running
+            t = a.loop_stats()["t_s"]
+            wait_until(lambda: a.loop_stats()["t_s"] > t, 10, "a's loop ticks on")
