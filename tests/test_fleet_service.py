@@ -327,3 +327,49 @@ def test_a_shared_loop_refuses_a_vehicle_with_another_kind_of_link(tmp_path):
             assert not b.running and a.running
             t = a.loop_stats()["t_s"]
             wait_until(lambda: a.loop_stats()["t_s"] > t, 10, "a's loop ticks on")
+
+
+@pytest.mark.serial  # a plant and two vehicles in this process
+def test_a_vehicle_that_fails_to_join_a_shared_loop_or_whose_idle_link_raises_harms_no_other(
+        tmp_path):
+    """(review) A vehicle whose first step in a shared loop raises (its backend's
+    ``loop_started``) leaves alone with motors off, its ``start`` fails, and the vehicle
+    already in the loop flies on. A DISARMED vehicle whose ``poll`` raises is faulted once
+    a period, as a loop of its own would be, not at every pass of the shared loop."""
+    import time as _time
+
+    plant = PlantProcess(["--lockstep", "--quiet", "--vehicles", "3"]).start()
+    a, b, c = _fleet_services(tmp_path, [p for _h, p in plant.addresses], "shared", True)
+    try:
+        a.start(timeout_s=30)
+
+        def refuse():
+            raise OSError("injected: loop_started failed")
+        b.backend.loop_started = refuse
+        with pytest.raises(RuntimeError, match="did not start ticking"):
+            b.start(timeout_s=3)
+        assert not b.running and "injected" in str(b._loop.error)
+        assert any("loop crashed" in e["reason"] and "injected" in e["reason"]
+                   for e in b.events)
+        t = a.loop_stats()["t_s"]
+        wait_until(lambda: a.loop_stats()["t_s"] > t + 0.1, 10, "a ticks on")
+        assert a.running and a.mode == "DISARMED"
+
+        c.start(timeout_s=30)
+
+        def broken():
+            raise OSError("injected: poll failed")
+        c.backend.poll = broken
+        w0 = _time.monotonic()
+        wait_until(lambda: c.loop_stats()["faults"] >= 20, 30, "c's faults counted")
+        elapsed = _time.monotonic() - w0
+        faults = c.loop_stats()["faults"]
+        # paced at the 5 ms period: at most one fault a period (+ the ticks of 0.1 s of
+        # slack); a pass-rate fault would be orders of magnitude more (an upper bound: a
+        # slow machine only lowers it)
+        assert faults <= (elapsed + 0.1) / 0.005, (faults, elapsed)
+        assert a.running and a.loop_stats()["faults"] == 0
+    finally:
+        for svc in (a, b, c):
+            svc.stop()
+        plant.kill()

@@ -213,3 +213,33 @@ def test_the_folder_checks_of_vehicles_arming_side_by_side_never_collide(tmp_pat
         t.join()
     assert len(problems) == 800 and set(problems) == {None}
     assert list((tmp_path / "flights").iterdir()) == []  # every probe removed
+
+
+def test_a_flight_whose_rows_fail_to_write_keeps_its_events(tmp_path, monkeypatch):
+    """(review) A write error stops a flight's rows, not its events: the sidecar still
+    gets the events that say what happened (the recorder's failure among them)."""
+    import numpy as np
+
+    import bridge.flight.recorder as recmod
+    from bridge.flight.recorder import read_events
+
+    rec = FlightRecorder(tmp_path, "ev", flush_interval_s=0.01, block_rows=4)
+    path = rec.begin()
+    assert rec.drain() and path.exists()
+    real = recmod._write_all
+
+    def refuse(fd, data):
+        if len(data) % recmod.RECORD_DTYPE.itemsize == 0:  # rows, not the header
+            raise OSError(28, "No space left on device")
+        real(fd, data)
+    monkeypatch.setattr(recmod, "_write_all", refuse)
+    for i in range(8):
+        rec.record(i * 0.005, 0.0, 0.0, True, np.zeros(12), np.zeros(12), np.zeros(11),
+                   np.zeros(4), 2, 0, 0, False)
+    assert rec.drain() and rec.flight_failures >= 1 and "No space left" in rec.error
+    rec.note_event({"reason": "flight recorder failed (continue)"})
+    rec.end("test")
+    assert rec.drain()
+    reasons = [e["reason"] for e in read_events(path)]
+    assert reasons == ["flight recorder failed (continue)"]
+    rec.close()

@@ -116,8 +116,10 @@ class FlightRecorder:
         self._block = None
         self._n = 0
         self._block_ns = 0
-        #: the flight being recorded (its number; 0: none)
+        #: the flight being recorded (its number; 0: none), and its events' sidecar
         self._flight = 0
+        self._sidecar: tuple[int, Path] | None = None
+        self._lock = threading.Lock()
         #: writer thread: the open files by flight number
         self._fds: dict[int, int] = {}
         self.active = False
@@ -159,23 +161,27 @@ class FlightRecorder:
         stamp = self._utc_now().strftime("%Y%m%dT%H%M%SZ")
         self._seq += 1
         path = self.directory / f"{self.vehicle}-{stamp}-{self._pid}-{self._seq}.flight"
-        self.error = None
-        self._flight = self._seq
-        self.path = path
-        self.active = True
-        self._new_block()
+        # "open" first: an event another thread notes from here on comes after it
         self._todo.put(("open", self._seq, path, stamp))
+        with self._lock:  # the writer charges failures against these (_fail)
+            self.error = None
+            self._flight = self._seq
+            self._sidecar = (self._seq, path.with_suffix(".events.jsonl"))
+        self.path = path
+        self._new_block()
+        self.active = True
         return path
 
     def _fail(self, reason: str, flight: int | None = None) -> None:
         """Count a failure; it is the current flight's (``error``, ``flight_failures``)
         unless it belongs to another flight (``flight``: a previous one still being
         written)."""
-        self.write_errors += 1
-        if flight is None or flight == self._flight:
-            if self.error is None:
-                self.error = reason
-            self.flight_failures += 1
+        with self._lock:  # the loop thread may be beginning the next flight meanwhile
+            self.write_errors += 1
+            if flight is None or flight == self._flight:
+                if self.error is None:
+                    self.error = reason
+                self.flight_failures += 1
 
     def _create(self, path: Path, stamp: str) -> int:
         """The flight's file, with its header (writer thread); OSError leaves no file."""
@@ -279,9 +285,9 @@ class FlightRecorder:
 
     def note_event(self, ev: dict) -> None:
         """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread)."""
-        if self.active and self.path is not None:
-            self._todo.put(("event", self._flight, self.path.with_suffix(".events.jsonl"),
-                            json.dumps(ev, default=str)))
+        sidecar = self._sidecar  # one read: its flight and its path together
+        if self.active and sidecar is not None:
+            self._todo.put(("event", *sidecar, json.dumps(ev, default=str)))
 
     def end(self, reason: str = "") -> None:
         """Close the current flight (its rows are written by the writer thread)."""
@@ -292,7 +298,9 @@ class FlightRecorder:
             self._blocks.put(self._block)
             self._block = None
         self._todo.put((self._flight, None, 0))
-        self._flight = 0
+        with self._lock:
+            self._flight = 0
+            self._sidecar = None
         self.active = False
 
     # -- writer thread ---------------------------------------------------------------------
@@ -300,7 +308,8 @@ class FlightRecorder:
         last_sync = time.monotonic()
         fds = self._fds
         dirty: set[int] = set()  # flights written since their last fsync
-        failed: set[int] = set()  # flights whose writes failed: nothing more goes into them
+        failed: set[int] = set()  # flights whose writes failed: no more rows go into them
+        unopened: set[int] = set()  # flights whose file could not be created
         while True:
             try:
                 item = self._todo.get(timeout=0.5)
@@ -318,11 +327,12 @@ class FlightRecorder:
                     self.flights.append(path)
                 except OSError as exc:
                     failed.add(flight)
+                    unopened.add(flight)
                     self._fail(f"cannot open a flight file in {self.directory}: "
                                f"{exc.strerror or exc}", flight)
             elif kind == "event":
                 _k, flight, path, text = item
-                if flight in failed:
+                if flight in unopened:  # no flight file: no sidecar beside it either
                     continue
                 try:
                     with open(path, "a", encoding="utf-8") as fh:
@@ -334,6 +344,7 @@ class FlightRecorder:
                 fd = fds.get(flight)
                 if block is None:
                     failed.discard(flight)
+                    unopened.discard(flight)
                     dirty.discard(flight)
                     if fd is not None:
                         del fds[flight]

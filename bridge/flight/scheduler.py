@@ -140,14 +140,31 @@ class SharedLoop:
     # -- the thread ------------------------------------------------------------------------
     def _take_joiners(self, now_ns: int) -> bool:
         """Move the vehicles that joined into the round; False when none is left (the
-        thread then ends, under the lock, so a vehicle joining now starts a new one)."""
+        thread then ends, under the lock, so a vehicle joining now starts a new one).
+
+        A vehicle stopped before its first tick leaves unticked; one whose ``begin``
+        raises leaves with that exception (motors off): neither touches the others."""
         with self._lock:
-            for m in self._joining:
-                m.loop.begin()
-                m.t0_ns = m.prev_ns = m.last_tick_ns = m.next_idle_ns = now_ns
-                self._members.append(m)
-            self._joining.clear()
-            if not self._members:
+            joining, self._joining = self._joining, []
+        for m in joining:
+            exc = None
+            if not m.stop.is_set():
+                try:
+                    m.loop.begin()
+                except Exception as e:  # noqa: BLE001 - that vehicle's, not the loop's
+                    exc = e
+                else:
+                    m.t0_ns = m.prev_ns = m.last_tick_ns = m.next_idle_ns = now_ns
+                    self._members.append(m)
+                    continue
+            if exc is not None:
+                m.loop.error = exc
+            try:
+                self._leave(m, exc)
+            except Exception:  # noqa: BLE001, S110 - the other joiners still join
+                pass
+        with self._lock:
+            if not self._members and not self._joining:
                 self._thread = None
                 self._period_ns = self._lockstep = None
                 return False
@@ -173,15 +190,16 @@ class SharedLoop:
         first.begin_thread()
         try:
             if first.lockstep:
-                self._run_lockstep()
+                self._run_lockstep(first)
             else:
-                self._run_realtime()
+                self._run_realtime(first)
         except BaseException as exc:  # noqa: BLE001 - every vehicle of the loop is told
             self.error = exc
             with self._lock:
-                gone = self._members + self._joining
+                gone = list(dict.fromkeys(self._members + self._joining))
                 self._members, self._joining = [], []
                 self._thread = None
+                self._period_ns = self._lockstep = None
             for m in gone:
                 m.loop.error = exc
                 try:
@@ -191,16 +209,15 @@ class SharedLoop:
         finally:
             first.finish_thread()
 
-    def _run_realtime(self) -> None:
+    def _run_realtime(self, first: ControlLoop) -> None:
         clock = self.clock
         now = clock.now_ns()
         if not self._take_joiners(now):
             return
-        period = self._period_ns
+        period = first.period_ns
         t0 = now
         k = 0
         members = self._members
-        first = members[0].loop
         while True:
             self._drop_stopped()
             deadline = t0 + k * period
@@ -226,14 +243,13 @@ class SharedLoop:
             elif k % 20 == 0 and nxt - end > 1_500_000:
                 first._collect(k)
 
-    def _run_lockstep(self) -> None:
+    def _run_lockstep(self, first: ControlLoop) -> None:
         clock = self.clock
         now = clock.now_ns()
         if not self._take_joiners(now):
             return
-        period = self._period_ns
+        period = first.period_ns
         members = self._members
-        first = members[0].loop
         spin_ns = int(_SPIN_S * 1e9)
         last_any = now
         ticks = 0
@@ -251,8 +267,10 @@ class SharedLoop:
                 try:
                     obs = lp.backend.poll()
                 except Exception as exc:  # noqa: BLE001 - no input may end the loop
-                    lp._fault(exc)
+                    lp._fault(exc)  # counted as a tick: once a period when idle, as its own
                     m.last_tick_ns = now
+                    if idle:
+                        m.next_idle_ns = now + period
                     continue
                 if obs is None and now - m.last_tick_ns < lp.backend.retransmit_s * 1e9:
                     continue  # its plant has not answered yet: the next vehicle

@@ -143,6 +143,8 @@ class FlightService:
         with self._lock:
             if self._started:
                 raise RuntimeError("service already started")
+            if self._stopped:
+                raise RuntimeError("service stopped: a stopped service does not start again")
             self._started = True
         cfg = self.config
         if cfg.recorder.directory is not None:
