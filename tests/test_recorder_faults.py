@@ -243,3 +243,37 @@ def test_a_flight_whose_rows_fail_to_write_keeps_its_events(tmp_path, monkeypatc
     reasons = [e["reason"] for e in read_events(path)]
     assert reasons == ["flight recorder failed (continue)"]
     rec.close()
+
+
+def test_a_flight_file_that_cannot_be_created_is_charged_to_its_flight_however_fast_the_writer(
+        tmp_path, monkeypatch):
+    """(review) The writer may try to create the file before ``begin`` has returned: the
+    failure still counts against that flight (its number is set before the writer is
+    asked). Here every hand-over waits until the writer has done it — the fastest writer."""
+    import threading
+
+    import bridge.flight.recorder as recmod
+
+    rec = FlightRecorder(tmp_path, "fast", flush_interval_s=0.01)
+
+    class Synchronous:  # the recorder's queue, each put done by the writer before it returns
+        def __init__(self, q):
+            self.q = q
+
+        def put(self, item):
+            self.q.put(item)
+            if item is not None and item[0] != "mark":
+                done = threading.Event()
+                self.q.put(("mark", done))
+                assert done.wait(5)
+
+        def get(self, timeout=None):
+            return self.q.get(timeout=timeout)
+    rec._todo = Synchronous(rec._todo)
+
+    def refuse(fd, data):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(recmod, "_write_all", refuse)
+    rec.begin()
+    assert rec.flight_failures == 1 and "No space left" in (rec.error or "")
+    rec.close()

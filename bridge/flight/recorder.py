@@ -161,12 +161,12 @@ class FlightRecorder:
         stamp = self._utc_now().strftime("%Y%m%dT%H%M%SZ")
         self._seq += 1
         path = self.directory / f"{self.vehicle}-{stamp}-{self._pid}-{self._seq}.flight"
-        # "open" first: an event another thread notes from here on comes after it
-        self._todo.put(("open", self._seq, path, stamp))
-        with self._lock:  # the writer charges failures against these (_fail)
+        with self._lock:  # the writer charges failures against it (_fail): set first
             self.error = None
             self._flight = self._seq
-            self._sidecar = (self._seq, path.with_suffix(".events.jsonl"))
+        self._todo.put(("open", self._seq, path, stamp))
+        # the sidecar after "open": an event another thread notes from here on comes after it
+        self._sidecar = (self._seq, path.with_suffix(".events.jsonl"))
         self.path = path
         self._new_block()
         self.active = True
