@@ -340,6 +340,8 @@ class ControlLoop:
         #: the vehicle's command watchdog (s): a real-time tick later than this after the
         #: previous one means the vehicle has cut its motors (we stalled)
         self.watchdog_s = float(backend.watchdog_s)
+        self._stall_ns = self.watchdog_s * 1e9
+        self._tick_start_ns = 0  # real time: when the last tick began (0: none yet)
         self.stalls = 0
         self._est_fault_tick = -10**9
 
@@ -405,15 +407,10 @@ class ControlLoop:
         period = self.period_ns
         t0 = clock.now_ns()
         k = 0
-        prev = t0
-        stall_ns = self.watchdog_s * 1e9
         while not stop.is_set():
             deadline = t0 + k * period
             now = clock.sleep_until(deadline)
             self.t_s = (deadline - t0) * 1e-9
-            if now - prev > stall_ns:
-                self._stalled(now - prev)
-            prev = now
             self.tick_polled(now, now - deadline, self.t_s)
             k += 1
             end = clock.now_ns()
@@ -427,7 +424,13 @@ class ControlLoop:
     def tick_polled(self, now_ns: int, period_err_ns: int, t_s: float) -> None:
         """One real-time tick: the backend's newest observation (never blocks), then the
         tick's work; a tick that raises is counted and handled (:meth:`_fault`), never
-        passed on — no input may end the loop, nor delay another vehicle's tick."""
+        passed on — no input may end the loop, nor delay another vehicle's tick. A tick
+        that begins later than the vehicle's command watchdog after the previous one finds
+        the motors cut (:meth:`_stalled`)."""
+        prev = self._tick_start_ns
+        if prev and now_ns - prev > self._stall_ns:
+            self._stalled(now_ns - prev)
+        self._tick_start_ns = now_ns
         try:
             self._tick(self.backend.poll(), now_ns, period_err_ns, t_s)
         except Exception as exc:  # noqa: BLE001 - no input may end the loop

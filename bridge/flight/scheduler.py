@@ -56,7 +56,6 @@ class _Member:
     on_exit: Callable[[BaseException | None], None]
     finished: threading.Event = field(default_factory=threading.Event)
     t0_ns: int = 0  # real time: the member's loop time 0 (its first round's deadline)
-    prev_ns: int = 0  # real time: when its last tick started (stall detection)
     last_tick_ns: int = 0  # lockstep: wall time of its last tick
     next_idle_ns: int = 0  # lockstep, idle: when it ticks next
 
@@ -154,7 +153,7 @@ class SharedLoop:
                 except Exception as e:  # noqa: BLE001 - that vehicle's, not the loop's
                     exc = e
                 else:
-                    m.t0_ns = m.prev_ns = m.last_tick_ns = m.next_idle_ns = now_ns
+                    m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
                     self._members.append(m)
                     continue
             if exc is not None:
@@ -228,9 +227,6 @@ class SharedLoop:
                 lp = m.loop
                 start = clock.now_ns()
                 lp.t_s = (deadline - m.t0_ns) * 1e-9
-                if start - m.prev_ns > lp.watchdog_s * 1e9:
-                    lp._stalled(start - m.prev_ns)
-                m.prev_ns = start
                 lp.tick_polled(start, start - deadline, lp.t_s)
             k += 1
             self.rounds += 1
