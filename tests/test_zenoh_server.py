@@ -395,3 +395,55 @@ def test_valid_mocap_on_a_backend_without_mocap_is_ignored_not_rejected(served):
         wait_until(lambda: server.stats()["mocap_rejected"] == 1, what="rejected")
     assert server.stats()["mocap"] == 0
     assert not SimUdpBackend.mocap_input
+
+
+def test_a_fleet_shares_one_publisher_and_leaves_no_thread_behind(plant_vehicles, tmp_path):
+    """Vehicles of one process whose outboxes share a ``ready`` event (as `spider-hil
+    serve` builds them) are published by one thread, and each vehicle's samples still go
+    out on its own key; a vehicle with an event of its own gets a publisher of its own.
+    Stopping ends every thread the fleet started: the idle query workers block with no
+    timeout and are woken by the stop."""
+    from bridge.api.server import FleetServer
+    from bridge.flight.config import load_fleet_config
+    from bridge.flight.service import FlightService
+
+    port = free_port()
+    backends = [f"sim+udp://{plant_vehicles[2][0]}:{plant_vehicles[2][1]}?lockstep=1",
+                "sim+udp://127.0.0.1:9?lockstep=1", "sim+udp://127.0.0.1:11?lockstep=1"]
+    text = f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n' + "".join(
+        f'[[vehicles]]\nvehicle = "p{i}"\nbackend = "{b}"\n' for i, b in enumerate(backends))
+    (tmp_path / "fleet.toml").write_text(text)
+    fleet = load_fleet_config(tmp_path / "fleet.toml", env={})
+    ready = threading.Event()
+    # p0 and p1 share an event, p2 has its own; none is started (nothing is flown here)
+    svcs = [FlightService(c, ready=ready if i < 2 else None)
+            for i, c in enumerate(fleet.vehicles)]
+    before = set(threading.enumerate())
+    server = FleetServer(svcs, fleet).start()
+    got: dict[str, list[int]] = {"p0": [], "p1": [], "p2": []}
+    try:
+        mine = set(threading.enumerate()) - before
+        pubs = sorted(t.name for t in mine if t.name.startswith("zenoh-publisher"))
+        assert pubs == ["zenoh-publisher-p0+1", "zenoh-publisher-p2"]
+        assert len([t for t in mine if t.name.startswith("zenoh-")]) == 3 * 3 + 2
+        cfg = session_config("client", connect=[f"tcp/127.0.0.1:{port}"],
+                             connect_timeout_s=5.0)
+        with zenoh.open(zenoh.Config.from_json5(to_json5(cfg))) as s:
+            sub = s.declare_subscriber(
+                "spider/*/telemetry/state",
+                lambda smp: got[str(smp.key_expr).split("/")[1]].append(
+                    json.loads(smp.payload.to_bytes())["seq"]))
+            # a burst: the publisher drains it in one or a few wake-ups, losing nothing
+            for seq in range(50):
+                for svc in svcs:
+                    svc.telemetry.append({"seq": seq})
+            wait_until(lambda: all(len(v) == 50 for v in got.values()), timeout_s=10.0,
+                       what="every vehicle's 50 samples")
+            sub.undeclare()
+        assert all(v == list(range(50)) for v in got.values())  # in order, on its own key
+    finally:
+        server.stop()
+        for svc in svcs:
+            svc.stop()
+    left = [t.name for t in mine if t.is_alive()]
+    assert left == []

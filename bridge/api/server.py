@@ -19,10 +19,12 @@ Threads and timing (docs/platform-notes.md, the Zenoh section): zenoh callbacks 
 zenoh's threads and wait for the GIL, so they do nothing but a size check and a hand-off.
 Commands go to one worker thread, ``kill`` to a second (it never waits behind other
 commands), ``status`` and ``schema`` to a third (bounded queues; a full queue answers
-"busy" at once); a worker calls ``service.submit`` and always finalises the query. One
-publisher thread drains ``service.telemetry`` and
-``service.events`` (``popleft``, never blocking the loop that appends) and puts with
-congestion control DROP, so a slow subscriber can never push back into the service.
+"busy" at once); a worker calls ``service.submit`` and always finalises the query, and
+blocks with no timeout while there is none. One publisher thread (:class:`_Publisher`, one
+for all the vehicles of a :class:`FleetServer` that share a wake-up event) drains
+``service.telemetry`` and ``service.events`` (``popleft``, never blocking the loop that
+appends), at most once every :data:`PUBLISH_MIN_GAP_S`, and puts with congestion control
+DROP, so a slow subscriber can never push back into the service.
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ log = logging.getLogger(__name__)
 DEFAULT_MAX_PAYLOAD_BYTES = MAX_PAYLOAD_BYTES
 #: Queries waiting for the worker; beyond this the server answers "busy" immediately.
 QUERY_QUEUE_DEPTH = 64
+#: Least time between two drains of a publisher (s): appends within it share one wake-up.
+PUBLISH_MIN_GAP_S = 0.002
 
 
 #: How long the start-up looks for another service's ``alive`` token (s).
@@ -189,6 +193,9 @@ class ZenohServer:
         tele = service.telemetry
         self._wake = tele.ready if isinstance(tele, Outbox) else threading.Event()
         self._threads: list[threading.Thread] = []
+        self._publisher: _Publisher | None = None  # its own (None: a fleet's publishes it)
+        self._loop_period_s = 1.0 / float(getattr(config.telemetry, "loop_hz", 1.0))
+        self._next_loop = 0.0  # when the next telemetry/loop sample is due (monotonic s)
         self._lock = threading.Lock()
         #: Counters (published in :meth:`stats`).
         self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
@@ -234,9 +241,17 @@ class ZenohServer:
                 self._auth.cleanup()
             raise ServerError(self._explain_open_error(exc)) from None
 
-    def start(self, session: zenoh.Session | None = None) -> ZenohServer:
+    def start(self, session: zenoh.Session | None = None, publish: bool = True) -> ZenohServer:
         """Open the session (or use ``session``, left open by :meth:`stop`) and declare
         everything.
+
+        Parameters
+        ----------
+        session : zenoh.Session or None
+            A session to declare on (a fleet's); None opens one.
+        publish : bool
+            Start a publisher thread of its own; False: its owner publishes it
+            (:class:`FleetServer`, one thread for the vehicles that share a wake-up event).
 
         Raises
         ------
@@ -258,14 +273,15 @@ class ZenohServer:
             raise
         _OPEN.add(self)
         self._stop.clear()
-        for target, args, name in ((self._query_worker, (self._queries,), "zenoh-commands"),
-                                   (self._query_worker, (self._kills,), "zenoh-kill"),
-                                   (self._query_worker, (self._reads,), "zenoh-reads"),
-                                   (self._publisher, (), "zenoh-publisher")):
-            t = threading.Thread(target=target, args=args, name=f"{name}-{self.keys.vehicle}",
-                                 daemon=True)
+        for pending, name in ((self._queries, "zenoh-commands"), (self._kills, "zenoh-kill"),
+                              (self._reads, "zenoh-reads")):
+            t = threading.Thread(target=self._query_worker, args=(pending,),
+                                 name=f"{name}-{self.keys.vehicle}", daemon=True)
             t.start()
             self._threads.append(t)
+        if publish:
+            self._publisher = _Publisher([self], self._wake,
+                                         f"zenoh-publisher-{self.keys.vehicle}").start()
         log.info("zenoh: serving %s on %s", self.keys.root, ", ".join(self.config.zenoh.listen))
         return self
 
@@ -342,18 +358,26 @@ class ZenohServer:
         if self._session is None:
             return
         self._stop.set()
-        self._wake.set()
+        for pending in (self._queries, self._kills, self._reads):
+            try:
+                pending.put_nowait(None)  # wakes its worker (a full queue: it is awake)
+            except queue.Full:
+                pass
         for t in self._threads:
             t.join(timeout=5.0)
         self._threads.clear()
+        if self._publisher is not None:  # last, so the last commands' events go out too
+            self._publisher.stop()  # (a fleet's publisher is stopped by the fleet)
+            self._publisher = None
         # Queries still waiting: finalise them so no caller waits its whole timeout.
         for pending in (self._queries, self._kills, self._reads):
             while True:
                 try:
-                    _verb, q = pending.get_nowait()
+                    item = pending.get_nowait()
                 except queue.Empty:
                     break
-                self._finish(q, err=error("service stopping"))
+                if item is not None:
+                    self._finish(item[1], err=error("service stopping"))
         self._close_session()
 
     def _close_session(self) -> None:
@@ -531,11 +555,13 @@ class ZenohServer:
         return st
 
     def _query_worker(self, pending: queue.Queue) -> None:
+        # Blocks until a query or stop's None comes: an idle worker never wakes (a fleet
+        # has three per vehicle, and each wake-up takes the interpreter lock from the loop).
         while not self._stop.is_set():
-            try:
-                verb, q = pending.get(timeout=0.1)
-            except queue.Empty:
-                continue
+            item = pending.get()
+            if item is None:
+                return
+            verb, q = item
             try:
                 self._handle(verb, q)
             except Exception:  # never let the worker die
@@ -543,53 +569,110 @@ class ZenohServer:
                 log.exception("query handler failed")
                 self._finish(q, err=error("internal error"))
 
-    def _publisher(self) -> None:
+    def _drain(self, now: float) -> None:
+        """Publish what this vehicle's outboxes hold, and its loop statistics when due
+        (``now``: ``time.monotonic()``, s). Called by the publisher thread only."""
         svc = self.service
-        tele = svc.telemetry
-        events = svc.events
-        state_hz = float(getattr(self.config.telemetry, "state_hz", 50.0))
-        loop_period = 1.0 / float(getattr(self.config.telemetry, "loop_hz", 1.0))
-        # Woken by appends when the deques notify; otherwise (or as a fallback) poll.
-        notified = isinstance(tele, Outbox)
-        poll_s = 0.05 if notified else min(0.005, 0.25 / state_hz)
-        poll_s = min(poll_s, loop_period)
-        next_loop = time.monotonic() + loop_period
-        pub_state = self._pubs["state"]
-        pub_events = self._pubs["events"]
-        pub_loop = self._pubs["loop"]
+        try:
+            events, tele = svc.events, svc.telemetry
+            pub_events, pub_state = self._pubs["events"], self._pubs["state"]
+            while events:
+                pub_events.put(to_json_bytes(events.popleft()))
+                self.counters["events_published"] += 1
+            while tele:
+                pub_state.put(to_json_bytes(tele.popleft()))
+                self.counters["state_published"] += 1
+            if now >= self._next_loop:
+                self._next_loop = max(self._next_loop + self._loop_period_s, now)
+                self._pubs["loop"].put(to_json_bytes(svc.loop_stats()))
+                self.counters["loop_published"] += 1
+        except IndexError:  # another consumer emptied the deque between test and pop
+            pass
+        except Exception:
+            self.counters["errors"] += 1
+            log.exception("telemetry publish failed")
+
+    def _poll_s(self) -> float:
+        """How long the publisher may sleep with no wake-up: long when the outboxes wake
+        it, at the state rate's quarter when it must poll them; never past a loop sample."""
+        tele = self.config.telemetry
+        state_hz = float(getattr(tele, "state_hz", 50.0))
+        poll_s = 0.05 if isinstance(self.service.telemetry, Outbox) \
+            else min(0.005, 0.25 / state_hz)
+        return min(poll_s, self._loop_period_s)
+
+
+class _Publisher:
+    """The thread that publishes the outboxes of one or more :class:`ZenohServer` s.
+
+    It sleeps on their shared ``ready`` event (or polls), drains every server's outboxes
+    in turn, and then rests at least ``min_gap_s`` before it drains again: a vehicle in
+    lockstep makes samples faster than real time, and a fleet makes one per vehicle, so
+    waking at every append would hand the interpreter lock back and forth thousands of
+    times a second, taking it from the loop (docs/fleet.md). Puts use congestion control
+    DROP and never block, so one vehicle's telemetry never holds up another's.
+
+    Parameters
+    ----------
+    servers : list of ZenohServer
+    wake : threading.Event
+        Set by the outboxes on append.
+    name : str
+        The thread's name.
+    min_gap_s : float
+        Least time between two drains (s): the most a sample waits beyond its append.
+    """
+
+    def __init__(self, servers: list[ZenohServer], wake: threading.Event, name: str,
+                 min_gap_s: float = PUBLISH_MIN_GAP_S) -> None:
+        self.servers = servers
+        self.wake = wake
+        self.min_gap_s = float(min_gap_s)
+        self._stopping = False
+        now = time.monotonic()
+        for srv in servers:
+            srv._next_loop = now + srv._loop_period_s
+        self._poll_s = min(srv._poll_s() for srv in servers)
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> _Publisher:
+        self.thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Drain once more (the last events go out), then end the thread."""
+        self._stopping = True
+        self.wake.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=timeout_s)
+
+    def _run(self) -> None:
+        wake, servers, gap = self.wake, self.servers, self.min_gap_s
         while True:
-            stopping = self._stop.is_set()
-            try:
-                while events:
-                    pub_events.put(to_json_bytes(events.popleft()))
-                    self.counters["events_published"] += 1
-                while tele:
-                    pub_state.put(to_json_bytes(tele.popleft()))
-                    self.counters["state_published"] += 1
-                now = time.monotonic()
-                if now >= next_loop:
-                    next_loop = max(next_loop + loop_period, now)
-                    pub_loop.put(to_json_bytes(svc.loop_stats()))
-                    self.counters["loop_published"] += 1
-            except IndexError:  # another consumer emptied the deque between test and pop
-                pass
-            except Exception:
-                self.counters["errors"] += 1
-                log.exception("telemetry publish failed")
+            stopping = self._stopping
+            t = time.monotonic()
+            for srv in servers:
+                srv._drain(t)
             if stopping:
                 return
-            self._wake.wait(poll_s)
-            self._wake.clear()
+            if wake.wait(self._poll_s) and not self._stopping:
+                rest = gap - (time.monotonic() - t)
+                if rest > 0:
+                    time.sleep(rest)  # let a burst of appends gather: one wake-up for all
+            wake.clear()
 
 
 class FleetServer:
     """Several flight services behind one Zenoh session (one ``spider-hil serve`` process).
 
     Each vehicle keeps its own :class:`ZenohServer` (its keys ``<namespace>/<vehicle>/…``,
-    its command, kill and read workers, its publisher), so one vehicle's queries or
-    telemetry never queue behind another's; they share the session, its endpoints and its
-    access control (which then guards ``<namespace>/*``). A fleet of one is exactly one
-    :class:`ZenohServer` on a session of its own.
+    its command, kill and read workers), so one vehicle's queries never queue behind
+    another's; they share the session, its endpoints and its access control (which then
+    guards ``<namespace>/*``). The vehicles whose outboxes share one ``ready`` event (as
+    ``spider-hil serve`` builds them) share one publisher thread: its puts never block,
+    so one vehicle's telemetry never holds up another's, and fifty vehicles wake one
+    thread instead of fifty. A fleet of one is exactly one :class:`ZenohServer` on a
+    session of its own.
 
     Parameters
     ----------
@@ -608,6 +691,7 @@ class FleetServer:
         self.servers = [ZenohServer(svc, cfg, acl_namespace=acl)
                         for svc, cfg in zip(services, vehicles, strict=True)]
         self._session: zenoh.Session | None = None
+        self._publishers: list[_Publisher] = []
 
     def start(self) -> FleetServer:
         """Open the session and start every vehicle's server on it.
@@ -629,17 +713,28 @@ class FleetServer:
         started: list[ZenohServer] = []
         try:
             for srv in self.servers:
-                srv.start(session=self._session)
+                srv.start(session=self._session, publish=False)
                 started.append(srv)
         except BaseException:
             for srv in reversed(started):
                 srv.stop()
             self._close()
             raise
+        groups: dict[int, list[ZenohServer]] = {}
+        for srv in self.servers:  # one publisher per wake-up event
+            groups.setdefault(id(srv._wake), []).append(srv)
+        self._publishers = [
+            _Publisher(g, g[0]._wake, f"zenoh-publisher-{g[0].keys.vehicle}"
+                       + (f"+{len(g) - 1}" if len(g) > 1 else "")).start()
+            for g in groups.values()]
         return self
 
     def stop(self) -> None:
-        """Stop every vehicle's server (flushing its last events), then close the session."""
+        """Publish the last samples and events, stop every vehicle's server, then close the
+        session."""
+        for pub in self._publishers:
+            pub.stop()
+        self._publishers = []
         for srv in reversed(self.servers):
             srv.stop()
         if len(self.servers) > 1:

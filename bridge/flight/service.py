@@ -47,6 +47,13 @@ class FlightService:
     clock : Clock or None
         Wall clock of the real-time loop (default :class:`MonotonicClock` with
         ``config.loop.spin_us``).
+    scheduler : SharedLoop or None
+        The loop thread to tick in (``loop.scheduler = "shared"``); None: a thread of its
+        own.
+    ready : threading.Event or None
+        The event its outboxes set on append; vehicles of one process given one event share
+        one publisher thread (:class:`bridge.api.server.FleetServer`). None: an event of
+        its own.
 
     Attributes
     ----------
@@ -67,7 +74,7 @@ class FlightService:
     """
 
     def __init__(self, config: ServiceConfig, clock: Clock | None = None,
-                 scheduler: SharedLoop | None = None):
+                 scheduler: SharedLoop | None = None, ready: threading.Event | None = None):
         self.config = config
         #: the loop thread this vehicle shares with others (``loop.scheduler = "shared"``),
         #: None: a thread of its own
@@ -75,7 +82,7 @@ class FlightService:
         self._left: threading.Event | None = None
         self.vehicle_id = config.vehicle
         self.clock = clock or MonotonicClock(spin_ns=config.loop.spin_us * 1000)
-        self.ready = threading.Event()
+        self.ready = ready if ready is not None else threading.Event()
         self.telemetry = Outbox(512, self.ready)
         self.events = Outbox(512, self.ready)
         self.backend = create_backend(config.backend)

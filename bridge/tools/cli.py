@@ -328,11 +328,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     services: list[FlightService] = []
     shared = SharedLoop()  # the vehicles with loop.scheduler = "shared" (a thread once used)
+    ready = threading.Event()  # every vehicle's outboxes wake one publisher thread
     try:
         for cfg in cfgs:
             try:
                 services.append(FlightService(
-                    cfg, scheduler=shared if cfg.loop.scheduler == "shared" else None))
+                    cfg, scheduler=shared if cfg.loop.scheduler == "shared" else None,
+                    ready=ready))
             except (BackendError, ValueError) as exc:
                 raise _user_error(f"{cfg.vehicle + ': ' if many else ''}backend: {exc}") \
                     from None
