@@ -217,6 +217,31 @@ def test_timing_stats_percentiles():
     assert snap["compute_ms"]["max_all"] == pytest.approx(60.0)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 100, 1000, 1500])
+def test_timing_stats_window_percentiles_are_numpy_s(n):
+    """The window's p50/p99/max come from one partition, not ``np.percentile``; they are
+    its linear-interpolation values for any window fill (1 sample, a few, full and
+    wrapped), to the 4 decimals (0.1 µs) a snapshot rounds to, for signed period errors
+    (their magnitude) and compute times."""
+    rng = np.random.default_rng(n)
+    st = TimingStats(window=1000)
+    for e, c in zip(rng.integers(-3_000_000, 3_000_000, n), rng.integers(0, 900_000, n),
+                    strict=True):
+        st.add(period_err_ns=int(e), compute_ns=int(c))
+    kept = bytes(st._err), bytes(st._cpu)
+    snap = st.snapshot()
+    # the loop's ring buffers keep their order (the next tick overwrites the oldest)
+    assert (bytes(st._err), bytes(st._cpu)) == kept
+    k = min(n, 1000)
+    for key, raw in (("period_error_ms", np.abs(np.frombuffer(st._err, np.int64)[:k])),
+                     ("compute_ms", np.frombuffer(st._cpu, np.int64)[:k])):
+        ms = raw * 1e-6
+        p50, p99 = np.percentile(ms, [50, 99])
+        assert snap[key]["p50"] == pytest.approx(p50, abs=6e-5)  # 4-decimal rounding
+        assert snap[key]["p99"] == pytest.approx(p99, abs=6e-5)
+        assert snap[key]["max"] == pytest.approx(ms.max(), abs=6e-5)
+
+
 def test_sensor_to_command_latency_is_measured_from_the_observation_s_arrival(schedule):
     """``latency_ms``: from an observation's arrival (its ``recv_ns``) to the command built
     from it leaving. Observations here arrived 3 ms before the tick polls them (on the
