@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import math
 import os
 import select
 import socket
+import threading
 import time
 
 from .netem import LinkImpairment
@@ -92,6 +94,41 @@ class UdpStats:
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+#: How old the kernel's drop counts may be when a link reports them (s).
+KERNEL_DROPS_MAX_AGE_S = 0.5
+_drops_lock = threading.Lock()
+_drops: tuple[float, dict[int, int]] = (-math.inf, {})
+
+
+def _kernel_drops_table(inode: int) -> dict[int, int]:
+    """Socket inode → datagrams the kernel dropped, for every UDP socket of the host
+    (``/proc/net/udp`` and ``udp6``), read again when older than
+    :data:`KERNEL_DROPS_MAX_AGE_S` or when it lacks ``inode`` (a socket newer than the
+    read); empty where the OS has no such file."""
+    global _drops
+    with _drops_lock:
+        t, table = _drops
+        now = time.monotonic()
+        if now - t < KERNEL_DROPS_MAX_AGE_S and inode in table:
+            return table
+        table = {}
+        for path in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                with open(path) as fh:
+                    next(fh, None)
+                    for line in fh:
+                        f = line.split()
+                        if len(f) >= 13:
+                            try:
+                                table[int(f[9])] = int(f[-1])
+                            except ValueError:
+                                continue
+            except OSError:
+                continue
+        _drops = (now, table)
+        return table
 
 
 class UdpLink:
@@ -195,21 +232,17 @@ class UdpLink:
 
     def kernel_drops(self) -> int | None:
         """Datagrams the kernel dropped for this socket (receive buffer full), or None where
-        the OS does not say (Linux: the ``drops`` column of ``/proc/net/udp``). Reads a
-        file: call at status rate, not per tick."""
+        the OS does not say (Linux: the ``drops`` column of ``/proc/net/udp``, read at most
+        every :data:`KERNEL_DROPS_MAX_AGE_S` for all the sockets of the process: the file
+        lists every UDP socket of the host, so a fleet reading it per link and per status
+        would parse it N² times). Call at status rate, not per tick."""
         if self._sock is None:
             return None
         try:
             inode = os.fstat(self._sock.fileno()).st_ino
-            with open("/proc/net/udp") as fh:
-                next(fh)
-                for line in fh:
-                    f = line.split()
-                    if len(f) >= 13 and f[9] == str(inode):
-                        return int(f[-1])
-        except (OSError, ValueError, StopIteration):
+        except OSError:
             return None
-        return None
+        return _kernel_drops_table(inode).get(inode)
 
     @property
     def local_addr(self) -> Addr:

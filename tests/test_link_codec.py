@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from stack import wait_until
 
 from spider_link import codec as C
 from spider_link.codec import MavCodec
@@ -143,6 +144,21 @@ def test_udp_link_roundtrip_and_timeout():
     assert parse_hostport("127.0.0.1:14560") == ("127.0.0.1", 14560)
     with pytest.raises(ValueError):
         parse_hostport("host:notaport")
+
+
+def test_a_flooded_socket_reports_its_kernel_drops_and_an_unflooded_one_none():
+    """A receiver with a small buffer that nobody reads drops datagrams in the kernel; its
+    link says how many (from /proc/net/udp, one read shared by every link of the process
+    and at most KERNEL_DROPS_MAX_AGE_S old), and the sender's own socket shows none."""
+    with UdpLink(remote=None, rcvbuf_bytes=4096) as rx, UdpLink() as tx:
+        tx.remote = rx.local_addr
+        assert rx.kernel_drops() == 0 and tx.kernel_drops() == 0
+        for _ in range(2000):
+            tx.send(b"x" * 512)
+        wait_until(lambda: (rx.kernel_drops() or 0) > 0, 5.0, "kernel drops counted")
+        assert tx.kernel_drops() == 0
+        assert rx.kernel_drops() <= 2000
+    assert rx.kernel_drops() is None  # closed: nothing to say
 
 
 def test_impairer_is_seeded_and_counts():
