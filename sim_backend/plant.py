@@ -83,7 +83,8 @@ class PlantConfig(BaseModel):
         Scalar fast path, the same with its RK4 compiled (numba; a step in a few µs, for
         fleets and fast lockstep), or :func:`spider_hil.model.plant_step` itself.
     resend_timeout_s : float
-        Lockstep: re-send the newest state after this long without a valid message.
+        Lockstep: re-send the newest state after this long without a valid message (looked
+        at every quarter of it: at most a quarter late).
     watchdog_s : float
         Real time: cut the motors (latched, ``CUT_LINK_TIMEOUT``) when the newest command
         is older than this while they run.
@@ -850,6 +851,10 @@ class Plant:
             if link.impairment is None:
                 poller.register(link.fileno(), select.POLLIN)
         spinning = False  # the peer answered within the spin window last time
+        # silences are looked at every quarter of the re-send timeout: a re-send is at most
+        # that late (5 ms of 20 by default)
+        check_ns = max(1, resend_ns // 4)
+        next_check = now
         while not stop.is_set():
             ready: set[int] = set()
             if spinning:
@@ -869,14 +874,18 @@ class Plant:
             ready.update(impaired)
             for i in ready:
                 self._receive(i, now)
-            for i, v in enumerate(vehicles):
-                if v.remote is None:
-                    continue
-                quiet = now - v.last_valid_ns
-                if quiet >= resend_ns and now - v.last_tx_ns >= (
-                        resend_ns if quiet < idle_ns else 1_000_000_000):
-                    v.stats.resends += 1
-                    self._send(i, v.state_datagram())
+            if now >= next_check:
+                # every vehicle's silence, a few times per re-send timeout (not per pass:
+                # with fifty vehicles a pass serves one, and this loop was half its work)
+                next_check = now + check_ns
+                for i, v in enumerate(vehicles):
+                    if v.remote is None:
+                        continue
+                    quiet = now - v.last_valid_ns
+                    if quiet >= resend_ns and now - v.last_tx_ns >= (
+                            resend_ns if quiet < idle_ns else 1_000_000_000):
+                        v.stats.resends += 1
+                        self._send(i, v.state_datagram())
             self._housekeeping(now, hb_next, stats_next)
 
     @staticmethod
