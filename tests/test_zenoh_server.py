@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import threading
+import time
 
 import pytest
 import service_fixtures as sf
@@ -420,7 +421,7 @@ def test_a_fleet_shares_one_publisher_and_leaves_no_thread_behind(plant_vehicles
             for i, c in enumerate(fleet.vehicles)]
     before = set(threading.enumerate())
     server = FleetServer(svcs, fleet).start()
-    got: dict[str, list[int]] = {"p0": [], "p1": [], "p2": []}
+    got: dict[str, list] = {"p0": [], "p1": [], "p2": []}
     try:
         mine = set(threading.enumerate()) - before
         pubs = sorted(t.name for t in mine if t.name.startswith("zenoh-publisher"))
@@ -432,18 +433,48 @@ def test_a_fleet_shares_one_publisher_and_leaves_no_thread_behind(plant_vehicles
             sub = s.declare_subscriber(
                 "spider/*/telemetry/state",
                 lambda smp: got[str(smp.key_expr).split("/")[1]].append(
-                    json.loads(smp.payload.to_bytes())["seq"]))
-            # a burst: the publisher drains it in one or a few wake-ups, losing nothing
-            for seq in range(50):
-                for svc in svcs:
-                    svc.telemetry.append({"seq": seq})
-            wait_until(lambda: all(len(v) == 50 for v in got.values()), timeout_s=10.0,
-                       what="every vehicle's 50 samples")
+                    json.loads(smp.payload.to_bytes())))
+            # every vehicle's samples go out while the others' do (DROP congestion control
+            # may drop some of a burst: each vehicle's arrive in order, on its own key)
+            seq = 0
+            while not all(len(v) >= 20 for v in got.values()):
+                assert seq < 2000, {k: len(v) for k, v in got.items()}
+                for i, svc in enumerate(svcs):
+                    svc.telemetry.append({"seq": seq, "who": f"p{i}"})
+                seq += 1
+                time.sleep(0.005)
             sub.undeclare()
-        assert all(v == list(range(50)) for v in got.values())  # in order, on its own key
+        for key, samples in got.items():
+            assert {smp["who"] for smp in samples} == {key}
+            seqs = [smp["seq"] for smp in samples]
+            assert seqs == sorted(set(seqs))
+        # one vehicle's server stopped on its own (the interpreter's exit ends the servers
+        # and the fleet in any order): the shared publisher passes it by, quietly, and
+        # publishes the others
+        errors = server.servers[1].counters["errors"]
+        server.servers[0].stop()
+        with zenoh.open(zenoh.Config.from_json5(to_json5(cfg))) as s:
+            more: list = []
+            sub = s.declare_subscriber(
+                "spider/p1/telemetry/state",
+                lambda smp: more.append(json.loads(smp.payload.to_bytes())))
+            wait_until(lambda: _subscribed(svcs[1], more),
+                       timeout_s=10.0, what="p1 published with p0 stopped")
+            sub.undeclare()
+        assert server.servers[0].counters["errors"] == 0
+        assert server.servers[1].counters["errors"] == errors
     finally:
         server.stop()
         for svc in svcs:
             svc.stop()
-    left = [t.name for t in mine if t.is_alive()]
+    # (zenoh's own callback threads, "pyo3-closure", are the session's, not the fleet's)
+    left = [t.name for t in mine if t.is_alive() and t.name.startswith("zenoh-")]
     assert left == []
+
+
+def _subscribed(svc, got: list) -> bool:
+    """Append a sample to ``svc``'s telemetry; True once one has reached ``got``."""
+    if not got:
+        svc.telemetry.append({"seq": -1})
+    return bool(got)
+

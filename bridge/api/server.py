@@ -573,9 +573,12 @@ class ZenohServer:
         """Publish what this vehicle's outboxes hold, and its loop statistics when due
         (``now``: ``time.monotonic()``, s). Called by the publisher thread only."""
         svc = self.service
+        pubs = self._pubs
+        pub_events, pub_state, pub_loop = pubs.get("events"), pubs.get("state"), pubs.get("loop")
+        if self._session is None or pub_events is None or pub_state is None or pub_loop is None:
+            return  # this vehicle's server has stopped (a fleet's publisher may drain on)
         try:
             events, tele = svc.events, svc.telemetry
-            pub_events, pub_state = self._pubs["events"], self._pubs["state"]
             while events:
                 pub_events.put(to_json_bytes(events.popleft()))
                 self.counters["events_published"] += 1
@@ -584,11 +587,13 @@ class ZenohServer:
                 self.counters["state_published"] += 1
             if now >= self._next_loop:
                 self._next_loop = max(self._next_loop + self._loop_period_s, now)
-                self._pubs["loop"].put(to_json_bytes(svc.loop_stats()))
+                pub_loop.put(to_json_bytes(svc.loop_stats()))
                 self.counters["loop_published"] += 1
         except IndexError:  # another consumer emptied the deque between test and pop
             pass
         except Exception:
+            if self._session is None:
+                return  # stopped while draining: its publishers are gone
             self.counters["errors"] += 1
             log.exception("telemetry publish failed")
 
