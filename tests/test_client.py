@@ -122,3 +122,25 @@ def test_wait_for_mode_prefers_state_samples(plant_vehicles):
             assert len(st["x"]) == 12 and st["x"][:3] == pytest.approx([0.0, 0.0, 0.0])
     finally:
         svc.stop()
+
+
+def test_a_client_subscribes_to_telemetry_only_once_it_asks_for_it(served):
+    """A client that commands and reads ``status`` only is not a subscriber of
+    ``telemetry/state``: the service's state publisher matches nobody (no put goes on the
+    network). The first telemetry call subscribes it; closing it undeclares that again, and
+    a client opened again subscribes again."""
+    svc, server, ep = served
+    state_pub = server._pubs["state"]
+    with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
+        assert v.status()["running"]
+        assert v.arm()["ok"] and v.command("disarm")["ok"]
+        assert not state_pub.matching_status.matching
+        wait_until(v.latest_state, what="telemetry after the first latest_state()")
+        assert state_pub.matching_status.matching
+    wait_until(lambda: not state_pub.matching_status.matching, what="unsubscribed on close")
+    v = Vehicle("spider1", connect=ep, timeout_s=5.0)
+    try:
+        assert v.wait_for_state(timeout_s=10)["mode"] == "DISARMED"
+        assert state_pub.matching_status.matching
+    finally:
+        v.close()

@@ -202,6 +202,7 @@ class Vehicle:
         self._state_callbacks: list[Callable[[dict], None]] = []
         self._events: queue.Queue = queue.Queue(maxsize=10000)
         self._state_sub = None
+        self._sub_lock = threading.Lock()  # not _state_lock: zenoh's callbacks take that one
         self._setpoint_pub = None
         #: the ``alive`` token: seen (monotonic time of the newest PUT), gone since (DELETE)
         self._alive_seen_at: float | None = None
@@ -259,8 +260,7 @@ class Vehicle:
     def _declare(self) -> None:
         s = self._session
         assert s is not None
-        self._state_sub = s.declare_subscriber(self.keys.state, self._on_state)
-        self._decls.append(self._state_sub)
+        # telemetry/state is subscribed to on first use (_want_state), not here
         self._decls.append(s.declare_subscriber(self.keys.events, self._on_event))
         self._decls.append(s.liveliness().declare_subscriber(self.keys.alive, self._on_alive,
                                                              history=True))
@@ -278,6 +278,7 @@ class Vehicle:
             except Exception:
                 pass
         self._decls.clear()
+        self._state_sub = None
         _OPEN.discard(self)
         if self._session is not None and self._own_session:
             try:
@@ -299,6 +300,20 @@ class Vehicle:
         return self._session
 
     # ------------------------------------------------------------------ subscriptions
+    def _want_state(self) -> None:
+        """Subscribe to ``telemetry/state`` (opening the session first), once.
+
+        A client subscribes when it first asks for telemetry (:meth:`latest_state`,
+        :meth:`wait_for_state`, :meth:`subscribe_state`, :meth:`wait_for_mode`), not when
+        it opens: a client that only commands and reads ``status`` then costs the service
+        no network put per sample, and itself no decode (50 vehicles at 50 Hz are 2500
+        samples a second; docs/BENCHMARKS.md, 2026-12-21)."""
+        session = self.session  # opens
+        with self._sub_lock:
+            if self._state_sub is None:
+                self._state_sub = session.declare_subscriber(self.keys.state, self._on_state)
+                self._decls.append(self._state_sub)
+
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:
             st = json.loads(sample.payload.to_bytes())
@@ -358,19 +373,20 @@ class Vehicle:
         The callback runs on a zenoh thread: keep it short. Returns a function that
         unsubscribes it.
         """
-        self.session  # noqa: B018  (opens)
         self._state_callbacks.append(callback)
+        self._want_state()
         return lambda: self._state_callbacks.remove(callback)
 
     def latest_state(self) -> dict | None:
-        """The newest ``telemetry/state`` sample received, or None."""
-        self.session  # noqa: B018
+        """The newest ``telemetry/state`` sample received, or None (the first call
+        subscribes: samples are received from then on)."""
+        self._want_state()
         with self._state_lock:
             return self._latest
 
     def wait_for_state(self, timeout_s: float | None = None) -> dict:
         """Block until a new state sample arrives; raise :class:`VehicleUnavailable`."""
-        self.session  # noqa: B018
+        self._want_state()
         timeout = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
         with self._state_lock:
@@ -418,7 +434,7 @@ class Vehicle:
         TimeoutError
             The mode was not reached; the message gives the last mode seen.
         """
-        self.session  # noqa: B018
+        self._want_state()
         modes = (mode,) if isinstance(mode, str) else tuple(mode)
         modes = tuple(m.upper() for m in modes)
         deadline = time.monotonic() + timeout_s
