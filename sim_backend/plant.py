@@ -875,8 +875,8 @@ class Plant:
             for i in ready:
                 self._receive(i, now)
             if now >= next_check:
-                # every vehicle's silence, a few times per re-send timeout (not per pass:
-                # with fifty vehicles a pass serves one, and this loop was half its work)
+                # every vehicle's silence, a few times per re-send timeout, not at every
+                # pass: with fifty vehicles a pass serves about one of them
                 next_check = now + check_ns
                 for i, v in enumerate(vehicles):
                     if v.remote is None:
