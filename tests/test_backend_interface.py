@@ -37,7 +37,7 @@ def test_the_base_class_defaults_mean_none_of_it():
     assert (b.run_id, b.vehicle, b.mocap_input, b.link_id) == (0, None, False, 0)
     assert b.watchdog_s == math.inf and b.retransmit_s == math.inf
     assert b.arm_allowed() == (True, "") and b.vehicle_cut() is None
-    assert b.kill_now() is False and b.pop_notices() == []
+    assert b.kill_now() is False and b.pop_notices() == [] and b.readable_fd() is None
     assert b.link_counters() == {} and b.link_stats() == {}
     assert b.control_status() is None and b.battery() is None
     b.loop_started()

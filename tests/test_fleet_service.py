@@ -373,3 +373,50 @@ def test_a_vehicle_that_fails_to_join_a_shared_loop_or_whose_idle_link_raises_ha
         for svc in (a, b, c):
             svc.stop()
         plant.kill()
+
+
+@pytest.mark.serial  # two plants and two vehicles in this process
+def test_a_shared_lockstep_loop_reads_only_the_links_that_have_data(tmp_path):
+    """docs/fleet.md: one ``poll`` of every vehicle's socket a pass says which have data.
+    A vehicle whose plant is silent (SIGSTOPped) is read only when its lockstep re-send
+    is due (every ``loop.lockstep_retransmit_s``), not at every pass, while the other
+    vehicle ticks on; once its plant answers again it ticks again."""
+    import os
+
+    pa = PlantProcess(["--lockstep", "--quiet"]).start()
+    pb = PlantProcess(["--lockstep", "--quiet"]).start()
+    a, b = _fleet_services(tmp_path, [pa.addresses[0][1], pb.addresses[0][1]], "shared",
+                           True)
+    try:
+        a.start(timeout_s=30)
+        b.start(timeout_s=30)
+        reads = [0]
+        poll = b.backend.poll
+
+        def counted():
+            reads[0] += 1
+            return poll()
+        b.backend.poll = counted
+        late_s = b.config.loop.lockstep_retransmit_s
+        os.kill(pb.proc.pid, signal.SIGSTOP)
+        try:
+            shared = a.scheduler
+            assert shared is b.scheduler
+            time.sleep(late_s * 2)  # what b's plant had sent before it stopped is read
+            r0, n0, w0 = shared.rounds, reads[0], time.monotonic()
+            t_a = a.loop_stats()["t_s"]
+            wait_until(lambda: shared.rounds > r0 + 2000, 30, "2000 passes")
+            elapsed = time.monotonic() - w0
+            passes, n = shared.rounds - r0, reads[0] - n0
+            assert a.loop_stats()["t_s"] > t_a  # a ticks on
+            # b is read once per re-send (+ 2 of slack at the window's edges), not per pass
+            assert n <= elapsed / late_s + 2 and n < passes / 10, (n, passes, elapsed)
+        finally:
+            os.kill(pb.proc.pid, signal.SIGCONT)
+        ticks = b.loop_stats()["ticks"]
+        wait_until(lambda: b.loop_stats()["ticks"] > ticks + 100, 30, "b ticks again")
+    finally:
+        for svc in (a, b):
+            svc.stop()
+        pa.kill()
+        pb.kill()

@@ -293,6 +293,12 @@ class Backend(Protocol):
         """The loop thread shares its CPU with the plant (``loop.cpu``): do not busy-wait."""
         ...
 
+    def readable_fd(self) -> int | None:
+        """A file descriptor that turns readable when :meth:`poll` may hand out something
+        new (a lockstep shared loop polls only the vehicles whose descriptor is ready, with
+        one ``poll`` for all of them); None: poll this vehicle at every pass."""
+        ...
+
     def link_counters(self) -> dict:
         """What the link's edge dropped, for ``status.link`` (empty: nothing counted)."""
         ...
@@ -372,6 +378,10 @@ class BackendBase:
 
     def share_cpu_with_plant(self) -> None:
         """No busy-waiting to give up."""
+
+    def readable_fd(self) -> int | None:
+        """No descriptor to wait on: polled at every pass."""
+        return None
 
     def link_counters(self) -> dict:
         """Nothing counted."""

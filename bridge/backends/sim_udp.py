@@ -174,6 +174,14 @@ class SimUdpBackend(MavlinkUdpBackend):
             raise BackendError(f"the plant at {self.host}:{self.port} does not advance on its "
                                "own (lockstep plant?): add ?lockstep=1 to the backend URI")
 
+    def readable_fd(self) -> int | None:
+        """The link's socket: every state comes as a datagram on it (None while closed,
+        or when the link impairs its traffic: then datagrams are held in the process)."""
+        link = self._link
+        if link is None or link.impairment is not None:
+            return None
+        return link.fileno()
+
     def share_cpu_with_plant(self) -> None:
         """The loop thread runs on the plant's CPU (``loop.cpu``): do not busy-poll for its
         answers, which would only take the CPU from it — unless the URI set ``spin_us``."""

@@ -12,8 +12,9 @@ thread's:
   after the round's deadline, so it includes the vehicles ahead of it — and so does its
   sensor-to-command latency. A round that ends past the next deadline is an overrun of
   every vehicle in it (each of them misses a tick).
-- **Lockstep:** a vehicle ticks as soon as its plant's next state is in (it is polled,
-  never waited for, so a silent plant delays no other vehicle); with no state for
+- **Lockstep:** a vehicle ticks as soon as its plant's next state is in (one ``poll`` of
+  every vehicle's socket a pass tells which have data, and those are polled, never waited
+  for, so a silent plant delays no other vehicle); with no state for
   ``loop.lockstep_retransmit_s`` it ticks on the last one (the last command is sent again:
   the lockstep re-send); DISARMED or KILLED it is paced at the wall clock as a loop of its
   own is.
@@ -33,6 +34,7 @@ first vehicle that joins (a fleet file gives shared vehicles one ``[loop]``:
 
 from __future__ import annotations
 
+import select
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,6 +60,8 @@ class _Member:
     t0_ns: int = 0  # real time: the member's loop time 0 (its first round's deadline)
     last_tick_ns: int = 0  # lockstep: wall time of its last tick
     next_idle_ns: int = 0  # lockstep, idle: when it ticks next
+    fd: int | None = None  # lockstep: readable when its backend may have a new state
+    late_ns: int = 0  # lockstep: no state for this long, tick on the last (the re-send)
 
 
 class SharedLoop:
@@ -87,6 +91,7 @@ class SharedLoop:
         self._lockstep: bool | None = None
         #: rounds run (real time) or polling passes (lockstep), for status and tests
         self.rounds = 0
+        self._changed = False  # the members changed (lockstep: watch their descriptors)
         self.error: BaseException | None = None
 
     @property
@@ -154,7 +159,13 @@ class SharedLoop:
                     exc = e
                 else:
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
+                    m.late_ns = int(min(m.loop.backend.retransmit_s, 60.0) * 1e9)
+                    try:
+                        m.fd = m.loop.backend.readable_fd() if m.loop.lockstep else None
+                    except Exception:  # noqa: BLE001 - then it is polled at every pass
+                        m.fd = None
                     self._members.append(m)
+                    self._changed = True
                     continue
             if exc is not None:
                 m.loop.error = exc
@@ -183,6 +194,7 @@ class SharedLoop:
         if any(m.stop.is_set() for m in members):
             for m in [m for m in members if m.stop.is_set()]:
                 members.remove(m)
+                self._changed = True
                 self._leave(m, None)
 
     def _run(self, first: ControlLoop) -> None:
@@ -249,17 +261,28 @@ class SharedLoop:
         spin_ns = int(_SPIN_S * 1e9)
         last_any = now
         ticks = 0
+        poller, watched = select.poll(), False
         while True:
             self._drop_stopped()
             now = clock.now_ns()
             if not self._take_joiners(now):
                 return
+            if self._changed:  # one poll() tells which of the vehicles' sockets have data
+                self._changed = False
+                poller, watched = select.poll(), False
+                for m in members:
+                    if m.fd is not None:
+                        poller.register(m.fd, select.POLLIN)
+                        watched = True
+            ready = {fd for fd, _ev in poller.poll(0)} if watched else ()
             ticked = False
             for m in members:
                 lp = m.loop
                 idle = lp.idle
                 if idle and now < m.next_idle_ns:
                     continue
+                if m.fd is not None and m.fd not in ready and now - m.last_tick_ns < m.late_ns:
+                    continue  # nothing has come for it, and it is not late yet
                 try:
                     obs = lp.backend.poll()
                 except Exception as exc:  # noqa: BLE001 - no input may end the loop
@@ -268,7 +291,7 @@ class SharedLoop:
                     if idle:
                         m.next_idle_ns = now + period
                     continue
-                if obs is None and now - m.last_tick_ns < lp.backend.retransmit_s * 1e9:
+                if obs is None and now - m.last_tick_ns < m.late_ns:
                     continue  # its plant has not answered yet: the next vehicle
                 lp.tick_observed(obs, now)
                 now = clock.now_ns()
@@ -286,4 +309,7 @@ class SharedLoop:
             if ticked:
                 last_any = now
             elif now - last_any > spin_ns:
-                clock.sleep_until(now + int(_NAP_S * 1e9))
+                if watched:  # until a state comes (or 1 ms: the idle and late deadlines)
+                    poller.poll(_NAP_S * 1e3)
+                else:
+                    clock.sleep_until(now + int(_NAP_S * 1e9))
