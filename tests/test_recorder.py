@@ -135,6 +135,77 @@ def test_plot_data_uses_vehicle_time_and_draws_no_reference_where_none_is_flown(
     assert d["omega_radps"][0, 0] == pytest.approx(np.sqrt(3.5e6), rel=1e-6)
 
 
+def test_the_recorders_of_a_process_share_one_writer_that_hand_overs_do_not_wake(tmp_path):
+    """One writer thread serves every recorder of the process (a fleet's fifty hand over
+    200 blocks a second): a hand-over does not wake it, its period writes the block, and
+    one recorder's failing disk leaves the others' rows whole."""
+    from tests.stack import wait_until
+
+    recs = [FlightRecorder(tmp_path / f"r{i}", f"v{i}", flush_interval_s=3600, block_rows=8)
+            for i in range(3)]
+    try:
+        assert len({r._writer for r in recs}) == 1
+        w = recs[0]._writer
+        paths = [r.begin() for r in recs]
+        for r in recs:
+            assert r.drain()
+        x, ref, u = np.zeros(12), np.zeros(11), np.full(4, 3.5e6)
+        # r0's file is put on a full disk: its next write fails (ENOSPC)
+        full = os.open("/dev/full", os.O_WRONLY)
+        try:
+            os.dup2(full, recs[0]._fds[recs[0]._flight])
+        finally:
+            os.close(full)
+        size0 = paths[1].stat().st_size
+        for i in range(8):  # one whole block each: handed over, and nothing woken
+            for r in recs:
+                r.record(i * 0.005, 0.0, 0.0, True, x, x, ref, u, 1, 0, 0, False)
+        assert not w._wake.is_set()
+        # written at the writer's next period, with no drain to wake it
+        wait_until(lambda: paths[1].stat().st_size == size0 + 8 * RECORD_DTYPE.itemsize, 10,
+                   "r1's block written by the period")
+        for r in recs:
+            r.end("test")
+            assert r.drain()
+        assert "No space left" in (recs[0].error or "") and recs[0].dropped_rows == 8
+        for p in paths[1:]:
+            fl = read_flight(p)
+            assert fl.rows.size == 8 and fl.torn_bytes == 0
+            assert np.array_equal(fl.rows["t_s"], np.arange(8) * 0.005)
+    finally:
+        for r in recs:
+            r.close()
+
+
+_WRITER_LIFE = textwrap.dedent("""
+    import sys, threading
+    from pathlib import Path
+    from bridge.flight.recorder import FlightRecorder
+    def writers():
+        return [t for t in threading.enumerate() if t.name == "flight-recorder"]
+    assert writers() == []
+    a, b = (FlightRecorder(Path(sys.argv[1]) / n, n) for n in "ab")
+    assert len(writers()) == 1, writers()
+    thread = writers()[0]
+    a.close()
+    assert writers() == [thread]  # b still open
+    b.close()
+    thread.join(5)
+    assert not thread.is_alive() and writers() == []
+    c = FlightRecorder(Path(sys.argv[1]) / "c", "c")
+    assert len(writers()) == 1 and writers()[0] is not thread
+    c.close()
+    print("ok")
+""")
+
+
+def test_the_writer_thread_starts_with_the_first_recorder_and_ends_with_the_last(tmp_path):
+    """In a process of its own (no other test's recorder in it)."""
+    out = subprocess.run([sys.executable, "-c", _WRITER_LIFE, str(tmp_path)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
 _CHILD = textwrap.dedent("""
     import sys, time
     from bridge.flight.config import load_config

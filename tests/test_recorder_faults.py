@@ -265,10 +265,11 @@ def test_a_flight_file_that_cannot_be_created_is_charged_to_its_flight_however_f
             if item is not None and item[0] != "mark":
                 done = threading.Event()
                 self.q.put(("mark", done))
+                rec._writer.wake()
                 assert done.wait(5)
 
-        def get(self, timeout=None):
-            return self.q.get(timeout=timeout)
+        def get_nowait(self):
+            return self.q.get_nowait()
     rec._todo = Synchronous(rec._todo)
 
     def refuse(fd, data):

@@ -7,11 +7,12 @@ File format (``*.flight``, little-endian)::
     header (UTF-8 JSON)        {"format": 3, "dtype": [...], "record_size": N, "vehicle", ...}
     record × n                 fixed-size binary rows (numpy structured dtype RECORD_DTYPE)
 
-The loop fills a preallocated in-memory block (no allocation per tick); a writer thread
-appends full or ageing blocks to the file with ``os.write`` (the data is in the kernel once
-written, so a SIGKILL of the service loses only what was still in memory: at most
-``flush_interval_s``, ≤ 1 s) and ``fsync``\\ s about once a second. :func:`read_flight`
-ignores a torn last record.
+The loop fills a preallocated in-memory block (no allocation per tick); the process's
+writer thread (one for every recorder of the process, :class:`_Writer`) appends full or
+ageing blocks to the file with ``os.write`` (the data is in the kernel once written, so a
+SIGKILL of the service loses only what was still in memory: at most ``flush_interval_s``
++ :data:`WRITER_PERIOD_S`, ≤ 1 s) and ``fsync``\\ s each file about once a second.
+:func:`read_flight` ignores a torn last record.
 """
 
 from __future__ import annotations
@@ -33,7 +34,12 @@ import numpy as np
 from bridge.flight.supervisor import Mode
 
 __all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_events", "MAGIC",
-           "MODE_NAMES", "write_problem"]
+           "MODE_NAMES", "write_problem", "WRITER_PERIOD_S"]
+
+#: The writer thread wakes this often to write what the recorders handed over (s). A
+#: hand-over does not wake it (a fleet's fifty vehicles hand over 200 blocks a second);
+#: a flight's opening, ``drain`` and ``close`` do.
+WRITER_PERIOD_S = 0.1
 
 MAGIC = b"SPHILFLT"
 #: 3 (2026-12-20): the newest raw IMU sample, ``imu_acc`` and ``imu_gyro`` (220-byte
@@ -134,10 +140,14 @@ class FlightRecorder:
         #: new one); a previous flight's late write errors only count in write_errors
         self.flight_failures = 0
         self._seq = 0
-        self._writer = threading.Thread(target=self._write_loop, name="flight-recorder",
-                                        daemon=True)
-        self._writer.start()
+        # the writer's side (touched by the writer thread only, but _fds: tests look in)
+        self._dirty: set[int] = set()  # flights written since their last fsync
+        self._failed: set[int] = set()  # flights whose writes failed: no more rows go in
+        self._unopened: set[int] = set()  # flights whose file could not be created
+        self._last_sync = time.monotonic()
+        self._done = threading.Event()  # the writer has taken the close (None)
         self._closed = False
+        self._writer = _Writer.join(self)
 
     # -- loop-thread API -------------------------------------------------------------------
     def check(self, min_free_bytes: int = 0) -> str | None:
@@ -165,6 +175,7 @@ class FlightRecorder:
             self.error = None
             self._flight = self._seq
         self._todo.put(("open", self._seq, path, stamp))
+        self._writer.wake()  # the file at once (its creation's failure is the flight's)
         # the sidecar after "open": an event another thread notes from here on comes after it
         self._sidecar = (self._seq, path.with_suffix(".events.jsonl"))
         self.path = path
@@ -209,6 +220,7 @@ class FlightRecorder:
         the writer); False on timeout."""
         done = threading.Event()
         self._todo.put(("mark", done))
+        self._writer.wake()
         return done.wait(timeout_s)
 
     def _new_block(self) -> None:
@@ -304,82 +316,95 @@ class FlightRecorder:
         self.active = False
 
     # -- writer thread ---------------------------------------------------------------------
-    def _write_loop(self) -> None:
-        last_sync = time.monotonic()
-        fds = self._fds
-        dirty: set[int] = set()  # flights written since their last fsync
-        failed: set[int] = set()  # flights whose writes failed: no more rows go into them
-        unopened: set[int] = set()  # flights whose file could not be created
+    def _write_pending(self, now: float) -> bool:
+        """Do everything handed over so far, and the fsyncs that are due (writer thread).
+        True once the recorder's close has been taken (it is then done with)."""
+        todo = self._todo
+        closed = False
         while True:
             try:
-                item = self._todo.get(timeout=0.5)
+                item = todo.get_nowait()
             except queue.Empty:
-                item = ()
-            if item is None:
                 break
-            kind = item[0] if item else None
-            if kind == "mark":
-                item[1].set()
-            elif kind == "open":
-                _k, flight, path, stamp = item
+            if item is None:
+                closed = True
+                break
+            self._write_item(item)
+        dirty, fds = self._dirty, self._fds
+        if dirty and now - self._last_sync >= 1.0:
+            for flight in list(dirty):
                 try:
-                    fds[flight] = self._create(path, stamp)
-                    self.flights.append(path)
-                except OSError as exc:
-                    failed.add(flight)
-                    unopened.add(flight)
-                    self._fail(f"cannot open a flight file in {self.directory}: "
-                               f"{exc.strerror or exc}", flight)
-            elif kind == "event":
-                _k, flight, path, text = item
-                if flight in unopened:  # no flight file: no sidecar beside it either
-                    continue
-                try:
-                    with open(path, "a", encoding="utf-8") as fh:
-                        fh.write(text + "\n")
-                except OSError as exc:
-                    self._fail(f"event sidecar: {exc.strerror or exc}", flight)
-            elif item:
-                flight, block, n = item
-                fd = fds.get(flight)
-                if block is None:
-                    failed.discard(flight)
-                    unopened.discard(flight)
+                    os.fsync(fds[flight])
+                except (OSError, KeyError):
                     dirty.discard(flight)
-                    if fd is not None:
-                        del fds[flight]
-                        try:
-                            os.fsync(fd)
-                        except OSError:
-                            pass
-                        os.close(fd)
-                else:
-                    if fd is not None and flight not in failed:
-                        try:
-                            end = os.lseek(fd, 0, os.SEEK_END)
-                            _write_all(fd, block[:n].tobytes())
-                            dirty.add(flight)
-                        except OSError as exc:
-                            # the file stops at the last whole row: cut what a short write
-                            # left of this block, and write nothing more into it
-                            try:
-                                os.ftruncate(fd, end)
-                            except OSError:
-                                pass
-                            failed.add(flight)
-                            self.dropped_rows += n
-                            self._fail(f"write failed: {exc.strerror or exc}", flight)
-                    else:
-                        self.dropped_rows += n
-                    self._blocks.put(block)
-            now = time.monotonic()
-            if dirty and now - last_sync >= 1.0:
-                for flight in list(dirty):
+            self._last_sync = now
+        if closed:
+            for fd in list(fds.values()):  # flights never ended (end() ends every one)
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+            fds.clear()
+            self._done.set()
+        return closed
+
+    def _write_item(self, item: tuple) -> None:
+        fds, dirty, failed, unopened = self._fds, self._dirty, self._failed, self._unopened
+        kind = item[0]
+        if kind == "mark":
+            item[1].set()
+        elif kind == "open":
+            _k, flight, path, stamp = item
+            try:
+                fds[flight] = self._create(path, stamp)
+                self.flights.append(path)
+            except OSError as exc:
+                failed.add(flight)
+                unopened.add(flight)
+                self._fail(f"cannot open a flight file in {self.directory}: "
+                           f"{exc.strerror or exc}", flight)
+        elif kind == "event":
+            _k, flight, path, text = item
+            if flight in unopened:  # no flight file: no sidecar beside it either
+                return
+            try:
+                with open(path, "a", encoding="utf-8") as fh:
+                    fh.write(text + "\n")
+            except OSError as exc:
+                self._fail(f"event sidecar: {exc.strerror or exc}", flight)
+        else:
+            flight, block, n = item
+            fd = fds.get(flight)
+            if block is None:
+                failed.discard(flight)
+                unopened.discard(flight)
+                dirty.discard(flight)
+                if fd is not None:
+                    del fds[flight]
                     try:
-                        os.fsync(fds[flight])
-                    except (OSError, KeyError):
-                        dirty.discard(flight)
-                last_sync = now
+                        os.fsync(fd)
+                    except OSError:
+                        pass
+                    os.close(fd)
+                return
+            if fd is not None and flight not in failed:
+                try:
+                    end = os.lseek(fd, 0, os.SEEK_END)
+                    _write_all(fd, block[:n].tobytes())
+                    dirty.add(flight)
+                except OSError as exc:
+                    # the file stops at the last whole row: cut what a short write left of
+                    # this block, and write nothing more into it
+                    try:
+                        os.ftruncate(fd, end)
+                    except OSError:
+                        pass
+                    failed.add(flight)
+                    self.dropped_rows += n
+                    self._fail(f"write failed: {exc.strerror or exc}", flight)
+            else:
+                self.dropped_rows += n
+            self._blocks.put(block)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """End the flight, write everything, stop the writer (idempotent)."""
@@ -388,7 +413,70 @@ class FlightRecorder:
         self._closed = True
         self.end("recorder closed")
         self._todo.put(None)
-        self._writer.join(timeout_s)
+        self._writer.wake()
+        self._done.wait(timeout_s)
+        self._writer.leave(self)
+
+
+class _Writer:
+    """The writer thread of every recorder of the process (``flight-recorder``).
+
+    It wakes every :data:`WRITER_PERIOD_S`, or when a recorder asks (:meth:`wake`), and
+    does each recorder's pending work in turn. It starts with the first recorder and ends
+    with the last one's close. One thread, not one per recorder: a fleet's hand-overs
+    wake nothing, and its writes share one wake-up. A disk that stalls a write delays the
+    other recorders' writing (never a tick: the loop only queues): their blocks wait in
+    memory, and rows are dropped (counted) only beyond ``max_blocks`` per recorder.
+    """
+
+    _lock = threading.Lock()
+    _current: _Writer | None = None
+
+    def __init__(self) -> None:
+        self.recorders: list[FlightRecorder] = []
+        self._wake = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="flight-recorder",
+                                       daemon=True)
+
+    @classmethod
+    def join(cls, rec: FlightRecorder) -> _Writer:
+        """The process's writer, started if none runs, with ``rec`` among its recorders."""
+        with cls._lock:
+            w = cls._current
+            if w is None:
+                w = cls._current = cls()
+                w.recorders = [rec]
+                w.thread.start()
+            else:
+                w.recorders = [*w.recorders, rec]  # copy on write: the thread iterates it
+            return w
+
+    def leave(self, rec: FlightRecorder) -> None:
+        """``rec`` is closed: the thread ends with the last recorder."""
+        with _Writer._lock:
+            self.recorders = [r for r in self.recorders if r is not rec]
+            if not self.recorders and _Writer._current is self:
+                _Writer._current = None
+                self._wake.set()
+
+    def wake(self) -> None:
+        """Do the pending work now, not at the next period."""
+        self._wake.set()
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait(WRITER_PERIOD_S)
+            self._wake.clear()
+            with _Writer._lock:
+                recorders = self.recorders
+                if not recorders and _Writer._current is not self:
+                    return
+            now = time.monotonic()
+            for rec in recorders:
+                try:
+                    rec._write_pending(now)
+                except Exception:  # noqa: BLE001 - one recorder's bug is not the others'
+                    rec._fail("writer: internal error")
 
 
 def write_problem(directory: Path, min_free_bytes: int = 0) -> str | None:
