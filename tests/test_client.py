@@ -135,8 +135,14 @@ def test_a_client_subscribes_to_telemetry_only_once_it_asks_for_it(served):
         assert v.status()["running"]
         assert v.arm()["ok"] and v.command("disarm")["ok"]
         assert not state_pub.matching_status.matching
+        # nobody listens: the samples are dropped at the service, none is encoded or put
+        p0, u0 = server.stats()["state_published"], server.stats()["state_unheard"]
+        wait_until(lambda: server.stats()["state_unheard"] > u0 + 10, what="samples unheard")
+        assert server.stats()["state_published"] == p0
         wait_until(v.latest_state, what="telemetry after the first latest_state()")
         assert state_pub.matching_status.matching
+        p1 = server.stats()["state_published"]
+        wait_until(lambda: server.stats()["state_published"] > p1 + 10, what="samples put")
     wait_until(lambda: not state_pub.matching_status.matching, what="unsubscribed on close")
     v = Vehicle("spider1", connect=ep, timeout_s=5.0)
     try:

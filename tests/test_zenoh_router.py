@@ -38,6 +38,10 @@ def test_two_vehicles_one_client_via_router(settled2):
             with Vehicle("spider1", connect=ep, timeout_s=5.0) as v1:
                 with Vehicle("spider2", session=v1.session, timeout_s=5.0) as v2:
                     wait_until(lambda: v1.alive(0.5) and v2.alive(0.5), what="both alive")
+                    # telemetry through the router: the service sees its subscriber behind
+                    # it (it puts no sample nobody subscribes to, docs/zenoh-api.md)
+                    wait_until(v1.latest_state, what="spider1's telemetry via the router")
+                    assert sa.stats()["state_published"] > 0
                     assert v1.arm()["ok"]
                     assert v2.status()["mode"] == "DISARMED"  # namespaces are separate
                     assert v2.kill()["ok"]

@@ -321,8 +321,9 @@ def test_the_service_s_outboxes_wake_the_publisher_whatever_starts_first(service
         server = ZenohServer(svc, make_config(free_port())).start()
         try:
             assert svc.telemetry is before and isinstance(before, Outbox)
-            # the sample already queued went out
-            wait_until(lambda: server.stats()["state_published"] == 1, what="published")
+            # the sample already queued went out (nobody subscribes: unheard, not put)
+            wait_until(lambda: server.stats()["state_published"]
+                       + server.stats()["state_unheard"] == 1, what="drained")
             assert list(svc.telemetry) == []
             # a service already flying: the publisher waits on its outboxes too
             keep = service.telemetry

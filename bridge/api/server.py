@@ -198,7 +198,8 @@ class ZenohServer:
         self._next_loop = 0.0  # when the next telemetry/loop sample is due (monotonic s)
         self._lock = threading.Lock()
         #: Counters (published in :meth:`stats`).
-        self.counters = {"state_published": 0, "events_published": 0, "loop_published": 0,
+        self.counters = {"state_published": 0, "state_unheard": 0, "events_published": 0,
+                         "loop_published": 0,
                          "queries": 0, "rejected_oversize": 0, "rejected_wildcard": 0, "busy": 0,
                          "setpoints": 0, "mocap": 0, "mocap_rejected": 0, "mocap_ignored": 0,
                          "errors": 0}
@@ -582,13 +583,21 @@ class ZenohServer:
             while events:
                 pub_events.put(to_json_bytes(events.popleft()))
                 self.counters["events_published"] += 1
-            while tele:
-                pub_state.put(to_json_bytes(tele.popleft()))
-                self.counters["state_published"] += 1
+            # a sample nobody subscribes to is neither encoded nor put (a fleet's fifty
+            # vehicles make 2500 a second; a client subscribes only once it asks for them)
+            if tele and pub_state.matching_status.matching:
+                while tele:
+                    pub_state.put(to_json_bytes(tele.popleft()))
+                    self.counters["state_published"] += 1
+            else:
+                while tele:
+                    tele.popleft()
+                    self.counters["state_unheard"] += 1
             if now >= self._next_loop:
                 self._next_loop = max(self._next_loop + self._loop_period_s, now)
-                pub_loop.put(to_json_bytes(svc.loop_stats()))
-                self.counters["loop_published"] += 1
+                if pub_loop.matching_status.matching:
+                    pub_loop.put(to_json_bytes(svc.loop_stats()))
+                    self.counters["loop_published"] += 1
         except IndexError:  # another consumer emptied the deque between test and pop
             pass
         except Exception:
