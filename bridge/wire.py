@@ -264,11 +264,19 @@ class Outbox(collections.deque):
         Items kept when nobody pops.
     ready : threading.Event
         Set on every append; several outboxes may share one (a publisher waits on it).
+
+    Attributes
+    ----------
+    heard : bool
+        Whether anyone subscribes to what goes out of it (the publisher keeps it; True
+        while no publisher says otherwise). The loop makes no telemetry sample while it is
+        False: a fleet's fifty vehicles would make 2500 a second for nobody.
     """
 
     def __init__(self, maxlen: int, ready: threading.Event) -> None:
         super().__init__((), maxlen)
         self.ready = ready
+        self.heard = True
 
     def append(self, item: Any) -> None:
         super().append(item)

@@ -126,24 +126,29 @@ def test_wait_for_mode_prefers_state_samples(plant_vehicles):
 
 def test_a_client_subscribes_to_telemetry_only_once_it_asks_for_it(served):
     """A client that commands and reads ``status`` only is not a subscriber of
-    ``telemetry/state``: the service's state publisher matches nobody (no put goes on the
-    network). The first telemetry call subscribes it; closing it undeclares that again, and
-    a client opened again subscribes again."""
+    ``telemetry/state``: the service's state publisher matches nobody, and the loop makes
+    no sample (nothing to encode, nothing put on the network). The first telemetry call
+    subscribes it; closing it undeclares that again, and a client opened again subscribes
+    again."""
     svc, server, ep = served
     state_pub = server._pubs["state"]
     with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:
         assert v.status()["running"]
         assert v.arm()["ok"] and v.command("disarm")["ok"]
         assert not state_pub.matching_status.matching
-        # nobody listens: the samples are dropped at the service, none is encoded or put
+        # nobody listens: the loop makes no sample, the server encodes and puts none
+        wait_until(lambda: not svc.telemetry.heard, what="the loop told nobody listens")
         p0, u0 = server.stats()["state_published"], server.stats()["state_unheard"]
-        wait_until(lambda: server.stats()["state_unheard"] > u0 + 10, what="samples unheard")
-        assert server.stats()["state_published"] == p0
+        ticks = svc.loop_stats()["ticks"]
+        wait_until(lambda: svc.loop_stats()["ticks"] > ticks + 200, what="200 more ticks")
+        assert server.stats()["state_published"] == p0 and len(svc.telemetry) == 0
+        assert server.stats()["state_unheard"] == u0  # none made, so none dropped either
         wait_until(v.latest_state, what="telemetry after the first latest_state()")
         assert state_pub.matching_status.matching
         p1 = server.stats()["state_published"]
         wait_until(lambda: server.stats()["state_published"] > p1 + 10, what="samples put")
     wait_until(lambda: not state_pub.matching_status.matching, what="unsubscribed on close")
+    wait_until(lambda: not svc.telemetry.heard, what="the loop told again")
     v = Vehicle("spider1", connect=ep, timeout_s=5.0)
     try:
         assert v.wait_for_state(timeout_s=10)["mode"] == "DISARMED"

@@ -180,6 +180,8 @@ class ZenohServer:
         self._owns_session = True
         self._decls: list[Any] = []
         self._pubs: dict[str, Any] = {}
+        #: whether a subscriber matches the state / loop publisher (matching listeners)
+        self._heard: dict[str, bool] = {"state": False, "loop": False}
         # Commands are applied in arrival order by one worker; reads (status, schema) have
         # their own worker so a command waiting for the loop never delays them, and so has
         # kill: it never waits behind the commands queued before it (nor does the loop
@@ -339,6 +341,14 @@ class ZenohServer:
         self._pubs["state"] = s.declare_publisher(
             k.state, priority=zenoh.Priority.REAL_TIME, express=True, **common)
         self._pubs["loop"] = s.declare_publisher(k.loop, **common)
+        # whether anyone subscribes, kept by Zenoh's matching listeners (a change is rare;
+        # asking the publisher at every drain cost the fleet's publisher thread 10 % of a
+        # core at fifty vehicles): listener first, then the status it may have missed
+        for name in ("state", "loop"):
+            pub = self._pubs[name]
+            self._decls.append(pub.declare_matching_listener(
+                lambda st, n=name: self._hear(n, bool(st.matching))))
+            self._hear(name, bool(pub.matching_status.matching))
         # Events are rare and matter: keep them reliable but never block the publisher.
         self._pubs["events"] = s.declare_publisher(
             k.events, priority=zenoh.Priority.INTERACTIVE_HIGH, **common)
@@ -381,9 +391,16 @@ class ZenohServer:
                     self._finish(item[1], err=error("service stopping"))
         self._close_session()
 
+    def _hear(self, name: str, matching: bool) -> None:
+        """A subscriber of ``name`` (state, loop) matches now, or none does (Zenoh's
+        matching listener): the loop makes state samples only while one does."""
+        self._heard[name] = matching
+        if name == "state" and isinstance(self.service.telemetry, Outbox):
+            self.service.telemetry.heard = matching
+
     def _close_session(self) -> None:
         _OPEN.discard(self)
-        for d in reversed(self._decls):
+        for d in reversed(self._decls):  # (the matching listeners before their publishers)
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
@@ -395,6 +412,8 @@ class ZenohServer:
             except Exception:
                 pass
         self._pubs.clear()
+        if isinstance(self.service.telemetry, Outbox):
+            self.service.telemetry.heard = True  # no publisher says otherwise any more
         if not self._owns_session:
             self._session = None  # the fleet's: its owner closes it
             return
@@ -585,7 +604,8 @@ class ZenohServer:
                 self.counters["events_published"] += 1
             # a sample nobody subscribes to is neither encoded nor put (a fleet's fifty
             # vehicles make 2500 a second; a client subscribes only once it asks for them)
-            if tele and pub_state.matching_status.matching:
+            heard = self._heard
+            if tele and heard["state"]:
                 while tele:
                     pub_state.put(to_json_bytes(tele.popleft()))
                     self.counters["state_published"] += 1
@@ -595,7 +615,7 @@ class ZenohServer:
                     self.counters["state_unheard"] += 1
             if now >= self._next_loop:
                 self._next_loop = max(self._next_loop + self._loop_period_s, now)
-                if pub_loop.matching_status.matching:
+                if heard["loop"]:
                     pub_loop.put(to_json_bytes(svc.loop_stats()))
                     self.counters["loop_published"] += 1
         except IndexError:  # another consumer emptied the deque between test and pop

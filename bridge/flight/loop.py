@@ -725,7 +725,7 @@ class ControlLoop:
                 self.recorder = None
                 self.recorder_error = f"{type(exc).__name__}: {exc}"
         self.seq += 1
-        if self.seq % self.telemetry_every == 0:
+        if self.seq % self.telemetry_every == 0 and getattr(self.telemetry, "heard", True):
             self.telemetry.append(state_sample(t_s, x, self.ref, u, mode.value, self.seq,
                                                self._battery_now()))
         self.stats.add(period_err_ns, compute_ns)
