@@ -15,7 +15,8 @@ that overran (during the flight, from ``status.loop``), the sensor-to-command la
 (``/proc/<pid>/stat``, % of one core over the flight).
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
-[--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--plot=PNG]`` —
+[--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
+[--plot=PNG]`` —
 runs alternate layouts at each size so both see the same
 host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
 the loop waits for the plant) and reports vehicle seconds per wall second.
@@ -145,10 +146,15 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
 
 
 def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str = "",
-            physics: str = "fast") -> dict:
-    """One fleet flight; per-vehicle and per-run figures."""
+            physics: str = "fast", pin: bool = False) -> dict:
+    """One fleet flight; per-vehicle and per-run figures (``pin``: the plant on the first
+    CPU, every service's loop thread on the last)."""
     plant_args = ["--vehicles", str(n), "--quiet", f"--physics={physics}"] + \
         (["--lockstep"] if lockstep else [])
+    if pin:
+        cpus = sorted(os.sched_getaffinity(0))
+        plant_args += ["--cpu", str(cpus[0])]
+        loop_set = ",".join(x for x in (loop_set, f"cpu={cpus[-1]}") if x)
     with tempfile.TemporaryDirectory() as tmp_s, PlantProcess(plant_args) as plant:
         tmp = Path(tmp_s)
         backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
@@ -250,6 +256,9 @@ def main(argv: list[str]) -> dict:
                          "switch_interval_us=100")
     ap.add_argument("--physics", default="fast", choices=("fast", "compiled"),
                     help="the plant's physics (spider-hil plant --physics)")
+    ap.add_argument("--pin", action="store_true",
+                    help="the plant on the first CPU, every loop thread on the last "
+                         "(spider-hil plant --cpu, loop.cpu)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="draw the curve (worst overruns and CPU against N, per layout)")
     args = ap.parse_args(argv)
@@ -260,7 +269,7 @@ def main(argv: list[str]) -> dict:
         for _ in range(args.runs):
             for layout in layouts:
                 r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
-                            args.physics)
+                            args.physics, args.pin)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:
