@@ -420,3 +420,35 @@ def test_a_shared_lockstep_loop_reads_only_the_links_that_have_data(tmp_path):
             svc.stop()
         pa.kill()
         pb.kill()
+
+
+@pytest.mark.serial  # a plant and two vehicles in this process
+def test_an_idle_shared_lockstep_loop_naps_while_a_state_waits_for_its_period(
+        tmp_path, monkeypatch):
+    """(review) DISARMED lockstep vehicles tick once a period, and their plant answers at
+    once: the answer waits in the socket until the vehicle is due, so the socket stays
+    readable. The loop must nap then (it must not take a core for a fleet at rest), not
+    wake at once from a ``poll`` on it. With the post-tick spin off, every pass that ticks
+    nothing sleeps ``_NAP_S``: passes are bounded by the wall time (an upper bound, which
+    a slow machine only lowers)."""
+    import bridge.flight.scheduler as sched
+
+    monkeypatch.setattr(sched, "_SPIN_S", 0.0)
+    plant = PlantProcess(["--lockstep", "--quiet", "--vehicles", "2"]).start()
+    a, b = _fleet_services(tmp_path, [p for _h, p in plant.addresses], "shared", True)
+    try:
+        a.start(timeout_s=30)
+        b.start(timeout_s=30)
+        assert a.mode == b.mode == "DISARMED"
+        shared = a.scheduler
+        r0, w0 = shared.rounds, time.monotonic()
+        ka0 = a.loop_stats()["ticks"]
+        k0 = ka0 + b.loop_stats()["ticks"]
+        wait_until(lambda: a.loop_stats()["ticks"] > ka0 + 200, 30, "200 idle ticks")
+        passes, elapsed = shared.rounds - r0, time.monotonic() - w0
+        ticks = a.loop_stats()["ticks"] + b.loop_stats()["ticks"] - k0
+        assert passes <= elapsed / sched._NAP_S + ticks + 50, (passes, elapsed, ticks)
+    finally:
+        for svc in (a, b):
+            svc.stop()
+        plant.kill()

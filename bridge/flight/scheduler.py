@@ -34,6 +34,7 @@ first vehicle that joins (a fleet file gives shared vehicles one ``[loop]``:
 
 from __future__ import annotations
 
+import math
 import select
 import threading
 from collections.abc import Callable
@@ -49,6 +50,7 @@ __all__ = ["SharedLoop"]
 #: from the plants.
 _SPIN_S = 0.001
 _NAP_S = 0.0002
+_NEVER_NS = 1 << 62  # lockstep: a link that never re-sends is never late
 
 
 @dataclass(eq=False)
@@ -61,6 +63,7 @@ class _Member:
     last_tick_ns: int = 0  # lockstep: wall time of its last tick
     next_idle_ns: int = 0  # lockstep, idle: when it ticks next
     fd: int | None = None  # lockstep: readable when its backend may have a new state
+    first: bool = True  # lockstep: not polled yet (its backend may hold a state read at open)
     late_ns: int = 0  # lockstep: no state for this long, tick on the last (the re-send)
 
 
@@ -159,7 +162,8 @@ class SharedLoop:
                     exc = e
                 else:
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
-                    m.late_ns = int(min(m.loop.backend.retransmit_s, 60.0) * 1e9)
+                    resend_s = m.loop.backend.retransmit_s  # inf: a link that never re-sends
+                    m.late_ns = int(resend_s * 1e9) if math.isfinite(resend_s) else _NEVER_NS
                     try:
                         m.fd = m.loop.backend.readable_fd() if m.loop.lockstep else None
                     except Exception:  # noqa: BLE001 - then it is polled at every pass
@@ -276,13 +280,18 @@ class SharedLoop:
                         watched = True
             ready = {fd for fd, _ev in poller.poll(0)} if watched else ()
             ticked = False
+            parked = False  # a state waits in the socket of an idle vehicle not yet due
             for m in members:
                 lp = m.loop
                 idle = lp.idle
                 if idle and now < m.next_idle_ns:
+                    if m.fd in ready:
+                        parked = True
                     continue
-                if m.fd is not None and m.fd not in ready and now - m.last_tick_ns < m.late_ns:
+                if m.fd is not None and m.fd not in ready and not m.first \
+                        and now - m.last_tick_ns < m.late_ns:
                     continue  # nothing has come for it, and it is not late yet
+                m.first = False
                 try:
                     obs = lp.backend.poll()
                 except Exception as exc:  # noqa: BLE001 - no input may end the loop
@@ -309,7 +318,7 @@ class SharedLoop:
             if ticked:
                 last_any = now
             elif now - last_any > spin_ns:
-                if watched:  # until a state comes (or 1 ms: the idle and late deadlines)
+                if watched and not parked:  # until a state comes (or 1 ms at the most)
                     poller.poll(_NAP_S * 1e3)
-                else:
+                else:  # (a parked state keeps its socket readable: poll would not nap)
                     clock.sleep_until(now + int(_NAP_S * 1e9))
