@@ -270,6 +270,9 @@ def test_a_flight_file_that_cannot_be_created_is_charged_to_its_flight_however_f
 
         def get_nowait(self):
             return self.q.get_nowait()
+
+        def qsize(self):
+            return self.q.qsize()
     rec._todo = Synchronous(rec._todo)
 
     def refuse(fd, data):
@@ -278,3 +281,46 @@ def test_a_flight_file_that_cannot_be_created_is_charged_to_its_flight_however_f
     rec.begin()
     assert rec.flight_failures == 1 and "No space left" in (rec.error or "")
     rec.close()
+
+
+def test_a_close_that_times_out_on_a_stalled_disk_loses_nothing_handed_over(
+        tmp_path, monkeypatch):
+    """(review) The writer stalls in a write (a hung disk) while the recorder's flight ends
+    and it is closed: ``close`` returns at its timeout, and the writer still finishes the
+    recorder's work once the disk answers — the rows, the end of the flight (its file
+    closed), and then it lets go of the recorder."""
+    import threading
+    import time
+
+    import numpy as np
+
+    import bridge.flight.recorder as recmod
+
+    rec = FlightRecorder(tmp_path, "stall", flush_interval_s=3600, block_rows=8)
+    path = rec.begin()
+    assert rec.drain()
+    stuck, release = threading.Event(), threading.Event()
+    write_all = recmod._write_all
+
+    def hung(fd, data):
+        stuck.set()
+        assert release.wait(30)
+        write_all(fd, data)
+    monkeypatch.setattr(recmod, "_write_all", hung)
+    x, ref, u = np.zeros(12), np.zeros(11), np.full(4, 3.5e6)
+    for i in range(8):  # one block, handed over
+        rec.record(i * 0.005, 0.0, 0.0, True, x, x, ref, u, 1, 0, 0, False)
+    rec._writer.wake()
+    assert stuck.wait(10)
+    rec.end("test")
+    t0 = time.monotonic()
+    rec.close(timeout_s=0.2)  # the writer is stuck: close returns at its timeout
+    assert time.monotonic() - t0 >= 0.2 and not rec._done.is_set()
+    writer = rec._writer
+    assert rec in writer.recorders  # not let go with its work undone
+    release.set()
+    wait_until(rec._done.is_set, 10, "the close done once the disk answered")
+    wait_until(lambda: rec not in writer.recorders, 10, "the writer let go of it")
+    assert rec._fds == {} and rec.write_errors == 0
+    fl = read_flight(path)
+    assert fl.rows.size == 8 and np.array_equal(fl.rows["t_s"], np.arange(8) * 0.005)

@@ -317,35 +317,39 @@ class FlightRecorder:
 
     # -- writer thread ---------------------------------------------------------------------
     def _write_pending(self, now: float) -> bool:
-        """Do everything handed over so far, and the fsyncs that are due (writer thread).
-        True once the recorder's close has been taken (it is then done with)."""
+        """Do what was handed over before this call (not what comes meanwhile: a recorder
+        fed without pause must not keep the writer from the others), and the fsyncs that
+        are due (writer thread). True once the recorder's close has been taken: its files
+        are closed, and the writer is done with it."""
         todo = self._todo
         closed = False
-        while True:
-            try:
-                item = todo.get_nowait()
-            except queue.Empty:
-                break
-            if item is None:
-                closed = True
-                break
-            self._write_item(item)
         dirty, fds = self._dirty, self._fds
-        if dirty and now - self._last_sync >= 1.0:
-            for flight in list(dirty):
+        try:
+            for _ in range(todo.qsize()):
                 try:
-                    os.fsync(fds[flight])
-                except (OSError, KeyError):
-                    dirty.discard(flight)
-            self._last_sync = now
-        if closed:
-            for fd in list(fds.values()):  # flights never ended (end() ends every one)
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-            fds.clear()
-            self._done.set()
+                    item = todo.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    closed = True
+                    break
+                self._write_item(item)
+            if dirty and now - self._last_sync >= 1.0:
+                for flight in list(dirty):
+                    try:
+                        os.fsync(fds[flight])
+                    except (OSError, KeyError):
+                        dirty.discard(flight)
+                self._last_sync = now
+        finally:
+            if closed:
+                for fd in list(fds.values()):  # flights never ended (end() ends each one)
+                    try:
+                        os.close(fd)
+                    except OSError:
+                        pass
+                fds.clear()
+                self._done.set()
         return closed
 
     def _write_item(self, item: tuple) -> None:
@@ -414,8 +418,9 @@ class FlightRecorder:
         self.end("recorder closed")
         self._todo.put(None)
         self._writer.wake()
+        # the writer lets go of this recorder once it has done its work, however late: a
+        # timeout here (a stalled disk) loses nothing handed over
         self._done.wait(timeout_s)
-        self._writer.leave(self)
 
 
 class _Writer:
@@ -452,7 +457,7 @@ class _Writer:
             return w
 
     def leave(self, rec: FlightRecorder) -> None:
-        """``rec`` is closed: the thread ends with the last recorder."""
+        """``rec``'s close is done (writer thread): the thread ends with the last one."""
         with _Writer._lock:
             self.recorders = [r for r in self.recorders if r is not rec]
             if not self.recorders and _Writer._current is self:
@@ -474,9 +479,12 @@ class _Writer:
             now = time.monotonic()
             for rec in recorders:
                 try:
-                    rec._write_pending(now)
+                    done = rec._write_pending(now)
                 except Exception:  # noqa: BLE001 - one recorder's bug is not the others'
                     rec._fail("writer: internal error")
+                    done = rec._done.is_set()
+                if done:
+                    self.leave(rec)
 
 
 def write_problem(directory: Path, min_free_bytes: int = 0) -> str | None:
