@@ -172,3 +172,29 @@ def test_router_policy_takes_two_identities_for_one_vehicle_and_a_vehicle_named_
                 assert v.arm()["ok"]
         finally:
             srv.stop()
+
+
+def test_a_subscriber_waiting_before_the_service_starts_gets_its_telemetry(settled2):
+    """(review) A ground station already subscribed when the service (re)starts behind the
+    router: the service learns of it after it starts, from its matching listener, and its
+    loop makes state samples again from then on — whichever of the listener's call and
+    the first look at the matching status comes first. Then the service stops and starts
+    again, and the waiting subscriber gets telemetry again."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    got: list = []
+    with Router([ep]):
+        with Vehicle("spider1", connect=ep, timeout_s=5.0) as v:  # a session via the router
+            sub = v.session.declare_subscriber("spider/*/telemetry/state",
+                                               lambda s: got.append(s.key_expr))
+            try:
+                for _ in range(2):
+                    svc, srv = _service_behind(settled2[0], ep)
+                    try:
+                        n = len(got)
+                        wait_until(lambda n=n: len(got) > n + 20, what="telemetry")
+                        assert svc.telemetry.heard and srv.stats()["state_published"] > 0
+                    finally:
+                        srv.stop()
+                    assert svc.telemetry.heard  # no server: the outbox's default again
+            finally:
+                sub.undeclare()

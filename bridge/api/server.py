@@ -182,6 +182,7 @@ class ZenohServer:
         self._pubs: dict[str, Any] = {}
         #: whether a subscriber matches the state / loop publisher (matching listeners)
         self._heard: dict[str, bool] = {"state": False, "loop": False}
+        self._hear_lock = threading.Lock()
         # Commands are applied in arrival order by one worker; reads (status, schema) have
         # their own worker so a command waiting for the loop never delays them, and so has
         # kill: it never waits behind the commands queued before it (nor does the loop
@@ -345,10 +346,9 @@ class ZenohServer:
         # asking the publisher at every drain cost the fleet's publisher thread 10 % of a
         # core at fifty vehicles): listener first, then the status it may have missed
         for name in ("state", "loop"):
-            pub = self._pubs[name]
-            self._decls.append(pub.declare_matching_listener(
-                lambda st, n=name: self._hear(n, bool(st.matching))))
-            self._hear(name, bool(pub.matching_status.matching))
+            self._decls.append(self._pubs[name].declare_matching_listener(
+                lambda _status, n=name: self._hear(n)))
+            self._hear(name)
         # Events are rare and matter: keep them reliable but never block the publisher.
         self._pubs["events"] = s.declare_publisher(
             k.events, priority=zenoh.Priority.INTERACTIVE_HIGH, **common)
@@ -391,29 +391,41 @@ class ZenohServer:
                     self._finish(item[1], err=error("service stopping"))
         self._close_session()
 
-    def _hear(self, name: str, matching: bool) -> None:
-        """A subscriber of ``name`` (state, loop) matches now, or none does (Zenoh's
-        matching listener): the loop makes state samples only while one does."""
-        self._heard[name] = matching
-        if name == "state" and isinstance(self.service.telemetry, Outbox):
-            self.service.telemetry.heard = matching
+    def _hear(self, name: str) -> None:
+        """Whether a subscriber of ``name`` (state, loop) matches, asked anew (Zenoh's
+        matching listener calls this on a change, from its own thread): the loop makes
+        state samples only while one does. The status is read here, under the lock, not
+        taken from the callback: a stale answer written after a fresh one would silence a
+        vehicle's telemetry until its subscriber came again. A publisher gone (the server
+        stopping) counts as heard: the default of an outbox no server watches."""
+        with self._hear_lock:
+            pub = self._pubs.get(name)
+            try:
+                matching = True if pub is None else bool(pub.matching_status.matching)
+            except Exception:  # noqa: BLE001 - undeclared meanwhile
+                matching = True
+            self._heard[name] = matching
+            if name == "state" and isinstance(self.service.telemetry, Outbox):
+                self.service.telemetry.heard = matching
 
     def _close_session(self) -> None:
         _OPEN.discard(self)
+        with self._hear_lock:  # a matching callback from now on finds no publisher
+            pubs, self._pubs = self._pubs, {}
+            if isinstance(self.service.telemetry, Outbox):
+                self.service.telemetry.heard = True  # no publisher says otherwise any more
         for d in reversed(self._decls):  # (the matching listeners before their publishers)
             try:
                 d.undeclare()
             except Exception:  # already gone with the session
                 pass
         self._decls.clear()
-        for p in self._pubs.values():
+        for p in pubs.values():
             try:
                 p.undeclare()
             except Exception:
                 pass
-        self._pubs.clear()
-        if isinstance(self.service.telemetry, Outbox):
-            self.service.telemetry.heard = True  # no publisher says otherwise any more
+        pubs.clear()
         if not self._owns_session:
             self._session = None  # the fleet's: its owner closes it
             return
