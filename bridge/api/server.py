@@ -343,8 +343,8 @@ class ZenohServer:
             k.state, priority=zenoh.Priority.REAL_TIME, express=True, **common)
         self._pubs["loop"] = s.declare_publisher(k.loop, **common)
         # whether anyone subscribes, kept by Zenoh's matching listeners (a change is rare;
-        # asking the publisher at every drain cost the fleet's publisher thread 10 % of a
-        # core at fifty vehicles): listener first, then the status it may have missed
+        # asking the publisher at every drain cost a fifty-vehicle fleet's publisher more
+        # than the skipped puts saved): listener first, then the status it may have missed
         for name in ("state", "loop"):
             self._decls.append(self._pubs[name].declare_matching_listener(
                 lambda _status, n=name: self._hear(n)))
