@@ -1,7 +1,8 @@
 """Where a vehicle-tick goes as one shared lockstep loop holds more vehicles.
 
 For each fleet size N: one lockstep plant process hosting N vehicles (``--physics
-compiled``), and in this process N ``FlightService`` s on one ``SharedLoop``
+compiled``, ``--battery-minutes 0``: at 70× real time a real battery empties within the
+measurement), and in this process N ``FlightService`` s on one ``SharedLoop``
 (``loop.scheduler = "shared"``) with their flight recorders, no Zenoh: a thread empties
 their telemetry and event outboxes every 2 ms, as the publisher does. Every vehicle is
 armed and hovers at 1 m; then, for ``--duration`` seconds, each stage of every tick is
@@ -88,7 +89,8 @@ def measure(n: int, duration_s: float) -> dict:
         per vehicle-tick, µs), ``vehicle_ticks_per_s``, ``speed_x``.
     """
     with tempfile.TemporaryDirectory() as tmp, PlantProcess(
-            ["--vehicles", str(n), "--quiet", "--physics=compiled", "--lockstep"]) as plant:
+            ["--vehicles", str(n), "--quiet", "--physics=compiled", "--lockstep",
+             "--battery-minutes=0"]) as plant:
         tmp_p = Path(tmp)
         backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
         cfg = tmp_p / "fleet.toml"
@@ -133,8 +135,9 @@ def measure(n: int, duration_s: float) -> dict:
             c1, w1 = time.clock_gettime(clk), time.monotonic()
             t1 = [svc.loop_stats()["t_s"] for svc in services]
             got = {k: tuple(v) for k, v in acc.items()}
-            if any(svc.mode != "HOLD" for svc in services):
-                raise RuntimeError("a vehicle left HOLD while measured")
+            left = {svc.vehicle_id: svc.mode for svc in services if svc.mode != "HOLD"}
+            if left:
+                raise RuntimeError(f"vehicles left HOLD while measured: {left}")
         finally:
             stop.set()
             for svc in services:
