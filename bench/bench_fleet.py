@@ -16,7 +16,7 @@ that overran (during the flight, from ``status.loop``), the sensor-to-command la
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
-[--plot=PNG]`` —
+[--plant-spin-us=US] [--plot=PNG]`` —
 runs alternate layouts at each size so both see the same
 host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
 the loop waits for the plant) and reports vehicle seconds per wall second.
@@ -146,11 +146,14 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
 
 
 def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str = "",
-            physics: str = "fast", pin: bool = False) -> dict:
+            physics: str = "fast", pin: bool = False, plant_spin_us: float | None = None
+            ) -> dict:
     """One fleet flight; per-vehicle and per-run figures (``pin``: the plant on the first
-    CPU, every service's loop thread on the last)."""
+    CPU, every service's loop thread on the last; ``plant_spin_us``: the lockstep plant's
+    ``--lockstep-spin-us``, None for its default)."""
     plant_args = ["--vehicles", str(n), "--quiet", f"--physics={physics}"] + \
-        (["--lockstep"] if lockstep else [])
+        (["--lockstep"] if lockstep else []) + \
+        ([f"--lockstep-spin-us={plant_spin_us:g}"] if plant_spin_us is not None else [])
     if pin:
         cpus = sorted(os.sched_getaffinity(0))
         plant_args += ["--cpu", str(cpus[0])]
@@ -259,6 +262,8 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--pin", action="store_true",
                     help="the plant on the first CPU, every loop thread on the last "
                          "(spider-hil plant --cpu, loop.cpu)")
+    ap.add_argument("--plant-spin-us", type=float, default=None, metavar="US",
+                    help="the lockstep plant's --lockstep-spin-us (default: the plant's)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="draw the curve (worst overruns and CPU against N, per layout)")
     args = ap.parse_args(argv)
@@ -269,7 +274,7 @@ def main(argv: list[str]) -> dict:
         for _ in range(args.runs):
             for layout in layouts:
                 r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
-                            args.physics, args.pin)
+                            args.physics, args.pin, args.plant_spin_us)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:

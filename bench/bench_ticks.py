@@ -86,7 +86,8 @@ def measure(n: int, duration_s: float) -> dict:
     -------
     dict
         ``stage_us`` (stage → µs per vehicle-tick), ``loop_cpu_us`` (the loop thread's CPU
-        per vehicle-tick, µs), ``vehicle_ticks_per_s``, ``speed_x``.
+        per vehicle-tick, µs), ``passes_per_tick`` (the shared loop's passes over its
+        vehicles per vehicle-tick), ``vehicle_ticks_per_s``, ``speed_x``.
     """
     with tempfile.TemporaryDirectory() as tmp, PlantProcess(
             ["--vehicles", str(n), "--quiet", "--physics=compiled", "--lockstep",
@@ -130,9 +131,11 @@ def measure(n: int, duration_s: float) -> dict:
             for a in acc.values():
                 a[:] = [0, 0]
             t0 = [svc.loop_stats()["t_s"] for svc in services]
+            r0 = shared.rounds
             c0, w0 = time.clock_gettime(clk), time.monotonic()
             time.sleep(duration_s)
             c1, w1 = time.clock_gettime(clk), time.monotonic()
+            passes = shared.rounds - r0
             t1 = [svc.loop_stats()["t_s"] for svc in services]
             got = {k: tuple(v) for k, v in acc.items()}
             left = {svc.vehicle_id: svc.mode for svc in services if svc.mode != "HOLD"}
@@ -147,6 +150,7 @@ def measure(n: int, duration_s: float) -> dict:
             "speed_x": round(statistics.median((b - a) / (w1 - w0)
                                                for a, b in zip(t0, t1, strict=True)), 2),
             "loop_cpu_us": round((c1 - c0) / ticks * 1e6, 1),
+            "passes_per_tick": round(passes / ticks, 2),
             "stage_us": {k: round(ns / ticks * 1e-3, 1) for k, (ns, _c) in got.items()}}
 
 
@@ -161,7 +165,8 @@ def main(argv: list[str]) -> dict:
         out[str(n)] = r
         st = r["stage_us"]
         print(f"N={n:3d}: {r['speed_x']}x real time, {r['vehicle_ticks_per_s']} vehicle-ticks/s, "
-              f"loop CPU {r['loop_cpu_us']} us a vehicle-tick; us a tick: poll {st['poll']}, "
+              f"loop CPU {r['loop_cpu_us']} us a vehicle-tick, {r['passes_per_tick']} passes a "
+              f"vehicle-tick; us a tick: poll {st['poll']}, "
               f"tick {st['tick']} (send {st['send']}, controller {st['controller']}, "
               f"supervisor {st['supervisor']}, recorder {st['recorder']})", flush=True)
     return out

@@ -258,6 +258,42 @@ def test_start_errors_are_clear(tmp_path):
     assert svc.submit("arm")["ok"] is False
 
 
+def test_a_lockstep_poll_reads_one_datagram_and_leaves_the_rest_queued():
+    # A lockstep plant answers each command with one state, so a lockstep read takes one
+    # datagram: emptying the socket would end every read in an EAGAIN. What is left
+    # waits for the next poll, and the state behind it is not lost. The plant here is a
+    # scripted peer on a real socket, so that the datagrams are all queued before the
+    # first poll (loopback delivers a datagram before sendto returns).
+    import socket
+    import threading
+
+    from spider_link import codec as C
+
+    codec = C.MavCodec(1, C.PLANT_COMPONENT_ID)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as plant:
+        plant.bind(("127.0.0.1", 0))
+        plant.settimeout(10)
+        be = create_backend(f"sim+udp://127.0.0.1:{plant.getsockname()[1]}?lockstep=1")
+        opened = threading.Thread(target=be.open, kwargs={"timeout_s": 10})
+        opened.start()
+        _hb, service = plant.recvfrom(2048)  # its greeting: answer with the state at t = 0
+        plant.sendto(codec.encode(C.odometry(0, np.zeros(12))), service)
+        opened.join(15)
+        with be:
+            assert be.poll() is not None  # the state of the handshake
+            link = be._link  # noqa: SLF001 - its counters are the observable here
+            for _ in range(3):
+                plant.sendto(codec.encode(C.heartbeat()), service)
+            plant.sendto(codec.encode(C.odometry(5000, np.zeros(12))), service)
+            for k in range(3):
+                before = link.stats.rx_datagrams
+                assert be.poll() is None, k  # a HEARTBEAT: no state
+                assert link.stats.rx_datagrams == before + 1, k
+            obs = be.poll()
+            assert obs is not None and obs.t_s == pytest.approx(0.005)
+            assert be.poll() is None  # and nothing else was queued
+
+
 def test_lossy_lockstep_link_never_stalls():
     # 10 % of datagrams dropped each way: the backend re-sends its command, the plant
     # re-sends its state; the flight proceeds deterministically in plant time
