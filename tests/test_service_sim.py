@@ -258,12 +258,14 @@ def test_start_errors_are_clear(tmp_path):
     assert svc.submit("arm")["ok"] is False
 
 
-def test_a_lockstep_poll_reads_one_datagram_and_leaves_the_rest_queued():
-    # A lockstep plant answers each command with one state, so a lockstep read takes one
-    # datagram: emptying the socket would end every read in an EAGAIN. What is left
-    # waits for the next poll, and the state behind it is not lost. The plant here is a
-    # scripted peer on a real socket, so that the datagrams are all queued before the
-    # first poll (loopback delivers a datagram before sendto returns).
+def test_a_lockstep_poll_reads_up_to_the_new_state_and_no_further():
+    # A lockstep plant answers each command with one state, so a lockstep read stops at
+    # the first new state: emptying the socket would end every read in an EAGAIN. What
+    # is ahead of it (HEARTBEATs, a re-sent copy of the state already handed out) is read
+    # through in the same call: a backlog left for later polls would grow with every
+    # lockstep re-send (fifty vehicles in one loop lost their flights that way). The
+    # plant here is a scripted peer on a real socket, so that every datagram is queued
+    # before the poll (loopback delivers a datagram before sendto returns).
     import socket
     import threading
 
@@ -282,16 +284,18 @@ def test_a_lockstep_poll_reads_one_datagram_and_leaves_the_rest_queued():
         with be:
             assert be.poll() is not None  # the state of the handshake
             link = be._link  # noqa: SLF001 - its counters are the observable here
-            for _ in range(3):
-                plant.sendto(codec.encode(C.heartbeat()), service)
-            plant.sendto(codec.encode(C.odometry(5000, np.zeros(12))), service)
-            for k in range(3):
-                before = link.stats.rx_datagrams
-                assert be.poll() is None, k  # a HEARTBEAT: no state
-                assert link.stats.rx_datagrams == before + 1, k
+            queued = [C.heartbeat(), C.odometry(0, np.zeros(12)), C.heartbeat(),
+                      C.odometry(5000, np.zeros(12)), C.heartbeat(),
+                      C.odometry(5000, np.zeros(12))]
+            for m in queued:
+                plant.sendto(codec.encode(m), service)
+            before = link.stats.rx_datagrams
             obs = be.poll()
             assert obs is not None and obs.t_s == pytest.approx(0.005)
-            assert be.poll() is None  # and nothing else was queued
+            assert link.stats.rx_datagrams == before + 4  # up to the new state
+            assert be.poll() is None  # a HEARTBEAT and a copy of the state handed out
+            assert link.stats.rx_datagrams == before + 6
+            assert be.poll() is None and link.stats.rx_datagrams == before + 6
 
 
 def test_lossy_lockstep_link_never_stalls():

@@ -88,11 +88,13 @@ class SimUdpBackend(MavlinkUdpBackend):
         spin_us = 1000.0 if self.lockstep and not single_cpu() else 0.0
         self.spin_ns = int(query_number(q, "spin_us", spin_us, 0.0, 100_000.0, uri) * 1000)
         self.retransmit_s = query_number(q, "retransmit_ms", 20.0, 0.5, 1000.0, uri) * 1e-3
-        # lockstep: one datagram a read. The plant answers each command with one state, so
-        # a read that empties the socket ends in an EAGAIN (a syscall and an exception,
-        # 5 % of a tick); what is left queued (a SYS_STATUS, a re-sent state) is read at
-        # the next poll. Real time drains the socket: a burst's newest state wins.
-        self._read_max = 1 if self.lockstep else None
+        # lockstep: read up to the first new state, not until the socket is empty. The
+        # plant answers each command with one state, so emptying the socket would end
+        # every read in an EAGAIN (a syscall and an exception, 5 % of a tick). Stale
+        # datagrams ahead of it (re-sent states, a SYS_STATUS) are read through in the
+        # same call: a backlog left for later passes grows with every lockstep re-send.
+        # Real time drains the socket: a burst's newest state wins.
+        self._lockstep_read = self.lockstep
         self._omega_sq_max = float(omega_sq_max)
         self._inv_omega_sq_max = 1.0 / self._omega_sq_max
         self._hac = None  # HIL_ACTUATOR_CONTROLS class, once the codec is loaded (open)
@@ -277,8 +279,22 @@ class SimUdpBackend(MavlinkUdpBackend):
     def poll(self) -> Observation | None:
         """The newest state since the last call, or None (never blocks)."""
         link = self._require()
-        self._drain(link.recv_all(self._read_max))
+        if self._lockstep_read:
+            self._read_to_new_state(link)
+        else:
+            self._drain(link.recv_all())
         return self._take()
+
+    def _read_to_new_state(self, link) -> None:
+        """Lockstep: read one datagram at a time until a new state is in, the socket is
+        empty, or ``recv_batch`` datagrams were read (the bound a drain has)."""
+        for _ in range(link.recv_batch):
+            got = link.recv_all(1)
+            if not got:
+                return
+            self._drain(got)
+            if self._newest is not None:
+                return
 
     def wait(self, timeout_s: float) -> Observation | None:
         """Block up to ``timeout_s`` for a state newer than the last one handed out.
@@ -293,14 +309,15 @@ class SimUdpBackend(MavlinkUdpBackend):
         # busy-poll first: the plant answers within a fraction of a millisecond, and sleeping
         # in select costs a (virtual) CPU wake-up each way, which dominates lockstep speed
         spin_end = min(deadline, now + self.spin_ns)
-        read_max = self._read_max
+        read = self._read_to_new_state if self._lockstep_read else \
+            (lambda lk: self._drain(lk.recv_all()))
         while time.monotonic_ns() < spin_end:
-            self._drain(link.recv_all(read_max))
+            read(link)
             obs = self._take()
             if obs is not None:
                 return obs
         while True:
-            self._drain(link.recv_all(read_max))
+            read(link)
             obs = self._take()
             if obs is not None:
                 return obs
