@@ -275,3 +275,52 @@ def test_the_collector_is_given_back_by_the_last_loop_of_a_fleet():
     assert not gc.isenabled() and gc.get_freeze_count() > 0  # one loop still flies
     _gc_release(True)
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_estimate_never_reaches_the_controller(schedule, bad):
+    # From tick 300 on (the vehicle up and holding), the estimator answers with one
+    # non-finite element. Such a tick counts as a stale observation: the controller
+    # keeps its last finite estimate, every command stays finite, and the fault, as it
+    # persists, ends in the link-timeout FAILSAFE (1 s here: 200 ticks).
+    loop, be, stop, cmds, events = make_loop(schedule, False, 700)
+    from bridge.flight.commands import parse_payload
+
+    est_update = loop.estimator.update
+
+    def update(obs, u_prev):
+        x = est_update(obs, u_prev)
+        if be.k == 5:
+            cmds.put(Pending("arm", parse_payload("arm", None)))
+        if be.k == 10:
+            cmds.put(Pending("takeoff", parse_payload("takeoff", {"altitude_m": 1.0})))
+        if be.k > 300:
+            x = x.copy()
+            x[7] = bad
+        return x
+
+    seen: list[np.ndarray] = []
+    step = loop.controller.step
+
+    def controller_step(x, ref):
+        seen.append(np.array(x))
+        return step(x, ref)
+
+    loop.estimator.update = update
+    loop.controller.step = controller_step
+    sent: list[np.ndarray] = []
+    send = be.send
+
+    def send_u(t_s, u, armed):
+        sent.append(np.array(u))
+        send(t_s, u, armed)
+
+    be.send = send_u
+    loop.run(stop)
+    assert loop.stats.nonfinite == 700 - 300  # ticks 300…699 (be.k counts from 1)
+    assert loop.stats.stale == loop.stats.nonfinite
+    assert len(seen) > 300 and all(np.isfinite(s).all() for s in seen)
+    assert all(np.isfinite(u).all() for u in sent)
+    assert np.isfinite(loop.x).all()
+    assert loop.sup.mode == Mode.FAILSAFE
+    assert events[-1]["to"] == "FAILSAFE"

@@ -628,7 +628,9 @@ class ControlLoop:
                 self._est_fault_tick = self.stats.ticks
                 x = self.x
                 obs = None
-        if obs is not None and not math.isfinite(x.sum()):
+        # (the sum of the estimate's floats is NaN or inf when one of them is: 0.5 µs,
+        # against 2 µs for numpy's sum of 12 values)
+        if obs is not None and not math.isfinite(sum(x.tolist())):
             # A non-finite estimate is never fed to the controller (its integrators would
             # stay NaN for good): the tick counts as a stale observation, so a persisting
             # fault ends in the link-timeout FAILSAFE.
