@@ -242,6 +242,32 @@ def test_timing_stats_window_percentiles_are_numpy_s(n):
         assert snap[key]["max"] == pytest.approx(ms.max(), abs=6e-5)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_timing_stats_histogram_percentiles_read_only_the_bins_in_use(seed):
+    """The all-time percentiles (``p99_all``, ``latency_ms``) sum the histogram only up to
+    the bin of the largest value counted. They equal the whole histogram's percentile
+    (its bin's upper edge), for values spread over a few bins or many, negative latencies
+    (bin 0) and values past the histogram's top (its last bin)."""
+    rng = np.random.default_rng(seed)
+    st = TimingStats(window=1000, hist_max_ms=50.0)
+    scale = (30_000, 900_000, 5_000_000, 80_000_000)[seed % 4]
+    for _ in range(3000):
+        st.add(period_err_ns=int(rng.integers(-scale, scale)),
+               compute_ns=int(rng.integers(0, scale)))
+        st.add_latency(int(rng.integers(-scale // 10, scale)))
+    snap = st.snapshot()
+
+    def whole(h, q):  # the percentile over every bin (the upper edge, ms)
+        c = np.cumsum(np.frombuffer(h, dtype=np.int64))
+        return (int(np.searchsorted(c, q * c[-1], side="left")) + 1) * st.BIN_NS * 1e-6
+
+    assert snap["period_error_ms"]["p99_all"] == round(whole(st._herr, 0.99), 3)
+    assert snap["compute_ms"]["p99_all"] == round(whole(st._hcpu, 0.99), 3)
+    assert snap["latency_ms"]["p50"] == round(whole(st._hlat, 0.50), 3)
+    assert snap["latency_ms"]["p99"] == round(whole(st._hlat, 0.99), 3)
+    assert TimingStats().snapshot()["latency_ms"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+
+
 def test_sensor_to_command_latency_is_measured_from_the_observation_s_arrival(schedule):
     """``latency_ms``: from an observation's arrival (its ``recv_ns``) to the command built
     from it leaving. Observations here arrived 3 ms before the tick polls them (on the

@@ -157,14 +157,22 @@ class TimingStats:
             self.max_lat_ns = latency_ns
 
     @staticmethod
-    def _hist_pct(h, q: float, bin_ns: int) -> float:
-        h = np.frombuffer(h, dtype=np.int64).copy()  # the loop thread keeps counting
-        n = int(h.sum())
+    def _hist_pcts(h, qs: tuple[float, ...], bin_ns: int, max_ns: int) -> list[float]:
+        """Percentiles ``qs`` (fractions) of histogram ``h`` (counts per ``bin_ns`` bin,
+        the last bin holding everything above it), each its bin's upper edge (ms).
+
+        Only the bins up to the one holding ``max_ns`` (the largest value counted) are
+        summed: above it they are empty, and a run's values fill a few hundred of the
+        5001 bins. One cumulative sum serves every percentile. The loop thread keeps
+        counting meanwhile: a value counted during the call may be missed, never
+        double-counted."""
+        top = min(len(h), max(0, max_ns) // bin_ns + 1)
+        c = np.cumsum(np.frombuffer(h, dtype=np.int64, count=top))
+        n = int(c[-1])
         if n == 0:
-            return 0.0
-        c = np.cumsum(h)
-        i = int(np.searchsorted(c, q * n, side="left"))
-        return (i + 1) * bin_ns * 1e-6  # upper edge of the bin (ms)
+            return [0.0] * len(qs)
+        idx = np.searchsorted(c, [q * n for q in qs], side="left")
+        return [(int(i) + 1) * bin_ns * 1e-6 for i in idx]
 
     @staticmethod
     def _window_pct(a: np.ndarray) -> dict:
@@ -203,17 +211,21 @@ class TimingStats:
         err = np.abs(np.frombuffer(self._err, dtype=np.int64)[:n])
         cpu = np.frombuffer(self._cpu, dtype=np.int64)[:n]
         pe, pc = self._window_pct(err), self._window_pct(cpu)
-        pe["p99_all"] = round(self._hist_pct(self._herr, 0.99, self.BIN_NS), 3)
-        pe["max_all"] = round(self.max_err_ns * 1e-6, 4)
-        pc["p99_all"] = round(self._hist_pct(self._hcpu, 0.99, self.BIN_NS), 3)
-        pc["max_all"] = round(self.max_cpu_ns * 1e-6, 4)
+        b = self.BIN_NS
+        # each maximum read before its histogram: a value counted after it lies above
+        # the bins summed, and is left out of that call
+        e_max, c_max, l_max = self.max_err_ns, self.max_cpu_ns, self.max_lat_ns
+        pe["p99_all"] = round(self._hist_pcts(self._herr, (0.99,), b, e_max)[0], 3)
+        pe["max_all"] = round(e_max * 1e-6, 4)
+        pc["p99_all"] = round(self._hist_pcts(self._hcpu, (0.99,), b, c_max)[0], 3)
+        pc["max_all"] = round(c_max * 1e-6, 4)
+        l50, l99 = self._hist_pcts(self._hlat, (0.50, 0.99), b, l_max)
         return {"ticks": self.ticks, "overruns": self.overruns,
                 "stale_observations": self.stale, "nonfinite_estimates": self.nonfinite,
                 "retransmits": self.retransmits,
                 "window_ticks": n, "period_error_ms": pe, "compute_ms": pc,
-                "latency_ms": {"p50": round(self._hist_pct(self._hlat, 0.50, self.BIN_NS), 3),
-                               "p99": round(self._hist_pct(self._hlat, 0.99, self.BIN_NS), 3),
-                               "max": round(self.max_lat_ns * 1e-6, 4)}}
+                "latency_ms": {"p50": round(l50, 3), "p99": round(l99, 3),
+                               "max": round(l_max * 1e-6, 4)}}
 
 
 class Pending:
