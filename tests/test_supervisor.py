@@ -33,6 +33,7 @@ class Rig:
         self.ref = np.zeros(11)
         self.obs_age = 0.0
         self.est_age = math.inf  # wall time since a sample last moved the estimate
+        self.wall_per_t = 1.0  # wall seconds per vehicle second (lockstep: any)
 
     def cmd(self, verb, payload=None, arg=None):
         model = arg if arg is not None else parse_payload(verb, payload)
@@ -51,7 +52,7 @@ class Rig:
                 self.x[5] = self.ref[3]
                 self.x[6:9] = self.ref[4:7] if self.x[2] < 0 else 0.0
             self.t += T
-            self.wall += T
+            self.wall += T * self.wall_per_t
 
     def run_until(self, mode: Mode, max_s=200.0, **kw):
         n = int(max_s / T)
@@ -465,3 +466,61 @@ def test_failsafe_backstop_holds_even_when_the_estimate_never_shows_a_touchdown(
     assert r.sup.mode == Mode.DISARMED
     assert r.wall - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
     assert r.events[-1]["reason"].startswith("no touchdown seen")
+
+
+@pytest.mark.parametrize("wall_per_t", [0.02, 1.0, 5.0])
+def test_a_failsafe_landing_in_lockstep_ends_on_touchdown_whatever_the_speed(wall_per_t):
+    """A distrusted link, an estimate that still moves, and a lockstep simulation 50×
+    faster, as fast as, or 5× slower than real time (a fleet on a loaded machine): the
+    FAILSAFE landing from the ceiling takes its own vehicle time and ends on touchdown. The
+    backstop counted wall time once, and at 5× slower cut the motors in the air."""
+    r = Rig(link_timeout_s=0.2)
+    r.wall_per_t = wall_per_t
+    r.fly_to_hold(r.safety.max_altitude_m)  # the highest take-off allowed
+    r.obs_age, r.est_age = 0.5, 0.0
+    t_fs = r.t
+    assert r.run_until(Mode.DISARMED, max_s=60.0)
+    assert r.events[-1]["reason"] == "landed (FAILSAFE)", r.events[-1]
+    assert r.x[2] == 0.0
+    assert r.t - t_fs < r.safety.failsafe_backstop_s  # it landed before the backstop
+
+
+@pytest.mark.parametrize("wall_per_t", [0.02, 5.0])
+def test_the_failsafe_backstop_counts_vehicle_time_while_an_estimate_moves(wall_per_t):
+    """The backstop of an estimate that never shows a touchdown comes after
+    ``failsafe_backstop_s`` of vehicle time, however fast a lockstep simulation runs."""
+    r = Rig(link_timeout_s=0.2)
+    r.wall_per_t = wall_per_t
+    r.fly_to_hold(1.0)
+    r.obs_age, r.est_age = 0.5, 0.0
+    r.step()
+    assert r.sup.mode == Mode.FAILSAFE
+    t_fs = r.t
+    r.x[2] = -0.3  # the estimate stays 30 cm up
+    while r.sup.mode == Mode.FAILSAFE and r.t - t_fs < 60:
+        r.step(follow=False)
+    assert r.events[-1]["reason"].startswith("no touchdown seen")
+    assert r.t - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
+
+
+def test_with_no_estimate_the_failsafe_backstop_counts_wall_time():
+    """No sample at all (a silent lockstep link: the vehicle's clock stands still): only
+    the wall clock can end FAILSAFE, after ``failsafe_backstop_s``."""
+    r = Rig(link_timeout_s=0.2)
+    r.fly_to_hold(1.0)
+    r.obs_age, r.est_age = 0.5, math.inf
+    r.wall_per_t = 1.0
+    r.step()
+    assert r.sup.mode == Mode.FAILSAFE
+    w_fs = r.wall
+    r.x[2] = -0.3
+    r.wall_per_t = 1e6  # vehicle time all but stopped: one tick is a long wall time
+    t_fs = r.t
+    for _ in range(int(r.safety.failsafe_backstop_s) + 2):
+        r.step(follow=False)
+        if r.sup.mode != Mode.FAILSAFE:
+            break
+    assert r.sup.mode == Mode.DISARMED
+    assert r.events[-1]["reason"].startswith("no estimate")
+    assert r.wall - w_fs > r.safety.failsafe_backstop_s
+    assert r.t - t_fs < 0.1  # a few ticks of vehicle time

@@ -257,8 +257,9 @@ class SafetyConfig(_Model):
     on_link_loss : {"hold", "land"}
         FAILSAFE action: hold the last pose or descend.
     failsafe_disarm_s : float
-        FAILSAFE's backstop: still no estimate this long after entering FAILSAFE → disarm
-        (motors off). Raised to a landing from the ceiling + 1 s when shorter
+        FAILSAFE's backstop: still no touchdown this long after entering FAILSAFE →
+        disarm (motors off); vehicle time while an estimate moves, wall time when none
+        does. Raised to a landing from the ceiling + 1 s when shorter
         (:attr:`failsafe_backstop_s`); with an estimate, FAILSAFE disarms on touchdown.
     on_breach : {"land", "kill"}
         Geofence / tilt / speed breach action.
@@ -335,9 +336,11 @@ class SafetyConfig(_Model):
 
     @property
     def failsafe_backstop_s(self) -> float:
-        """FAILSAFE's disarm timer (wall s): ``failsafe_disarm_s``, but never shorter than
-        a landing from the ceiling plus 1 s — the timer is a backstop for when no estimate
-        is left to see the touchdown, not the way a failsafe ends."""
+        """FAILSAFE's disarm timer (s): ``failsafe_disarm_s``, but never shorter than a
+        landing from the ceiling plus 1 s — the timer is a backstop for when no estimate
+        is left to see the touchdown, not the way a failsafe ends. It counts vehicle time
+        while an estimate moves, wall time when none does
+        (:meth:`bridge.flight.supervisor.Supervisor._backstop_over`)."""
         return max(self.failsafe_disarm_s, self.landing_time_s() + 1.0)
 
     @model_validator(mode="after")

@@ -24,7 +24,8 @@ Rules
 - no fresh observation for ``link_timeout_s`` → FAILSAFE: the reference stops (hold the
   last pose, or descend, by ``on_link_loss``); it ends DISARMED on touchdown while an
   estimate is still available (a distrusted link), and in any case after the backstop
-  ``SafetyConfig.failsafe_backstop_s`` (a landing from the ceiling + 1 s);
+  ``SafetyConfig.failsafe_backstop_s`` (a landing from the ceiling + 1 s: vehicle time
+  while an estimate moves, wall time when none does);
 - geofence, tilt or speed breach → LANDING or KILLED by ``on_breach``;
 - ``kill`` → KILLED from any state, at once;
 - landing ends in DISARMED on the ground; a trajectory's end → HOLD at its end pose; a
@@ -130,7 +131,10 @@ class Supervisor:
         self._t_s = 0.0
         self._wall_s = 0.0
         self._armed_t = 0.0
+        # when FAILSAFE began, or last had a fresh sample: the backstop counts from there,
+        # on the vehicle's clock and on the wall clock (Supervisor._backstop_over)
         self._failsafe_wall = 0.0
+        self._failsafe_t = 0.0
         self._failsafe_lands = safety.on_link_loss == "land"  # this FAILSAFE's reference
         self._landed_since: float | None = None
         self._reset_controller = False
@@ -598,7 +602,7 @@ class Supervisor:
                 self._go(Mode.DISARMED, f"link lost on the ground: {silent} for "
                                         f"{obs_age_s:.2f} s")
             elif m != Mode.FAILSAFE:
-                self._failsafe_wall = wall_s
+                self._failsafe_wall, self._failsafe_t = wall_s, t_s
                 self._failsafe_lands = s.on_link_loss == "land"
                 if self._failsafe_lands:
                     self._begin_landing(t_s)
@@ -611,7 +615,7 @@ class Supervisor:
                     self._landed_now(t_s):
                 # an estimate is still there (distrusted link): disarm on touchdown
                 self._go(Mode.DISARMED, "landed (FAILSAFE)")
-            elif wall_s - self._failsafe_wall > s.failsafe_backstop_s:
+            elif self._backstop_over(t_s, wall_s, estimate_age_s):
                 # the backstop holds whatever the estimate does (it may drift, or the
                 # vehicle may rest on something above the floor)
                 what = "no touchdown seen" if estimate_age_s <= s.link_timeout_s else \
@@ -624,7 +628,8 @@ class Supervisor:
             self._hold[:] = self._pose()
             return
         if m == Mode.FAILSAFE:
-            self._failsafe_wall = wall_s  # the disarm timer counts from the last fresh sample
+            # the disarm timer counts from the last fresh sample
+            self._failsafe_wall, self._failsafe_t = wall_s, t_s
         # breaches (flying modes)
         breach = self._breach(self._xl)
         if breach is not None:
@@ -674,6 +679,20 @@ class Supervisor:
             if self._landed_now(t_s, traj_done):
                 self._go(Mode.DISARMED, "landed")
 
+    def _backstop_over(self, t_s: float, wall_s: float, estimate_age_s: float) -> bool:
+        """FAILSAFE's backstop (``failsafe_backstop_s``) has run out: on the vehicle's
+        clock while an estimate still moves, on the wall clock when none does.
+
+        The backstop is sized as a landing, and a landing takes vehicle time: a lockstep
+        simulation slower than real time (a fleet on a loaded machine) lands in its own
+        time, and a wall-clock backstop cut its motors in the air. With no estimate, the
+        vehicle's clock may stand still (a silent lockstep link): then only the wall
+        clock can end FAILSAFE. In real time the two clocks agree."""
+        b = self.safety.failsafe_backstop_s
+        if estimate_age_s <= self.safety.link_timeout_s:
+            return _elapsed_us(t_s, self._failsafe_t) > b * 1e6
+        return wall_s - self._failsafe_wall > b
+
     def _landed_now(self, t_s: float, traj_done: bool = False) -> bool:
         """On the ground for ``LANDED_SETTLE_S`` (vehicle time), or at the landing's end."""
         if self._landed():
@@ -693,7 +712,7 @@ class Supervisor:
         if m == Mode.ARMED:
             self._go(Mode.DISARMED, f"loop fault on the ground: {reason}")
         elif m in _FLYING:
-            self._failsafe_wall = self._wall_s
+            self._failsafe_wall, self._failsafe_t = self._wall_s, t_s
             self._failsafe_lands = True  # whatever on_link_loss says: this FAILSAFE lands
             self._begin_landing(t_s)
             self._go(Mode.FAILSAFE, f"loop fault: {reason}; land")
