@@ -451,20 +451,23 @@ def test_a_loop_fault_failsafe_lands_and_disarms_even_with_hold_on_link_loss():
     assert r.x[2] == 0.0 and r.events[-1]["reason"] == "landed"
 
 
-def test_failsafe_backstop_holds_even_when_the_estimate_never_shows_a_touchdown():
+@pytest.mark.parametrize("wall_per_t", [0.02, 1.0, 5.0])
+def test_failsafe_backstop_holds_even_when_the_estimate_never_shows_a_touchdown(wall_per_t):
     """(review) A distrusted link with a drifting estimate (or a vehicle resting on a box)
-    never reads as landed: the backstop timer still ends FAILSAFE."""
+    never reads as landed: the backstop timer still ends FAILSAFE, after
+    ``failsafe_backstop_s`` of vehicle time, however fast a lockstep simulation runs."""
     r = Rig(link_timeout_s=0.2)
+    r.wall_per_t = wall_per_t
     r.fly_to_hold(1.0)
     r.obs_age, r.est_age = 0.5, 0.0
     r.step()
     assert r.sup.mode == Mode.FAILSAFE
-    t_fs = r.wall
+    t_fs = r.t
     r.x[2] = -0.3  # the estimate stays 30 cm up
-    while r.sup.mode == Mode.FAILSAFE and r.wall - t_fs < 60:
+    while r.sup.mode == Mode.FAILSAFE and r.t - t_fs < 60:
         r.step(follow=False)
     assert r.sup.mode == Mode.DISARMED
-    assert r.wall - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
+    assert r.t - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
     assert r.events[-1]["reason"].startswith("no touchdown seen")
 
 
@@ -483,24 +486,6 @@ def test_a_failsafe_landing_in_lockstep_ends_on_touchdown_whatever_the_speed(wal
     assert r.events[-1]["reason"] == "landed (FAILSAFE)", r.events[-1]
     assert r.x[2] == 0.0
     assert r.t - t_fs < r.safety.failsafe_backstop_s  # it landed before the backstop
-
-
-@pytest.mark.parametrize("wall_per_t", [0.02, 5.0])
-def test_the_failsafe_backstop_counts_vehicle_time_while_an_estimate_moves(wall_per_t):
-    """The backstop of an estimate that never shows a touchdown comes after
-    ``failsafe_backstop_s`` of vehicle time, however fast a lockstep simulation runs."""
-    r = Rig(link_timeout_s=0.2)
-    r.wall_per_t = wall_per_t
-    r.fly_to_hold(1.0)
-    r.obs_age, r.est_age = 0.5, 0.0
-    r.step()
-    assert r.sup.mode == Mode.FAILSAFE
-    t_fs = r.t
-    r.x[2] = -0.3  # the estimate stays 30 cm up
-    while r.sup.mode == Mode.FAILSAFE and r.t - t_fs < 60:
-        r.step(follow=False)
-    assert r.events[-1]["reason"].startswith("no touchdown seen")
-    assert r.t - t_fs == pytest.approx(r.safety.failsafe_backstop_s, abs=0.02)
 
 
 def test_with_no_estimate_the_failsafe_backstop_counts_wall_time():
