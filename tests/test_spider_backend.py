@@ -367,7 +367,7 @@ class SlowTimesync(HostileProxy):
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize(("slow", "delay_s"), [(1, 0.2), (2, 0.2), (10**9, 0.04)],
+@pytest.mark.parametrize(("slow", "delay_s"), [(1, 0.2), (2, 0.2), (10**9, 0.15)],
                          ids=["one-late", "two-late", "every-late"])
 def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
     """``spider+udp`` in real time: after ``loop_started`` TIMESYNC goes at 100 Hz until the
@@ -379,8 +379,12 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
     - two late answers set the p95 of twenty (refused, "RTT p95"), not of forty: the burst
       goes on and arm is allowed before the window is full (a host busy for a moment at
       the loop's start, the cause of the "arm within 1 s" failures);
-    - every answer 40 ms late is a slow link: refused, and still refused with the window
+    - every answer 150 ms late is a slow link: refused, and still refused with the window
       full.
+
+    The arming limit is 100 ms here (``max_rtt_ms``, 30 by default): a loaded test machine
+    delays an answer now and then by tens of milliseconds, and a third slow answer among
+    fifty would set the p95 of the two-late case on its own.
 
     Unsigned on purpose: a signed answer held back arrives behind newer ones and signing
     drops it as a replay (which is right, and tested elsewhere); the gate is the same."""
@@ -388,7 +392,7 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
         proxy = SlowTimesync(plant.addresses[0], n=slow, delay_s=delay_s)
         try:
             h, p = proxy.addr
-            with create_backend(f"spider+udp://{h}:{p}?unsigned=1") as b:
+            with create_backend(f"spider+udp://{h}:{p}?unsigned=1&max_rtt_ms=100") as b:
                 b.open(10.0)
                 b.loop_started()
                 # the backend ignores answers to requests of the loop's first 100 ms
@@ -426,6 +430,6 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
                     assert t_allowed - t0 < RTT_BURST_S + 0.5, (t0, t_allowed, s)
                 else:
                     assert not ok and why.startswith("RTT p95"), (why, s)
-                    assert s["rtt_p95_ms"] >= 40, s
+                    assert s["rtt_p95_ms"] >= 150, s
         finally:
             proxy.close()
