@@ -685,7 +685,10 @@ def list_vehicles(session: zenoh.Session, namespace: str = NAMESPACE,
         mode, MAVLink identity).
     """
     ids = set()
-    for key in alive_tokens(session, Keys("*", namespace).alive, timeout_s):
+    # an empty network is asked again for the whole timeout: a session just opened may
+    # not see the router's tokens yet (a loaded machine took longer than 0.4 s)
+    for key in alive_tokens(session, Keys("*", namespace).alive, timeout_s,
+                            patience_s=timeout_s):
         parts = key.split("/")
         if len(parts) == 3:
             ids.add(parts[1])

@@ -66,22 +66,26 @@ PUBLISH_MIN_GAP_S = 0.002
 ALIVE_PROBE_S = 1.0
 
 
-def alive_tokens(session: Any, key: str, timeout_s: float) -> list[str]:
+def alive_tokens(session: Any, key: str, timeout_s: float,
+                 patience_s: float = 0.4) -> list[str]:
     """The key expressions of the liveliness tokens matching ``key`` (may be a wildcard).
 
     A query sent the moment a session opens can miss tokens routed through a router (its
-    interest is not in place yet): an empty answer from a connected session is asked again
-    after 0.2 s, twice. A session with nobody connected answers at once.
+    interest is not in place yet, and on a loaded machine that takes longer): an empty
+    answer from a connected session is asked again every 0.2 s for ``patience_s`` (0.4 s:
+    twice; a probe whose usual answer is "nobody" keeps it short, a listing waits its
+    whole timeout). A session with nobody connected answers at once.
     """
     found: list[str] = []
-    for attempt in range(3):
+    end = time.monotonic() + max(0.0, patience_s)
+    while True:
         found = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s)
                  if r.ok is not None]
         info = session.info
-        if found or not (list(info.peers_zid()) or list(info.routers_zid())) or attempt == 2:
+        if found or not (list(info.peers_zid()) or list(info.routers_zid())) \
+                or time.monotonic() >= end:
             return found
         time.sleep(0.2)
-    return found
 
 
 def _describe_other(session: Any, keys: Keys) -> str:
