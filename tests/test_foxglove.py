@@ -143,6 +143,10 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
                 assert v.land()["ok"]
                 v.wait_for_mode("DISARMED", timeout_s=60)
                 time.sleep(1.5)  # the last samples and a bridge-stats message arrive
+                # the client stops receiving first: the idle loop goes on publishing, and a
+                # sample put between this count and the client's close was one too many
+                client.close()
+                closed, client = client, None
                 published = v.status()["zenoh"]["state_published"]
         finally:
             if client is not None:
@@ -151,7 +155,7 @@ def test_live_channels_schemas_and_rates_during_a_lockstep_flight(tmp_path):
                 _stop(fox)
             rc = _stop(serve)
         assert rc == 0
-    msgs = client.messages
+    msgs = closed.messages
     states = [json.loads(p) for _, p in msgs["/spider1/state"]]
     every = 200 // STATE_HZ  # telemetry decimation: a sample every 4 ticks
     seqs = [s["seq"] for s in states]
