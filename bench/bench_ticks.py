@@ -172,8 +172,9 @@ def measure(n: int, duration_s: float, realtime: bool = False) -> dict:
             passes = shared.rounds - r0
             overrun_rounds = max(svc._loop.stats.overruns - o
                                  for svc, o in zip(services, ov0, strict=True))
-            ends = [svc.loop_stats() for svc in (services[0], services[-1])]
-            t1 = [svc.loop_stats()["t_s"] for svc in services]
+            stats1 = [svc.loop_stats() for svc in services]
+            t1 = [st["t_s"] for st in stats1]
+            ends = (stats1[0], stats1[-1])
             got = {k: tuple(v) for k, v in acc.items()}
             left = {svc.vehicle_id: svc.mode for svc in services if svc.mode != "HOLD"}
             if left:

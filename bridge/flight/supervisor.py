@@ -596,8 +596,8 @@ class Supervisor:
         if not fresh:
             # samples that still arrive but are not trusted (the backend distrusts the
             # link) move the estimate, not the link's age: say which
-            silent = "no trusted observation" if estimate_age_s <= s.link_timeout_s else \
-                "no observation"
+            estimated = estimate_age_s <= s.link_timeout_s
+            silent = "no trusted observation" if estimated else "no observation"
             if m == Mode.ARMED:
                 self._go(Mode.DISARMED, f"link lost on the ground: {silent} for "
                                         f"{obs_age_s:.2f} s")
@@ -611,15 +611,13 @@ class Supervisor:
                 self._go(Mode.FAILSAFE, f"{silent} for {obs_age_s:.2f} s "
                                         f"(link_timeout_s {s.link_timeout_s:g}); "
                                         f"{s.on_link_loss}")
-            elif self._failsafe_lands and estimate_age_s <= s.link_timeout_s and \
-                    self._landed_now(t_s):
+            elif self._failsafe_lands and estimated and self._landed_now(t_s):
                 # an estimate is still there (distrusted link): disarm on touchdown
                 self._go(Mode.DISARMED, "landed (FAILSAFE)")
-            elif self._backstop_over(t_s, wall_s, estimate_age_s):
+            elif self._backstop_over(t_s, wall_s, estimated):
                 # the backstop holds whatever the estimate does (it may drift, or the
                 # vehicle may rest on something above the floor)
-                what = "no touchdown seen" if estimate_age_s <= s.link_timeout_s else \
-                    "no estimate"
+                what = "no touchdown seen" if estimated else "no estimate"
                 self._go(Mode.DISARMED, f"{what} {s.failsafe_backstop_s:.1f} s after "
                                         "FAILSAFE (the landing from the ceiling takes "
                                         f"{s.landing_time_s():.1f} s): motors off")
@@ -679,9 +677,10 @@ class Supervisor:
             if self._landed_now(t_s, traj_done):
                 self._go(Mode.DISARMED, "landed")
 
-    def _backstop_over(self, t_s: float, wall_s: float, estimate_age_s: float) -> bool:
+    def _backstop_over(self, t_s: float, wall_s: float, estimated: bool) -> bool:
         """FAILSAFE's backstop (``failsafe_backstop_s``) has run out: on the vehicle's
-        clock while an estimate still moves, on the wall clock when none does.
+        clock while an estimate still moves (``estimated``: a sample moved it within
+        ``link_timeout_s``), on the wall clock when none does.
 
         The backstop is sized as a landing, and a landing takes vehicle time: a lockstep
         simulation slower than real time (a fleet on a loaded machine) lands in its own
@@ -689,7 +688,7 @@ class Supervisor:
         vehicle's clock may stand still (a silent lockstep link): then only the wall
         clock can end FAILSAFE. In real time the two clocks agree."""
         b = self.safety.failsafe_backstop_s
-        if estimate_age_s <= self.safety.link_timeout_s:
+        if estimated:
             return _elapsed_us(t_s, self._failsafe_t) > b * 1e6
         return wall_s - self._failsafe_wall > b
 
