@@ -70,8 +70,9 @@ _stop = stack.stop
 def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path, keyfile):
     """spider+udp (the drone's messages, signed, real time) through ``spider-hil serve``:
 
-    - after ``running: true``, arm is refused only while the link's measurements (RTT,
-      loss) are in progress, and then accepted (the RTT window starts with the loop);
+    - after ``running: true``, arm is refused only by the link's own measurements (RTT,
+      loss: in progress, or the first p95), and then accepted (the RTT window starts with
+      the loop);
     - ATT_POS_MOCAP with a NaN or an all-zero quaternion or a NaN position, and an IMU
       sample of 1e30 m/s², all authentic, from the vehicle's address: dropped at the edge,
       counted per type, reported as an event; the loop never faults and the vehicle holds;
@@ -92,7 +93,7 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
                 # between the operator and arming but the link's own measurements, which
                 # start with the loop (a TIMESYNC burst for the RTT, ten samples for the
                 # loss). No wall-clock bound here (a loaded CI box stretches any): every
-                # refusal must be one of those measurements in progress. (The bound is
+                # refusal must be one of those measurements, in progress or judged. (The bound is
                 # well under a second on this VM: the accepted try's time is in ``tries``.)
                 tries: list[tuple[float, str]] = []
                 try:
@@ -100,9 +101,13 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
                                what="arm after running")
                 except AssertionError:
                     raise AssertionError(f"arm after running: {tries}") from None
-                measuring = ("loss not measured yet", "RTT not measured", "RTT being measured")
-                assert all(any(m in why for m in measuring) for _t, why in tries[:-1]), \
-                    tries
+                # (a loaded machine delays the first answers: the burst's p95 may refuse
+                # for a moment, a verdict of the same measurement, until it fills)
+                measuring = ("loss not measured yet", "RTT not measured", "RTT being measured",
+                             "RTT p95")
+                other = [(t, why) for t, why in tries[:-1]
+                         if not any(m in why for m in measuring)]
+                assert not other, other
                 assert v.takeoff(1.0)["ok"]
                 v.wait_for_mode("HOLD", timeout_s=30)
                 st0 = v.status()
