@@ -29,6 +29,7 @@ DROP, so a slow subscriber can never push back into the service.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import queue
@@ -47,6 +48,7 @@ from bridge.api.security import (
     to_json5,
 )
 from bridge.flight.commands import MAX_PAYLOAD_BYTES, CommandError, parse_mocap
+from bridge.flight.turns import side_turn
 from bridge.wire import Keys, Outbox, error, is_ok, to_json_bytes
 
 __all__ = ["ZenohServer", "FleetServer", "ServerError", "DEFAULT_MAX_PAYLOAD_BYTES",
@@ -120,10 +122,14 @@ def _command_verbs() -> list[str]:
     return [v for v in COMMAND_MODELS if v != "setpoint"]
 
 
-def _command_schemas() -> dict:
+@functools.cache
+def _command_schemas_json() -> bytes:
+    """The ``schema`` reply, encoded once a process: the command models never change,
+    and building their JSON schemas takes about 10 ms of Python (docs/fleet.md)."""
     from bridge.flight.commands import command_schemas
 
-    return command_schemas()
+    with side_turn():  # (never called by a thread holding it)
+        return to_json_bytes(command_schemas())
 
 
 class ZenohServer:
@@ -275,6 +281,8 @@ class ZenohServer:
             clash = self._served_elsewhere()
             if clash:
                 raise ServerError(clash)
+            if self._schemas is None:
+                _command_schemas_json()  # encoded now, not under a burst of first queries
             self._declare()
         except Exception:
             self._close_session()
@@ -520,12 +528,15 @@ class ZenohServer:
 
     # ------------------------------------------------------------------ worker threads
     def _finish(self, query: zenoh.Query, ok: Any = None, err: Any = None,
-                key: str | None = None) -> None:
+                key: str | None = None, body: bytes | None = None) -> None:
+        """Reply ``err`` (an error reply), or ``ok`` (or ``body``, ``ok`` encoded already)
+        on ``key``, and finalise the query."""
         try:
             if err is not None:
                 query.reply_err(to_json_bytes(err), encoding=zenoh.Encoding.APPLICATION_JSON)
             else:
-                query.reply(key or str(query.key_expr), to_json_bytes(ok),
+                query.reply(key or str(query.key_expr),
+                            body if body is not None else to_json_bytes(ok),
                             encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception:
             self.counters["errors"] += 1
@@ -541,11 +552,17 @@ class ZenohServer:
         payload = query.payload
         raw = payload.to_bytes() if payload is not None else b""
         if verb == ":status":
-            self._finish(query, ok=self._status(), key=self.keys.status)
+            with side_turn():  # a few hundred µs of Python: in the real-time loop's slack
+                body = to_json_bytes(self._status())
+            self._finish(query, body=body, key=self.keys.status)
             return
         if verb == ":schema":
-            sch = self._schemas() if self._schemas is not None else _command_schemas()
-            self._finish(query, ok=sch, key=self.keys.schema)
+            if self._schemas is not None:
+                with side_turn():
+                    body = to_json_bytes(self._schemas())
+            else:
+                body = _command_schemas_json()  # (its first call takes the turn)
+            self._finish(query, body=body, key=self.keys.schema)
             return
         if verb == ":unknown":
             expr = str(query.key_expr)
@@ -702,7 +719,8 @@ class _Publisher:
             stopping = self._stopping
             t = time.monotonic()
             for srv in servers:
-                srv._drain(t)
+                with side_turn():  # each vehicle's encoding and puts in the loop's slack
+                    srv._drain(t)
             if stopping:
                 return
             if wake.wait(self._poll_s) and not self._stopping:

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bridge.flight.turns import side_turn
 from bridge.wire import ErrorReply, error
 from spider_hil import trajectories as tr
 from spider_link.validate import QUAT_NORM_TOL
@@ -628,8 +629,10 @@ def _as_parsed(svc, model):
 
 
 def _trajectory(svc, model: TrajectoryCmd):
-    traj = build_trajectory(model, float(svc.current_x()[2]))
-    check_reference(traj, svc.config.safety, model.spec.kind)
+    z_m = float(svc.current_x()[2])
+    with side_turn():  # sampling the reference is Python work: in the loop's slack (turns.py)
+        traj = build_trajectory(model, z_m)
+        check_reference(traj, svc.config.safety, model.spec.kind)
     return traj
 
 

@@ -41,6 +41,7 @@ import numpy as np
 
 from bridge.flight.commands import VERBS
 from bridge.flight.supervisor import Mode, MotorState, Supervisor
+from bridge.flight.turns import loop_turn
 from bridge.wire import error, event, reply, state_sample
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
@@ -344,6 +345,10 @@ class ControlLoop:
         self.setpoints_rejected = 0
         self.setpoints_applied = 0
         self.ticks_done = threading.Event()
+        #: A real-time loop wakes the callers of the commands it applied after its turn
+        #: (:meth:`hand_replies`), not in the middle of its round (bridge/flight/turns.py).
+        self.defer_replies = False
+        self.answered: list[Pending] = []
         #: ticks that raised (caught: the loop goes on), the current streak, the last reason
         self.faults = 0
         self.fault_streak = 0
@@ -420,6 +425,7 @@ class ControlLoop:
         flight file's end)."""
         self.running = False
         self.motors_off()
+        self.hand_replies()
         if self.recorder is not None:
             try:
                 self.recorder.end("loop stopped")
@@ -431,11 +437,15 @@ class ControlLoop:
         period = self.period_ns
         t0 = clock.now_ns()
         k = 0
+        self.defer_replies = True
         while not stop.is_set():
             deadline = t0 + k * period
             now = clock.sleep_until(deadline)
             self.t_s = (deadline - t0) * 1e-9
-            self.tick_polled(now, now - deadline, self.t_s)
+            with loop_turn():  # the service's other threads work in the slack (turns.py)
+                self.tick_polled(now, now - deadline, self.t_s)
+            if self.answered:
+                self.hand_replies()
             k += 1
             end = clock.now_ns()
             nxt = t0 + k * period
@@ -801,4 +811,16 @@ class ControlLoop:
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the loop
                 res = error(f"internal error: {type(exc).__name__}: {exc}")
             p.result = res
+            if self.defer_replies:
+                self.answered.append(p)
+            else:
+                p.done.set()
+
+    def hand_replies(self) -> None:
+        """Wake the callers of the commands applied in the turn that just ended (a real-time
+        loop's replies wait for its turn's end: a caller woken in the middle of a round
+        would take the interpreter from it, bridge/flight/turns.py)."""
+        answered = self.answered
+        for p in answered:
             p.done.set()
+        answered.clear()

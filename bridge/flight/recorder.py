@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.flight.supervisor import Mode
+from bridge.flight.turns import side_turn
 
 __all__ = ["RECORD_DTYPE", "FlightRecorder", "Flight", "read_flight", "read_events", "MAGIC",
            "MODE_NAMES", "write_problem", "WRITER_PERIOD_S"]
@@ -296,10 +297,12 @@ class FlightRecorder:
         self._new_block()
 
     def note_event(self, ev: dict) -> None:
-        """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread)."""
+        """Append a supervisor event to the flight's ``.events.jsonl`` sidecar (any thread;
+        ``ev`` is not changed afterwards). The writer encodes it, in its side turn
+        (bridge/flight/turns.py): the loop thread only hands the dict over."""
         sidecar = self._sidecar  # one read: its flight and its path together
         if self.active and sidecar is not None:
-            self._todo.put(("event", *sidecar, json.dumps(ev, default=str)))
+            self._todo.put(("event", *sidecar, ev))
 
     def end(self, reason: str = "") -> None:
         """Close the current flight (its rows are written by the writer thread)."""
@@ -368,9 +371,11 @@ class FlightRecorder:
                 self._fail(f"cannot open a flight file in {self.directory}: "
                            f"{exc.strerror or exc}", flight)
         elif kind == "event":
-            _k, flight, path, text = item
+            _k, flight, path, ev = item
             if flight in unopened:  # no flight file: no sidecar beside it either
                 return
+            with side_turn():  # Python work, in the real-time loop's slack; the file below
+                text = json.dumps(ev, default=str)
             try:
                 with open(path, "a", encoding="utf-8") as fh:
                     fh.write(text + "\n")

@@ -41,6 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from bridge.flight.loop import ControlLoop
+from bridge.flight.turns import loop_turn
 from spider_hil.clock import Clock, MonotonicClock
 
 __all__ = ["SharedLoop"]
@@ -161,6 +162,7 @@ class SharedLoop:
                 except Exception as e:  # noqa: BLE001 - that vehicle's, not the loop's
                     exc = e
                 else:
+                    m.loop.defer_replies = not m.loop.lockstep  # real time: after the round
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
                     resend_s = m.loop.backend.retransmit_s  # inf: a link that never re-sends
                     m.late_ns = int(resend_s * 1e9) if math.isfinite(resend_s) else _NEVER_NS
@@ -239,11 +241,15 @@ class SharedLoop:
             if not self._take_joiners(deadline):
                 return
             clock.sleep_until(deadline)
-            for m in members:
-                lp = m.loop
-                start = clock.now_ns()
-                lp.t_s = (deadline - m.t0_ns) * 1e-9
-                lp.tick_polled(start, start - deadline, lp.t_s)
+            with loop_turn():  # the service's other threads work in the slack (turns.py)
+                for m in members:
+                    lp = m.loop
+                    start = clock.now_ns()
+                    lp.t_s = (deadline - m.t0_ns) * 1e-9
+                    lp.tick_polled(start, start - deadline, lp.t_s)
+            for m in members:  # the commands' callers wake after the round, not in it
+                if m.loop.answered:
+                    m.loop.hand_replies()
             k += 1
             self.rounds += 1
             end = clock.now_ns()

@@ -28,6 +28,7 @@ from bridge.flight.config import ConfigError, ServiceConfig
 from bridge.flight.loop import ControlLoop, Pending
 from bridge.flight.scheduler import SharedLoop
 from bridge.flight.supervisor import Supervisor
+from bridge.flight.turns import side_turn
 from bridge.wire import Outbox, error, event, is_ok, reply
 from spider_hil.clock import Clock, MonotonicClock
 from spider_link.control import stable_link_id
@@ -280,7 +281,7 @@ class FlightService:
         (self._urgent if urgent else self._commands).put(p)
         if not p.done.wait(timeout_s):
             with p.lock:
-                if not p.done.is_set():
+                if p.result is None:  # (applied, its caller not woken yet: the reply stands)
                     p.cancelled = True
                     return error(late)
         return p.result or error("no result")
@@ -311,7 +312,8 @@ class FlightService:
         try:
             if not isinstance(verb, str):
                 raise CommandError("verb must be a string", "verb")
-            model = parse_payload(verb, payload)
+            with side_turn():  # Python work: in the real-time loop's slack (turns.py)
+                model = parse_payload(verb, payload)
         except CommandError as exc:
             return self._reject(exc)
         if verb == "setpoint":  # streamed: no reply from the loop
@@ -328,7 +330,7 @@ class FlightService:
             return self._reject(error("service not running"))
         handler = VERBS[verb]
         try:
-            arg = handler.validate(self, model)
+            arg = handler.validate(self, model)  # (its Python work takes the turn itself)
         except CommandError as exc:
             return self._reject(exc)
         res = self._queue(Pending(verb, arg), handler.urgent, _REPLY_TIMEOUT_S,

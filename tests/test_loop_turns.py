@@ -1,0 +1,114 @@
+"""The real-time loop and the service's other Python work take turns (bridge/flight/turns.py,
+docs/fleet.md "Turns"): a burst of queries and commands from a client never runs inside a
+round of the loop.
+
+A real-time plant hosting three vehicles, three services on one shared real-time loop in
+this process, a Zenoh server for each on loopback, and client sessions that fire ``status``
+queries and commands from several threads at once. Every tick of the loop and every
+status and command parse the servers do are timed where they run; no status and no parse
+may overlap a tick. Without the turns they do, many times a burst: the loop releases the
+interpreter at every socket call of its round, and a waiting thread then takes it.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+
+import pytest
+import service_fixtures as sf
+from stack import wait_until
+
+import bridge.flight.service as service_mod
+from bridge.api.client import CommandRejected, Vehicle
+from bridge.flight.config import load_config
+from bridge.flight.scheduler import SharedLoop
+from bridge.flight.service import FlightService
+from sim_backend.testing import PlantProcess
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime, pytest.mark.serial]
+
+N = 3
+
+
+def _timed(fn, spans: list[tuple[int, int]]):
+    """``fn`` that appends its (start, end) ``time.monotonic_ns`` to ``spans``."""
+    def wrapper(*a, **k):
+        t0 = time.monotonic_ns()
+        try:
+            return fn(*a, **k)
+        finally:
+            spans.append((t0, time.monotonic_ns()))
+    return wrapper
+
+
+def _overlaps(ticks: list[tuple[int, int]], side: list[tuple[int, int]]) -> list:
+    """The side spans that overlap some tick span (both closed intervals, ns)."""
+    ticks = sorted(ticks)
+    starts = [a for a, _b in ticks]
+    bad = []
+    for s0, s1 in side:
+        i = bisect.bisect_right(starts, s1)  # ticks starting at or before the span's end
+        for a, b in ticks[max(0, i - 50):i]:  # (a tick is far shorter than 50 periods)
+            if b >= s0:
+                bad.append(((s0, s1), (a, b)))
+                break
+    return bad
+
+
+def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
+        tmp_path, monkeypatch):
+    ticks: list[tuple[int, int]] = []
+    statuses: list[tuple[int, int]] = []
+    parses: list[tuple[int, int]] = []
+    monkeypatch.setattr(service_mod, "parse_payload",
+                        _timed(service_mod.parse_payload, parses))
+    with PlantProcess(["--vehicles", str(N), "--quiet"]) as plant:
+        shared = SharedLoop()
+        svcs = [FlightService(load_config(None, {
+            "vehicle": f"t{i}", "backend": f"sim+udp://{h}:{p}",
+            "recorder.directory": str(tmp_path / f"t{i}"), "loop.scheduler": "shared"},
+            env={}), scheduler=shared) for i, (h, p) in enumerate(plant.addresses)]
+        for svc in svcs:
+            svc.start(timeout_s=30)
+        try:
+            for svc in svcs:  # the server calls service.status(); the loop, tick_polled
+                svc.status = _timed(svc.status, statuses)
+                svc._loop.tick_polled = _timed(svc._loop.tick_polled, ticks)
+            with sf.zenoh_edge(svcs[0]) as (_s0, ep0), sf.zenoh_edge(svcs[1]) as (_s1, ep1), \
+                    sf.zenoh_edge(svcs[2]) as (_s2, ep2):
+                vs = [Vehicle(f"t{i}", connect=[ep], timeout_s=10.0).open()
+                      for i, ep in enumerate((ep0, ep1, ep2))]
+                try:
+                    wait_until(lambda: len(ticks) > 3 * N, timeout_s=10, what="ticks")
+
+                    def burst(v: Vehicle) -> None:
+                        for _ in range(15):
+                            v.status()
+                            try:
+                                v.land()  # refused in the loop (not flying): parsed first
+                            except CommandRejected:
+                                pass
+
+                    threads = [threading.Thread(target=burst, args=(v,))
+                               for v in vs for _ in range(3)]
+                    for t in threads:
+                        t.start()
+                    for t in threads:
+                        t.join()
+                finally:
+                    for v in vs:
+                        v.close()
+        finally:
+            for svc in svcs:
+                svc.stop()
+    # every query and command of the burst reached its service (none was lost to a busy
+    # queue), while the loop ticked all along
+    assert len(statuses) >= 3 * 3 * 15 and len(parses) >= 3 * 3 * 15
+    assert len(ticks) > 100
+    bad_status = _overlaps(ticks, statuses)
+    bad_parse = _overlaps(ticks, parses)
+    assert not bad_status and not bad_parse, (
+        f"{len(bad_status)} of {len(statuses)} statuses and {len(bad_parse)} of "
+        f"{len(parses)} command parses ran inside a tick; first: {(bad_status + bad_parse)[:3]}")
