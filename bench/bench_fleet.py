@@ -16,10 +16,13 @@ that overran (during the flight, from ``status.loop``), the sensor-to-command la
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
-[--plant-spin-us=US] [--plot=PNG]`` —
+[--plant-spin-us=US] [--rt-priority=auto|0|P] [--plot=PNG]`` —
 runs alternate layouts at each size so both see the same
-host load; ``--lockstep`` flies the same flights with lockstep plants (no overrun figure:
-the loop waits for the plant) and reports vehicle seconds per wall second.
+host load; every loop thread runs at ``loop.realtime_priority = "auto"`` (SCHED_FIFO 10 in
+real time, normal in lockstep: the shipped container configs) unless ``--rt-priority``
+says otherwise (0: normal scheduling, as before 2026-12-21); ``--lockstep`` flies the same
+flights with lockstep plants (no overrun figure: the loop waits for the plant) and reports
+vehicle seconds per wall second.
 """
 
 from __future__ import annotations
@@ -54,13 +57,18 @@ def _cpu_s(pid: int) -> float:
 
 
 def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool,
-                scheduler: str = "own", loop_set: str = "", first: int = 0) -> str:
+                scheduler: str = "own", loop_set: str = "", first: int = 0,
+                rt_priority: str = "0") -> str:
+    """A fleet file: ``rt_priority`` is ``loop.realtime_priority`` (``"auto"``, or an
+    integer as text)."""
     q = "?lockstep=1" if lockstep else ""
     tables = "".join(f'\n[[vehicles]]\nvehicle = "f{first + i:02d}"\nbackend = "{b}{q}"\n'
                      for i, b in enumerate(backends))
+    prio = '"auto"' if rt_priority == "auto" else str(int(rt_priority))
     return (f'gains = "{GAINS}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zport}"]\n'
             f'[recorder]\ndirectory = "{rec}"\n[safety]\nmax_flight_time_s = 600\n'
-            f'[loop]\nscheduler = "{scheduler}"\n{_loop_lines(loop_set)}{tables}')
+            f'[loop]\nscheduler = "{scheduler}"\nrealtime_priority = {prio}\n'
+            f'{_loop_lines(loop_set)}{tables}')
 
 
 def _loop_lines(loop_set: str) -> str:
@@ -82,7 +90,8 @@ def _processes(layout: str, n: int) -> int:
 
 
 def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
-                    loop_set: str = "") -> tuple[list[subprocess.Popen], list[str]]:
+                    loop_set: str = "", rt_priority: str = "auto"
+                    ) -> tuple[list[subprocess.Popen], list[str]]:
     rec = tmp / "flights"
     rec.mkdir()
     procs, eps = [], []
@@ -93,6 +102,7 @@ def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
         zport = free_port("tcp")
         text = _fleet_toml(group, zport, rec, lockstep,
                            "shared" if layout.startswith("shared") else "own", loop_set,
+                           rt_priority=rt_priority,
                            first=g * size)
         cfg = tmp / f"service-{g}.toml"
         cfg.write_text(text)
@@ -146,8 +156,8 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
 
 
 def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str = "",
-            physics: str = "fast", pin: bool = False, plant_spin_us: float | None = None
-            ) -> dict:
+            physics: str = "fast", pin: bool = False, plant_spin_us: float | None = None,
+            rt_priority: str = "auto") -> dict:
     """One fleet flight; per-vehicle and per-run figures (``pin``: the plant on the first
     CPU, every service's loop thread on the last; ``plant_spin_us``: the lockstep plant's
     ``--lockstep-spin-us``, None for its default)."""
@@ -161,7 +171,7 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
     with tempfile.TemporaryDirectory() as tmp_s, PlantProcess(plant_args) as plant:
         tmp = Path(tmp_s)
         backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
-        procs, eps = _start_services(layout, backends, tmp, lockstep, loop_set)
+        procs, eps = _start_services(layout, backends, tmp, lockstep, loop_set, rt_priority)
         try:
             names = [f"f{i:02d}" for i in range(n)]
             first = _open(names[0], eps, timeout_s=60)
@@ -264,6 +274,9 @@ def main(argv: list[str]) -> dict:
                          "(spider-hil plant --cpu, loop.cpu)")
     ap.add_argument("--plant-spin-us", type=float, default=None, metavar="US",
                     help="the lockstep plant's --lockstep-spin-us (default: the plant's)")
+    ap.add_argument("--rt-priority", default="auto",
+                    help='every loop thread\'s loop.realtime_priority: "auto" (default, as the '
+                         'shipped container configs: SCHED_FIFO 10 in real time), 0 or 1-99')
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="draw the curve (worst overruns and CPU against N, per layout)")
     args = ap.parse_args(argv)
@@ -274,7 +287,7 @@ def main(argv: list[str]) -> dict:
         for _ in range(args.runs):
             for layout in layouts:
                 r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
-                            args.physics, args.pin, args.plant_spin_us)
+                            args.physics, args.pin, args.plant_spin_us, args.rt_priority)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:
