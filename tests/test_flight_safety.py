@@ -100,7 +100,10 @@ def test_ready_means_ready_and_hostile_link_input_never_stops_the_loop(tmp_path,
                     wait_until(lambda: _try_arm(v, tries, t_running), timeout_s=15.0,
                                what="arm after running")
                 except AssertionError:
-                    raise AssertionError(f"arm after running: {tries}") from None
+                    # the link's own view, for the record: what the RTT window holds, the
+                    # restarts seen, the TIMESYNC answers counted
+                    raise AssertionError(f"arm after running: {tries[-5:]} (of {len(tries)}); "
+                                         f"link {v.status()['link']}") from None
                 # (a loaded machine delays the first answers: the burst's p95 may refuse
                 # for a moment, a verdict of the same measurement, until it fills)
                 measuring = ("loss not measured yet", "RTT not measured", "RTT being measured",
