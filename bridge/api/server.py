@@ -499,7 +499,8 @@ class ZenohServer:
         """
         backend = self.service.backend
         try:
-            pose = parse_mocap(sample.payload.to_bytes(), self.max_payload_bytes)
+            with side_turn():  # (a stream: each parse in the real-time loop's slack)
+                pose = parse_mocap(sample.payload.to_bytes(), self.max_payload_bytes)
         except CommandError as exc:
             self._mocap_rejected(exc.as_reply()["error"])
             return

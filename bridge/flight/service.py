@@ -465,7 +465,8 @@ class FlightService:
             of a run) and in ``status()["setpoints"]``.
         """
         try:
-            model = parse_payload("setpoint", payload)
+            with side_turn():  # a stream of them: each parse in the real-time loop's slack
+                model = parse_payload("setpoint", payload)
         except CommandError as exc:
             self.note_rejected_stream("setpoint", exc.as_reply()["error"])
             return self._reject(exc)

@@ -12,11 +12,12 @@ by up to 100 ms, longer than the vehicle's command watchdog (docs/BENCHMARKS.md)
 So they take turns. A real-time loop holds :func:`loop_turn` while it computes (a round of
 a shared loop, a tick of a loop of its own; never while it sleeps), and every other thread
 that does Python work of some length holds :func:`side_turn` around that work — only the
-work, never a wait or a file-system call: a status and its encoding, a command's parsing,
-a trajectory's sampling, the publisher's encoding of a vehicle's samples. The side threads
-first queue among themselves, so at most one of them ever waits beside the loop: a round
-that comes due while one holds its turn waits for that one piece of work (≈ 0.4 ms for a
-status), never for a queue of them. A lockstep loop has no deadline to keep and never takes
+work, never a wait or a file-system call: a status and its encoding, a command's (a
+setpoint's, a pose's) parsing, a trajectory's sampling, the publisher's encoding of a
+vehicle's samples, the recorder's encoding of an event. The side threads first queue among
+themselves, so at most one of them ever waits beside the loop: a round that comes due while
+one holds its turn waits for that one piece of work (≈ 0.4 ms for a status), never for a
+queue of them. A lockstep loop has no deadline to keep and never takes
 the turn (the other threads then only take turns among themselves).
 
 Order: the turn is the outermost lock a thread takes (nothing holding another lock asks
