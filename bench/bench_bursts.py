@@ -103,7 +103,7 @@ def main(argv: list[str]) -> dict:
         backends = [f"sim+udp://{h}:{p}" for h, p in plant.addresses]
         (tmp / "fleet.toml").write_text(_fleet_toml(backends, zport, rec, False, "shared",
                                                     a.loop_set, rt_priority=a.rt_priority))
-        log = open(tmp / "serve.log", "w")  # noqa: SIM115 - closed with the process
+        log = open(tmp / "serve.log", "w")
         srv = subprocess.Popen([*EXE, "serve", "--config", str(tmp / "fleet.toml")], cwd=tmp,
                                stdout=subprocess.DEVNULL, stderr=log)
         try:
