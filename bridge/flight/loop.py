@@ -418,6 +418,8 @@ class ControlLoop:
     def begin(self) -> None:
         """The vehicle's first tick comes next."""
         self.backend.loop_started()  # the link's quality is measured from now (not the start-up)
+        # real time (a loop of its own or a shared one): replies after the turn (turns.py)
+        self.defer_replies = not self.lockstep
         self.running = True
 
     def finish(self) -> None:
@@ -437,7 +439,6 @@ class ControlLoop:
         period = self.period_ns
         t0 = clock.now_ns()
         k = 0
-        self.defer_replies = True
         while not stop.is_set():
             deadline = t0 + k * period
             now = clock.sleep_until(deadline)

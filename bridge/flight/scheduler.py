@@ -162,7 +162,6 @@ class SharedLoop:
                 except Exception as e:  # noqa: BLE001 - that vehicle's, not the loop's
                     exc = e
                 else:
-                    m.loop.defer_replies = not m.loop.lockstep  # real time: after the round
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
                     resend_s = m.loop.backend.retransmit_s  # inf: a link that never re-sends
                     m.late_ns = int(resend_s * 1e9) if math.isfinite(resend_s) else _NEVER_NS
