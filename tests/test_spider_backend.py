@@ -397,9 +397,12 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
                 b.loop_started()
                 # the backend ignores answers to requests of the loop's first 100 ms
                 proxy.after_ns = time.monotonic_ns() + 120_000_000
-                refusals: set[str] = set()
-                allowed_at = None  # answers in the window when arm was first allowed
-                t0 = t_allowed = None  # plant time (s): first sample, first allowed
+                # each pass: (answers in the window, how many of them over the limit, the
+                # gate's verdict); "over the limit" is read from the window itself (white
+                # box): the held answers arrive 10 ms apart, so the window may hold one of
+                # two for a pass, and a busy host may add a slow answer of its own
+                passes: list[tuple[int, int, bool, str]] = []
+                t0 = t_allowed = None  # plant time (s): first sample, judged allowed
                 while True:
                     obs = b.wait(2.0)
                     assert obs is not None, "the plant stopped answering"
@@ -407,23 +410,26 @@ def test_rtt_gate_judges_a_p95_of_twenty_answers_and_more(slow, delay_s):
                     b.send(obs.t_s, np.zeros(4), False)
                     ok, why = b.arm_allowed()
                     s = b.link_stats()
-                    if ok and allowed_at is None:
-                        allowed_at, t_allowed = s["rtt_samples"], obs.t_s
-                    else:
-                        refusals.add(why.split(" (")[0].split(" p95")[0])
+                    n_over = sum(r > 100.0 for r in b._rtts_ms)
+                    passes.append((s["rtt_samples"], n_over, ok, why))
                     if s["rtt_samples"] >= 50:  # the window is full: judge
                         break
-                    if slow < 10 and allowed_at is not None and proxy.held == slow \
-                            and s["rtt_max_ms"] >= 200:
-                        break  # allowed with the late answers in the window: judge
+                    if slow < 10 and ok and n_over == slow and s["rtt_max_ms"] >= 200:
+                        t_allowed = obs.t_s
+                        break  # allowed with every late answer in the window: judge
+                refusals = {w.split(" (")[0].split(" p95")[0] for _, _, k, w in passes if not k}
                 assert "RTT being measured" in refusals, refusals
+                # while both late answers sit among 20 to 39, they are the p95 (nearest rank)
+                set_by_two = [(n, k, w) for n, m, k, w in passes if m == 2 and 20 <= n < 40]
                 if slow == 1:
                     assert ok and s["rtt_max_ms"] >= 200, (why, s)
                     assert "RTT" not in refusals, refusals  # never refused for the p95
                 elif slow == 2:
                     assert ok and s["rtt_max_ms"] >= 200, (why, s)
-                    assert "RTT" in refusals, refusals  # refused while twenty held them
-                    assert allowed_at < 50, (allowed_at, s)  # outvoted within the burst
+                    assert set_by_two, passes  # the window held both among fewer than 40
+                    assert all(not k and w.startswith("RTT p95") for _, k, w in set_by_two), \
+                        set_by_two  # refused while twenty (to 39) held them
+                    assert s["rtt_samples"] < 50, s  # outvoted within the burst
                     # ... in plant time, within the burst's 2 s (+0.5 s margin: the first
                     # answers come 0.1 s after the start); the old 20-answer burst, then
                     # 2 Hz, took 10 s to outvote them
