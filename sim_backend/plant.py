@@ -768,7 +768,7 @@ class Plant:
         v = self.vehicles[i]
         link = self.links[i]
         if link.impairment is None:
-            # one datagram per wake-up: the next select returns at once if more are queued
+            # one datagram a call: the caller selects again while more are queued
             try:
                 data, addr = link._sock.recvfrom(65535)  # noqa: SLF001
             except (BlockingIOError, InterruptedError, ConnectionRefusedError):
@@ -900,14 +900,40 @@ class Plant:
             if time.monotonic_ns() >= end:
                 return set()
 
+    #: Real time: at most this many reads of every link before a step (each pass of
+    #: ``select`` reads one datagram of every link that has one): 12,800 datagrams a second
+    #: per vehicle at 200 Hz. What is left stays queued for the next step, and the kernel
+    #: drops what overflows the socket's buffer (a flood; counted in the link's drops).
+    MAX_RX_PASSES = 64
+
+    def _receive_before_step(self, fdl: list[int], fds: dict, impaired: list[int],
+                             now_ns: int) -> None:
+        """Real time: everything that arrived since the last step, as the onboard relay's
+        ``receive_all`` does at each 5 ms hook: datagrams of links that have them
+        (``select`` with no wait), one a link per pass, until none is left."""
+        for _ in range(self.MAX_RX_PASSES):
+            r, _, _ = select.select(fdl, [], [], 0) if fdl else ((), (), ())
+            if not r:
+                break
+            for f in r:
+                self._receive(fds[f], now_ns)
+        for i in impaired:
+            self._receive(i, now_ns)
+
     def _serve_realtime(self, stop: threading.Event) -> None:
+        """Step at absolute deadlines; read the links just before each step, never on
+        arrival (a vehicle's commands, TIMESYNC and the rest wait for its next step, as on
+        the drone). Between steps the thread sleeps on the clock alone, so a datagram never
+        wakes it: with twenty vehicles, a command a vehicle-tick would otherwise cost the
+        service's loop a wake-up of this process each."""
         cfg = self.cfg
         _set_timer_slack_ns(1000)
         period_ns = cfg.period_us * 1000
         spin_ns = int(cfg.spin_s * 1e9)
-        fds = {link.fileno(): i for i, link in enumerate(self.links)}
-        fdl = list(fds)
         impaired = [i for i, link in enumerate(self.links) if link.impairment is not None]
+        fds = {link.fileno(): i for i, link in enumerate(self.links)
+               if link.impairment is None}
+        fdl = list(fds)
         vehicles = self.vehicles
         now = time.monotonic_ns()
         hb_next = [now + int(cfg.heartbeat_period_s * 1e9)]
@@ -928,6 +954,7 @@ class Plant:
                     self.skipped += int(missed)
                     deadline = now  # re-anchor: plant time now lags the wall clock
                     missed = 0
+                self._receive_before_step(fdl, fds, impaired, now)
                 for _ in range(int(missed) + 1):
                     for i, v in enumerate(vehicles):
                         v.realtime_step(now)
@@ -936,6 +963,7 @@ class Plant:
                         if v.remote is not None:
                             self._send(i, v.state_datagram())
                     deadline += period_ns
+                self._housekeeping(now, hb_next, stats_next)
                 continue
             wait_ns = deadline - now - spin_ns
             if wait_ns > 0:
@@ -943,11 +971,9 @@ class Plant:
                     due = self._pending_due_ns()
                     if due is not None:
                         wait_ns = max(0, min(wait_ns, due - now))
-                r, _, _ = select.select(fdl, [], [], wait_ns * 1e-9)
-                now = time.monotonic_ns()
-                ready = {fds[f] for f in r}
-                ready.update(impaired)
-                for i in ready:
-                    self._receive(i, now)
-                self._housekeeping(now, hb_next, stats_next)
+                time.sleep(wait_ns * 1e-9)
+                if impaired:  # held datagrams of an impaired link that fell due
+                    now = time.monotonic_ns()
+                    for i in impaired:
+                        self._receive(i, now)
             # else: spin until the deadline

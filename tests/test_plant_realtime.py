@@ -159,3 +159,50 @@ def test_realtime_rejects_delayed_and_reordered_commands():
         stats = p.stop()
     assert stats["returncode"] == 0
     assert stats["stale"] >= 2
+
+
+@pytest.mark.realtime
+def test_realtime_plant_reads_its_links_at_its_steps_only():
+    """In real time the plant handles what arrived just before each step, as the onboard
+    relay reads its link in its 5 ms hook, and never on arrival: no datagram wakes it, so a
+    service sending a fleet's commands never pays for waking it. In-process, real UDP: every
+    datagram is handled at the very instant (``now_ns``) of a step, and each of twenty
+    TIMESYNC requests sent at scattered moments is answered."""
+    import random
+    import threading
+
+    from sim_backend.plant import Plant, PlantConfig
+
+    cfg = PlantConfig(port=0, vehicles=2)
+    with Plant(cfg) as plant:
+        handled, stepped = [], set()
+        receive, vehicles = plant._receive, plant.vehicles  # noqa: SLF001
+        plant._receive = lambda i, now_ns: (handled.append(now_ns), receive(i, now_ns))[1]
+        for v in vehicles:
+            step = v.realtime_step
+            v.realtime_step = lambda now_ns, step=step: (stepped.add(now_ns), step(now_ns))[1]
+        stop = threading.Event()
+        th = threading.Thread(target=plant.serve_forever, args=(stop,), daemon=True)
+        th.start()
+        peers = [UdpLink(remote=a).open() for a in plant.addresses]
+        codec = MavCodec(C.SERVICE_SYSTEM_ID, C.SERVICE_COMPONENT_ID)
+        rng = random.Random(7)
+        answers: set[int] = set()  # the requests' ts1, echoed
+        try:
+            for k in range(20):
+                time.sleep(rng.uniform(0.0, 0.013))  # scattered over the 5 ms period
+                peers[k % 2].send(codec.encode(mavlink.MAVLink_timesync_message(0, k + 1)))
+            deadline = time.monotonic() + 10.0
+            while len(answers) < 20 and time.monotonic() < deadline:
+                for p in peers:
+                    for data, _ in p.recv(0.02):
+                        answers |= {m.ts1 for m in codec.decode(data)
+                                    if m.get_type() == "TIMESYNC"}
+        finally:
+            stop.set()
+            th.join(10)
+            for p in peers:
+                p.close()
+    assert answers == set(range(1, 21))
+    assert len(handled) >= 20 and stepped
+    assert set(handled) <= stepped, sorted(set(handled) - stepped)[:5]  # only at steps
