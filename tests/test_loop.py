@@ -13,10 +13,12 @@ from collections import deque
 import numpy as np
 import pytest
 
+import bridge.flight.turns as turns
 from bridge.backends.base import BackendBase, IdentityEstimator, LinkHealth, Observation
 from bridge.flight.config import SafetyConfig
 from bridge.flight.loop import ControlLoop, Pending, TimingStats
 from bridge.flight.supervisor import Mode, Supervisor
+from bridge.flight.turns import TURN_LEAD_NS, realtime_loop, turn_lead_ns
 from spider_hil.clock import ManualClock
 from spider_hil.controller import TrackingController
 from spider_hil.gaintable import load_table
@@ -350,3 +352,22 @@ def test_a_non_finite_estimate_never_reaches_the_controller(schedule, bad):
     assert np.isfinite(loop.x).all()
     assert loop.sup.mode == Mode.FAILSAFE
     assert events[-1]["to"] == "FAILSAFE"
+
+
+def test_the_turn_lead_leaves_the_side_threads_a_fifth_of_the_period(monkeypatch):
+    """A real-time loop takes its turn ``TURN_LEAD_NS`` (1 ms) before its deadline, less
+    when its last round and the lead would leave the service's other threads under a fifth
+    of the period, and never while another real-time loop of the process takes turns."""
+    monkeypatch.setattr(turns, "_running", [0])  # this process's loops, counted afresh
+    period = 5_000_000
+    assert TURN_LEAD_NS == 1_000_000
+    with realtime_loop():
+        assert turn_lead_ns(period, 0) == TURN_LEAD_NS
+        assert turn_lead_ns(period, 3_000_000) == TURN_LEAD_NS  # 3 + 1 + 1 = 5 ms
+        assert turn_lead_ns(period, 3_600_000) == 400_000
+        assert turn_lead_ns(period, 4_500_000) == 0
+        assert turn_lead_ns(1_000_000, 0) == 200_000  # 1 kHz: a fifth of the period
+        with realtime_loop():  # two loops of their own in one process
+            assert turn_lead_ns(period, 0) == 0
+        assert turn_lead_ns(period, 0) == TURN_LEAD_NS
+    assert turn_lead_ns(period, 0) == 0  # no real-time loop running

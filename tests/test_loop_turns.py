@@ -6,7 +6,8 @@ A real-time plant hosting three vehicles, three services on one shared real-time
 this process, a Zenoh server for each on loopback, and client sessions that fire ``status``
 queries and commands from several threads at once. Every tick of the loop and every
 status and command parse the servers do are timed where they run; no status and no parse
-may overlap a tick. Without the turns they do, many times a burst: the loop releases the
+may overlap a tick, nor the loop's turn, which it takes ``TURN_LEAD_NS`` before each round's
+deadline. Without the turns they do, many times a burst: the loop releases the
 interpreter at every socket call of its round, and a waiting thread then takes it.
 """
 
@@ -20,12 +21,15 @@ import pytest
 import service_fixtures as sf
 from stack import wait_until
 
+import bridge.flight.scheduler as scheduler_mod
 import bridge.flight.service as service_mod
 from bridge.api.client import CommandRejected, Vehicle
 from bridge.flight.config import load_config
 from bridge.flight.scheduler import SharedLoop
 from bridge.flight.service import FlightService
+from bridge.flight.turns import TURN_LEAD_NS, loop_turn
 from sim_backend.testing import PlantProcess
+from spider_hil.clock import MonotonicClock
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime, pytest.mark.serial]
 
@@ -41,6 +45,34 @@ def _timed(fn, spans: list[tuple[int, int]]):
         finally:
             spans.append((t0, time.monotonic_ns()))
     return wrapper
+
+
+class _TurnAndClock:
+    """The shared loop's turn and clock, recorded: when its thread held the turn, and at
+    each of its sleeps whether it held it."""
+
+    def __init__(self):
+        self.lock, self.clock = loop_turn(), MonotonicClock()
+        self.held = False
+        self.spans: list[tuple[int, int]] = []  # (taken, given back), ns
+        self.sleeps: list[tuple[int, bool]] = []  # (until, holding the turn)
+
+    def __enter__(self):
+        self.lock.acquire()
+        self.t, self.held = time.monotonic_ns(), True
+        return self
+
+    def __exit__(self, *exc):
+        self.held = False
+        self.spans.append((self.t, time.monotonic_ns()))
+        self.lock.release()
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        self.sleeps.append((deadline_ns, self.held))
+        return self.clock.sleep_until(deadline_ns)
 
 
 def _overlaps(ticks: list[tuple[int, int]], side: list[tuple[int, int]]) -> list:
@@ -64,8 +96,10 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     parses: list[tuple[int, int]] = []
     monkeypatch.setattr(service_mod, "parse_payload",
                         _timed(service_mod.parse_payload, parses))
+    turn = _TurnAndClock()
+    monkeypatch.setattr(scheduler_mod, "loop_turn", lambda: turn)
     with PlantProcess(["--vehicles", str(N), "--quiet"]) as plant:
-        shared = SharedLoop()
+        shared = SharedLoop(clock=turn)
         svcs = [FlightService(load_config(None, {
             "vehicle": f"t{i}", "backend": f"sim+udp://{h}:{p}",
             "recorder.directory": str(tmp_path / f"t{i}"), "loop.scheduler": "shared"},
@@ -107,8 +141,20 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     # queue), while the loop ticked all along
     assert len(statuses) >= 3 * 3 * 15 and len(parses) >= 3 * 3 * 15
     assert len(ticks) > 100
-    bad_status = _overlaps(ticks, statuses)
-    bad_parse = _overlaps(ticks, parses)
-    assert not bad_status and not bad_parse, (
-        f"{len(bad_status)} of {len(statuses)} statuses and {len(bad_parse)} of "
-        f"{len(parses)} command parses ran inside a tick; first: {(bad_status + bad_parse)[:3]}")
+    for spans, what in ((ticks, "a tick"), (turn.spans, "the loop's turn")):
+        bad_status = _overlaps(spans, statuses)
+        bad_parse = _overlaps(spans, parses)
+        assert not bad_status and not bad_parse, (
+            f"{len(bad_status)} of {len(statuses)} statuses and {len(bad_parse)} of "
+            f"{len(parses)} command parses ran inside {what}; first: "
+            f"{(bad_status + bad_parse)[:3]}")
+    # each round: a sleep to its deadline less the lead without the turn, then to the
+    # deadline holding it; the lead is the full one unless the last round ran long
+    leads = []
+    for (until0, held0), (until1, held1) in zip(turn.sleeps, turn.sleeps[1:], strict=False):
+        if held1:
+            assert not held0, turn.sleeps[:6]
+            leads.append(until1 - until0)
+    assert len(leads) > 100 and all(0 <= d <= TURN_LEAD_NS for d in leads), \
+        sorted(set(leads))[:5]
+    assert TURN_LEAD_NS in leads

@@ -41,7 +41,7 @@ import numpy as np
 
 from bridge.flight.commands import VERBS
 from bridge.flight.supervisor import Mode, MotorState, Supervisor
-from bridge.flight.turns import loop_turn
+from bridge.flight.turns import loop_turn, realtime_loop, turn_lead_ns
 from bridge.wire import error, event, reply, state_sample
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
@@ -389,7 +389,8 @@ class ControlLoop:
             if self.lockstep:
                 self._run_lockstep(stop)
             else:
-                self._run_realtime(stop)
+                with realtime_loop():
+                    self._run_realtime(stop)
         except BaseException as exc:  # noqa: BLE001 - reported through status()
             self.error = exc
             raise
@@ -439,12 +440,15 @@ class ControlLoop:
         period = self.period_ns
         t0 = clock.now_ns()
         k = 0
+        tick_ns = 0  # the last tick's length from its deadline
         while not stop.is_set():
             deadline = t0 + k * period
-            now = clock.sleep_until(deadline)
-            self.t_s = (deadline - t0) * 1e-9
+            clock.sleep_until(deadline - turn_lead_ns(period, tick_ns))
             with loop_turn():  # the service's other threads work in the slack (turns.py)
+                now = clock.sleep_until(deadline)
+                self.t_s = (deadline - t0) * 1e-9
                 self.tick_polled(now, now - deadline, self.t_s)
+                tick_ns = clock.now_ns() - deadline
             if self.answered:
                 self.hand_replies()
             k += 1

@@ -41,7 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from bridge.flight.loop import ControlLoop
-from bridge.flight.turns import loop_turn
+from bridge.flight.turns import loop_turn, realtime_loop, turn_lead_ns
 from spider_hil.clock import Clock, MonotonicClock
 
 __all__ = ["SharedLoop"]
@@ -208,7 +208,8 @@ class SharedLoop:
             if first.lockstep:
                 self._run_lockstep(first)
             else:
-                self._run_realtime(first)
+                with realtime_loop():
+                    self._run_realtime(first)
         except BaseException as exc:  # noqa: BLE001 - every vehicle of the loop is told
             self.error = exc
             with self._lock:
@@ -233,19 +234,22 @@ class SharedLoop:
         period = first.period_ns
         t0 = now
         k = 0
+        round_ns = 0  # the last round's length from its deadline
         members = self._members
         while True:
             self._drop_stopped()
             deadline = t0 + k * period
             if not self._take_joiners(deadline):
                 return
-            clock.sleep_until(deadline)
+            clock.sleep_until(deadline - turn_lead_ns(period, round_ns))
             with loop_turn():  # the service's other threads work in the slack (turns.py)
+                clock.sleep_until(deadline)
                 for m in members:
                     lp = m.loop
                     start = clock.now_ns()
                     lp.t_s = (deadline - m.t0_ns) * 1e-9
                     lp.tick_polled(start, start - deadline, lp.t_s)
+                round_ns = clock.now_ns() - deadline
             for m in members:  # the commands' callers wake after the round, not in it
                 if m.loop.answered:
                     m.loop.hand_replies()

@@ -20,6 +20,14 @@ one holds its turn waits for that one piece of work (≈ 0.4 ms for a status), n
 queue of them. A lockstep loop has no deadline to keep and never takes
 the turn (the other threads then only take turns among themselves).
 
+A real-time loop takes its turn :data:`TURN_LEAD_NS` before its deadline and sleeps the
+rest holding it (:func:`turn_lead_ns`), so that a piece of side work that begins just before
+the deadline has that long to end before the round is due, and none begins after. The lead
+shrinks so that it and a round as long as the last one leave the side threads a fifth of
+the period (a loop that runs long never starves the threads that parse its commands), and
+is waived while more than one real-time loop runs in the process (loops of their own, one per
+vehicle: each would hold the one turn through its lead, and theirs add up).
+
 Order: the turn is the outermost lock a thread takes (nothing holding another lock asks
 for it), and it is not re-entrant (no side work runs inside a side turn or a loop turn).
 """
@@ -30,10 +38,54 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["loop_turn", "side_turn"]
+__all__ = ["TURN_LEAD_NS", "loop_turn", "realtime_loop", "side_turn",
+           "turn_lead_ns"]
 
 _LOOP = threading.Lock()  # the loop's turn, and the one side thread waiting beside it
 _SIDE = threading.Lock()  # the side threads' queue
+_COUNT = threading.Lock()
+_running = [0]  # real-time loops running in the process
+
+
+#: How long before its deadline a real-time loop takes its turn (ns): longer than a piece
+#: of side work (a ``status`` and its JSON, ≈ 0.4 ms of Python) takes on a busy host.
+TURN_LEAD_NS = 1_000_000
+
+
+def turn_lead_ns(period_ns: int, last_round_ns: int) -> int:
+    """How long before its next deadline a real-time loop takes its turn (ns).
+
+    Parameters
+    ----------
+    period_ns : int
+        The loop's period (ns).
+    last_round_ns : int
+        How long its last round (or tick) held the turn, from its deadline (ns).
+
+    Returns
+    -------
+    int
+        :data:`TURN_LEAD_NS` (at most a fifth of the period), shortened so that the lead
+        and a round as long as the last leave the side threads a fifth of the period (0
+        when the round alone takes more); 0 while other real-time loops run here.
+    """
+    if _running[0] != 1:
+        return 0
+    return max(0, min(TURN_LEAD_NS, period_ns // 5,
+                      period_ns - period_ns // 5 - last_round_ns))
+
+
+@contextmanager
+def realtime_loop() -> Iterator[None]:
+    """``with realtime_loop(): …`` around a real-time loop's run: counts the loops that
+    take the turn, for :func:`turn_lead_ns`."""
+    with _COUNT:
+        _running[0] += 1
+    try:
+        yield
+    finally:
+        with _COUNT:
+            _running[0] -= 1
 
 
 def loop_turn() -> threading.Lock:
