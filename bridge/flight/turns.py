@@ -9,16 +9,17 @@ the loop's round, not its slack: measured on this repository's VM, twenty ``stat
 queries at once stretched a twenty-vehicle round by 20–50 ms, and twenty ``arm`` commands
 by up to 100 ms, longer than the vehicle's command watchdog (docs/BENCHMARKS.md).
 
-So they take turns. A real-time loop holds :func:`loop_turn` while it computes (a round of
-a shared loop, a tick of a loop of its own; never while it sleeps), and every other thread
-that does Python work of some length holds :func:`side_turn` around that work — only the
-work, never a wait or a file-system call: a status and its encoding, a command's (a
-setpoint's, a pose's) parsing, a trajectory's sampling, the publisher's encoding of a
-vehicle's samples, the recorder's encoding of an event. The side threads first queue among
-themselves, so at most one of them ever waits beside the loop: a round that comes due while
-one holds its turn waits for that one piece of work (≈ 0.4 ms for a status), never for a
-queue of them. A lockstep loop has no deadline to keep and never takes
-the turn (the other threads then only take turns among themselves).
+So they take turns. A real-time loop holds :func:`loop_turn` while it computes (a round
+of a shared loop, a tick of a loop of its own; never while it sleeps, but for its lead
+below), and every other thread that does Python work of some length holds
+:func:`side_turn` around that work — only the work, never a wait or a file-system call: a
+status and its encoding, a command's (a setpoint's, a pose's) parsing, a trajectory's
+sampling, the publisher's encoding of a vehicle's samples, the recorder's encoding of an
+event. The side threads first queue among themselves, so at most one of them ever waits
+beside the loop: a round that comes due while one holds its turn waits for that one piece
+of work (≈ 0.4 ms for a status), never for a queue of them. A lockstep loop has no
+deadline to keep and never takes the turn (the other threads then only take turns among
+themselves).
 
 A real-time loop takes its turn :data:`TURN_LEAD_NS` before its deadline and sleeps the
 rest holding it (:func:`turn_lead_ns`), so that a piece of side work that begins just before
