@@ -120,3 +120,55 @@ def test_an_unknown_queued_verb_is_refused_not_raised():
     loop._take_commands(0.0, 0.0, True)
     assert p.result == {"ok": False, "error": "unknown command 'frobnicate'", "field": "verb"}
     assert isinstance(loop.urgent, queue.SimpleQueue)
+
+
+def test_a_tick_applies_no_more_queued_commands_than_its_grant():
+    """A shared real-time loop grants each vehicle its queued commands round by round
+    (``cmd_grant``); the urgent ``kill`` needs no grant."""
+    loop, _events = _loop(_Backend(kill_sent=True))
+    held = [Pending("hold", parse_payload("hold", None)) for _ in range(3)]
+    for p in held:
+        loop.commands.put(p)
+    loop.cmd_grant = 0
+    kill = Pending("kill", parse_payload("kill", None))
+    loop.urgent.put(kill)
+    loop._take_commands(0.0, 0.0, True)
+    assert kill.done.is_set() and not any(p.done.is_set() for p in held)
+    loop.cmd_grant = 2
+    loop._take_commands(0.0, 0.0, True)
+    assert [p.done.is_set() for p in held] == [True, True, False]
+
+
+def test_a_shared_loop_grants_queued_commands_in_turn_across_its_vehicles():
+    """At most ``COMMANDS_PER_ROUND`` a round in all, shared by the vehicles that have
+    some, taken in turn from where the last round stopped: one vehicle flooded with
+    commands delays another's by a round at most per ``COMMANDS_PER_ROUND`` waiting."""
+    from bridge.flight.scheduler import COMMANDS_PER_ROUND, SharedLoop
+
+    assert COMMANDS_PER_ROUND == 4
+    shared = SharedLoop()
+    loops = [types.SimpleNamespace(commands=queue.SimpleQueue(), cmd_grant=0)
+             for _ in range(6)]
+    shared._members = [types.SimpleNamespace(loop=lp) for lp in loops]
+
+    def round_() -> list[int]:
+        shared.grant_commands()
+        grants = [lp.cmd_grant for lp in loops]
+        for lp in loops:  # each applies what it was granted
+            for _ in range(lp.cmd_grant):
+                if not lp.commands.empty():
+                    lp.commands.get_nowait()
+        return grants
+
+    assert round_() == [0] * 6  # nothing queued: nothing granted
+    for _ in range(50):
+        loops[0].commands.put("flood")
+    for lp in loops[1:]:
+        lp.commands.put("one")
+    assert round_() == [1, 1, 1, 1, 0, 0]
+    assert round_() == [1, 0, 0, 0, 1, 1]  # from vehicle 4 on, around to the flooder
+    assert [lp.commands.empty() for lp in loops[1:]] == [True] * 5
+    assert round_() == [4, 0, 0, 0, 0, 0]  # alone: the whole round's grant
+    loops[3].commands.put("late")
+    assert round_() == [2, 0, 0, 2, 0, 0]
+    assert round_() == [4, 0, 0, 0, 0, 0]

@@ -158,3 +158,54 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     assert len(leads) > 100 and all(0 <= d <= TURN_LEAD_NS for d in leads), \
         sorted(set(leads))[:5]
     assert TURN_LEAD_NS in leads
+
+
+def test_a_fleet_s_commands_queued_at_once_are_applied_a_few_a_round(tmp_path):
+    """Six vehicles on one real-time shared loop; one command queued for each at once (in
+    a side turn, so no round starts between them), and ten more for the first. At most
+    ``COMMANDS_PER_ROUND`` are applied in any round, the five single ones within two
+    rounds of the first, and every one of them is answered."""
+    from bridge.flight.commands import parse_payload
+    from bridge.flight.loop import Pending
+    from bridge.flight.scheduler import COMMANDS_PER_ROUND
+    from bridge.flight.turns import side_turn
+
+    n = 6
+    applied: list[tuple[int, int]] = []  # (round, vehicle)
+    with PlantProcess(["--vehicles", str(n), "--quiet"]) as plant:
+        shared = SharedLoop()
+        svcs = [FlightService(load_config(None, {
+            "vehicle": f"g{i}", "backend": f"sim+udp://{h}:{p}",
+            "recorder.directory": None, "loop.scheduler": "shared"},
+            env={}), scheduler=shared) for i, (h, p) in enumerate(plant.addresses)]
+        for svc in svcs:
+            svc.start(timeout_s=30)
+        try:
+            for i, svc in enumerate(svcs):
+                lp = svc._loop
+                apply = lp._apply
+
+                def recorded(p, fresh, i=i, apply=apply):
+                    applied.append((shared.rounds, i))
+                    return apply(p, fresh)
+                lp._apply = recorded
+            wait_until(lambda: shared.rounds > 5, timeout_s=10, what="rounds")
+            pend = [(i, Pending("hold", parse_payload("hold", None)))
+                    for i in [0] * 10 + list(range(n))]
+            with side_turn():  # no round runs meanwhile
+                for i, p in pend:
+                    svcs[i]._loop.commands.put(p)
+            for _i, p in pend:
+                assert p.done.wait(10), "a command was never answered"
+        finally:
+            for svc in svcs:
+                svc.stop()
+    assert all(p.result is not None and not p.result["ok"] for _i, p in pend)  # not flying
+    per_round: dict[int, int] = {}
+    for r, _i in applied:
+        per_round[r] = per_round.get(r, 0) + 1
+    assert len(applied) == len(pend) and max(per_round.values()) <= COMMANDS_PER_ROUND, \
+        per_round
+    first = min(per_round)
+    singles = [r for r, i in applied if i != 0] + [min(r for r, i in applied if i == 0)]
+    assert max(singles) <= first + 1, applied  # each vehicle's first within two rounds

@@ -7,7 +7,8 @@ Each tick:
    blocks); lockstep: ``backend.wait()`` for the plant's next state (the plant's time is the
    loop's time, so a flight runs as fast as the work allows);
 2. the estimator folds it in (identity for truth links);
-3. queued commands (the urgent ``kill`` first, then at most 8 others; each by its handler in
+3. queued commands (the urgent ``kill`` first, then at most 8 others, or the tick's share
+   of a shared real-time loop's four a round; each by its handler in
    :data:`bridge.flight.commands.VERBS`) and the newest streamed setpoint are applied
    (:class:`Supervisor`);
 4. the supervisor's safety rules and mode progression;
@@ -301,6 +302,10 @@ class ControlLoop:
         self.clock = clock or MonotonicClock()
         self.commands = commands if commands is not None else queue.SimpleQueue()
         self.urgent = urgent if urgent is not None else queue.SimpleQueue()
+        #: queued (not urgent) commands this tick may apply; None: ``COMMANDS_PER_TICK``.
+        #: A shared real-time loop grants them round by round across its vehicles
+        #: (:meth:`bridge.flight.scheduler.SharedLoop.grant_commands`).
+        self.cmd_grant: int | None = None
         self.telemetry = telemetry if telemetry is not None else deque(maxlen=512)
         self.telemetry_every = max(1, int(telemetry_every))
         self.recorder = recorder
@@ -795,9 +800,11 @@ class ControlLoop:
 
     def _take_commands(self, t_s: float, wall_s: float, fresh: bool) -> None:
         """Apply the urgent commands first, then the others in arrival order (each queue
-        bounded per tick: a flood cannot stretch a tick)."""
+        bounded per tick: a flood cannot stretch a tick; the others also by
+        :attr:`cmd_grant`)."""
         self.sup.at(t_s, wall_s, self.x)
-        for q, most in ((self.urgent, URGENT_PER_TICK), (self.commands, COMMANDS_PER_TICK)):
+        grant = COMMANDS_PER_TICK if self.cmd_grant is None else self.cmd_grant
+        for q, most in ((self.urgent, URGENT_PER_TICK), (self.commands, grant)):
             for _ in range(most):
                 try:
                     p = q.get_nowait()

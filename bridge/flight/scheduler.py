@@ -68,6 +68,13 @@ class _Member:
     late_ns: int = 0  # lockstep: no state for this long, tick on the last (the re-send)
 
 
+#: Real time: queued commands (all but the urgent ``kill``) applied per round across the
+#: loop's vehicles. Applying one costs the round 0.15–0.5 ms (an ``arm``'s checks, the
+#: events); twenty at once, a client's command to a whole fleet, stretched a round past
+#: its period (docs/fleet.md, "Commands to a whole fleet").
+COMMANDS_PER_ROUND = 4
+
+
 class SharedLoop:
     """A loop thread that ticks several :class:`ControlLoop` s in turn.
 
@@ -95,6 +102,8 @@ class SharedLoop:
         self._lockstep: bool | None = None
         #: rounds run (real time) or polling passes (lockstep), for status and tests
         self.rounds = 0
+        self._granted: list[ControlLoop] = []  # real time: the loops granted commands
+        self._grant_from = 0  # real time: the member index the next grant starts from
         self._changed = False  # the members changed (lockstep: watch their descriptors)
         self.error: BaseException | None = None
 
@@ -163,6 +172,8 @@ class SharedLoop:
                     exc = e
                 else:
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
+                    if not m.loop.lockstep:  # real time: commands by grant, round by round
+                        m.loop.cmd_grant = 0
                     resend_s = m.loop.backend.retransmit_s  # inf: a link that never re-sends
                     m.late_ns = int(resend_s * 1e9) if math.isfinite(resend_s) else _NEVER_NS
                     try:
@@ -244,6 +255,7 @@ class SharedLoop:
             clock.sleep_until(deadline - turn_lead_ns(period, round_ns))
             with loop_turn():  # the service's other threads work in the slack (turns.py)
                 clock.sleep_until(deadline)
+                self.grant_commands()
                 for m in members:
                     lp = m.loop
                     start = clock.now_ns()
@@ -263,6 +275,32 @@ class SharedLoop:
                 k = (end - t0) // period + 1
             elif k % 20 == 0 and nxt - end > 1_500_000:
                 first._collect(k)
+
+    def grant_commands(self) -> None:
+        """Real time, at a round's start: which vehicles may apply queued commands in it.
+
+        At most :data:`COMMANDS_PER_ROUND` in all. The vehicles whose queues hold some
+        share them, taken in turn from where the last grant stopped, so a client that
+        floods one vehicle delays another's command by at most a round per
+        ``COMMANDS_PER_ROUND`` vehicles waiting. Urgent commands (``kill``) take no grant.
+        """
+        for lp in self._granted:
+            lp.cmd_grant = 0
+        members = self._members
+        n = len(members)
+        start = self._grant_from % n if n else 0
+        want = [i for i in range(start, n) if not members[i].loop.commands.empty()]
+        if len(want) < COMMANDS_PER_ROUND:
+            want += [i for i in range(start) if not members[i].loop.commands.empty()]
+        if not want:
+            self._granted = []
+            return
+        chosen = want[:COMMANDS_PER_ROUND]
+        each = COMMANDS_PER_ROUND // len(chosen)
+        self._granted = [members[i].loop for i in chosen]
+        for lp in self._granted:
+            lp.cmd_grant = each
+        self._grant_from = chosen[-1] + 1
 
     def _run_lockstep(self, first: ControlLoop) -> None:
         clock = self.clock
