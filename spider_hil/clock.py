@@ -21,8 +21,10 @@ class Clock(Protocol):
         """Current time (ns) on this clock's monotonic time base."""
         ...
 
-    def sleep_until(self, deadline_ns: int) -> int:
-        """Block until ``deadline_ns`` (or return at once if past); return :meth:`now_ns`."""
+    def sleep_until(self, deadline_ns: int, spin: bool = True) -> int:
+        """Block until ``deadline_ns`` (or return at once if past); return :meth:`now_ns`.
+        ``spin=False``: a real clock may wake a little late (no busy-wait to absorb the
+        operating system's wake-up latency), for a wait whose end needs no precision."""
         ...
 
 
@@ -42,13 +44,13 @@ class MonotonicClock:
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
-    def sleep_until(self, deadline_ns: int) -> int:
+    def sleep_until(self, deadline_ns: int, spin: bool = True) -> int:
         now = time.monotonic_ns()
-        remaining = deadline_ns - now - self.spin_ns
+        remaining = deadline_ns - now - (self.spin_ns if spin else 0)
         if remaining > 0:
             time.sleep(remaining * 1e-9)
         now = time.monotonic_ns()
-        while now < deadline_ns:
+        while spin and now < deadline_ns:
             now = time.monotonic_ns()
         return now
 
@@ -84,7 +86,7 @@ class ManualClock:
         self._t += int(dt_ns)
         return self._t
 
-    def sleep_until(self, deadline_ns: int) -> int:
+    def sleep_until(self, deadline_ns: int, spin: bool = True) -> int:
         if deadline_ns > self._t:
             self._t = int(deadline_ns)
         return self._t

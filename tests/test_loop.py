@@ -365,8 +365,10 @@ def test_the_turn_lead_leaves_the_side_threads_a_fifth_of_the_period(monkeypatch
         assert turn_lead_ns(period, 0) == TURN_LEAD_NS
         assert turn_lead_ns(period, 3_000_000) == TURN_LEAD_NS  # 3 + 1 + 1 = 5 ms
         assert turn_lead_ns(period, 3_600_000) == 400_000
+        assert turn_lead_ns(period, 3_800_000) == 0  # 0.2 ms: under MIN_LEAD_NS, none
         assert turn_lead_ns(period, 4_500_000) == 0
-        assert turn_lead_ns(1_000_000, 0) == 200_000  # 1 kHz: a fifth of the period
+        assert turn_lead_ns(2_500_000, 0) == 500_000  # 400 Hz: a fifth of the period
+        assert turn_lead_ns(1_000_000, 0) == 0  # 1 kHz: a fifth is under MIN_LEAD_NS
         with realtime_loop():  # two loops of their own in one process
             assert turn_lead_ns(period, 0) == 0
         assert turn_lead_ns(period, 0) == TURN_LEAD_NS

@@ -70,9 +70,9 @@ class _TurnAndClock:
     def now_ns(self) -> int:
         return self.clock.now_ns()
 
-    def sleep_until(self, deadline_ns: int) -> int:
+    def sleep_until(self, deadline_ns: int, spin: bool = True) -> int:
         self.sleeps.append((deadline_ns, self.held))
-        return self.clock.sleep_until(deadline_ns)
+        return self.clock.sleep_until(deadline_ns, spin)
 
 
 def _overlaps(ticks: list[tuple[int, int]], side: list[tuple[int, int]]) -> list:

@@ -448,7 +448,9 @@ class ControlLoop:
         tick_ns = 0  # the last tick's length from its deadline
         while not stop.is_set():
             deadline = t0 + k * period
-            clock.sleep_until(deadline - turn_lead_ns(period, tick_ns))
+            # to the turn's lead without a busy-wait (with one when there is no lead)
+            lead = turn_lead_ns(period, tick_ns)
+            clock.sleep_until(deadline - lead, spin=not lead)
             with loop_turn():  # the service's other threads work in the slack (turns.py)
                 now = clock.sleep_until(deadline)
                 self.t_s = (deadline - t0) * 1e-9

@@ -252,7 +252,9 @@ class SharedLoop:
             deadline = t0 + k * period
             if not self._take_joiners(deadline):
                 return
-            clock.sleep_until(deadline - turn_lead_ns(period, round_ns))
+            # to the turn's lead without a busy-wait (with one when there is no lead)
+            lead = turn_lead_ns(period, round_ns)
+            clock.sleep_until(deadline - lead, spin=not lead)
             with loop_turn():  # the service's other threads work in the slack (turns.py)
                 clock.sleep_until(deadline)
                 self.grant_commands()

@@ -39,7 +39,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["TURN_LEAD_NS", "loop_turn", "realtime_loop", "side_turn",
+__all__ = ["MIN_LEAD_NS", "TURN_LEAD_NS", "loop_turn", "realtime_loop", "side_turn",
            "turn_lead_ns"]
 
 _LOOP = threading.Lock()  # the loop's turn, and the one side thread waiting beside it
@@ -51,6 +51,11 @@ _running = [0]  # real-time loops running in the process
 #: How long before its deadline a real-time loop takes its turn (ns): longer than a piece
 #: of side work (a ``status`` and its JSON, ≈ 0.4 ms of Python) takes on a busy host.
 TURN_LEAD_NS = 1_000_000
+
+
+#: A shorter lead is none (ns): the loop sleeps to its lead without a busy-wait, and wakes
+#: up to a few hundred µs late; to a deadline it sleeps and then spins.
+MIN_LEAD_NS = 300_000
 
 
 def turn_lead_ns(period_ns: int, last_round_ns: int) -> int:
@@ -67,13 +72,13 @@ def turn_lead_ns(period_ns: int, last_round_ns: int) -> int:
     -------
     int
         :data:`TURN_LEAD_NS` (at most a fifth of the period), shortened so that the lead
-        and a round as long as the last leave the side threads a fifth of the period (0
-        when the round alone takes more); 0 while other real-time loops run here.
+        and a round as long as the last leave the side threads a fifth of the period; 0
+        when that is under :data:`MIN_LEAD_NS`, and while other real-time loops run here.
     """
     if _running[0] != 1:
         return 0
-    return max(0, min(TURN_LEAD_NS, period_ns // 5,
-                      period_ns - period_ns // 5 - last_round_ns))
+    lead = min(TURN_LEAD_NS, period_ns // 5, period_ns - period_ns // 5 - last_round_ns)
+    return lead if lead >= MIN_LEAD_NS else 0
 
 
 @contextmanager
