@@ -155,8 +155,9 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
         if held1:
             assert not held0, turn.sleeps[:6]
             leads.append(until1 - until0)
-    assert len(leads) > 100 and all(0 <= d <= TURN_LEAD_NS for d in leads), \
-        sorted(set(leads))[:5]
+    # every round (a span of the turn) began so; the last may have been cut by the stop
+    assert len(leads) >= len(turn.spans) - 1 > 30, (len(leads), len(turn.spans))
+    assert all(0 <= d <= TURN_LEAD_NS for d in leads), sorted(set(leads))[:5]
     assert TURN_LEAD_NS in leads
 
 
