@@ -21,8 +21,8 @@ import pytest
 import service_fixtures as sf
 from stack import wait_until
 
-import bridge.flight.scheduler as scheduler_mod
 import bridge.flight.service as service_mod
+import bridge.flight.turns as turns_mod
 from bridge.api.client import CommandRejected, Vehicle
 from bridge.flight.config import load_config
 from bridge.flight.scheduler import SharedLoop
@@ -97,7 +97,7 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     monkeypatch.setattr(service_mod, "parse_payload",
                         _timed(service_mod.parse_payload, parses))
     turn = _TurnAndClock()
-    monkeypatch.setattr(scheduler_mod, "loop_turn", lambda: turn)
+    monkeypatch.setattr(turns_mod, "loop_turn", lambda: turn)
     with PlantProcess(["--vehicles", str(N), "--quiet"]) as plant:
         shared = SharedLoop(clock=turn)
         svcs = [FlightService(load_config(None, {

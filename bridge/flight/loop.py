@@ -42,7 +42,7 @@ import numpy as np
 
 from bridge.flight.commands import VERBS
 from bridge.flight.supervisor import Mode, MotorState, Supervisor
-from bridge.flight.turns import loop_turn, realtime_loop, turn_lead_ns
+from bridge.flight.turns import loop_turn_at, realtime_loop
 from bridge.wire import error, event, reply, state_sample
 from spider_hil.clock import Clock, MonotonicClock
 from spider_hil.conventions import N_INPUTS, N_REF, N_STATES
@@ -448,11 +448,7 @@ class ControlLoop:
         tick_ns = 0  # the last tick's length from its deadline
         while not stop.is_set():
             deadline = t0 + k * period
-            # to the turn's lead without a busy-wait (with one when there is no lead)
-            lead = turn_lead_ns(period, tick_ns)
-            clock.sleep_until(deadline - lead, spin=not lead)
-            with loop_turn():  # the service's other threads work in the slack (turns.py)
-                now = clock.sleep_until(deadline)
+            with loop_turn_at(clock, deadline, period, tick_ns) as now:  # turns.py
                 self.t_s = (deadline - t0) * 1e-9
                 self.tick_polled(now, now - deadline, self.t_s)
                 tick_ns = clock.now_ns() - deadline

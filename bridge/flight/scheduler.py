@@ -41,7 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from bridge.flight.loop import ControlLoop
-from bridge.flight.turns import loop_turn, realtime_loop, turn_lead_ns
+from bridge.flight.turns import loop_turn_at, realtime_loop
 from spider_hil.clock import Clock, MonotonicClock
 
 __all__ = ["SharedLoop"]
@@ -252,11 +252,7 @@ class SharedLoop:
             deadline = t0 + k * period
             if not self._take_joiners(deadline):
                 return
-            # to the turn's lead without a busy-wait (with one when there is no lead)
-            lead = turn_lead_ns(period, round_ns)
-            clock.sleep_until(deadline - lead, spin=not lead)
-            with loop_turn():  # the service's other threads work in the slack (turns.py)
-                clock.sleep_until(deadline)
+            with loop_turn_at(clock, deadline, period, round_ns):  # turns.py
                 self.grant_commands()
                 for m in members:
                     lp = m.loop

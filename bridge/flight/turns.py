@@ -39,8 +39,10 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["MIN_LEAD_NS", "TURN_LEAD_NS", "loop_turn", "realtime_loop", "side_turn",
-           "turn_lead_ns"]
+from spider_hil.clock import Clock
+
+__all__ = ["MIN_LEAD_NS", "TURN_LEAD_NS", "loop_turn", "loop_turn_at", "realtime_loop",
+           "side_turn", "turn_lead_ns"]
 
 _LOOP = threading.Lock()  # the loop's turn, and the one side thread waiting beside it
 _SIDE = threading.Lock()  # the side threads' queue
@@ -97,6 +99,34 @@ def realtime_loop() -> Iterator[None]:
 def loop_turn() -> threading.Lock:
     """The real-time loop's turn: ``with loop_turn(): …`` around a round's computation."""
     return _LOOP
+
+
+@contextmanager
+def loop_turn_at(clock: Clock, deadline_ns: int, period_ns: int,
+                 last_round_ns: int) -> Iterator[int]:
+    """A real-time loop's turn for the round (or tick) due at ``deadline_ns``:
+    ``with loop_turn_at(…) as now: …``.
+
+    Sleeps to the lead (:func:`turn_lead_ns`) without a busy-wait (with one when there is
+    no lead), takes the turn, and sleeps to the deadline holding it.
+
+    Parameters
+    ----------
+    clock : Clock
+    deadline_ns : int
+        When the round is due (ns, on ``clock``).
+    period_ns, last_round_ns : int
+        As :func:`turn_lead_ns` (ns).
+
+    Yields
+    ------
+    int
+        ``clock``'s time at the deadline (ns): the round's start.
+    """
+    lead = turn_lead_ns(period_ns, last_round_ns)
+    clock.sleep_until(deadline_ns - lead, spin=not lead)
+    with loop_turn():  # the service's other threads work in the slack
+        yield clock.sleep_until(deadline_ns)
 
 
 @contextmanager
