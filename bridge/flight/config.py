@@ -421,6 +421,14 @@ class LoopConfig(_Model):
         turn (:mod:`bridge.flight.scheduler`): a fleet of many vehicles in one process then
         never hands the interpreter's lock over in the middle of a tick (docs/fleet.md).
         They share one control period, one kind of link and one ``[loop]`` section.
+    processes : int or "auto"
+        How many processes fly a fleet (``[[vehicles]]``): 1 (default) is one process for
+        all; K > 1 splits the vehicles, in the file's order, into K shares of nearly equal
+        size, each flown by a ``serve`` child process of its own (its own interpreter,
+        loop and Zenoh session), joined behind the parent's one Zenoh endpoint
+        (:mod:`bridge.tools.shares`, docs/fleet.md); ``"auto"`` = one per CPU the process
+        may run on, at most one per vehicle. Every vehicle of a fleet gives the same value.
+        Not with Zenoh authentication or TLS (``zenoh.users``, ``users_file``, ``tls``).
     """
 
     spin_us: int = Field(300, ge=0, le=4000)
@@ -430,6 +438,7 @@ class LoopConfig(_Model):
     realtime_priority: Literal["auto"] | Annotated[int, Field(ge=0, le=99)] = 0
     cpu: Literal["off", "auto"] | Annotated[int, Field(ge=0, le=4095)] = "off"
     scheduler: Literal["own", "shared"] = "own"
+    processes: Literal["auto"] | Annotated[int, Field(ge=1, le=256)] = 1
 
 
 class ServiceConfig(_Model):
@@ -689,6 +698,17 @@ class FleetConfig(_Model):
             if v.zenoh != self.vehicles[0].zenoh:
                 raise ValueError(f"vehicles[{i}] ({v.vehicle}): a zenoh section of its own; "
                                  "the fleet shares one session: set [zenoh] once, at the top")
+            if v.loop.processes != self.vehicles[0].loop.processes:
+                raise ValueError(f"vehicles[{i}] ({v.vehicle}): loop.processes = "
+                                 f"{v.loop.processes!r}, but {self.vehicles[0].vehicle}'s is "
+                                 f"{self.vehicles[0].loop.processes!r}: it counts the "
+                                 "fleet's processes, so set it once, at the top")
+        zc = self.zenoh
+        if self.vehicles[0].loop.processes != 1 and (zc.users or zc.users_file or zc.tls):
+            raise ValueError("loop.processes splits the fleet into processes joined by an "
+                             "unauthenticated loopback router, so it cannot be used with "
+                             "zenoh.users, users_file or tls: run one `serve` per share "
+                             "behind a `spider-hil router` that holds the users")
         return self
 
     @property

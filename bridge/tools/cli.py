@@ -67,10 +67,31 @@ class _StopSignals:
         return v
 
     def _handler(self, signum, _frame) -> None:
-        self.seen.append((time.monotonic(), signal.Signals(signum).name))
+        self.request(signal.Signals(signum).name)
+
+    def request(self, name: str) -> None:
+        """A stop request as a signal's (``name`` says what asked), from any thread."""
+        self.seen.append((time.monotonic(), name))
         self.arrived.set()
         for v in self._views:
             v.arrived.set()
+
+
+def _land_when_the_parent_is_gone(signals: _StopSignals) -> None:
+    """A share's child (``--share``): its standard input is a pipe from the parent
+    ``serve``, which never writes to it; end-of-file means the parent is gone (SIGKILL, a
+    crash), and that is a stop request: land, as on SIGTERM."""
+    def watch() -> None:
+        # the raw descriptor: a daemon thread blocked in the buffered reader holds its lock,
+        # and the interpreter's shutdown then aborts on it
+        try:
+            while os.read(0, 4096):
+                pass
+        except OSError:
+            pass
+        signals.request("the parent serve gone")
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _say_serve(text: str, vehicle: str | None = None) -> None:
@@ -195,6 +216,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="override recorder.directory")
     s.add_argument("--start-timeout", type=float, default=5.0, metavar="S",
                    help="how long to wait for the backend to answer (s)")
+    # a child of a fleet split by loop.processes (bridge/tools/shares.py): its share, and
+    # the parent's private router endpoint
+    s.add_argument("--share", default=None, metavar="I/K", help=argparse.SUPPRESS)
+    s.add_argument("--share-router", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_serve)
 
     c = sub.add_parser("cmd", help="send one command to a vehicle (prints the JSON reply)",
@@ -301,7 +326,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from bridge.api.security import SecurityError
     from bridge.api.server import FleetServer, ServerError
     from bridge.backends.base import BackendError
-    from bridge.flight.config import ConfigError, load_fleet_config
+    from bridge.flight.config import ConfigError, FleetConfig, load_fleet_config
     from spider_hil.gaintable import GainTableError
 
     over: dict = {"vehicle": args.vehicle, "backend": args.backend, "gains": args.gains}
@@ -311,18 +336,38 @@ def cmd_serve(args: argparse.Namespace) -> int:
         over["zenoh.connect"] = args.connect
     if args.recorder_dir:
         over["recorder.directory"] = args.recorder_dir
+    share = _share(args.share)
+    if args.share_router:
+        over["zenoh.listen"] = []
+        over["zenoh.connect"] = [args.share_router]
     try:
         fleet = load_fleet_config(args.config, overrides=over)
     except ConfigError as exc:
         raise _user_error(str(exc)) from None
+    from bridge.tools import shares
+
+    count = shares.process_count(fleet.vehicles[0].loop.processes, len(fleet.vehicles))
+    if share is not None:
+        index, count = share
+        fleet = FleetConfig(vehicles=tuple(shares.split(fleet.vehicles, count)[index]))
     cfgs = fleet.vehicles
-    many = len(cfgs) > 1
+    many = len(cfgs) > 1 or share is not None  # a share's lines name their vehicle
     zc = fleet.zenoh
-    if zc.insecure and zc.users_file is None and not zc.users:
+    if zc.insecure and zc.users_file is None and not zc.users and share is None:
         names = ", ".join(f"{c.vehicle} ({c.backend.split('?')[0]})" for c in cfgs)
         print("spider-hil serve: WARNING: zenoh.insecure = true: NO AUTHENTICATION — every "
               f"client that reaches {', '.join(zc.listen + zc.connect)} can "
               f"command {names}", file=sys.stderr, flush=True)
+    if share is None and count > 1:
+        signals = _StopSignals()
+        flags = [*(["--gains", args.gains] if args.gains else []),
+                 *(["--recorder-dir", args.recorder_dir] if args.recorder_dir else []),
+                 "--start-timeout", repr(args.start_timeout),
+                 *(x for ep in args.listen or [] for x in ("--listen", ep)),
+                 *(x for ep in args.connect or [] for x in ("--connect", ep))]
+        return shares.serve_in_shares(
+            fleet, count, shares.ShareArgs(str(args.config), flags), signals,
+            args.start_timeout, _user_error)
     from bridge.flight.scheduler import SharedLoop
     from bridge.flight.service import FlightService
 
@@ -344,6 +389,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise
     server = FleetServer(services, fleet)
     signals = _StopSignals()
+    if share is not None:
+        _land_when_the_parent_is_gone(signals)
     try:
         server.start()
     except (ServerError, SecurityError) as exc:
@@ -362,9 +409,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             except (OSError, ValueError, RuntimeError) as exc:
                 raise _user_error(f"{who}cannot start: {exc}") from None
         eps = ", ".join(zc.listen + zc.connect)
+        if share is not None:
+            eps = f"the parent's endpoint (process {share[0] + 1}/{share[1]})"
         for cfg in cfgs:
             print(f"spider-hil serve: {cfg.vehicle} ready on {eps} (backend {cfg.backend}, "
                   f"gains {Path(cfg.gains).name})", file=sys.stderr, flush=True)
+        if share is not None:
+            try:
+                sys.stdout.write(f"{shares.READY}\n")
+                sys.stdout.flush()
+            except BrokenPipeError:
+                signals.request("the parent serve gone")
         if not many:
             return _serve_until_stopped(services[0], cfgs[0], signals)
         # one shutdown per vehicle, side by side: each lands its own vehicle on a signal
@@ -386,6 +441,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
         for svc in services:
             svc.stop()
         server.stop()
+
+
+def _share(text: str | None) -> tuple[int, int] | None:
+    """``--share I/K`` → ``(I, K)`` (0 ≤ I < K), None when absent."""
+    if text is None:
+        return None
+    try:
+        i, k = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise _user_error(f"--share {text!r}: expected I/K") from None
+    if not 0 <= i < k:
+        raise _user_error(f"--share {text!r}: expected 0 <= I < K")
+    return i, k
 
 
 # ---------------------------------------------------------------------------- clients
