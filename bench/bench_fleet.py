@@ -7,12 +7,13 @@ config with ``[[vehicles]]``, one Zenoh session: docs/fleet.md) — layout ``sha
 loop thread ticks them all (``loop.scheduler = "shared"``), ``one``: a loop thread per
 vehicle — or N ``serve`` processes serve one each (``each``: the layout real drones use,
 one per host), or ``sharedK``: K ``serve`` processes, one per CPU, each a shared loop
-holding its share of the vehicles. Every vehicle flies take-off
-→ figure-8 → landing at the same time; per vehicle the bench reports the share of ticks
-that overran (during the flight, from ``status.loop``), the sensor-to-command latency
-(``latency_ms``), the compute per tick and the tracking RMS (its flight file, as
-``spider-hil log summary`` computes it); per run the CPU the services and the plant used
-(``/proc/<pid>/stat``, % of one core over the flight).
+holding its share of the vehicles, or ``splitK``: one ``serve`` of a config with
+``loop.processes = K`` (``split``: ``"auto"``), which starts those K itself. Every vehicle
+flies take-off → figure-8 → landing at the same time; per vehicle the bench reports the
+share of ticks that overran (during the flight, from ``status.loop``), the
+sensor-to-command latency (``latency_ms``), the compute per tick and the tracking RMS (its
+flight file, as ``spider-hil log summary`` computes it); per run the CPU the services and
+the plant used (``/proc/<pid>/stat``, % of one core over the flight).
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
@@ -48,6 +49,8 @@ REPO = Path(__file__).resolve().parents[1]
 GAINS = REPO / "gains" / "sched-1deg-vel.npz"
 EXE = [sys.executable, "-m", "spider_hil"]
 _TICK = os.sysconf("SC_CLK_TCK")
+QUOTE = '"'
+
 
 
 def _cpu_s(pid: int) -> float:
@@ -72,21 +75,47 @@ def _fleet_toml(backends: list[str], zport: int, rec: Path, lockstep: bool,
 
 
 def _loop_lines(loop_set: str) -> str:
-    """``switch_interval_us=100,spin_us=300`` → TOML lines of ``[loop]`` (integers)."""
-    return "".join(f"{k.strip()} = {int(v)}\n" for k, v in
-                   (kv.split("=", 1) for kv in loop_set.split(",") if kv.strip()))
+    """``switch_interval_us=100,spin_us=300`` → TOML lines of ``[loop]`` (integers, or a
+    TOML string as given: ``processes="auto"``)."""
+    pairs = (kv.split("=", 1) for kv in loop_set.split(",") if kv.strip())
+    return "".join(f"{k.strip()} = {v.strip() if v.strip().startswith(QUOTE) else int(v)}\n"
+                   for k, v in pairs)
+
+
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants now (a ``splitK`` service's children)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
 
 
 def _processes(layout: str, n: int) -> int:
-    """Service processes of a layout: ``each`` one per vehicle, ``one`` and ``shared``
-    one, ``sharedK`` K (each a shared loop holding its share of the vehicles)."""
+    """``serve`` commands of a layout: ``each`` one per vehicle, ``one``, ``shared`` and
+    ``splitK`` one, ``sharedK`` K (each a shared loop holding its share of the
+    vehicles)."""
     if layout == "each":
         return n
-    if layout in ("one", "shared"):
+    if layout in ("one", "shared") or _split(layout):
         return 1
     if layout.startswith("shared") and layout[6:].isdigit():
         return max(1, min(n, int(layout[6:])))
-    raise ValueError(f"unknown layout {layout!r} (shared, sharedK, one, each)")
+    raise ValueError(f"unknown layout {layout!r} (shared, sharedK, splitK, split, one, each)")
+
+
+def _split(layout: str) -> str | None:
+    """``loop.processes`` of a ``splitK`` layout (``split``: ``"auto"``), else None."""
+    if layout == "split":
+        return "auto"
+    if layout.startswith("split") and layout[5:].isdigit():
+        return layout[5:]
+    return None
 
 
 def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
@@ -100,8 +129,12 @@ def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
     groups = [backends[i:i + size] for i in range(0, len(backends), size)]
     for g, group in enumerate(groups):
         zport = free_port("tcp")
+        split = _split(layout)
+        if split is not None:
+            split = "processes=" + (split if split != "auto" else '"auto"')
         text = _fleet_toml(group, zport, rec, lockstep,
-                           "shared" if layout.startswith("shared") else "own", loop_set,
+                           "shared" if layout.startswith(("shared", "split")) else "own",
+                           ",".join(x for x in (loop_set, split) if x),
                            rt_priority=rt_priority,
                            first=g * size)
         cfg = tmp / f"service-{g}.toml"
@@ -179,7 +212,7 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
                             for nm in names[1:]]
             for v in vs:
                 wait_for(lambda v=v: _running(v), 120, f"{v.vehicle} running")
-            pids = [p.pid for p in procs]
+            pids = [c for p in procs for c in _tree(p.pid)]
             c0 = sum(_cpu_s(p) for p in pids), _cpu_s(plant.proc.pid)
             w0 = time.monotonic()
             outs: list[dict] = [{} for _ in vs]
@@ -326,7 +359,8 @@ def _plot(summary: list[dict], layouts: list[str], path: Path) -> None:
 
     label = {"one": "one process, a thread per vehicle",
              "shared": "one process, one loop thread", "each": "one process per vehicle",
-             "shared2": "two processes, one loop thread each"}
+             "shared2": "two processes, one loop thread each",
+             "split2": "one serve, loop.processes = 2", "split": "one serve, processes auto"}
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
     for layout in layouts:
         rs = [r for r in summary if r["layout"] == layout]

@@ -114,6 +114,9 @@ def test_a_fleet_in_two_processes_answers_at_one_endpoint_and_lands_on_sigterm(t
         pids = [v.status()["service"]["pid"] for v in vs]
         assert pids[0] == pids[1] != pids[2] == pids[3], pids  # in the file's order
         assert svc.pid not in pids
+        # a peer-mode client (bench fleet's, a peer of a lab's mesh) reaches both shares too
+        with Vehicle("v3", connect=vs[0].endpoints, mode="peer", timeout_s=5.0) as peer:
+            assert peer.status()["service"]["pid"] == pids[3]
         stack.hover(vs[0], 0.8)
         stack.hover(vs[3], 0.8)
         assert vs[2].kill()["ok"]

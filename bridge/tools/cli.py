@@ -338,6 +338,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         over["recorder.directory"] = args.recorder_dir
     share = _share(args.share)
     if args.share_router:
+        # a client of the parent's router: a router routes for its clients to every node,
+        # whereas a peer behind it is not reached by peers (the parent's own clients may be)
+        over["zenoh.mode"] = "client"
         over["zenoh.listen"] = []
         over["zenoh.connect"] = [args.share_router]
     try:
