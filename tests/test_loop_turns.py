@@ -6,9 +6,11 @@ A real-time plant hosting three vehicles, three services on one shared real-time
 this process, a Zenoh server for each on loopback, and client sessions that fire ``status``
 queries and commands from several threads at once. Every tick of the loop and every
 status and command parse the servers do are timed where they run; no status and no parse
-may overlap a tick, nor the loop's turn, which it takes ``TURN_LEAD_NS`` before each round's
-deadline. Without the turns they do, many times a burst: the loop releases the
-interpreter at every socket call of its round, and a waiting thread then takes it.
+may begin inside a tick, nor inside the loop's turn, which it takes ``TURN_LEAD_NS`` before
+each round's deadline. Without the turns they do, many times a burst: the loop releases
+the interpreter at every socket call of its round, and a waiting thread then takes it.
+And the loop never waits for a piece of side work that runs long: it ends beside the
+round, and the next one waits for the round to end.
 """
 
 from __future__ import annotations
@@ -58,14 +60,14 @@ class _TurnAndClock:
         self.sleeps: list[tuple[int, bool]] = []  # (until, holding the turn)
 
     def __enter__(self):
-        self.lock.acquire()
+        self.lock.__enter__()
         self.t, self.held = time.monotonic_ns(), True
         return self
 
     def __exit__(self, *exc):
         self.held = False
         self.spans.append((self.t, time.monotonic_ns()))
-        self.lock.release()
+        self.lock.__exit__(*exc)
 
     def now_ns(self) -> int:
         return self.clock.now_ns()
@@ -75,17 +77,15 @@ class _TurnAndClock:
         return self.clock.sleep_until(deadline_ns, spin)
 
 
-def _overlaps(ticks: list[tuple[int, int]], side: list[tuple[int, int]]) -> list:
-    """The side spans that overlap some tick span (both closed intervals, ns)."""
+def _begun_inside(ticks: list[tuple[int, int]], side: list[tuple[int, int]]) -> list:
+    """The side spans that begin inside some tick span (both closed intervals, ns)."""
     ticks = sorted(ticks)
     starts = [a for a, _b in ticks]
     bad = []
     for s0, s1 in side:
-        i = bisect.bisect_right(starts, s1)  # ticks starting at or before the span's end
-        for a, b in ticks[max(0, i - 50):i]:  # (a tick is far shorter than 50 periods)
-            if b >= s0:
-                bad.append(((s0, s1), (a, b)))
-                break
+        i = bisect.bisect_right(starts, s0)  # the last tick starting at or before s0
+        if i and ticks[i - 1][1] >= s0:
+            bad.append(((s0, s1), ticks[i - 1]))
     return bad
 
 
@@ -142,11 +142,11 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     assert len(statuses) >= 3 * 3 * 15 and len(parses) >= 3 * 3 * 15
     assert len(ticks) > 100
     for spans, what in ((ticks, "a tick"), (turn.spans, "the loop's turn")):
-        bad_status = _overlaps(spans, statuses)
-        bad_parse = _overlaps(spans, parses)
+        bad_status = _begun_inside(spans, statuses)
+        bad_parse = _begun_inside(spans, parses)
         assert not bad_status and not bad_parse, (
             f"{len(bad_status)} of {len(statuses)} statuses and {len(bad_parse)} of "
-            f"{len(parses)} command parses ran inside {what}; first: "
+            f"{len(parses)} command parses began inside {what}; first: "
             f"{(bad_status + bad_parse)[:3]}")
     # each round: a sleep to its deadline less the lead without the turn, then to the
     # deadline holding it; the lead is the full one unless the last round ran long
@@ -210,3 +210,41 @@ def test_a_fleet_s_commands_queued_at_once_are_applied_a_few_a_round(tmp_path):
     first = min(per_round)
     singles = [r for r, i in applied if i != 0] + [min(r for r, i in applied if i == 0)]
     assert max(singles) <= first + 1, applied  # each vehicle's first within two rounds
+
+
+def test_a_piece_of_side_work_that_runs_long_never_holds_up_the_loop():
+    """A side turn held far longer than a period (as a preempted thread holds it): the
+    real-time loop's rounds go on meanwhile, and another side thread's piece waits until
+    the long one ends. Before 2026-12-21 the loop waited for it (a priority inversion)."""
+    from bridge.flight.turns import side_turn
+
+    with PlantProcess(["--vehicles", "1", "--quiet"]) as plant:
+        shared = SharedLoop()
+        (h, p), = plant.addresses
+        svc = FlightService(load_config(None, {
+            "vehicle": "s0", "backend": f"sim+udp://{h}:{p}", "recorder.directory": None,
+            "loop.scheduler": "shared"}, env={}), scheduler=shared)
+        svc.start(timeout_s=30)
+        try:
+            wait_until(lambda: shared.rounds > 5, timeout_s=10, what="rounds")
+            other: list[int] = []
+            with side_turn():
+                r0 = shared.rounds
+                t = threading.Thread(target=lambda: other.append(_in_side_turn()))
+                t.start()
+                # the loop rounds on while this thread holds its side turn
+                wait_until(lambda: shared.rounds >= r0 + 20, timeout_s=10,
+                           what="rounds while a side turn is held")
+                assert not other, "a second piece of side work began beside the first"
+                released = time.monotonic_ns()
+            t.join(10)
+            assert other and other[0] >= released
+        finally:
+            svc.stop()
+
+
+def _in_side_turn() -> int:
+    from bridge.flight.turns import side_turn
+
+    with side_turn():
+        return time.monotonic_ns()

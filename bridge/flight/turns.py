@@ -15,11 +15,15 @@ below), and every other thread that does Python work of some length holds
 :func:`side_turn` around that work — only the work, never a wait or a file-system call: a
 status and its encoding, a command's (a setpoint's, a pose's) parsing, a trajectory's
 sampling, the publisher's encoding of a vehicle's samples, the recorder's encoding of an
-event. The side threads first queue among themselves, so at most one of them ever waits
-beside the loop: a round that comes due while one holds its turn waits for that one piece
-of work (≈ 0.4 ms for a status), never for a queue of them. A lockstep loop has no
-deadline to keep and never takes the turn (the other threads then only take turns among
-themselves).
+event. The side threads first queue among themselves, so at most one piece of side work
+runs at a time, and none starts while a loop holds its turn. A loop never waits for side
+work: a piece that began before the loop took its turn and still runs at the deadline
+(≈ 0.4 ms of Python for a status, but its thread is an ordinary one, and another process's
+real-time thread can take its CPU for milliseconds) ends beside the round, at the round's
+socket calls — one piece, never a queue of them. (Until 2026-12-21 the loop waited for it:
+a priority inversion that started two fleet processes' rounds 2–9 ms late, the main cause
+of their overruns, docs/BENCHMARKS.md.) A lockstep loop has no deadline to keep and never
+takes the turn (the other threads then only take turns among themselves).
 
 A real-time loop takes its turn :data:`TURN_LEAD_NS` before its deadline and sleeps the
 rest holding it (:func:`turn_lead_ns`), so that a piece of side work that begins just before
@@ -28,6 +32,9 @@ shrinks so that it and a round as long as the last one leave the side threads a 
 the period (a loop that runs long never starves the threads that parse its commands), and
 is waived while more than one real-time loop runs in the process (loops of their own, one per
 vehicle: each would hold the one turn through its lead, and theirs add up).
+
+Loops of their own (several real-time loops in one process) take the turn one at a time, so
+their ticks never interleave either.
 
 Order: the turn is the outermost lock a thread takes (nothing holding another lock asks
 for it), and it is not re-entrant (no side work runs inside a side turn or a loop turn).
@@ -44,8 +51,10 @@ from spider_hil.clock import Clock
 __all__ = ["MIN_LEAD_NS", "TURN_LEAD_NS", "loop_turn", "loop_turn_at", "realtime_loop",
            "side_turn", "turn_lead_ns"]
 
-_LOOP = threading.Lock()  # the loop's turn, and the one side thread waiting beside it
+_LOOP = threading.Lock()  # the loops' turn among themselves (loops of their own)
 _SIDE = threading.Lock()  # the side threads' queue
+_BUSY = threading.Condition(threading.Lock())  # guards _busy; side threads wait on it
+_busy = [0]  # loops holding their turn now: no piece of side work starts meanwhile
 _COUNT = threading.Lock()
 _running = [0]  # real-time loops running in the process
 
@@ -96,9 +105,30 @@ def realtime_loop() -> Iterator[None]:
             _running[0] -= 1
 
 
-def loop_turn() -> threading.Lock:
+class _LoopTurn:
+    """``with loop_turn(): …``: the loops take it one at a time; while one holds it no
+    piece of side work starts (one already running ends beside it)."""
+
+    def __enter__(self) -> _LoopTurn:
+        _LOOP.acquire()
+        with _BUSY:
+            _busy[0] += 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with _BUSY:
+            _busy[0] -= 1
+            if not _busy[0]:
+                _BUSY.notify_all()
+        _LOOP.release()
+
+
+_TURN = _LoopTurn()
+
+
+def loop_turn() -> _LoopTurn:
     """The real-time loop's turn: ``with loop_turn(): …`` around a round's computation."""
-    return _LOOP
+    return _TURN
 
 
 @contextmanager
@@ -108,7 +138,10 @@ def loop_turn_at(clock: Clock, deadline_ns: int, period_ns: int,
     ``with loop_turn_at(…) as now: …``.
 
     Sleeps to the lead (:func:`turn_lead_ns`) without a busy-wait (with one when there is
-    no lead), takes the turn, and sleeps to the deadline holding it.
+    no lead), takes the turn, and sleeps to the deadline holding it. It never waits for a
+    piece of side work: one that began before the lead and still runs at the deadline
+    (its thread preempted, on a busy host) ends beside the round, at the round's socket
+    calls; none begins until the round ends.
 
     Parameters
     ----------
@@ -131,6 +164,11 @@ def loop_turn_at(clock: Clock, deadline_ns: int, period_ns: int,
 
 @contextmanager
 def side_turn() -> Iterator[None]:
-    """A side thread's turn: ``with side_turn(): …`` around a piece of Python work."""
-    with _SIDE, _LOOP:
+    """A side thread's turn: ``with side_turn(): …`` around a piece of Python work.
+
+    Waits, queued behind the other side threads, until no loop holds its turn."""
+    with _SIDE:
+        with _BUSY:
+            while _busy[0]:
+                _BUSY.wait()
         yield
