@@ -368,9 +368,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
                  "--start-timeout", repr(args.start_timeout),
                  *(x for ep in args.listen or [] for x in ("--listen", ep)),
                  *(x for ep in args.connect or [] for x in ("--connect", ep))]
-        return shares.serve_in_shares(
-            fleet, count, shares.ShareArgs(str(args.config), flags), signals,
-            args.start_timeout, _user_error)
+        config = None if args.config is None else str(args.config)
+        return shares.serve_in_shares(fleet, count, shares.ShareArgs(config, flags), signals,
+                                      args.start_timeout, _user_error)
     from bridge.flight.scheduler import SharedLoop
     from bridge.flight.service import FlightService
 
