@@ -155,3 +155,29 @@ def test_a_client_subscribes_to_telemetry_only_once_it_asks_for_it(served):
         assert state_pub.matching_status.matching
     finally:
         v.close()
+
+
+def test_a_service_that_answers_too_late_is_unavailable_not_a_rejection():
+    """A queryable that holds the query past the client's timeout (a service still
+    starting, or stalled): Zenoh itself replies ``Timeout``, and the client raises
+    ``VehicleUnavailable`` naming that, not a ``CommandRejected`` of an undecodable reply
+    (what ``bench fleet`` met while twenty service processes started)."""
+    import zenoh
+
+    from bridge.api.client import VehicleUnavailable
+    from bridge.api.security import session_config, to_json5
+    from spider_link.udp import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port('tcp')}"
+    srv = zenoh.open(zenoh.Config.from_json5(to_json5(session_config("peer", listen=[ep]))))
+    held: list = []
+    try:
+        srv.declare_queryable("spider/slow/status", held.append)
+        with Vehicle("slow", connect=ep, timeout_s=0.5) as v:
+            with pytest.raises(VehicleUnavailable, match="did not answer within 0.5 s"):
+                v.status()
+        assert held, "the query never reached the queryable"
+    finally:
+        for q in held:
+            q.drop()
+        srv.close()

@@ -108,8 +108,9 @@ def _gone(pid: int) -> bool:
 def test_a_fleet_in_two_processes_answers_at_one_endpoint_and_lands_on_sigterm(tmp_path):
     """docs/fleet.md "Several processes": four vehicles, ``processes = 2``: two children
     (neither the parent) fly two each, every vehicle answers at the config's one endpoint,
-    ``kill`` acts on its vehicle only, and SIGTERM to the parent lands every airborne
-    vehicle (one in each child) before it exits 0."""
+    a second copy of the fleet started by mistake exits 2 and flies nothing, ``kill`` acts
+    on its vehicle only, and SIGTERM to the parent lands every airborne vehicle (one in each
+    child) before it exits 0."""
     with _fleet(tmp_path, 4) as (svc, log, vs):
         pids = [v.status()["service"]["pid"] for v in vs]
         assert pids[0] == pids[1] != pids[2] == pids[3], pids  # in the file's order
@@ -119,6 +120,11 @@ def test_a_fleet_in_two_processes_answers_at_one_endpoint_and_lands_on_sigterm(t
             assert peer.status()["service"]["pid"] == pids[3]
         stack.hover(vs[0], 0.8)
         stack.hover(vs[3], 0.8)
+        # a second copy of the fleet started by mistake flies none of its vehicles
+        (tmp_path / "again").mkdir()
+        second = stack.serve(tmp_path / "again", (tmp_path / "service.toml").read_text())
+        assert second.wait(60) == 2
+        assert "address already in use" in (tmp_path / "again" / "serve.log").read_text()
         assert vs[2].kill()["ok"]
         assert [v.status()["mode"] for v in vs] == ["HOLD", "DISARMED", "KILLED", "HOLD"]
         svc.send_signal(signal.SIGTERM)

@@ -65,6 +65,10 @@ __all__ = [
 _OPEN = ClosedAtExit("close")
 
 
+#: The error reply Zenoh itself gives a query that reached a queryable which did not
+#: answer before the query's timeout (not JSON: no service wrote it).
+ZENOH_TIMEOUT = b"Timeout"
+
 class ClientError(RuntimeError):
     """Base class of the client's errors."""
 
@@ -492,7 +496,11 @@ class Vehicle:
         result: dict | None = None
         error: dict | None = None
         n = 0
+        late = False
         for reply in replies:
+            if reply.err is not None and reply.err.payload.to_bytes() == ZENOH_TIMEOUT:
+                late = True  # Zenoh's own reply: a queryable matched, and did not answer
+                continue
             n += 1
             if reply.ok is not None and result is None:
                 result = self._decode(reply.ok.payload.to_bytes())
@@ -508,6 +516,10 @@ class Vehicle:
             verb = key.rsplit("/", 1)[-1]
             raise CommandRejected(verb, str(error.get("error", error)), error.get("field"),
                                   error)
+        if late:
+            raise VehicleUnavailable(
+                f"{key}: a service is there but did not answer within {timeout:g} s via "
+                f"{', '.join(self.endpoints)} (still starting, or busy)")
         raise self._no_reply(key, timeout)
 
     @staticmethod

@@ -155,18 +155,12 @@ def serve_in_shares(fleet, count: int, args: ShareArgs, signals,
     router: Router | None = None
     private: str | None = None
     if zc.listen:
-        for attempt in range(3):
-            private = f"tcp/127.0.0.1:{free_port('tcp')}"
-            router = Router([*zc.listen, private], zc.connect, namespace=zc.namespace)
-            try:
-                router.start()
-                break
-            except RouterError as exc:
-                router = None
-                # the private port may have been taken since it was picked; the user's
-                # endpoints are not retried
-                if attempt == 2 or private not in str(exc):
-                    raise user_error(f"zenoh: {exc}".replace(f", {private}", "")) from None
+        private = f"tcp/127.0.0.1:{free_port('tcp')}"
+        router = Router([*zc.listen, private], zc.connect, namespace=zc.namespace)
+        try:
+            router.start()  # (a second copy of this fleet fails here: its port is taken)
+        except RouterError as exc:
+            raise user_error(f"zenoh: {exc}".replace(f", {private}", "")) from None
     procs: list[subprocess.Popen] = []
     try:
         for i in range(len(shares)):
