@@ -9,8 +9,8 @@ status and command parse the servers do are timed where they run; no status and 
 may begin inside a tick, nor inside the loop's turn, which it takes ``TURN_LEAD_NS`` before
 each round's deadline. Without the turns they do, many times a burst: the loop releases
 the interpreter at every socket call of its round, and a waiting thread then takes it.
-And the loop never waits for a piece of side work that runs long: it ends beside the
-round, and the next one waits for the round to end.
+And the loop waits ``SIDE_WAIT_NS`` at most for a piece of side work that runs long: it
+ends beside the round, and the next one waits for the round to end.
 """
 
 from __future__ import annotations
@@ -215,7 +215,8 @@ def test_a_fleet_s_commands_queued_at_once_are_applied_a_few_a_round(tmp_path):
 def test_a_piece_of_side_work_that_runs_long_never_holds_up_the_loop():
     """A side turn held far longer than a period (as a preempted thread holds it): the
     real-time loop's rounds go on meanwhile, and another side thread's piece waits until
-    the long one ends. Before 2026-12-21 the loop waited for it (a priority inversion)."""
+    the long one ends. Before 2026-12-21 the loop waited for it as long as it took (a
+    priority inversion); now ``SIDE_WAIT_NS`` past each deadline at most."""
     from bridge.flight.turns import side_turn
 
     with PlantProcess(["--vehicles", "1", "--quiet"]) as plant:

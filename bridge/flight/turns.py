@@ -16,14 +16,15 @@ below), and every other thread that does Python work of some length holds
 status and its encoding, a command's (a setpoint's, a pose's) parsing, a trajectory's
 sampling, the publisher's encoding of a vehicle's samples, the recorder's encoding of an
 event. The side threads first queue among themselves, so at most one piece of side work
-runs at a time, and none starts while a loop holds its turn. A loop never waits for side
-work: a piece that began before the loop took its turn and still runs at the deadline
-(≈ 0.4 ms of Python for a status, but its thread is an ordinary one, and another process's
-real-time thread can take its CPU for milliseconds) ends beside the round, at the round's
-socket calls — one piece, never a queue of them. (Until 2026-12-21 the loop waited for it:
-a priority inversion that started two fleet processes' rounds 2–9 ms late, the main cause
-of their overruns, docs/BENCHMARKS.md.) A lockstep loop has no deadline to keep and never
-takes the turn (the other threads then only take turns among themselves).
+runs at a time, and none starts while a loop holds its turn. A piece that began before the
+loop took its turn and still runs at the deadline (≈ 0.1 ms of Python for a status, but
+its thread is an ordinary one, and another process's real-time thread can take its CPU
+for milliseconds) is waited for :data:`SIDE_WAIT_NS` past the deadline at most; then it
+ends beside the round, at the round's socket calls — one piece, never a queue of them.
+(Until 2026-12-21 the loop waited for it as long as it took: a priority inversion that
+started two fleet processes' rounds 2–9 ms late, the main cause of their overruns,
+docs/BENCHMARKS.md.) A lockstep loop has no deadline to keep and never takes the turn
+(the other threads then only take turns among themselves).
 
 A real-time loop takes its turn :data:`TURN_LEAD_NS` before its deadline and sleeps the
 rest holding it (:func:`turn_lead_ns`), so that a piece of side work that begins just before
@@ -48,13 +49,18 @@ from contextlib import contextmanager
 
 from spider_hil.clock import Clock
 
-__all__ = ["MIN_LEAD_NS", "TURN_LEAD_NS", "loop_turn", "loop_turn_at", "realtime_loop",
-           "side_turn", "turn_lead_ns"]
+__all__ = ["MIN_LEAD_NS", "SIDE_WAIT_NS", "TURN_LEAD_NS", "loop_turn", "loop_turn_at",
+           "realtime_loop", "side_turn", "turn_lead_ns"]
 
 _LOOP = threading.Lock()  # the loops' turn among themselves (loops of their own)
 _SIDE = threading.Lock()  # the side threads' queue
 _BUSY = threading.Condition(threading.Lock())  # guards _busy; side threads wait on it
 _busy = [0]  # loops holding their turn now: no piece of side work starts meanwhile
+_side_on = [False]  # a piece of side work runs
+#: How long past its deadline a loop waits for a piece of side work still running (ns):
+#: one that ends soon is cheaper to wait for than to share the round with, and one whose
+#: thread lost its CPU is not waited for longer (docs/BENCHMARKS.md, 2026-12-21 evening).
+SIDE_WAIT_NS = 500_000
 _COUNT = threading.Lock()
 _running = [0]  # real-time loops running in the process
 
@@ -138,10 +144,10 @@ def loop_turn_at(clock: Clock, deadline_ns: int, period_ns: int,
     ``with loop_turn_at(…) as now: …``.
 
     Sleeps to the lead (:func:`turn_lead_ns`) without a busy-wait (with one when there is
-    no lead), takes the turn, and sleeps to the deadline holding it. It never waits for a
-    piece of side work: one that began before the lead and still runs at the deadline
-    (its thread preempted, on a busy host) ends beside the round, at the round's socket
-    calls; none begins until the round ends.
+    no lead), takes the turn, and sleeps to the deadline holding it. A piece of side work
+    that began before the lead and still runs at the deadline (its thread preempted, on a
+    busy host) is waited for :data:`SIDE_WAIT_NS` at most, then ends beside the round, at
+    the round's socket calls; none begins until the round ends.
 
     Parameters
     ----------
@@ -154,12 +160,19 @@ def loop_turn_at(clock: Clock, deadline_ns: int, period_ns: int,
     Yields
     ------
     int
-        ``clock``'s time at the deadline (ns): the round's start.
+        ``clock``'s time when the round starts (ns): the deadline, or up to
+        :data:`SIDE_WAIT_NS` after it when a piece of side work ran late.
     """
     lead = turn_lead_ns(period_ns, last_round_ns)
     clock.sleep_until(deadline_ns - lead, spin=not lead)
     with loop_turn():  # the service's other threads work in the slack
-        yield clock.sleep_until(deadline_ns)
+        now = clock.sleep_until(deadline_ns)
+        if _side_on[0]:
+            with _BUSY:
+                _BUSY.wait_for(lambda: not _side_on[0],
+                               (deadline_ns + SIDE_WAIT_NS - now) * 1e-9)
+            now = clock.now_ns()
+        yield now
 
 
 @contextmanager
@@ -171,4 +184,11 @@ def side_turn() -> Iterator[None]:
         with _BUSY:
             while _busy[0]:
                 _BUSY.wait()
-        yield
+            _side_on[0] = True
+        try:
+            yield
+        finally:
+            with _BUSY:
+                _side_on[0] = False
+                if _busy[0]:
+                    _BUSY.notify_all()
