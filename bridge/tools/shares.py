@@ -152,6 +152,7 @@ def serve_in_shares(fleet, count: int, args: ShareArgs, signals,
 
     shares = split(fleet.vehicles, count)
     zc = fleet.zenoh
+    backstop_s = max(v.safety.failsafe_backstop_s for v in fleet.vehicles)
     router: Router | None = None
     private: str | None = None
     if zc.listen:
@@ -167,15 +168,15 @@ def serve_in_shares(fleet, count: int, args: ShareArgs, signals,
             procs.append(subprocess.Popen(args.argv(i, len(shares), private),
                                           stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                           start_new_session=True))
-        return _supervise(procs, shares, fleet, signals, start_timeout_s, zc, user_error)
+        return _supervise(procs, shares, fleet, signals, start_timeout_s, backstop_s,
+                          user_error)
     finally:
         for p in procs:
             if p.poll() is None:  # only after an error of the parent itself
                 p.send_signal(signal.SIGTERM)
         for p in procs:
             try:
-                p.wait(max(v.safety.failsafe_backstop_s for v in fleet.vehicles)
-                       + EXIT_GRACE_S)
+                p.wait(backstop_s + EXIT_GRACE_S)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
@@ -186,7 +187,8 @@ def serve_in_shares(fleet, count: int, args: ShareArgs, signals,
 
 
 def _supervise(procs: list[subprocess.Popen], shares: list[list], fleet, signals,
-               start_timeout_s: float, zc, user_error: Callable[[str], Exception]) -> int:
+               start_timeout_s: float, backstop_s: float,
+               user_error: Callable[[str], Exception]) -> int:
     ready = [threading.Event() for _ in procs]
 
     def read(i: int, p: subprocess.Popen) -> None:
@@ -201,7 +203,6 @@ def _supervise(procs: list[subprocess.Popen], shares: list[list], fleet, signals
            for i, (p, s) in enumerate(zip(procs, shares, strict=True))]
     limit_s = 60.0 + start_timeout_s * max(len(s) for s in shares)
     start_by = time.monotonic() + limit_s
-    backstop_s = max(v.safety.failsafe_backstop_s for v in fleet.vehicles)
     codes: dict[int, int] = {}
     forwarded = 0
     first_signal: float | None = None
@@ -228,7 +229,7 @@ def _supervise(procs: list[subprocess.Popen], shares: list[list], fleet, signals
                      "their plants' (relays') watchdogs; the other processes fly on")
         if not started and all(r.is_set() for r in ready):
             started = True
-            eps = ", ".join(zc.listen + zc.connect)
+            eps = ", ".join(fleet.zenoh.listen + fleet.zenoh.connect)
             _say(f"{len(fleet.vehicles)} vehicles in {len(procs)} processes, on {eps}: "
                  + "; ".join(who))
         now = time.monotonic()
