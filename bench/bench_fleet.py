@@ -52,7 +52,6 @@ _TICK = os.sysconf("SC_CLK_TCK")
 QUOTE = '"'
 
 
-
 def _cpu_s(pid: int) -> float:
     """User + system CPU of a process so far (s)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -110,9 +109,10 @@ def _processes(layout: str, n: int) -> int:
 
 
 def _split(layout: str) -> str | None:
-    """``loop.processes`` of a ``splitK`` layout (``split``: ``"auto"``), else None."""
+    """``loop.processes`` of a ``splitK`` layout as TOML (``split``: ``"auto"``), else
+    None."""
     if layout == "split":
-        return "auto"
+        return '"auto"'
     if layout.startswith("split") and layout[5:].isdigit():
         return layout[5:]
     return None
@@ -127,14 +127,13 @@ def _start_services(layout: str, backends: list[str], tmp: Path, lockstep: bool,
     k = _processes(layout, len(backends))
     size = -(-len(backends) // k)  # vehicles per process: the first ones take one more
     groups = [backends[i:i + size] for i in range(0, len(backends), size)]
+    split = _split(layout)
+    loop_set = ",".join(x for x in (loop_set, split and f"processes={split}") if x)
     for g, group in enumerate(groups):
         zport = free_port("tcp")
-        split = _split(layout)
-        if split is not None:
-            split = "processes=" + (split if split != "auto" else '"auto"')
         text = _fleet_toml(group, zport, rec, lockstep,
                            "shared" if layout.startswith(("shared", "split")) else "own",
-                           ",".join(x for x in (loop_set, split) if x),
+                           loop_set,
                            rt_priority=rt_priority,
                            first=g * size)
         cfg = tmp / f"service-{g}.toml"

@@ -69,6 +69,7 @@ _OPEN = ClosedAtExit("close")
 #: answer before the query's timeout (not JSON: no service wrote it).
 ZENOH_TIMEOUT = b"Timeout"
 
+
 class ClientError(RuntimeError):
     """Base class of the client's errors."""
 

@@ -349,8 +349,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise _user_error(str(exc)) from None
     from bridge.tools import shares
 
-    count = shares.process_count(fleet.vehicles[0].loop.processes, len(fleet.vehicles))
-    if share is not None:
+    if share is None:
+        count = shares.process_count(fleet.vehicles[0].loop.processes, len(fleet.vehicles))
+    else:
         index, count = share
         fleet = FleetConfig(vehicles=tuple(shares.split(fleet.vehicles, count)[index]))
     cfgs = fleet.vehicles

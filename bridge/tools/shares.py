@@ -117,9 +117,9 @@ def _say(text: str) -> None:
     sys.stderr.flush()
 
 
-def _names(share: Sequence[object]) -> str:
-    names = [getattr(v, "vehicle", str(v)) for v in share]
-    return names[0] if len(names) == 1 else f"{names[0]}…{names[-1]}"
+def _names(share: Sequence) -> str:
+    """``v0`` or ``v0…v3``: the vehicle ids of a share (``ServiceConfig``s)."""
+    return share[0].vehicle if len(share) == 1 else f"{share[0].vehicle}…{share[-1].vehicle}"
 
 
 def serve_in_shares(fleet, count: int, args: ShareArgs, signals,
