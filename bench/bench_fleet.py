@@ -13,7 +13,9 @@ flies take-off → figure-8 → landing at the same time; per vehicle the bench 
 share of ticks that overran (during the flight, from ``status.loop``), the
 sensor-to-command latency (``latency_ms``), the compute per tick and the tracking RMS (its
 flight file, as ``spider-hil log summary`` computes it); per run the CPU the services and
-the plant used (``/proc/<pid>/stat``, % of one core over the flight).
+the plant used (``/proc/<pid>/stat``, % of one core over the flight), and where the worst
+vehicle's overruns went: how many were computing-bound, and their time computing, on a run
+queue and elsewhere (``status.loop``: bridge/flight/cputime.py).
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
@@ -244,8 +246,15 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
             continue
         b, a = o["before"], o["after"]
         ticks = a["ticks"] - b["ticks"]
+        split_a, split_b = a.get("overrun_ms", {}), b.get("overrun_ms", {})
         per.append({"vehicle": name, "ticks": ticks,
                     "overrun_pct": 100.0 * (a["overruns"] - b["overruns"]) / max(1, ticks),
+                    "overruns": a["overruns"] - b["overruns"],
+                    # where the overruns' time went (bridge/flight/cputime.py)
+                    "overruns_computing": a.get("overruns_computing", 0)
+                    - b.get("overruns_computing", 0),
+                    "overrun_ms": {k: round(split_a.get(k, 0.0) - split_b.get(k, 0.0), 1)
+                                   for k in ("computing", "run_queue", "elsewhere")},
                     "compute_ms_p50": a["compute_ms"]["p50"],
                     "compute_ms_p99": a["compute_ms"]["p99"],
                     "latency_ms": a.get("latency_ms"),
@@ -257,6 +266,7 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
             "plant_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
             "errors": [p for p in per if "error" in p],
             "worst_overrun_pct": max((p["overrun_pct"] for p in ok), default=None),
+            "worst_vehicle": max(ok, key=lambda p: p["overrun_pct"])["vehicle"] if ok else None,
             "worst_rms_xy_m": max((p["rms_xy_m"] or 0.0 for p in ok), default=None),
             "worst_latency_p99_ms": max((p["latency_ms"]["p99"] for p in ok
                                          if p["latency_ms"]), default=None),
@@ -333,6 +343,12 @@ def main(argv: list[str]) -> dict:
                       f"services {r['service_cpu_pct']} % / plant {r['plant_cpu_pct']} % "
                       f"of a core, {r['speed_x']}x real time, errors {len(r['errors'])}",
                       flush=True)
+                worst = next((p for p in r["vehicles"] if p["vehicle"] == r["worst_vehicle"]),
+                             None)
+                if worst is not None and worst["overruns"] and not args.lockstep:
+                    print(f"{'':6s}        the worst vehicle's {worst['overruns']} overruns: "
+                          f"{worst['overruns_computing']} computing-bound; their ms "
+                          f"{worst['overrun_ms']}", flush=True)
     summary = []
     for n in sizes:
         for layout in layouts:

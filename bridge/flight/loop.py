@@ -41,6 +41,7 @@ from collections.abc import Callable
 import numpy as np
 
 from bridge.flight.commands import VERBS
+from bridge.flight.cputime import ThreadTimes
 from bridge.flight.supervisor import Mode, MotorState, Supervisor
 from bridge.flight.turns import loop_turn_at, realtime_loop
 from bridge.wire import error, event, reply, state_sample
@@ -123,6 +124,10 @@ class TimingStats:
         self.max_lat_ns = 0
         self.ticks = 0
         self.overruns = 0
+        self.overruns_computing = 0  # overruns whose own CPU reached a period (cputime.py)
+        self.overrun_cpu_ns = 0  # the overruns' wall time from their deadlines, split
+        self.overrun_run_queue_ns = 0
+        self.overrun_elsewhere_ns = 0
         self.stale = 0
         self.nonfinite = 0
         self.retransmits = 0
@@ -149,6 +154,18 @@ class TimingStats:
         if compute_ns > self.max_cpu_ns:
             self.max_cpu_ns = compute_ns
         self.ticks += 1
+
+    def add_overrun(self, wall_ns: int, cpu_ns: int, run_queue_ns: int,
+                    period_ns: int) -> None:
+        """Record one overrun: a round that ended ``wall_ns`` after its deadline, of which
+        its thread spent ``cpu_ns`` on a CPU and ``run_queue_ns`` waiting on a run queue
+        since the round's top (:mod:`bridge.flight.cputime`); all ns."""
+        self.overruns += 1
+        if cpu_ns >= period_ns:
+            self.overruns_computing += 1
+        self.overrun_cpu_ns += cpu_ns
+        self.overrun_run_queue_ns += run_queue_ns
+        self.overrun_elsewhere_ns += max(0, wall_ns - cpu_ns - run_queue_ns)
 
     def add_latency(self, latency_ns: int) -> None:
         """Record one sensor-to-command latency: from the observation's arrival to the
@@ -202,7 +219,9 @@ class TimingStats:
         Returns
         -------
         dict
-            ``ticks``, ``overruns``, ``stale_observations``, ``period_error_ms`` and
+            ``ticks``, ``overruns`` (with ``overruns_computing`` and ``overrun_ms``:
+            ``computing``/``run_queue``/``elsewhere``, :mod:`bridge.flight.cputime`),
+            ``stale_observations``, ``period_error_ms`` and
             ``compute_ms`` (each ``p50``/``p99``/``max`` over the recent window, plus
             ``p99_all`` from the all-time histogram, upper bin edge, 10 µs bins), and
             ``latency_ms``: sensor to command (an observation's arrival to the command
@@ -223,6 +242,10 @@ class TimingStats:
         pc["max_all"] = round(c_max * 1e-6, 4)
         l50, l99 = self._hist_pcts(self._hlat, (0.50, 0.99), b, l_max)
         return {"ticks": self.ticks, "overruns": self.overruns,
+                "overruns_computing": self.overruns_computing,
+                "overrun_ms": {"computing": round(self.overrun_cpu_ns * 1e-6, 3),
+                               "run_queue": round(self.overrun_run_queue_ns * 1e-6, 3),
+                               "elsewhere": round(self.overrun_elsewhere_ns * 1e-6, 3)},
                 "stale_observations": self.stale, "nonfinite_estimates": self.nonfinite,
                 "retransmits": self.retransmits,
                 "window_ticks": n, "period_error_ms": pe, "compute_ms": pc,
@@ -446,22 +469,26 @@ class ControlLoop:
         t0 = clock.now_ns()
         k = 0
         tick_ns = 0  # the last tick's length from its deadline
-        while not stop.is_set():
-            deadline = t0 + k * period
-            with loop_turn_at(clock, deadline, period, tick_ns) as now:  # turns.py
-                self.t_s = (deadline - t0) * 1e-9
-                self.tick_polled(now, now - deadline, self.t_s)
-                tick_ns = clock.now_ns() - deadline
-            if self.answered:
-                self.hand_replies()
-            k += 1
-            end = clock.now_ns()
-            nxt = t0 + k * period
-            if end > nxt:
-                self.stats.overruns += 1
-                k = (end - t0) // period + 1
-            elif k % 20 == 0 and nxt - end > 1_500_000:
-                self._collect(k)
+        with ThreadTimes() as times:  # cputime.py: where a late tick went
+            while not stop.is_set():
+                deadline = t0 + k * period
+                cpu0, queue0 = times.read()
+                with loop_turn_at(clock, deadline, period, tick_ns) as now:  # turns.py
+                    self.t_s = (deadline - t0) * 1e-9
+                    self.tick_polled(now, now - deadline, self.t_s)
+                    tick_ns = clock.now_ns() - deadline
+                if self.answered:
+                    self.hand_replies()
+                k += 1
+                end = clock.now_ns()
+                nxt = t0 + k * period
+                if end > nxt:
+                    cpu1, queue1 = times.read()
+                    self.stats.add_overrun(end - deadline, cpu1 - cpu0, queue1 - queue0,
+                                           period)
+                    k = (end - t0) // period + 1
+                elif k % 20 == 0 and nxt - end > 1_500_000:
+                    self._collect(k)
 
     def tick_polled(self, now_ns: int, period_err_ns: int, t_s: float) -> None:
         """One real-time tick: the backend's newest observation (never blocks), then the

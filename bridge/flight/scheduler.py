@@ -40,6 +40,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from bridge.flight.cputime import ThreadTimes
 from bridge.flight.loop import ControlLoop
 from bridge.flight.turns import loop_turn_at, realtime_loop
 from spider_hil.clock import Clock, MonotonicClock
@@ -247,32 +248,36 @@ class SharedLoop:
         k = 0
         round_ns = 0  # the last round's length from its deadline
         members = self._members
-        while True:
-            self._drop_stopped()
-            deadline = t0 + k * period
-            if not self._take_joiners(deadline):
-                return
-            with loop_turn_at(clock, deadline, period, round_ns):  # turns.py
-                self.grant_commands()
-                for m in members:
-                    lp = m.loop
-                    start = clock.now_ns()
-                    lp.t_s = (deadline - m.t0_ns) * 1e-9
-                    lp.tick_polled(start, start - deadline, lp.t_s)
-                round_ns = clock.now_ns() - deadline
-            for m in members:  # the commands' callers wake after the round, not in it
-                if m.loop.answered:
-                    m.loop.hand_replies()
-            k += 1
-            self.rounds += 1
-            end = clock.now_ns()
-            nxt = t0 + k * period
-            if end > nxt:
-                for m in members:
-                    m.loop.stats.overruns += 1
-                k = (end - t0) // period + 1
-            elif k % 20 == 0 and nxt - end > 1_500_000:
-                first._collect(k)
+        with ThreadTimes() as times:  # cputime.py: where a late round went
+            while True:
+                self._drop_stopped()
+                deadline = t0 + k * period
+                if not self._take_joiners(deadline):
+                    return
+                cpu0, queue0 = times.read()
+                with loop_turn_at(clock, deadline, period, round_ns):  # turns.py
+                    self.grant_commands()
+                    for m in members:
+                        lp = m.loop
+                        start = clock.now_ns()
+                        lp.t_s = (deadline - m.t0_ns) * 1e-9
+                        lp.tick_polled(start, start - deadline, lp.t_s)
+                    round_ns = clock.now_ns() - deadline
+                for m in members:  # the commands' callers wake after the round, not in it
+                    if m.loop.answered:
+                        m.loop.hand_replies()
+                k += 1
+                self.rounds += 1
+                end = clock.now_ns()
+                nxt = t0 + k * period
+                if end > nxt:
+                    cpu1, queue1 = times.read()
+                    for m in members:  # the round was each vehicle's tick
+                        m.loop.stats.add_overrun(end - deadline, cpu1 - cpu0,
+                                                 queue1 - queue0, period)
+                    k = (end - t0) // period + 1
+                elif k % 20 == 0 and nxt - end > 1_500_000:
+                    first._collect(k)
 
     def grant_commands(self) -> None:
         """Real time, at a round's start: which vehicles may apply queued commands in it.
