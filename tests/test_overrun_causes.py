@@ -35,18 +35,26 @@ def _burn_cpu(ns: int) -> None:
         pass
 
 
-def _gil_stall(target_s: float) -> float:
-    """Hold the interpreter's lock about ``target_s`` in one C call; its wall time (s)."""
-    t = time.perf_counter()
-    sum(range(200_000))
-    per_item = max(1e-9, (time.perf_counter() - t) / 200_000)
-    n = int(target_s / per_item)
+def _items_for(target_s: float) -> int:
+    """How long a ``range`` ``sum`` walks in about ``target_s`` (the fastest of three
+    timings: a timing that was preempted would make the stall short)."""
+    per_item = []
+    for _ in range(3):
+        t = time.perf_counter()
+        sum(range(200_000))
+        per_item.append((time.perf_counter() - t) / 200_000)
+    return int(target_s / max(1e-9, min(per_item)))
+
+
+def _gil_stall(n: int) -> float:
+    """Hold the interpreter's lock through one C call over ``n`` items; its wall time (s)."""
     t = time.perf_counter()
     sum(range(n))
     return time.perf_counter() - t
 
 
 def test_an_overrun_is_split_into_computing_and_waiting(tmp_path):
+    stall_items = _items_for(0.020)
     with PlantProcess(["--vehicles", "2", "--quiet"]) as plant:
         shared = SharedLoop()
         svcs = [FlightService(load_config(None, {
@@ -83,7 +91,7 @@ def test_an_overrun_is_split_into_computing_and_waiting(tmp_path):
             for _ in range(3):
                 r = shared.rounds
                 wait_until(lambda r=r: shared.rounds > r + 3, timeout_s=10, what="rounds")
-                stalls_s.append(_gil_stall(0.020))
+                stalls_s.append(_gil_stall(stall_items))
             r = shared.rounds
             wait_until(lambda r=r: shared.rounds > r + 3, timeout_s=10, what="rounds")
         finally:

@@ -4,7 +4,7 @@ A round that ends after the next deadline is an overrun (``TimingStats.overruns`
 small shared machine most of them are not the loop's work: the round would have fitted
 had its thread been running. To tell the two apart, the loop thread reads its own
 scheduler figures at the top of each round and at its end (:class:`ThreadTimes`: its CPU
-clock, and a ``pread`` of ``/proc/thread-self/schedstat``; about 2.5 µs together on this
+clock, and a ``pread`` of ``/proc/thread-self/schedstat``; about 2.5 µs a read on this
 repository's VM), and an overrun is split into (docs/fleet.md, "Why a round is late"):
 
 - **computing**: the thread's time on a CPU (``CLOCK_THREAD_CPUTIME_ID``: with the
