@@ -3,9 +3,10 @@
 A round that ends after the next deadline is an overrun (``TimingStats.overruns``). On a
 small shared machine most of them are not the loop's work: the round would have fitted
 had its thread been running. To tell the two apart, the loop thread reads its own
-scheduler figures at the top of each round and at its end (:class:`ThreadTimes`: its CPU
-clock, and a ``pread`` of ``/proc/thread-self/schedstat``; about 2.5 µs a read on this
-repository's VM), and an overrun is split into (docs/fleet.md, "Why a round is late"):
+scheduler figures at the top of each round, and again at the end of one that overran
+(:class:`ThreadTimes`: its CPU clock, and a ``pread`` of ``/proc/thread-self/schedstat``;
+about 2.5 µs a read on this repository's VM), and an overrun is split into
+(docs/fleet.md, "Why a round is late"):
 
 - **computing**: the thread's time on a CPU (``CLOCK_THREAD_CPUTIME_ID``: with the
   hypervisor's steal time accounted, as on this VM, a stolen slice is not in it; the
