@@ -261,12 +261,13 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
                     "vehicle_s": o["t1"] - o["t0"],
                     "rms_xy_m": tracking.get(name)})
     ok = [p for p in per if "error" not in p]
+    worst = max(ok, key=lambda p: p["overrun_pct"], default=None)
     return {"layout": layout, "n": n, "lockstep": lockstep, "wall_s": round(wall, 2),
             "service_cpu_pct": round(100 * (c1[0] - c0[0]) / wall, 1),
             "plant_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
             "errors": [p for p in per if "error" in p],
-            "worst_overrun_pct": max((p["overrun_pct"] for p in ok), default=None),
-            "worst_vehicle": max(ok, key=lambda p: p["overrun_pct"])["vehicle"] if ok else None,
+            "worst_overrun_pct": worst["overrun_pct"] if worst else None,
+            "worst_vehicle": worst["vehicle"] if worst else None,
             "worst_rms_xy_m": max((p["rms_xy_m"] or 0.0 for p in ok), default=None),
             "worst_latency_p99_ms": max((p["latency_ms"]["p99"] for p in ok
                                          if p["latency_ms"]), default=None),
