@@ -65,10 +65,11 @@ def test_a_second_service_never_touches_the_vehicle_another_one_flies(tmp_path, 
                 assert "controlled by another controller" in rej.value.error
                 assert f"port {a_port}" in rej.value.error
                 # while B runs, A's vehicle holds its hover. Tolerance: the hover's own
-                # wander — about 1 cm on truth, up to ~6 cm flown on the estimate (sensors,
-                # measured) — with a margin; far below what a second service did before
-                # (a 0.75 m drop and 0.44 m of drift on sensors, > 1 m on truth).
-                tol = 0.05 if profile == "truth" else 0.15
+                # wander — about 1 cm on truth; flown on the estimate (sensors) 3.8–6.3 cm
+                # on an idle machine and once 15.3 cm in a clean-clone CI run on a busy
+                # one (2026-12-21) — with a margin; far below what a second service did
+                # before (a 0.75 m drop and 0.44 m of drift on sensors, > 1 m on truth).
+                tol = 0.05 if profile == "truth" else 0.25
                 t_end = time.monotonic() + 3.0
                 while time.monotonic() < t_end:
                     sa = va.status()
