@@ -67,6 +67,22 @@ def start_service(addr: tuple[str, int], vehicle: str = "spider1", **over) -> Fl
     return svc
 
 
+def started_on_shared_loop(addresses: list[tuple[str, int]], prefix: str, shared,
+                           recorder_dir=None) -> list[FlightService]:
+    """One started FlightService per plant vehicle at ``addresses`` (``<prefix><i>``), all
+    ticked by the one ``shared`` loop (``bridge.flight.scheduler.SharedLoop``), in real
+    time unless the plant is a lockstep one; each records its flights under
+    ``recorder_dir / <vehicle>`` (None: no recorder)."""
+    svcs = [FlightService(load_config(None, {
+        "vehicle": f"{prefix}{i}", "backend": f"sim+udp://{h}:{p}",
+        "recorder.directory": None if recorder_dir is None else str(recorder_dir / f"{prefix}{i}"),
+        "loop.scheduler": "shared"}, env={}), scheduler=shared)
+        for i, (h, p) in enumerate(addresses)]
+    for svc in svcs:
+        svc.start(timeout_s=30)
+    return svcs
+
+
 def counts(svc: FlightService) -> tuple[int, int]:
     """(accepted, rejected) commands the service counted: a command that reached it — even
     a malformed one — moves one of them."""

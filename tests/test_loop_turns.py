@@ -100,12 +100,7 @@ def test_a_burst_of_queries_and_commands_never_runs_inside_a_real_time_round(
     monkeypatch.setattr(turns_mod, "loop_turn", lambda: turn)
     with PlantProcess(["--vehicles", str(N), "--quiet"]) as plant:
         shared = SharedLoop(clock=turn)
-        svcs = [FlightService(load_config(None, {
-            "vehicle": f"t{i}", "backend": f"sim+udp://{h}:{p}",
-            "recorder.directory": str(tmp_path / f"t{i}"), "loop.scheduler": "shared"},
-            env={}), scheduler=shared) for i, (h, p) in enumerate(plant.addresses)]
-        for svc in svcs:
-            svc.start(timeout_s=30)
+        svcs = sf.started_on_shared_loop(plant.addresses, "t", shared, tmp_path)
         try:
             for svc in svcs:  # the server calls service.status(); the loop, tick_polled
                 svc.status = _timed(svc.status, statuses)
@@ -175,12 +170,7 @@ def test_a_fleet_s_commands_queued_at_once_are_applied_a_few_a_round(tmp_path):
     applied: list[tuple[int, int]] = []  # (round, vehicle)
     with PlantProcess(["--vehicles", str(n), "--quiet"]) as plant:
         shared = SharedLoop()
-        svcs = [FlightService(load_config(None, {
-            "vehicle": f"g{i}", "backend": f"sim+udp://{h}:{p}",
-            "recorder.directory": None, "loop.scheduler": "shared"},
-            env={}), scheduler=shared) for i, (h, p) in enumerate(plant.addresses)]
-        for svc in svcs:
-            svc.start(timeout_s=30)
+        svcs = sf.started_on_shared_loop(plant.addresses, "g", shared)
         try:
             for i, svc in enumerate(svcs):
                 lp = svc._loop

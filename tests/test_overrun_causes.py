@@ -16,11 +16,10 @@ from __future__ import annotations
 import time
 
 import pytest
+import service_fixtures as sf
 from stack import wait_until
 
-from bridge.flight.config import load_config
 from bridge.flight.scheduler import SharedLoop
-from bridge.flight.service import FlightService
 from sim_backend.testing import PlantProcess
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime, pytest.mark.serial]
@@ -57,12 +56,7 @@ def test_an_overrun_is_split_into_computing_and_waiting(tmp_path):
     stall_items = _items_for(0.020)
     with PlantProcess(["--vehicles", "2", "--quiet"]) as plant:
         shared = SharedLoop()
-        svcs = [FlightService(load_config(None, {
-            "vehicle": f"o{i}", "backend": f"sim+udp://{h}:{p}",
-            "recorder.directory": None, "loop.scheduler": "shared"},
-            env={}), scheduler=shared) for i, (h, p) in enumerate(plant.addresses)]
-        for svc in svcs:
-            svc.start(timeout_s=30)
+        svcs = sf.started_on_shared_loop(plant.addresses, "o", shared)
         try:
             stats = [svc._loop.stats for svc in svcs]
             wait_until(lambda: shared.rounds > 20, timeout_s=10, what="rounds")
