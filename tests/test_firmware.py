@@ -403,8 +403,13 @@ def test_whole_path_backend_relay_plant(build, tmp_path):
             relay.proc.terminate()
             relay_out, _ = relay.proc.communicate(timeout=10)
     stats = json.loads(relay_out.strip().splitlines()[-1])
-    # the backend answered the relay's session challenge: it unlocked, nothing was bad
-    assert stats["locked"] == 0 and stats["challenge_sent"] >= 1
+    # the backend answered the relay's session challenge: it unlocked (commands are accepted
+    # only in a session), nothing was bad. At the end the relay is locked again exactly when
+    # it released its owner: a signed relay re-locks on a release (docs/relay-session.md), and
+    # whether it reads the service's release on close before the test's SIGTERM is a race
+    # (here the SIGTERM wins; a clean-clone CI run once saw locked == 1)
+    assert stats["challenge_sent"] >= 1 and stats["cmd_accepted"] > 0, stats
+    assert stats["locked"] == (1 if stats["owner_releases"] else 0), stats
     assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0
 
 
@@ -467,8 +472,13 @@ def test_service_flies_through_the_relay(build, tmp_path):
             relay.proc.terminate()
             relay_out, _ = relay.proc.communicate(timeout=10)
     stats = json.loads(relay_out.strip().splitlines()[-1])
-    # the backend answered the relay's session challenge: it unlocked, nothing was bad
-    assert stats["locked"] == 0 and stats["challenge_sent"] >= 1
+    # the backend answered the relay's session challenge: it unlocked (commands are accepted
+    # only in a session), nothing was bad. At the end the relay is locked again exactly when
+    # it released its owner: a signed relay re-locks on a release (docs/relay-session.md), and
+    # whether it reads the service's release on close before the test's SIGTERM is a race
+    # (here the SIGTERM wins; a clean-clone CI run once saw locked == 1)
+    assert stats["challenge_sent"] >= 1 and stats["cmd_accepted"] > 0, stats
+    assert stats["locked"] == (1 if stats["owner_releases"] else 0), stats
     assert stats["challenge_bad"] == 0 and stats["cmd_outside_session"] == 0
 
 
