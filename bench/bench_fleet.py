@@ -19,13 +19,14 @@ queue and elsewhere (``status.loop``: bridge/flight/cputime.py).
 
 ``python -m bench fleet [--sizes=1,5,10,20] [--layouts=shared,one,each] [--runs=3]
 [--period=S] [--lockstep] [--loop-set=K=V,…] [--physics=fast|compiled] [--pin]
-[--plant-spin-us=US] [--rt-priority=auto|0|P] [--plot=PNG]`` —
+[--plant-spin-us=US] [--rt-priority=auto|0|P] [--plant-rt-priority=auto|0|P] [--plot=PNG]`` —
 runs alternate layouts at each size so both see the same
 host load; every loop thread runs at ``loop.realtime_priority = "auto"`` (SCHED_FIFO 10 in
 real time, normal in lockstep: the shipped container configs) unless ``--rt-priority``
-says otherwise (0: normal scheduling, as before 2026-12-21); ``--lockstep`` flies the same
-flights with lockstep plants (no overrun figure: the loop waits for the plant) and reports
-vehicle seconds per wall second.
+says otherwise (0: normal scheduling, as before 2026-12-21), and the plant at its own
+``--rt-priority auto`` (the same) unless ``--plant-rt-priority`` says otherwise;
+``--lockstep`` flies the same flights with lockstep plants (no overrun figure: the loop
+waits for the plant) and reports vehicle seconds per wall second.
 """
 
 from __future__ import annotations
@@ -191,11 +192,13 @@ def _fly(v: Vehicle, period_s: float, out: dict) -> None:
 
 def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str = "",
             physics: str = "fast", pin: bool = False, plant_spin_us: float | None = None,
-            rt_priority: str = "auto") -> dict:
+            rt_priority: str = "auto", plant_rt_priority: str = "auto") -> dict:
     """One fleet flight; per-vehicle and per-run figures (``pin``: the plant on the first
     CPU, every service's loop thread on the last; ``plant_spin_us``: the lockstep plant's
-    ``--lockstep-spin-us``, None for its default)."""
-    plant_args = ["--vehicles", str(n), "--quiet", f"--physics={physics}"] + \
+    ``--lockstep-spin-us``, None for its default; ``plant_rt_priority``: its
+    ``--rt-priority``)."""
+    plant_args = ["--vehicles", str(n), "--quiet", f"--physics={physics}",
+                  f"--rt-priority={plant_rt_priority}"] + \
         (["--lockstep"] if lockstep else []) + \
         ([f"--lockstep-spin-us={plant_spin_us:g}"] if plant_spin_us is not None else [])
     if pin:
@@ -320,6 +323,8 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--rt-priority", default="auto",
                     help='every loop thread\'s loop.realtime_priority: "auto" (default, as the '
                          'shipped container configs: SCHED_FIFO 10 in real time), 0 or 1-99')
+    ap.add_argument("--plant-rt-priority", default="auto",
+                    help="the plant's --rt-priority (auto: SCHED_FIFO 10 in real time)")
     ap.add_argument("--plot", type=Path, default=None, metavar="PNG",
                     help="draw the curve (worst overruns and CPU against N, per layout)")
     args = ap.parse_args(argv)
@@ -330,7 +335,8 @@ def main(argv: list[str]) -> dict:
         for _ in range(args.runs):
             for layout in layouts:
                 r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
-                            args.physics, args.pin, args.plant_spin_us, args.rt_priority)
+                            args.physics, args.pin, args.plant_spin_us, args.rt_priority,
+                            args.plant_rt_priority)
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:
