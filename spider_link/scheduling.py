@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["parse_cpus", "pin_cpus", "placement", "request_fifo", "single_cpu",
+__all__ = ["parse_cpus", "pin_cpus", "placement", "raise_normal_threads",
+           "raise_side_threads", "realtime_priorities", "request_fifo", "single_cpu",
            "why_fifo_refused"]
 
 
@@ -187,3 +188,99 @@ def request_fifo(priority: int) -> tuple[bool, str]:
     if policy != os.SCHED_FIFO:
         return False, f"normal (asked SCHED_FIFO {priority}, kernel reports policy {policy})"
     return True, f"SCHED_FIFO {got}"
+
+
+def raise_normal_threads(priority: int) -> tuple[int, str]:
+    """Put every thread of this process that runs at normal scheduling (``SCHED_OTHER``) on
+    ``SCHED_FIFO`` at ``priority``; threads already real-time (a service's loop) are left.
+
+    Why: a real-time loop shares its interpreter's lock with the process's other threads
+    (Zenoh's, the query workers, the publisher). When one of them holds the lock and loses
+    its CPU to another process's real-time thread (a second fleet process's loop, the
+    plant), the loop waits for it for milliseconds — a priority inversion the lock cannot
+    resolve (it has no priority inheritance). Raised just below the loop, the holder is
+    preempted only by the loops themselves (docs/fleet.md, "Priorities").
+
+    A thread created later inherits its creator's policy (``pthread_create``'s default), so
+    one call after start-up covers the threads the raised ones start afterwards.
+
+    Parameters
+    ----------
+    priority : int
+        1…99.
+
+    Returns
+    -------
+    raised : int
+        How many threads were raised.
+    status : str
+        ``"SCHED_FIFO 9 (23 threads raised)"``, or ``"normal (…why…)"`` when refused (the
+        threads then stay as they were).
+    """
+    try:
+        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError as exc:
+        return 0, f"normal (no /proc/self/task: {exc.strerror or exc})"
+    raised = 0
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            continue  # the thread ended meanwhile
+        except (AttributeError, OSError, ValueError) as exc:
+            if raised:
+                # a later refusal after a grant (a limit changed meanwhile): say both
+                return raised, (f"SCHED_FIFO {priority} ({raised} threads raised, then "
+                                f"refused: {why_fifo_refused(exc)})")
+            return 0, f"normal (SCHED_FIFO {priority} refused: {why_fifo_refused(exc)})"
+        raised += 1
+    return raised, f"SCHED_FIFO {priority} ({raised} threads raised)"
+
+
+def realtime_priorities() -> list[int]:
+    """The ``SCHED_FIFO``/``SCHED_RR`` priorities of this process's threads (a service's
+    loops), lowest first; empty when none runs real-time (or off Linux)."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
+    found = []
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                found.append(os.sched_getparam(tid).sched_priority)
+        except (AttributeError, OSError):
+            continue
+    return sorted(found)
+
+
+def raise_side_threads(spec: str | int) -> str:
+    """``loop.side_priority`` applied: the process's normal threads raised just below its
+    real-time loops (:func:`raise_normal_threads`); call it once the loops run.
+
+    Parameters
+    ----------
+    spec : "auto" or int
+        ``"auto"``: one below the lowest real-time priority a thread of this process runs
+        at, nothing when none does; 0: nothing; P: P, when it is below every loop's.
+
+    Returns
+    -------
+    str
+        What the side threads run at: ``"SCHED_FIFO 9 (23 threads raised)"``, ``"normal
+        (…why…)"`` or ``"off"``.
+    """
+    if spec == 0:
+        return "off"
+    loops = realtime_priorities()
+    if not loops:
+        return "normal (no loop of this process runs real-time)"
+    priority = loops[0] - 1 if spec == "auto" else int(spec)
+    if priority < 1:
+        return f"normal (the lowest loop priority is {loops[0]}: none is below it)"
+    if priority >= loops[0]:
+        return (f"normal (side_priority {priority} is not below the lowest loop "
+                f"priority, {loops[0]})")
+    return raise_normal_threads(priority)[1]

@@ -39,6 +39,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from spider_hil.gains import table_path
+from spider_link.scheduling import AUTO_RT_PRIORITY
 from spider_link.udp import is_loopback
 
 __all__ = [
@@ -402,6 +403,16 @@ class LoopConfig(_Model):
         plant's ``--rt-priority auto``) and run normally with a lockstep one. Needs
         CAP_SYS_NICE or RLIMIT_RTPRIO; when refused the loop runs normally and
         ``status()["loop"]["realtime_priority"]`` says why.
+    side_priority : int or "auto"
+        ``SCHED_FIFO`` priority (1…99) that ``spider-hil serve`` gives the process's other
+        threads (Zenoh's, the query workers, the publisher, the recorder's writer) once its
+        vehicles fly, 0 = leave them at normal scheduling. ``"auto"`` (default) = one below
+        the lowest priority a loop of the process was granted, and nothing when no loop
+        runs real-time. A thread holding the interpreter's lock that another process's
+        real-time thread preempts makes the loop wait for it (the lock has no priority
+        inheritance); raised just below the loop, only the loops preempt it
+        (docs/fleet.md, "Priorities"). Below ``realtime_priority`` when both are numbers
+        (10 for ``"auto"``); the same for every vehicle of a fleet (it is the process's).
     switch_interval_us : int
         The interpreter's thread switch interval (``sys.setswitchinterval``, µs) set by the
         service: how long the loop thread can wait for the GIL when it wakes while another
@@ -436,9 +447,20 @@ class LoopConfig(_Model):
     gc_mode: Literal["freeze", "disable", "normal"] = "freeze"
     switch_interval_us: int = Field(500, ge=0, le=100_000)
     realtime_priority: Literal["auto"] | Annotated[int, Field(ge=0, le=99)] = 0
+    side_priority: Literal["auto"] | Annotated[int, Field(ge=0, le=98)] = "auto"
     cpu: Literal["off", "auto"] | Annotated[int, Field(ge=0, le=4095)] = "off"
     scheduler: Literal["own", "shared"] = "own"
     processes: Literal["auto"] | Annotated[int, Field(ge=1, le=256)] = 1
+
+    @model_validator(mode="after")
+    def _side_below_loop(self) -> LoopConfig:
+        loop = AUTO_RT_PRIORITY if self.realtime_priority == "auto" else self.realtime_priority
+        side = self.side_priority
+        if isinstance(side, int) and side > 0 and (loop == 0 or side >= loop):
+            raise ValueError(f"side_priority = {side} is not below the loop's "
+                             f"realtime_priority ({loop}): a side thread at the loop's "
+                             "priority or above delays its ticks; give it less, or 0")
+        return self
 
 
 class ServiceConfig(_Model):
@@ -698,6 +720,11 @@ class FleetConfig(_Model):
             if v.zenoh != self.vehicles[0].zenoh:
                 raise ValueError(f"vehicles[{i}] ({v.vehicle}): a zenoh section of its own; "
                                  "the fleet shares one session: set [zenoh] once, at the top")
+            if v.loop.side_priority != self.vehicles[0].loop.side_priority:
+                raise ValueError(f"vehicles[{i}] ({v.vehicle}): loop.side_priority = "
+                                 f"{v.loop.side_priority!r}, but {self.vehicles[0].vehicle}'s "
+                                 f"is {self.vehicles[0].loop.side_priority!r}: it is the "
+                                 "process's, so set it once, at the top")
             if v.loop.processes != self.vehicles[0].loop.processes:
                 raise ValueError(f"vehicles[{i}] ({v.vehicle}): loop.processes = "
                                  f"{v.loop.processes!r}, but {self.vehicles[0].vehicle}'s is "

@@ -80,6 +80,9 @@ class FlightService:
         #: the loop thread this vehicle shares with others (``loop.scheduler = "shared"``),
         #: None: a thread of its own
         self.scheduler = scheduler
+        #: what the process's other threads run at (``loop.side_priority``): set by
+        #: ``spider-hil serve``, which owns the process; "off" in a program of one's own
+        self.side_priority_status = "off"
         self._left: threading.Event | None = None
         self.vehicle_id = config.vehicle
         self.clock = clock or MonotonicClock(spin_ns=config.loop.spin_us * 1000)
@@ -504,6 +507,7 @@ class FlightService:
         d = self._loop.stats.snapshot()
         d["lockstep"] = self._loop.lockstep
         d["realtime_priority"] = self._loop.priority_status
+        d["side_priority"] = self.side_priority_status
         d["cpu"] = self._loop.cpu_status
         d["scheduler"] = "own" if self.scheduler is None else "shared"
         d["period_ms"] = self._loop.period_s * 1e3

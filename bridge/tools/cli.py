@@ -412,6 +412,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 raise _user_error(f"{who}gain table: {exc}") from None
             except (OSError, ValueError, RuntimeError) as exc:
                 raise _user_error(f"{who}cannot start: {exc}") from None
+        side = _raise_side_threads(cfgs[0].loop.side_priority)
+        for svc in services:
+            svc.side_priority_status = side
         eps = ", ".join(zc.listen + zc.connect)
         if share is not None:
             eps = f"the parent's endpoint (process {share[0] + 1}/{share[1]})"
@@ -445,6 +448,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
         for svc in services:
             svc.stop()
         server.stop()
+
+
+def _raise_side_threads(spec: str | int) -> str:
+    """``loop.side_priority``, once every vehicle's loop runs: the process's other threads
+    just below its real-time loops (spider_link.scheduling.raise_side_threads; docs/fleet.md,
+    "Priorities"). First BLAS down to one thread: the service's matrices are a few dozen
+    elements wide, and an OpenBLAS worker waits for its next piece of work by spinning,
+    which at real-time priority takes its CPU from everything below it."""
+    from spider_link.scheduling import raise_side_threads
+
+    if spec != 0:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1, user_api="blas")
+    return raise_side_threads(spec)
 
 
 def _share(text: str | None) -> tuple[int, int] | None:
