@@ -177,47 +177,55 @@ def _policies(pid: int) -> dict[int, tuple[int, int]]:
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("side", ['"auto"', "0"])
 def test_serve_raises_its_side_threads_below_its_loop(tmp_path, side):
-    """A real-time ``spider-hil serve`` (``loop.realtime_priority = "auto"``): with the
-    default, every thread but the loop runs at SCHED_FIFO 9, the threads Zenoh starts for
-    later queries too; with ``side_priority = 0`` none does. ``status.loop`` says which."""
+    """A real-time ``spider-hil serve`` of two vehicles on one shared loop
+    (``loop.realtime_priority = "auto"``): with the default, every thread but the loop runs
+    at SCHED_FIFO 9, the threads Zenoh starts for later queries too; with
+    ``side_priority = 0`` none does. Each vehicle's ``status.loop`` says which, and that
+    its ticks run at SCHED_FIFO 10 (the second vehicle's too: it joined the first's
+    thread)."""
     may = _may_fifo()
-    with PlantProcess([]) as plant:
-        h, p = plant.addresses[0]
+    with PlantProcess(["--vehicles", "2"]) as plant:
         zport = free_port()
-        extra = f'[loop]\nrealtime_priority = "auto"\nside_priority = {side}\n'
-        proc = serve(tmp_path, f'vehicle = "spider1"\nbackend = "sim+udp://{h}:{p}"\n'
-                               f'gains = "{GAINS}"\n[zenoh]\n'
-                               f'listen = ["tcp/127.0.0.1:{zport}"]\n{extra}')
+        vehicles = "".join(f'[[vehicles]]\nvehicle = "s{i}"\nbackend = "sim+udp://{h}:{p}"\n'
+                           for i, (h, p) in enumerate(plant.addresses))
+        proc = serve(tmp_path, f'gains = "{GAINS}"\n[zenoh]\n'
+                               f'listen = ["tcp/127.0.0.1:{zport}"]\n'
+                               '[loop]\nrealtime_priority = "auto"\nscheduler = "shared"\n'
+                               f'side_priority = {side}\n{vehicles}')
         try:
             log = tmp_path / "serve.log"
-            wait_until(lambda: proc.poll() is not None or "ready on" in log.read_text(),
+            wait_until(lambda: proc.poll() is not None or log.read_text().count("ready on") == 2,
                        timeout_s=120, what="serve ready")
             assert proc.poll() is None, log.read_text()
-            with Vehicle("spider1", connect=f"tcp/127.0.0.1:{zport}", timeout_s=10.0) as v:
-                for _ in range(20):  # queries after the raise, served by Zenoh's threads
-                    st = v.status()
+            with Vehicle("s0", connect=f"tcp/127.0.0.1:{zport}", timeout_s=10.0) as v0, \
+                    Vehicle("s1", session=v0.session, timeout_s=10.0) as v1:
+                for _ in range(10):  # queries after the raise, served by Zenoh's threads
+                    loops = [v0.status()["loop"], v1.status()["loop"]]
                 time.sleep(0.2)
                 policies = _policies(proc.pid)
-            loop = st["loop"]
             fifo10 = [t for t, pp in policies.items() if pp == (os.SCHED_FIFO, 10)]
             others = [pp for t, pp in policies.items() if t not in fifo10]
             if not may:
-                assert loop["realtime_priority"].startswith("normal ("), loop
-                assert loop["side_priority"] == ("off" if side == "0" else
-                                                 "normal (no loop of this process runs "
-                                                 "real-time)")
+                for loop in loops:
+                    assert loop["realtime_priority"].startswith("normal ("), loop
+                    assert loop["side_priority"] == ("off" if side == "0" else
+                                                     "normal (no loop of this process runs "
+                                                     "real-time)")
                 assert not fifo10 and all(pp[0] == os.SCHED_OTHER for pp in others)
                 return
-            assert loop["realtime_priority"] == "SCHED_FIFO 10"
-            assert len(fifo10) == 1, policies  # the loop thread
+            assert [lp["realtime_priority"] for lp in loops] == ["SCHED_FIFO 10"] * 2, loops
+            assert [lp["scheduler"] for lp in loops] == ["shared"] * 2, loops
+            assert len(fifo10) == 1, policies  # the one loop thread
             assert len(others) >= 10, policies  # Zenoh's runtime, the workers, the main one
+            for loop in loops:
+                if side != "0":
+                    assert loop["side_priority"].startswith("SCHED_FIFO 9 ("), loop
+                else:
+                    assert loop["side_priority"] == "off", loop
             if side != "0":
-                assert loop["side_priority"].startswith("SCHED_FIFO 9 ("), loop
                 assert all(pp == (os.SCHED_FIFO, 9) for pp in others), policies
             else:
-                assert loop["side_priority"] == "off"
                 assert all(pp[0] == os.SCHED_OTHER for pp in others), policies
         finally:
             end(proc)
     assert proc.returncode == 0, (tmp_path / "serve.log").read_text()
-

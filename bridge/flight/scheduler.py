@@ -107,6 +107,8 @@ class SharedLoop:
         self._grant_from = 0  # real time: the member index the next grant starts from
         self._changed = False  # the members changed (lockstep: watch their descriptors)
         self.error: BaseException | None = None
+        #: the thread's (cpu_status, priority_status), as its first vehicle's loop got them
+        self._thread_status = ("any", "off")
 
     @property
     def thread(self) -> threading.Thread | None:
@@ -172,6 +174,7 @@ class SharedLoop:
                 except Exception as e:  # noqa: BLE001 - that vehicle's, not the loop's
                     exc = e
                 else:
+                    m.loop.cpu_status, m.loop.priority_status = self._thread_status
                     m.t0_ns = m.last_tick_ns = m.next_idle_ns = now_ns
                     if not m.loop.lockstep:  # real time: commands by grant, round by round
                         m.loop.cmd_grant = 0
@@ -216,6 +219,8 @@ class SharedLoop:
 
     def _run(self, first: ControlLoop) -> None:
         first.begin_thread()
+        # what the thread got (CPU, scheduling) is every member's: each reports it
+        self._thread_status = (first.cpu_status, first.priority_status)
         try:
             if first.lockstep:
                 self._run_lockstep(first)
