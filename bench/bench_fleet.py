@@ -281,6 +281,16 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
             "vehicles": per}
 
 
+def _failed_run(layout: str, n: int, lockstep: bool, error: str) -> dict:
+    """A run whose fleet never flew: every vehicle's error, no figures."""
+    return {"layout": layout, "n": n, "lockstep": lockstep, "wall_s": None,
+            "service_cpu_pct": None, "plant_cpu_pct": None,
+            "errors": [{"vehicle": f"f{i:02d}", "error": error[:300]} for i in range(n)],
+            "worst_overrun_pct": None, "worst_vehicle": None, "worst_rms_xy_m": None,
+            "worst_latency_p99_ms": None, "compute_ms_p50": None, "speed_x": None,
+            "vehicles": []}
+
+
 def _open(name: str, eps: list[str], timeout_s: float) -> Vehicle:
     """A client session to every endpoint, retried while the services start listening."""
     deadline = time.monotonic() + timeout_s
@@ -334,9 +344,14 @@ def main(argv: list[str]) -> dict:
     for n in sizes:
         for _ in range(args.runs):
             for layout in layouts:
-                r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
-                            args.physics, args.pin, args.plant_spin_us, args.rt_priority,
-                            args.plant_rt_priority)
+                try:
+                    r = one_run(layout, n, args.period, args.lockstep, args.loop_set,
+                                args.physics, args.pin, args.plant_spin_us, args.rt_priority,
+                                args.plant_rt_priority)
+                except (VehicleUnavailable, TimeoutError) as exc:
+                    # the fleet never flew (its services did not answer the client: an
+                    # overloaded machine): a failed run of the curve, not the end of it
+                    r = _failed_run(layout, n, args.lockstep, f"{type(exc).__name__}: {exc}")
                 rows.append(r)
                 lat = r["worst_latency_p99_ms"]
                 if r["errors"]:

@@ -132,6 +132,14 @@ except OSError:
 """
 
 
+def kernel_grants_fifo() -> bool:
+    """Whether the kernel grants SCHED_FIFO 7 to a process started like this one, asked
+    directly in a child (root with CAP_SYS_NICE, as on CI: yes; a user with RLIMIT_RTPRIO
+    0: no)."""
+    return subprocess.run([sys.executable, "-c", _KERNEL_PROBE], capture_output=True,
+                          text=True, timeout=60, check=True).stdout.strip() == "granted"
+
+
 def _fifo(mode: str) -> tuple[bool, str]:
     import json
 
@@ -146,11 +154,8 @@ def test_scheduling_status_says_what_the_kernel_granted():
     assert not granted
     assert status.startswith("normal (SCHED_FIFO 7 refused: PermissionError")
     assert "RLIMIT_RTPRIO is 0" in status
-    # as this process runs: whether the kernel grants SCHED_FIFO 7 here, asked directly in
-    # a child (root with CAP_SYS_NICE, as on CI: yes; a user with RLIMIT_RTPRIO 0: no);
-    # request_fifo must report exactly that outcome
-    may = subprocess.run([sys.executable, "-c", _KERNEL_PROBE], capture_output=True,
-                         text=True, timeout=60, check=True).stdout.strip() == "granted"
+    # as this process runs: request_fifo must report exactly what the kernel grants here
+    may = kernel_grants_fifo()
     granted, status = _fifo("as-is")
     if may:
         assert (granted, status) == (True, "SCHED_FIFO 7")

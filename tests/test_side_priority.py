@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from stack import GAINS, end, serve, wait_until
+from test_scheduling import kernel_grants_fifo
 from test_zenoh_server import free_port
 
 from bridge.api.client import Vehicle
@@ -61,22 +62,6 @@ go.set()
 print(json.dumps(out))
 """
 
-_KERNEL_PROBE = """
-import os
-try:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(7))
-    print("granted")
-except OSError:
-    print("refused")
-"""
-
-
-def _may_fifo() -> bool:
-    """Whether the kernel grants SCHED_FIFO to a process started like ours (root with
-    CAP_SYS_NICE, as on CI: yes; a user with RLIMIT_RTPRIO 0: no)."""
-    return subprocess.run([sys.executable, "-c", _KERNEL_PROBE], capture_output=True,
-                          text=True, timeout=60, check=True).stdout.strip() == "granted"
-
 
 def _probe(*args: str) -> dict:
     out = subprocess.run([sys.executable, "-c", _PROBE, *args], capture_output=True,
@@ -90,7 +75,7 @@ def _others(out: dict) -> list[list[int]]:
 
 def test_auto_raises_every_other_thread_one_below_the_loop_and_later_threads_inherit():
     out = _probe("auto", "loop")
-    if not _may_fifo():  # no real-time loop here: nothing is raised, and the status says so
+    if not kernel_grants_fifo():  # no real-time loop here: nothing raised, the status says so
         assert out["loop"] is False
         assert out["status"] == "normal (no loop of this process runs real-time)"
         assert all(p[0] == os.SCHED_OTHER for p in _others(out)), out
@@ -106,7 +91,7 @@ def test_auto_raises_every_other_thread_one_below_the_loop_and_later_threads_inh
 
 
 def test_off_no_loop_and_a_priority_not_below_the_loop_leave_the_threads_alone():
-    may = _may_fifo()
+    may = kernel_grants_fifo()
     off = _probe("0", "loop")
     assert off["status"] == "off"
     assert all(p[0] == os.SCHED_OTHER for p in _others(off)), off
@@ -129,7 +114,7 @@ def test_off_no_loop_and_a_priority_not_below_the_loop_leave_the_threads_alone()
 def test_a_refused_raise_says_why_and_changes_nothing():
     """The loop got its priority, then the process lost the right to give more (as a
     service dropping to an unprivileged user would): the status names the limit."""
-    if not (_may_fifo() and os.geteuid() == 0):
+    if not (kernel_grants_fifo() and os.geteuid() == 0):
         # only root can grant first and then lose the right; elsewhere nothing is granted
         out = _probe("auto", "loop")
         assert out["status"] == "normal (no loop of this process runs real-time)"
@@ -183,7 +168,7 @@ def test_serve_raises_its_side_threads_below_its_loop(tmp_path, side):
     ``side_priority = 0`` none does. Each vehicle's ``status.loop`` says which, and that
     its ticks run at SCHED_FIFO 10 (the second vehicle's too: it joined the first's
     thread)."""
-    may = _may_fifo()
+    may = kernel_grants_fifo()
     with PlantProcess(["--vehicles", "2"]) as plant:
         zport = free_port()
         vehicles = "".join(f'[[vehicles]]\nvehicle = "s{i}"\nbackend = "sim+udp://{h}:{p}"\n'
