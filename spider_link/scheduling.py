@@ -190,16 +190,25 @@ def request_fifo(priority: int) -> tuple[bool, str]:
     return True, f"SCHED_FIFO {got}"
 
 
+def _threads() -> list[int] | None:
+    """This process's thread ids, in order, or None where ``/proc`` does not list them."""
+    try:
+        return sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return None
+
+
 def raise_normal_threads(priority: int) -> tuple[int, str]:
     """Put every thread of this process that runs at normal scheduling (``SCHED_OTHER``) on
     ``SCHED_FIFO`` at ``priority``; threads already real-time (a service's loop) are left.
 
     Why: a real-time loop shares its interpreter's lock with the process's other threads
     (Zenoh's, the query workers, the publisher). When one of them holds the lock and loses
-    its CPU to another process's real-time thread (a second fleet process's loop, the
-    plant), the loop waits for it for milliseconds — a priority inversion the lock cannot
-    resolve (it has no priority inheritance). Raised just below the loop, the holder is
-    preempted only by the loops themselves (docs/fleet.md, "Priorities").
+    its CPU (at normal scheduling, to any other work of the machine), the loop waits for
+    it for milliseconds — a priority inversion the lock cannot resolve (it has no priority
+    inheritance). Raised just below the loop, the holder is preempted only by real-time
+    threads at its priority or above: the loops, a plant at its default 10
+    (docs/fleet.md, "Priorities").
 
     A thread created later inherits its creator's policy (``pthread_create``'s default), so
     one call after start-up covers the threads the raised ones start afterwards.
@@ -217,10 +226,9 @@ def raise_normal_threads(priority: int) -> tuple[int, str]:
         ``"SCHED_FIFO 9 (23 threads raised)"``, or ``"normal (…why…)"`` when refused (the
         threads then stay as they were).
     """
-    try:
-        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
-    except OSError as exc:
-        return 0, f"normal (no /proc/self/task: {exc.strerror or exc})"
+    tids = _threads()
+    if tids is None:
+        return 0, "normal (no /proc/self/task to list the threads)"
     raised = 0
     for tid in tids:
         try:
@@ -242,12 +250,8 @@ def raise_normal_threads(priority: int) -> tuple[int, str]:
 def realtime_priorities() -> list[int]:
     """The ``SCHED_FIFO``/``SCHED_RR`` priorities of this process's threads (a service's
     loops), lowest first; empty when none runs real-time (or off Linux)."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return []
     found = []
-    for tid in tids:
+    for tid in _threads() or []:
         try:
             if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
                 found.append(os.sched_getparam(tid).sched_priority)

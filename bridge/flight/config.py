@@ -408,9 +408,9 @@ class LoopConfig(_Model):
         threads (Zenoh's, the query workers, the publisher, the recorder's writer) once its
         vehicles fly, 0 = leave them at normal scheduling. ``"auto"`` (default) = one below
         the lowest priority a loop of the process was granted, and nothing when no loop
-        runs real-time. A thread holding the interpreter's lock that another process's
-        real-time thread preempts makes the loop wait for it (the lock has no priority
-        inheritance); raised just below the loop, only the loops preempt it
+        runs real-time. A thread holding the interpreter's lock that other work preempts
+        makes the loop wait for it (the lock has no priority inheritance); raised just
+        below the loop, only real-time threads at its priority or above preempt it
         (docs/fleet.md, "Priorities"). Below ``realtime_priority`` when both are numbers
         (10 for ``"auto"``); the same for every vehicle of a fleet (it is the process's).
     switch_interval_us : int
