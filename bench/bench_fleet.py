@@ -263,11 +263,20 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
                     "latency_ms": a.get("latency_ms"),
                     "vehicle_s": o["t1"] - o["t0"],
                     "rms_xy_m": tracking.get(name)})
+    return _row(layout, n, lockstep, per, wall, (c1[0] - c0[0], c1[1] - c0[1]))
+
+
+def _row(layout: str, n: int, lockstep: bool, per: list[dict], wall: float | None,
+         cpu_s: tuple[float, float] | None) -> dict:
+    """A run's figures from its vehicles' (``per``: figures, or an ``error``), its wall
+    time (s) and the services' and the plant's CPU over it (s); None when it never flew."""
     ok = [p for p in per if "error" not in p]
     worst = max(ok, key=lambda p: p["overrun_pct"], default=None)
-    return {"layout": layout, "n": n, "lockstep": lockstep, "wall_s": round(wall, 2),
-            "service_cpu_pct": round(100 * (c1[0] - c0[0]) / wall, 1),
-            "plant_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
+    flew = wall is not None and cpu_s is not None
+    return {"layout": layout, "n": n, "lockstep": lockstep,
+            "wall_s": round(wall, 2) if flew else None,
+            "service_cpu_pct": round(100 * cpu_s[0] / wall, 1) if flew else None,
+            "plant_cpu_pct": round(100 * cpu_s[1] / wall, 1) if flew else None,
             "errors": [p for p in per if "error" in p],
             "worst_overrun_pct": worst["overrun_pct"] if worst else None,
             "worst_vehicle": worst["vehicle"] if worst else None,
@@ -277,18 +286,14 @@ def one_run(layout: str, n: int, period_s: float, lockstep: bool, loop_set: str 
             "compute_ms_p50": statistics.median(p["compute_ms_p50"] for p in ok) if ok
             else None,
             "speed_x": round(statistics.median(p["vehicle_s"] for p in ok) / wall, 2)
-            if ok else None,
+            if ok and flew else None,
             "vehicles": per}
 
 
 def _failed_run(layout: str, n: int, lockstep: bool, error: str) -> dict:
     """A run whose fleet never flew: every vehicle's error, no figures."""
-    return {"layout": layout, "n": n, "lockstep": lockstep, "wall_s": None,
-            "service_cpu_pct": None, "plant_cpu_pct": None,
-            "errors": [{"vehicle": f"f{i:02d}", "error": error[:300]} for i in range(n)],
-            "worst_overrun_pct": None, "worst_vehicle": None, "worst_rms_xy_m": None,
-            "worst_latency_p99_ms": None, "compute_ms_p50": None, "speed_x": None,
-            "vehicles": []}
+    return _row(layout, n, lockstep,
+                [{"vehicle": f"f{i:02d}", "error": error[:300]} for i in range(n)], None, None)
 
 
 def _open(name: str, eps: list[str], timeout_s: float) -> Vehicle:
